@@ -1,0 +1,320 @@
+//! Configuration: the embedded `config/default.toml`, then an optional file, then environment
+//! overrides `FARSIGHT__<SECTION>__<KEY>=value` (nested tables by more `__`; values parsed as TOML,
+//! else taken as strings). Each stage owns its config struct; this module only composes them.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::detect::DetectorConfig;
+use crate::fusion::FusionConfig;
+use crate::inference::RuntimeConfig;
+use crate::pipeline::SahiConfig;
+use crate::sr::SrConfig;
+use crate::stereo::StereoConfig;
+use crate::tiling::TilingConfig;
+
+/// The embedded default configuration (`config/default.toml`).
+pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub models: ModelsConfig,
+    pub runtime: RuntimeConfig,
+    pub limits: LimitsConfig,
+    pub pipeline: PipelineConfig,
+    pub stereo: StereoConfig,
+    pub tiling: TilingConfig,
+    pub sr: SrConfig,
+    pub detect: DetectConfig,
+    pub fusion: FusionConfig,
+    pub sahi: SahiConfig,
+    pub log: LogConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelsConfig {
+    /// Directory of relative model paths; empty = the set-up cache's `models/`.
+    pub dir: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    /// Largest accepted image width or height, pixels.
+    pub max_dim: i32,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        Self { max_dim: 4096 }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Default mode: baseline, near, sahi, full-sr, static or dynamic.
+    pub mode: String,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            mode: "dynamic".into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct DetectConfig {
+    /// The small detector, full frame (near/mid range).
+    pub near: DetectorConfig,
+    /// The large detector, on SR tiles (far range), and alone in `baseline`/`sahi`.
+    pub far: DetectorConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// `text` or `json`.
+    pub format: String,
+    /// A `tracing` filter such as `info` or `farsight=debug` (`RUST_LOG` wins when set).
+    pub level: String,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self {
+            format: "text".into(),
+            level: "info".into(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("config {path}: {detail}")]
+    Read { path: String, detail: String },
+    #[error("config {source_name}: {detail}")]
+    Parse { source_name: String, detail: String },
+    #[error("config: environment variable {var}: {detail}")]
+    Env { var: String, detail: String },
+    #[error("config: {0}")]
+    Invalid(String),
+}
+
+impl Config {
+    /// The embedded default plus environment overrides.
+    pub fn load(file: Option<&Path>) -> Result<Self, ConfigError> {
+        Self::load_with_env(file, std::env::vars())
+    }
+
+    /// As [`Config::load`], with the environment given explicitly (tests never touch the process env).
+    pub fn load_with_env(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, ConfigError> {
+        let mut value: toml::Value = DEFAULT_TOML
+            .parse::<toml::Table>()
+            .map(toml::Value::Table)
+            .map_err(|e| ConfigError::Parse {
+                source_name: "config/default.toml (embedded)".into(),
+                detail: e.to_string(),
+            })?;
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+                path: path.display().to_string(),
+                detail: e.to_string(),
+            })?;
+            let over = text
+                .parse::<toml::Table>()
+                .map_err(|e| ConfigError::Parse {
+                    source_name: path.display().to_string(),
+                    detail: e.to_string(),
+                })?;
+            merge(&mut value, toml::Value::Table(over));
+        }
+        for (k, v) in env {
+            let Some(rest) = k.strip_prefix("FARSIGHT__") else {
+                continue;
+            };
+            let keys: Vec<String> = rest.split("__").map(|s| s.to_ascii_lowercase()).collect();
+            if keys.iter().any(String::is_empty) {
+                return Err(ConfigError::Env {
+                    var: k.clone(),
+                    detail: "empty key segment".into(),
+                });
+            }
+            let parsed = format!("v = {v}")
+                .parse::<toml::Table>()
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or(toml::Value::String(v.clone()));
+            set_path(&mut value, &keys, parsed).map_err(|detail| ConfigError::Env {
+                var: k.clone(),
+                detail,
+            })?;
+        }
+        let cfg: Config = value
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse {
+                source_name: "merged configuration".into(),
+                detail: e.to_string(),
+            })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks that do not need the models (the stages validate the rest when built).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.limits.max_dim < crate::frame::MIN_DIM || self.limits.max_dim > 16384 {
+            return Err(ConfigError::Invalid(
+                "limits.max_dim must be within 16..=16384".into(),
+            ));
+        }
+        self.pipeline
+            .mode
+            .parse::<crate::pipeline::Mode>()
+            .map_err(|e| ConfigError::Invalid(format!("pipeline.mode: {e}")))?;
+        if !matches!(self.log.format.as_str(), "text" | "json") {
+            return Err(ConfigError::Invalid(
+                "log.format must be text or json".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(existing) if existing.is_table() && v.is_table() => merge(existing, v),
+                    _ => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (b, o) => *b = o,
+    }
+}
+
+fn set_path(root: &mut toml::Value, keys: &[String], v: toml::Value) -> Result<(), String> {
+    let mut cur = root;
+    for (i, k) in keys.iter().enumerate() {
+        let toml::Value::Table(t) = cur else {
+            return Err(format!("{} is not a table", keys[..i].join(".")));
+        };
+        if i + 1 == keys.len() {
+            // Keep the type of an existing string key: `FARSIGHT__MODELS__DIR=123` stays a string.
+            let v = match (t.get(k), v) {
+                (Some(toml::Value::String(_)), other) if !other.is_str() => {
+                    toml::Value::String(other.to_string().trim_matches('"').to_string())
+                }
+                (_, v) => v,
+            };
+            t.insert(k.clone(), v);
+            return Ok(());
+        }
+        cur = t
+            .entry(k.clone())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_default_loads_and_matches_code_defaults() {
+        let cfg = Config::load_with_env(None, Vec::new()).unwrap();
+        // Every documented default equals the code's default, so the file cannot drift.
+        let stereo = toml::Value::try_from(&cfg.stereo).unwrap();
+        assert_eq!(
+            stereo,
+            toml::Value::try_from(StereoConfig::default()).unwrap()
+        );
+        assert_eq!(
+            toml::Value::try_from(&cfg.tiling).unwrap(),
+            toml::Value::try_from(TilingConfig::default()).unwrap()
+        );
+        assert_eq!(
+            toml::Value::try_from(&cfg.sr).unwrap(),
+            toml::Value::try_from(SrConfig::default()).unwrap()
+        );
+        assert_eq!(
+            toml::Value::try_from(&cfg.fusion).unwrap(),
+            toml::Value::try_from(FusionConfig::default()).unwrap()
+        );
+        assert_eq!(
+            toml::Value::try_from(&cfg.sahi).unwrap(),
+            toml::Value::try_from(SahiConfig::default()).unwrap()
+        );
+        assert_eq!(
+            toml::Value::try_from(&cfg.runtime).unwrap(),
+            toml::Value::try_from(RuntimeConfig::default()).unwrap()
+        );
+        assert_eq!(
+            toml::Value::try_from(&cfg.detect.far).unwrap(),
+            toml::Value::try_from(DetectorConfig::default()).unwrap()
+        );
+        assert_eq!(
+            toml::Value::try_from(&cfg.detect.near).unwrap(),
+            toml::Value::try_from(DetectorConfig::default()).unwrap()
+        );
+    }
+
+    #[test]
+    fn env_overrides_and_unknown_keys() {
+        let env = vec![
+            (
+                "FARSIGHT__STEREO__NUM_DISPARITIES".to_string(),
+                "64".to_string(),
+            ),
+            (
+                "FARSIGHT__DETECT__FAR__MODEL".to_string(),
+                "/x/yolo11x.onnx".to_string(),
+            ),
+            ("FARSIGHT__MODELS__DIR".to_string(), "123".to_string()),
+            ("OTHER".to_string(), "1".to_string()),
+        ];
+        let cfg = Config::load_with_env(None, env).unwrap();
+        assert_eq!(cfg.stereo.num_disparities, 64);
+        assert_eq!(cfg.detect.far.model, "/x/yolo11x.onnx");
+        assert_eq!(cfg.models.dir, "123");
+        let bad = Config::load_with_env(
+            None,
+            vec![("FARSIGHT__STEREO__NO_SUCH".to_string(), "1".to_string())],
+        );
+        assert!(bad.unwrap_err().to_string().contains("no_such"));
+    }
+
+    #[test]
+    fn file_overrides_merge() {
+        let dir = std::env::temp_dir().join(format!("farsight-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("c.toml");
+        std::fs::write(
+            &p,
+            "[tiling]\nmax_tiles = 3\n[pipeline]\nmode = \"static\"\n",
+        )
+        .unwrap();
+        let cfg = Config::load_with_env(Some(&p), Vec::new()).unwrap();
+        assert_eq!(cfg.tiling.max_tiles, 3);
+        assert_eq!(cfg.tiling.margin_px, TilingConfig::default().margin_px);
+        std::fs::write(&p, "[pipeline]\nmode = \"magic\"\n").unwrap();
+        assert!(Config::load_with_env(Some(&p), Vec::new())
+            .unwrap_err()
+            .to_string()
+            .contains("pipeline.mode"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -1,0 +1,201 @@
+//! ONNX Runtime: loading the shared library once, execution providers, threads, sessions.
+//!
+//! `ort` is built with `load-dynamic`: the library named by `runtime.ort_dylib` (or the
+//! `ORT_DYLIB_PATH` environment variable, or the set-up script's cache) is opened at start-up.
+//! A missing or incompatible library, or a missing or corrupt model, is a typed error here —
+//! never a panic further down.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use serde::{Deserialize, Serialize};
+
+/// Where ONNX Runtime comes from and how sessions use the CPU (or GPU).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// Path of `libonnxruntime.so.*`; empty = `$ORT_DYLIB_PATH`, else the set-up cache
+    /// (`$FARSIGHT_CACHE` or `${XDG_CACHE_HOME:-~/.cache}/farsight` + `/ort/libonnxruntime.so.1.22.1`).
+    pub ort_dylib: String,
+    /// `cpu`, `cuda` or `tensorrt` (the GPU providers need an ONNX Runtime build that has them;
+    /// when they are missing, sessions fall back to CPU with a warning).
+    pub provider: String,
+    /// Threads inside one operator, per session. The near and far branches run at once, so on a
+    /// 2-core machine one thread each keeps them from oversubscribing.
+    pub intra_threads: usize,
+    /// Threads for the SR model (it runs alone in the far branch before the far detector).
+    pub sr_intra_threads: usize,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self {
+            ort_dylib: String::new(),
+            provider: "cpu".into(),
+            intra_threads: 1,
+            sr_intra_threads: 2,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum InferenceError {
+    #[error("onnx runtime library {path}: not found (run deploy/setup.sh or set runtime.ort_dylib / ORT_DYLIB_PATH)")]
+    RuntimeMissing { path: String },
+    #[error("onnx runtime library {path}: {detail}")]
+    RuntimeLoad { path: String, detail: String },
+    #[error("model {path}: not found (run deploy/setup.sh or fix the model path in the config)")]
+    ModelMissing { path: String },
+    #[error("model {path}: cannot be loaded: {detail}")]
+    ModelLoad { path: String, detail: String },
+    #[error("runtime.provider: unknown execution provider {0:?} (cpu, cuda, tensorrt)")]
+    Provider(String),
+    #[error("{model}: inference failed: {detail}")]
+    Run { model: String, detail: String },
+    #[error("{model}: unexpected output: {detail}")]
+    Output { model: String, detail: String },
+}
+
+/// The set-up script's cache root.
+pub fn cache_dir() -> PathBuf {
+    if let Some(p) = std::env::var_os("FARSIGHT_CACHE").filter(|p| !p.is_empty()) {
+        return PathBuf::from(p);
+    }
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .filter(|p| !p.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(|| PathBuf::from(".cache"));
+    base.join("farsight")
+}
+
+/// The library path this configuration resolves to.
+pub fn dylib_path(cfg: &RuntimeConfig) -> PathBuf {
+    if !cfg.ort_dylib.is_empty() {
+        return PathBuf::from(&cfg.ort_dylib);
+    }
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
+        return PathBuf::from(p);
+    }
+    cache_dir().join("ort").join("libonnxruntime.so.1.22.1")
+}
+
+static INIT: OnceLock<Result<(), String>> = OnceLock::new();
+
+/// Opens ONNX Runtime once per process. Later calls return the first outcome.
+pub fn init(cfg: &RuntimeConfig) -> Result<(), InferenceError> {
+    let path = dylib_path(cfg);
+    let display = path.display().to_string();
+    if !path.is_file() && INIT.get().is_none() {
+        return Err(InferenceError::RuntimeMissing { path: display });
+    }
+    let outcome = INIT.get_or_init(|| {
+        // `ort` panics when the library cannot be opened or has the wrong version; turn that into an
+        // error, without the default hook printing a panic message.
+        let hook = std::panic::take_hook();
+        std::panic::set_hook(Box::new(|_| {}));
+        let p = display.clone();
+        let r = std::panic::catch_unwind(move || ort::init_from(p).with_name("farsight").commit());
+        std::panic::set_hook(hook);
+        match r {
+            Ok(Ok(_)) => Ok(()),
+            Ok(Err(e)) => Err(e.to_string()),
+            Err(panic) => Err(panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "failed to load".into())),
+        }
+    });
+    outcome
+        .clone()
+        .map_err(|detail| InferenceError::RuntimeLoad {
+            path: display,
+            detail,
+        })
+}
+
+/// Builds a session for `model` with `threads` intra-op threads on the configured provider.
+pub fn session(
+    cfg: &RuntimeConfig,
+    model: &Path,
+    threads: usize,
+) -> Result<Session, InferenceError> {
+    init(cfg)?;
+    let path = model.display().to_string();
+    if !model.is_file() {
+        return Err(InferenceError::ModelMissing { path });
+    }
+    let load = |e: ort::Error| InferenceError::ModelLoad {
+        path: path.clone(),
+        detail: e.to_string(),
+    };
+    let mut b = Session::builder()
+        .map_err(load)?
+        .with_optimization_level(GraphOptimizationLevel::Level3)
+        .map_err(load)?
+        .with_intra_threads(threads.max(1))
+        .map_err(load)?
+        .with_inter_threads(1)
+        .map_err(load)?;
+    match cfg.provider.as_str() {
+        "cpu" => {}
+        "cuda" => {
+            b = b
+                .with_execution_providers([
+                    ort::execution_providers::CUDAExecutionProvider::default().build(),
+                ])
+                .map_err(load)?;
+        }
+        "tensorrt" => {
+            b = b
+                .with_execution_providers([
+                    ort::execution_providers::TensorRTExecutionProvider::default().build(),
+                    ort::execution_providers::CUDAExecutionProvider::default().build(),
+                ])
+                .map_err(load)?;
+        }
+        other => return Err(InferenceError::Provider(other.into())),
+    }
+    // ONNX Runtime reads the file itself; guard against a panic inside `ort` on odd files too.
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| b.commit_from_file(model)));
+    match r {
+        Ok(Ok(s)) => Ok(s),
+        Ok(Err(e)) => Err(load(e)),
+        Err(_) => Err(InferenceError::ModelLoad {
+            path,
+            detail: "onnx runtime panicked while loading".into(),
+        }),
+    }
+}
+
+/// Resolves a model path: absolute paths as given, relative ones under `models_dir`
+/// (empty = the set-up cache's `models/`).
+pub fn model_path(models_dir: &str, file: &str) -> PathBuf {
+    let p = Path::new(file);
+    if p.is_absolute() {
+        return p.to_path_buf();
+    }
+    let dir = if models_dir.is_empty() {
+        cache_dir().join("models")
+    } else {
+        PathBuf::from(models_dir)
+    };
+    dir.join(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn relative_models_resolve_under_the_dir() {
+        assert_eq!(model_path("/m", "a.onnx"), PathBuf::from("/m/a.onnx"));
+        assert_eq!(
+            model_path("/m", "/abs/a.onnx"),
+            PathBuf::from("/abs/a.onnx")
+        );
+    }
+}

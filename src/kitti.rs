@@ -1,0 +1,412 @@
+//! The KITTI object layout: `calib/`, `image_2/`, `image_3/`, `label_2/`, `velodyne/`.
+//!
+//! A frame with `image_3/<id>.png` is read as a stereo pair; one without is read as RGB-D with the
+//! depth projected from `velodyne/<id>.bin` through `P2 · R0_rect · Tr_velo_to_cam`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use opencv::core::{Mat, MatTraitConst, CV_32F};
+use opencv::prelude::*;
+
+use crate::frame::{BBox, Calibration, DepthMap, Frame, FrameInput};
+use crate::image_io::{self, ImageError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum KittiError {
+    #[error("calib {path}: {detail}")]
+    Calib { path: String, detail: String },
+    #[error("label {path}:{line}: {detail}")]
+    Label {
+        path: String,
+        line: usize,
+        detail: String,
+    },
+    #[error("velodyne {path}: {detail}")]
+    Velodyne { path: String, detail: String },
+    #[error("frame {id}: {detail}")]
+    Frame { id: String, detail: String },
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    #[error("opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+}
+
+/// The matrices of a KITTI object calibration file.
+#[derive(Debug, Clone)]
+pub struct KittiCalib {
+    /// 3×4 projection matrices of the left (P2) and right (P3) colour cameras.
+    pub p2: [f64; 12],
+    pub p3: [f64; 12],
+    /// 3×3 rectifying rotation.
+    pub r0_rect: [f64; 9],
+    /// 3×4 lidar → camera transform.
+    pub tr_velo_to_cam: [f64; 12],
+}
+
+impl KittiCalib {
+    /// Parses the text of a calib file (`KEY: v v v …` lines).
+    pub fn parse(path: &str, text: &str) -> Result<Self, KittiError> {
+        let mut keys: HashMap<&str, Vec<f64>> = HashMap::new();
+        for line in text.lines() {
+            let Some((k, v)) = line.split_once(':') else {
+                continue;
+            };
+            let vals: Result<Vec<f64>, _> = v.split_whitespace().map(str::parse::<f64>).collect();
+            let vals = vals.map_err(|e| KittiError::Calib {
+                path: path.into(),
+                detail: format!("{}: {e}", k.trim()),
+            })?;
+            keys.insert(k.trim(), vals);
+        }
+        let get = |k: &str, n: usize| -> Result<Vec<f64>, KittiError> {
+            let v = keys.get(k).ok_or_else(|| KittiError::Calib {
+                path: path.into(),
+                detail: format!("missing {k}"),
+            })?;
+            if v.len() != n {
+                return Err(KittiError::Calib {
+                    path: path.into(),
+                    detail: format!("{k} has {} values, expected {n}", v.len()),
+                });
+            }
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(KittiError::Calib {
+                    path: path.into(),
+                    detail: format!("{k} has non-finite values"),
+                });
+            }
+            Ok(v.clone())
+        };
+        let arr12 = |v: Vec<f64>| -> [f64; 12] {
+            let mut a = [0.0; 12];
+            a.copy_from_slice(&v);
+            a
+        };
+        let p2 = arr12(get("P2", 12)?);
+        let p3 = arr12(get("P3", 12)?);
+        let r0v = match keys.get("R0_rect").or_else(|| keys.get("R_rect")) {
+            Some(v) if v.len() == 9 => v.clone(),
+            _ => vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        };
+        let mut r0_rect = [0.0; 9];
+        r0_rect.copy_from_slice(&r0v);
+        let tr = match keys
+            .get("Tr_velo_to_cam")
+            .or_else(|| keys.get("Tr_velo_cam"))
+        {
+            Some(v) if v.len() == 12 => arr12(v.clone()),
+            _ => [0.0; 12],
+        };
+        Ok(Self {
+            p2,
+            p3,
+            r0_rect,
+            tr_velo_to_cam: tr,
+        })
+    }
+
+    /// `fx = P2[0,0]`, `fy = P2[1,1]`, `cx = P2[0,2]`, `cy = P2[1,2]`, `baseline = (P2[0,3] − P3[0,3]) / fx`.
+    pub fn calibration(&self) -> Calibration {
+        let fx = self.p2[0];
+        Calibration {
+            fx,
+            fy: self.p2[5],
+            cx: self.p2[2],
+            cy: self.p2[6],
+            baseline_m: (self.p2[3] - self.p3[3]) / fx,
+        }
+    }
+
+    /// Projects lidar points (x, y, z, reflectance) into a `width`×`height` depth map in metres,
+    /// keeping the nearest point per pixel. Depth is the camera-frame z.
+    pub fn project_velodyne(
+        &self,
+        points: &[[f32; 4]],
+        width: i32,
+        height: i32,
+    ) -> Result<DepthMap, KittiError> {
+        let mut depth = DepthMap::unknown(width, height)?;
+        let data = depth.metres.data_typed_mut::<f32>()?;
+        let (t, r, p) = (&self.tr_velo_to_cam, &self.r0_rect, &self.p2);
+        for pt in points {
+            let (x, y, z) = (f64::from(pt[0]), f64::from(pt[1]), f64::from(pt[2]));
+            // camera (unrectified) = Tr · [x y z 1]
+            let c0 = t[0] * x + t[1] * y + t[2] * z + t[3];
+            let c1 = t[4] * x + t[5] * y + t[6] * z + t[7];
+            let c2 = t[8] * x + t[9] * y + t[10] * z + t[11];
+            // rectified = R0 · c
+            let r0 = r[0] * c0 + r[1] * c1 + r[2] * c2;
+            let r1 = r[3] * c0 + r[4] * c1 + r[5] * c2;
+            let r2 = r[6] * c0 + r[7] * c1 + r[8] * c2;
+            if r2 <= 0.5 {
+                continue;
+            }
+            // image = P2 · [r 1]
+            let u = p[0] * r0 + p[1] * r1 + p[2] * r2 + p[3];
+            let v = p[4] * r0 + p[5] * r1 + p[6] * r2 + p[7];
+            let w = p[8] * r0 + p[9] * r1 + p[10] * r2 + p[11];
+            if w <= 0.0 {
+                continue;
+            }
+            let (px, py) = ((u / w).round() as i64, (v / w).round() as i64);
+            if px < 0 || py < 0 || px >= i64::from(width) || py >= i64::from(height) {
+                continue;
+            }
+            let idx = py as usize * width as usize + px as usize;
+            let d = w as f32;
+            if data[idx] == 0.0 || d < data[idx] {
+                data[idx] = d;
+            }
+        }
+        Ok(depth)
+    }
+}
+
+/// Reads a `velodyne/*.bin` scan: little-endian float32 quadruples.
+pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>, KittiError> {
+    let bytes = std::fs::read(path).map_err(|e| KittiError::Velodyne {
+        path: path.display().to_string(),
+        detail: e.to_string(),
+    })?;
+    if bytes.len() % 16 != 0 {
+        return Err(KittiError::Velodyne {
+            path: path.display().to_string(),
+            detail: format!("size {} is not a multiple of 16 bytes", bytes.len()),
+        });
+    }
+    Ok(bytes
+        .chunks_exact(16)
+        .map(|c| {
+            let f = |i: usize| f32::from_le_bytes([c[i], c[i + 1], c[i + 2], c[i + 3]]);
+            [f(0), f(4), f(8), f(12)]
+        })
+        .collect())
+}
+
+/// One line of a KITTI `label_2` file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KittiLabel {
+    /// Car, Van, Truck, Pedestrian, Person_sitting, Cyclist, Tram, Misc or DontCare.
+    pub class: String,
+    pub truncated: f32,
+    pub occluded: i32,
+    pub bbox: BBox,
+    /// 3D location (x, y, z) in rectified camera coordinates, metres.
+    pub location: [f32; 3],
+}
+
+impl KittiLabel {
+    /// Distance = the Euclidean norm of the 3D location.
+    pub fn distance_m(&self) -> f32 {
+        let [x, y, z] = self.location;
+        (x * x + y * y + z * z).sqrt()
+    }
+}
+
+/// Parses a `label_2` file.
+pub fn parse_labels(path: &str, text: &str) -> Result<Vec<KittiLabel>, KittiError> {
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        if f.is_empty() {
+            continue;
+        }
+        if f.len() < 15 {
+            return Err(KittiError::Label {
+                path: path.into(),
+                line: i + 1,
+                detail: format!("{} fields, expected 15", f.len()),
+            });
+        }
+        let num = |j: usize| -> Result<f32, KittiError> {
+            f[j].parse::<f32>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| KittiError::Label {
+                    path: path.into(),
+                    line: i + 1,
+                    detail: format!("field {} is not a number: {}", j + 1, f[j]),
+                })
+        };
+        out.push(KittiLabel {
+            class: f[0].to_string(),
+            truncated: num(1)?,
+            occluded: num(2)? as i32,
+            bbox: BBox::new(num(4)?, num(5)?, num(6)?, num(7)?),
+            location: [num(11)?, num(12)?, num(13)?],
+        });
+    }
+    Ok(out)
+}
+
+/// A KITTI object-layout directory.
+#[derive(Debug, Clone)]
+pub struct KittiDir {
+    pub root: PathBuf,
+}
+
+impl KittiDir {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        Self { root: root.into() }
+    }
+
+    /// Frame ids present in `image_2/`, sorted.
+    pub fn frame_ids(&self) -> Result<Vec<String>, KittiError> {
+        let dir = self.root.join("image_2");
+        let rd = std::fs::read_dir(&dir).map_err(|e| KittiError::Frame {
+            id: "*".into(),
+            detail: format!("cannot list {}: {e}", dir.display()),
+        })?;
+        let mut ids: Vec<String> = rd
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                let p = e.path();
+                (p.extension().and_then(|x| x.to_str()) == Some("png"))
+                    .then(|| p.file_stem().and_then(|s| s.to_str()).map(String::from))
+                    .flatten()
+            })
+            .collect();
+        ids.sort();
+        Ok(ids)
+    }
+
+    pub fn calib(&self, id: &str) -> Result<KittiCalib, KittiError> {
+        let path = self.root.join("calib").join(format!("{id}.txt"));
+        let text = std::fs::read_to_string(&path).map_err(|e| KittiError::Calib {
+            path: path.display().to_string(),
+            detail: e.to_string(),
+        })?;
+        KittiCalib::parse(&path.display().to_string(), &text)
+    }
+
+    pub fn labels(&self, id: &str) -> Result<Vec<KittiLabel>, KittiError> {
+        let path = self.root.join("label_2").join(format!("{id}.txt"));
+        let text = std::fs::read_to_string(&path).map_err(|e| KittiError::Label {
+            path: path.display().to_string(),
+            line: 0,
+            detail: e.to_string(),
+        })?;
+        parse_labels(&path.display().to_string(), &text)
+    }
+
+    /// True when the frame has a right view.
+    pub fn has_stereo(&self, id: &str) -> bool {
+        self.root
+            .join("image_3")
+            .join(format!("{id}.png"))
+            .is_file()
+    }
+
+    /// Reads a frame: stereo when `image_3` exists, else RGB-D from the Velodyne scan.
+    pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
+        let calib = self.calib(id)?;
+        let left = image_io::read_image(
+            "left",
+            &self.root.join("image_2").join(format!("{id}.png")),
+            max_dim,
+        )?;
+        let input = if self.has_stereo(id) {
+            let right = image_io::read_image(
+                "right",
+                &self.root.join("image_3").join(format!("{id}.png")),
+                max_dim,
+            )?;
+            FrameInput::Stereo { left, right }
+        } else {
+            let velo = self.root.join("velodyne").join(format!("{id}.bin"));
+            if !velo.is_file() {
+                return Err(KittiError::Frame {
+                    id: id.into(),
+                    detail: "has neither image_3 nor velodyne".into(),
+                });
+            }
+            let points = read_velodyne(&velo)?;
+            let depth = calib.project_velodyne(&points, left.cols(), left.rows())?;
+            FrameInput::Rgbd { left, depth }
+        };
+        Ok(Frame {
+            frame_id: id.to_string(),
+            camera_id: "kitti".into(),
+            input,
+            calibration: calib.calibration(),
+        })
+    }
+}
+
+/// Converts a depth map to a `CV_32F` copy (helper for callers holding other depth types).
+pub fn depth_from_mat(m: &Mat) -> Result<DepthMap, KittiError> {
+    let mut metres = Mat::default();
+    m.convert_to(&mut metres, CV_32F, 1.0, 0.0)?;
+    Ok(DepthMap { metres })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CALIB: &str = "P0: 7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
+P1: 7.215377e+02 0.000000e+00 6.095593e+02 -3.875744e+02 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
+P2: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
+P3: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
+R0_rect: 9.999239e-01 9.837760e-03 -7.445048e-03 -9.869795e-03 9.999421e-01 -4.278459e-03 7.402527e-03 4.351614e-03 9.999631e-01
+Tr_velo_to_cam: 7.533745e-03 -9.999714e-01 -6.166020e-04 -4.069766e-03 1.480249e-02 7.280733e-04 -9.998902e-01 -7.631618e-02 9.998621e-01 7.523790e-03 1.480755e-02 -2.717806e-01
+Tr_imu_to_velo: 9.999976e-01 7.553071e-04 -2.035826e-03 -8.086759e-01 -7.854027e-04 9.998898e-01 -1.482298e-02 3.195559e-01 2.024406e-03 1.482454e-02 9.998881e-01 -7.997231e-01
+";
+
+    #[test]
+    fn calib_gives_fx_cy_and_baseline() {
+        let c = KittiCalib::parse("t", CALIB).unwrap().calibration();
+        assert!((c.fx - 721.5377).abs() < 1e-9);
+        assert!((c.cy - 172.854).abs() < 1e-9);
+        assert!((c.baseline_m - (44.85728 + 339.5242) / 721.5377).abs() < 1e-9);
+        assert!((c.baseline_m - 0.5327).abs() < 1e-3);
+    }
+
+    #[test]
+    fn calib_errors_are_typed() {
+        assert!(KittiCalib::parse("t", "P2: 1 2 3").is_err());
+        assert!(KittiCalib::parse("t", "P2: a b").is_err());
+        assert!(KittiCalib::parse("t", "").is_err());
+    }
+
+    #[test]
+    fn labels_parse_and_distance() {
+        let l = parse_labels(
+            "t",
+            "Car 0.00 0 -1.57 599.41 156.40 629.75 189.25 2.85 2.63 12.34 0.47 1.49 69.44 -1.56\n",
+        )
+        .unwrap();
+        assert_eq!(l[0].class, "Car");
+        assert!(
+            (l[0].distance_m() - (0.47f32 * 0.47 + 1.49 * 1.49 + 69.44 * 69.44).sqrt()).abs()
+                < 1e-4
+        );
+        assert!(parse_labels("t", "Car 0 0\n").is_err());
+        assert!(parse_labels(
+            "t",
+            "Car 0.00 0 -1.57 x 156.40 629.75 189.25 2.85 2.63 12.34 0.47 1.49 69.44 -1.56\n"
+        )
+        .is_err());
+    }
+
+    #[test]
+    fn a_point_ahead_projects_near_the_principal_point() {
+        let c = KittiCalib::parse("t", CALIB).unwrap();
+        // 30 m straight ahead of the lidar, at the camera's height.
+        let d = c
+            .project_velodyne(&[[30.0, 0.0, -0.08, 0.5]], 1242, 375)
+            .unwrap();
+        let mut found = None;
+        for y in 0..375 {
+            for x in 0..1242 {
+                if let Some(z) = d.at(x, y) {
+                    found = Some((x, y, z));
+                }
+            }
+        }
+        let (x, y, z) = found.expect("projected");
+        assert!((x - 610).abs() < 15 && (y - 173).abs() < 15, "{x},{y}");
+        assert!((z - 29.7).abs() < 0.5, "{z}");
+    }
+}

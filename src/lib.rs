@@ -1,0 +1,36 @@
+//! # farsight — stereo-guided selective super-resolution
+//!
+//! Far objects are a few pixels tall and detectors miss them. farsight measures depth with stereo
+//! (or takes it from RGB-D input), super-resolves only the far-field regions of the frame, runs a
+//! large detector on those tiles and a small one on the full frame, and fuses both into one list
+//! with a distance per box.
+//!
+//! # Layout
+//! One module per pipeline stage, plain functions and structs over images and numbers:
+//! - [`stereo`] — OpenCV StereoSGBM, median filter, `D = f·b/d`, far mask.
+//! - [`tiling`] — static grid or depth-guided dynamic tiles.
+//! - [`sr`] — ONNX super-resolution (ESRGAN-slim ×4) or bicubic.
+//! - [`detect`] — ONNX detectors: raw YOLO head and end-to-end layouts.
+//! - [`fusion`] — distances, depth-consistency filter, NMS / GREEDYNMM across branches.
+//! - [`pipeline`] — composes the stages per [`pipeline::Mode`], timing each.
+//!
+//! Around them: [`frame`] (typed inputs/outputs and coordinate transforms), [`image_io`]
+//! (decoding with size checks before allocation), [`kitti`] (dataset reader), [`eval`]
+//! (ground-truth matching), [`config`] (layered configuration), [`inference`] (ONNX Runtime),
+//! [`output`] (the stable JSON), [`draw`] (overlays), [`bench`] (the benchmark command).
+
+pub mod bench;
+pub mod config;
+pub mod detect;
+pub mod draw;
+pub mod eval;
+pub mod frame;
+pub mod fusion;
+pub mod image_io;
+pub mod inference;
+pub mod kitti;
+pub mod output;
+pub mod pipeline;
+pub mod sr;
+pub mod stereo;
+pub mod tiling;

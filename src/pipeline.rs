@@ -1,0 +1,545 @@
+//! The pipeline: composes the stages for one frame in a chosen [`Mode`].
+//!
+//! ```text
+//!            ┌──────────────── near branch: small detector on the full frame ───────────────┐
+//! frame ──┬──┤                                                                              ├── fusion ── detections
+//!         │  └─ stereo (SGBM → depth) ─ tiling (far field) ─ SR ×4 ─ large detector on tiles ┘     (+ distances)
+//!         └─ validation first; every stage timed
+//! ```
+//! The near branch runs on its own thread while the far branch (stereo → tiling → SR → far
+//! detector) runs on the caller's.
+
+use std::str::FromStr;
+use std::time::Instant;
+
+use opencv::core::{Mat, MatTraitConst};
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::detect::{self, DetectError, Detector, Scored};
+use crate::frame::{Branch, DepthMap, Detection, Frame, FrameInput, Tile, ValidationError};
+use crate::fusion::{self, BranchBox, Fusion, FusionError};
+use crate::sr::{SrError, SuperResolution};
+use crate::stereo::{Stereo, StereoError};
+use crate::tiling::{self, Tiling, TilingError};
+
+/// What the pipeline does with a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Mode {
+    /// The large detector on the full frame, no SR (the paper's "YOLO11x alone").
+    #[serde(rename = "baseline")]
+    Baseline,
+    /// The small detector on the full frame only.
+    #[serde(rename = "near")]
+    Near,
+    /// SAHI-style: the large detector on the full frame plus uniform overlapping slices.
+    #[serde(rename = "sahi")]
+    Sahi,
+    /// SR on the whole frame, then the large detector on the 2×2 grid of the SR frame; plus the near branch.
+    #[serde(rename = "full-sr")]
+    FullSr,
+    /// SR on the static 2×2 tiles, the large detector on each; plus the near branch.
+    #[serde(rename = "static")]
+    Static,
+    /// SR on depth-guided far-field tiles, the large detector on each; plus the near branch.
+    #[serde(rename = "dynamic")]
+    Dynamic,
+}
+
+impl Mode {
+    pub const ALL: [Mode; 6] = [
+        Mode::Baseline,
+        Mode::Near,
+        Mode::Sahi,
+        Mode::FullSr,
+        Mode::Static,
+        Mode::Dynamic,
+    ];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Mode::Baseline => "baseline",
+            Mode::Near => "near",
+            Mode::Sahi => "sahi",
+            Mode::FullSr => "full-sr",
+            Mode::Static => "static",
+            Mode::Dynamic => "dynamic",
+        }
+    }
+}
+
+impl FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Mode::ALL
+            .iter()
+            .copied()
+            .find(|m| m.as_str() == s)
+            .ok_or_else(|| {
+                format!("unknown mode {s:?} (baseline, near, sahi, full-sr, static, dynamic)")
+            })
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// SAHI-style slicing for the `sahi` mode.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SahiConfig {
+    /// Slice width and height, pixels of the original frame.
+    pub slice_width: i32,
+    pub slice_height: i32,
+    /// Overlap between neighbouring slices, as a share of the slice side.
+    pub overlap: f32,
+    /// Also run the detector on the whole frame (SAHI's `perform_standard_pred`).
+    pub full_frame: bool,
+    /// `greedy_nmm` (SAHI's default) or `nms`.
+    pub merge: String,
+    /// `ios` (SAHI's default) or `iou`.
+    pub match_metric: String,
+    pub match_threshold: f32,
+}
+
+impl Default for SahiConfig {
+    fn default() -> Self {
+        Self {
+            slice_width: 512,
+            slice_height: 512,
+            overlap: 0.2,
+            full_frame: true,
+            merge: "greedy_nmm".into(),
+            match_metric: "ios".into(),
+            match_threshold: 0.5,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Validation(#[from] ValidationError),
+    #[error(transparent)]
+    Stereo(#[from] StereoError),
+    #[error(transparent)]
+    Tiling(#[from] TilingError),
+    #[error(transparent)]
+    Sr(#[from] SrError),
+    #[error(transparent)]
+    Detect(#[from] DetectError),
+    #[error(transparent)]
+    Fusion(#[from] FusionError),
+    #[error("sahi.{field}: {detail}")]
+    Sahi { field: &'static str, detail: String },
+    #[error("pipeline: opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+    #[error("pipeline: the near branch stopped unexpectedly")]
+    BranchPanicked,
+}
+
+/// Milliseconds spent per stage on one frame. `near` and `far` overlap in time.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct StageTimings {
+    pub stereo: f64,
+    pub tiling: f64,
+    pub sr: f64,
+    pub near: f64,
+    pub far: f64,
+    pub fusion: f64,
+    pub total: f64,
+}
+
+/// Everything the pipeline learned about one frame.
+#[derive(Debug)]
+pub struct FrameResult {
+    pub frame_id: String,
+    pub mode: Mode,
+    pub detections: Vec<Detection>,
+    pub tiles: Vec<Tile>,
+    pub timings: StageTimings,
+    /// Pixels of the original frame that went through SR.
+    pub sr_pixels: i64,
+    pub depth: Option<DepthMap>,
+}
+
+/// The loaded stages.
+pub struct Pipeline {
+    cfg: Config,
+    stereo: Stereo,
+    tiling: Tiling,
+    sr: SuperResolution,
+    near: Detector,
+    far: Detector,
+    fusion: Fusion,
+    sahi_fusion: Fusion,
+}
+
+impl std::fmt::Debug for Pipeline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pipeline")
+            .field("near", &self.near)
+            .field("far", &self.far)
+            .field("sr", &self.sr)
+            .finish()
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1000.0
+}
+
+impl Pipeline {
+    /// Validates the configuration and loads every model (with a warm-up run each).
+    pub fn new(cfg: &Config) -> Result<Self, PipelineError> {
+        let dir = cfg.models.dir.as_str();
+        let stereo = Stereo::new(&cfg.stereo)?;
+        let tiling = Tiling::new(&cfg.tiling)?;
+        let sr = SuperResolution::new(&cfg.sr, &cfg.runtime, dir)?;
+        let near = Detector::new("detect.near", &cfg.detect.near, &cfg.runtime, dir)?;
+        let far = Detector::new("detect.far", &cfg.detect.far, &cfg.runtime, dir)?;
+        let fusion = Fusion::new(&cfg.fusion)?;
+        let s = &cfg.sahi;
+        if s.slice_width < 32 || s.slice_height < 32 {
+            return Err(PipelineError::Sahi {
+                field: "slice_width",
+                detail: "slices must be at least 32 px".into(),
+            });
+        }
+        if !(0.0..0.9).contains(&s.overlap) {
+            return Err(PipelineError::Sahi {
+                field: "overlap",
+                detail: "must be within 0..0.9".into(),
+            });
+        }
+        let sahi_fusion = Fusion::new(&fusion::FusionConfig {
+            merge: s.merge.clone(),
+            match_metric: s.match_metric.clone(),
+            match_threshold: s.match_threshold,
+            depth_consistency: false,
+            ..cfg.fusion.clone()
+        })?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            stereo,
+            tiling,
+            sr,
+            near,
+            far,
+            fusion,
+            sahi_fusion,
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+    pub fn stereo(&self) -> &Stereo {
+        &self.stereo
+    }
+    pub fn sr(&self) -> &SuperResolution {
+        &self.sr
+    }
+    pub fn far_detector(&self) -> &Detector {
+        &self.far
+    }
+    pub fn near_detector(&self) -> &Detector {
+        &self.near
+    }
+
+    /// Runs one frame in `mode`.
+    pub fn run(&self, frame: &Frame, mode: Mode) -> Result<FrameResult, PipelineError> {
+        let t0 = Instant::now();
+        frame.validate(self.cfg.limits.max_dim)?;
+        let left = frame.left();
+        let mut timings = StageTimings::default();
+
+        // The "near" side of the frame: the small detector for SR modes and `near`, the large
+        // detector for `baseline` and `sahi` (their only branch).
+        let (side_detector, side_branch) = match mode {
+            Mode::Baseline | Mode::Sahi => (&self.far, Branch::Far),
+            _ => (&self.near, Branch::Near),
+        };
+        let (side, far_side) = std::thread::scope(|s| {
+            let handle = s.spawn(|| {
+                let t = Instant::now();
+                let r = match mode {
+                    Mode::Sahi => self.sahi_boxes(left),
+                    _ => side_detector.detect(left).map_err(PipelineError::from),
+                };
+                (r, ms(t))
+            });
+            let far_side = self.far_branch(frame, mode, &mut timings);
+            let side = handle.join().map_err(|_| PipelineError::BranchPanicked);
+            (side, far_side)
+        });
+        let (side_boxes, side_ms) = side?;
+        let side_boxes = side_boxes?;
+        let (depth, tiles, far_boxes, far_ms) = far_side?;
+        match mode {
+            Mode::Baseline | Mode::Sahi => timings.far = side_ms,
+            _ => {
+                timings.near = side_ms;
+                timings.far = far_ms;
+            }
+        }
+
+        let t = Instant::now();
+        let mut boxes: Vec<BranchBox> = side_boxes
+            .into_iter()
+            .map(|b| BranchBox {
+                class_name: side_detector.class_name(b.class_id),
+                scored: b,
+                branch: side_branch,
+            })
+            .collect();
+        boxes.extend(far_boxes.into_iter().map(|b| BranchBox {
+            class_name: self.far.class_name(b.class_id),
+            scored: b,
+            branch: Branch::Far,
+        }));
+        let fusion = if mode == Mode::Sahi {
+            &self.sahi_fusion
+        } else {
+            &self.fusion
+        };
+        let detections = fusion.fuse(boxes, Some(&depth), &frame.calibration);
+        timings.fusion = ms(t);
+        timings.total = ms(t0);
+        let sr_pixels = match mode {
+            Mode::FullSr => i64::from(left.cols()) * i64::from(left.rows()),
+            _ => tiles.iter().map(Tile::area).sum(),
+        };
+        Ok(FrameResult {
+            frame_id: frame.frame_id.clone(),
+            mode,
+            detections,
+            tiles,
+            timings,
+            sr_pixels,
+            depth: Some(depth),
+        })
+    }
+
+    /// Depth for the frame: SGBM for stereo input, as given for RGB-D.
+    pub fn depth(&self, frame: &Frame) -> Result<DepthMap, PipelineError> {
+        Ok(match &frame.input {
+            FrameInput::Stereo { left, right } => {
+                self.stereo.run(left, right, &frame.calibration)?.depth
+            }
+            FrameInput::Rgbd { depth, .. } => DepthMap {
+                metres: depth.metres.clone(),
+            },
+        })
+    }
+
+    /// Stereo → tiling → SR → far detector; returns the depth, the tiles and far boxes in frame pixels.
+    #[allow(clippy::type_complexity)]
+    fn far_branch(
+        &self,
+        frame: &Frame,
+        mode: Mode,
+        timings: &mut StageTimings,
+    ) -> Result<(DepthMap, Vec<Tile>, Vec<Scored>, f64), PipelineError> {
+        let t = Instant::now();
+        let depth = self.depth(frame)?;
+        timings.stereo = ms(t);
+        let left = frame.left();
+        let t_far = Instant::now();
+        let scale = self.sr.scale();
+        let (tiles, boxes) = match mode {
+            Mode::Baseline | Mode::Near | Mode::Sahi => (Vec::new(), Vec::new()),
+            Mode::Static | Mode::Dynamic => {
+                let t = Instant::now();
+                let mut tiles = if mode == Mode::Static {
+                    self.tiling.static_tiles(left.cols(), left.rows())
+                } else {
+                    self.tiling
+                        .dynamic_tiles(&depth, &frame.calibration, self.cfg.stereo.far_m)?
+                };
+                timings.tiling = ms(t);
+                let crops = tiles
+                    .iter()
+                    .map(|tl| detect::crop(left, tl.rect()))
+                    .collect::<Result<Vec<Mat>, _>>()?;
+                let t = Instant::now();
+                let upscaled = self.sr.upscale(&crops)?;
+                timings.sr = ms(t);
+                for tl in &mut tiles {
+                    tl.scale = scale;
+                }
+                let boxes = self.detect_tiles(&tiles, &upscaled, scale as f32)?;
+                (tiles, boxes)
+            }
+            Mode::FullSr => {
+                let t = Instant::now();
+                let big = self
+                    .sr
+                    .upscale(std::slice::from_ref(left))?
+                    .pop()
+                    .unwrap_or_default();
+                timings.sr = ms(t);
+                let grid = tiling::grid(
+                    big.cols(),
+                    big.rows(),
+                    self.cfg.tiling.static_cols,
+                    self.cfg.tiling.static_rows,
+                );
+                let crops = grid
+                    .iter()
+                    .map(|tl| detect::crop(&big, tl.rect()))
+                    .collect::<Result<Vec<Mat>, _>>()?;
+                let dets = self.far.detect_many(&crops)?;
+                let s = scale as f32;
+                let boxes = grid
+                    .iter()
+                    .zip(dets)
+                    .flat_map(|(tl, ds)| {
+                        ds.into_iter().map(move |d| {
+                            let b = d.bbox;
+                            let bbox = crate::frame::BBox::new(
+                                (b.x1 + tl.x as f32) / s,
+                                (b.y1 + tl.y as f32) / s,
+                                (b.x2 + tl.x as f32) / s,
+                                (b.y2 + tl.y as f32) / s,
+                            );
+                            Scored { bbox, ..d }
+                        })
+                    })
+                    .collect();
+                let tile = Tile {
+                    x: 0,
+                    y: 0,
+                    width: left.cols(),
+                    height: left.rows(),
+                    scale,
+                    depth_m: None,
+                };
+                (vec![tile], boxes)
+            }
+        };
+        let far_ms = if matches!(mode, Mode::Baseline | Mode::Near | Mode::Sahi) {
+            0.0
+        } else {
+            ms(t_far)
+        };
+        Ok((depth, tiles, boxes, far_ms))
+    }
+
+    /// The far detector on SR tiles; boxes mapped back to frame pixels.
+    fn detect_tiles(
+        &self,
+        tiles: &[Tile],
+        upscaled: &[Mat],
+        scale: f32,
+    ) -> Result<Vec<Scored>, PipelineError> {
+        let dets = self.far.detect_many(upscaled)?;
+        let mut out = Vec::new();
+        for (tl, ds) in tiles.iter().zip(dets) {
+            let t = crate::frame::Transform {
+                scale_x: scale,
+                scale_y: scale,
+                pad_x: 0.0,
+                pad_y: 0.0,
+                offset_x: tl.x as f32,
+                offset_y: tl.y as f32,
+            };
+            out.extend(ds.into_iter().map(|d| Scored {
+                bbox: t.to_source(&d.bbox),
+                ..d
+            }));
+        }
+        Ok(out)
+    }
+
+    /// SAHI: the far detector on the full frame (optional) and on overlapping slices.
+    fn sahi_boxes(&self, left: &Mat) -> Result<Vec<Scored>, PipelineError> {
+        let s = &self.cfg.sahi;
+        let rects = slice_rects(
+            left.cols(),
+            left.rows(),
+            s.slice_width,
+            s.slice_height,
+            s.overlap,
+        );
+        let crops = rects
+            .iter()
+            .map(|r| detect::crop(left, *r))
+            .collect::<Result<Vec<Mat>, _>>()?;
+        let mut out = Vec::new();
+        for (r, ds) in rects.iter().zip(self.far.detect_many(&crops)?) {
+            out.extend(ds.into_iter().map(|d| {
+                let b = d.bbox;
+                let (x, y) = (r.x as f32, r.y as f32);
+                Scored {
+                    bbox: crate::frame::BBox::new(b.x1 + x, b.y1 + y, b.x2 + x, b.y2 + y),
+                    ..d
+                }
+            }));
+        }
+        if s.full_frame {
+            out.extend(self.far.detect(left)?);
+        }
+        Ok(out)
+    }
+}
+
+/// SAHI's slice grid: slices of `sw`×`sh` stepping by `(1−overlap)·side`, the last slice of a row
+/// or column shifted back to end at the border.
+pub fn slice_rects(w: i32, h: i32, sw: i32, sh: i32, overlap: f32) -> Vec<opencv::core::Rect> {
+    let (sw, sh) = (sw.min(w), sh.min(h));
+    let step = |side: i32| ((side as f32 * (1.0 - overlap)).round() as i32).max(1);
+    let starts = |len: i32, side: i32| {
+        let mut v = Vec::new();
+        let mut p = 0;
+        loop {
+            if p + side >= len {
+                v.push((len - side).max(0));
+                break;
+            }
+            v.push(p);
+            p += step(side);
+        }
+        v.dedup();
+        v
+    };
+    let mut out = Vec::new();
+    for y in starts(h, sh) {
+        for x in starts(w, sw) {
+            out.push(opencv::core::Rect::new(x, y, sw, sh));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn modes_parse() {
+        for m in Mode::ALL {
+            assert_eq!(m.as_str().parse::<Mode>().unwrap(), m);
+        }
+        assert!("magic"
+            .parse::<Mode>()
+            .unwrap_err()
+            .contains("unknown mode"));
+    }
+
+    #[test]
+    fn slices_cover_the_frame() {
+        let r = slice_rects(1242, 375, 512, 512, 0.2);
+        // Height 375 < 512: one row of 375-tall slices; width: 0, 410, 730 (last shifted back).
+        assert_eq!(r.len(), 3);
+        assert_eq!(r.last().unwrap().x + r.last().unwrap().width, 1242);
+        let r = slice_rects(1242, 375, 256, 256, 0.2);
+        assert!(r
+            .iter()
+            .all(|r| r.x + r.width <= 1242 && r.y + r.height <= 375));
+        assert_eq!(r.iter().map(|r| r.y).max().unwrap() + 256, 375);
+    }
+}

@@ -1,0 +1,121 @@
+//! The whole pipeline on real KITTI frames with the default models.
+
+mod common;
+
+use farsight::eval::{self, MatchConfig};
+use farsight::frame::{Branch, FrameInput};
+use farsight::kitti::KittiDir;
+use farsight::pipeline::Mode;
+
+#[test]
+fn dynamic_finds_more_far_objects_than_baseline_on_000107() {
+    let Some(data) =
+        common::require_shared("dynamic_finds_more_far_objects_than_baseline_on_000107")
+    else {
+        return;
+    };
+    let dir = KittiDir::new(data.join("kitti/object"));
+    let frame = dir.frame("000107", 4096).unwrap();
+    assert!(matches!(frame.input, FrameInput::Stereo { .. }));
+    let labels = dir.labels("000107").unwrap();
+    let p = common::pipeline();
+    let mcfg = MatchConfig::default();
+
+    let base = p.run(&frame, Mode::Baseline).unwrap();
+    let dynamic = p.run(&frame, Mode::Dynamic).unwrap();
+    let cb = eval::match_frame(&base.detections, &labels, &mcfg);
+    let cd = eval::match_frame(&dynamic.detections, &labels, &mcfg);
+    eprintln!(
+        "000107 true detections by bin: baseline {:?} (fp {}), dynamic {:?} (fp {})",
+        cb.tp, cb.fp, cd.tp, cd.fp
+    );
+    assert!(
+        cd.tp_from(30.0) > cb.tp_from(30.0),
+        "dynamic {:?} vs baseline {:?}",
+        cd.tp,
+        cb.tp
+    );
+
+    // Dynamic tiles are far-field crops within the configured size bounds, SR'd x4.
+    assert!(!dynamic.tiles.is_empty() && dynamic.tiles.len() <= 6);
+    for t in &dynamic.tiles {
+        assert_eq!(t.scale, 4);
+        assert!(
+            t.width >= 64 && t.width <= 160 && t.height >= 64 && t.height <= 160,
+            "{t:?}"
+        );
+        assert!(t.depth_m.is_some_and(|d| d > 40.0), "{t:?}");
+    }
+    // Every detection has a distance here (stereo depth everywhere but the left border), the far
+    // branch contributed, and boxes lie inside the image.
+    assert!(dynamic.detections.iter().any(|d| d.branch == Branch::Far));
+    for d in &dynamic.detections {
+        assert!(
+            d.bbox.x1 >= 0.0 && d.bbox.x2 <= 1242.0 && d.bbox.y1 >= 0.0 && d.bbox.y2 <= 375.0,
+            "{d:?}"
+        );
+        assert!(d.distance_m.is_some_and(|z| z > 0.0), "{d:?}");
+    }
+    // Baseline runs no SR.
+    assert!(base.tiles.is_empty() && base.sr_pixels == 0 && base.timings.sr == 0.0);
+}
+
+#[test]
+fn distances_agree_with_labels_for_matched_cars() {
+    let Some(data) = common::require_shared("distances_agree_with_labels_for_matched_cars") else {
+        return;
+    };
+    let dir = KittiDir::new(data.join("kitti/object"));
+    let p = common::pipeline();
+    let mut errs = Vec::new();
+    for id in ["000107", "000008", "000010"] {
+        let frame = dir.frame(id, 4096).unwrap();
+        let labels = dir.labels(id).unwrap();
+        let r = p.run(&frame, Mode::Baseline).unwrap();
+        for l in labels
+            .iter()
+            .filter(|l| l.class == "Car" && l.truncated < 0.5)
+        {
+            let best = r
+                .detections
+                .iter()
+                .filter(|d| d.bbox.iou(&l.bbox) >= 0.5)
+                .max_by(|a, b| a.bbox.iou(&l.bbox).total_cmp(&b.bbox.iou(&l.bbox)));
+            if let Some(z) = best.and_then(|d| d.distance_m) {
+                // The label's z is the box centre; the visible surface is about half a car nearer.
+                errs.push(((z - l.location[2]) / l.location[2]).abs());
+            }
+        }
+    }
+    errs.sort_by(f32::total_cmp);
+    let median = errs[errs.len() / 2];
+    eprintln!(
+        "relative distance error of matched cars: median {median:.3} over {}",
+        errs.len()
+    );
+    assert!(errs.len() >= 8 && median < 0.15, "{errs:?}");
+}
+
+#[test]
+fn rgbd_frames_from_velodyne_and_every_mode_run() {
+    let Some(data) = common::require_shared("rgbd_frames_from_velodyne_and_every_mode_run") else {
+        return;
+    };
+    let dir = KittiDir::new(data.join("kitti/object"));
+    let frame = dir.frame("000001", 4096).unwrap();
+    let FrameInput::Rgbd { depth, .. } = &frame.input else {
+        panic!("000001 has no image_3: expected RGB-D")
+    };
+    // Projected lidar is sparse: a few percent of the pixels.
+    let share = depth.valid_share();
+    assert!(share > 0.02 && share < 0.3, "{share}");
+    let p = common::pipeline();
+    for mode in [Mode::Near, Mode::Sahi, Mode::Static, Mode::Dynamic] {
+        let r = p.run(&frame, mode).unwrap();
+        assert_eq!(r.mode, mode);
+        assert!(r.timings.total > 0.0);
+        if mode == Mode::Static {
+            assert_eq!(r.tiles.len(), 4);
+        }
+    }
+}
