@@ -31,6 +31,7 @@ pub struct Config {
     pub fusion: FusionConfig,
     pub sahi: SahiConfig,
     pub log: LogConfig,
+    pub server: crate::service::ServerConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]

@@ -18,7 +18,11 @@
 //! (decoding with size checks before allocation), [`kitti`] (dataset reader), [`eval`]
 //! (ground-truth matching), [`config`] (layered configuration), [`inference`] (ONNX Runtime),
 //! [`output`] (the stable JSON), [`draw`] (overlays), [`bench`] (the benchmark command).
+//!
+//! The sidecar: [`service`] (worker pool, admission, deadlines), [`api`] (thin gRPC and HTTP
+//! layers), [`server`] (listeners, readiness, graceful shutdown), [`metrics`] (Prometheus).
 
+pub mod api;
 pub mod bench;
 pub mod config;
 pub mod detect;
@@ -29,8 +33,12 @@ pub mod fusion;
 pub mod image_io;
 pub mod inference;
 pub mod kitti;
+pub mod metrics;
 pub mod output;
 pub mod pipeline;
+pub mod proto;
+pub mod server;
+pub mod service;
 pub mod sr;
 pub mod stereo;
 pub mod tiling;

@@ -36,6 +36,37 @@ enum Cmd {
     Eval(EvalArgs),
     /// Per-stage timings of each mode on the same frames, and the tracked ratios.
     Bench(BenchArgs),
+    /// Run the sidecar: gRPC + HTTP (health, readiness, metrics, detect).
+    Serve(ServeArgs),
+    /// Call a running sidecar's Detect over gRPC and print the same JSON as `detect`.
+    Client(ClientArgs),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// gRPC listen address (default: server.grpc_addr).
+    #[arg(long)]
+    grpc_addr: Option<String>,
+    /// HTTP listen address (default: server.http_addr).
+    #[arg(long)]
+    http_addr: Option<String>,
+}
+
+#[derive(Args)]
+struct ClientArgs {
+    /// The sidecar's gRPC address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    server: String,
+    #[command(flatten)]
+    input: InputArgs,
+    /// Mode override ("" = the server's default).
+    #[arg(long, default_value = "")]
+    mode: String,
+    #[arg(long, default_value = "cli")]
+    camera_id: String,
+    /// gRPC deadline, milliseconds (0 = none).
+    #[arg(long, default_value_t = 0)]
+    timeout_ms: u64,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -300,6 +331,181 @@ fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("tokio runtime")
+}
+
+fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
+    if let Some(g) = &a.grpc_addr {
+        cfg.server.grpc_addr = g.clone();
+    }
+    if let Some(h) = &a.http_addr {
+        cfg.server.http_addr = h.clone();
+    }
+    runtime()?.block_on(async move {
+        let grpc = tokio::net::TcpListener::bind(&cfg.server.grpc_addr)
+            .await
+            .with_context(|| format!("server.grpc_addr: cannot bind {}", cfg.server.grpc_addr))?;
+        let http = tokio::net::TcpListener::bind(&cfg.server.http_addr)
+            .await
+            .with_context(|| format!("server.http_addr: cannot bind {}", cfg.server.http_addr))?;
+        farsight::server::run(
+            cfg,
+            grpc,
+            http,
+            farsight::server::shutdown_signal(),
+            |g, h| {
+                use std::io::Write;
+                println!("farsight serving grpc={g} http={h}");
+                let _ = std::io::stdout().flush();
+            },
+        )
+        .await?;
+        Ok(())
+    })
+}
+
+fn client_cmd(cfg: &Config, a: &ClientArgs) -> Result<()> {
+    use farsight::proto::v1 as pb;
+    let max_dim = cfg.limits.max_dim as u32;
+    let (frame_id, left, right, depth, calibration) = client_inputs(&a.input, max_dim)?;
+    let req = pb::DetectRequest {
+        camera_id: a.camera_id.clone(),
+        frame_id,
+        left: Some(pb::Image {
+            data: Some(pb::image::Data::Encoded(left)),
+        }),
+        right: right.map(|r| pb::Image {
+            data: Some(pb::image::Data::Encoded(r)),
+        }),
+        depth: depth.map(|d| pb::Depth {
+            data: Some(pb::depth::Data::PngU16(d)),
+        }),
+        calibration: Some(pb::Calibration {
+            fx: calibration.fx,
+            fy: calibration.fy,
+            cx: calibration.cx,
+            cy: calibration.cy,
+            baseline_m: calibration.baseline_m,
+        }),
+        options: Some(pb::DetectOptions {
+            mode: a.mode.clone(),
+            ..Default::default()
+        }),
+    };
+    let server = a.server.clone();
+    let timeout = a.timeout_ms;
+    let resp = runtime()?.block_on(async move {
+        let mut client = pb::perception_client::PerceptionClient::connect(server.clone())
+            .await
+            .with_context(|| format!("--server: cannot connect to {server}"))?
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        let mut request = tonic::Request::new(req);
+        if timeout > 0 {
+            request.set_timeout(std::time::Duration::from_millis(timeout));
+        }
+        let r = client
+            .detect(request)
+            .await
+            .map_err(|s| anyhow::anyhow!("{:?}: {}", s.code(), s.message()))?;
+        anyhow::Ok(r.into_inner())
+    })?;
+    println!("{}", serde_json::to_string(&response_json(&resp))?);
+    Ok(())
+}
+
+/// The `detect` JSON from a gRPC response.
+fn response_json(r: &farsight::proto::v1::DetectResponse) -> serde_json::Value {
+    let dets: Vec<serde_json::Value> = r
+        .detections
+        .iter()
+        .map(|d| {
+            let b = d.r#box.unwrap_or_default();
+            serde_json::json!({
+                "box": [b.x1, b.y1, b.x2, b.y2], "score": d.score, "class": d.class_name, "class_id": d.class_id,
+                "distance_m": d.distance_m, "branch": if d.branch == 2 { "far" } else { "near" },
+            })
+        })
+        .collect();
+    let tiles: Vec<serde_json::Value> = r
+        .tiles
+        .iter()
+        .map(|t| {
+            let b = t.r#box.unwrap_or_default();
+            serde_json::json!({"box": [b.x1 as i32, b.y1 as i32, b.x2 as i32, b.y2 as i32], "scale": t.scale})
+        })
+        .collect();
+    let t = r.timings.unwrap_or_default();
+    serde_json::json!({
+        "frame": r.frame_id, "mode": r.mode, "detections": dets, "tiles": tiles,
+        "timings_ms": {"stereo": t.stereo_ms, "tiling": t.tiling_ms, "sr": t.sr_ms, "near": t.near_ms, "far": t.far_ms, "fusion": t.fusion_ms, "total": t.total_ms},
+    })
+}
+
+type ClientInputs = (
+    String,
+    Vec<u8>,
+    Option<Vec<u8>>,
+    Option<Vec<u8>>,
+    Calibration,
+);
+
+/// Encoded bytes for a request: files as they are; a KITTI frame without image_3 as RGB-D with
+/// its Velodyne depth encoded as a uint16 PNG.
+fn client_inputs(a: &InputArgs, max_dim: u32) -> Result<ClientInputs> {
+    let read = |p: &Path| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
+    if let Some(dir) = &a.kitti {
+        let id = a
+            .frame
+            .as_deref()
+            .context("--frame is required with --kitti")?;
+        let k = KittiDir::new(dir);
+        let calib = k.calib(id)?.calibration();
+        let left = read(&dir.join("image_2").join(format!("{id}.png")))?;
+        if k.has_stereo(id) {
+            let right = read(&dir.join("image_3").join(format!("{id}.png")))?;
+            return Ok((id.to_string(), left, Some(right), None, calib));
+        }
+        let frame = k.frame(id, max_dim)?;
+        let FrameInput::Rgbd { depth, .. } = &frame.input else {
+            bail!("frame {id}: expected RGB-D")
+        };
+        return Ok((
+            id.to_string(),
+            left,
+            None,
+            Some(image_io::encode_depth_png(depth)?),
+            calib,
+        ));
+    }
+    let left_path = a
+        .left
+        .as_deref()
+        .context("give --left with --right or --depth, or --kitti DIR --frame ID")?;
+    let calib = read_calib(
+        a.calib
+            .as_deref()
+            .context("--calib is required with --left")?,
+    )?;
+    let id = left_path
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or("frame")
+        .to_string();
+    Ok((
+        id,
+        read(left_path)?,
+        a.right.as_deref().map(read).transpose()?,
+        a.depth.as_deref().map(read).transpose()?,
+        calib,
+    ))
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let run = || -> Result<()> {
@@ -309,6 +515,8 @@ fn main() -> ExitCode {
             Cmd::Detect(a) => detect(&cfg, a),
             Cmd::Eval(a) => eval_cmd(&cfg, a),
             Cmd::Bench(a) => bench_cmd(&cfg, a),
+            Cmd::Serve(a) => serve_cmd(cfg, a),
+            Cmd::Client(a) => client_cmd(&cfg, a),
         }
     };
     match run() {

@@ -46,3 +46,126 @@ pub fn cached(rel: &str) -> PathBuf {
     assert!(p.is_file(), "{} missing — run deploy/setup.sh", p.display());
     p
 }
+
+/// A real server on ephemeral loopback ports, in its own thread and runtime.
+pub struct TestServer {
+    pub grpc: std::net::SocketAddr,
+    pub http: std::net::SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl TestServer {
+    pub fn start(cfg: Config) -> TestServer {
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let thread = std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .unwrap();
+            rt.block_on(async move {
+                let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+                let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+                let tx = ready_tx.clone();
+                let r = farsight::server::run(
+                    cfg,
+                    grpc,
+                    http,
+                    async {
+                        let _ = stop_rx.await;
+                    },
+                    move |g, h| {
+                        let _ = tx.send(Ok((g, h)));
+                    },
+                )
+                .await;
+                if let Err(e) = r {
+                    let _ = ready_tx.send(Err(e.to_string()));
+                }
+            });
+        });
+        let (grpc, http) = ready_rx
+            .recv_timeout(std::time::Duration::from_secs(120))
+            .expect("server start timed out")
+            .expect("server failed to start");
+        TestServer {
+            grpc,
+            http,
+            stop: Some(stop_tx),
+            thread: Some(thread),
+        }
+    }
+
+    pub fn url(&self) -> String {
+        format!("http://{}", self.grpc)
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// A `DetectRequest` for a KITTI frame (stereo when image_3 exists, else RGB-D from Velodyne).
+pub fn kitti_request(
+    dir: &std::path::Path,
+    id: &str,
+    camera: &str,
+    mode: &str,
+) -> farsight::proto::v1::DetectRequest {
+    use farsight::proto::v1 as pb;
+    let k = farsight::kitti::KittiDir::new(dir);
+    let c = k.calib(id).unwrap().calibration();
+    let left = std::fs::read(dir.join("image_2").join(format!("{id}.png"))).unwrap();
+    let (right, depth) = if k.has_stereo(id) {
+        (
+            Some(pb::Image {
+                data: Some(pb::image::Data::Encoded(
+                    std::fs::read(dir.join("image_3").join(format!("{id}.png"))).unwrap(),
+                )),
+            }),
+            None,
+        )
+    } else {
+        let f = k.frame(id, 4096).unwrap();
+        let farsight::frame::FrameInput::Rgbd { depth, .. } = &f.input else {
+            unreachable!()
+        };
+        (
+            None,
+            Some(pb::Depth {
+                data: Some(pb::depth::Data::PngU16(
+                    farsight::image_io::encode_depth_png(depth).unwrap(),
+                )),
+            }),
+        )
+    };
+    pb::DetectRequest {
+        camera_id: camera.into(),
+        frame_id: id.into(),
+        left: Some(pb::Image {
+            data: Some(pb::image::Data::Encoded(left)),
+        }),
+        right,
+        depth,
+        calibration: Some(pb::Calibration {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            baseline_m: c.baseline_m,
+        }),
+        options: Some(pb::DetectOptions {
+            mode: mode.into(),
+            ..Default::default()
+        }),
+    }
+}

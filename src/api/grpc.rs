@@ -1,0 +1,296 @@
+//! The `farsight.v1.Perception` gRPC service.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::frame::{Branch, Calibration};
+use crate::image_io::PixelFormat;
+use crate::proto::v1 as pb;
+use crate::service::{
+    parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, ServeError,
+    Service,
+};
+
+/// Maps a service error to a gRPC status.
+pub fn status(e: ServeError) -> Status {
+    match e {
+        ServeError::Invalid(m) => Status::invalid_argument(m),
+        ServeError::Overloaded(_) => Status::resource_exhausted(e.to_string()),
+        ServeError::Deadline => Status::deadline_exceeded(e.to_string()),
+        ServeError::Unavailable(m) => Status::unavailable(m),
+        ServeError::Internal(m) => Status::internal(m),
+    }
+}
+
+fn image(field: &str, img: Option<pb::Image>) -> Result<Option<ImageInput>, ServeError> {
+    let Some(img) = img else { return Ok(None) };
+    Ok(Some(match img.data {
+        None => {
+            return Err(ServeError::Invalid(format!(
+                "{field}: image has neither encoded nor raw data"
+            )))
+        }
+        Some(pb::image::Data::Encoded(b)) => ImageInput::Encoded(b),
+        Some(pb::image::Data::Raw(r)) => {
+            let format = match pb::PixelFormat::try_from(r.format) {
+                Ok(pb::PixelFormat::Bgr8) => Some(PixelFormat::Bgr8),
+                Ok(pb::PixelFormat::Rgb8) => Some(PixelFormat::Rgb8),
+                Ok(pb::PixelFormat::Gray8) => Some(PixelFormat::Gray8),
+                _ => None,
+            };
+            ImageInput::Raw {
+                width: r.width,
+                height: r.height,
+                stride: r.stride,
+                format,
+                data: r.data,
+            }
+        }
+    }))
+}
+
+/// Converts a request message into the service's input.
+pub fn input_from_proto(req: pb::DetectRequest) -> Result<DetectInput, ServeError> {
+    let options = req.options.unwrap_or_default();
+    let depth = match req.depth {
+        None => None,
+        Some(d) => Some(match d.data {
+            None => {
+                return Err(ServeError::Invalid(
+                    "depth: neither png_u16 nor raw_f32 data".into(),
+                ))
+            }
+            Some(pb::depth::Data::PngU16(b)) => DepthInput::PngU16(b),
+            Some(pb::depth::Data::RawF32(r)) => DepthInput::RawF32 {
+                width: r.width,
+                height: r.height,
+                data: r.data,
+            },
+        }),
+    };
+    Ok(DetectInput {
+        camera_id: req.camera_id,
+        frame_id: req.frame_id,
+        left: image("left", req.left)?,
+        right: image("right", req.right)?,
+        depth,
+        calibration: req.calibration.map(|c| Calibration {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            baseline_m: c.baseline_m,
+        }),
+        mode: options.mode,
+        classes: options.classes,
+        min_score: options.min_score,
+        return_depth: options.return_depth,
+    })
+}
+
+/// Converts a result into the response message.
+pub fn response(out: DetectOutput) -> pb::DetectResponse {
+    let r = &out.result;
+    let t = &r.timings;
+    pb::DetectResponse {
+        frame_id: r.frame_id.clone(),
+        detections: r
+            .detections
+            .iter()
+            .map(|d| pb::Detection {
+                r#box: Some(pb::Box {
+                    x1: d.bbox.x1,
+                    y1: d.bbox.y1,
+                    x2: d.bbox.x2,
+                    y2: d.bbox.y2,
+                }),
+                score: d.score,
+                class_id: d.class_id,
+                class_name: d.class_name.clone(),
+                distance_m: d.distance_m,
+                branch: match d.branch {
+                    Branch::Near => pb::Branch::Near as i32,
+                    Branch::Far => pb::Branch::Far as i32,
+                },
+            })
+            .collect(),
+        tiles: r
+            .tiles
+            .iter()
+            .map(|tl| pb::Tile {
+                r#box: Some(pb::Box {
+                    x1: tl.x as f32,
+                    y1: tl.y as f32,
+                    x2: (tl.x + tl.width) as f32,
+                    y2: (tl.y + tl.height) as f32,
+                }),
+                scale: tl.scale,
+            })
+            .collect(),
+        timings: Some(pb::StageTimings {
+            stereo_ms: t.stereo,
+            tiling_ms: t.tiling,
+            sr_ms: t.sr,
+            near_ms: t.near,
+            far_ms: t.far,
+            fusion_ms: t.fusion,
+            total_ms: t.total,
+        }),
+        depth_png: out.depth_png.unwrap_or_default(),
+        mode: r.mode.as_str().to_string(),
+        camera_id: out.camera_id,
+        decision: None,
+    }
+}
+
+fn code_name(s: &Status) -> &'static str {
+    match s.code() {
+        tonic::Code::Ok => "OK",
+        tonic::Code::InvalidArgument => "INVALID_ARGUMENT",
+        tonic::Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        tonic::Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        tonic::Code::Unavailable => "UNAVAILABLE",
+        tonic::Code::Internal => "INTERNAL",
+        tonic::Code::Unimplemented => "UNIMPLEMENTED",
+        tonic::Code::NotFound => "NOT_FOUND",
+        tonic::Code::Cancelled => "CANCELLED",
+        _ => "OTHER",
+    }
+}
+
+/// The gRPC service implementation.
+#[derive(Debug, Clone)]
+pub struct GrpcApi {
+    pub service: Arc<Service>,
+}
+
+impl GrpcApi {
+    fn record<T>(&self, rpc: &str, r: &Result<T, Status>) {
+        let code = match r {
+            Ok(_) => "OK",
+            Err(s) => code_name(s),
+        };
+        self.service.metrics().observe_request(rpc, code);
+    }
+}
+
+type DetectStreamOut =
+    Pin<Box<dyn Stream<Item = Result<pb::DetectResponse, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl pb::perception_server::Perception for GrpcApi {
+    async fn detect(
+        &self,
+        request: Request<pb::DetectRequest>,
+    ) -> Result<Response<pb::DetectResponse>, Status> {
+        let deadline = request
+            .metadata()
+            .get("grpc-timeout")
+            .and_then(|v| v.to_str().ok())
+            .and_then(parse_grpc_timeout)
+            // Finish a little before tonic's own timer, which would answer CANCELLED.
+            .map(|d| {
+                Instant::now()
+                    + d.mul_f64(0.9)
+                        .saturating_sub(std::time::Duration::from_millis(5))
+            });
+        let run = async {
+            let input = input_from_proto(request.into_inner()).map_err(status)?;
+            let out = self
+                .service
+                .detect(input, Admission::TryNow, deadline)
+                .await
+                .map_err(status)?;
+            Ok(Response::new(response(out)))
+        };
+        let r = run.await;
+        self.record("Detect", &r);
+        r
+    }
+
+    type DetectStreamStream = DetectStreamOut;
+
+    async fn detect_stream(
+        &self,
+        request: Request<Streaming<pb::DetectRequest>>,
+    ) -> Result<Response<Self::DetectStreamStream>, Status> {
+        let mut inbound = request.into_inner();
+        // Capacity 1: the next request is read only once the previous response was taken.
+        let (tx, rx) = mpsc::channel::<Result<pb::DetectResponse, Status>>(1);
+        let api = self.clone();
+        tokio::spawn(async move {
+            loop {
+                if api.service.is_shutting_down() {
+                    let s = Status::unavailable("server is shutting down; the stream ends after the frames already answered");
+                    api.record::<()>("DetectStream", &Err(s.clone()));
+                    let _ = tx.send(Err(s)).await;
+                    return;
+                }
+                let msg = match inbound.message().await {
+                    Ok(Some(m)) => m,
+                    Ok(None) => {
+                        api.record::<()>("DetectStream", &Ok(()));
+                        return;
+                    }
+                    Err(s) => {
+                        let s = if s.code() == tonic::Code::OutOfRange
+                            && s.message().contains("message length too large")
+                        {
+                            Status::resource_exhausted(s.message().to_string())
+                        } else {
+                            s
+                        };
+                        api.record::<()>("DetectStream", &Err(s.clone()));
+                        let _ = tx.send(Err(s)).await;
+                        return;
+                    }
+                };
+                let r = match input_from_proto(msg) {
+                    Ok(input) => api
+                        .service
+                        .detect(input, Admission::Wait, None)
+                        .await
+                        .map(response)
+                        .map_err(status),
+                    Err(e) => Err(status(e)),
+                };
+                let failed = r.is_err();
+                if failed {
+                    api.record("DetectStream", &r);
+                }
+                if tx.send(r).await.is_err() || failed {
+                    return; // client gone, or the stream ended with an error status
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn get_learner_state(
+        &self,
+        _request: Request<pb::LearnerStateRequest>,
+    ) -> Result<Response<pb::LearnerState>, Status> {
+        let r = Err(Status::unimplemented(
+            "the adaptive learner is not built yet",
+        ));
+        self.record("GetLearnerState", &r);
+        r
+    }
+
+    async fn reset_learner(
+        &self,
+        _request: Request<pb::ResetLearnerRequest>,
+    ) -> Result<Response<pb::LearnerState>, Status> {
+        let r = Err(Status::unimplemented(
+            "the adaptive learner is not built yet",
+        ));
+        self.record("ResetLearner", &r);
+        r
+    }
+}

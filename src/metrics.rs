@@ -1,0 +1,264 @@
+//! Every Prometheus metric, registered once at start-up. Names are a contract (documented in
+//! README): `farsight_<what>_<unit>[_total]`, bounded labels — camera ids beyond
+//! `max_cameras` distinct values are reported as `other`.
+
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::Mutex;
+
+use prometheus::{
+    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry,
+    TextEncoder,
+};
+use prometheus::{GaugeVec, IntCounter};
+
+use crate::pipeline::FrameResult;
+
+/// Typed handles to the metrics.
+pub struct Metrics {
+    registry: Registry,
+    pub frames_total: IntCounterVec,
+    pub frame_duration: Histogram,
+    pub stage_duration: HistogramVec,
+    pub sr_activations_total: IntCounterVec,
+    pub sr_activation_ratio: GaugeVec,
+    pub sr_tiles: Histogram,
+    pub detections_total: IntCounterVec,
+    pub requests_total: IntCounterVec,
+    pub inflight_requests: IntGauge,
+    pub queue_depth: IntGauge,
+    pub learner_threshold: GaugeVec,
+    pub learner_phase: GaugeVec,
+    pub decision_score: Histogram,
+    pub learner_write_errors_total: IntCounter,
+    cameras: Mutex<CameraLabels>,
+    window: usize,
+    recent: Mutex<HashMap<String, VecDeque<bool>>>,
+}
+
+struct CameraLabels {
+    known: HashSet<String>,
+    max: usize,
+}
+
+impl std::fmt::Debug for Metrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Metrics")
+    }
+}
+
+const LATENCY_BUCKETS: [f64; 14] = [
+    0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.4, 0.6, 1.0, 2.0, 4.0, 8.0,
+];
+
+impl Metrics {
+    /// `window`: frames in the SR activation ratio; `max_cameras`: distinct camera labels kept.
+    pub fn new(window: usize, max_cameras: usize) -> Result<Self, prometheus::Error> {
+        let registry = Registry::new();
+        let frames_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_frames_total",
+                "Frames processed, by mode and camera",
+            ),
+            &["mode", "camera"],
+        )?;
+        let frame_duration = Histogram::with_opts(
+            HistogramOpts::new("farsight_frame_duration_seconds", "Pipeline time per frame")
+                .buckets(LATENCY_BUCKETS.to_vec()),
+        )?;
+        let stage_duration = HistogramVec::new(
+            HistogramOpts::new(
+                "farsight_stage_duration_seconds",
+                "Time per pipeline stage (near and far overlap)",
+            )
+            .buckets(LATENCY_BUCKETS.to_vec()),
+            &["stage"],
+        )?;
+        let sr_activations_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_sr_activations_total",
+                "Frames with SR on, by camera",
+            ),
+            &["camera"],
+        )?;
+        let sr_activation_ratio = GaugeVec::new(
+            Opts::new(
+                "farsight_sr_activation_ratio",
+                "Share of the camera's last N frames with SR on",
+            ),
+            &["camera"],
+        )?;
+        let sr_tiles = Histogram::with_opts(
+            HistogramOpts::new("farsight_sr_tiles", "SR tiles per frame")
+                .buckets(vec![0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0]),
+        )?;
+        let detections_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_detections_total",
+                "Detections returned, by branch and class",
+            ),
+            &["branch", "class"],
+        )?;
+        let requests_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_requests_total",
+                "Requests by RPC (or HTTP route) and status code",
+            ),
+            &["rpc", "code"],
+        )?;
+        let inflight_requests =
+            IntGauge::new("farsight_inflight_requests", "Requests being served")?;
+        let queue_depth = IntGauge::new(
+            "farsight_queue_depth",
+            "Frames waiting for a pipeline worker",
+        )?;
+        let learner_threshold = GaugeVec::new(
+            Opts::new(
+                "farsight_learner_threshold",
+                "Learned decision threshold θ, by camera",
+            ),
+            &["camera"],
+        )?;
+        let learner_phase = GaugeVec::new(
+            Opts::new(
+                "farsight_learner_phase",
+                "Learner phase by camera: 0 init, 1 learn, 2 optimize",
+            ),
+            &["camera"],
+        )?;
+        let decision_score = Histogram::with_opts(
+            HistogramOpts::new("farsight_decision_score", "Adaptive decision score S")
+                .buckets((0..=20).map(|i| f64::from(i) / 20.0).collect()),
+        )?;
+        let learner_write_errors_total = IntCounter::new(
+            "farsight_learner_write_errors_total",
+            "Failed learner database writes",
+        )?;
+        registry.register(Box::new(frames_total.clone()))?;
+        registry.register(Box::new(frame_duration.clone()))?;
+        registry.register(Box::new(stage_duration.clone()))?;
+        registry.register(Box::new(sr_activations_total.clone()))?;
+        registry.register(Box::new(sr_activation_ratio.clone()))?;
+        registry.register(Box::new(sr_tiles.clone()))?;
+        registry.register(Box::new(detections_total.clone()))?;
+        registry.register(Box::new(requests_total.clone()))?;
+        registry.register(Box::new(inflight_requests.clone()))?;
+        registry.register(Box::new(queue_depth.clone()))?;
+        registry.register(Box::new(learner_threshold.clone()))?;
+        registry.register(Box::new(learner_phase.clone()))?;
+        registry.register(Box::new(decision_score.clone()))?;
+        registry.register(Box::new(learner_write_errors_total.clone()))?;
+        Ok(Self {
+            registry,
+            frames_total,
+            frame_duration,
+            stage_duration,
+            sr_activations_total,
+            sr_activation_ratio,
+            sr_tiles,
+            detections_total,
+            requests_total,
+            inflight_requests,
+            queue_depth,
+            learner_threshold,
+            learner_phase,
+            decision_score,
+            learner_write_errors_total,
+            cameras: Mutex::new(CameraLabels {
+                known: HashSet::new(),
+                max: max_cameras.max(1),
+            }),
+            window: window.max(1),
+            recent: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// The label value for a camera id: itself while fewer than `max_cameras` are known, else `other`.
+    pub fn camera_label(&self, camera: &str) -> String {
+        let mut c = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
+        if c.known.contains(camera) {
+            return camera.to_string();
+        }
+        if c.known.len() < c.max {
+            c.known.insert(camera.to_string());
+            return camera.to_string();
+        }
+        "other".into()
+    }
+
+    /// Records one processed frame.
+    pub fn observe_frame(&self, camera: &str, r: &FrameResult) {
+        let cam = self.camera_label(camera);
+        self.frames_total
+            .with_label_values(&[r.mode.as_str(), &cam])
+            .inc();
+        let t = &r.timings;
+        self.frame_duration.observe(t.total / 1000.0);
+        for (stage, ms) in [
+            ("stereo", t.stereo),
+            ("tiling", t.tiling),
+            ("sr", t.sr),
+            ("near", t.near),
+            ("far", t.far),
+            ("fusion", t.fusion),
+        ] {
+            self.stage_duration
+                .with_label_values(&[stage])
+                .observe(ms / 1000.0);
+        }
+        let sr_on = !r.tiles.is_empty();
+        if sr_on {
+            self.sr_activations_total.with_label_values(&[&cam]).inc();
+        }
+        self.sr_tiles.observe(r.tiles.len() as f64);
+        {
+            let mut recent = self.recent.lock().unwrap_or_else(|p| p.into_inner());
+            let q = recent.entry(cam.clone()).or_default();
+            q.push_back(sr_on);
+            while q.len() > self.window {
+                q.pop_front();
+            }
+            let ratio = q.iter().filter(|&&b| b).count() as f64 / q.len() as f64;
+            self.sr_activation_ratio
+                .with_label_values(&[&cam])
+                .set(ratio);
+        }
+        for d in &r.detections {
+            self.detections_total
+                .with_label_values(&[d.branch.as_str(), &d.class_name])
+                .inc();
+        }
+    }
+
+    /// Counts a finished request.
+    pub fn observe_request(&self, rpc: &str, code: &str) {
+        self.requests_total.with_label_values(&[rpc, code]).inc();
+    }
+
+    /// The Prometheus text exposition.
+    pub fn render(&self) -> String {
+        let mut buf = Vec::new();
+        let enc = TextEncoder::new();
+        if enc.encode(&self.registry.gather(), &mut buf).is_err() {
+            return String::new();
+        }
+        String::from_utf8(buf).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn camera_labels_are_bounded() {
+        let m = Metrics::new(10, 2).unwrap();
+        assert_eq!(m.camera_label("a"), "a");
+        assert_eq!(m.camera_label("b"), "b");
+        assert_eq!(m.camera_label("c"), "other");
+        assert_eq!(m.camera_label("a"), "a");
+        m.observe_request("Detect", "OK");
+        assert!(m
+            .render()
+            .contains("farsight_requests_total{code=\"OK\",rpc=\"Detect\"} 1"));
+    }
+}

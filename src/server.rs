@@ -1,0 +1,171 @@
+//! `farsight serve`: gRPC and HTTP on their own listeners over one [`Service`], readiness after the
+//! models load, and one shutdown path that drains both within a grace period.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::wrappers::TcpListenerStream;
+
+use crate::api::{grpc::GrpcApi, http};
+use crate::config::Config;
+use crate::metrics::Metrics;
+use crate::proto::v1::perception_server::PerceptionServer;
+use crate::service::Service;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error("metrics: {0}")]
+    Metrics(#[from] prometheus::Error),
+    #[error("start-up: {0}")]
+    Startup(String),
+    #[error("gRPC server: {0}")]
+    Grpc(#[from] tonic::transport::Error),
+    #[error("HTTP server: {0}")]
+    Http(std::io::Error),
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+}
+
+/// tonic answers a too-large message with OUT_OF_RANGE; clients expect RESOURCE_EXHAUSTED.
+fn too_large_is_resource_exhausted<B>(mut resp: ::http::Response<B>) -> ::http::Response<B> {
+    let h = resp.headers();
+    let too_large = h.get("grpc-status").is_some_and(|v| v == "11")
+        && h.get("grpc-message")
+            .and_then(|m| m.to_str().ok())
+            .is_some_and(|m| {
+                m.contains("message%20length%20too%20large")
+                    || m.contains("message length too large")
+            });
+    if too_large {
+        resp.headers_mut()
+            .insert("grpc-status", ::http::HeaderValue::from_static("8"));
+    }
+    resp
+}
+
+/// Runs until `shutdown` resolves (or start-up fails). `on_ready` is called with the bound
+/// addresses once the models are loaded and the service answers.
+pub async fn run(
+    cfg: Config,
+    grpc: TcpListener,
+    http_listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send,
+    on_ready: impl FnOnce(std::net::SocketAddr, std::net::SocketAddr) + Send,
+) -> Result<(), ServerError> {
+    let grpc_addr = grpc
+        .local_addr()
+        .map_err(|e| ServerError::Startup(e.to_string()))?;
+    let http_addr = http_listener
+        .local_addr()
+        .map_err(|e| ServerError::Startup(e.to_string()))?;
+    let metrics = Arc::new(Metrics::new(
+        cfg.server.activation_window,
+        cfg.server.max_cameras,
+    )?);
+    let (service, loading) =
+        Service::start(&cfg, metrics).map_err(|e| ServerError::Startup(e.to_string()))?;
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_not_serving::<PerceptionServer<GrpcApi>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let max = cfg.server.max_message_bytes;
+    let perception = PerceptionServer::new(GrpcApi {
+        service: service.clone(),
+    })
+    .max_decoding_message_size(max)
+    .max_encoding_message_size(max.max(64 << 20));
+
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let wait_stop = |mut rx: watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let grpc_task = tokio::spawn(
+        tonic::transport::Server::builder()
+            .layer(tower::util::MapResponseLayer::new(
+                too_large_is_resource_exhausted,
+            ))
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(perception)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), wait_stop(stop_rx.clone())),
+    );
+    let app = http::router(service.clone());
+    let http_server =
+        axum::serve(http_listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
+    let http_task = tokio::spawn(async move { http_server.await });
+
+    // Load the models off the reactor; a failure is a start-up error.
+    let loaded = tokio::task::spawn_blocking(move || loading.wait())
+        .await
+        .map_err(|e| ServerError::Startup(e.to_string()))?;
+    if let Err(e) = loaded {
+        let _ = stop_tx.send(true);
+        return Err(ServerError::Startup(e));
+    }
+    service.set_ready();
+    health.set_serving::<PerceptionServer<GrpcApi>>().await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::Serving)
+        .await;
+    tracing::info!(%grpc_addr, %http_addr, "serving");
+    on_ready(grpc_addr, http_addr);
+
+    shutdown.await;
+    tracing::info!(inflight = service.inflight(), "shutting down");
+    service.begin_shutdown();
+    health.set_not_serving::<PerceptionServer<GrpcApi>>().await;
+    health
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    // Let in-flight work finish (bounded), then stop both servers.
+    let grace = Duration::from_secs_f64(cfg.server.shutdown_grace_s.max(0.0));
+    let deadline = tokio::time::Instant::now() + grace;
+    while service.inflight() > 0 && tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let _ = stop_tx.send(true);
+    let left = deadline
+        .saturating_duration_since(tokio::time::Instant::now())
+        .max(Duration::from_millis(200));
+    match tokio::time::timeout(left, async { (grpc_task.await, http_task.await) }).await {
+        Ok((g, h)) => {
+            if let Ok(Err(e)) = g {
+                return Err(ServerError::Grpc(e));
+            }
+            if let Ok(Err(e)) = h {
+                return Err(ServerError::Http(e));
+            }
+        }
+        Err(_) => tracing::warn!("grace period over; closing remaining connections"),
+    }
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Resolves on SIGTERM or SIGINT.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}

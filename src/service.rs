@@ -1,0 +1,603 @@
+//! The sidecar's core, independent of transport: a bounded pool of pipeline workers, request
+//! admission (full queue → `Overloaded` at once, or waiting for a slot for streams), deadlines,
+//! panic isolation, and metrics. `api::grpc` and `api::http` are thin layers over [`Service`].
+
+use std::collections::HashSet;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use tokio::sync::{mpsc, oneshot};
+
+use crate::config::Config;
+use crate::frame::{Calibration, Frame, FrameInput};
+use crate::image_io::{self, ImageError, PixelFormat};
+use crate::metrics::Metrics;
+use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError};
+
+/// The `[server]` section.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerConfig {
+    /// gRPC listen address (a sidecar: loopback by default).
+    pub grpc_addr: String,
+    /// HTTP listen address (health, readiness, metrics, `POST /v1/detect`).
+    pub http_addr: String,
+    /// Pipeline workers, each with its own ONNX sessions.
+    pub workers: usize,
+    /// Frames that may wait for a worker; beyond, unary calls get RESOURCE_EXHAUSTED (HTTP 429).
+    pub queue_depth: usize,
+    /// Largest request message (gRPC) or body (HTTP), bytes.
+    pub max_message_bytes: usize,
+    /// Bound on finishing in-flight requests after SIGTERM/SIGINT, seconds.
+    pub shutdown_grace_s: f64,
+    /// Longest accepted `camera_id`, bytes.
+    pub max_camera_id_len: usize,
+    /// Frames in `farsight_sr_activation_ratio`'s window.
+    pub activation_window: usize,
+    /// Distinct camera label values in metrics before the rest are reported as `other`.
+    pub max_cameras: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            grpc_addr: "127.0.0.1:50051".into(),
+            http_addr: "127.0.0.1:8080".into(),
+            workers: 2,
+            queue_depth: 4,
+            max_message_bytes: 32 * 1024 * 1024,
+            shutdown_grace_s: 10.0,
+            max_camera_id_len: 128,
+            activation_window: 100,
+            max_cameras: 64,
+        }
+    }
+}
+
+/// Why a request failed; the transports map each kind to a status code.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// A field of the request is wrong (`INVALID_ARGUMENT`, HTTP 400). The message names it.
+    #[error("{0}")]
+    Invalid(String),
+    /// The worker queue is full (`RESOURCE_EXHAUSTED`, HTTP 429).
+    #[error("server busy: {0} frames already queued; retry later")]
+    Overloaded(usize),
+    /// The deadline passed before the work finished (`DEADLINE_EXCEEDED`, HTTP 504).
+    #[error("deadline exceeded before the frame was processed")]
+    Deadline,
+    /// Models still loading, or shutting down (`UNAVAILABLE`, HTTP 503).
+    #[error("{0}")]
+    Unavailable(String),
+    /// A bug or an inference failure (`INTERNAL`, HTTP 500).
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<ImageError> for ServeError {
+    fn from(e: ImageError) -> Self {
+        ServeError::Invalid(e.to_string())
+    }
+}
+
+impl From<PipelineError> for ServeError {
+    fn from(e: PipelineError) -> Self {
+        match e {
+            PipelineError::Validation(v) => ServeError::Invalid(v.to_string()),
+            other => ServeError::Internal(other.to_string()),
+        }
+    }
+}
+
+/// An image as it arrives.
+#[derive(Debug, Clone)]
+pub enum ImageInput {
+    Encoded(Vec<u8>),
+    Raw {
+        width: u32,
+        height: u32,
+        stride: u32,
+        format: Option<PixelFormat>,
+        data: Vec<u8>,
+    },
+}
+
+/// A depth map as it arrives.
+#[derive(Debug, Clone)]
+pub enum DepthInput {
+    PngU16(Vec<u8>),
+    RawF32 {
+        width: u32,
+        height: u32,
+        data: Vec<u8>,
+    },
+}
+
+/// A transport-neutral detection request.
+#[derive(Debug, Clone, Default)]
+pub struct DetectInput {
+    pub camera_id: String,
+    pub frame_id: String,
+    pub left: Option<ImageInput>,
+    pub right: Option<ImageInput>,
+    pub depth: Option<DepthInput>,
+    pub calibration: Option<Calibration>,
+    pub mode: String,
+    pub classes: Vec<String>,
+    pub min_score: f32,
+    pub return_depth: bool,
+}
+
+/// What a request gets back.
+#[derive(Debug)]
+pub struct DetectOutput {
+    pub camera_id: String,
+    pub result: FrameResult,
+    pub depth_png: Option<Vec<u8>>,
+}
+
+/// How a request waits for a worker.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Admission {
+    /// Refuse at once when the queue is full (unary calls).
+    TryNow,
+    /// Wait for a queue slot (streams: the stream itself is the backpressure).
+    Wait,
+}
+
+struct Job {
+    input: DetectInput,
+    mode: Mode,
+    deadline: Option<Instant>,
+    reply: oneshot::Sender<Result<DetectOutput, ServeError>>,
+}
+
+/// The request-independent checks, done before queueing.
+struct Checked {
+    mode: Mode,
+}
+
+/// The running core: workers, queue, readiness, metrics.
+pub struct Service {
+    cfg: Config,
+    jobs: mpsc::Sender<Job>,
+    metrics: Arc<Metrics>,
+    ready: Arc<AtomicBool>,
+    shutting_down: AtomicBool,
+    default_mode: Mode,
+    class_names: Arc<Mutex<HashSet<String>>>,
+    inflight: AtomicUsize,
+}
+
+impl std::fmt::Debug for Service {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Service")
+            .field("ready", &self.is_ready())
+            .finish()
+    }
+}
+
+/// Handle to wait for the workers' model loading.
+pub struct Loading {
+    rx: std::sync::mpsc::Receiver<Result<(), String>>,
+    workers: usize,
+}
+
+impl Loading {
+    /// Blocks until every worker has loaded its models, or the first failure.
+    pub fn wait(self) -> Result<(), String> {
+        for _ in 0..self.workers {
+            match self.rx.recv() {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => return Err(e),
+                Err(_) => return Err("a pipeline worker stopped while loading".into()),
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Service {
+    /// Starts the workers (each loads its own pipeline in the background). The service is ready
+    /// once [`Loading::wait`] has returned `Ok` and [`Service::set_ready`] was called.
+    pub fn start(
+        cfg: &Config,
+        metrics: Arc<Metrics>,
+    ) -> Result<(Arc<Service>, Loading), ServeError> {
+        let default_mode: Mode = cfg.pipeline.mode.parse().map_err(ServeError::Invalid)?;
+        let workers = cfg.server.workers.max(1);
+        let (tx, rx) = mpsc::channel::<Job>(cfg.server.queue_depth.max(1));
+        let rx = Arc::new(Mutex::new(rx));
+        let (load_tx, load_rx) = std::sync::mpsc::channel();
+        let class_names = Arc::new(Mutex::new(HashSet::new()));
+        for i in 0..workers {
+            let (rx, load_tx, cfg, metrics, names) = (
+                rx.clone(),
+                load_tx.clone(),
+                cfg.clone(),
+                metrics.clone(),
+                class_names.clone(),
+            );
+            std::thread::Builder::new()
+                .name(format!("farsight-worker-{i}"))
+                .spawn(move || worker(i, cfg, rx, load_tx, metrics, names))
+                .map_err(|e| ServeError::Internal(format!("cannot start worker: {e}")))?;
+        }
+        let svc = Arc::new(Service {
+            cfg: cfg.clone(),
+            jobs: tx,
+            metrics,
+            ready: Arc::new(AtomicBool::new(false)),
+            shutting_down: AtomicBool::new(false),
+            default_mode,
+            class_names,
+            inflight: AtomicUsize::new(0),
+        });
+        Ok((
+            svc,
+            Loading {
+                rx: load_rx,
+                workers,
+            },
+        ))
+    }
+
+    pub fn metrics(&self) -> &Arc<Metrics> {
+        &self.metrics
+    }
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+    pub fn is_ready(&self) -> bool {
+        self.ready.load(Ordering::SeqCst) && !self.shutting_down.load(Ordering::SeqCst)
+    }
+    pub fn set_ready(&self) {
+        self.ready.store(true, Ordering::SeqCst);
+    }
+    /// Stops admitting new work; in-flight requests finish.
+    pub fn begin_shutdown(&self) {
+        self.shutting_down.store(true, Ordering::SeqCst);
+    }
+    pub fn is_shutting_down(&self) -> bool {
+        self.shutting_down.load(Ordering::SeqCst)
+    }
+    pub fn inflight(&self) -> usize {
+        self.inflight.load(Ordering::SeqCst)
+    }
+
+    /// Cheap checks before any decoding: identifiers, options, presence of inputs.
+    fn check(&self, input: &mut DetectInput) -> Result<Checked, ServeError> {
+        if input.camera_id.is_empty() {
+            input.camera_id = "default".into();
+        }
+        let max = self.cfg.server.max_camera_id_len;
+        if input.camera_id.len() > max {
+            return Err(ServeError::Invalid(format!(
+                "camera_id: {} bytes, at most {max}",
+                input.camera_id.len()
+            )));
+        }
+        if input.camera_id.chars().any(char::is_control) {
+            return Err(ServeError::Invalid(
+                "camera_id: control characters are not allowed".into(),
+            ));
+        }
+        if input.frame_id.len() > 256 {
+            return Err(ServeError::Invalid("frame_id: at most 256 bytes".into()));
+        }
+        let mode = if input.mode.is_empty() {
+            self.default_mode
+        } else {
+            input
+                .mode
+                .parse()
+                .map_err(|e: String| ServeError::Invalid(format!("options.mode: {e}")))?
+        };
+        if !(input.min_score.is_finite() && (0.0..=1.0).contains(&input.min_score)) {
+            return Err(ServeError::Invalid(format!(
+                "options.min_score: {} is not within 0..=1",
+                input.min_score
+            )));
+        }
+        {
+            let names = self.class_names.lock().unwrap_or_else(|p| p.into_inner());
+            for c in &input.classes {
+                if !names.is_empty() && !names.contains(c) {
+                    return Err(ServeError::Invalid(format!(
+                        "options.classes: unknown class {c:?}"
+                    )));
+                }
+            }
+        }
+        if input.left.is_none() {
+            return Err(ServeError::Invalid("left: missing".into()));
+        }
+        match (&input.right, &input.depth) {
+            (Some(_), Some(_)) => {
+                return Err(ServeError::Invalid(
+                    "right/depth: give exactly one (stereo or RGB-D), not both".into(),
+                ))
+            }
+            (None, None) => {
+                return Err(ServeError::Invalid(
+                    "right/depth: missing (stereo needs right, RGB-D needs depth)".into(),
+                ))
+            }
+            _ => {}
+        }
+        if input.calibration.is_none() {
+            return Err(ServeError::Invalid("calibration: missing".into()));
+        }
+        Ok(Checked { mode })
+    }
+
+    /// Runs one request through a worker.
+    pub async fn detect(
+        &self,
+        mut input: DetectInput,
+        admission: Admission,
+        deadline: Option<Instant>,
+    ) -> Result<DetectOutput, ServeError> {
+        if self.is_shutting_down() {
+            return Err(ServeError::Unavailable("server is shutting down".into()));
+        }
+        if !self.ready.load(Ordering::SeqCst) {
+            return Err(ServeError::Unavailable("models are still loading".into()));
+        }
+        let checked = self.check(&mut input)?;
+        if deadline.is_some_and(|d| d <= Instant::now()) {
+            return Err(ServeError::Deadline);
+        }
+        let (reply, rx) = oneshot::channel();
+        let job = Job {
+            input,
+            mode: checked.mode,
+            deadline,
+            reply,
+        };
+        self.inflight.fetch_add(1, Ordering::SeqCst);
+        self.metrics.inflight_requests.inc();
+        let _guard = InflightGuard(self);
+        match admission {
+            Admission::TryNow => self.jobs.try_send(job).map_err(|e| match e {
+                mpsc::error::TrySendError::Full(_) => {
+                    ServeError::Overloaded(self.cfg.server.queue_depth)
+                }
+                mpsc::error::TrySendError::Closed(_) => {
+                    ServeError::Unavailable("workers stopped".into())
+                }
+            })?,
+            Admission::Wait => self
+                .jobs
+                .send(job)
+                .await
+                .map_err(|_| ServeError::Unavailable("workers stopped".into()))?,
+        }
+        self.metrics.queue_depth.inc();
+        let wait = async {
+            rx.await
+                .map_err(|_| ServeError::Internal("the worker dropped the request".into()))?
+        };
+        match deadline {
+            Some(d) => {
+                let left = d.saturating_duration_since(Instant::now());
+                tokio::time::timeout(left, wait)
+                    .await
+                    .map_err(|_| ServeError::Deadline)?
+            }
+            None => wait.await,
+        }
+    }
+}
+
+struct InflightGuard<'a>(&'a Service);
+
+impl Drop for InflightGuard<'_> {
+    fn drop(&mut self) {
+        self.0.inflight.fetch_sub(1, Ordering::SeqCst);
+        self.0.metrics.inflight_requests.dec();
+    }
+}
+
+fn worker(
+    index: usize,
+    cfg: Config,
+    rx: Arc<Mutex<mpsc::Receiver<Job>>>,
+    load_tx: std::sync::mpsc::Sender<Result<(), String>>,
+    metrics: Arc<Metrics>,
+    names: Arc<Mutex<HashSet<String>>>,
+) {
+    let pipeline = match Pipeline::new(&cfg) {
+        Ok(p) => p,
+        Err(e) => {
+            let _ = load_tx.send(Err(e.to_string()));
+            return;
+        }
+    };
+    {
+        let mut n = names.lock().unwrap_or_else(|p| p.into_inner());
+        n.extend(pipeline.near_detector().class_names().iter().cloned());
+        n.extend(pipeline.far_detector().class_names().iter().cloned());
+    }
+    tracing::info!(worker = index, "pipeline loaded");
+    let _ = load_tx.send(Ok(()));
+    let max_dim = cfg.limits.max_dim.max(1) as u32;
+    loop {
+        let job = {
+            let mut guard = rx.lock().unwrap_or_else(|p| p.into_inner());
+            guard.blocking_recv()
+        };
+        let Some(job) = job else { return };
+        metrics.queue_depth.dec();
+        if job.reply.is_closed() {
+            continue; // the caller left (deadline or disconnect): drop the work
+        }
+        if job.deadline.is_some_and(|d| Instant::now() >= d) {
+            let _ = job.reply.send(Err(ServeError::Deadline));
+            continue;
+        }
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            run_job(&pipeline, &job, max_dim, &metrics)
+        }));
+        let outcome = outcome.unwrap_or_else(|p| {
+            let msg = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_default();
+            tracing::error!(worker = index, panic = %msg, "pipeline panicked on a request");
+            Err(ServeError::Internal(
+                "the pipeline failed on this request".into(),
+            ))
+        });
+        let _ = job.reply.send(outcome);
+    }
+}
+
+fn decode_image(
+    field: &'static str,
+    img: &ImageInput,
+    max_dim: u32,
+) -> Result<opencv::core::Mat, ServeError> {
+    Ok(match img {
+        ImageInput::Encoded(b) => image_io::decode_image(field, b, max_dim)?,
+        ImageInput::Raw {
+            width,
+            height,
+            stride,
+            format,
+            data,
+        } => {
+            let format = format.ok_or_else(|| {
+                ServeError::Invalid(format!(
+                    "{field}.raw.format: unspecified (BGR8, RGB8 or GRAY8)"
+                ))
+            })?;
+            image_io::raw_image(field, data, *width, *height, *stride, format, max_dim)?
+        }
+    })
+}
+
+/// Decodes the inputs into a frame (the worker does this, off the async reactor).
+pub fn build_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeError> {
+    let left = decode_image(
+        "left",
+        input
+            .left
+            .as_ref()
+            .ok_or_else(|| ServeError::Invalid("left: missing".into()))?,
+        max_dim,
+    )?;
+    let frame_input = match (&input.right, &input.depth) {
+        (Some(r), None) => {
+            let right = decode_image("right", r, max_dim)?;
+            FrameInput::Stereo { left, right }
+        }
+        (None, Some(d)) => {
+            let depth = match d {
+                DepthInput::PngU16(b) => image_io::decode_depth_png("depth", b, max_dim)?,
+                DepthInput::RawF32 {
+                    width,
+                    height,
+                    data,
+                } => image_io::raw_depth_f32("depth", data, *width, *height, max_dim)?,
+            };
+            FrameInput::Rgbd { left, depth }
+        }
+        _ => return Err(ServeError::Invalid("right/depth: give exactly one".into())),
+    };
+    let calibration = input
+        .calibration
+        .ok_or_else(|| ServeError::Invalid("calibration: missing".into()))?;
+    Ok(Frame {
+        frame_id: input.frame_id.clone(),
+        camera_id: input.camera_id.clone(),
+        input: frame_input,
+        calibration,
+    })
+}
+
+fn run_job(
+    pipeline: &Pipeline,
+    job: &Job,
+    max_dim: u32,
+    metrics: &Metrics,
+) -> Result<DetectOutput, ServeError> {
+    let frame = build_frame(&job.input, max_dim)?;
+    frame
+        .validate(max_dim as i32)
+        .map_err(|e| ServeError::Invalid(e.to_string()))?;
+    // A grey left with a colour right (raw inputs) is almost surely a client bug.
+    if let (
+        Some(ImageInput::Raw {
+            format: Some(a), ..
+        }),
+        Some(ImageInput::Raw {
+            format: Some(b), ..
+        }),
+    ) = (&job.input.left, &job.input.right)
+    {
+        if (*a == PixelFormat::Gray8) != (*b == PixelFormat::Gray8) {
+            return Err(ServeError::Invalid("right.raw.format: grey and colour images cannot be matched; send both in one format".into()));
+        }
+    }
+    let mut result = pipeline.run(&frame, job.mode)?;
+    let input = &job.input;
+    if !input.classes.is_empty() || input.min_score > 0.0 {
+        result.detections.retain(|d| {
+            d.score >= input.min_score
+                && (input.classes.is_empty() || input.classes.contains(&d.class_name))
+        });
+    }
+    metrics.observe_frame(&input.camera_id, &result);
+    let depth_png = if input.return_depth {
+        result
+            .depth
+            .as_ref()
+            .map(image_io::encode_depth_png)
+            .transpose()
+            .map_err(|e| ServeError::Internal(e.to_string()))?
+    } else {
+        None
+    };
+    result.depth = None;
+    Ok(DetectOutput {
+        camera_id: input.camera_id.clone(),
+        result,
+        depth_png,
+    })
+}
+
+/// Parses a gRPC `grpc-timeout` header value (`<digits><H|M|S|m|u|n>`).
+pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
+    if v.len() < 2 || v.len() > 9 {
+        return None;
+    }
+    let (num, unit) = v.split_at(v.len() - 1);
+    let n: u64 = num.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n.checked_mul(3600)?),
+        "M" => Duration::from_secs(n.checked_mul(60)?),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeouts_parse() {
+        assert_eq!(parse_grpc_timeout("100m"), Some(Duration::from_millis(100)));
+        assert_eq!(parse_grpc_timeout("2S"), Some(Duration::from_secs(2)));
+        assert_eq!(parse_grpc_timeout("1H"), Some(Duration::from_secs(3600)));
+        assert_eq!(parse_grpc_timeout("x"), None);
+        assert_eq!(parse_grpc_timeout("10q"), None);
+    }
+}
