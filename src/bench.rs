@@ -59,12 +59,7 @@ fn median_timings(all: &[StageTimings]) -> StageTimings {
 }
 
 /// Runs every mode `repeat` times over `frames` (after one warm-up frame per mode).
-pub fn run(
-    pipeline: &Pipeline,
-    frames: &[Frame],
-    modes: &[Mode],
-    repeat: usize,
-) -> Result<BenchReport, PipelineError> {
+pub fn run(pipeline: &Pipeline, frames: &[Frame], modes: &[Mode], repeat: usize) -> Result<BenchReport, PipelineError> {
     let mut out = Vec::new();
     for &mode in modes {
         if let Some(f) = frames.first() {
@@ -81,11 +76,7 @@ pub fn run(
                 timings.push(r.timings);
             }
         }
-        tracing::info!(
-            mode = mode.as_str(),
-            runs = timings.len(),
-            "bench mode done"
-        );
+        tracing::info!(mode = mode.as_str(), runs = timings.len(), "bench mode done");
         out.push(ModeBench {
             mode: mode.as_str().into(),
             runs: timings.len(),
@@ -95,11 +86,7 @@ pub fn run(
             detections: dets,
         });
     }
-    let find = |m: &str| {
-        out.iter()
-            .find(|b| b.mode == m)
-            .map(|b| b.median_ms.clone())
-    };
+    let find = |m: &str| out.iter().find(|b| b.mode == m).map(|b| b.median_ms.clone());
     let sr_ratio = match (find("dynamic"), find("full-sr")) {
         (Some(d), Some(f)) if f.sr > 0.0 => Some(d.sr / f.sr),
         _ => None,
@@ -111,10 +98,7 @@ pub fn run(
     // Bare SGBM on the first stereo frame, against the stage's own time on the same pair.
     let mut bare = None;
     let mut stage = None;
-    if let Some(f) = frames
-        .iter()
-        .find(|f| matches!(f.input, FrameInput::Stereo { .. }))
-    {
+    if let Some(f) = frames.iter().find(|f| matches!(f.input, FrameInput::Stereo { .. })) {
         if let FrameInput::Stereo { left, right } = &f.input {
             let (mut b, mut s) = (Vec::new(), Vec::new());
             for _ in 0..repeat.max(3) {
@@ -147,44 +131,18 @@ pub fn table(r: &BenchReport) -> String {
     let mut s = format!("frames: {}\n", r.frames.join(", "));
     s.push_str(&format!(
         "{:<9} {:>5} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8} {:>9} {:>10} {:>5}\n",
-        "mode",
-        "runs",
-        "stereo",
-        "tiling",
-        "sr",
-        "near",
-        "far",
-        "fusion",
-        "total",
-        "sr_px",
-        "tiles"
+        "mode", "runs", "stereo", "tiling", "sr", "near", "far", "fusion", "total", "sr_px", "tiles"
     ));
     for m in &r.modes {
         let t = &m.median_ms;
         s.push_str(&format!(
             "{:<9} {:>5} {:>8.1} {:>8.1} {:>9.1} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>10} {:>5}\n",
-            m.mode,
-            m.runs,
-            t.stereo,
-            t.tiling,
-            t.sr,
-            t.near,
-            t.far,
-            t.fusion,
-            t.total,
-            m.sr_pixels,
-            m.tiles
+            m.mode, m.runs, t.stereo, t.tiling, t.sr, t.near, t.far, t.fusion, t.total, m.sr_pixels, m.tiles
         ));
     }
     let f = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
-    s.push_str(&format!(
-        "SR time ratio dynamic / full-sr: {}\n",
-        f(r.sr_ratio_dynamic_vs_full)
-    ));
-    s.push_str(&format!(
-        "frame time ratio dynamic / sahi: {}\n",
-        f(r.total_ratio_dynamic_vs_sahi)
-    ));
+    s.push_str(&format!("SR time ratio dynamic / full-sr: {}\n", f(r.sr_ratio_dynamic_vs_full)));
+    s.push_str(&format!("frame time ratio dynamic / sahi: {}\n", f(r.total_ratio_dynamic_vs_sahi)));
     s.push_str(&format!(
         "stereo stage / bare SGBM ({} ms): {}\n",
         f(r.bare_sgbm_ms),

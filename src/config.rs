@@ -32,6 +32,7 @@ pub struct Config {
     pub sahi: SahiConfig,
     pub log: LogConfig,
     pub server: crate::service::ServerConfig,
+    pub learner: crate::learner::LearnerConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -57,15 +58,13 @@ impl Default for LimitsConfig {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
-    /// Default mode: baseline, near, sahi, full-sr, static or dynamic.
+    /// Default mode: baseline, near, sahi, full-sr, static, dynamic or adaptive.
     pub mode: String,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        Self {
-            mode: "dynamic".into(),
-        }
+        Self { mode: "adaptive".into() }
     }
 }
 
@@ -115,10 +114,7 @@ impl Config {
     }
 
     /// As [`Config::load`], with the environment given explicitly (tests never touch the process env).
-    pub fn load_with_env(
-        file: Option<&Path>,
-        env: impl IntoIterator<Item = (String, String)>,
-    ) -> Result<Self, ConfigError> {
+    pub fn load_with_env(file: Option<&Path>, env: impl IntoIterator<Item = (String, String)>) -> Result<Self, ConfigError> {
         let mut value: toml::Value = DEFAULT_TOML
             .parse::<toml::Table>()
             .map(toml::Value::Table)
@@ -131,12 +127,10 @@ impl Config {
                 path: path.display().to_string(),
                 detail: e.to_string(),
             })?;
-            let over = text
-                .parse::<toml::Table>()
-                .map_err(|e| ConfigError::Parse {
-                    source_name: path.display().to_string(),
-                    detail: e.to_string(),
-                })?;
+            let over = text.parse::<toml::Table>().map_err(|e| ConfigError::Parse {
+                source_name: path.display().to_string(),
+                detail: e.to_string(),
+            })?;
             merge(&mut value, toml::Value::Table(over));
         }
         for (k, v) in env {
@@ -155,17 +149,12 @@ impl Config {
                 .ok()
                 .and_then(|mut t| t.remove("v"))
                 .unwrap_or(toml::Value::String(v.clone()));
-            set_path(&mut value, &keys, parsed).map_err(|detail| ConfigError::Env {
-                var: k.clone(),
-                detail,
-            })?;
+            set_path(&mut value, &keys, parsed).map_err(|detail| ConfigError::Env { var: k.clone(), detail })?;
         }
-        let cfg: Config = value
-            .try_into()
-            .map_err(|e: toml::de::Error| ConfigError::Parse {
-                source_name: "merged configuration".into(),
-                detail: e.to_string(),
-            })?;
+        let cfg: Config = value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
+            source_name: "merged configuration".into(),
+            detail: e.to_string(),
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -173,18 +162,14 @@ impl Config {
     /// Checks that do not need the models (the stages validate the rest when built).
     pub fn validate(&self) -> Result<(), ConfigError> {
         if self.limits.max_dim < crate::frame::MIN_DIM || self.limits.max_dim > 16384 {
-            return Err(ConfigError::Invalid(
-                "limits.max_dim must be within 16..=16384".into(),
-            ));
+            return Err(ConfigError::Invalid("limits.max_dim must be within 16..=16384".into()));
         }
         self.pipeline
             .mode
             .parse::<crate::pipeline::Mode>()
             .map_err(|e| ConfigError::Invalid(format!("pipeline.mode: {e}")))?;
         if !matches!(self.log.format.as_str(), "text" | "json") {
-            return Err(ConfigError::Invalid(
-                "log.format must be text or json".into(),
-            ));
+            return Err(ConfigError::Invalid("log.format must be text or json".into()));
         }
         Ok(())
     }
@@ -223,9 +208,7 @@ fn set_path(root: &mut toml::Value, keys: &[String], v: toml::Value) -> Result<(
             t.insert(k.clone(), v);
             return Ok(());
         }
-        cur = t
-            .entry(k.clone())
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = t.entry(k.clone()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
     }
     Ok(())
 }
@@ -239,10 +222,7 @@ mod tests {
         let cfg = Config::load_with_env(None, Vec::new()).unwrap();
         // Every documented default equals the code's default, so the file cannot drift.
         let stereo = toml::Value::try_from(&cfg.stereo).unwrap();
-        assert_eq!(
-            stereo,
-            toml::Value::try_from(StereoConfig::default()).unwrap()
-        );
+        assert_eq!(stereo, toml::Value::try_from(StereoConfig::default()).unwrap());
         assert_eq!(
             toml::Value::try_from(&cfg.tiling).unwrap(),
             toml::Value::try_from(TilingConfig::default()).unwrap()
@@ -276,14 +256,8 @@ mod tests {
     #[test]
     fn env_overrides_and_unknown_keys() {
         let env = vec![
-            (
-                "FARSIGHT__STEREO__NUM_DISPARITIES".to_string(),
-                "64".to_string(),
-            ),
-            (
-                "FARSIGHT__DETECT__FAR__MODEL".to_string(),
-                "/x/yolo11x.onnx".to_string(),
-            ),
+            ("FARSIGHT__STEREO__NUM_DISPARITIES".to_string(), "64".to_string()),
+            ("FARSIGHT__DETECT__FAR__MODEL".to_string(), "/x/yolo11x.onnx".to_string()),
             ("FARSIGHT__MODELS__DIR".to_string(), "123".to_string()),
             ("OTHER".to_string(), "1".to_string()),
         ];
@@ -291,10 +265,7 @@ mod tests {
         assert_eq!(cfg.stereo.num_disparities, 64);
         assert_eq!(cfg.detect.far.model, "/x/yolo11x.onnx");
         assert_eq!(cfg.models.dir, "123");
-        let bad = Config::load_with_env(
-            None,
-            vec![("FARSIGHT__STEREO__NO_SUCH".to_string(), "1".to_string())],
-        );
+        let bad = Config::load_with_env(None, vec![("FARSIGHT__STEREO__NO_SUCH".to_string(), "1".to_string())]);
         assert!(bad.unwrap_err().to_string().contains("no_such"));
     }
 
@@ -303,11 +274,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("farsight-cfg-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("c.toml");
-        std::fs::write(
-            &p,
-            "[tiling]\nmax_tiles = 3\n[pipeline]\nmode = \"static\"\n",
-        )
-        .unwrap();
+        std::fs::write(&p, "[tiling]\nmax_tiles = 3\n[pipeline]\nmode = \"static\"\n").unwrap();
         let cfg = Config::load_with_env(Some(&p), Vec::new()).unwrap();
         assert_eq!(cfg.tiling.max_tiles, 3);
         assert_eq!(cfg.tiling.margin_px, TilingConfig::default().margin_px);

@@ -219,14 +219,7 @@ impl Preprocess {
         let (iw, ih) = (self.width as f32, self.height as f32);
         if !self.letterbox {
             let mut out = Mat::default();
-            imgproc::resize(
-                img,
-                &mut out,
-                Size::new(self.width, self.height),
-                0.0,
-                0.0,
-                imgproc::INTER_LINEAR,
-            )?;
+            imgproc::resize(img, &mut out, Size::new(self.width, self.height), 0.0, 0.0, imgproc::INTER_LINEAR)?;
             let t = Transform {
                 scale_x: iw / w,
                 scale_y: ih / h,
@@ -241,32 +234,17 @@ impl Preprocess {
         if nw == img.cols() && nh == img.rows() {
             resized = img.clone();
         } else {
-            imgproc::resize(
-                img,
-                &mut resized,
-                Size::new(nw, nh),
-                0.0,
-                0.0,
-                imgproc::INTER_LINEAR,
-            )?;
+            imgproc::resize(img, &mut resized, Size::new(nw, nh), 0.0, 0.0, imgproc::INTER_LINEAR)?;
         }
         let (px, py) = if self.center {
             // Ultralytics: round(dw/2 − 0.1) on the left/top.
             let dw = (self.width - nw) as f32 / 2.0;
             let dh = (self.height - nh) as f32 / 2.0;
-            (
-                (dw - 0.1).round().max(0.0) as i32,
-                (dh - 0.1).round().max(0.0) as i32,
-            )
+            ((dw - 0.1).round().max(0.0) as i32, (dh - 0.1).round().max(0.0) as i32)
         } else {
             (0, 0)
         };
-        let mut canvas = Mat::new_rows_cols_with_default(
-            self.height,
-            self.width,
-            CV_8UC3,
-            Scalar::all(self.pad_value),
-        )?;
+        let mut canvas = Mat::new_rows_cols_with_default(self.height, self.width, CV_8UC3, Scalar::all(self.pad_value))?;
         {
             let mut roi = Mat::roi_mut(&mut canvas, Rect::new(px, py, nw, nh))?;
             resized.copy_to(&mut roi)?;
@@ -333,12 +311,7 @@ impl std::fmt::Debug for Detector {
 
 impl Detector {
     /// Loads and validates a detector; `section` names the config table in errors (`detect.far`).
-    pub fn new(
-        section: &str,
-        cfg: &DetectorConfig,
-        runtime: &RuntimeConfig,
-        models_dir: &str,
-    ) -> Result<Self, DetectError> {
+    pub fn new(section: &str, cfg: &DetectorConfig, runtime: &RuntimeConfig, models_dir: &str) -> Result<Self, DetectError> {
         let err = |field: &'static str, detail: String| DetectError::Config {
             section: section.into(),
             field,
@@ -356,37 +329,17 @@ impl Detector {
             path: path.display().to_string(),
             detail,
         };
-        let input = session
-            .inputs
-            .first()
-            .ok_or_else(|| load_err("model has no input".into()))?;
-        let in_shape = input
-            .input_type
-            .tensor_shape()
-            .map(|s| s.to_vec())
-            .unwrap_or_default();
+        let input = session.inputs.first().ok_or_else(|| load_err("model has no input".into()))?;
+        let in_shape = input.input_type.tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
         if in_shape.len() != 4 {
-            return Err(load_err(format!(
-                "input {:?} has shape {in_shape:?}, expected 4 dimensions",
-                input.name
-            ))
-            .into());
+            return Err(load_err(format!("input {:?} has shape {in_shape:?}, expected 4 dimensions", input.name)).into());
         }
         let output = session.outputs.iter().find(|o| {
-            let s = o
-                .output_type
-                .tensor_shape()
-                .map(|s| s.to_vec())
-                .unwrap_or_default();
+            let s = o.output_type.tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
             s.len() == 3
         });
-        let output = output
-            .ok_or_else(|| load_err("no 3-dimensional output ([1,4+nc,N] or [1,N,6])".into()))?;
-        let out_shape = output
-            .output_type
-            .tensor_shape()
-            .map(|s| s.to_vec())
-            .unwrap_or_default();
+        let output = output.ok_or_else(|| load_err("no 3-dimensional output ([1,4+nc,N] or [1,N,6])".into()))?;
+        let out_shape = output.output_type.tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
 
         let (meta_names, meta_imgsz) = {
             let meta = session.metadata().ok();
@@ -402,42 +355,27 @@ impl Detector {
             "auto" => guess_layout(&out_shape).ok_or_else(|| {
                 err(
                     "layout",
-                    format!(
-                        "cannot tell the layout of output shape {out_shape:?}; set yolo or end2end"
-                    ),
+                    format!("cannot tell the layout of output shape {out_shape:?}; set yolo or end2end"),
                 )
             })?,
             "yolo" => {
                 let c = out_shape.get(1).copied().unwrap_or(-1);
                 if c < 5 {
-                    return Err(err(
-                        "layout",
-                        format!("output shape {out_shape:?} is not [1,4+nc,N]"),
-                    ));
+                    return Err(err("layout", format!("output shape {out_shape:?} is not [1,4+nc,N]")));
                 }
                 OutputLayout::YoloRaw {
                     num_classes: (c - 4) as usize,
                 }
             }
             "end2end" => OutputLayout::EndToEnd,
-            other => {
-                return Err(err(
-                    "layout",
-                    format!("unknown layout {other:?} (auto, yolo, end2end)"),
-                ))
-            }
+            other => return Err(err("layout", format!("unknown layout {other:?} (auto, yolo, end2end)"))),
         };
 
         let ultralytics = match cfg.preprocess.as_str() {
             "auto" => is_ultralytics || matches!(layout, OutputLayout::YoloRaw { .. }),
             "ultralytics" => true,
             "custom" => false,
-            other => {
-                return Err(err(
-                    "preprocess",
-                    format!("unknown value {other:?} (auto, ultralytics, custom)"),
-                ))
-            }
+            other => return Err(err("preprocess", format!("unknown value {other:?} (auto, ultralytics, custom)"))),
         };
         let input_layout = if ultralytics {
             InputLayout::Nchw
@@ -447,18 +385,8 @@ impl Detector {
                 "nhwc" => InputLayout::Nhwc,
                 "auto" if in_shape[1] == 3 => InputLayout::Nchw,
                 "auto" if in_shape[3] == 3 => InputLayout::Nhwc,
-                "auto" => {
-                    return Err(err(
-                        "input_layout",
-                        format!("cannot tell from input shape {in_shape:?}"),
-                    ))
-                }
-                other => {
-                    return Err(err(
-                        "input_layout",
-                        format!("unknown value {other:?} (auto, nchw, nhwc)"),
-                    ))
-                }
+                "auto" => return Err(err("input_layout", format!("cannot tell from input shape {in_shape:?}"))),
+                other => return Err(err("input_layout", format!("unknown value {other:?} (auto, nchw, nhwc)"))),
             }
         };
         let (sh, sw) = match input_layout {
@@ -480,7 +408,10 @@ impl Detector {
             meta_imgsz.map_or(-1, |(h, _)| h)
         };
         if width <= 0 || height <= 0 || width > 4096 || height > 4096 {
-            return Err(err("input_width", format!("input size unknown or invalid ({width}x{height}); set input_width/input_height")));
+            return Err(err(
+                "input_width",
+                format!("input size unknown or invalid ({width}x{height}); set input_width/input_height"),
+            ));
         }
         let pre = if ultralytics {
             Preprocess {
@@ -496,12 +427,7 @@ impl Detector {
             let letterbox = match cfg.resize.as_str() {
                 "letterbox" => true,
                 "stretch" => false,
-                other => {
-                    return Err(err(
-                        "resize",
-                        format!("unknown value {other:?} (letterbox, stretch)"),
-                    ))
-                }
+                other => return Err(err("resize", format!("unknown value {other:?} (letterbox, stretch)"))),
             };
             Preprocess {
                 width: width as i32,
@@ -525,16 +451,11 @@ impl Detector {
         } else if n_classes.is_none_or(|n| n == 80) {
             COCO_CLASSES.iter().map(|s| s.to_string()).collect()
         } else {
-            (0..n_classes.unwrap_or(0))
-                .map(|i| format!("class_{i}"))
-                .collect()
+            (0..n_classes.unwrap_or(0)).map(|i| format!("class_{i}")).collect()
         };
         if let Some(n) = n_classes {
             if names.len() < n {
-                return Err(err(
-                    "class_names",
-                    format!("{} names for a model of {n} classes", names.len()),
-                ));
+                return Err(err("class_names", format!("{} names for a model of {n} classes", names.len())));
             }
         }
         let keep = if cfg.classes.is_empty() {
@@ -547,12 +468,7 @@ impl Detector {
                         "classes",
                         format!(
                             "unknown class {c:?}; the model has {}",
-                            names
-                                .iter()
-                                .take(12)
-                                .cloned()
-                                .collect::<Vec<_>>()
-                                .join(", ")
+                            names.iter().take(12).cloned().collect::<Vec<_>>().join(", ")
                         ),
                     )
                 })?;
@@ -594,18 +510,12 @@ impl Detector {
     }
     /// The class name of `id` (`class_<id>` when the model names none).
     pub fn class_name(&self, id: u32) -> String {
-        self.names
-            .get(id as usize)
-            .cloned()
-            .unwrap_or_else(|| format!("class_{id}"))
+        self.names.get(id as usize).cloned().unwrap_or_else(|| format!("class_{id}"))
     }
 
     /// Detects objects in one BGR image; boxes in that image's pixels.
     pub fn detect(&self, img: &Mat) -> Result<Vec<Scored>, DetectError> {
-        Ok(self
-            .detect_many(std::slice::from_ref(img))?
-            .pop()
-            .unwrap_or_default())
+        Ok(self.detect_many(std::slice::from_ref(img))?.pop().unwrap_or_default())
     }
 
     /// Detects objects in several images (one batched call when the model allows it).
@@ -618,35 +528,22 @@ impl Detector {
             let mut data = vec![0f32; per * part.len()];
             for (b, img) in part.iter().enumerate() {
                 let (m, t) = self.pre.apply(img)?;
-                self.pre
-                    .write_tensor(&m, &mut data[b * per..(b + 1) * per])?;
+                self.pre.write_tensor(&m, &mut data[b * per..(b + 1) * per])?;
                 transforms.push(t);
             }
-            let (w, h, n) = (
-                self.pre.width as usize,
-                self.pre.height as usize,
-                part.len(),
-            );
-            let shape = if self.pre.nchw {
-                [n, 3, h, w]
-            } else {
-                [n, h, w, 3]
-            };
+            let (w, h, n) = (self.pre.width as usize, self.pre.height as usize, part.len());
+            let shape = if self.pre.nchw { [n, 3, h, w] } else { [n, h, w, 3] };
             let run_err = |e: ort::Error| InferenceError::Run {
                 model: self.name.clone(),
                 detail: e.to_string(),
             };
             let tensor = TensorRef::from_array_view((shape, &data[..])).map_err(run_err)?;
             let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
-            let outputs = session
-                .run(ort::inputs![self.input.as_str() => tensor])
-                .map_err(run_err)?;
-            let value = outputs
-                .get(&self.output)
-                .ok_or_else(|| InferenceError::Output {
-                    model: self.name.clone(),
-                    detail: format!("no output {:?}", self.output),
-                })?;
+            let outputs = session.run(ort::inputs![self.input.as_str() => tensor]).map_err(run_err)?;
+            let value = outputs.get(&self.output).ok_or_else(|| InferenceError::Output {
+                model: self.name.clone(),
+                detail: format!("no output {:?}", self.output),
+            })?;
             let (oshape, values) = value.try_extract_tensor::<f32>().map_err(run_err)?;
             let oshape = oshape.to_vec();
             for (b, t) in transforms.iter().enumerate() {
@@ -685,10 +582,7 @@ impl Detector {
         match self.layout {
             OutputLayout::YoloRaw { num_classes } => {
                 if d1 != 4 + num_classes {
-                    return Err(bad(format!(
-                        "output shape {shape:?}, expected [N,{},A]",
-                        4 + num_classes
-                    )));
+                    return Err(bad(format!("output shape {shape:?}, expected [N,{},A]", 4 + num_classes)));
                 }
                 let n = d2;
                 for j in 0..n {
@@ -787,9 +681,7 @@ pub fn parse_names(s: &str) -> Vec<String> {
     pairs.sort_by_key(|p| p.0);
     let mut map: HashMap<usize, String> = pairs.into_iter().collect();
     let n = map.keys().max().map_or(0, |m| m + 1);
-    (0..n)
-        .map(|i| map.remove(&i).unwrap_or_else(|| format!("class_{i}")))
-        .collect()
+    (0..n).map(|i| map.remove(&i).unwrap_or_else(|| format!("class_{i}"))).collect()
 }
 
 /// Parses Ultralytics' `imgsz` metadata `[640, 640]` as (height, width).
@@ -822,10 +714,7 @@ mod tests {
 
     #[test]
     fn names_and_imgsz_metadata() {
-        assert_eq!(
-            parse_names("{0: 'Normal', 1: 'Fall'}"),
-            vec!["Normal", "Fall"]
-        );
+        assert_eq!(parse_names("{0: 'Normal', 1: 'Fall'}"), vec!["Normal", "Fall"]);
         assert_eq!(
             parse_names("{0: 'person', 1: 'traffic light', 2: \"it's\"}"),
             vec!["person", "traffic light", "it's"]
@@ -836,14 +725,8 @@ mod tests {
 
     #[test]
     fn layouts_from_shapes() {
-        assert_eq!(
-            guess_layout(&[1, 6, 8400]),
-            Some(OutputLayout::YoloRaw { num_classes: 2 })
-        );
-        assert_eq!(
-            guess_layout(&[1, 84, 8400]),
-            Some(OutputLayout::YoloRaw { num_classes: 80 })
-        );
+        assert_eq!(guess_layout(&[1, 6, 8400]), Some(OutputLayout::YoloRaw { num_classes: 2 }));
+        assert_eq!(guess_layout(&[1, 84, 8400]), Some(OutputLayout::YoloRaw { num_classes: 80 }));
         assert_eq!(guess_layout(&[1, 100, 6]), Some(OutputLayout::EndToEnd));
         assert_eq!(guess_layout(&[1, 300, 6]), Some(OutputLayout::EndToEnd));
         assert_eq!(guess_layout(&[1, 2]), None);

@@ -11,20 +11,8 @@ use crate::output::FrameJson;
 pub fn overlay(left: &Mat, result: &FrameJson) -> opencv::Result<Mat> {
     let mut img = left.clone();
     for t in &result.tiles {
-        let r = Rect::new(
-            t.bbox[0],
-            t.bbox[1],
-            t.bbox[2] - t.bbox[0],
-            t.bbox[3] - t.bbox[1],
-        );
-        imgproc::rectangle(
-            &mut img,
-            r,
-            Scalar::new(0.0, 220.0, 255.0, 0.0),
-            1,
-            imgproc::LINE_8,
-            0,
-        )?;
+        let r = Rect::new(t.bbox[0], t.bbox[1], t.bbox[2] - t.bbox[0], t.bbox[3] - t.bbox[1]);
+        imgproc::rectangle(&mut img, r, Scalar::new(0.0, 220.0, 255.0, 0.0), 1, imgproc::LINE_8, 0)?;
     }
     for d in &result.detections {
         let colour = match d.branch {
@@ -66,9 +54,7 @@ pub fn write(path: &std::path::Path, img: &Mat) -> Result<(), String> {
         .ok_or_else(|| format!("--draw: path {} is not UTF-8", path.display()))?;
     match imgcodecs::imwrite(p, img, &Vector::new()) {
         Ok(true) => Ok(()),
-        Ok(false) => Err(format!(
-            "--draw: cannot write {p} (unknown image extension?)"
-        )),
+        Ok(false) => Err(format!("--draw: cannot write {p} (unknown image extension?)")),
         Err(e) => Err(format!("--draw: cannot write {p}: {e}")),
     }
 }

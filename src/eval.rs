@@ -87,24 +87,14 @@ impl Counts {
     }
     /// True detections at or beyond `min_m` metres (by bin lower edge).
     pub fn tp_from(&self, min_m: f32) -> usize {
-        (0..4)
-            .filter(|&i| BIN_EDGES[i] >= min_m)
-            .map(|i| self.tp[i])
-            .sum()
+        (0..4).filter(|&i| BIN_EDGES[i] >= min_m).map(|i| self.tp[i]).sum()
     }
 }
 
 /// Matches one frame's detections against its labels.
 pub fn match_frame(dets: &[Detection], labels: &[KittiLabel], cfg: &MatchConfig) -> Counts {
-    let gts: Vec<(&KittiLabel, Group)> = labels
-        .iter()
-        .filter_map(|l| kitti_group(&l.class).map(|g| (l, g)))
-        .collect();
-    let dontcare: Vec<BBox> = labels
-        .iter()
-        .filter(|l| l.class == "DontCare")
-        .map(|l| l.bbox)
-        .collect();
+    let gts: Vec<(&KittiLabel, Group)> = labels.iter().filter_map(|l| kitti_group(&l.class).map(|g| (l, g))).collect();
+    let dontcare: Vec<BBox> = labels.iter().filter(|l| l.class == "DontCare").map(|l| l.bbox).collect();
     let mut c = Counts {
         frames: 1,
         ..Default::default()
@@ -112,10 +102,7 @@ pub fn match_frame(dets: &[Detection], labels: &[KittiLabel], cfg: &MatchConfig)
     for (l, _) in &gts {
         c.gt[bin_of(l.distance_m())] += 1;
     }
-    let mut order: Vec<&Detection> = dets
-        .iter()
-        .filter(|d| detection_group(&d.class_name).is_some())
-        .collect();
+    let mut order: Vec<&Detection> = dets.iter().filter(|d| detection_group(&d.class_name).is_some()).collect();
     order.sort_by(|a, b| b.score.total_cmp(&a.score));
     let mut used = vec![false; gts.len()];
     for d in order {
@@ -136,9 +123,7 @@ pub fn match_frame(dets: &[Detection], labels: &[KittiLabel], cfg: &MatchConfig)
                 c.tp[bin_of(gts[i].0.distance_m())] += 1;
             }
             None => {
-                let in_dc = dontcare
-                    .iter()
-                    .any(|dc| d.bbox.intersection(dc) >= 0.5 * d.bbox.area());
+                let in_dc = dontcare.iter().any(|dc| d.bbox.intersection(dc) >= 0.5 * d.bbox.area());
                 if cfg.ignore_dontcare && in_dc {
                     c.ignored += 1;
                 } else {
@@ -185,10 +170,10 @@ mod tests {
         ];
         let dets = vec![
             det("car", [0., 0., 10., 10.], 0.9),
-            det("truck", [0., 0., 10., 9.], 0.8), // duplicate of the first: false
-            det("car", [101., 0., 110., 10.], 0.7), // 60 m car
-            det("car", [200., 0., 205., 15.], 0.6), // wrong group for a pedestrian: false
-            det("car", [305., 5., 330., 30.], 0.5), // inside DontCare
+            det("truck", [0., 0., 10., 9.], 0.8),          // duplicate of the first: false
+            det("car", [101., 0., 110., 10.], 0.7),        // 60 m car
+            det("car", [200., 0., 205., 15.], 0.6),        // wrong group for a pedestrian: false
+            det("car", [305., 5., 330., 30.], 0.5),        // inside DontCare
             det("traffic light", [0., 0., 10., 10.], 0.9), // unmapped class: not counted
         ];
         let c = match_frame(&dets, &labels, &MatchConfig::default());

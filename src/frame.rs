@@ -46,11 +46,7 @@ pub enum ValidationError {
     #[error("calibration.{field}: must be finite and > 0 (got {value})")]
     Calibration { field: &'static str, value: f64 },
     #[error("calibration.{field}: {value} lies outside the image (0..{limit})")]
-    PrincipalPoint {
-        field: &'static str,
-        value: f64,
-        limit: i32,
-    },
+    PrincipalPoint { field: &'static str, value: f64, limit: i32 },
 }
 
 impl Calibration {
@@ -259,12 +255,7 @@ impl BBox {
     }
     /// The smallest box holding both.
     pub fn union_box(&self, o: &BBox) -> BBox {
-        BBox::new(
-            self.x1.min(o.x1),
-            self.y1.min(o.y1),
-            self.x2.max(o.x2),
-            self.y2.max(o.y2),
-        )
+        BBox::new(self.x1.min(o.x1), self.y1.min(o.y1), self.x2.max(o.x2), self.y2.max(o.y2))
     }
     /// Clamped to `0..w`, `0..h`.
     pub fn clamp(&self, w: f32, h: f32) -> BBox {
@@ -399,11 +390,7 @@ impl Tile {
 
 /// Makes an empty 8-bit BGR image (used by tests and drawing).
 pub fn bgr_image(width: i32, height: i32) -> opencv::Result<Mat> {
-    Mat::new_size_with_default(
-        Size::new(width, height),
-        CV_8UC3,
-        opencv::core::Scalar::all(0.0),
-    )
+    Mat::new_size_with_default(Size::new(width, height), CV_8UC3, opencv::core::Scalar::all(0.0))
 }
 
 #[cfg(test)]
@@ -457,24 +444,12 @@ mod tests {
         };
         assert!(c.validate(1242, 375).is_ok());
         c.baseline_m = f64::NAN;
-        assert!(c
-            .validate(1242, 375)
-            .unwrap_err()
-            .to_string()
-            .contains("baseline_m"));
+        assert!(c.validate(1242, 375).unwrap_err().to_string().contains("baseline_m"));
         c.baseline_m = 0.5;
         c.fx = -1.0;
-        assert!(c
-            .validate(1242, 375)
-            .unwrap_err()
-            .to_string()
-            .contains("fx"));
+        assert!(c.validate(1242, 375).unwrap_err().to_string().contains("fx"));
         c.fx = 700.0;
         c.cx = 5000.0;
-        assert!(c
-            .validate(1242, 375)
-            .unwrap_err()
-            .to_string()
-            .contains("cx"));
+        assert!(c.validate(1242, 375).unwrap_err().to_string().contains("cx"));
     }
 }

@@ -159,12 +159,7 @@ impl Fusion {
     }
 
     /// Fuses branch boxes into the final list (sorted by score).
-    pub fn fuse(
-        &self,
-        boxes: Vec<BranchBox>,
-        depth: Option<&DepthMap>,
-        calib: &Calibration,
-    ) -> Vec<Detection> {
+    pub fn fuse(&self, boxes: Vec<BranchBox>, depth: Option<&DepthMap>, calib: &Calibration) -> Vec<Detection> {
         let mut dets: Vec<Detection> = boxes
             .into_iter()
             .map(|b| Detection {
@@ -172,8 +167,7 @@ impl Fusion {
                 score: b.scored.score,
                 class_id: b.scored.class_id,
                 class_name: b.class_name,
-                distance_m: depth
-                    .and_then(|d| box_distance(d, &b.scored.bbox, self.cfg.depth_core)),
+                distance_m: depth.and_then(|d| box_distance(d, &b.scored.bbox, self.cfg.depth_core)),
                 branch: b.branch,
             })
             .collect();
@@ -186,8 +180,7 @@ impl Fusion {
             .into_iter()
             .map(|mut d| {
                 if self.merge == Merge::GreedyNmm {
-                    d.distance_m =
-                        depth.and_then(|m| box_distance(m, &d.bbox, self.cfg.depth_core));
+                    d.distance_m = depth.and_then(|m| box_distance(m, &d.bbox, self.cfg.depth_core));
                 }
                 d
             })
@@ -197,8 +190,7 @@ impl Fusion {
     /// True when the box's pixel height can match its class's height at its distance (or when
     /// either is unknown).
     pub fn height_consistent(&self, d: &Detection, calib: &Calibration) -> bool {
-        let (Some(z), Some([lo, hi])) = (d.distance_m, self.cfg.class_heights.get(&d.class_name))
-        else {
+        let (Some(z), Some([lo, hi])) = (d.distance_m, self.cfg.class_heights.get(&d.class_name)) else {
             return true;
         };
         let fy = calib.fy as f32;
@@ -238,10 +230,7 @@ pub fn box_distance(depth: &DepthMap, b: &BBox, core: f32) -> Option<f32> {
         }
         v
     };
-    let (cw, ch) = (
-        b.width() * (1.0 - core) / 2.0,
-        b.height() * (1.0 - core) / 2.0,
-    );
+    let (cw, ch) = (b.width() * (1.0 - core) / 2.0, b.height() * (1.0 - core) / 2.0);
     let inner = BBox::new(b.x1 + cw, b.y1 + ch, b.x2 - cw, b.y2 - ch);
     let mut v = collect(&inner);
     if v.len() < 3 {
@@ -267,12 +256,7 @@ pub fn nms(mut boxes: Vec<Scored>, iou: f32, class_aware: bool) -> Vec<Scored> {
 
 /// Class-aware merge of detections: NMS keeps the best box of each group; GREEDYNMM (SAHI) grows the
 /// best box to the union of the boxes it absorbs, keeping the best score.
-pub fn merge_detections(
-    mut dets: Vec<Detection>,
-    merge: Merge,
-    metric: Metric,
-    thr: f32,
-) -> Vec<Detection> {
+pub fn merge_detections(mut dets: Vec<Detection>, merge: Merge, metric: Metric, thr: f32) -> Vec<Detection> {
     dets.sort_by(|a, b| b.score.total_cmp(&a.score));
     let mut used = vec![false; dets.len()];
     let mut out = Vec::new();
@@ -327,12 +311,7 @@ mod tests {
         assert_eq!(out[0].score, 0.9);
         assert_eq!(out[1].class_id, 1);
         assert_eq!(
-            nms(
-                vec![s(0., 0., 10., 10., 0.9, 0), s(1., 1., 10., 10., 0.7, 1)],
-                0.5,
-                false
-            )
-            .len(),
+            nms(vec![s(0., 0., 10., 10., 0.9, 0), s(1., 1., 10., 10., 0.7, 1)], 0.5, false).len(),
             1
         );
     }
@@ -385,19 +364,15 @@ mod tests {
         let mut m = Mat::zeros(50, 50, CV_32F).unwrap().to_mat().unwrap();
         for y in 0..50 {
             for x in 0..50 {
-                *m.at_2d_mut::<f32>(y, x).unwrap() =
-                    if (15..35).contains(&x) && (15..35).contains(&y) {
-                        20.0
-                    } else {
-                        90.0
-                    };
+                *m.at_2d_mut::<f32>(y, x).unwrap() = if (15..35).contains(&x) && (15..35).contains(&y) {
+                    20.0
+                } else {
+                    90.0
+                };
             }
         }
         let d = DepthMap { metres: m };
-        assert_eq!(
-            box_distance(&d, &BBox::new(10.0, 10.0, 40.0, 40.0), 0.5),
-            Some(20.0)
-        );
+        assert_eq!(box_distance(&d, &BBox::new(10.0, 10.0, 40.0, 40.0), 0.5), Some(20.0));
     }
 
     #[test]

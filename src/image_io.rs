@@ -25,10 +25,7 @@ pub enum ImageError {
     #[error("{field}: not a PNG or JPEG image")]
     UnknownFormat { field: &'static str },
     #[error("{field}: truncated or corrupt {format} header")]
-    BadHeader {
-        field: &'static str,
-        format: &'static str,
-    },
+    BadHeader { field: &'static str, format: &'static str },
     #[error("{field}: declared size {width}x{height} exceeds the size limit {limit}x{limit}")]
     TooLarge {
         field: &'static str,
@@ -40,15 +37,10 @@ pub enum ImageError {
     Undecodable { field: &'static str },
     #[error("{field}: raw image {detail}")]
     Raw { field: &'static str, detail: String },
-    #[error(
-        "{field}: depth map must be a 16-bit single-channel PNG (metres = value/256), got {detail}"
-    )]
+    #[error("{field}: depth map must be a 16-bit single-channel PNG (metres = value/256), got {detail}")]
     DepthFormat { field: &'static str, detail: String },
     #[error("{field}: {source}")]
-    OpenCv {
-        field: &'static str,
-        source: opencv::Error,
-    },
+    OpenCv { field: &'static str, source: opencv::Error },
 }
 
 /// Pixel layout of a raw buffer.
@@ -75,10 +67,7 @@ pub fn sniff_size(field: &'static str, data: &[u8]) -> Result<(u32, u32), ImageE
     }
     if data.starts_with(b"\x89PNG\r\n\x1a\n") {
         if data.len() < 24 || &data[12..16] != b"IHDR" {
-            return Err(ImageError::BadHeader {
-                field,
-                format: "PNG",
-            });
+            return Err(ImageError::BadHeader { field, format: "PNG" });
         }
         let w = u32::from_be_bytes([data[16], data[17], data[18], data[19]]);
         let h = u32::from_be_bytes([data[20], data[21], data[22], data[23]]);
@@ -89,10 +78,7 @@ pub fn sniff_size(field: &'static str, data: &[u8]) -> Result<(u32, u32), ImageE
         let mut i = 2usize;
         while i + 4 <= data.len() {
             if data[i] != 0xFF {
-                return Err(ImageError::BadHeader {
-                    field,
-                    format: "JPEG",
-                });
+                return Err(ImageError::BadHeader { field, format: "JPEG" });
             }
             let marker = data[i + 1];
             if marker == 0xFF {
@@ -118,10 +104,7 @@ pub fn sniff_size(field: &'static str, data: &[u8]) -> Result<(u32, u32), ImageE
             }
             i += 2 + len;
         }
-        return Err(ImageError::BadHeader {
-            field,
-            format: "JPEG",
-        });
+        return Err(ImageError::BadHeader { field, format: "JPEG" });
     }
     Err(ImageError::UnknownFormat { field })
 }
@@ -159,8 +142,7 @@ fn check_declared(field: &'static str, data: &[u8], max_dim: u32) -> Result<(), 
 pub fn decode_image(field: &'static str, data: &[u8], max_dim: u32) -> Result<Mat, ImageError> {
     check_declared(field, data, max_dim)?;
     let buf = Vector::<u8>::from_slice(data);
-    let m = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR)
-        .map_err(|source| ImageError::OpenCv { field, source })?;
+    let m = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR).map_err(|source| ImageError::OpenCv { field, source })?;
     if m.empty() {
         return Err(ImageError::Undecodable { field });
     }
@@ -217,23 +199,14 @@ pub fn raw_image(
     if data.len() != need {
         return Err(ImageError::Raw {
             field,
-            detail: format!(
-                "data length {} != stride·height = {stride}·{height} = {need}",
-                data.len()
-            ),
+            detail: format!("data length {} != stride·height = {stride}·{height} = {need}", data.len()),
         });
     }
-    let typ = if format.channels() == 3 {
-        CV_8UC3
-    } else {
-        CV_8UC1
-    };
+    let typ = if format.channels() == 3 { CV_8UC3 } else { CV_8UC1 };
     let mut packed = Mat::new_rows_cols_with_default(height as i32, width as i32, typ, 0.into())
         .map_err(|source| ImageError::OpenCv { field, source })?;
     {
-        let dst = packed
-            .data_bytes_mut()
-            .map_err(|source| ImageError::OpenCv { field, source })?;
+        let dst = packed.data_bytes_mut().map_err(|source| ImageError::OpenCv { field, source })?;
         for y in 0..height as usize {
             dst[y * row..(y + 1) * row].copy_from_slice(&data[y * stride..y * stride + row]);
         }
@@ -255,15 +228,10 @@ pub fn raw_image(
 }
 
 /// Decodes a uint16 PNG depth map (metres = value/256, 0 = unknown; the KITTI depth format).
-pub fn decode_depth_png(
-    field: &'static str,
-    data: &[u8],
-    max_dim: u32,
-) -> Result<DepthMap, ImageError> {
+pub fn decode_depth_png(field: &'static str, data: &[u8], max_dim: u32) -> Result<DepthMap, ImageError> {
     check_declared(field, data, max_dim)?;
     let buf = Vector::<u8>::from_slice(data);
-    let m = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_UNCHANGED)
-        .map_err(|source| ImageError::OpenCv { field, source })?;
+    let m = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_UNCHANGED).map_err(|source| ImageError::OpenCv { field, source })?;
     if m.empty() {
         return Err(ImageError::Undecodable { field });
     }
@@ -280,24 +248,14 @@ pub fn decode_depth_png(
 }
 
 /// Reads a uint16 PNG depth map file.
-pub fn read_depth_png(
-    field: &'static str,
-    path: &Path,
-    max_dim: u32,
-) -> Result<DepthMap, ImageError> {
+pub fn read_depth_png(field: &'static str, path: &Path, max_dim: u32) -> Result<DepthMap, ImageError> {
     let data = read_file(field, path)?;
     decode_depth_png(field, &data, max_dim)
 }
 
 /// Wraps raw little-endian float32 metres (row-major, `width·height` values) as a depth map;
 /// non-finite and non-positive values mean unknown.
-pub fn raw_depth_f32(
-    field: &'static str,
-    data: &[u8],
-    width: u32,
-    height: u32,
-    max_dim: u32,
-) -> Result<DepthMap, ImageError> {
+pub fn raw_depth_f32(field: &'static str, data: &[u8], width: u32, height: u32, max_dim: u32) -> Result<DepthMap, ImageError> {
     if width == 0 || height == 0 {
         return Err(ImageError::Raw {
             field,
@@ -316,10 +274,7 @@ pub fn raw_depth_f32(
     if data.len() != need {
         return Err(ImageError::Raw {
             field,
-            detail: format!(
-                "float32 data length {} != width·height·4 = {need}",
-                data.len()
-            ),
+            detail: format!("float32 data length {} != width·height·4 = {need}", data.len()),
         });
     }
     let mut metres = Mat::new_rows_cols_with_default(height as i32, width as i32, CV_32F, 0.into())
@@ -355,10 +310,7 @@ mod tests {
         data.extend_from_slice(&100_000u32.to_be_bytes());
         data.extend_from_slice(&[8, 2, 0, 0, 0, 0, 0, 0, 0]);
         let err = decode_image("left", &data, 4096).unwrap_err();
-        assert!(
-            matches!(err, ImageError::TooLarge { field: "left", .. }),
-            "{err}"
-        );
+        assert!(matches!(err, ImageError::TooLarge { field: "left", .. }), "{err}");
     }
 
     #[test]
@@ -367,10 +319,7 @@ mod tests {
             decode_image("left", b"hello", 4096),
             Err(ImageError::UnknownFormat { .. })
         ));
-        assert!(matches!(
-            decode_image("left", b"", 4096),
-            Err(ImageError::EmptyData { .. })
-        ));
+        assert!(matches!(decode_image("left", b"", 4096), Err(ImageError::EmptyData { .. })));
         let img = crate::frame::bgr_image(32, 16).unwrap();
         let mut buf = Vector::<u8>::new();
         imgcodecs::imencode(".png", &img, &mut buf, &Vector::new()).unwrap();

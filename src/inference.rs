@@ -111,18 +111,11 @@ pub fn init(cfg: &RuntimeConfig) -> Result<(), InferenceError> {
     });
     outcome
         .clone()
-        .map_err(|detail| InferenceError::RuntimeLoad {
-            path: display,
-            detail,
-        })
+        .map_err(|detail| InferenceError::RuntimeLoad { path: display, detail })
 }
 
 /// Builds a session for `model` with `threads` intra-op threads on the configured provider.
-pub fn session(
-    cfg: &RuntimeConfig,
-    model: &Path,
-    threads: usize,
-) -> Result<Session, InferenceError> {
+pub fn session(cfg: &RuntimeConfig, model: &Path, threads: usize) -> Result<Session, InferenceError> {
     init(cfg)?;
     let path = model.display().to_string();
     if !model.is_file() {
@@ -144,9 +137,7 @@ pub fn session(
         "cpu" => {}
         "cuda" => {
             b = b
-                .with_execution_providers([
-                    ort::execution_providers::CUDAExecutionProvider::default().build(),
-                ])
+                .with_execution_providers([ort::execution_providers::CUDAExecutionProvider::default().build()])
                 .map_err(load)?;
         }
         "tensorrt" => {
@@ -193,9 +184,6 @@ mod tests {
     #[test]
     fn relative_models_resolve_under_the_dir() {
         assert_eq!(model_path("/m", "a.onnx"), PathBuf::from("/m/a.onnx"));
-        assert_eq!(
-            model_path("/m", "/abs/a.onnx"),
-            PathBuf::from("/abs/a.onnx")
-        );
+        assert_eq!(model_path("/m", "/abs/a.onnx"), PathBuf::from("/abs/a.onnx"));
     }
 }

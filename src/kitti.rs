@@ -17,11 +17,7 @@ pub enum KittiError {
     #[error("calib {path}: {detail}")]
     Calib { path: String, detail: String },
     #[error("label {path}:{line}: {detail}")]
-    Label {
-        path: String,
-        line: usize,
-        detail: String,
-    },
+    Label { path: String, line: usize, detail: String },
     #[error("velodyne {path}: {detail}")]
     Velodyne { path: String, detail: String },
     #[error("frame {id}: {detail}")]
@@ -91,10 +87,7 @@ impl KittiCalib {
         };
         let mut r0_rect = [0.0; 9];
         r0_rect.copy_from_slice(&r0v);
-        let tr = match keys
-            .get("Tr_velo_to_cam")
-            .or_else(|| keys.get("Tr_velo_cam"))
-        {
+        let tr = match keys.get("Tr_velo_to_cam").or_else(|| keys.get("Tr_velo_cam")) {
             Some(v) if v.len() == 12 => arr12(v.clone()),
             _ => [0.0; 12],
         };
@@ -120,12 +113,7 @@ impl KittiCalib {
 
     /// Projects lidar points (x, y, z, reflectance) into a `width`×`height` depth map in metres,
     /// keeping the nearest point per pixel. Depth is the camera-frame z.
-    pub fn project_velodyne(
-        &self,
-        points: &[[f32; 4]],
-        width: i32,
-        height: i32,
-    ) -> Result<DepthMap, KittiError> {
+    pub fn project_velodyne(&self, points: &[[f32; 4]], width: i32, height: i32) -> Result<DepthMap, KittiError> {
         let mut depth = DepthMap::unknown(width, height)?;
         let data = depth.metres.data_typed_mut::<f32>()?;
         let (t, r, p) = (&self.tr_velo_to_cam, &self.r0_rect, &self.p2);
@@ -220,14 +208,11 @@ pub fn parse_labels(path: &str, text: &str) -> Result<Vec<KittiLabel>, KittiErro
             });
         }
         let num = |j: usize| -> Result<f32, KittiError> {
-            f[j].parse::<f32>()
-                .ok()
-                .filter(|v| v.is_finite())
-                .ok_or_else(|| KittiError::Label {
-                    path: path.into(),
-                    line: i + 1,
-                    detail: format!("field {} is not a number: {}", j + 1, f[j]),
-                })
+            f[j].parse::<f32>().ok().filter(|v| v.is_finite()).ok_or_else(|| KittiError::Label {
+                path: path.into(),
+                line: i + 1,
+                detail: format!("field {} is not a number: {}", j + 1, f[j]),
+            })
         };
         out.push(KittiLabel {
             class: f[0].to_string(),
@@ -292,26 +277,15 @@ impl KittiDir {
 
     /// True when the frame has a right view.
     pub fn has_stereo(&self, id: &str) -> bool {
-        self.root
-            .join("image_3")
-            .join(format!("{id}.png"))
-            .is_file()
+        self.root.join("image_3").join(format!("{id}.png")).is_file()
     }
 
     /// Reads a frame: stereo when `image_3` exists, else RGB-D from the Velodyne scan.
     pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
         let calib = self.calib(id)?;
-        let left = image_io::read_image(
-            "left",
-            &self.root.join("image_2").join(format!("{id}.png")),
-            max_dim,
-        )?;
+        let left = image_io::read_image("left", &self.root.join("image_2").join(format!("{id}.png")), max_dim)?;
         let input = if self.has_stereo(id) {
-            let right = image_io::read_image(
-                "right",
-                &self.root.join("image_3").join(format!("{id}.png")),
-                max_dim,
-            )?;
+            let right = image_io::read_image("right", &self.root.join("image_3").join(format!("{id}.png")), max_dim)?;
             FrameInput::Stereo { left, right }
         } else {
             let velo = self.root.join("velodyne").join(format!("{id}.bin"));
@@ -378,10 +352,7 @@ Tr_imu_to_velo: 9.999976e-01 7.553071e-04 -2.035826e-03 -8.086759e-01 -7.854027e
         )
         .unwrap();
         assert_eq!(l[0].class, "Car");
-        assert!(
-            (l[0].distance_m() - (0.47f32 * 0.47 + 1.49 * 1.49 + 69.44 * 69.44).sqrt()).abs()
-                < 1e-4
-        );
+        assert!((l[0].distance_m() - (0.47f32 * 0.47 + 1.49 * 1.49 + 69.44 * 69.44).sqrt()).abs() < 1e-4);
         assert!(parse_labels("t", "Car 0 0\n").is_err());
         assert!(parse_labels(
             "t",
@@ -394,9 +365,7 @@ Tr_imu_to_velo: 9.999976e-01 7.553071e-04 -2.035826e-03 -8.086759e-01 -7.854027e
     fn a_point_ahead_projects_near_the_principal_point() {
         let c = KittiCalib::parse("t", CALIB).unwrap();
         // 30 m straight ahead of the lidar, at the camera's height.
-        let d = c
-            .project_velodyne(&[[30.0, 0.0, -0.08, 0.5]], 1242, 375)
-            .unwrap();
+        let d = c.project_velodyne(&[[30.0, 0.0, -0.08, 0.5]], 1242, 375).unwrap();
         let mut found = None;
         for y in 0..375 {
             for x in 0..1242 {

@@ -8,6 +8,9 @@
 //! # Layout
 //! One module per pipeline stage, plain functions and structs over images and numbers:
 //! - [`stereo`] — OpenCV StereoSGBM, median filter, `D = f·b/d`, far mask.
+//! - [`scene`] — curvature, density, visibility and stability scores.
+//! - [`decision`] — `S = 0.35(1−Sκ) + 0.35(1−Sρ) + 0.20·Sv + 0.10·Sh` against the learned θ.
+//! - [`learner`] — init / learn / optimize per camera, persisted in SQLite.
 //! - [`tiling`] — static grid or depth-guided dynamic tiles.
 //! - [`sr`] — ONNX super-resolution (ESRGAN-slim ×4) or bicubic.
 //! - [`detect`] — ONNX detectors: raw YOLO head and end-to-end layouts.
@@ -25,6 +28,7 @@
 pub mod api;
 pub mod bench;
 pub mod config;
+pub mod decision;
 pub mod detect;
 pub mod draw;
 pub mod eval;
@@ -33,10 +37,12 @@ pub mod fusion;
 pub mod image_io;
 pub mod inference;
 pub mod kitti;
+pub mod learner;
 pub mod metrics;
 pub mod output;
 pub mod pipeline;
 pub mod proto;
+pub mod scene;
 pub mod server;
 pub mod service;
 pub mod sr;

@@ -15,11 +15,7 @@ use farsight::output::{self, FrameJson};
 use farsight::pipeline::{Mode, Pipeline};
 
 #[derive(Parser)]
-#[command(
-    name = "farsight",
-    version,
-    about = "Stereo-guided selective super-resolution perception"
-)]
+#[command(name = "farsight", version, about = "Stereo-guided selective super-resolution perception")]
 struct Cli {
     /// Configuration file layered over the embedded default.
     #[arg(long, global = true, env = "FARSIGHT_CONFIG")]
@@ -50,6 +46,12 @@ struct ServeArgs {
     /// HTTP listen address (default: server.http_addr).
     #[arg(long)]
     http_addr: Option<String>,
+    /// Learner SQLite database (default: learner.db, else ~/.local/state/farsight/learner.db).
+    #[arg(long)]
+    db: Option<PathBuf>,
+    /// Move an unusable learner database aside and start anew.
+    #[arg(long)]
+    reset_learner: bool,
 }
 
 #[derive(Args)]
@@ -101,7 +103,7 @@ struct InputArgs {
 struct DetectArgs {
     #[command(flatten)]
     input: InputArgs,
-    /// baseline, near, sahi, full-sr, static or dynamic (default: pipeline.mode).
+    /// baseline, near, sahi, full-sr, static, dynamic or adaptive (default: pipeline.mode).
     #[arg(long)]
     mode: Option<String>,
     #[arg(long, value_enum, default_value = "json")]
@@ -117,11 +119,7 @@ struct EvalArgs {
     #[arg(long)]
     kitti: PathBuf,
     /// Comma-separated modes.
-    #[arg(
-        long,
-        default_value = "baseline,sahi,full-sr,static,dynamic",
-        value_delimiter = ','
-    )]
+    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic", value_delimiter = ',')]
     modes: Vec<String>,
     /// Only these frame ids (default: all of image_2).
     #[arg(long, value_delimiter = ',')]
@@ -143,11 +141,7 @@ struct BenchArgs {
     #[arg(long, value_delimiter = ',', default_value = "000107")]
     frames: Vec<String>,
     /// Comma-separated modes.
-    #[arg(
-        long,
-        default_value = "baseline,sahi,full-sr,static,dynamic",
-        value_delimiter = ','
-    )]
+    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic", value_delimiter = ',')]
     modes: Vec<String>,
     /// Runs per frame and mode.
     #[arg(long, default_value_t = 3)]
@@ -158,11 +152,9 @@ struct BenchArgs {
 }
 
 fn init_tracing(cfg: &Config) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cfg.log.level));
-    let b = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cfg.log.level));
+    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
     let _ = if cfg.log.format == "json" {
         b.json().try_init()
     } else {
@@ -171,27 +163,19 @@ fn init_tracing(cfg: &Config) {
 }
 
 fn parse_modes(v: &[String]) -> Result<Vec<Mode>> {
-    v.iter()
-        .map(|m| m.parse::<Mode>().map_err(anyhow::Error::msg))
-        .collect()
+    v.iter().map(|m| m.parse::<Mode>().map_err(anyhow::Error::msg)).collect()
 }
 
 fn read_frame(a: &InputArgs, max_dim: u32) -> Result<Frame> {
     if let Some(dir) = &a.kitti {
-        let id = a
-            .frame
-            .as_deref()
-            .context("--frame is required with --kitti")?;
+        let id = a.frame.as_deref().context("--frame is required with --kitti")?;
         return Ok(KittiDir::new(dir).frame(id, max_dim)?);
     }
     let left_path = a
         .left
         .as_deref()
         .context("give --left with --right or --depth, or --kitti DIR --frame ID")?;
-    let calib_path = a
-        .calib
-        .as_deref()
-        .context("--calib is required with --left")?;
+    let calib_path = a.calib.as_deref().context("--calib is required with --left")?;
     let calibration = read_calib(calib_path)?;
     let left = image_io::read_image("left", left_path, max_dim)?;
     let input = match (&a.right, &a.depth) {
@@ -205,11 +189,7 @@ fn read_frame(a: &InputArgs, max_dim: u32) -> Result<Frame> {
         },
         _ => bail!("give exactly one of --right (stereo) or --depth (RGB-D)"),
     };
-    let id = left_path
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .unwrap_or("frame")
-        .to_string();
+    let id = left_path.file_stem().and_then(|s| s.to_str()).unwrap_or("frame").to_string();
     Ok(Frame {
         frame_id: id,
         camera_id: "cli".into(),
@@ -219,8 +199,7 @@ fn read_frame(a: &InputArgs, max_dim: u32) -> Result<Frame> {
 }
 
 fn read_calib(path: &Path) -> Result<Calibration> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("calib: cannot read {}", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("calib: cannot read {}", path.display()))?;
     Ok(KittiCalib::parse(&path.display().to_string(), &text)?.calibration())
 }
 
@@ -250,11 +229,7 @@ fn detect(cfg: &Config, a: &DetectArgs) -> Result<()> {
 fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
     let modes = parse_modes(&a.modes)?;
     let dir = KittiDir::new(&a.kitti);
-    let ids = if a.frames.is_empty() {
-        dir.frame_ids()?
-    } else {
-        a.frames.clone()
-    };
+    let ids = if a.frames.is_empty() { dir.frame_ids()? } else { a.frames.clone() };
     let pipeline = Pipeline::new(cfg)?;
     let mcfg = MatchConfig {
         iou: a.iou,
@@ -272,11 +247,7 @@ fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
             total.add(&eval::match_frame(&r.detections, &labels, &mcfg));
         }
         let per_frame = ms / ids.len().max(1) as f64;
-        tracing::info!(
-            mode = mode.as_str(),
-            ms_per_frame = per_frame,
-            "eval mode done"
-        );
+        tracing::info!(mode = mode.as_str(), ms_per_frame = per_frame, "eval mode done");
         rows.push((mode.as_str().to_string(), total, per_frame));
     }
     println!(
@@ -287,28 +258,17 @@ fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
         "ms/frame"
     );
     if let Some((_, c, _)) = rows.first() {
-        println!(
-            "{:<9} {}",
-            "(gt)",
-            c.gt.map(|g| format!("{g:>9}")).join(" ")
-        );
+        println!("{:<9} {}", "(gt)", c.gt.map(|g| format!("{g:>9}")).join(" "));
     }
     for (m, c, t) in &rows {
-        println!(
-            "{:<9} {}  {:>5} {:>8.0}",
-            m,
-            c.tp.map(|v| format!("{v:>9}")).join(" "),
-            c.fp,
-            t
-        );
+        println!("{:<9} {}  {:>5} {:>8.0}", m, c.tp.map(|v| format!("{v:>9}")).join(" "), c.fp, t);
     }
     if let Some(p) = &a.json {
         let v: Vec<_> = rows
             .iter()
             .map(|(m, c, t)| serde_json::json!({"mode": m, "counts": c, "ms_per_frame": t}))
             .collect();
-        std::fs::write(p, serde_json::to_string_pretty(&v)?)
-            .with_context(|| format!("--json: cannot write {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&v)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
     }
     Ok(())
 }
@@ -325,8 +285,7 @@ fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
     let report = farsight::bench::run(&pipeline, &frames, &modes, a.repeat)?;
     print!("{}", farsight::bench::table(&report));
     if let Some(p) = &a.json {
-        std::fs::write(p, serde_json::to_string_pretty(&report)?)
-            .with_context(|| format!("--json: cannot write {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
     }
     Ok(())
 }
@@ -346,6 +305,12 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
     if let Some(h) = &a.http_addr {
         cfg.server.http_addr = h.clone();
     }
+    if let Some(db) = &a.db {
+        cfg.learner.db = db.display().to_string();
+    }
+    let opts = farsight::server::RunOptions {
+        reset_learner: a.reset_learner,
+    };
     runtime()?.block_on(async move {
         let grpc = tokio::net::TcpListener::bind(&cfg.server.grpc_addr)
             .await
@@ -353,17 +318,11 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
         let http = tokio::net::TcpListener::bind(&cfg.server.http_addr)
             .await
             .with_context(|| format!("server.http_addr: cannot bind {}", cfg.server.http_addr))?;
-        farsight::server::run(
-            cfg,
-            grpc,
-            http,
-            farsight::server::shutdown_signal(),
-            |g, h| {
-                use std::io::Write;
-                println!("farsight serving grpc={g} http={h}");
-                let _ = std::io::stdout().flush();
-            },
-        )
+        farsight::server::run(cfg, grpc, http, opts, farsight::server::shutdown_signal(), |g, h| {
+            use std::io::Write;
+            println!("farsight serving grpc={g} http={h}");
+            let _ = std::io::stdout().flush();
+        })
         .await?;
         Ok(())
     })
@@ -442,28 +401,19 @@ fn response_json(r: &farsight::proto::v1::DetectResponse) -> serde_json::Value {
         .collect();
     let t = r.timings.unwrap_or_default();
     serde_json::json!({
-        "frame": r.frame_id, "mode": r.mode, "detections": dets, "tiles": tiles,
+        "frame": r.frame_id, "mode": r.mode, "detections": dets, "tiles": tiles, "decision": r.decision.as_ref().map(|d| serde_json::json!({"score": d.score, "curvature": d.curvature, "density": d.density, "visibility": d.visibility, "stability": d.stability, "threshold": d.threshold, "far_share": d.far_share, "sr_on": d.sr_on, "reason": d.reason, "phase": d.phase, "far_distance_m": d.far_distance_m})),
         "timings_ms": {"stereo": t.stereo_ms, "tiling": t.tiling_ms, "sr": t.sr_ms, "near": t.near_ms, "far": t.far_ms, "fusion": t.fusion_ms, "total": t.total_ms},
     })
 }
 
-type ClientInputs = (
-    String,
-    Vec<u8>,
-    Option<Vec<u8>>,
-    Option<Vec<u8>>,
-    Calibration,
-);
+type ClientInputs = (String, Vec<u8>, Option<Vec<u8>>, Option<Vec<u8>>, Calibration);
 
 /// Encoded bytes for a request: files as they are; a KITTI frame without image_3 as RGB-D with
 /// its Velodyne depth encoded as a uint16 PNG.
 fn client_inputs(a: &InputArgs, max_dim: u32) -> Result<ClientInputs> {
     let read = |p: &Path| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
     if let Some(dir) = &a.kitti {
-        let id = a
-            .frame
-            .as_deref()
-            .context("--frame is required with --kitti")?;
+        let id = a.frame.as_deref().context("--frame is required with --kitti")?;
         let k = KittiDir::new(dir);
         let calib = k.calib(id)?.calibration();
         let left = read(&dir.join("image_2").join(format!("{id}.png")))?;
@@ -475,28 +425,14 @@ fn client_inputs(a: &InputArgs, max_dim: u32) -> Result<ClientInputs> {
         let FrameInput::Rgbd { depth, .. } = &frame.input else {
             bail!("frame {id}: expected RGB-D")
         };
-        return Ok((
-            id.to_string(),
-            left,
-            None,
-            Some(image_io::encode_depth_png(depth)?),
-            calib,
-        ));
+        return Ok((id.to_string(), left, None, Some(image_io::encode_depth_png(depth)?), calib));
     }
     let left_path = a
         .left
         .as_deref()
         .context("give --left with --right or --depth, or --kitti DIR --frame ID")?;
-    let calib = read_calib(
-        a.calib
-            .as_deref()
-            .context("--calib is required with --left")?,
-    )?;
-    let id = left_path
-        .file_stem()
-        .and_then(|s| s.to_str())
-        .unwrap_or("frame")
-        .to_string();
+    let calib = read_calib(a.calib.as_deref().context("--calib is required with --left")?)?;
+    let id = left_path.file_stem().and_then(|s| s.to_str()).unwrap_or("frame").to_string();
     Ok((
         id,
         read(left_path)?,

@@ -5,10 +5,7 @@
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Mutex;
 
-use prometheus::{
-    Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry,
-    TextEncoder,
-};
+use prometheus::{Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry, TextEncoder};
 use prometheus::{GaugeVec, IntCounter};
 
 use crate::pipeline::FrameResult;
@@ -46,93 +43,58 @@ impl std::fmt::Debug for Metrics {
     }
 }
 
-const LATENCY_BUCKETS: [f64; 14] = [
-    0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.4, 0.6, 1.0, 2.0, 4.0, 8.0,
-];
+const LATENCY_BUCKETS: [f64; 14] = [0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.4, 0.6, 1.0, 2.0, 4.0, 8.0];
 
 impl Metrics {
     /// `window`: frames in the SR activation ratio; `max_cameras`: distinct camera labels kept.
     pub fn new(window: usize, max_cameras: usize) -> Result<Self, prometheus::Error> {
         let registry = Registry::new();
         let frames_total = IntCounterVec::new(
-            Opts::new(
-                "farsight_frames_total",
-                "Frames processed, by mode and camera",
-            ),
+            Opts::new("farsight_frames_total", "Frames processed, by mode and camera"),
             &["mode", "camera"],
         )?;
         let frame_duration = Histogram::with_opts(
-            HistogramOpts::new("farsight_frame_duration_seconds", "Pipeline time per frame")
-                .buckets(LATENCY_BUCKETS.to_vec()),
+            HistogramOpts::new("farsight_frame_duration_seconds", "Pipeline time per frame").buckets(LATENCY_BUCKETS.to_vec()),
         )?;
         let stage_duration = HistogramVec::new(
-            HistogramOpts::new(
-                "farsight_stage_duration_seconds",
-                "Time per pipeline stage (near and far overlap)",
-            )
-            .buckets(LATENCY_BUCKETS.to_vec()),
+            HistogramOpts::new("farsight_stage_duration_seconds", "Time per pipeline stage (near and far overlap)")
+                .buckets(LATENCY_BUCKETS.to_vec()),
             &["stage"],
         )?;
         let sr_activations_total = IntCounterVec::new(
-            Opts::new(
-                "farsight_sr_activations_total",
-                "Frames with SR on, by camera",
-            ),
+            Opts::new("farsight_sr_activations_total", "Frames with SR on, by camera"),
             &["camera"],
         )?;
         let sr_activation_ratio = GaugeVec::new(
-            Opts::new(
-                "farsight_sr_activation_ratio",
-                "Share of the camera's last N frames with SR on",
-            ),
+            Opts::new("farsight_sr_activation_ratio", "Share of the camera's last N frames with SR on"),
             &["camera"],
         )?;
         let sr_tiles = Histogram::with_opts(
-            HistogramOpts::new("farsight_sr_tiles", "SR tiles per frame")
-                .buckets(vec![0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0]),
+            HistogramOpts::new("farsight_sr_tiles", "SR tiles per frame").buckets(vec![0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0]),
         )?;
         let detections_total = IntCounterVec::new(
-            Opts::new(
-                "farsight_detections_total",
-                "Detections returned, by branch and class",
-            ),
+            Opts::new("farsight_detections_total", "Detections returned, by branch and class"),
             &["branch", "class"],
         )?;
         let requests_total = IntCounterVec::new(
-            Opts::new(
-                "farsight_requests_total",
-                "Requests by RPC (or HTTP route) and status code",
-            ),
+            Opts::new("farsight_requests_total", "Requests by RPC (or HTTP route) and status code"),
             &["rpc", "code"],
         )?;
-        let inflight_requests =
-            IntGauge::new("farsight_inflight_requests", "Requests being served")?;
-        let queue_depth = IntGauge::new(
-            "farsight_queue_depth",
-            "Frames waiting for a pipeline worker",
-        )?;
+        let inflight_requests = IntGauge::new("farsight_inflight_requests", "Requests being served")?;
+        let queue_depth = IntGauge::new("farsight_queue_depth", "Frames waiting for a pipeline worker")?;
         let learner_threshold = GaugeVec::new(
-            Opts::new(
-                "farsight_learner_threshold",
-                "Learned decision threshold θ, by camera",
-            ),
+            Opts::new("farsight_learner_threshold", "Learned decision threshold θ, by camera"),
             &["camera"],
         )?;
         let learner_phase = GaugeVec::new(
-            Opts::new(
-                "farsight_learner_phase",
-                "Learner phase by camera: 0 init, 1 learn, 2 optimize",
-            ),
+            Opts::new("farsight_learner_phase", "Learner phase by camera: 0 init, 1 learn, 2 optimize"),
             &["camera"],
         )?;
         let decision_score = Histogram::with_opts(
             HistogramOpts::new("farsight_decision_score", "Adaptive decision score S")
                 .buckets((0..=20).map(|i| f64::from(i) / 20.0).collect()),
         )?;
-        let learner_write_errors_total = IntCounter::new(
-            "farsight_learner_write_errors_total",
-            "Failed learner database writes",
-        )?;
+        let learner_write_errors_total = IntCounter::new("farsight_learner_write_errors_total", "Failed learner database writes")?;
         registry.register(Box::new(frames_total.clone()))?;
         registry.register(Box::new(frame_duration.clone()))?;
         registry.register(Box::new(stage_duration.clone()))?;
@@ -188,9 +150,7 @@ impl Metrics {
     /// Records one processed frame.
     pub fn observe_frame(&self, camera: &str, r: &FrameResult) {
         let cam = self.camera_label(camera);
-        self.frames_total
-            .with_label_values(&[r.mode.as_str(), &cam])
-            .inc();
+        self.frames_total.with_label_values(&[r.mode.as_str(), &cam]).inc();
         let t = &r.timings;
         self.frame_duration.observe(t.total / 1000.0);
         for (stage, ms) in [
@@ -201,9 +161,7 @@ impl Metrics {
             ("far", t.far),
             ("fusion", t.fusion),
         ] {
-            self.stage_duration
-                .with_label_values(&[stage])
-                .observe(ms / 1000.0);
+            self.stage_duration.with_label_values(&[stage]).observe(ms / 1000.0);
         }
         let sr_on = !r.tiles.is_empty();
         if sr_on {
@@ -218,14 +176,20 @@ impl Metrics {
                 q.pop_front();
             }
             let ratio = q.iter().filter(|&&b| b).count() as f64 / q.len() as f64;
-            self.sr_activation_ratio
-                .with_label_values(&[&cam])
-                .set(ratio);
+            self.sr_activation_ratio.with_label_values(&[&cam]).set(ratio);
         }
         for d in &r.detections {
-            self.detections_total
-                .with_label_values(&[d.branch.as_str(), &d.class_name])
-                .inc();
+            self.detections_total.with_label_values(&[d.branch.as_str(), &d.class_name]).inc();
+        }
+    }
+
+    /// Records an adaptive decision and the camera's learner state.
+    pub fn observe_decision(&self, camera: &str, d: &crate::decision::Decision, learner: Option<&crate::learner::CameraLearner>) {
+        self.decision_score.observe(d.score);
+        let cam = self.camera_label(camera);
+        if let Some(l) = learner {
+            self.learner_threshold.with_label_values(&[&cam]).set(l.threshold);
+            self.learner_phase.with_label_values(&[&cam]).set(l.phase.index() as f64);
         }
     }
 
@@ -257,8 +221,6 @@ mod tests {
         assert_eq!(m.camera_label("c"), "other");
         assert_eq!(m.camera_label("a"), "a");
         m.observe_request("Detect", "OK");
-        assert!(m
-            .render()
-            .contains("farsight_requests_total{code=\"OK\",rpc=\"Detect\"} 1"));
+        assert!(m.render().contains("farsight_requests_total{code=\"OK\",rpc=\"Detect\"} 1"));
     }
 }

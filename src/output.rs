@@ -32,6 +32,9 @@ pub struct FrameJson {
     pub detections: Vec<DetectionJson>,
     pub tiles: Vec<TileJson>,
     pub timings_ms: StageTimings,
+    /// The adaptive decision record (mode `adaptive` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub decision: Option<crate::decision::Decision>,
 }
 
 fn round2(v: f32) -> f32 {
@@ -64,6 +67,7 @@ impl From<&FrameResult> for FrameJson {
                 })
                 .collect(),
             timings_ms: r.timings.clone(),
+            decision: r.decision.clone(),
         }
     }
 }

@@ -16,9 +16,11 @@ use opencv::core::{Mat, MatTraitConst};
 use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
+use crate::decision::{self, Decision, DecisionParams};
 use crate::detect::{self, DetectError, Detector, Scored};
 use crate::frame::{Branch, DepthMap, Detection, Frame, FrameInput, Tile, ValidationError};
 use crate::fusion::{self, BranchBox, Fusion, FusionError};
+use crate::scene::{self, SceneScores};
 use crate::sr::{SrError, SuperResolution};
 use crate::stereo::{Stereo, StereoError};
 use crate::tiling::{self, Tiling, TilingError};
@@ -44,16 +46,20 @@ pub enum Mode {
     /// SR on depth-guided far-field tiles, the large detector on each; plus the near branch.
     #[serde(rename = "dynamic")]
     Dynamic,
+    /// `dynamic`, gated per frame by the adaptive decision (scene scores vs the learned threshold).
+    #[serde(rename = "adaptive")]
+    Adaptive,
 }
 
 impl Mode {
-    pub const ALL: [Mode; 6] = [
+    pub const ALL: [Mode; 7] = [
         Mode::Baseline,
         Mode::Near,
         Mode::Sahi,
         Mode::FullSr,
         Mode::Static,
         Mode::Dynamic,
+        Mode::Adaptive,
     ];
 
     pub fn as_str(&self) -> &'static str {
@@ -64,6 +70,7 @@ impl Mode {
             Mode::FullSr => "full-sr",
             Mode::Static => "static",
             Mode::Dynamic => "dynamic",
+            Mode::Adaptive => "adaptive",
         }
     }
 }
@@ -75,9 +82,7 @@ impl FromStr for Mode {
             .iter()
             .copied()
             .find(|m| m.as_str() == s)
-            .ok_or_else(|| {
-                format!("unknown mode {s:?} (baseline, near, sahi, full-sr, static, dynamic)")
-            })
+            .ok_or_else(|| format!("unknown mode {s:?} (baseline, near, sahi, full-sr, static, dynamic, adaptive)"))
     }
 }
 
@@ -137,6 +142,8 @@ pub enum PipelineError {
     Sahi { field: &'static str, detail: String },
     #[error("pipeline: opencv: {0}")]
     OpenCv(#[from] opencv::Error),
+    #[error(transparent)]
+    Scene(#[from] crate::scene::SceneError),
     #[error("pipeline: the near branch stopped unexpectedly")]
     BranchPanicked,
 }
@@ -164,6 +171,9 @@ pub struct FrameResult {
     /// Pixels of the original frame that went through SR.
     pub sr_pixels: i64,
     pub depth: Option<DepthMap>,
+    /// The adaptive decision (mode `adaptive` only).
+    pub decision: Option<Decision>,
+    pub scene: Option<SceneScores>,
 }
 
 /// The loaded stages.
@@ -250,8 +260,114 @@ impl Pipeline {
         &self.near
     }
 
-    /// Runs one frame in `mode`.
+    /// Runs one frame in `mode`; `adaptive` uses the learner's initial parameters and no history.
     pub fn run(&self, frame: &Frame, mode: Mode) -> Result<FrameResult, PipelineError> {
+        if mode == Mode::Adaptive {
+            let init = crate::learner::CameraLearner::new(&frame.camera_id, &self.cfg.learner, self.cfg.tiling.max_tiles);
+            return self.run_adaptive(frame, &init.params(&self.cfg.learner), &[]);
+        }
+        self.run_mode(frame, mode)
+    }
+
+    /// Adaptive mode: near branch and depth at once, then the scene scores and the decision; SR
+    /// on depth-guided tiles only when the decision says so. `recent` are the camera's last
+    /// decisions (for `Sh`).
+    pub fn run_adaptive(&self, frame: &Frame, params: &DecisionParams, recent: &[bool]) -> Result<FrameResult, PipelineError> {
+        let t0 = Instant::now();
+        frame.validate(self.cfg.limits.max_dim)?;
+        let left = frame.left();
+        let mut timings = StageTimings::default();
+        let (near, depth) = std::thread::scope(|s| {
+            let h = s.spawn(|| {
+                let t = Instant::now();
+                (self.near.detect(left), ms(t))
+            });
+            let t = Instant::now();
+            let depth = self.depth(frame);
+            timings.stereo = ms(t);
+            (h.join().map_err(|_| PipelineError::BranchPanicked), depth)
+        });
+        let (near, near_ms) = near?;
+        let near = near?;
+        let depth = depth?;
+        timings.near = near_ms;
+
+        let t = Instant::now();
+        let near_dets: Vec<Detection> = near
+            .iter()
+            .map(|b| Detection {
+                bbox: b.bbox,
+                score: b.score,
+                class_id: b.class_id,
+                class_name: self.near.class_name(b.class_id),
+                distance_m: None,
+                branch: Branch::Near,
+            })
+            .collect();
+        let stereo_input = matches!(frame.input, FrameInput::Stereo { .. });
+        let scores =
+            scene::characterise(left, &frame.calibration, &depth, stereo_input, &near_dets, recent).map_err(PipelineError::Scene)?;
+        let (top, bottom) = self.tiling.road_user_band(&frame.calibration, params.far_m, left.rows());
+        let far_share = decision::far_share(&depth, params.far_m, top, bottom);
+        let dec = decision::decide(&scores, far_share, params);
+        let decide_ms = ms(t);
+
+        let mut boxes: Vec<BranchBox> = near
+            .into_iter()
+            .map(|b| BranchBox {
+                class_name: self.near.class_name(b.class_id),
+                scored: b,
+                branch: Branch::Near,
+            })
+            .collect();
+        let mut tiles = Vec::new();
+        if dec.sr_on {
+            let t_far = Instant::now();
+            let t = Instant::now();
+            tiles = self
+                .tiling
+                .dynamic_tiles(&depth, &frame.calibration, params.far_m, params.max_tiles)?;
+            timings.tiling = ms(t) + decide_ms;
+            let crops = tiles
+                .iter()
+                .map(|tl| detect::crop(left, tl.rect()))
+                .collect::<Result<Vec<Mat>, _>>()?;
+            let t = Instant::now();
+            let upscaled = self.sr.upscale(&crops)?;
+            timings.sr = ms(t);
+            let scale = self.sr.scale();
+            for tl in &mut tiles {
+                tl.scale = scale;
+            }
+            let far = self.detect_tiles(&tiles, &upscaled, scale as f32)?;
+            timings.far = ms(t_far);
+            boxes.extend(far.into_iter().map(|b| BranchBox {
+                class_name: self.far.class_name(b.class_id),
+                scored: b,
+                branch: Branch::Far,
+            }));
+        } else {
+            timings.tiling = decide_ms;
+        }
+        let t = Instant::now();
+        let detections = self.fusion.fuse(boxes, Some(&depth), &frame.calibration);
+        timings.fusion = ms(t);
+        timings.total = ms(t0);
+        let sr_pixels = tiles.iter().map(Tile::area).sum();
+        Ok(FrameResult {
+            frame_id: frame.frame_id.clone(),
+            mode: Mode::Adaptive,
+            detections,
+            tiles,
+            timings,
+            sr_pixels,
+            depth: Some(depth),
+            decision: Some(dec),
+            scene: Some(scores),
+        })
+    }
+
+    fn run_mode(&self, frame: &Frame, mode: Mode) -> Result<FrameResult, PipelineError> {
         let t0 = Instant::now();
         frame.validate(self.cfg.limits.max_dim)?;
         let left = frame.left();
@@ -301,11 +417,7 @@ impl Pipeline {
             scored: b,
             branch: Branch::Far,
         }));
-        let fusion = if mode == Mode::Sahi {
-            &self.sahi_fusion
-        } else {
-            &self.fusion
-        };
+        let fusion = if mode == Mode::Sahi { &self.sahi_fusion } else { &self.fusion };
         let detections = fusion.fuse(boxes, Some(&depth), &frame.calibration);
         timings.fusion = ms(t);
         timings.total = ms(t0);
@@ -321,15 +433,15 @@ impl Pipeline {
             timings,
             sr_pixels,
             depth: Some(depth),
+            decision: None,
+            scene: None,
         })
     }
 
     /// Depth for the frame: SGBM for stereo input, as given for RGB-D.
     pub fn depth(&self, frame: &Frame) -> Result<DepthMap, PipelineError> {
         Ok(match &frame.input {
-            FrameInput::Stereo { left, right } => {
-                self.stereo.run(left, right, &frame.calibration)?.depth
-            }
+            FrameInput::Stereo { left, right } => self.stereo.run(left, right, &frame.calibration)?.depth,
             FrameInput::Rgbd { depth, .. } => DepthMap {
                 metres: depth.metres.clone(),
             },
@@ -351,14 +463,13 @@ impl Pipeline {
         let t_far = Instant::now();
         let scale = self.sr.scale();
         let (tiles, boxes) = match mode {
-            Mode::Baseline | Mode::Near | Mode::Sahi => (Vec::new(), Vec::new()),
+            Mode::Baseline | Mode::Near | Mode::Sahi | Mode::Adaptive => (Vec::new(), Vec::new()),
             Mode::Static | Mode::Dynamic => {
                 let t = Instant::now();
                 let mut tiles = if mode == Mode::Static {
                     self.tiling.static_tiles(left.cols(), left.rows())
                 } else {
-                    self.tiling
-                        .dynamic_tiles(&depth, &frame.calibration, self.cfg.stereo.far_m)?
+                    self.tiling.dynamic_tiles(&depth, &frame.calibration, self.cfg.stereo.far_m, 0)?
                 };
                 timings.tiling = ms(t);
                 let crops = tiles
@@ -376,18 +487,9 @@ impl Pipeline {
             }
             Mode::FullSr => {
                 let t = Instant::now();
-                let big = self
-                    .sr
-                    .upscale(std::slice::from_ref(left))?
-                    .pop()
-                    .unwrap_or_default();
+                let big = self.sr.upscale(std::slice::from_ref(left))?.pop().unwrap_or_default();
                 timings.sr = ms(t);
-                let grid = tiling::grid(
-                    big.cols(),
-                    big.rows(),
-                    self.cfg.tiling.static_cols,
-                    self.cfg.tiling.static_rows,
-                );
+                let grid = tiling::grid(big.cols(), big.rows(), self.cfg.tiling.static_cols, self.cfg.tiling.static_rows);
                 let crops = grid
                     .iter()
                     .map(|tl| detect::crop(&big, tl.rect()))
@@ -430,12 +532,7 @@ impl Pipeline {
     }
 
     /// The far detector on SR tiles; boxes mapped back to frame pixels.
-    fn detect_tiles(
-        &self,
-        tiles: &[Tile],
-        upscaled: &[Mat],
-        scale: f32,
-    ) -> Result<Vec<Scored>, PipelineError> {
+    fn detect_tiles(&self, tiles: &[Tile], upscaled: &[Mat], scale: f32) -> Result<Vec<Scored>, PipelineError> {
         let dets = self.far.detect_many(upscaled)?;
         let mut out = Vec::new();
         for (tl, ds) in tiles.iter().zip(dets) {
@@ -458,17 +555,8 @@ impl Pipeline {
     /// SAHI: the far detector on the full frame (optional) and on overlapping slices.
     fn sahi_boxes(&self, left: &Mat) -> Result<Vec<Scored>, PipelineError> {
         let s = &self.cfg.sahi;
-        let rects = slice_rects(
-            left.cols(),
-            left.rows(),
-            s.slice_width,
-            s.slice_height,
-            s.overlap,
-        );
-        let crops = rects
-            .iter()
-            .map(|r| detect::crop(left, *r))
-            .collect::<Result<Vec<Mat>, _>>()?;
+        let rects = slice_rects(left.cols(), left.rows(), s.slice_width, s.slice_height, s.overlap);
+        let crops = rects.iter().map(|r| detect::crop(left, *r)).collect::<Result<Vec<Mat>, _>>()?;
         let mut out = Vec::new();
         for (r, ds) in rects.iter().zip(self.far.detect_many(&crops)?) {
             out.extend(ds.into_iter().map(|d| {
@@ -524,10 +612,7 @@ mod tests {
         for m in Mode::ALL {
             assert_eq!(m.as_str().parse::<Mode>().unwrap(), m);
         }
-        assert!("magic"
-            .parse::<Mode>()
-            .unwrap_err()
-            .contains("unknown mode"));
+        assert!("magic".parse::<Mode>().unwrap_err().contains("unknown mode"));
     }
 
     #[test]
@@ -537,9 +622,7 @@ mod tests {
         assert_eq!(r.len(), 3);
         assert_eq!(r.last().unwrap().x + r.last().unwrap().width, 1242);
         let r = slice_rects(1242, 375, 256, 256, 0.2);
-        assert!(r
-            .iter()
-            .all(|r| r.x + r.width <= 1242 && r.y + r.height <= 375));
+        assert!(r.iter().all(|r| r.x + r.width <= 1242 && r.y + r.height <= 375));
         assert_eq!(r.iter().map(|r| r.y).max().unwrap() + 256, 375);
     }
 }

@@ -6,5 +6,4 @@ pub mod v1 {
 }
 
 /// The encoded file descriptor set, for server reflection.
-pub const FILE_DESCRIPTOR_SET: &[u8] =
-    include_bytes!(concat!(env!("OUT_DIR"), "/farsight_descriptor.bin"));
+pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/farsight_descriptor.bin"));

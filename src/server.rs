@@ -11,6 +11,8 @@ use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::api::{grpc::GrpcApi, http};
 use crate::config::Config;
+use crate::learner::store::Store;
+use crate::learner::Learners;
 use crate::metrics::Metrics;
 use crate::proto::v1::perception_server::PerceptionServer;
 use crate::service::Service;
@@ -35,38 +37,63 @@ fn too_large_is_resource_exhausted<B>(mut resp: ::http::Response<B>) -> ::http::
     let too_large = h.get("grpc-status").is_some_and(|v| v == "11")
         && h.get("grpc-message")
             .and_then(|m| m.to_str().ok())
-            .is_some_and(|m| {
-                m.contains("message%20length%20too%20large")
-                    || m.contains("message length too large")
-            });
+            .is_some_and(|m| m.contains("message%20length%20too%20large") || m.contains("message length too large"));
     if too_large {
-        resp.headers_mut()
-            .insert("grpc-status", ::http::HeaderValue::from_static("8"));
+        resp.headers_mut().insert("grpc-status", ::http::HeaderValue::from_static("8"));
     }
     resp
 }
 
+/// Start-up choices that are not configuration.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Move an unusable learner database aside and start anew instead of failing.
+    pub reset_learner: bool,
+}
+
+/// Writes pending learner state; a failure is logged and counted, and retried next time.
+async fn flush_learners(store: &Store, learners: &Learners, metrics: &Metrics) {
+    let (states, history) = learners.take_pending();
+    if states.is_empty() && history.is_empty() {
+        return;
+    }
+    if let Err(e) = store.save(&states, &history).await {
+        metrics.learner_write_errors_total.inc();
+        tracing::error!(error = %e, "learner state not written; serving goes on, retrying later");
+        learners.restore_pending(states, history);
+    }
+}
+
+/// The learner database path: `learner.db`, else the default state path.
+pub fn learner_db_path(cfg: &Config) -> std::path::PathBuf {
+    if cfg.learner.db.is_empty() {
+        crate::learner::store::default_path()
+    } else {
+        std::path::PathBuf::from(&cfg.learner.db)
+    }
+}
+
 /// Runs until `shutdown` resolves (or start-up fails). `on_ready` is called with the bound
-/// addresses once the models are loaded and the service answers.
+/// addresses once the database is open, the models are loaded and the service answers.
 pub async fn run(
     cfg: Config,
     grpc: TcpListener,
     http_listener: TcpListener,
+    opts: RunOptions,
     shutdown: impl Future<Output = ()> + Send,
     on_ready: impl FnOnce(std::net::SocketAddr, std::net::SocketAddr) + Send,
 ) -> Result<(), ServerError> {
-    let grpc_addr = grpc
-        .local_addr()
+    let grpc_addr = grpc.local_addr().map_err(|e| ServerError::Startup(e.to_string()))?;
+    let http_addr = http_listener.local_addr().map_err(|e| ServerError::Startup(e.to_string()))?;
+    let metrics = Arc::new(Metrics::new(cfg.server.activation_window, cfg.server.max_cameras)?);
+    let db = learner_db_path(&cfg);
+    let store = Store::open(&db, opts.reset_learner)
+        .await
         .map_err(|e| ServerError::Startup(e.to_string()))?;
-    let http_addr = http_listener
-        .local_addr()
-        .map_err(|e| ServerError::Startup(e.to_string()))?;
-    let metrics = Arc::new(Metrics::new(
-        cfg.server.activation_window,
-        cfg.server.max_cameras,
-    )?);
-    let (service, loading) =
-        Service::start(&cfg, metrics).map_err(|e| ServerError::Startup(e.to_string()))?;
+    let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
+    tracing::info!(db = %db.display(), cameras = loaded.len(), "learner database open");
+    let learners = Arc::new(Learners::new(&cfg.learner, cfg.tiling.max_tiles, loaded));
+    let (service, loading) = Service::start(&cfg, metrics.clone(), learners.clone()).map_err(|e| ServerError::Startup(e.to_string()))?;
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;
@@ -75,29 +102,40 @@ pub async fn run(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     let max = cfg.server.max_message_bytes;
-    let perception = PerceptionServer::new(GrpcApi {
-        service: service.clone(),
-    })
-    .max_decoding_message_size(max)
-    .max_encoding_message_size(max.max(64 << 20));
+    let perception = PerceptionServer::new(GrpcApi { service: service.clone() })
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max.max(64 << 20));
 
     let (stop_tx, stop_rx) = watch::channel(false);
+    // Learner persistence: at most every `persist_every_s` seconds or `persist_every_frames` frames.
+    let flusher = {
+        let (store, learners, metrics, notify) = (store.clone(), learners.clone(), metrics.clone(), service.flush_signal().clone());
+        let mut stop = stop_rx.clone();
+        let period = Duration::from_secs_f64(cfg.learner.persist_every_s.max(0.05));
+        tokio::spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep(period) => {}
+                    _ = notify.notified() => {}
+                    _ = stop.wait_for(|s| *s) => break,
+                }
+                flush_learners(&store, &learners, &metrics).await;
+            }
+        })
+    };
     let wait_stop = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()
-            .layer(tower::util::MapResponseLayer::new(
-                too_large_is_resource_exhausted,
-            ))
+            .layer(tower::util::MapResponseLayer::new(too_large_is_resource_exhausted))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(perception)
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), wait_stop(stop_rx.clone())),
     );
     let app = http::router(service.clone());
-    let http_server =
-        axum::serve(http_listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
+    let http_server = axum::serve(http_listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
     let http_task = tokio::spawn(async move { http_server.await });
 
     // Load the models off the reactor; a failure is a start-up error.
@@ -106,13 +144,13 @@ pub async fn run(
         .map_err(|e| ServerError::Startup(e.to_string()))?;
     if let Err(e) = loaded {
         let _ = stop_tx.send(true);
+        let _ = flusher.await;
+        store.close().await;
         return Err(ServerError::Startup(e));
     }
     service.set_ready();
     health.set_serving::<PerceptionServer<GrpcApi>>().await;
-    health
-        .set_service_status("", tonic_health::ServingStatus::Serving)
-        .await;
+    health.set_service_status("", tonic_health::ServingStatus::Serving).await;
     tracing::info!(%grpc_addr, %http_addr, "serving");
     on_ready(grpc_addr, http_addr);
 
@@ -120,9 +158,7 @@ pub async fn run(
     tracing::info!(inflight = service.inflight(), "shutting down");
     service.begin_shutdown();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;
-    health
-        .set_service_status("", tonic_health::ServingStatus::NotServing)
-        .await;
+    health.set_service_status("", tonic_health::ServingStatus::NotServing).await;
     // Let in-flight work finish (bounded), then stop both servers.
     let grace = Duration::from_secs_f64(cfg.server.shutdown_grace_s.max(0.0));
     let deadline = tokio::time::Instant::now() + grace;
@@ -144,6 +180,9 @@ pub async fn run(
         }
         Err(_) => tracing::warn!("grace period over; closing remaining connections"),
     }
+    let _ = flusher.await;
+    flush_learners(&store, &learners, &metrics).await;
+    store.close().await;
     tracing::info!("stopped");
     Ok(())
 }

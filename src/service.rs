@@ -8,11 +8,12 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use tokio::sync::{mpsc, oneshot};
+use tokio::sync::{mpsc, oneshot, Notify};
 
 use crate::config::Config;
 use crate::frame::{Calibration, Frame, FrameInput};
 use crate::image_io::{self, ImageError, PixelFormat};
+use crate::learner::{Learners, Observation};
 use crate::metrics::Metrics;
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError};
 
@@ -71,6 +72,9 @@ pub enum ServeError {
     /// Models still loading, or shutting down (`UNAVAILABLE`, HTTP 503).
     #[error("{0}")]
     Unavailable(String),
+    /// Nothing known under that name (`NOT_FOUND`, HTTP 404).
+    #[error("{0}")]
+    NotFound(String),
     /// A bug or an inference failure (`INTERNAL`, HTTP 500).
     #[error("internal error: {0}")]
     Internal(String),
@@ -108,11 +112,7 @@ pub enum ImageInput {
 #[derive(Debug, Clone)]
 pub enum DepthInput {
     PngU16(Vec<u8>),
-    RawF32 {
-        width: u32,
-        height: u32,
-        data: Vec<u8>,
-    },
+    RawF32 { width: u32, height: u32, data: Vec<u8> },
 }
 
 /// A transport-neutral detection request.
@@ -169,13 +169,22 @@ pub struct Service {
     default_mode: Mode,
     class_names: Arc<Mutex<HashSet<String>>>,
     inflight: AtomicUsize,
+    learners: Arc<Learners>,
+    flush: Arc<Notify>,
+}
+
+/// What the workers share.
+struct Shared {
+    metrics: Arc<Metrics>,
+    names: Arc<Mutex<HashSet<String>>>,
+    learners: Arc<Learners>,
+    /// Woken when enough learner frames accumulated for a database write.
+    flush: Arc<Notify>,
 }
 
 impl std::fmt::Debug for Service {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Service")
-            .field("ready", &self.is_ready())
-            .finish()
+        f.debug_struct("Service").field("ready", &self.is_ready()).finish()
     }
 }
 
@@ -202,27 +211,25 @@ impl Loading {
 impl Service {
     /// Starts the workers (each loads its own pipeline in the background). The service is ready
     /// once [`Loading::wait`] has returned `Ok` and [`Service::set_ready`] was called.
-    pub fn start(
-        cfg: &Config,
-        metrics: Arc<Metrics>,
-    ) -> Result<(Arc<Service>, Loading), ServeError> {
+    pub fn start(cfg: &Config, metrics: Arc<Metrics>, learners: Arc<Learners>) -> Result<(Arc<Service>, Loading), ServeError> {
         let default_mode: Mode = cfg.pipeline.mode.parse().map_err(ServeError::Invalid)?;
         let workers = cfg.server.workers.max(1);
         let (tx, rx) = mpsc::channel::<Job>(cfg.server.queue_depth.max(1));
         let rx = Arc::new(Mutex::new(rx));
         let (load_tx, load_rx) = std::sync::mpsc::channel();
         let class_names = Arc::new(Mutex::new(HashSet::new()));
+        let flush = Arc::new(Notify::new());
+        let shared = Arc::new(Shared {
+            metrics: metrics.clone(),
+            names: class_names.clone(),
+            learners: learners.clone(),
+            flush: flush.clone(),
+        });
         for i in 0..workers {
-            let (rx, load_tx, cfg, metrics, names) = (
-                rx.clone(),
-                load_tx.clone(),
-                cfg.clone(),
-                metrics.clone(),
-                class_names.clone(),
-            );
+            let (rx, load_tx, cfg, shared) = (rx.clone(), load_tx.clone(), cfg.clone(), shared.clone());
             std::thread::Builder::new()
                 .name(format!("farsight-worker-{i}"))
-                .spawn(move || worker(i, cfg, rx, load_tx, metrics, names))
+                .spawn(move || worker(i, cfg, rx, load_tx, shared))
                 .map_err(|e| ServeError::Internal(format!("cannot start worker: {e}")))?;
         }
         let svc = Arc::new(Service {
@@ -234,18 +241,21 @@ impl Service {
             default_mode,
             class_names,
             inflight: AtomicUsize::new(0),
+            learners,
+            flush,
         });
-        Ok((
-            svc,
-            Loading {
-                rx: load_rx,
-                workers,
-            },
-        ))
+        Ok((svc, Loading { rx: load_rx, workers }))
     }
 
     pub fn metrics(&self) -> &Arc<Metrics> {
         &self.metrics
+    }
+    pub fn learners(&self) -> &Arc<Learners> {
+        &self.learners
+    }
+    /// Woken when the learner has enough new frames for a database write.
+    pub fn flush_signal(&self) -> &Arc<Notify> {
+        &self.flush
     }
     pub fn config(&self) -> &Config {
         &self.cfg
@@ -267,6 +277,33 @@ impl Service {
         self.inflight.load(Ordering::SeqCst)
     }
 
+    fn check_camera(&self, camera: &str) -> Result<(), ServeError> {
+        let max = self.cfg.server.max_camera_id_len;
+        if camera.is_empty() {
+            return Err(ServeError::Invalid("camera_id: missing".into()));
+        }
+        if camera.len() > max {
+            return Err(ServeError::Invalid(format!("camera_id: {} bytes, at most {max}", camera.len())));
+        }
+        Ok(())
+    }
+
+    /// The learner state of a camera that has sent frames.
+    pub fn learner_state(&self, camera: &str) -> Result<crate::learner::CameraLearner, ServeError> {
+        self.check_camera(camera)?;
+        self.learners
+            .get(camera)
+            .ok_or_else(|| ServeError::NotFound(format!("camera_id: no learner state for {camera:?} (no adaptive frames yet)")))
+    }
+
+    /// Puts a camera's learner back into init (persisted at the next write).
+    pub fn reset_learner(&self, camera: &str) -> Result<crate::learner::CameraLearner, ServeError> {
+        self.check_camera(camera)?;
+        let l = self.learners.reset(camera);
+        self.flush.notify_one();
+        Ok(l)
+    }
+
     /// Cheap checks before any decoding: identifiers, options, presence of inputs.
     fn check(&self, input: &mut DetectInput) -> Result<Checked, ServeError> {
         if input.camera_id.is_empty() {
@@ -280,9 +317,7 @@ impl Service {
             )));
         }
         if input.camera_id.chars().any(char::is_control) {
-            return Err(ServeError::Invalid(
-                "camera_id: control characters are not allowed".into(),
-            ));
+            return Err(ServeError::Invalid("camera_id: control characters are not allowed".into()));
         }
         if input.frame_id.len() > 256 {
             return Err(ServeError::Invalid("frame_id: at most 256 bytes".into()));
@@ -305,9 +340,7 @@ impl Service {
             let names = self.class_names.lock().unwrap_or_else(|p| p.into_inner());
             for c in &input.classes {
                 if !names.is_empty() && !names.contains(c) {
-                    return Err(ServeError::Invalid(format!(
-                        "options.classes: unknown class {c:?}"
-                    )));
+                    return Err(ServeError::Invalid(format!("options.classes: unknown class {c:?}")));
                 }
             }
         }
@@ -362,12 +395,8 @@ impl Service {
         let _guard = InflightGuard(self);
         match admission {
             Admission::TryNow => self.jobs.try_send(job).map_err(|e| match e {
-                mpsc::error::TrySendError::Full(_) => {
-                    ServeError::Overloaded(self.cfg.server.queue_depth)
-                }
-                mpsc::error::TrySendError::Closed(_) => {
-                    ServeError::Unavailable("workers stopped".into())
-                }
+                mpsc::error::TrySendError::Full(_) => ServeError::Overloaded(self.cfg.server.queue_depth),
+                mpsc::error::TrySendError::Closed(_) => ServeError::Unavailable("workers stopped".into()),
             })?,
             Admission::Wait => self
                 .jobs
@@ -383,9 +412,7 @@ impl Service {
         match deadline {
             Some(d) => {
                 let left = d.saturating_duration_since(Instant::now());
-                tokio::time::timeout(left, wait)
-                    .await
-                    .map_err(|_| ServeError::Deadline)?
+                tokio::time::timeout(left, wait).await.map_err(|_| ServeError::Deadline)?
             }
             None => wait.await,
         }
@@ -406,9 +433,9 @@ fn worker(
     cfg: Config,
     rx: Arc<Mutex<mpsc::Receiver<Job>>>,
     load_tx: std::sync::mpsc::Sender<Result<(), String>>,
-    metrics: Arc<Metrics>,
-    names: Arc<Mutex<HashSet<String>>>,
+    shared: Arc<Shared>,
 ) {
+    let metrics = &shared.metrics;
     let pipeline = match Pipeline::new(&cfg) {
         Ok(p) => p,
         Err(e) => {
@@ -417,7 +444,7 @@ fn worker(
         }
     };
     {
-        let mut n = names.lock().unwrap_or_else(|p| p.into_inner());
+        let mut n = shared.names.lock().unwrap_or_else(|p| p.into_inner());
         n.extend(pipeline.near_detector().class_names().iter().cloned());
         n.extend(pipeline.far_detector().class_names().iter().cloned());
     }
@@ -438,9 +465,7 @@ fn worker(
             let _ = job.reply.send(Err(ServeError::Deadline));
             continue;
         }
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            run_job(&pipeline, &job, max_dim, &metrics)
-        }));
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_job(&pipeline, &job, max_dim, &shared)));
         let outcome = outcome.unwrap_or_else(|p| {
             let msg = p
                 .downcast_ref::<String>()
@@ -448,19 +473,13 @@ fn worker(
                 .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_default();
             tracing::error!(worker = index, panic = %msg, "pipeline panicked on a request");
-            Err(ServeError::Internal(
-                "the pipeline failed on this request".into(),
-            ))
+            Err(ServeError::Internal("the pipeline failed on this request".into()))
         });
         let _ = job.reply.send(outcome);
     }
 }
 
-fn decode_image(
-    field: &'static str,
-    img: &ImageInput,
-    max_dim: u32,
-) -> Result<opencv::core::Mat, ServeError> {
+fn decode_image(field: &'static str, img: &ImageInput, max_dim: u32) -> Result<opencv::core::Mat, ServeError> {
     Ok(match img {
         ImageInput::Encoded(b) => image_io::decode_image(field, b, max_dim)?,
         ImageInput::Raw {
@@ -470,11 +489,7 @@ fn decode_image(
             format,
             data,
         } => {
-            let format = format.ok_or_else(|| {
-                ServeError::Invalid(format!(
-                    "{field}.raw.format: unspecified (BGR8, RGB8 or GRAY8)"
-                ))
-            })?;
+            let format = format.ok_or_else(|| ServeError::Invalid(format!("{field}.raw.format: unspecified (BGR8, RGB8 or GRAY8)")))?;
             image_io::raw_image(field, data, *width, *height, *stride, format, max_dim)?
         }
     })
@@ -484,10 +499,7 @@ fn decode_image(
 pub fn build_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeError> {
     let left = decode_image(
         "left",
-        input
-            .left
-            .as_ref()
-            .ok_or_else(|| ServeError::Invalid("left: missing".into()))?,
+        input.left.as_ref().ok_or_else(|| ServeError::Invalid("left: missing".into()))?,
         max_dim,
     )?;
     let frame_input = match (&input.right, &input.depth) {
@@ -498,11 +510,7 @@ pub fn build_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeErro
         (None, Some(d)) => {
             let depth = match d {
                 DepthInput::PngU16(b) => image_io::decode_depth_png("depth", b, max_dim)?,
-                DepthInput::RawF32 {
-                    width,
-                    height,
-                    data,
-                } => image_io::raw_depth_f32("depth", data, *width, *height, max_dim)?,
+                DepthInput::RawF32 { width, height, data } => image_io::raw_depth_f32("depth", data, *width, *height, max_dim)?,
             };
             FrameInput::Rgbd { left, depth }
         }
@@ -519,37 +527,40 @@ pub fn build_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeErro
     })
 }
 
-fn run_job(
-    pipeline: &Pipeline,
-    job: &Job,
-    max_dim: u32,
-    metrics: &Metrics,
-) -> Result<DetectOutput, ServeError> {
+fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Result<DetectOutput, ServeError> {
+    let metrics = &shared.metrics;
     let frame = build_frame(&job.input, max_dim)?;
-    frame
-        .validate(max_dim as i32)
-        .map_err(|e| ServeError::Invalid(e.to_string()))?;
+    frame.validate(max_dim as i32).map_err(|e| ServeError::Invalid(e.to_string()))?;
     // A grey left with a colour right (raw inputs) is almost surely a client bug.
-    if let (
-        Some(ImageInput::Raw {
-            format: Some(a), ..
-        }),
-        Some(ImageInput::Raw {
-            format: Some(b), ..
-        }),
-    ) = (&job.input.left, &job.input.right)
+    if let (Some(ImageInput::Raw { format: Some(a), .. }), Some(ImageInput::Raw { format: Some(b), .. })) =
+        (&job.input.left, &job.input.right)
     {
         if (*a == PixelFormat::Gray8) != (*b == PixelFormat::Gray8) {
-            return Err(ServeError::Invalid("right.raw.format: grey and colour images cannot be matched; send both in one format".into()));
+            return Err(ServeError::Invalid(
+                "right.raw.format: grey and colour images cannot be matched; send both in one format".into(),
+            ));
         }
     }
-    let mut result = pipeline.run(&frame, job.mode)?;
     let input = &job.input;
+    let mut result = if job.mode == Mode::Adaptive {
+        let (params, recent) = shared.learners.params(&input.camera_id);
+        let r = pipeline.run_adaptive(&frame, &params, &recent)?;
+        if let Some(d) = &r.decision {
+            let t = &r.timings;
+            let sr_path = if d.sr_on { t.far } else { 0.0 };
+            if shared.learners.observe(&input.camera_id, Observation::from_decision(d, sr_path)) {
+                shared.flush.notify_one();
+            }
+            metrics.observe_decision(&input.camera_id, d, shared.learners.get(&input.camera_id).as_ref());
+        }
+        r
+    } else {
+        pipeline.run(&frame, job.mode)?
+    };
     if !input.classes.is_empty() || input.min_score > 0.0 {
-        result.detections.retain(|d| {
-            d.score >= input.min_score
-                && (input.classes.is_empty() || input.classes.contains(&d.class_name))
-        });
+        result
+            .detections
+            .retain(|d| d.score >= input.min_score && (input.classes.is_empty() || input.classes.contains(&d.class_name)));
     }
     metrics.observe_frame(&input.camera_id, &result);
     let depth_png = if input.return_depth {

@@ -70,9 +70,7 @@ pub struct SuperResolution {
 
 impl std::fmt::Debug for SuperResolution {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SuperResolution")
-            .field("scale", &self.scale)
-            .finish()
+        f.debug_struct("SuperResolution").field("scale", &self.scale).finish()
     }
 }
 
@@ -120,10 +118,7 @@ impl SuperResolution {
                 if cfg.scale != 0 && cfg.scale != measured {
                     return Err(SrError::Config {
                         field: "scale",
-                        detail: format!(
-                            "configured {} but the model upscales by {measured}",
-                            cfg.scale
-                        ),
+                        detail: format!("configured {} but the model upscales by {measured}", cfg.scale),
                     });
                 }
                 sr.scale = measured;
@@ -169,23 +164,11 @@ impl SuperResolution {
                 .map(|m| {
                     let mut o = Mat::default();
                     let s = self.scale as i32;
-                    imgproc::resize(
-                        m,
-                        &mut o,
-                        Size::new(m.cols() * s, m.rows() * s),
-                        0.0,
-                        0.0,
-                        imgproc::INTER_CUBIC,
-                    )?;
+                    imgproc::resize(m, &mut o, Size::new(m.cols() * s, m.rows() * s), 0.0, 0.0, imgproc::INTER_CUBIC)?;
                     Ok(o)
                 })
                 .collect(),
-            Engine::Onnx {
-                session,
-                input,
-                name,
-                ..
-            } => {
+            Engine::Onnx { session, input, name, .. } => {
                 let (w, h) = (images[0].cols() as usize, images[0].rows() as usize);
                 let n = images.len();
                 let mut data = vec![0f32; n * 3 * h * w];
@@ -196,12 +179,9 @@ impl SuperResolution {
                     model: name.clone(),
                     detail: e.to_string(),
                 };
-                let tensor =
-                    TensorRef::from_array_view(([n, 3, h, w], &data[..])).map_err(run_err)?;
+                let tensor = TensorRef::from_array_view(([n, 3, h, w], &data[..])).map_err(run_err)?;
                 let mut guard = session.lock().unwrap_or_else(|p| p.into_inner());
-                let outputs = guard
-                    .run(ort::inputs![input.as_str() => tensor])
-                    .map_err(run_err)?;
+                let outputs = guard.run(ort::inputs![input.as_str() => tensor]).map_err(run_err)?;
                 let (shape, values) = outputs[0].try_extract_tensor::<f32>().map_err(run_err)?;
                 if shape.len() != 4 || shape[0] as usize != n || shape[1] != 3 {
                     return Err(InferenceError::Output {
@@ -213,11 +193,7 @@ impl SuperResolution {
                 let (oh, ow) = (shape[2] as usize, shape[3] as usize);
                 let mut res = Vec::with_capacity(n);
                 for b in 0..n {
-                    res.push(planar_rgb_to_bgr(
-                        &values[b * 3 * oh * ow..(b + 1) * 3 * oh * ow],
-                        ow,
-                        oh,
-                    )?);
+                    res.push(planar_rgb_to_bgr(&values[b * 3 * oh * ow..(b + 1) * 3 * oh * ow], ow, oh)?);
                 }
                 Ok(res)
             }
@@ -226,25 +202,15 @@ impl SuperResolution {
 }
 
 fn describe_input(session: &Session, path: &Path) -> Result<(String, bool), SrError> {
-    let input = session
-        .inputs
-        .first()
-        .ok_or_else(|| InferenceError::ModelLoad {
-            path: path.display().to_string(),
-            detail: "model has no input".into(),
-        })?;
-    let shape = input
-        .input_type
-        .tensor_shape()
-        .map(|s| s.to_vec())
-        .unwrap_or_default();
+    let input = session.inputs.first().ok_or_else(|| InferenceError::ModelLoad {
+        path: path.display().to_string(),
+        detail: "model has no input".into(),
+    })?;
+    let shape = input.input_type.tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
     if shape.len() != 4 || (shape[1] != 3 && shape[1] != -1) {
         return Err(SrError::Config {
             field: "model",
-            detail: format!(
-                "input {:?} has shape {shape:?}, expected [N,3,H,W]",
-                input.name
-            ),
+            detail: format!("input {:?} has shape {shape:?}, expected [N,3,H,W]", input.name),
         });
     }
     Ok((input.name.clone(), shape[0] == -1))
@@ -253,11 +219,7 @@ fn describe_input(session: &Session, path: &Path) -> Result<(String, bool), SrEr
 /// Writes a BGR 8-bit image as planar RGB floats (`value · scale`) into `dst` (`3·H·W`).
 pub fn bgr_to_planar_rgb(m: &Mat, dst: &mut [f32], scale: f32) -> opencv::Result<()> {
     let (w, h) = (m.cols() as usize, m.rows() as usize);
-    let cont = if m.is_continuous() {
-        m.clone()
-    } else {
-        m.try_clone()?
-    };
+    let cont = if m.is_continuous() { m.clone() } else { m.try_clone()? };
     let src = cont.data_bytes()?;
     let plane = w * h;
     for i in 0..plane {
@@ -290,9 +252,9 @@ mod tests {
     #[test]
     fn planar_round_trip_clamps() {
         let mut m = Mat::new_rows_cols_with_default(2, 3, CV_8UC3, 0.into()).unwrap();
-        m.data_bytes_mut().unwrap().copy_from_slice(&[
-            1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18,
-        ]);
+        m.data_bytes_mut()
+            .unwrap()
+            .copy_from_slice(&[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18]);
         let mut planar = vec![0f32; 18];
         bgr_to_planar_rgb(&m, &mut planar, 1.0).unwrap();
         assert_eq!(planar[0], 3.0); // R of pixel 0

@@ -150,10 +150,7 @@ impl Stereo {
                 detail: "must be > 0".into(),
             });
         }
-        Ok(Self {
-            cfg: cfg.clone(),
-            mode,
-        })
+        Ok(Self { cfg: cfg.clone(), mode })
     }
 
     pub fn config(&self) -> &StereoConfig {
@@ -164,16 +161,8 @@ impl Stereo {
     /// range of `num_disp`.
     fn matcher(&self, cn: i32, num_disp: i32) -> Result<core::Ptr<StereoSGBM>, StereoError> {
         let b = self.cfg.block_size;
-        let p1 = if self.cfg.p1 > 0 {
-            self.cfg.p1
-        } else {
-            8 * cn * b * b
-        };
-        let p2 = if self.cfg.p2 > 0 {
-            self.cfg.p2
-        } else {
-            32 * cn * b * b
-        };
+        let p1 = if self.cfg.p1 > 0 { self.cfg.p1 } else { 8 * cn * b * b };
+        let p2 = if self.cfg.p2 > 0 { self.cfg.p2 } else { 32 * cn * b * b };
         Ok(StereoSGBM::create(
             0,
             num_disp,
@@ -246,12 +235,7 @@ impl Stereo {
     }
 
     /// SGBM → median filter → depth.
-    pub fn run(
-        &self,
-        left: &Mat,
-        right: &Mat,
-        calib: &Calibration,
-    ) -> Result<StereoOutput, StereoError> {
+    pub fn run(&self, left: &Mat, right: &Mat, calib: &Calibration) -> Result<StereoOutput, StereoError> {
         let mut disp = self.disparity(left, right)?;
         if self.cfg.median_ksize > 1 {
             let mut f = Mat::default();
@@ -259,10 +243,7 @@ impl Stereo {
             disp = f;
         }
         let depth = disparity_to_depth(&disp, calib.focal_baseline() as f32, self.cfg.max_depth_m)?;
-        Ok(StereoOutput {
-            disparity: disp,
-            depth,
-        })
+        Ok(StereoOutput { disparity: disp, depth })
     }
 }
 
@@ -271,21 +252,13 @@ fn round16(n: i32) -> i32 {
 }
 
 /// `D = f·b / d` for `d > 0`, else 0 (unknown); depths beyond `max_depth_m` are unknown too.
-pub fn disparity_to_depth(
-    disp: &Mat,
-    focal_baseline: f32,
-    max_depth_m: f32,
-) -> Result<DepthMap, StereoError> {
+pub fn disparity_to_depth(disp: &Mat, focal_baseline: f32, max_depth_m: f32) -> Result<DepthMap, StereoError> {
     let mut metres = Mat::zeros(disp.rows(), disp.cols(), CV_32F)?.to_mat()?;
     let src = disp.data_typed::<f32>()?;
     let dst = metres.data_typed_mut::<f32>()?;
     let min_disp = focal_baseline / max_depth_m.max(1.0);
     for (o, &d) in dst.iter_mut().zip(src) {
-        *o = if d >= min_disp && d.is_finite() {
-            focal_baseline / d
-        } else {
-            0.0
-        };
+        *o = if d >= min_disp && d.is_finite() { focal_baseline / d } else { 0.0 };
     }
     Ok(DepthMap { metres })
 }
@@ -341,11 +314,7 @@ pub fn fill_invalid_kitti(disp: &Mat) -> Result<Mat, opencv::Error> {
 
 /// Share of ground-truth pixels (`gt > 0`, finite) whose estimate is off by more than
 /// `threshold` pixels; pixels without an estimate count as errors. Returns (bad share, valid GT count).
-pub fn bad_pixel_rate(
-    estimate: &Mat,
-    ground_truth: &Mat,
-    threshold: f32,
-) -> Result<(f64, usize), opencv::Error> {
+pub fn bad_pixel_rate(estimate: &Mat, ground_truth: &Mat, threshold: f32) -> Result<(f64, usize), opencv::Error> {
     let est = estimate.data_typed::<f32>()?;
     let gt = ground_truth.data_typed::<f32>()?;
     let (mut valid, mut bad) = (0usize, 0usize);
@@ -357,14 +326,7 @@ pub fn bad_pixel_rate(
             }
         }
     }
-    Ok((
-        if valid == 0 {
-            1.0
-        } else {
-            bad as f64 / valid as f64
-        },
-        valid,
-    ))
+    Ok((if valid == 0 { 1.0 } else { bad as f64 / valid as f64 }, valid))
 }
 
 #[cfg(test)]
@@ -377,10 +339,7 @@ mod tests {
             block_size: 4,
             ..Default::default()
         };
-        assert!(Stereo::new(&cfg)
-            .unwrap_err()
-            .to_string()
-            .contains("block_size"));
+        assert!(Stereo::new(&cfg).unwrap_err().to_string().contains("block_size"));
         let cfg = StereoConfig {
             mode: "magic".into(),
             ..Default::default()
@@ -391,9 +350,7 @@ mod tests {
     #[test]
     fn depth_from_disparity() {
         let mut d = Mat::zeros(1, 3, CV_32F).unwrap().to_mat().unwrap();
-        d.data_typed_mut::<f32>()
-            .unwrap()
-            .copy_from_slice(&[10.0, -1.0, 0.5]);
+        d.data_typed_mut::<f32>().unwrap().copy_from_slice(&[10.0, -1.0, 0.5]);
         let depth = disparity_to_depth(&d, 384.0, 250.0).unwrap();
         assert_eq!(depth.at(0, 0), Some(38.4));
         assert_eq!(depth.at(1, 0), None);

@@ -72,11 +72,7 @@ pub struct Tiling {
 
 impl Tiling {
     pub fn new(cfg: &TilingConfig) -> Result<Self, TilingError> {
-        if cfg.static_cols < 1
-            || cfg.static_rows < 1
-            || cfg.static_cols > 16
-            || cfg.static_rows > 16
-        {
+        if cfg.static_cols < 1 || cfg.static_rows < 1 || cfg.static_cols > 16 || cfg.static_rows > 16 {
             return Err(TilingError::Config {
                 field: "static_cols",
                 detail: "grid must be 1..=16 per side".into(),
@@ -117,13 +113,9 @@ impl Tiling {
         (top.clamp(0, height), bottom.clamp(0, height))
     }
 
-    /// Depth-guided tiles around connected far-field regions.
-    pub fn dynamic_tiles(
-        &self,
-        depth: &DepthMap,
-        calib: &Calibration,
-        far_m: f32,
-    ) -> Result<Vec<Tile>, TilingError> {
+    /// Depth-guided tiles around connected far-field regions, at most `max_tiles` (0 = the
+    /// configured `max_tiles`).
+    pub fn dynamic_tiles(&self, depth: &DepthMap, calib: &Calibration, far_m: f32, max_tiles: usize) -> Result<Vec<Tile>, TilingError> {
         let (w, h) = (depth.width(), depth.height());
         let (top, bottom) = self.road_user_band(calib, far_m, h);
         if bottom - top < 2 {
@@ -156,16 +148,8 @@ impl Tiling {
             )?;
             mask = closed;
         }
-        let (mut labels, mut stats, mut centroids) =
-            (Mat::default(), Mat::default(), Mat::default());
-        let n = imgproc::connected_components_with_stats(
-            &mask,
-            &mut labels,
-            &mut stats,
-            &mut centroids,
-            8,
-            CV_32S,
-        )?;
+        let (mut labels, mut stats, mut centroids) = (Mat::default(), Mat::default(), Mat::default());
+        let n = imgproc::connected_components_with_stats(&mask, &mut labels, &mut stats, &mut centroids, 8, CV_32S)?;
         let mut regions = Vec::new();
         for i in 1..n {
             let area = *stats.at_2d::<i32>(i, imgproc::CC_STAT_AREA)?;
@@ -184,13 +168,7 @@ impl Tiling {
         for r in regions {
             let m = self.cfg.margin_px;
             let grown = Rect::new(r.x - m, r.y - m, r.width + 2 * m, r.height + 2 * m);
-            rects.extend(split_to_fit(
-                grown,
-                self.cfg.min_tile_px,
-                self.cfg.max_tile_px,
-                w,
-                h,
-            ));
+            rects.extend(split_to_fit(grown, self.cfg.min_tile_px, self.cfg.max_tile_px, w, h));
         }
         let rects = merge_overlapping(rects, self.cfg.max_tile_px, w, h);
         let mut tiles: Vec<(f64, Tile)> = rects
@@ -210,7 +188,11 @@ impl Tiling {
             .filter(|(p, _)| *p > 0.0)
             .collect();
         tiles.sort_by(|a, b| b.0.total_cmp(&a.0));
-        tiles.truncate(self.cfg.max_tiles);
+        tiles.truncate(if max_tiles == 0 {
+            self.cfg.max_tiles
+        } else {
+            max_tiles.min(self.cfg.max_tiles)
+        });
         Ok(tiles.into_iter().map(|(_, t)| t).collect())
     }
 }
@@ -341,9 +323,7 @@ mod tests {
 
     #[test]
     fn static_grid_covers_the_frame() {
-        let t = Tiling::new(&TilingConfig::default())
-            .unwrap()
-            .static_tiles(640, 360);
+        let t = Tiling::new(&TilingConfig::default()).unwrap().static_tiles(640, 360);
         assert_eq!(t.len(), 4);
         assert!(t.iter().all(|t| t.width == 320 && t.height == 180));
         let area: i64 = t.iter().map(Tile::area).sum();
@@ -367,17 +347,11 @@ mod tests {
         }
         let depth = DepthMap { metres: m };
         let tiling = Tiling::new(&TilingConfig::default()).unwrap();
-        let tiles = tiling.dynamic_tiles(&depth, &calib(), 40.0).unwrap();
+        let tiles = tiling.dynamic_tiles(&depth, &calib(), 40.0, 0).unwrap();
         assert_eq!(tiles.len(), 1, "{tiles:?}");
         let t = &tiles[0];
-        assert!(
-            t.x <= 800 && t.x + t.width >= 830 && t.y <= 165 && t.y + t.height >= 185,
-            "{t:?}"
-        );
-        assert!(
-            t.width >= 64 && t.width <= 160 && t.height >= 64 && t.height <= 160,
-            "{t:?}"
-        );
+        assert!(t.x <= 800 && t.x + t.width >= 830 && t.y <= 165 && t.y + t.height >= 185, "{t:?}");
+        assert!(t.width >= 64 && t.width <= 160 && t.height >= 64 && t.height <= 160, "{t:?}");
         assert_eq!(t.depth_m, Some(60.0));
     }
 
@@ -395,10 +369,7 @@ mod tests {
             max_tiles: 4,
             ..Default::default()
         };
-        let tiles = Tiling::new(&cfg)
-            .unwrap()
-            .dynamic_tiles(&depth, &calib(), 40.0)
-            .unwrap();
+        let tiles = Tiling::new(&cfg).unwrap().dynamic_tiles(&depth, &calib(), 40.0, 0).unwrap();
         assert_eq!(tiles.len(), 4);
         assert!(tiles.iter().all(|t| t.width <= 160 && t.height <= 160));
     }

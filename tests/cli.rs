@@ -47,12 +47,7 @@ fn fails_with(args: &[&str], env: &[(&str, &str)], needles: &[&str]) {
 #[test]
 fn bad_inputs_exit_nonzero_with_one_line() {
     let d = tmpdir("bad");
-    let (l, r, small, c) = (
-        d.join("l.png"),
-        d.join("r.png"),
-        d.join("small.png"),
-        d.join("calib.txt"),
-    );
+    let (l, r, small, c) = (d.join("l.png"), d.join("r.png"), d.join("small.png"), d.join("calib.txt"));
     png(&l, 640, 200);
     png(&r, 640, 200);
     png(&small, 320, 200);
@@ -62,15 +57,7 @@ fn bad_inputs_exit_nonzero_with_one_line() {
 
     // Missing file.
     fails_with(
-        &[
-            "detect",
-            "--left",
-            "/nonexistent/l.png",
-            "--right",
-            &rs,
-            "--calib",
-            &cs,
-        ],
+        &["detect", "--left", "/nonexistent/l.png", "--right", &rs, "--calib", &cs],
         &[],
         &["left", "/nonexistent/l.png"],
     );
@@ -78,45 +65,17 @@ fn bad_inputs_exit_nonzero_with_one_line() {
     let garbage = d.join("garbage.png");
     std::fs::write(&garbage, b"definitely not a png").unwrap();
     fails_with(
-        &[
-            "detect",
-            "--left",
-            &s(&garbage),
-            "--right",
-            &rs,
-            "--calib",
-            &cs,
-        ],
+        &["detect", "--left", &s(&garbage), "--right", &rs, "--calib", &cs],
         &[],
         &["left", "not a PNG or JPEG"],
     );
     let full = std::fs::read(&l).unwrap();
     let trunc = d.join("trunc.png");
     std::fs::write(&trunc, &full[..full.len() / 3]).unwrap();
-    fails_with(
-        &[
-            "detect",
-            "--left",
-            &ls,
-            "--right",
-            &s(&trunc),
-            "--calib",
-            &cs,
-        ],
-        &[],
-        &["right"],
-    );
+    fails_with(&["detect", "--left", &ls, "--right", &s(&trunc), "--calib", &cs], &[], &["right"]);
     // Left/right size mismatch.
     fails_with(
-        &[
-            "detect",
-            "--left",
-            &ls,
-            "--right",
-            &s(&small),
-            "--calib",
-            &cs,
-        ],
+        &["detect", "--left", &ls, "--right", &s(&small), "--calib", &cs],
         &[],
         &["right", "differs from left"],
     );
@@ -150,19 +109,10 @@ fn bad_inputs_exit_nonzero_with_one_line() {
     );
     // Depth map of the wrong size (a 16-bit PNG).
     let depth = d.join("depth.png");
-    let m =
-        Mat::new_rows_cols_with_default(50, 60, opencv::core::CV_16U, Scalar::all(2560.0)).unwrap();
+    let m = Mat::new_rows_cols_with_default(50, 60, opencv::core::CV_16U, Scalar::all(2560.0)).unwrap();
     assert!(imgcodecs::imwrite(depth.to_str().unwrap(), &m, &Vector::new()).unwrap());
     fails_with(
-        &[
-            "detect",
-            "--left",
-            &ls,
-            "--depth",
-            &s(&depth),
-            "--calib",
-            &cs,
-        ],
+        &["detect", "--left", &ls, "--depth", &s(&depth), "--calib", &cs],
         &[],
         &["depth", "differs from left"],
     );
@@ -187,9 +137,7 @@ fn bad_inputs_exit_nonzero_with_one_line() {
     );
     // Unknown mode and a bad config value.
     fails_with(
-        &[
-            "detect", "--left", &ls, "--right", &rs, "--calib", &cs, "--mode", "magic",
-        ],
+        &["detect", "--left", &ls, "--right", &rs, "--calib", &cs, "--mode", "magic"],
         &[],
         &["unknown mode"],
     );
@@ -201,10 +149,7 @@ fn bad_inputs_exit_nonzero_with_one_line() {
     // Missing ONNX Runtime.
     fails_with(
         &["detect", "--left", &ls, "--right", &rs, "--calib", &cs],
-        &[(
-            "FARSIGHT__RUNTIME__ORT_DYLIB",
-            "/nonexistent/libonnxruntime.so",
-        )],
+        &[("FARSIGHT__RUNTIME__ORT_DYLIB", "/nonexistent/libonnxruntime.so")],
         &["onnx runtime", "not found"],
     );
     std::fs::remove_dir_all(&d).ok();
@@ -230,11 +175,7 @@ fn detect_json_is_the_documented_shape() {
         ])
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["frame"], "000107");
     assert_eq!(v["mode"], "dynamic");

@@ -17,10 +17,7 @@ fn server() -> &'static common::TestServer {
 }
 
 fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
 }
 
 async fn client(url: String) -> PerceptionClient<tonic::transport::Channel> {
@@ -32,13 +29,7 @@ async fn client(url: String) -> PerceptionClient<tonic::transport::Channel> {
 }
 
 /// A tiny HTTP/1.1 client (requests close the connection).
-fn http(
-    addr: std::net::SocketAddr,
-    method: &str,
-    path: &str,
-    content_type: Option<&str>,
-    body: &[u8],
-) -> (u16, String) {
+fn http(addr: std::net::SocketAddr, method: &str, path: &str, content_type: Option<&str>, body: &[u8]) -> (u16, String) {
     let mut s = std::net::TcpStream::connect(addr).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
     let mut head = format!(
@@ -54,15 +45,8 @@ fn http(
     let mut out = Vec::new();
     s.read_to_end(&mut out).unwrap();
     let text = String::from_utf8_lossy(&out).to_string();
-    let code = text
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    let body = text
-        .split_once("\r\n\r\n")
-        .map(|(_, b)| b.to_string())
-        .unwrap_or_default();
+    let code = text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
     (code, body)
 }
 
@@ -83,14 +67,7 @@ fn detect_returns_what_farsight_detect_prints() {
     };
     let kitti = data.join("kitti/object");
     let req = common::kitti_request(&kitti, "000107", "test-cam", "dynamic");
-    let resp = rt().block_on(async {
-        client(server().url())
-            .await
-            .detect(req)
-            .await
-            .unwrap()
-            .into_inner()
-    });
+    let resp = rt().block_on(async { client(server().url()).await.detect(req).await.unwrap().into_inner() });
     let out = Command::new(env!("CARGO_BIN_EXE_farsight"))
         .args([
             "detect",
@@ -116,26 +93,15 @@ fn detect_returns_what_farsight_detect_prints() {
     );
     for (g, c) in resp.detections.iter().zip(cli_dets) {
         let b = g.r#box.unwrap();
-        let cb: Vec<f64> = c["box"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect();
+        let cb: Vec<f64> = c["box"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
         for (x, y) in [b.x1, b.y1, b.x2, b.y2].iter().zip(&cb) {
             assert!((f64::from(*x) - y).abs() < 0.02, "{b:?} vs {cb:?}");
         }
         assert_eq!(g.class_name, c["class"].as_str().unwrap());
         assert!((f64::from(g.score) - c["score"].as_f64().unwrap()).abs() < 1e-3);
-        assert!(
-            (f64::from(g.distance_m.unwrap()) - c["distance_m"].as_f64().unwrap()).abs() < 0.02
-        );
+        assert!((f64::from(g.distance_m.unwrap()) - c["distance_m"].as_f64().unwrap()).abs() < 0.02);
         assert_eq!(
-            if g.branch == pb::Branch::Far as i32 {
-                "far"
-            } else {
-                "near"
-            },
+            if g.branch == pb::Branch::Far as i32 { "far" } else { "near" },
             c["branch"].as_str().unwrap()
         );
     }
@@ -156,11 +122,7 @@ fn detect_stream_answers_every_frame_in_order() {
         .collect();
     let got: Vec<String> = rt().block_on(async {
         let mut c = client(server().url()).await;
-        let mut s = c
-            .detect_stream(tokio_stream::iter(reqs))
-            .await
-            .unwrap()
-            .into_inner();
+        let mut s = c.detect_stream(tokio_stream::iter(reqs)).await.unwrap().into_inner();
         let mut out = Vec::new();
         while let Some(r) = s.message().await.unwrap() {
             out.push(r.frame_id);
@@ -174,17 +136,11 @@ fn detect_stream_answers_every_frame_in_order() {
 fn health_and_reflection_answer() {
     let s = server();
     rt().block_on(async {
-        let ch = tonic::transport::Channel::from_shared(s.url())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
+        let ch = tonic::transport::Channel::from_shared(s.url()).unwrap().connect().await.unwrap();
         let mut h = tonic_health::pb::health_client::HealthClient::new(ch.clone());
         for svc in ["farsight.v1.Perception", ""] {
             let r = h
-                .check(tonic_health::pb::HealthCheckRequest {
-                    service: svc.into(),
-                })
+                .check(tonic_health::pb::HealthCheckRequest { service: svc.into() })
                 .await
                 .unwrap()
                 .into_inner();
@@ -195,9 +151,8 @@ fn health_and_reflection_answer() {
             );
         }
         use tonic_reflection::pb::v1::{
-            server_reflection_client::ServerReflectionClient,
-            server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
-            ServerReflectionRequest,
+            server_reflection_client::ServerReflectionClient, server_reflection_request::MessageRequest,
+            server_reflection_response::MessageResponse, ServerReflectionRequest,
         };
         let mut refl = ServerReflectionClient::new(ch);
         let req = ServerReflectionRequest {
@@ -214,14 +169,8 @@ fn health_and_reflection_answer() {
             panic!("{msg:?}")
         };
         let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
-        assert!(
-            names.contains(&"farsight.v1.Perception".to_string()),
-            "{names:?}"
-        );
-        assert!(
-            names.contains(&"grpc.health.v1.Health".to_string()),
-            "{names:?}"
-        );
+        assert!(names.contains(&"farsight.v1.Perception".to_string()), "{names:?}");
+        assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
     });
     let (code, body) = http(s.http, "GET", "/healthz", None, b"");
     assert_eq!((code, body.trim()), (200, "ok"));
@@ -236,56 +185,27 @@ fn metrics_parse_and_move_with_traffic() {
     let s = server();
     let (code, before) = http(s.http, "GET", "/metrics", None, b"");
     assert_eq!(code, 200);
-    let req = common::kitti_request(
-        &data.join("kitti/object"),
-        "000107",
-        "metrics-cam",
-        "dynamic",
-    );
+    let req = common::kitti_request(&data.join("kitti/object"), "000107", "metrics-cam", "dynamic");
     rt().block_on(async { client(s.url()).await.detect(req).await.unwrap() });
     let (_, after) = http(s.http, "GET", "/metrics", None, b"");
     // Every sample line parses as `name{labels} value`.
-    for l in after
-        .lines()
-        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
-    {
+    for l in after.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()) {
         let (_, v) = l.rsplit_once(' ').unwrap_or_else(|| panic!("bad line {l}"));
-        v.parse::<f64>()
-            .unwrap_or_else(|_| panic!("bad value in {l}"));
+        v.parse::<f64>().unwrap_or_else(|_| panic!("bad value in {l}"));
     }
     let cam = "camera=\"metrics-cam\"";
     assert_eq!(metric(&before, "farsight_frames_total", &[cam]), 0.0);
-    assert_eq!(
-        metric(&after, "farsight_frames_total", &[cam, "mode=\"dynamic\""]),
-        1.0
-    );
+    assert_eq!(metric(&after, "farsight_frames_total", &[cam, "mode=\"dynamic\""]), 1.0);
     assert_eq!(metric(&after, "farsight_sr_activations_total", &[cam]), 1.0);
     assert_eq!(metric(&after, "farsight_sr_activation_ratio", &[cam]), 1.0);
     assert!(
-        metric(
-            &after,
-            "farsight_requests_total",
-            &["rpc=\"Detect\"", "code=\"OK\""]
-        ) > metric(
-            &before,
-            "farsight_requests_total",
-            &["rpc=\"Detect\"", "code=\"OK\""]
-        )
+        metric(&after, "farsight_requests_total", &["rpc=\"Detect\"", "code=\"OK\""])
+            > metric(&before, "farsight_requests_total", &["rpc=\"Detect\"", "code=\"OK\""])
     );
     assert!(metric(&after, "farsight_frame_duration_seconds_count", &[]) >= 1.0);
-    assert!(
-        metric(
-            &after,
-            "farsight_stage_duration_seconds_count",
-            &["stage=\"sr\""]
-        ) >= 1.0
-    );
+    assert!(metric(&after, "farsight_stage_duration_seconds_count", &["stage=\"sr\""]) >= 1.0);
     assert!(metric(&after, "farsight_detections_total", &["branch=\"far\""]) >= 1.0);
-    for name in [
-        "farsight_sr_tiles_count",
-        "farsight_inflight_requests",
-        "farsight_queue_depth",
-    ] {
+    for name in ["farsight_sr_tiles_count", "farsight_inflight_requests", "farsight_queue_depth"] {
         assert!(after.contains(name), "{name} missing");
     }
 }
@@ -348,12 +268,7 @@ fn each_invalid_field_gets_invalid_argument() {
         data: Some(pb::image::Data::Encoded(png_bytes(32, 48))),
     });
     cases.push(("right", r));
-    for (field, v) in [
-        ("fx", 0.0),
-        ("fy", -1.0),
-        ("baseline_m", f64::NAN),
-        ("fx", f64::INFINITY),
-    ] {
+    for (field, v) in [("fx", 0.0), ("fy", -1.0), ("baseline_m", f64::NAN), ("fx", f64::INFINITY)] {
         let mut r = valid_request();
         let c = r.calibration.as_mut().unwrap();
         match field {
@@ -416,60 +331,33 @@ fn each_invalid_field_gets_invalid_argument() {
         for (field, req) in cases {
             let err = c.detect(req).await.expect_err(field);
             assert_eq!(err.code(), Code::InvalidArgument, "{field}: {err:?}");
-            assert!(
-                err.message().contains(field),
-                "{field}: message {:?}",
-                err.message()
-            );
+            assert!(err.message().contains(field), "{field}: message {:?}", err.message());
         }
     });
 }
 
 #[test]
 fn http_detect_answers_the_cli_json_and_rejects_bad_forms() {
-    let Some(data) =
-        common::require_shared("http_detect_answers_the_cli_json_and_rejects_bad_forms")
-    else {
+    let Some(data) = common::require_shared("http_detect_answers_the_cli_json_and_rejects_bad_forms") else {
         return;
     };
     let s = server();
     let dir = data.join("kitti/object");
-    let c = farsight::kitti::KittiDir::new(&dir)
-        .calib("000107")
-        .unwrap()
-        .calibration();
+    let c = farsight::kitti::KittiDir::new(&dir).calib("000107").unwrap().calibration();
     let boundary = "farsightboundary42";
     let mut body = Vec::new();
     let mut part = |name: &str, file: bool, data: &[u8]| {
-        body.extend_from_slice(
-            format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"").as_bytes(),
-        );
+        body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"").as_bytes());
         if file {
-            body.extend_from_slice(
-                format!("; filename=\"{name}.png\"\r\nContent-Type: image/png").as_bytes(),
-            );
+            body.extend_from_slice(format!("; filename=\"{name}.png\"\r\nContent-Type: image/png").as_bytes());
         }
         body.extend_from_slice(b"\r\n\r\n");
         body.extend_from_slice(data);
         body.extend_from_slice(b"\r\n");
     };
-    part(
-        "left",
-        true,
-        &std::fs::read(dir.join("image_2/000107.png")).unwrap(),
-    );
-    part(
-        "right",
-        true,
-        &std::fs::read(dir.join("image_3/000107.png")).unwrap(),
-    );
-    for (k, v) in [
-        ("fx", c.fx),
-        ("fy", c.fy),
-        ("cx", c.cx),
-        ("cy", c.cy),
-        ("baseline_m", c.baseline_m),
-    ] {
+    part("left", true, &std::fs::read(dir.join("image_2/000107.png")).unwrap());
+    part("right", true, &std::fs::read(dir.join("image_3/000107.png")).unwrap());
+    for (k, v) in [("fx", c.fx), ("fy", c.fy), ("cx", c.cx), ("cy", c.cy), ("baseline_m", c.baseline_m)] {
         part(k, false, v.to_string().as_bytes());
     }
     part("mode", false, b"dynamic");
@@ -485,23 +373,12 @@ fn http_detect_answers_the_cli_json_and_rejects_bad_forms() {
     assert!(v["timings_ms"]["total"].is_number());
 
     // Missing parts, wrong content type.
-    let only_left = format!("--{boundary}\r\nContent-Disposition: form-data; name=\"left\"; filename=\"l.png\"\r\n\r\nxx\r\n--{boundary}--\r\n");
-    let (code, text) = http(
-        s.http,
-        "POST",
-        "/v1/detect",
-        Some(&ct),
-        only_left.as_bytes(),
-    );
+    let only_left =
+        format!("--{boundary}\r\nContent-Disposition: form-data; name=\"left\"; filename=\"l.png\"\r\n\r\nxx\r\n--{boundary}--\r\n");
+    let (code, text) = http(s.http, "POST", "/v1/detect", Some(&ct), only_left.as_bytes());
     assert_eq!(code, 400, "{text}");
     assert!(text.contains("right/depth"), "{text}");
-    let (code, text) = http(
-        s.http,
-        "POST",
-        "/v1/detect",
-        Some("application/json"),
-        b"{}",
-    );
+    let (code, text) = http(s.http, "POST", "/v1/detect", Some("application/json"), b"{}");
     assert_eq!(code, 400, "{text}");
     assert!(text.contains("multipart"), "{text}");
 }
@@ -517,8 +394,7 @@ fn small_server() -> common::TestServer {
 
 #[test]
 fn oversized_messages_full_queues_and_expired_deadlines() {
-    let Some(data) = common::require_shared("oversized_messages_full_queues_and_expired_deadlines")
-    else {
+    let Some(data) = common::require_shared("oversized_messages_full_queues_and_expired_deadlines") else {
         return;
     };
     let s = small_server();
@@ -535,14 +411,8 @@ fn oversized_messages_full_queues_and_expired_deadlines() {
 
         // Expired deadline: 300 ms for a dynamic-mode frame (about 800 ms of work). The header is set by hand so that the
         // server's answer is seen (a tonic client's own timer reports CANCELLED locally).
-        let mut req = tonic::Request::new(common::kitti_request(
-            &kitti,
-            "000107",
-            "deadline-cam",
-            "dynamic",
-        ));
-        req.metadata_mut()
-            .insert("grpc-timeout", "300m".parse().unwrap());
+        let mut req = tonic::Request::new(common::kitti_request(&kitti, "000107", "deadline-cam", "dynamic"));
+        req.metadata_mut().insert("grpc-timeout", "300m".parse().unwrap());
         let err = c.detect(req).await.unwrap_err();
         assert_eq!(err.code(), Code::DeadlineExceeded, "{err:?}");
 
@@ -560,10 +430,7 @@ fn oversized_messages_full_queues_and_expired_deadlines() {
             .filter(|r| matches!(r, Err(e) if e.code() == Code::ResourceExhausted))
             .count();
         let ok = results.iter().filter(|r| r.is_ok()).count();
-        assert!(
-            exhausted >= 1 && ok >= 1,
-            "ok {ok}, exhausted {exhausted}: {results:?}"
-        );
+        assert!(exhausted >= 1 && ok >= 1, "ok {ok}, exhausted {exhausted}: {results:?}");
         assert_eq!(ok + exhausted, 6, "{results:?}");
     });
 }
@@ -581,6 +448,8 @@ fn sigterm_during_a_stream_finishes_cleanly() {
             "127.0.0.1:0",
             "--http-addr",
             "127.0.0.1:0",
+            "--db",
+            common::temp_db().to_str().unwrap(),
         ])
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
@@ -604,25 +473,17 @@ fn sigterm_during_a_stream_finishes_cleanly() {
             .await
             .unwrap()
             .into_inner();
-        tx.send(common::kitti_request(
-            &kitti, "000107", "term-cam", "dynamic",
-        ))
-        .await
-        .unwrap();
+        tx.send(common::kitti_request(&kitti, "000107", "term-cam", "dynamic"))
+            .await
+            .unwrap();
         let first = s.message().await.unwrap().unwrap();
         assert_eq!(first.frame_id, "000107");
         // SIGTERM while the stream is open and a second frame is in flight.
-        tx.send(common::kitti_request(
-            &kitti, "000003", "term-cam", "dynamic",
-        ))
-        .await
-        .unwrap();
+        tx.send(common::kitti_request(&kitti, "000003", "term-cam", "dynamic"))
+            .await
+            .unwrap();
         tokio::time::sleep(Duration::from_millis(50)).await;
-        assert!(Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap()
-            .success());
+        assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
         let mut answered = vec![first.frame_id];
         let end = loop {
             match s.message().await {
@@ -635,20 +496,14 @@ fn sigterm_during_a_stream_finishes_cleanly() {
         (answered, end)
     });
     // The in-flight frame is answered or the stream ends with UNAVAILABLE — never a broken response.
-    assert!(
-        answered.len() <= 2 && answered[0] == "000107",
-        "{answered:?}"
-    );
+    assert!(answered.len() <= 2 && answered[0] == "000107", "{answered:?}");
     assert!(matches!(end, Code::Ok | Code::Unavailable), "{end:?}");
     let start = std::time::Instant::now();
     let status = loop {
         if let Some(st) = child.try_wait().unwrap() {
             break st;
         }
-        assert!(
-            start.elapsed() < Duration::from_secs(30),
-            "server did not exit after SIGTERM"
-        );
+        assert!(start.elapsed() < Duration::from_secs(30), "server did not exit after SIGTERM");
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "exit {status:?}");

@@ -9,9 +9,7 @@ use farsight::pipeline::Mode;
 
 #[test]
 fn dynamic_finds_more_far_objects_than_baseline_on_000107() {
-    let Some(data) =
-        common::require_shared("dynamic_finds_more_far_objects_than_baseline_on_000107")
-    else {
+    let Some(data) = common::require_shared("dynamic_finds_more_far_objects_than_baseline_on_000107") else {
         return;
     };
     let dir = KittiDir::new(data.join("kitti/object"));
@@ -29,21 +27,13 @@ fn dynamic_finds_more_far_objects_than_baseline_on_000107() {
         "000107 true detections by bin: baseline {:?} (fp {}), dynamic {:?} (fp {})",
         cb.tp, cb.fp, cd.tp, cd.fp
     );
-    assert!(
-        cd.tp_from(30.0) > cb.tp_from(30.0),
-        "dynamic {:?} vs baseline {:?}",
-        cd.tp,
-        cb.tp
-    );
+    assert!(cd.tp_from(30.0) > cb.tp_from(30.0), "dynamic {:?} vs baseline {:?}", cd.tp, cb.tp);
 
     // Dynamic tiles are far-field crops within the configured size bounds, SR'd x4.
     assert!(!dynamic.tiles.is_empty() && dynamic.tiles.len() <= 6);
     for t in &dynamic.tiles {
         assert_eq!(t.scale, 4);
-        assert!(
-            t.width >= 64 && t.width <= 160 && t.height >= 64 && t.height <= 160,
-            "{t:?}"
-        );
+        assert!(t.width >= 64 && t.width <= 160 && t.height >= 64 && t.height <= 160, "{t:?}");
         assert!(t.depth_m.is_some_and(|d| d > 40.0), "{t:?}");
     }
     // Every detection has a distance here (stereo depth everywhere but the left border), the far
@@ -72,10 +62,7 @@ fn distances_agree_with_labels_for_matched_cars() {
         let frame = dir.frame(id, 4096).unwrap();
         let labels = dir.labels(id).unwrap();
         let r = p.run(&frame, Mode::Baseline).unwrap();
-        for l in labels
-            .iter()
-            .filter(|l| l.class == "Car" && l.truncated < 0.5)
-        {
+        for l in labels.iter().filter(|l| l.class == "Car" && l.truncated < 0.5) {
             let best = r
                 .detections
                 .iter()
@@ -89,10 +76,7 @@ fn distances_agree_with_labels_for_matched_cars() {
     }
     errs.sort_by(f32::total_cmp);
     let median = errs[errs.len() / 2];
-    eprintln!(
-        "relative distance error of matched cars: median {median:.3} over {}",
-        errs.len()
-    );
+    eprintln!("relative distance error of matched cars: median {median:.3} over {}", errs.len());
     assert!(errs.len() >= 8 && median < 0.15, "{errs:?}");
 }
 

@@ -62,8 +62,7 @@ fn bad3(stereo: &Stereo, left: &std::path::Path, right: &std::path::Path, gt: &M
     let out = stereo.run(&l, &r, &calib).unwrap();
     let (bad, valid) = bad_pixel_rate(&out.disparity, gt, 3.0).unwrap();
     assert!(valid > 10_000);
-    let (filled, _) =
-        bad_pixel_rate(&fill_invalid_kitti(&out.disparity).unwrap(), gt, 3.0).unwrap();
+    let (filled, _) = bad_pixel_rate(&fill_invalid_kitti(&out.disparity).unwrap(), gt, 3.0).unwrap();
     (bad, filled)
 }
 
@@ -104,6 +103,10 @@ fn sgbm_on_middlebury_motorcycle_is_within_bound() {
     let gt = read_pfm(&dir.join("disp0GT.pfm"));
     let stereo = Stereo::new(&StereoConfig::default()).unwrap();
     let (bad, filled) = bad3(&stereo, &dir.join("im0.png"), &dir.join("im1.png"), &gt);
-    eprintln!("Middlebury Motorcycle (quarter): {:.1} % of ground-truth pixels off by > 3 px ({:.1} % filled)", bad * 100.0, filled * 100.0);
+    eprintln!(
+        "Middlebury Motorcycle (quarter): {:.1} % of ground-truth pixels off by > 3 px ({:.1} % filled)",
+        bad * 100.0,
+        filled * 100.0
+    );
     assert!(bad <= 0.30, "bad-3 share {bad}");
 }

@@ -11,11 +11,9 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::frame::{Branch, Calibration};
 use crate::image_io::PixelFormat;
+use crate::learner::CameraLearner;
 use crate::proto::v1 as pb;
-use crate::service::{
-    parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, ServeError,
-    Service,
-};
+use crate::service::{parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, ServeError, Service};
 
 /// Maps a service error to a gRPC status.
 pub fn status(e: ServeError) -> Status {
@@ -24,6 +22,7 @@ pub fn status(e: ServeError) -> Status {
         ServeError::Overloaded(_) => Status::resource_exhausted(e.to_string()),
         ServeError::Deadline => Status::deadline_exceeded(e.to_string()),
         ServeError::Unavailable(m) => Status::unavailable(m),
+        ServeError::NotFound(m) => Status::not_found(m),
         ServeError::Internal(m) => Status::internal(m),
     }
 }
@@ -31,11 +30,7 @@ pub fn status(e: ServeError) -> Status {
 fn image(field: &str, img: Option<pb::Image>) -> Result<Option<ImageInput>, ServeError> {
     let Some(img) = img else { return Ok(None) };
     Ok(Some(match img.data {
-        None => {
-            return Err(ServeError::Invalid(format!(
-                "{field}: image has neither encoded nor raw data"
-            )))
-        }
+        None => return Err(ServeError::Invalid(format!("{field}: image has neither encoded nor raw data"))),
         Some(pb::image::Data::Encoded(b)) => ImageInput::Encoded(b),
         Some(pb::image::Data::Raw(r)) => {
             let format = match pb::PixelFormat::try_from(r.format) {
@@ -61,11 +56,7 @@ pub fn input_from_proto(req: pb::DetectRequest) -> Result<DetectInput, ServeErro
     let depth = match req.depth {
         None => None,
         Some(d) => Some(match d.data {
-            None => {
-                return Err(ServeError::Invalid(
-                    "depth: neither png_u16 nor raw_f32 data".into(),
-                ))
-            }
+            None => return Err(ServeError::Invalid("depth: neither png_u16 nor raw_f32 data".into())),
             Some(pb::depth::Data::PngU16(b)) => DepthInput::PngU16(b),
             Some(pb::depth::Data::RawF32(r)) => DepthInput::RawF32 {
                 width: r.width,
@@ -145,7 +136,36 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
         depth_png: out.depth_png.unwrap_or_default(),
         mode: r.mode.as_str().to_string(),
         camera_id: out.camera_id,
-        decision: None,
+        decision: r.decision.as_ref().map(|d| pb::Decision {
+            score: d.score,
+            curvature: d.curvature,
+            density: d.density,
+            visibility: d.visibility,
+            stability: d.stability,
+            threshold: d.threshold,
+            far_share: d.far_share,
+            sr_on: d.sr_on,
+            reason: d.reason.clone(),
+            phase: d.phase.clone(),
+            far_distance_m: d.far_distance_m,
+        }),
+    }
+}
+
+/// A learner's state as the response message.
+pub fn learner_state(l: &CameraLearner) -> pb::LearnerState {
+    pb::LearnerState {
+        camera_id: l.camera_id.clone(),
+        phase: l.phase.as_str().to_string(),
+        threshold: l.threshold,
+        frames_seen: l.frames_seen,
+        activation_ratio: l.activation_ratio(),
+        far_distance_m: f64::from(l.far_m),
+        curvature_threshold: l.curvature_threshold,
+        density_threshold: l.density_threshold,
+        visibility_threshold: l.visibility_threshold,
+        max_tiles: l.max_tiles as u32,
+        updates: l.updates,
     }
 }
 
@@ -180,33 +200,21 @@ impl GrpcApi {
     }
 }
 
-type DetectStreamOut =
-    Pin<Box<dyn Stream<Item = Result<pb::DetectResponse, Status>> + Send + 'static>>;
+type DetectStreamOut = Pin<Box<dyn Stream<Item = Result<pb::DetectResponse, Status>> + Send + 'static>>;
 
 #[tonic::async_trait]
 impl pb::perception_server::Perception for GrpcApi {
-    async fn detect(
-        &self,
-        request: Request<pb::DetectRequest>,
-    ) -> Result<Response<pb::DetectResponse>, Status> {
+    async fn detect(&self, request: Request<pb::DetectRequest>) -> Result<Response<pb::DetectResponse>, Status> {
         let deadline = request
             .metadata()
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
             .and_then(parse_grpc_timeout)
             // Finish a little before tonic's own timer, which would answer CANCELLED.
-            .map(|d| {
-                Instant::now()
-                    + d.mul_f64(0.9)
-                        .saturating_sub(std::time::Duration::from_millis(5))
-            });
+            .map(|d| Instant::now() + d.mul_f64(0.9).saturating_sub(std::time::Duration::from_millis(5)));
         let run = async {
             let input = input_from_proto(request.into_inner()).map_err(status)?;
-            let out = self
-                .service
-                .detect(input, Admission::TryNow, deadline)
-                .await
-                .map_err(status)?;
+            let out = self.service.detect(input, Admission::TryNow, deadline).await.map_err(status)?;
             Ok(Response::new(response(out)))
         };
         let r = run.await;
@@ -216,10 +224,7 @@ impl pb::perception_server::Perception for GrpcApi {
 
     type DetectStreamStream = DetectStreamOut;
 
-    async fn detect_stream(
-        &self,
-        request: Request<Streaming<pb::DetectRequest>>,
-    ) -> Result<Response<Self::DetectStreamStream>, Status> {
+    async fn detect_stream(&self, request: Request<Streaming<pb::DetectRequest>>) -> Result<Response<Self::DetectStreamStream>, Status> {
         let mut inbound = request.into_inner();
         // Capacity 1: the next request is read only once the previous response was taken.
         let (tx, rx) = mpsc::channel::<Result<pb::DetectResponse, Status>>(1);
@@ -239,9 +244,7 @@ impl pb::perception_server::Perception for GrpcApi {
                         return;
                     }
                     Err(s) => {
-                        let s = if s.code() == tonic::Code::OutOfRange
-                            && s.message().contains("message length too large")
-                        {
+                        let s = if s.code() == tonic::Code::OutOfRange && s.message().contains("message length too large") {
                             Status::resource_exhausted(s.message().to_string())
                         } else {
                             s
@@ -252,12 +255,7 @@ impl pb::perception_server::Perception for GrpcApi {
                     }
                 };
                 let r = match input_from_proto(msg) {
-                    Ok(input) => api
-                        .service
-                        .detect(input, Admission::Wait, None)
-                        .await
-                        .map(response)
-                        .map_err(status),
+                    Ok(input) => api.service.detect(input, Admission::Wait, None).await.map(response).map_err(status),
                     Err(e) => Err(status(e)),
                 };
                 let failed = r.is_err();
@@ -272,24 +270,24 @@ impl pb::perception_server::Perception for GrpcApi {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
-    async fn get_learner_state(
-        &self,
-        _request: Request<pb::LearnerStateRequest>,
-    ) -> Result<Response<pb::LearnerState>, Status> {
-        let r = Err(Status::unimplemented(
-            "the adaptive learner is not built yet",
-        ));
+    async fn get_learner_state(&self, request: Request<pb::LearnerStateRequest>) -> Result<Response<pb::LearnerState>, Status> {
+        let camera = request.into_inner().camera_id;
+        let r = self
+            .service
+            .learner_state(&camera)
+            .map(|l| Response::new(learner_state(&l)))
+            .map_err(status);
         self.record("GetLearnerState", &r);
         r
     }
 
-    async fn reset_learner(
-        &self,
-        _request: Request<pb::ResetLearnerRequest>,
-    ) -> Result<Response<pb::LearnerState>, Status> {
-        let r = Err(Status::unimplemented(
-            "the adaptive learner is not built yet",
-        ));
+    async fn reset_learner(&self, request: Request<pb::ResetLearnerRequest>) -> Result<Response<pb::LearnerState>, Status> {
+        let camera = request.into_inner().camera_id;
+        let r = self
+            .service
+            .reset_learner(&camera)
+            .map(|l| Response::new(learner_state(&l)))
+            .map_err(status);
         self.record("ResetLearner", &r);
         r
     }

@@ -22,6 +22,7 @@ impl From<ServeError> for ApiError {
             ServeError::Overloaded(_) => StatusCode::TOO_MANY_REQUESTS,
             ServeError::Deadline => StatusCode::GATEWAY_TIMEOUT,
             ServeError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ServeError::NotFound(_) => StatusCode::NOT_FOUND,
             ServeError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
         ApiError(code, e.to_string())
@@ -42,6 +43,7 @@ pub fn router(service: Arc<Service>) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/v1/detect", post(detect))
+        .route("/v1/learner/{camera_id}", get(learner))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(service)
 }
@@ -54,12 +56,28 @@ async fn readyz(State(s): State<Arc<Service>>) -> Response {
     }
 }
 
+async fn learner(State(s): State<Arc<Service>>, axum::extract::Path(camera): axum::extract::Path<String>) -> Response {
+    match s.learner_state(&camera) {
+        Ok(l) => Json(serde_json::json!({
+            "camera_id": l.camera_id,
+            "phase": l.phase.as_str(),
+            "threshold": l.threshold,
+            "frames_seen": l.frames_seen,
+            "activation_ratio": l.activation_ratio(),
+            "far_distance_m": l.far_m,
+            "curvature_threshold": l.curvature_threshold,
+            "density_threshold": l.density_threshold,
+            "visibility_threshold": l.visibility_threshold,
+            "max_tiles": l.max_tiles,
+            "updates": l.updates,
+        }))
+        .into_response(),
+        Err(e) => ApiError::from(e).into_response(),
+    }
+}
+
 async fn metrics(State(s): State<Arc<Service>>) -> Response {
-    (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
-        s.metrics().render(),
-    )
-        .into_response()
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s.metrics().render()).into_response()
 }
 
 fn bad(m: impl Into<String>) -> ApiError {
@@ -72,10 +90,7 @@ fn number(name: &str, text: &str) -> Result<f64, ApiError> {
         .map_err(|_| bad(format!("calibration.{name}: {text:?} is not a number")))
 }
 
-async fn detect(
-    State(s): State<Arc<Service>>,
-    multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>,
-) -> Response {
+async fn detect(State(s): State<Arc<Service>>, multipart: Result<Multipart, axum::extract::multipart::MultipartRejection>) -> Response {
     let r = detect_inner(&s, multipart).await;
     let code = match &r {
         Ok(_) => "200".to_string(),

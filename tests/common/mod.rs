@@ -25,19 +25,27 @@ pub fn require_shared(test: &str) -> Option<PathBuf> {
     d
 }
 
-/// The default configuration (embedded default, no environment overrides).
+/// The default configuration (embedded default, no environment overrides), with the learner
+/// database in a fresh temporary file so tests never share state.
 pub fn config() -> Config {
-    Config::load_with_env(None, Vec::new()).expect("embedded default config")
+    let mut cfg = Config::load_with_env(None, Vec::new()).expect("embedded default config");
+    cfg.learner.db = temp_db().display().to_string();
+    cfg
+}
+
+/// A fresh path for a learner database.
+pub fn temp_db() -> PathBuf {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    static N: AtomicUsize = AtomicUsize::new(0);
+    let dir = std::env::temp_dir().join(format!("farsight-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(format!("learner-{}.db", N.fetch_add(1, Ordering::SeqCst)))
 }
 
 /// One pipeline with the default models; the set-up script must have installed them.
 pub fn pipeline() -> &'static Pipeline {
     static P: OnceLock<Pipeline> = OnceLock::new();
-    P.get_or_init(|| {
-        Pipeline::new(&config()).unwrap_or_else(|e| {
-            panic!("default models missing or broken — run deploy/setup.sh: {e}")
-        })
-    })
+    P.get_or_init(|| Pipeline::new(&config()).unwrap_or_else(|e| panic!("default models missing or broken — run deploy/setup.sh: {e}")))
 }
 
 /// A file in the set-up cache (`assets/bus.jpg`, `models/yolov8-fall.onnx`).
@@ -73,6 +81,7 @@ impl TestServer {
                     cfg,
                     grpc,
                     http,
+                    farsight::server::RunOptions::default(),
                     async {
                         let _ = stop_rx.await;
                     },
@@ -115,12 +124,7 @@ impl Drop for TestServer {
 }
 
 /// A `DetectRequest` for a KITTI frame (stereo when image_3 exists, else RGB-D from Velodyne).
-pub fn kitti_request(
-    dir: &std::path::Path,
-    id: &str,
-    camera: &str,
-    mode: &str,
-) -> farsight::proto::v1::DetectRequest {
+pub fn kitti_request(dir: &std::path::Path, id: &str, camera: &str, mode: &str) -> farsight::proto::v1::DetectRequest {
     use farsight::proto::v1 as pb;
     let k = farsight::kitti::KittiDir::new(dir);
     let c = k.calib(id).unwrap().calibration();
@@ -142,9 +146,7 @@ pub fn kitti_request(
         (
             None,
             Some(pb::Depth {
-                data: Some(pb::depth::Data::PngU16(
-                    farsight::image_io::encode_depth_png(depth).unwrap(),
-                )),
+                data: Some(pb::depth::Data::PngU16(farsight::image_io::encode_depth_png(depth).unwrap())),
             }),
         )
     };

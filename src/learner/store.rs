@@ -1,0 +1,246 @@
+//! Every SQL statement of the learner: SQLite through sqlx, WAL mode, `synchronous = FULL`, one
+//! transaction per write. Migrations in `migrations/` are embedded and run on open.
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::Row;
+
+use super::{CameraLearner, Phase, UpdateRecord};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("learner database {path}: {detail}")]
+    Open { path: String, detail: String },
+    #[error("learner database {path}: {detail} (start with --reset-learner to move it aside and begin anew)")]
+    Corrupt { path: String, detail: String },
+    #[error("learner database {path}: {detail}")]
+    Query { path: String, detail: String },
+}
+
+/// The learner database.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: SqlitePool,
+    path: PathBuf,
+}
+
+/// The default database path: `${XDG_STATE_HOME:-~/.local/state}/farsight/learner.db`.
+pub fn default_path() -> PathBuf {
+    let base = std::env::var_os("XDG_STATE_HOME")
+        .filter(|p| !p.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".local/state")))
+        .unwrap_or_else(|| PathBuf::from("."));
+    base.join("farsight").join("learner.db")
+}
+
+impl Store {
+    /// Opens (or creates) the database and runs the migrations. A file that is not a sound
+    /// SQLite database is an error naming it, unless `reset`, which moves it aside first.
+    pub async fn open(path: &Path, reset: bool) -> Result<Store, StoreError> {
+        let name = path.display().to_string();
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| StoreError::Open {
+                path: name.clone(),
+                detail: format!("cannot create {}: {e}", dir.display()),
+            })?;
+        }
+        match Self::open_checked(path).await {
+            Ok(s) => Ok(s),
+            Err(StoreError::Corrupt { detail, .. }) if reset => {
+                let aside = path.with_extension(format!("corrupt-{}", std::process::id()));
+                tracing::warn!(db = %name, moved_to = %aside.display(), %detail, "learner database unusable; starting anew");
+                for suffix in ["", "-wal", "-shm"] {
+                    let p = PathBuf::from(format!("{}{suffix}", path.display()));
+                    if p.exists() {
+                        let to = PathBuf::from(format!("{}{suffix}", aside.display()));
+                        std::fs::rename(&p, &to).map_err(|e| StoreError::Open {
+                            path: name.clone(),
+                            detail: format!("cannot move aside: {e}"),
+                        })?;
+                    }
+                }
+                Self::open_checked(path).await
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    async fn open_checked(path: &Path) -> Result<Store, StoreError> {
+        let name = path.display().to_string();
+        let opts = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))
+            .map_err(|e| StoreError::Open {
+                path: name.clone(),
+                detail: e.to_string(),
+            })?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Full)
+            .busy_timeout(Duration::from_secs(2));
+        let corrupt = |e: sqlx::Error| {
+            let s = e.to_string();
+            if s.contains("not a database") || s.contains("malformed") || s.contains("corrupt") {
+                StoreError::Corrupt {
+                    path: name.clone(),
+                    detail: s,
+                }
+            } else {
+                StoreError::Open {
+                    path: name.clone(),
+                    detail: s,
+                }
+            }
+        };
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .acquire_timeout(Duration::from_secs(5))
+            .connect_with(opts)
+            .await
+            .map_err(corrupt)?;
+        let check: String = sqlx::query_scalar("PRAGMA quick_check").fetch_one(&pool).await.map_err(corrupt)?;
+        if check != "ok" {
+            return Err(StoreError::Corrupt {
+                path: name,
+                detail: format!("integrity check: {check}"),
+            });
+        }
+        sqlx::migrate!("./migrations").run(&pool).await.map_err(|e| corrupt(e.into()))?;
+        Ok(Store {
+            pool,
+            path: path.to_path_buf(),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn err(&self, e: sqlx::Error) -> StoreError {
+        StoreError::Query {
+            path: self.path.display().to_string(),
+            detail: e.to_string(),
+        }
+    }
+
+    /// Every camera's last committed state.
+    pub async fn load_all(&self) -> Result<Vec<CameraLearner>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT camera_id, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, updates, converged_streak, window_json FROM learner_state ORDER BY camera_id",
+        )
+        .fetch_all(&self.pool)
+        .await
+        .map_err(|e| self.err(e))?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in rows {
+            let camera_id: String = r.get(0);
+            let phase: String = r.get(1);
+            let window_json: String = r.get(11);
+            let bad = |d: String| StoreError::Corrupt {
+                path: self.path.display().to_string(),
+                detail: format!("camera {camera_id:?}: {d}"),
+            };
+            let phase = Phase::parse(&phase).ok_or_else(|| bad(format!("unknown phase {phase:?}")))?;
+            let window = serde_json::from_str(&window_json).map_err(|e| bad(format!("window: {e}")))?;
+            out.push(CameraLearner {
+                camera_id: camera_id.clone(),
+                phase,
+                threshold: r.get(2),
+                curvature_threshold: r.get(3),
+                density_threshold: r.get(4),
+                visibility_threshold: r.get(5),
+                far_m: r.get::<f64, _>(6) as f32,
+                max_tiles: r.get::<i64, _>(7).max(1) as usize,
+                frames_seen: r.get::<i64, _>(8).max(0) as u64,
+                updates: r.get::<i64, _>(9).max(0) as u64,
+                converged_streak: r.get::<i64, _>(10).max(0) as u32,
+                window,
+            });
+        }
+        Ok(out)
+    }
+
+    /// Writes states and history in one transaction.
+    pub async fn save(&self, states: &[CameraLearner], history: &[UpdateRecord]) -> Result<(), StoreError> {
+        if states.is_empty() && history.is_empty() {
+            return Ok(());
+        }
+        let mut tx = self.pool.begin().await.map_err(|e| self.err(e))?;
+        for s in states {
+            let window = serde_json::to_string(&s.window).map_err(|e| StoreError::Query {
+                path: self.path.display().to_string(),
+                detail: e.to_string(),
+            })?;
+            sqlx::query(
+                "INSERT INTO learner_state (camera_id, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, updates, converged_streak, window_json, activation_ratio, updated_at)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))
+                 ON CONFLICT (camera_id) DO UPDATE SET phase = excluded.phase, threshold = excluded.threshold,
+                   curvature_threshold = excluded.curvature_threshold, density_threshold = excluded.density_threshold,
+                   visibility_threshold = excluded.visibility_threshold, far_distance_m = excluded.far_distance_m,
+                   max_tiles = excluded.max_tiles, frames_seen = excluded.frames_seen, updates = excluded.updates,
+                   converged_streak = excluded.converged_streak, window_json = excluded.window_json,
+                   activation_ratio = excluded.activation_ratio, updated_at = excluded.updated_at",
+            )
+            .bind(&s.camera_id)
+            .bind(s.phase.as_str())
+            .bind(s.threshold)
+            .bind(s.curvature_threshold)
+            .bind(s.density_threshold)
+            .bind(s.visibility_threshold)
+            .bind(f64::from(s.far_m))
+            .bind(s.max_tiles as i64)
+            .bind(s.frames_seen as i64)
+            .bind(s.updates as i64)
+            .bind(i64::from(s.converged_streak))
+            .bind(window)
+            .bind(s.activation_ratio())
+            .execute(&mut *tx)
+            .await
+            .map_err(|e| self.err(e))?;
+        }
+        for h in history {
+            sqlx::query(
+                "INSERT INTO learner_history (camera_id, at, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, activation_ratio, reason)
+                 VALUES (?1, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
+            )
+            .bind(&h.camera_id)
+            .bind(h.phase.as_str())
+            .bind(h.threshold)
+            .bind(h.curvature_threshold)
+            .bind(h.density_threshold)
+            .bind(h.visibility_threshold)
+            .bind(f64::from(h.far_m))
+            .bind(h.max_tiles as i64)
+            .bind(h.frames_seen as i64)
+            .bind(h.activation_ratio)
+            .bind(&h.reason)
+            .execute(&mut *tx)
+            .await
+            .map_err(|e| self.err(e))?;
+        }
+        tx.commit().await.map_err(|e| self.err(e))
+    }
+
+    /// Number of history rows (for tests and status).
+    pub async fn history_len(&self, camera: &str) -> Result<i64, StoreError> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM learner_history WHERE camera_id = ?1")
+            .bind(camera)
+            .fetch_one(&self.pool)
+            .await
+            .map_err(|e| self.err(e))
+    }
+
+    /// `PRAGMA integrity_check` result.
+    pub async fn integrity_check(&self) -> Result<String, StoreError> {
+        sqlx::query_scalar("PRAGMA integrity_check")
+            .fetch_one(&self.pool)
+            .await
+            .map_err(|e| self.err(e))
+    }
+
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}
