@@ -36,6 +36,21 @@ enum Cmd {
     Serve(ServeArgs),
     /// Call a running sidecar's Detect over gRPC and print the same JSON as `detect`.
     Client(ClientArgs),
+    /// Diagnostics: hammer the learner database with synthetic frames, one transaction per frame,
+    /// printing `committed <camera> <frames_seen> <threshold>` after each commit (crash tests).
+    #[command(hide = true)]
+    SoakLearner(SoakArgs),
+}
+
+#[derive(Args)]
+struct SoakArgs {
+    #[arg(long)]
+    db: PathBuf,
+    /// Frames to write (0 = until killed).
+    #[arg(long, default_value_t = 0)]
+    frames: u64,
+    #[arg(long, default_value = "soak")]
+    camera_id: String,
 }
 
 #[derive(Args)]
@@ -442,6 +457,47 @@ fn client_inputs(a: &InputArgs, max_dim: u32) -> Result<ClientInputs> {
     ))
 }
 
+fn soak_cmd(cfg: &Config, a: &SoakArgs) -> Result<()> {
+    use farsight::learner::{store::Store, Learners, Observation};
+    use std::io::Write;
+    let cfg = cfg.clone();
+    runtime()?.block_on(async move {
+        let store = Store::open(&a.db, false).await?;
+        let learners = Learners::new(&cfg.learner, cfg.tiling.max_tiles, store.load_all().await?);
+        let mut seed: u64 = 0x9E37_79B9_7F4A_7C15 ^ u64::from(std::process::id());
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut n = 0u64;
+        while a.frames == 0 || n < a.frames {
+            let (params, _) = learners.params(&a.camera_id);
+            let score = 0.3 + 0.6 * rnd();
+            let obs = Observation {
+                score,
+                straightness: 0.5 + 0.5 * rnd(),
+                openness: 0.5 + 0.5 * rnd(),
+                visibility: 0.5 + 0.5 * rnd(),
+                far_share: rnd(),
+                sr_on: score > params.threshold,
+                sr_path_ms: 300.0 * rnd(),
+            };
+            learners.observe(&a.camera_id, obs);
+            let (states, history) = learners.take_pending();
+            store.save(&states, &history).await?;
+            if let Some(s) = states.iter().find(|s| s.camera_id == a.camera_id) {
+                println!("committed {} {} {}", s.camera_id, s.frames_seen, s.threshold);
+                let _ = std::io::stdout().flush();
+            }
+            n += 1;
+        }
+        store.close().await;
+        anyhow::Ok(())
+    })
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let run = || -> Result<()> {
@@ -453,6 +509,7 @@ fn main() -> ExitCode {
             Cmd::Bench(a) => bench_cmd(&cfg, a),
             Cmd::Serve(a) => serve_cmd(cfg, a),
             Cmd::Client(a) => client_cmd(&cfg, a),
+            Cmd::SoakLearner(a) => soak_cmd(&cfg, a),
         }
     };
     match run() {

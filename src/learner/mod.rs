@@ -8,10 +8,10 @@
 //!   The step is `clamp(step_max·var(S)/variance_ref, step_min, step_max)` — it shrinks as the
 //!   window's variance falls. After `learn_min_frames` frames and `converge_updates` consecutive
 //!   updates moving θ by less than `converge_eps`, the learner enters optimize.
-//! * **optimize** — every `optimize_every` frames: an activation ratio above `target_high` raises
-//!   θ, below `target_low` lowers it, and inside the band θ creeps towards the band's lower half
-//!   (fewer SR frames, less latency); the tile budget shrinks when SR frames exceed
-//!   `latency_budget_ms` and grows back when they are well under it.
+//! * **optimize** — every `optimize_every` frames θ moves by `optimize_gain·(activation − 50 %)`
+//!   (at most `optimize_step`): integral control that holds the activation ratio in the band
+//!   without chasing single-frame noise; latency is cut through the tile budget, which shrinks
+//!   while SR frames exceed `latency_budget_ms` and grows back when they are well under half of it.
 //!
 //! All state lives in [`CameraLearner`] (plain data, serde), persisted by [`store`].
 
@@ -61,6 +61,8 @@ pub struct LearnerConfig {
     pub optimize_every: u64,
     pub target_low: f64,
     pub target_high: f64,
+    /// optimize: θ moves by `optimize_gain·(activation − band middle)`, at most `optimize_step`.
+    pub optimize_gain: f64,
     pub optimize_step: f64,
     /// optimize: SR-path time (tiling + SR + far detector) budget per SR frame, milliseconds.
     pub latency_budget_ms: f64,
@@ -100,6 +102,7 @@ impl Default for LearnerConfig {
             optimize_every: 20,
             target_low: 0.40,
             target_high: 0.60,
+            optimize_gain: 0.05,
             optimize_step: 0.01,
             latency_budget_ms: 400.0,
             min_tiles: 2,
@@ -306,7 +309,7 @@ impl CameraLearner {
                 if self.frames_seen % cfg.update_every.max(1) != 0 {
                     return None;
                 }
-                let moved = self.learn_update(cfg);
+                let moved = self.learn_update(cfg, 0.5 * (cfg.target_low + cfg.target_high), None);
                 self.updates += 1;
                 self.converged_streak = if moved < cfg.converge_eps { self.converged_streak + 1 } else { 0 };
                 if self.frames_seen >= cfg.init_frames + cfg.learn_min_frames && self.converged_streak >= cfg.converge_updates {
@@ -329,12 +332,13 @@ impl CameraLearner {
         }
     }
 
-    /// One percentile/variance-aware step; returns |Δθ|.
-    fn learn_update(&mut self, cfg: &LearnerConfig) -> f64 {
+    /// One percentile/variance-aware step towards `target_on` activation; returns |Δθ|. `step`
+    /// overrides the variance-aware step.
+    fn learn_update(&mut self, cfg: &LearnerConfig, target_on: f64, step: Option<f64>) -> f64 {
         let w: Vec<&Observation> = self.window.iter().collect();
         let scores: Vec<f64> = w.iter().map(|o| o.score).collect();
         let var = variance(&scores);
-        let step = (cfg.step_max * var / cfg.variance_ref.max(1e-9)).clamp(cfg.step_min, cfg.step_max);
+        let step = step.unwrap_or_else(|| (cfg.step_max * var / cfg.variance_ref.max(1e-9)).clamp(cfg.step_min, cfg.step_max));
         let toward = |cur: f64, target: f64| cur + step * (target - cur);
         // Gates towards the 10th percentile of their component, clamped.
         let p10 =
@@ -356,7 +360,6 @@ impl CameraLearner {
         let before = self.threshold;
         if !eligible.is_empty() {
             let share = eligible.len() as f64 / w.len() as f64;
-            let target_on = 0.5 * (cfg.target_low + cfg.target_high);
             let q = (1.0 - target_on / share).max(0.0);
             let target = if q <= 0.0 {
                 quantile(&eligible, 0.0) - 1e-3
@@ -378,27 +381,16 @@ impl CameraLearner {
             sr.iter().sum::<f64>() / sr.len() as f64
         };
         let mut why = Vec::new();
-        if ratio > cfg.target_high {
-            self.threshold = (self.threshold + cfg.optimize_step).min(1.0);
-            why.push(format!(
-                "activation {:.0} % > {:.0} %: θ up",
-                ratio * 100.0,
-                cfg.target_high * 100.0
-            ));
-        } else if ratio < cfg.target_low {
-            self.threshold = (self.threshold - cfg.optimize_step).max(0.0);
-            why.push(format!(
-                "activation {:.0} % < {:.0} %: θ down",
-                ratio * 100.0,
-                cfg.target_low * 100.0
-            ));
-        } else if ratio > mid {
-            // Inside the band: fewer SR frames cost less; creep towards the lower half.
-            self.threshold = (self.threshold + 0.5 * cfg.optimize_step).min(1.0);
-            why.push(format!("activation {:.0} % in band: θ up half a step for latency", ratio * 100.0));
-        } else {
-            why.push(format!("activation {:.0} % in band", ratio * 100.0));
-        }
+        // Integral control around the band's middle: learning already put θ at the right
+        // quantile; small proportional moves remove the remaining offset without chasing noise.
+        let delta = (cfg.optimize_gain * (ratio - mid)).clamp(-cfg.optimize_step, cfg.optimize_step);
+        self.threshold = (self.threshold + delta).clamp(0.0, 1.0);
+        why.push(format!(
+            "activation {:.0} % (band {:.0}–{:.0} %): θ {delta:+.4}",
+            ratio * 100.0,
+            cfg.target_low * 100.0,
+            cfg.target_high * 100.0
+        ));
         if !sr.is_empty() && mean_sr > cfg.latency_budget_ms && self.max_tiles > cfg.min_tiles {
             self.max_tiles -= 1;
             why.push(format!(
