@@ -20,7 +20,7 @@ scrape_configs:
     # The sidecar's HTTP listener (server.http_addr) serves the Prometheus text at /metrics.
     metrics_path: /metrics
     scheme: http
-    scrape_timeout: 4s
+    # scrape_timeout defaults to the scrape interval here (the global default, 10 s, is longer).
     static_configs:
       # The compose service name; on a vehicle, the sidecar's HTTP address (default 127.0.0.1:8080).
       - targets: ["farsight:8080"] # test rewrites
