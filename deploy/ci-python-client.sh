@@ -22,8 +22,9 @@ if [ ! -d "$KITTI/image_2" ]; then
   log "SKIPPED: needs the KITTI sample at $KITTI, which is absent on this machine"
   exit 0
 fi
-[ -x "$PY" ] && [ -f "$CACHE/python-stubs/farsight/v1/perception_pb2_grpc.py" ] \
-  || die "no client venv/stubs in $CACHE (run deploy/setup.sh)"
+if [ ! -x "$PY" ] || [ ! -f "$CACHE/python-stubs/farsight/v1/perception_pb2_grpc.py" ]; then
+  die "no client venv/stubs in $CACHE (run deploy/setup.sh)"
+fi
 
 start=$SECONDS
 # Up to date after `cargo test` (which builds the binary for the CLI tests): a no-op then.
@@ -55,7 +56,10 @@ for _ in $(seq 1 240); do
   kill -0 "$SERVER_PID" 2>/dev/null || { tail -n 20 "$TMP/server.err" >&2; die "farsight serve exited during start-up"; }
   sleep 0.5
 done
-[ -n "$GRPC" ] && [ -n "$HTTP" ] || { tail -n 20 "$TMP/server.err" >&2; die "farsight serve not ready within 120 s"; }
+if [ -z "$GRPC" ] || [ -z "$HTTP" ]; then
+  tail -n 20 "$TMP/server.err" >&2
+  die "farsight serve not ready within 120 s"
+fi
 log "farsight serving grpc=$GRPC http=$HTTP ($((SECONDS - start)) s)"
 
 mapfile -t IDS < <(find "$KITTI/image_2" -maxdepth 1 -name '*.png' -printf '%f\n' | sed 's/\.png$//' | sort)
