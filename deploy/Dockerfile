@@ -60,7 +60,7 @@ ENV FARSIGHT_CACHE=/opt/farsight \
     FARSIGHT__LOG__FORMAT=json
 USER 10001:10001
 WORKDIR /var/lib/farsight
-# /var/lib/farsight: state (the learner's SQLite file, once `--db` lands).
+# /var/lib/farsight: state (the learner's SQLite file).
 VOLUME ["/var/lib/farsight"]
 # 50051 gRPC, 8080 HTTP (/healthz, /readyz, /metrics, POST /v1/detect).
 EXPOSE 50051 8080
@@ -71,4 +71,4 @@ HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["/usr/local/bin/farsight"]
 # Inside a container, listen on all interfaces (publish the ports on loopback, see compose).
-CMD ["serve", "--grpc-addr", "0.0.0.0:50051", "--http-addr", "0.0.0.0:8080"]
+CMD ["serve", "--grpc-addr", "0.0.0.0:50051", "--http-addr", "0.0.0.0:8080", "--db", "/var/lib/farsight/learner.db"]

@@ -23,7 +23,7 @@ services:
       - "127.0.0.1:50051:50051"      # gRPC
       - "127.0.0.1:8080:8080"        # HTTP: /healthz, /readyz, /metrics, POST /v1/detect
     volumes:
-      - farsight-state:/var/lib/farsight   # learner database (once `--db` lands)
+      - farsight-state:/var/lib/farsight   # learner database (--db /var/lib/farsight/learner.db)
     # SIGTERM, then up to server.shutdown_grace_s (10 s) to finish in-flight frames.
     stop_grace_period: 15s
     healthcheck:

@@ -73,8 +73,11 @@ impl Metrics {
             HistogramOpts::new("farsight_sr_tiles", "SR tiles per frame").buckets(vec![0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0]),
         )?;
         let detections_total = IntCounterVec::new(
-            Opts::new("farsight_detections_total", "Detections returned, by branch and class"),
-            &["branch", "class"],
+            Opts::new(
+                "farsight_detections_total",
+                "Detections returned, by branch, class and distance range",
+            ),
+            &["branch", "class", "range"],
         )?;
         let requests_total = IntCounterVec::new(
             Opts::new("farsight_requests_total", "Requests by RPC (or HTTP route) and status code"),
@@ -179,7 +182,10 @@ impl Metrics {
             self.sr_activation_ratio.with_label_values(&[&cam]).set(ratio);
         }
         for d in &r.detections {
-            self.detections_total.with_label_values(&[d.branch.as_str(), &d.class_name]).inc();
+            let range = d.distance_m.map_or("unknown", |z| crate::eval::BIN_NAMES[crate::eval::bin_of(z)]);
+            self.detections_total
+                .with_label_values(&[d.branch.as_str(), &d.class_name, range])
+                .inc();
         }
     }
 

@@ -26,24 +26,17 @@ fn repo() -> PathBuf {
 fn tool(name: &str) -> PathBuf {
     let dirs: Vec<PathBuf> = std::env::var_os("FARSIGHT_PROMETHEUS_BIN_DIR")
         .map(|d| vec![PathBuf::from(d)])
-        .unwrap_or_else(|| {
-            std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default()).collect()
-        });
-    dirs.iter()
-        .map(|d| d.join(name))
-        .find(|p| p.is_file())
-        .unwrap_or_else(|| {
-            panic!("`{name}` not found on PATH — run deploy/setup.sh (it installs Debian's prometheus package, which has prometheus and promtool)")
-        })
+        .unwrap_or_else(|| std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default()).collect());
+    dirs.iter().map(|d| d.join(name)).find(|p| p.is_file()).unwrap_or_else(|| {
+        panic!(
+            "`{name}` not found on PATH — run deploy/setup.sh (it installs Debian's prometheus package, which has prometheus and promtool)"
+        )
+    })
 }
 
 fn run_ok(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "{cmd:?} failed:\n{text}");
     text
 }
@@ -52,23 +45,11 @@ fn run_ok(cmd: &mut Command) -> String {
 fn promtool_accepts_config_rules_and_rule_tests() {
     let promtool = tool("promtool");
     let dir = repo().join("deploy/prometheus");
-    let out = run_ok(
-        Command::new(&promtool)
-            .args(["check", "config"])
-            .arg(dir.join("prometheus.yml")),
-    );
+    let out = run_ok(Command::new(&promtool).args(["check", "config"]).arg(dir.join("prometheus.yml")));
     assert!(out.contains("SUCCESS"), "{out}");
-    let out = run_ok(
-        Command::new(&promtool)
-            .args(["check", "rules"])
-            .arg(dir.join("alerts.yml")),
-    );
+    let out = run_ok(Command::new(&promtool).args(["check", "rules"]).arg(dir.join("alerts.yml")));
     assert!(out.contains("SUCCESS"), "{out}");
-    let out = run_ok(
-        Command::new(&promtool)
-            .args(["test", "rules"])
-            .arg(dir.join("alerts.test.yml")),
-    );
+    let out = run_ok(Command::new(&promtool).args(["test", "rules"]).arg(dir.join("alerts.test.yml")));
     assert!(out.contains("SUCCESS"), "{out}");
 }
 
@@ -117,11 +98,7 @@ impl Drop for Prometheus {
 }
 
 fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 /// Rewrites the shipped config's two lines marked "test rewrites": 1 s scrapes of `target`.
@@ -162,10 +139,7 @@ impl Prometheus {
             let dir = TempDir::new("prometheus-test");
             std::fs::write(
                 dir.0.join("prometheus.yml"),
-                test_config(
-                    &std::fs::read_to_string(shipped.join("prometheus.yml")).unwrap(),
-                    target,
-                ),
+                test_config(&std::fs::read_to_string(shipped.join("prometheus.yml")).unwrap(), target),
             )
             .unwrap();
             std::fs::copy(shipped.join("alerts.yml"), dir.0.join("alerts.yml")).unwrap();
@@ -174,14 +148,8 @@ impl Prometheus {
             let log = dir.0.join("prometheus.log");
             let logf = std::fs::File::create(&log).unwrap();
             let child = Command::new(&bin)
-                .arg(format!(
-                    "--config.file={}",
-                    dir.0.join("prometheus.yml").display()
-                ))
-                .arg(format!(
-                    "--storage.tsdb.path={}",
-                    dir.0.join("tsdb").display()
-                ))
+                .arg(format!("--config.file={}", dir.0.join("prometheus.yml").display()))
+                .arg(format!("--storage.tsdb.path={}", dir.0.join("tsdb").display()))
                 .arg(format!("--web.listen-address={addr}"))
                 .stdin(Stdio::null())
                 .stdout(logf.try_clone().unwrap())
@@ -204,10 +172,7 @@ impl Prometheus {
                     break;
                 }
                 if http_get(addr, "/-/ready").is_some_and(|(c, _)| c == 200) {
-                    eprintln!(
-                        "prometheus ready on {addr} after {:.1} s",
-                        t0.elapsed().as_secs_f64()
-                    );
+                    eprintln!("prometheus ready on {addr} after {:.1} s", t0.elapsed().as_secs_f64());
                     return p;
                 }
                 std::thread::sleep(Duration::from_millis(200));
@@ -223,25 +188,15 @@ impl Prometheus {
     /// An instant query; the `data.result` array (panics on an API error).
     fn query(&self, promql: &str) -> Vec<serde_json::Value> {
         let path = format!("/api/v1/query?query={}", urlencode(promql));
-        let (code, body) = http_get(self.addr, &path)
-            .unwrap_or_else(|| panic!("prometheus {} did not answer {path}", self.addr));
-        let v: serde_json::Value = serde_json::from_str(&body)
-            .unwrap_or_else(|e| panic!("query {promql:?}: HTTP {code}, not JSON ({e}): {body}"));
-        assert_eq!(
-            (code, v["status"].as_str()),
-            (200, Some("success")),
-            "query {promql:?}: {body}"
-        );
+        let (code, body) = http_get(self.addr, &path).unwrap_or_else(|| panic!("prometheus {} did not answer {path}", self.addr));
+        let v: serde_json::Value =
+            serde_json::from_str(&body).unwrap_or_else(|e| panic!("query {promql:?}: HTTP {code}, not JSON ({e}): {body}"));
+        assert_eq!((code, v["status"].as_str()), (200, Some("success")), "query {promql:?}: {body}");
         v["data"]["result"].as_array().cloned().unwrap_or_default()
     }
 
     /// Polls `promql` until `accept` takes its result, at most until `deadline`.
-    fn poll<T>(
-        &self,
-        promql: &str,
-        deadline: Instant,
-        mut accept: impl FnMut(&[serde_json::Value]) -> Option<T>,
-    ) -> T {
+    fn poll<T>(&self, promql: &str, deadline: Instant, mut accept: impl FnMut(&[serde_json::Value]) -> Option<T>) -> T {
         loop {
             let r = self.query(promql);
             if let Some(v) = accept(&r) {
@@ -257,18 +212,13 @@ impl Prometheus {
 
 /// The float of one instant-vector sample (`"value": [ts, "1.5"]`).
 fn sample_value(s: &serde_json::Value) -> f64 {
-    s["value"][1]
-        .as_str()
-        .and_then(|v| v.parse::<f64>().ok())
-        .unwrap_or(f64::NAN)
+    s["value"][1].as_str().and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN)
 }
 
 fn urlencode(s: &str) -> String {
     s.bytes()
         .map(|b| match b {
-            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
-                (b as char).to_string()
-            }
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => (b as char).to_string(),
             _ => format!("%{b:02X}"),
         })
         .collect()
@@ -291,8 +241,7 @@ fn http_get(addr: SocketAddr, path: &str) -> Option<(u16, String)> {
 /// replaced the way Grafana would for "All" and a short range.
 fn dashboard_queries() -> Vec<(String, String)> {
     let path = repo().join("deploy/grafana/dashboards/farsight-sr.json");
-    let d: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).expect("dashboard JSON");
+    let d: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).expect("dashboard JSON");
     assert_eq!(d["uid"], "farsight-sr");
     let mut out = Vec::new();
     fn walk(panels: &serde_json::Value, out: &mut Vec<(String, String)>) {
@@ -300,10 +249,7 @@ fn dashboard_queries() -> Vec<(String, String)> {
             walk(&p["panels"], out);
             for t in p["targets"].as_array().into_iter().flatten() {
                 if let Some(e) = t["expr"].as_str() {
-                    out.push((
-                        p["title"].as_str().unwrap_or("?").to_string(),
-                        e.to_string(),
-                    ));
+                    out.push((p["title"].as_str().unwrap_or("?").to_string(), e.to_string()));
                 }
             }
         }
@@ -325,25 +271,16 @@ fn dashboard_queries() -> Vec<(String, String)> {
 
 #[test]
 fn prometheus_scrapes_farsight_under_replayed_traffic() {
-    let Some(data) = common::require_shared("prometheus_scrapes_farsight_under_replayed_traffic")
-    else {
+    let Some(data) = common::require_shared("prometheus_scrapes_farsight_under_replayed_traffic") else {
         return;
     };
     let t0 = Instant::now();
     let kitti = data.join("kitti/object");
     let queries = dashboard_queries();
-    assert!(
-        queries.len() >= 10,
-        "dashboard has {} queries",
-        queries.len()
-    );
+    assert!(queries.len() >= 10, "dashboard has {} queries", queries.len());
 
     let server = common::TestServer::start(common::config());
-    eprintln!(
-        "farsight ready after {:.1} s (http {})",
-        t0.elapsed().as_secs_f64(),
-        server.http
-    );
+    eprintln!("farsight ready after {:.1} s (http {})", t0.elapsed().as_secs_f64(), server.http);
     let prom = Prometheus::start(server.http);
     let deadline = Instant::now() + Duration::from_secs(30);
 
@@ -381,11 +318,7 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
             // One unary call first: DetectStream counts in farsight_requests_total only when
             // the stream ends, and a rate needs the series in two scrapes.
             c.detect(unary).await.unwrap();
-            let mut s = c
-                .detect_stream(tokio_stream::iter(reqs))
-                .await
-                .unwrap()
-                .into_inner();
+            let mut s = c.detect_stream(tokio_stream::iter(reqs)).await.unwrap().into_inner();
             let mut out = Vec::new();
             while let Some(r) = s.message().await.unwrap() {
                 out.push(r);
@@ -408,11 +341,9 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
 
     // Wait for a scrape after the last frame, then the SR activation ratio (from that same
     // scrape) must be the one the sidecar computed over all the frames.
-    prom.poll(
-        r#"sum(farsight_frames_total{job="farsight", camera="prom-cam"})"#,
-        deadline,
-        |r| (r.first().map(sample_value) == Some(n as f64)).then_some(()),
-    );
+    prom.poll(r#"sum(farsight_frames_total{job="farsight", camera="prom-cam"})"#, deadline, |r| {
+        (r.first().map(sample_value) == Some(n as f64)).then_some(())
+    });
     let got = prom.poll(
         r#"farsight_sr_activation_ratio{job="farsight", camera="prom-cam"}"#,
         deadline,

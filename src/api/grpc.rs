@@ -239,10 +239,7 @@ impl pb::perception_server::Perception for GrpcApi {
                 }
                 let msg = match inbound.message().await {
                     Ok(Some(m)) => m,
-                    Ok(None) => {
-                        api.record::<()>("DetectStream", &Ok(()));
-                        return;
-                    }
+                    Ok(None) => return, // each frame was counted as it was answered
                     Err(s) => {
                         let s = if s.code() == tonic::Code::OutOfRange && s.message().contains("message length too large") {
                             Status::resource_exhausted(s.message().to_string())
@@ -259,9 +256,8 @@ impl pb::perception_server::Perception for GrpcApi {
                     Err(e) => Err(status(e)),
                 };
                 let failed = r.is_err();
-                if failed {
-                    api.record("DetectStream", &r);
-                }
+                // Counted per frame, so a long-lived stream's errors show in the error rate.
+                api.record("DetectStream", &r);
                 if tx.send(r).await.is_err() || failed {
                     return; // client gone, or the stream ended with an error status
                 }
