@@ -306,7 +306,7 @@ impl CameraLearner {
                 None
             }
             Phase::Learn => {
-                if self.frames_seen % cfg.update_every.max(1) != 0 {
+                if !self.frames_seen.is_multiple_of(cfg.update_every.max(1)) {
                     return None;
                 }
                 let moved = self.learn_update(cfg, 0.5 * (cfg.target_low + cfg.target_high), None);
@@ -322,7 +322,7 @@ impl CameraLearner {
                 Some(self.record(format!("learn: θ moved {moved:.4}")))
             }
             Phase::Optimize => {
-                if self.frames_seen % cfg.optimize_every.max(1) != 0 {
+                if !self.frames_seen.is_multiple_of(cfg.optimize_every.max(1)) {
                     return None;
                 }
                 let reason = self.optimize_update(cfg, tiles_cap);
