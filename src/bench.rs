@@ -17,6 +17,10 @@ pub struct ModeBench {
     pub sr_pixels: i64,
     pub tiles: usize,
     pub detections: usize,
+    /// Share of runs with SR on.
+    pub sr_share: f64,
+    /// Median of wall ÷ (slower branch + serial stages) per run, for the two-branch modes.
+    pub overlap_ratio: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -27,6 +31,8 @@ pub struct BenchReport {
     pub sr_ratio_dynamic_vs_full: Option<f64>,
     /// Median total time of `dynamic` ÷ `sahi`.
     pub total_ratio_dynamic_vs_sahi: Option<f64>,
+    /// Mean total time of `adaptive` ÷ `sahi` (means: adaptive mixes SR and non-SR frames).
+    pub total_ratio_adaptive_vs_sahi: Option<f64>,
     /// Median stereo stage ÷ a bare SGBM `compute` on the same pair (stereo frames only).
     pub stereo_ratio_vs_bare_sgbm: Option<f64>,
     pub bare_sgbm_ms: Option<f64>,
@@ -61,29 +67,55 @@ fn median_timings(all: &[StageTimings]) -> StageTimings {
 /// Runs every mode `repeat` times over `frames` (after one warm-up frame per mode).
 pub fn run(pipeline: &Pipeline, frames: &[Frame], modes: &[Mode], repeat: usize) -> Result<BenchReport, PipelineError> {
     let mut out = Vec::new();
+    let mut mean_total = std::collections::HashMap::new();
     for &mode in modes {
         if let Some(f) = frames.first() {
             pipeline.run(f, mode)?;
         }
         let mut timings = Vec::new();
-        let (mut px, mut tiles, mut dets) = (0, 0, 0);
+        let (mut px, mut tiles, mut dets, mut sr_on) = (0, 0, 0, 0usize);
+        let mut overlap = Vec::new();
+        // Adaptive runs with a learner fed by its own decisions, as in the sidecar.
+        let lcfg = &pipeline.config().learner;
+        let cap = pipeline.config().tiling.max_tiles;
+        let mut learner = crate::learner::CameraLearner::new("bench", lcfg, cap);
         for _ in 0..repeat.max(1) {
             for f in frames {
-                let r = pipeline.run(f, mode)?;
-                px = r.sr_pixels;
-                tiles = r.tiles.len();
-                dets = r.detections.len();
+                let r = if mode == Mode::Adaptive {
+                    let r = pipeline.run_adaptive(f, &learner.params(lcfg), &learner.recent_decisions(lcfg.stability_window))?;
+                    if let Some(d) = &r.decision {
+                        learner.observe(crate::learner::Observation::from_decision(d, r.timings.far), lcfg, cap);
+                    }
+                    r
+                } else {
+                    pipeline.run(f, mode)?
+                };
+                px += r.sr_pixels;
+                tiles += r.tiles.len();
+                dets += r.detections.len();
+                sr_on += usize::from(!r.tiles.is_empty());
+                let t = &r.timings;
+                if matches!(mode, Mode::Dynamic | Mode::Static | Mode::FullSr) {
+                    let expected = t.near.max(t.stereo + t.far) + t.fusion;
+                    if expected > 0.0 {
+                        overlap.push(t.total / expected);
+                    }
+                }
                 timings.push(r.timings);
             }
         }
-        tracing::info!(mode = mode.as_str(), runs = timings.len(), "bench mode done");
+        let runs = timings.len().max(1);
+        mean_total.insert(mode.as_str(), timings.iter().map(|t| t.total).sum::<f64>() / runs as f64);
+        tracing::info!(mode = mode.as_str(), runs, "bench mode done");
         out.push(ModeBench {
             mode: mode.as_str().into(),
             runs: timings.len(),
             median_ms: median_timings(&timings),
-            sr_pixels: px,
-            tiles,
-            detections: dets,
+            sr_pixels: px / runs as i64,
+            tiles: tiles / runs,
+            detections: dets / runs,
+            sr_share: sr_on as f64 / runs as f64,
+            overlap_ratio: (!overlap.is_empty()).then(|| median(&mut overlap)),
         });
     }
     let find = |m: &str| out.iter().find(|b| b.mode == m).map(|b| b.median_ms.clone());
@@ -93,6 +125,10 @@ pub fn run(pipeline: &Pipeline, frames: &[Frame], modes: &[Mode], repeat: usize)
     };
     let total_ratio = match (find("dynamic"), find("sahi")) {
         (Some(d), Some(s)) if s.total > 0.0 => Some(d.total / s.total),
+        _ => None,
+    };
+    let adaptive_ratio = match (mean_total.get("adaptive"), mean_total.get("sahi")) {
+        (Some(a), Some(s)) if *s > 0.0 => Some(a / s),
         _ => None,
     };
     // Bare SGBM on the first stereo frame, against the stage's own time on the same pair.
@@ -118,6 +154,7 @@ pub fn run(pipeline: &Pipeline, frames: &[Frame], modes: &[Mode], repeat: usize)
         modes: out,
         sr_ratio_dynamic_vs_full: sr_ratio,
         total_ratio_dynamic_vs_sahi: total_ratio,
+        total_ratio_adaptive_vs_sahi: adaptive_ratio,
         stereo_ratio_vs_bare_sgbm: match (stage, bare) {
             (Some(s), Some(b)) if b > 0.0 => Some(s / b),
             _ => None,
@@ -130,23 +167,219 @@ pub fn run(pipeline: &Pipeline, frames: &[Frame], modes: &[Mode], repeat: usize)
 pub fn table(r: &BenchReport) -> String {
     let mut s = format!("frames: {}\n", r.frames.join(", "));
     s.push_str(&format!(
-        "{:<9} {:>5} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8} {:>9} {:>10} {:>5}\n",
-        "mode", "runs", "stereo", "tiling", "sr", "near", "far", "fusion", "total", "sr_px", "tiles"
+        "{:<9} {:>5} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8} {:>9} {:>10} {:>5} {:>6} {:>7}\n",
+        "mode", "runs", "stereo", "tiling", "sr", "near", "far", "fusion", "total", "sr_px", "tiles", "sr_on", "overlap"
     ));
     for m in &r.modes {
         let t = &m.median_ms;
         s.push_str(&format!(
-            "{:<9} {:>5} {:>8.1} {:>8.1} {:>9.1} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>10} {:>5}\n",
-            m.mode, m.runs, t.stereo, t.tiling, t.sr, t.near, t.far, t.fusion, t.total, m.sr_pixels, m.tiles
+            "{:<9} {:>5} {:>8.1} {:>8.1} {:>9.1} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>10} {:>5} {:>5.0}% {:>7}\n",
+            m.mode,
+            m.runs,
+            t.stereo,
+            t.tiling,
+            t.sr,
+            t.near,
+            t.far,
+            t.fusion,
+            t.total,
+            m.sr_pixels,
+            m.tiles,
+            m.sr_share * 100.0,
+            m.overlap_ratio.map_or("-".to_string(), |v| format!("{v:.3}"))
         ));
     }
     let f = |v: Option<f64>| v.map_or("n/a".to_string(), |v| format!("{v:.3}"));
     s.push_str(&format!("SR time ratio dynamic / full-sr: {}\n", f(r.sr_ratio_dynamic_vs_full)));
-    s.push_str(&format!("frame time ratio dynamic / sahi: {}\n", f(r.total_ratio_dynamic_vs_sahi)));
+    s.push_str(&format!(
+        "frame time ratio dynamic / sahi (medians): {}\n",
+        f(r.total_ratio_dynamic_vs_sahi)
+    ));
+    s.push_str(&format!(
+        "frame time ratio adaptive / sahi (means): {}\n",
+        f(r.total_ratio_adaptive_vs_sahi)
+    ));
     s.push_str(&format!(
         "stereo stage / bare SGBM ({} ms): {}\n",
         f(r.bare_sgbm_ms),
         f(r.stereo_ratio_vs_bare_sgbm)
     ));
     s
+}
+
+/// The sidecar measured from outside: a real `farsight serve` child on loopback.
+#[derive(Debug, Clone, Serialize)]
+pub struct SidecarBench {
+    pub mode: String,
+    pub calls: usize,
+    /// Median gRPC `Detect` round trip (client side), ms.
+    pub grpc_p50_ms: f64,
+    /// Median in-process decode + pipeline time on the same requests, ms.
+    pub inprocess_p50_ms: f64,
+    /// `grpc_p50_ms / inprocess_p50_ms`.
+    pub grpc_ratio: f64,
+    /// Frames per second with one `DetectStream`, and with two at once.
+    pub one_stream_fps: f64,
+    pub two_streams_fps: f64,
+    pub throughput_ratio: f64,
+    /// Peak resident memory of the sidecar (VmHWM), MiB.
+    pub peak_rss_mib: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error("bench: {0}")]
+    Sidecar(String),
+    #[error(transparent)]
+    Pipeline(#[from] PipelineError),
+}
+
+fn peak_rss_mib(pid: u32) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
+        })
+        .map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
+struct Child(std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `exe serve` on ephemeral loopback ports, then measures round trips, stream throughput
+/// and peak RSS on `requests` (each sent `calls / requests.len()` times), against the in-process
+/// pipeline on the same requests.
+pub fn sidecar(
+    exe: &std::path::Path,
+    pipeline: &Pipeline,
+    requests: &[crate::proto::v1::DetectRequest],
+    mode: Mode,
+    calls: usize,
+) -> Result<SidecarBench, BenchError> {
+    use std::io::BufRead;
+    let err = |e: &dyn std::fmt::Display| BenchError::Sidecar(e.to_string());
+    if requests.is_empty() {
+        return Err(BenchError::Sidecar("no frames".into()));
+    }
+    let db = std::env::temp_dir().join(format!("farsight-bench-{}.db", std::process::id()));
+    let mut child = std::process::Command::new(exe)
+        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--db"])
+        .arg(&db)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .map_err(|e| err(&e))?;
+    let stdout = child.stdout.take().ok_or_else(|| BenchError::Sidecar("no stdout".into()))?;
+    let pid = child.id();
+    let child = Child(child);
+    let mut line = String::new();
+    std::io::BufReader::new(stdout).read_line(&mut line).map_err(|e| err(&e))?;
+    let addr = line
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("grpc="))
+        .ok_or_else(|| BenchError::Sidecar(format!("sidecar did not start: {line:?}")))?
+        .to_string();
+    let reqs: Vec<_> = requests
+        .iter()
+        .cloned()
+        .map(|mut r| {
+            r.options.get_or_insert_with(Default::default).mode = mode.as_str().into();
+            r
+        })
+        .collect();
+    let n = calls.max(2);
+    // In process: decode + pipeline, the same work the sidecar does per request.
+    let mut local = Vec::new();
+    for i in 0..n + 1 {
+        let input = crate::api::grpc::input_from_proto(reqs[i % reqs.len()].clone()).map_err(|e| err(&e))?;
+        let t = Instant::now();
+        let frame = crate::service::build_frame(&input, pipeline.config().limits.max_dim as u32).map_err(|e| err(&e))?;
+        pipeline.run(&frame, mode)?;
+        if i > 0 {
+            local.push(t.elapsed().as_secs_f64() * 1000.0);
+        }
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| err(&e))?;
+    let (rtts, one, two) = rt.block_on(async {
+        use crate::proto::v1::perception_client::PerceptionClient;
+        let connect = || async {
+            PerceptionClient::connect(format!("http://{addr}"))
+                .await
+                .map(|c| c.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20))
+                .map_err(|e| err(&e))
+        };
+        let mut c = connect().await?;
+        let mut rtts = Vec::new();
+        for i in 0..n + 1 {
+            let t = Instant::now();
+            c.detect(reqs[i % reqs.len()].clone()).await.map_err(|e| err(&e))?;
+            if i > 0 {
+                rtts.push(t.elapsed().as_secs_f64() * 1000.0);
+            }
+        }
+        let stream = |c: PerceptionClient<tonic::transport::Channel>, items: Vec<crate::proto::v1::DetectRequest>| async move {
+            let mut c = c;
+            let mut s = c.detect_stream(tokio_stream::iter(items)).await.map_err(|e| err(&e))?.into_inner();
+            let mut k = 0usize;
+            while let Some(_r) = s.message().await.map_err(|e| err(&e))? {
+                k += 1;
+            }
+            Ok::<usize, BenchError>(k)
+        };
+        let items: Vec<_> = (0..n).map(|i| reqs[i % reqs.len()].clone()).collect();
+        let t = Instant::now();
+        let k = stream(c.clone(), items.clone()).await?;
+        let one = k as f64 / t.elapsed().as_secs_f64();
+        let c2 = connect().await?;
+        let t = Instant::now();
+        let (a, b) = tokio::join!(stream(c.clone(), items.clone()), stream(c2, items));
+        let two = (a? + b?) as f64 / t.elapsed().as_secs_f64();
+        Ok::<_, BenchError>((rtts, one, two))
+    })?;
+    let rss = peak_rss_mib(pid);
+    drop(child);
+    let _ = std::fs::remove_file(&db);
+    let (g, l) = (median(&mut rtts.clone()), median(&mut local));
+    Ok(SidecarBench {
+        mode: mode.as_str().into(),
+        calls: n,
+        grpc_p50_ms: g,
+        inprocess_p50_ms: l,
+        grpc_ratio: g / l,
+        one_stream_fps: one,
+        two_streams_fps: two,
+        throughput_ratio: two / one,
+        peak_rss_mib: rss,
+    })
+}
+
+/// The sidecar figures as text.
+pub fn sidecar_table(s: &SidecarBench) -> String {
+    format!(
+        "sidecar ({} mode, {} calls): gRPC p50 {:.1} ms / in-process p50 {:.1} ms = {:.3}\n\
+         throughput: 1 stream {:.2} fps, 2 streams {:.2} fps, ratio {:.2}\n\
+         sidecar peak RSS: {:.0} MiB\n",
+        s.mode,
+        s.calls,
+        s.grpc_p50_ms,
+        s.inprocess_p50_ms,
+        s.grpc_ratio,
+        s.one_stream_fps,
+        s.two_streams_fps,
+        s.throughput_ratio,
+        s.peak_rss_mib
+    )
 }

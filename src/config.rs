@@ -60,11 +60,20 @@ impl Default for LimitsConfig {
 pub struct PipelineConfig {
     /// Default mode: baseline, near, sahi, full-sr, static, dynamic or adaptive.
     pub mode: String,
+    /// Pack the SR tiles into detector-sized mosaics (one far-detector call per canvas instead of
+    /// one per tile).
+    pub far_mosaic: bool,
+    /// Padding between tiles in a mosaic, pixels.
+    pub mosaic_gap_px: i32,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        Self { mode: "adaptive".into() }
+        Self {
+            mode: "adaptive".into(),
+            far_mosaic: true,
+            mosaic_gap_px: 16,
+        }
     }
 }
 

@@ -143,6 +143,9 @@ pub struct DetectorConfig {
     pub class_names: Vec<String>,
     /// At most this many detections per image after NMS.
     pub max_detections: usize,
+    /// ONNX Runtime intra-op threads for this detector; 0 = `runtime.intra_threads` (near) or
+    /// `runtime.far_intra_threads` (far).
+    pub intra_threads: usize,
 }
 
 impl Default for DetectorConfig {
@@ -166,6 +169,7 @@ impl Default for DetectorConfig {
                 .collect(),
             class_names: Vec::new(),
             max_detections: 100,
+            intra_threads: 0,
         }
     }
 }
@@ -324,7 +328,12 @@ impl Detector {
             return Err(err("iou_threshold", "must be within 0..=1".into()));
         }
         let path = inference::model_path(models_dir, &cfg.model);
-        let session = inference::session(runtime, &path, runtime.intra_threads)?;
+        let threads = if cfg.intra_threads > 0 {
+            cfg.intra_threads
+        } else {
+            runtime.intra_threads
+        };
+        let session = inference::session(runtime, &path, threads)?;
         let load_err = |detail: String| InferenceError::ModelLoad {
             path: path.display().to_string(),
             detail,
@@ -629,12 +638,151 @@ impl Detector {
         Ok(out)
     }
 
+    /// Detects objects in several images packed into as few detector-sized canvases as fit
+    /// (`gap` pixels of padding between them): one inference per canvas instead of one per image.
+    /// A box belongs to the image holding its centre and is clipped to it; boxes mostly outside
+    /// their image (straddling the gap) are dropped. Boxes are in each image's pixels.
+    pub fn detect_mosaic(&self, imgs: &[Mat], gap: i32) -> Result<Vec<Vec<Scored>>, DetectError> {
+        let sizes: Vec<(i32, i32)> = imgs.iter().map(|m| (m.cols(), m.rows())).collect();
+        let (canvases, placed) = pack_mosaic(&sizes, self.pre.width, self.pre.height, gap);
+        let mut mats = Vec::with_capacity(canvases.len());
+        for (c, &(w, h)) in canvases.iter().enumerate() {
+            let own: Vec<usize> = (0..imgs.len()).filter(|&i| placed[i].canvas == c).collect();
+            if own.len() == 1 && (w, h) == sizes[own[0]] {
+                mats.push(imgs[own[0]].clone());
+                continue;
+            }
+            let mut canvas = Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(self.pre.pad_value))?;
+            for &i in &own {
+                let p = placed[i];
+                let mut roi = Mat::roi_mut(&mut canvas, Rect::new(p.x, p.y, p.width, p.height))?;
+                imgs[i].copy_to(&mut roi)?;
+            }
+            mats.push(canvas);
+        }
+        let per_canvas = self.detect_many(&mats)?;
+        let mut out: Vec<Vec<Scored>> = vec![Vec::new(); imgs.len()];
+        for (c, boxes) in per_canvas.into_iter().enumerate() {
+            for b in boxes {
+                let (cx, cy) = ((b.bbox.x1 + b.bbox.x2) / 2.0, (b.bbox.y1 + b.bbox.y2) / 2.0);
+                let Some(i) = (0..imgs.len()).find(|&i| {
+                    let p = placed[i];
+                    p.canvas == c && cx >= p.x as f32 && cx < (p.x + p.width) as f32 && cy >= p.y as f32 && cy < (p.y + p.height) as f32
+                }) else {
+                    continue;
+                };
+                let p = placed[i];
+                let r = BBox::new(p.x as f32, p.y as f32, (p.x + p.width) as f32, (p.y + p.height) as f32);
+                let clipped = BBox::new(b.bbox.x1.max(r.x1), b.bbox.y1.max(r.y1), b.bbox.x2.min(r.x2), b.bbox.y2.min(r.y2));
+                if clipped.area() < 0.5 * b.bbox.area() {
+                    continue;
+                }
+                let (ox, oy) = (p.x as f32, p.y as f32);
+                out[i].push(Scored {
+                    bbox: BBox::new(clipped.x1 - ox, clipped.y1 - oy, clipped.x2 - ox, clipped.y2 - oy),
+                    ..b
+                });
+            }
+        }
+        Ok(out)
+    }
+
     fn kept(&self, cls: usize) -> bool {
         match &self.keep {
             None => true,
             Some(k) => k.get(cls).copied().unwrap_or(false),
         }
     }
+}
+
+/// Where one image sits in a mosaic canvas.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Placement {
+    pub canvas: usize,
+    pub x: i32,
+    pub y: i32,
+    pub width: i32,
+    pub height: i32,
+}
+
+/// Shelf-packs images of `sizes` (width, height) into canvases of `cw`×`ch`, `gap` pixels apart,
+/// tallest first. An image larger than a canvas gets a canvas of its own, of its own size (the
+/// detector then letterboxes it). Returns the canvas sizes and one placement per image.
+pub fn pack_mosaic(sizes: &[(i32, i32)], cw: i32, ch: i32, gap: i32) -> (Vec<(i32, i32)>, Vec<Placement>) {
+    struct Shelf {
+        y: i32,
+        height: i32,
+        x: i32,
+    }
+    let mut order: Vec<usize> = (0..sizes.len()).collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(sizes[i].1));
+    let mut canvases: Vec<(i32, i32)> = Vec::new();
+    let mut shelves: Vec<Vec<Shelf>> = Vec::new();
+    let mut placed = vec![
+        Placement {
+            canvas: 0,
+            x: 0,
+            y: 0,
+            width: 0,
+            height: 0
+        };
+        sizes.len()
+    ];
+    for i in order {
+        let (w, h) = sizes[i];
+        if w > cw || h > ch {
+            canvases.push((w, h));
+            shelves.push(Vec::new());
+            placed[i] = Placement {
+                canvas: canvases.len() - 1,
+                x: 0,
+                y: 0,
+                width: w,
+                height: h,
+            };
+            continue;
+        }
+        let mut spot = None;
+        'find: for (c, sh) in shelves.iter_mut().enumerate() {
+            if canvases[c] != (cw, ch) {
+                continue;
+            }
+            for s in sh.iter_mut() {
+                if h <= s.height && s.x + w <= cw {
+                    spot = Some((c, s.x, s.y));
+                    s.x += w + gap;
+                    break 'find;
+                }
+            }
+            let next_y = sh.last().map_or(0, |s| s.y + s.height + gap);
+            if next_y + h <= ch {
+                sh.push(Shelf {
+                    y: next_y,
+                    height: h,
+                    x: w + gap,
+                });
+                spot = Some((c, 0, next_y));
+                break 'find;
+            }
+        }
+        let (c, x, y) = spot.unwrap_or_else(|| {
+            canvases.push((cw, ch));
+            shelves.push(vec![Shelf {
+                y: 0,
+                height: h,
+                x: w + gap,
+            }]);
+            (canvases.len() - 1, 0, 0)
+        });
+        placed[i] = Placement {
+            canvas: c,
+            x,
+            y,
+            width: w,
+            height: h,
+        };
+    }
+    (canvases, placed)
 }
 
 /// Layout from an output shape: `[1, 4+nc, N]` with `N > 4+nc` is raw YOLO; `[1, N, 6]` is end-to-end.
@@ -721,6 +869,26 @@ mod tests {
         );
         assert_eq!(parse_imgsz("[640, 640]"), Some((640, 640)));
         assert_eq!(parse_imgsz("[384, 640]"), Some((384, 640)));
+    }
+
+    #[test]
+    fn mosaic_packs_small_tiles_together() {
+        // Four 240x100 SR tiles fit one 512x512 canvas (2 per shelf); a 600-wide one gets its own.
+        let (canvases, placed) = pack_mosaic(&[(240, 100), (240, 100), (240, 100), (240, 100), (600, 200)], 512, 512, 8);
+        assert_eq!(canvases.len(), 2, "{canvases:?}");
+        assert_eq!(canvases.iter().filter(|c| **c == (512, 512)).count(), 1);
+        let small: Vec<_> = placed[..4].iter().collect();
+        assert!(small
+            .iter()
+            .all(|p| p.canvas == small[0].canvas && p.x + p.width <= 512 && p.y + p.height <= 512));
+        for (a, pa) in small.iter().enumerate() {
+            for pb in small.iter().skip(a + 1) {
+                let overlap_x = pa.x < pb.x + pb.width && pb.x < pa.x + pa.width;
+                let overlap_y = pa.y < pb.y + pb.height && pb.y < pa.y + pa.height;
+                assert!(!(overlap_x && overlap_y), "{pa:?} {pb:?}");
+            }
+        }
+        assert_eq!((placed[4].width, placed[4].height), (600, 200));
     }
 
     #[test]

@@ -27,6 +27,13 @@ pub struct RuntimeConfig {
     pub intra_threads: usize,
     /// Threads for the SR model (it runs alone in the far branch before the far detector).
     pub sr_intra_threads: usize,
+    /// Threads for the far detector (0 in `detect.far.intra_threads` takes this).
+    pub far_intra_threads: usize,
+    /// ONNX Runtime's CPU arena allocator: faster, but it keeps every block it ever grew to (SR on
+    /// tiles of changing sizes makes it grow without bound); off by default to bound memory.
+    pub cpu_arena: bool,
+    /// ONNX Runtime's memory-pattern planning (helps fixed shapes; SR tiles change shape).
+    pub memory_pattern: bool,
 }
 
 impl Default for RuntimeConfig {
@@ -36,6 +43,9 @@ impl Default for RuntimeConfig {
             provider: "cpu".into(),
             intra_threads: 1,
             sr_intra_threads: 2,
+            far_intra_threads: 2,
+            cpu_arena: false,
+            memory_pattern: false,
         }
     }
 }
@@ -132,9 +142,17 @@ pub fn session(cfg: &RuntimeConfig, model: &Path, threads: usize) -> Result<Sess
         .with_intra_threads(threads.max(1))
         .map_err(load)?
         .with_inter_threads(1)
+        .map_err(load)?
+        .with_memory_pattern(cfg.memory_pattern)
         .map_err(load)?;
     match cfg.provider.as_str() {
-        "cpu" => {}
+        "cpu" => {
+            b = b
+                .with_execution_providers([ort::execution_providers::CPUExecutionProvider::default()
+                    .with_arena_allocator(cfg.cpu_arena)
+                    .build()])
+                .map_err(load)?;
+        }
         "cuda" => {
             b = b
                 .with_execution_providers([ort::execution_providers::CUDAExecutionProvider::default().build()])

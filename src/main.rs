@@ -152,12 +152,16 @@ struct BenchArgs {
     /// A KITTI object folder.
     #[arg(long)]
     kitti: PathBuf,
-    /// Frame ids (default: 000107).
+    /// Frame ids (default: 000107; "all" = every frame of image_2).
     #[arg(long, value_delimiter = ',', default_value = "000107")]
     frames: Vec<String>,
     /// Comma-separated modes.
-    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic", value_delimiter = ',')]
+    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic,adaptive", value_delimiter = ',')]
     modes: Vec<String>,
+    /// Also start a real `farsight serve` child and measure gRPC round trip ÷ in-process time,
+    /// 1 vs 2 stream throughput and the sidecar's peak RSS (this many calls, dynamic mode).
+    #[arg(long, default_value_t = 0)]
+    sidecar_calls: usize,
     /// Runs per frame and mode.
     #[arg(long, default_value_t = 3)]
     repeat: usize,
@@ -291,16 +295,41 @@ fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
 fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
     let modes = parse_modes(&a.modes)?;
     let dir = KittiDir::new(&a.kitti);
-    let frames = a
-        .frames
+    let ids = if a.frames.len() == 1 && a.frames[0] == "all" {
+        dir.frame_ids()?
+    } else {
+        a.frames.clone()
+    };
+    let frames = ids
         .iter()
         .map(|id| dir.frame(id, cfg.limits.max_dim as u32))
         .collect::<Result<Vec<_>, _>>()?;
     let pipeline = Pipeline::new(cfg)?;
     let report = farsight::bench::run(&pipeline, &frames, &modes, a.repeat)?;
     print!("{}", farsight::bench::table(&report));
+    let sidecar = if a.sidecar_calls > 0 {
+        let mut reqs = Vec::new();
+        for id in &ids {
+            let input = InputArgs {
+                left: None,
+                right: None,
+                depth: None,
+                calib: None,
+                kitti: Some(a.kitti.clone()),
+                frame: Some(id.clone()),
+            };
+            reqs.push(detect_request(&input, cfg.limits.max_dim as u32, "", "bench")?);
+        }
+        let exe = std::env::current_exe().context("current executable")?;
+        let s = farsight::bench::sidecar(&exe, &pipeline, &reqs, Mode::Dynamic, a.sidecar_calls)?;
+        print!("{}", farsight::bench::sidecar_table(&s));
+        Some(s)
+    } else {
+        None
+    };
     if let Some(p) = &a.json {
-        std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
+        let v = serde_json::json!({"pipeline": report, "sidecar": sidecar});
+        std::fs::write(p, serde_json::to_string_pretty(&v)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
     }
     Ok(())
 }
@@ -345,32 +374,7 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
 
 fn client_cmd(cfg: &Config, a: &ClientArgs) -> Result<()> {
     use farsight::proto::v1 as pb;
-    let max_dim = cfg.limits.max_dim as u32;
-    let (frame_id, left, right, depth, calibration) = client_inputs(&a.input, max_dim)?;
-    let req = pb::DetectRequest {
-        camera_id: a.camera_id.clone(),
-        frame_id,
-        left: Some(pb::Image {
-            data: Some(pb::image::Data::Encoded(left)),
-        }),
-        right: right.map(|r| pb::Image {
-            data: Some(pb::image::Data::Encoded(r)),
-        }),
-        depth: depth.map(|d| pb::Depth {
-            data: Some(pb::depth::Data::PngU16(d)),
-        }),
-        calibration: Some(pb::Calibration {
-            fx: calibration.fx,
-            fy: calibration.fy,
-            cx: calibration.cx,
-            cy: calibration.cy,
-            baseline_m: calibration.baseline_m,
-        }),
-        options: Some(pb::DetectOptions {
-            mode: a.mode.clone(),
-            ..Default::default()
-        }),
-    };
+    let req = detect_request(&a.input, cfg.limits.max_dim as u32, &a.mode, &a.camera_id)?;
     let server = a.server.clone();
     let timeout = a.timeout_ms;
     let resp = runtime()?.block_on(async move {
@@ -418,6 +422,36 @@ fn response_json(r: &farsight::proto::v1::DetectResponse) -> serde_json::Value {
     serde_json::json!({
         "frame": r.frame_id, "mode": r.mode, "detections": dets, "tiles": tiles, "decision": r.decision.as_ref().map(|d| serde_json::json!({"score": d.score, "curvature": d.curvature, "density": d.density, "visibility": d.visibility, "stability": d.stability, "threshold": d.threshold, "far_share": d.far_share, "sr_on": d.sr_on, "reason": d.reason, "phase": d.phase, "far_distance_m": d.far_distance_m})),
         "timings_ms": {"stereo": t.stereo_ms, "tiling": t.tiling_ms, "sr": t.sr_ms, "near": t.near_ms, "far": t.far_ms, "fusion": t.fusion_ms, "total": t.total_ms},
+    })
+}
+
+/// A `DetectRequest` from command-line inputs.
+fn detect_request(input: &InputArgs, max_dim: u32, mode: &str, camera_id: &str) -> Result<farsight::proto::v1::DetectRequest> {
+    use farsight::proto::v1 as pb;
+    let (frame_id, left, right, depth, calibration) = client_inputs(input, max_dim)?;
+    Ok(pb::DetectRequest {
+        camera_id: camera_id.to_string(),
+        frame_id,
+        left: Some(pb::Image {
+            data: Some(pb::image::Data::Encoded(left)),
+        }),
+        right: right.map(|r| pb::Image {
+            data: Some(pb::image::Data::Encoded(r)),
+        }),
+        depth: depth.map(|d| pb::Depth {
+            data: Some(pb::depth::Data::PngU16(d)),
+        }),
+        calibration: Some(pb::Calibration {
+            fx: calibration.fx,
+            fy: calibration.fy,
+            cx: calibration.cx,
+            cy: calibration.cy,
+            baseline_m: calibration.baseline_m,
+        }),
+        options: Some(pb::DetectOptions {
+            mode: mode.to_string(),
+            ..Default::default()
+        }),
     })
 }
 

@@ -210,7 +210,13 @@ impl Pipeline {
         let tiling = Tiling::new(&cfg.tiling)?;
         let sr = SuperResolution::new(&cfg.sr, &cfg.runtime, dir)?;
         let near = Detector::new("detect.near", &cfg.detect.near, &cfg.runtime, dir)?;
-        let far = Detector::new("detect.far", &cfg.detect.far, &cfg.runtime, dir)?;
+        // The far detector runs after the near branch has finished in most frames: let it use
+        // more threads.
+        let mut far_cfg = cfg.detect.far.clone();
+        if far_cfg.intra_threads == 0 {
+            far_cfg.intra_threads = cfg.runtime.far_intra_threads.max(1);
+        }
+        let far = Detector::new("detect.far", &far_cfg, &cfg.runtime, dir)?;
         let fusion = Fusion::new(&cfg.fusion)?;
         let s = &cfg.sahi;
         if s.slice_width < 32 || s.slice_height < 32 {
@@ -533,7 +539,11 @@ impl Pipeline {
 
     /// The far detector on SR tiles; boxes mapped back to frame pixels.
     fn detect_tiles(&self, tiles: &[Tile], upscaled: &[Mat], scale: f32) -> Result<Vec<Scored>, PipelineError> {
-        let dets = self.far.detect_many(upscaled)?;
+        let dets = if self.cfg.pipeline.far_mosaic {
+            self.far.detect_mosaic(upscaled, self.cfg.pipeline.mosaic_gap_px.max(0))?
+        } else {
+            self.far.detect_many(upscaled)?
+        };
         let mut out = Vec::new();
         for (tl, ds) in tiles.iter().zip(dets) {
             let t = crate::frame::Transform {

@@ -46,7 +46,7 @@ impl Default for ServerConfig {
         Self {
             grpc_addr: "127.0.0.1:50051".into(),
             http_addr: "127.0.0.1:8080".into(),
-            workers: 2,
+            workers: 1,
             queue_depth: 4,
             max_message_bytes: 32 * 1024 * 1024,
             shutdown_grace_s: 10.0,
