@@ -334,18 +334,7 @@ impl Pipeline {
                 .tiling
                 .dynamic_tiles(&depth, &frame.calibration, params.far_m, params.max_tiles)?;
             timings.tiling = ms(t) + decide_ms;
-            let crops = tiles
-                .iter()
-                .map(|tl| detect::crop(left, tl.rect()))
-                .collect::<Result<Vec<Mat>, _>>()?;
-            let t = Instant::now();
-            let upscaled = self.sr.upscale(&crops)?;
-            timings.sr = ms(t);
-            let scale = self.sr.scale();
-            for tl in &mut tiles {
-                tl.scale = scale;
-            }
-            let far = self.detect_tiles(&tiles, &upscaled, scale as f32)?;
+            let far = self.super_resolve_and_detect(left, &mut tiles, &mut timings)?;
             timings.far = ms(t_far);
             boxes.extend(far.into_iter().map(|b| BranchBox {
                 class_name: self.far.class_name(b.class_id),
@@ -478,17 +467,7 @@ impl Pipeline {
                     self.tiling.dynamic_tiles(&depth, &frame.calibration, self.cfg.stereo.far_m, 0)?
                 };
                 timings.tiling = ms(t);
-                let crops = tiles
-                    .iter()
-                    .map(|tl| detect::crop(left, tl.rect()))
-                    .collect::<Result<Vec<Mat>, _>>()?;
-                let t = Instant::now();
-                let upscaled = self.sr.upscale(&crops)?;
-                timings.sr = ms(t);
-                for tl in &mut tiles {
-                    tl.scale = scale;
-                }
-                let boxes = self.detect_tiles(&tiles, &upscaled, scale as f32)?;
+                let boxes = self.super_resolve_and_detect(left, &mut tiles, timings)?;
                 (tiles, boxes)
             }
             Mode::FullSr => {
@@ -535,6 +514,20 @@ impl Pipeline {
             ms(t_far)
         };
         Ok((depth, tiles, boxes, far_ms))
+    }
+
+    /// Crops the tiles, super-resolves them (timed as `sr`, the tiles' scale set) and runs the far
+    /// detector on them; boxes in frame pixels.
+    fn super_resolve_and_detect(&self, left: &Mat, tiles: &mut [Tile], timings: &mut StageTimings) -> Result<Vec<Scored>, PipelineError> {
+        let crops = tiles.iter().map(|tl| detect::crop(left, tl.rect())).collect::<Result<Vec<Mat>, _>>()?;
+        let t = Instant::now();
+        let upscaled = self.sr.upscale(&crops)?;
+        timings.sr = ms(t);
+        let scale = self.sr.scale();
+        for tl in tiles.iter_mut() {
+            tl.scale = scale;
+        }
+        self.detect_tiles(tiles, &upscaled, scale as f32)
     }
 
     /// The far detector on SR tiles; boxes mapped back to frame pixels.
