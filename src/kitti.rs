@@ -1,7 +1,10 @@
-//! The KITTI object layout: `calib/`, `image_2/`, `image_3/`, `label_2/`, `velodyne/`.
+//! KITTI readers: the object layout (`calib/`, `image_2/`, `image_3/`, `label_2/`, `velodyne/`) and
+//! the raw layout (a drive folder with `image_02/data/`, `image_03/data/`, `velodyne_points/data/`
+//! and `calib_cam_to_cam.txt` + `calib_velo_to_cam.txt` beside it or one level up; no labels).
 //!
-//! A frame with `image_3/<id>.png` is read as a stereo pair; one without is read as RGB-D with the
-//! depth projected from `velodyne/<id>.bin` through `P2 · R0_rect · Tr_velo_to_cam`.
+//! A frame with a right view (`image_3/<id>.png`, `image_03/data/<id>.png`) is read as a stereo
+//! pair; one without is read as RGB-D with the depth projected from its Velodyne scan through
+//! `P2 · R0_rect · Tr_velo_to_cam`. [`KittiSource`] opens either layout.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -43,54 +46,27 @@ pub struct KittiCalib {
 impl KittiCalib {
     /// Parses the text of a calib file (`KEY: v v v …` lines).
     pub fn parse(path: &str, text: &str) -> Result<Self, KittiError> {
-        let mut keys: HashMap<&str, Vec<f64>> = HashMap::new();
-        for line in text.lines() {
-            let Some((k, v)) = line.split_once(':') else {
-                continue;
-            };
-            let vals: Result<Vec<f64>, _> = v.split_whitespace().map(str::parse::<f64>).collect();
-            let vals = vals.map_err(|e| KittiError::Calib {
+        let keys = numeric_lines(text);
+        // Every line of an object-layout calib file is numeric: any other line is an error.
+        if let Some(detail) = keys.values().find_map(|v| v.as_ref().err()) {
+            return Err(KittiError::Calib {
                 path: path.into(),
-                detail: format!("{}: {e}", k.trim()),
-            })?;
-            keys.insert(k.trim(), vals);
+                detail: detail.clone(),
+            });
         }
-        let get = |k: &str, n: usize| -> Result<Vec<f64>, KittiError> {
-            let v = keys.get(k).ok_or_else(|| KittiError::Calib {
-                path: path.into(),
-                detail: format!("missing {k}"),
-            })?;
-            if v.len() != n {
-                return Err(KittiError::Calib {
-                    path: path.into(),
-                    detail: format!("{k} has {} values, expected {n}", v.len()),
-                });
-            }
-            if v.iter().any(|x| !x.is_finite()) {
-                return Err(KittiError::Calib {
-                    path: path.into(),
-                    detail: format!("{k} has non-finite values"),
-                });
-            }
-            Ok(v.clone())
+        let p2 = arr12(&calib_values(&keys, path, "P2", 12)?);
+        let p3 = arr12(&calib_values(&keys, path, "P3", 12)?);
+        let optional = |a: &str, b: &str, n: usize| {
+            keys.get(a)
+                .or_else(|| keys.get(b))
+                .and_then(|v| v.as_ref().ok())
+                .filter(|v| v.len() == n)
+                .cloned()
         };
-        let arr12 = |v: Vec<f64>| -> [f64; 12] {
-            let mut a = [0.0; 12];
-            a.copy_from_slice(&v);
-            a
-        };
-        let p2 = arr12(get("P2", 12)?);
-        let p3 = arr12(get("P3", 12)?);
-        let r0v = match keys.get("R0_rect").or_else(|| keys.get("R_rect")) {
-            Some(v) if v.len() == 9 => v.clone(),
-            _ => vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        };
+        let r0v = optional("R0_rect", "R_rect", 9).unwrap_or_else(|| vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
         let mut r0_rect = [0.0; 9];
         r0_rect.copy_from_slice(&r0v);
-        let tr = match keys.get("Tr_velo_to_cam").or_else(|| keys.get("Tr_velo_cam")) {
-            Some(v) if v.len() == 12 => arr12(v.clone()),
-            _ => [0.0; 12],
-        };
+        let tr = optional("Tr_velo_to_cam", "Tr_velo_cam", 12).map_or([0.0; 12], |v| arr12(&v));
         Ok(Self {
             p2,
             p3,
@@ -238,22 +214,7 @@ impl KittiDir {
 
     /// Frame ids present in `image_2/`, sorted.
     pub fn frame_ids(&self) -> Result<Vec<String>, KittiError> {
-        let dir = self.root.join("image_2");
-        let rd = std::fs::read_dir(&dir).map_err(|e| KittiError::Frame {
-            id: "*".into(),
-            detail: format!("cannot list {}: {e}", dir.display()),
-        })?;
-        let mut ids: Vec<String> = rd
-            .filter_map(|e| e.ok())
-            .filter_map(|e| {
-                let p = e.path();
-                (p.extension().and_then(|x| x.to_str()) == Some("png"))
-                    .then(|| p.file_stem().and_then(|s| s.to_str()).map(String::from))
-                    .flatten()
-            })
-            .collect();
-        ids.sort();
-        Ok(ids)
+        png_stems(&self.root.join("image_2"))
     }
 
     pub fn calib(&self, id: &str) -> Result<KittiCalib, KittiError> {
@@ -277,34 +238,295 @@ impl KittiDir {
 
     /// True when the frame has a right view.
     pub fn has_stereo(&self, id: &str) -> bool {
-        self.root.join("image_3").join(format!("{id}.png")).is_file()
+        self.right_path(id).is_file()
+    }
+
+    pub fn left_path(&self, id: &str) -> PathBuf {
+        self.root.join("image_2").join(format!("{id}.png"))
+    }
+
+    pub fn right_path(&self, id: &str) -> PathBuf {
+        self.root.join("image_3").join(format!("{id}.png"))
     }
 
     /// Reads a frame: stereo when `image_3` exists, else RGB-D from the Velodyne scan.
     pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
         let calib = self.calib(id)?;
-        let left = image_io::read_image("left", &self.root.join("image_2").join(format!("{id}.png")), max_dim)?;
-        let input = if self.has_stereo(id) {
-            let right = image_io::read_image("right", &self.root.join("image_3").join(format!("{id}.png")), max_dim)?;
-            FrameInput::Stereo { left, right }
-        } else {
-            let velo = self.root.join("velodyne").join(format!("{id}.bin"));
-            if !velo.is_file() {
-                return Err(KittiError::Frame {
-                    id: id.into(),
-                    detail: "has neither image_3 nor velodyne".into(),
-                });
-            }
-            let points = read_velodyne(&velo)?;
-            let depth = calib.project_velodyne(&points, left.cols(), left.rows())?;
-            FrameInput::Rgbd { left, depth }
-        };
-        Ok(Frame {
-            frame_id: id.to_string(),
-            camera_id: "kitti".into(),
-            input,
-            calibration: calib.calibration(),
+        let velo = self.root.join("velodyne").join(format!("{id}.bin"));
+        load_frame(id, &calib, &self.left_path(id), &self.right_path(id), &velo, max_dim)
+    }
+}
+
+/// A frame from its files: stereo when `right` exists, else RGB-D from the `velodyne` scan.
+fn load_frame(id: &str, calib: &KittiCalib, left: &Path, right: &Path, velodyne: &Path, max_dim: u32) -> Result<Frame, KittiError> {
+    let left = image_io::read_image("left", left, max_dim)?;
+    let input = if right.is_file() {
+        let right = image_io::read_image("right", right, max_dim)?;
+        FrameInput::Stereo { left, right }
+    } else {
+        if !velodyne.is_file() {
+            return Err(KittiError::Frame {
+                id: id.into(),
+                detail: format!(
+                    "has neither a right view ({}) nor a Velodyne scan ({})",
+                    right.display(),
+                    velodyne.display()
+                ),
+            });
+        }
+        let points = read_velodyne(velodyne)?;
+        let depth = calib.project_velodyne(&points, left.cols(), left.rows())?;
+        FrameInput::Rgbd { left, depth }
+    };
+    Ok(Frame {
+        frame_id: id.to_string(),
+        camera_id: "kitti".into(),
+        input,
+        calibration: calib.calibration(),
+    })
+}
+
+/// Sorted stems of the `*.png` files in `dir`.
+fn png_stems(dir: &Path) -> Result<Vec<String>, KittiError> {
+    let rd = std::fs::read_dir(dir).map_err(|e| KittiError::Frame {
+        id: "*".into(),
+        detail: format!("cannot list {}: {e}", dir.display()),
+    })?;
+    let mut ids: Vec<String> = rd
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let p = e.path();
+            (p.extension().and_then(|x| x.to_str()) == Some("png"))
+                .then(|| p.file_stem().and_then(|s| s.to_str()).map(String::from))
+                .flatten()
         })
+        .collect();
+    ids.sort();
+    Ok(ids)
+}
+
+/// `KEY: v v v …` lines; a line whose values are not all numbers keeps its error, reported only
+/// if that key is asked for (the raw calibration files carry `calib_time: 09-Jan-2012 13:57:47`).
+fn numeric_lines(text: &str) -> HashMap<String, Result<Vec<f64>, String>> {
+    let mut keys = HashMap::new();
+    for line in text.lines() {
+        let Some((k, v)) = line.split_once(':') else {
+            continue;
+        };
+        let vals: Result<Vec<f64>, String> = v
+            .split_whitespace()
+            .map(|x| x.parse::<f64>().map_err(|e| format!("{}: {e}", k.trim())))
+            .collect();
+        keys.insert(k.trim().to_string(), vals);
+    }
+    keys
+}
+
+/// The first 12 values as an array (callers check the length).
+fn arr12(v: &[f64]) -> [f64; 12] {
+    let mut a = [0.0; 12];
+    a.copy_from_slice(&v[..12]);
+    a
+}
+
+/// The values of `key` in parsed calibration lines: exactly `n` finite numbers.
+fn calib_values(keys: &HashMap<String, Result<Vec<f64>, String>>, path: &str, key: &str, n: usize) -> Result<Vec<f64>, KittiError> {
+    let err = |detail: String| KittiError::Calib { path: path.into(), detail };
+    let v = keys.get(key).ok_or_else(|| err(format!("missing {key}")))?.clone().map_err(err)?;
+    if v.len() != n {
+        return Err(err(format!("{key} has {} values, expected {n}", v.len())));
+    }
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(err(format!("{key} has non-finite values")));
+    }
+    Ok(v)
+}
+
+impl KittiCalib {
+    /// The raw layout's calibration: `P_rect_02`, `P_rect_03` and `R_rect_00` from
+    /// `calib_cam_to_cam.txt`; `R` and `T` from `calib_velo_to_cam.txt` when given (else the lidar
+    /// transform is zero and RGB-D frames cannot be projected).
+    pub fn parse_raw(cam_path: &str, cam_text: &str, velo: Option<(&str, &str)>) -> Result<Self, KittiError> {
+        let cam = numeric_lines(cam_text);
+        let p2 = arr12(&calib_values(&cam, cam_path, "P_rect_02", 12)?);
+        let p3 = arr12(&calib_values(&cam, cam_path, "P_rect_03", 12)?);
+        let mut r0_rect = [0.0; 9];
+        r0_rect.copy_from_slice(&calib_values(&cam, cam_path, "R_rect_00", 9)?);
+        let mut tr_velo_to_cam = [0.0; 12];
+        if let Some((velo_path, velo_text)) = velo {
+            let v = numeric_lines(velo_text);
+            let r = calib_values(&v, velo_path, "R", 9)?;
+            let t = calib_values(&v, velo_path, "T", 3)?;
+            for row in 0..3 {
+                tr_velo_to_cam[row * 4..row * 4 + 3].copy_from_slice(&r[row * 3..row * 3 + 3]);
+                tr_velo_to_cam[row * 4 + 3] = t[row];
+            }
+        }
+        Ok(Self {
+            p2,
+            p3,
+            r0_rect,
+            tr_velo_to_cam,
+        })
+    }
+}
+
+/// A KITTI raw drive folder (`…_drive_0001_sync/`): `image_02/data/<id>.png`, optionally
+/// `image_03/data/<id>.png` and `velodyne_points/data/<id>.bin`; the calibration files in the
+/// folder itself or in its parent (the date folder, as the raw archives unpack).
+#[derive(Debug, Clone)]
+pub struct KittiRawDir {
+    pub root: PathBuf,
+    pub calib: KittiCalib,
+}
+
+impl KittiRawDir {
+    /// Opens a drive folder and reads its calibration.
+    pub fn open(root: impl Into<PathBuf>) -> Result<Self, KittiError> {
+        let root = root.into();
+        let find = |name: &str| {
+            [root.join(name), root.parent().map(|p| p.join(name)).unwrap_or_default()]
+                .into_iter()
+                .find(|p| p.is_file())
+        };
+        let read = |p: &Path| {
+            std::fs::read_to_string(p).map_err(|e| KittiError::Calib {
+                path: p.display().to_string(),
+                detail: e.to_string(),
+            })
+        };
+        let cam = find("calib_cam_to_cam.txt").ok_or_else(|| KittiError::Calib {
+            path: root.join("calib_cam_to_cam.txt").display().to_string(),
+            detail: "not found in the drive folder or its parent".into(),
+        })?;
+        let cam_text = read(&cam)?;
+        let velo = find("calib_velo_to_cam.txt").map(|p| read(&p).map(|t| (p, t))).transpose()?;
+        let cam_path = cam.display().to_string();
+        let velo_path = velo.as_ref().map(|(p, _)| p.display().to_string());
+        let calib = KittiCalib::parse_raw(
+            &cam_path,
+            &cam_text,
+            velo.as_ref().zip(velo_path.as_deref()).map(|((_, t), p)| (p, t.as_str())),
+        )?;
+        Ok(Self { root, calib })
+    }
+
+    /// Frame ids present in `image_02/data/`, sorted.
+    pub fn frame_ids(&self) -> Result<Vec<String>, KittiError> {
+        png_stems(&self.root.join("image_02").join("data"))
+    }
+
+    pub fn left_path(&self, id: &str) -> PathBuf {
+        self.root.join("image_02").join("data").join(format!("{id}.png"))
+    }
+
+    pub fn right_path(&self, id: &str) -> PathBuf {
+        self.root.join("image_03").join("data").join(format!("{id}.png"))
+    }
+
+    /// Reads a frame: stereo when `image_03` has it, else RGB-D from `velodyne_points`.
+    pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
+        let velo = self.root.join("velodyne_points").join("data").join(format!("{id}.bin"));
+        if !self.right_path(id).is_file() && self.calib.tr_velo_to_cam.iter().all(|&v| v == 0.0) && velo.is_file() {
+            return Err(KittiError::Frame {
+                id: id.into(),
+                detail: "has no right view, and calib_velo_to_cam.txt is missing for its Velodyne scan".into(),
+            });
+        }
+        load_frame(id, &self.calib, &self.left_path(id), &self.right_path(id), &velo, max_dim)
+    }
+}
+
+/// Either KITTI layout, chosen by what the folder holds.
+#[derive(Debug, Clone)]
+pub enum KittiSource {
+    /// `image_2/` (+ `label_2/`, …): the object-detection layout.
+    Object(KittiDir),
+    /// `image_02/data/`: a raw drive, without labels.
+    Raw(Box<KittiRawDir>),
+}
+
+impl KittiSource {
+    /// Opens `root`: the object layout when it has `image_2/`, the raw layout when it has `image_02/data/`.
+    pub fn open(root: &Path) -> Result<Self, KittiError> {
+        if root.join("image_2").is_dir() {
+            Ok(Self::Object(KittiDir::new(root)))
+        } else if root.join("image_02").join("data").is_dir() {
+            Ok(Self::Raw(Box::new(KittiRawDir::open(root)?)))
+        } else {
+            Err(KittiError::Frame {
+                id: "*".into(),
+                detail: format!(
+                    "{} is neither a KITTI object folder (image_2/) nor a raw drive folder (image_02/data/)",
+                    root.display()
+                ),
+            })
+        }
+    }
+
+    /// `object` or `raw`.
+    pub fn layout(&self) -> &'static str {
+        match self {
+            Self::Object(_) => "object",
+            Self::Raw(_) => "raw",
+        }
+    }
+
+    pub fn root(&self) -> &Path {
+        match self {
+            Self::Object(d) => &d.root,
+            Self::Raw(d) => &d.root,
+        }
+    }
+
+    pub fn frame_ids(&self) -> Result<Vec<String>, KittiError> {
+        match self {
+            Self::Object(d) => d.frame_ids(),
+            Self::Raw(d) => d.frame_ids(),
+        }
+    }
+
+    pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
+        match self {
+            Self::Object(d) => d.frame(id, max_dim),
+            Self::Raw(d) => d.frame(id, max_dim),
+        }
+    }
+
+    /// The calibration of a frame (without reading its images).
+    pub fn frame_calibration(&self, id: &str) -> Result<Calibration, KittiError> {
+        match self {
+            Self::Object(d) => Ok(d.calib(id)?.calibration()),
+            Self::Raw(d) => Ok(d.calib.calibration()),
+        }
+    }
+
+    /// The left image file.
+    pub fn left_path(&self, id: &str) -> PathBuf {
+        match self {
+            Self::Object(d) => d.left_path(id),
+            Self::Raw(d) => d.left_path(id),
+        }
+    }
+
+    /// The right image file (it may not exist).
+    pub fn right_path(&self, id: &str) -> PathBuf {
+        match self {
+            Self::Object(d) => d.right_path(id),
+            Self::Raw(d) => d.right_path(id),
+        }
+    }
+
+    pub fn has_stereo(&self, id: &str) -> bool {
+        self.right_path(id).is_file()
+    }
+
+    /// The frame's `label_2` objects; `None` where there is no label file (raw drives, test splits).
+    pub fn labels(&self, id: &str) -> Result<Option<Vec<KittiLabel>>, KittiError> {
+        match self {
+            Self::Object(d) if d.root.join("label_2").join(format!("{id}.txt")).is_file() => d.labels(id).map(Some),
+            _ => Ok(None),
+        }
     }
 }
 
