@@ -13,7 +13,7 @@ use tokio::sync::{mpsc, oneshot, Notify};
 use crate::config::Config;
 use crate::frame::{Calibration, Frame, FrameInput};
 use crate::image_io::{self, ImageError, PixelFormat};
-use crate::learner::{Learners, Observation};
+use crate::learner::Learners;
 use crate::metrics::Metrics;
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError};
 
@@ -543,14 +543,11 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
     }
     let input = &job.input;
     let mut result = if job.mode == Mode::Adaptive {
-        let (params, recent) = shared.learners.params(&input.camera_id);
-        let r = pipeline.run_adaptive(&frame, &params, &recent)?;
+        let (r, flush) = shared.learners.run_adaptive(pipeline, &frame, &input.camera_id)?;
+        if flush {
+            shared.flush.notify_one();
+        }
         if let Some(d) = &r.decision {
-            let t = &r.timings;
-            let sr_path = if d.sr_on { t.far } else { 0.0 };
-            if shared.learners.observe(&input.camera_id, Observation::from_decision(d, sr_path)) {
-                shared.flush.notify_one();
-            }
             metrics.observe_decision(&input.camera_id, d, shared.learners.get(&input.camera_id).as_ref());
         }
         r

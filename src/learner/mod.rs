@@ -23,6 +23,8 @@ use std::sync::Mutex;
 use serde::{Deserialize, Serialize};
 
 use crate::decision::{Decision, DecisionParams};
+use crate::frame::Frame;
+use crate::pipeline::{FrameResult, Pipeline, PipelineError};
 
 /// The `[learner]` section.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -480,6 +482,20 @@ impl Learners {
         *inner.dirty.entry(key).or_insert(0) += 1;
         inner.frames_since_flush += 1;
         inner.frames_since_flush >= cfg.persist_every_frames.max(1)
+    }
+
+    /// One adaptive frame for `camera`: its current parameters and recent decisions, the
+    /// pipeline, then the observation (the SR path's time is the far branch when SR was on).
+    /// Returns the result and whether a flush is due. The sidecar and `farsight eval` both run
+    /// adaptive frames through here, so one camera's sequence gives the same decisions in both.
+    pub fn run_adaptive(&self, pipeline: &Pipeline, frame: &Frame, camera: &str) -> Result<(FrameResult, bool), PipelineError> {
+        let (params, recent) = self.params(camera);
+        let r = pipeline.run_adaptive(frame, &params, &recent)?;
+        let flush = match &r.decision {
+            Some(d) => self.observe(camera, Observation::from_decision(d, if d.sr_on { r.timings.far } else { 0.0 })),
+            None => false,
+        };
+        Ok((r, flush))
     }
 
     /// A copy of one camera's state.
