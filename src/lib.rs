@@ -19,8 +19,13 @@
 //!
 //! Around them: [`frame`] (typed inputs/outputs and coordinate transforms), [`image_io`]
 //! (decoding with size checks before allocation), [`kitti`] (dataset reader), [`eval`]
-//! (ground-truth matching), [`config`] (layered configuration), [`inference`] (ONNX Runtime),
-//! [`output`] (the stable JSON), [`draw`] (overlays), [`bench`] (the benchmark command).
+//! (ground-truth matching, AP40 by distance and difficulty), [`config`] (layered configuration),
+//! [`inference`] (ONNX Runtime), [`output`] (the stable JSON), [`draw`] (overlays), [`bench`] (the
+//! benchmark command).
+//!
+//! Evaluation: [`replay`] (a KITTI folder through a sidecar's `DetectStream`, or through the
+//! pipeline in process — the same records either way), [`report`] (the figures per mode,
+//! `report.json`/`report.md`, COCO files), [`plots`] (charts and overlays).
 //!
 //! The sidecar: [`service`] (worker pool, admission, deadlines), [`api`] (thin gRPC and HTTP
 //! layers), [`server`] (listeners, readiness, graceful shutdown), [`metrics`] (Prometheus).
@@ -41,7 +46,10 @@ pub mod learner;
 pub mod metrics;
 pub mod output;
 pub mod pipeline;
+pub mod plots;
 pub mod proto;
+pub mod replay;
+pub mod report;
 pub mod scene;
 pub mod server;
 pub mod service;

@@ -6,13 +6,17 @@ use std::process::ExitCode;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+use std::collections::BTreeMap;
+
 use farsight::config::Config;
-use farsight::eval::{self, Counts, MatchConfig, BIN_NAMES};
+use farsight::eval::Protocol;
 use farsight::frame::{Calibration, Frame, FrameInput};
 use farsight::image_io;
-use farsight::kitti::{KittiCalib, KittiDir};
+use farsight::kitti::{KittiCalib, KittiDir, KittiSource};
 use farsight::output::{self, FrameJson};
 use farsight::pipeline::{Mode, Pipeline};
+use farsight::replay::{self, RunOptions};
+use farsight::report::{self, DatasetInfo, FrameRecord, ModeRun, Report};
 
 #[derive(Parser)]
 #[command(name = "farsight", version, about = "Stereo-guided selective super-resolution perception")]
@@ -28,8 +32,10 @@ struct Cli {
 enum Cmd {
     /// Detect objects in one frame and print them with distances.
     Detect(DetectArgs),
-    /// Run modes over a KITTI folder and count true detections by distance against label_2.
+    /// Run modes over a KITTI folder in process and evaluate them against label_2 by distance.
     Eval(EvalArgs),
+    /// Stream a KITTI folder through a running sidecar's DetectStream, per mode, and evaluate it.
+    Replay(ReplayArgs),
     /// Per-stage timings of each mode on the same frames, and the tracked ratios.
     Bench(BenchArgs),
     /// Run the sidecar: gRPC + HTTP (health, readiness, metrics, detect).
@@ -128,23 +134,53 @@ struct DetectArgs {
     draw: Option<PathBuf>,
 }
 
+/// What `eval` and `replay` share: the frames, the modes, the evaluation and the outputs.
 #[derive(Args)]
-struct EvalArgs {
-    /// A KITTI object folder with label_2.
+struct RunArgs {
+    /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne) or a raw
+    /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels).
     #[arg(long)]
     kitti: PathBuf,
-    /// Comma-separated modes.
-    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic", value_delimiter = ',')]
+    /// Comma-separated modes, or `all`.
+    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic,adaptive", value_delimiter = ',')]
     modes: Vec<String>,
-    /// Only these frame ids (default: all of image_2).
+    /// Only these frame ids (default: every frame of the folder).
     #[arg(long, value_delimiter = ',')]
     frames: Vec<String>,
-    /// IoU for a true detection.
+    /// IoU for a true detection (KITTI's 0.7 for vehicles is reported beside it).
     #[arg(long, default_value_t = 0.5)]
     iou: f32,
-    /// Write the counts as JSON here.
+    /// `kitti`: vehicles = Car/Van/Truck/Tram, detections on DontCare ignored; `reference`: the
+    /// counting of MODELS.md's reference figures (Misc is a vehicle, detections on DontCare false).
+    #[arg(long, default_value = "kitti")]
+    protocol: String,
+    /// Write the report here: report.json, report.md, charts, overlays, COCO files.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Frames drawn as overlays into --out.
+    #[arg(long, default_value_t = 3)]
+    overlays: usize,
+    /// Camera id of the frames (the adaptive learner is per camera).
+    #[arg(long, default_value = "kitti")]
+    camera_id: String,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// Also write report.json's content here.
     #[arg(long)]
     json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// The sidecar's gRPC address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    server: String,
 }
 
 #[derive(Args)]
@@ -178,6 +214,9 @@ fn init_tracing(cfg: &Config) {
 }
 
 fn parse_modes(v: &[String]) -> Result<Vec<Mode>> {
+    if v.len() == 1 && v[0] == "all" {
+        return Ok(Mode::ALL.to_vec());
+    }
     v.iter().map(|m| m.parse::<Mode>().map_err(anyhow::Error::msg)).collect()
 }
 
@@ -241,50 +280,105 @@ fn detect(cfg: &Config, a: &DetectArgs) -> Result<()> {
     Ok(())
 }
 
-fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
+/// How one mode runs over the frames (in process or over gRPC), reporting each record.
+type RunMode<'a> = dyn FnMut(Mode, &KittiSource, &[String], &RunOptions, &mut dyn FnMut(&FrameRecord)) -> Result<Vec<FrameRecord>> + 'a;
+
+/// Runs every mode over the frames with `run`, prints the headline table and writes the report.
+fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<Report> {
     let modes = parse_modes(&a.modes)?;
-    let dir = KittiDir::new(&a.kitti);
-    let ids = if a.frames.is_empty() { dir.frame_ids()? } else { a.frames.clone() };
-    let pipeline = Pipeline::new(cfg)?;
-    let mcfg = MatchConfig {
-        iou: a.iou,
-        ..Default::default()
+    let protocol: Protocol = a.protocol.parse().map_err(anyhow::Error::msg).context("--protocol")?;
+    let max_dim = cfg.limits.max_dim as u32;
+    let source = KittiSource::open(&a.kitti).context("--kitti")?;
+    let ids = if a.frames.is_empty() {
+        source.frame_ids()?
+    } else {
+        a.frames.clone()
     };
-    let mut rows = Vec::new();
-    for mode in &modes {
-        let mut total = Counts::default();
-        let mut ms = 0.0;
-        for id in &ids {
-            let frame = dir.frame(id, cfg.limits.max_dim as u32)?;
-            let labels = dir.labels(id)?;
-            let r = pipeline.run(&frame, *mode)?;
-            ms += r.timings.total;
-            total.add(&eval::match_frame(&r.detections, &labels, &mcfg));
+    if ids.is_empty() {
+        bail!("--kitti: no frames in {}", a.kitti.display());
+    }
+    let mut labels = BTreeMap::new();
+    for id in &ids {
+        if let Some(l) = source.labels(id)? {
+            labels.insert(id.clone(), l);
         }
-        let per_frame = ms / ids.len().max(1) as f64;
-        tracing::info!(mode = mode.as_str(), ms_per_frame = per_frame, "eval mode done");
-        rows.push((mode.as_str().to_string(), total, per_frame));
     }
-    println!(
-        "{:<9} {}  {:>5} {:>8}",
-        "mode",
-        BIN_NAMES.map(|b| format!("{b:>9}")).join(" "),
-        "FP",
-        "ms/frame"
-    );
-    if let Some((_, c, _)) = rows.first() {
-        println!("{:<9} {}", "(gt)", c.gt.map(|g| format!("{g:>9}")).join(" "));
+    let overlay_ids = match &a.out {
+        Some(_) => farsight::plots::overlay_frames(&ids, |id| source.has_stereo(id), &labels, a.overlays),
+        None => Vec::new(),
+    };
+    let overlay_mode = farsight::plots::overlay_mode(&modes);
+    let style = indicatif::ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} frames  {msg}  {elapsed}")
+        .context("progress template")?
+        .progress_chars("=> ");
+    let mut runs = Vec::new();
+    for mode in modes {
+        let opts = RunOptions {
+            camera_id: a.camera_id.clone(),
+            max_dim,
+            keep_depth: if Some(mode) == overlay_mode {
+                overlay_ids.iter().cloned().collect()
+            } else {
+                Default::default()
+            },
+        };
+        let bar = indicatif::ProgressBar::new(ids.len() as u64)
+            .with_style(style.clone())
+            .with_prefix(mode.as_str());
+        let frames = run(mode, &source, &ids, &opts, &mut |r| {
+            bar.set_message(format!("{} {:.0} ms", r.frame_id, r.client_ms));
+            bar.inc(1);
+        })?;
+        bar.finish_and_clear();
+        let ms = frames.iter().map(|f| f.client_ms).sum::<f64>() / frames.len().max(1) as f64;
+        tracing::info!(mode = mode.as_str(), frames = frames.len(), ms_per_frame = ms, "mode done");
+        runs.push(ModeRun { mode, frames });
     }
-    for (m, c, t) in &rows {
-        println!("{:<9} {}  {:>5} {:>8.0}", m, c.tp.map(|v| format!("{v:>9}")).join(" "), c.fp, t);
+    let dataset = DatasetInfo {
+        path: a.kitti.display().to_string(),
+        layout: source.layout().into(),
+        frames: ids.len(),
+        labelled_frames: labels.len(),
+        stereo_frames: ids.iter().filter(|id| source.has_stereo(id)).count(),
+    };
+    let report = report::build(how, dataset, &runs, &labels, protocol, a.iou);
+    print!("{}", report.headline_table());
+    if let Some(out) = &a.out {
+        let mut files = report::write(out, &report, &runs, &labels)?;
+        files.extend(farsight::plots::write(
+            out,
+            &report,
+            &runs,
+            &overlay_ids,
+            &labels,
+            cfg.stereo.far_m,
+            |id| source.frame(id, max_dim).ok(),
+        )?);
+        eprintln!("wrote {} files into {}", files.len(), out.display());
     }
+    Ok(report)
+}
+
+fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
+    let pipeline = Pipeline::new(cfg)?;
+    let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, ids, opts, on_frame| {
+        Ok(replay::run_in_process(&pipeline, source, ids, mode, opts, on_frame)?)
+    })?;
     if let Some(p) = &a.json {
-        let v: Vec<_> = rows
-            .iter()
-            .map(|(m, c, t)| serde_json::json!({"mode": m, "counts": c, "ms_per_frame": t}))
-            .collect();
-        std::fs::write(p, serde_json::to_string_pretty(&v)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
     }
+    Ok(())
+}
+
+fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
+    let rt = runtime()?;
+    let mut client = rt.block_on(replay::connect(&a.server))?;
+    evaluate(
+        cfg,
+        &a.run,
+        &format!("replay over gRPC DetectStream ({})", a.server),
+        &mut |mode, source, ids, opts, on_frame| Ok(rt.block_on(replay::replay_mode(&mut client, source, ids, mode, opts, on_frame))?),
+    )?;
     Ok(())
 }
 
@@ -506,6 +600,7 @@ fn main() -> ExitCode {
         match &cli.cmd {
             Cmd::Detect(a) => detect(&cfg, a),
             Cmd::Eval(a) => eval_cmd(&cfg, a),
+            Cmd::Replay(a) => replay_cmd(&cfg, a),
             Cmd::Bench(a) => bench_cmd(&cfg, a),
             Cmd::Serve(a) => serve_cmd(cfg, a),
             Cmd::Client(a) => client_cmd(&cfg, a),

@@ -1,0 +1,615 @@
+//! The report's pictures: charts drawn with plotters into an RGB buffer (PNG-encoded by OpenCV,
+//! text in DejaVu Sans or `$FARSIGHT_FONT`), and overlays of a few frames — boxes by branch, SR
+//! tiles and labels over the left image, above the depth map with the far field highlighted.
+//!
+//! Charts carry no imagery; overlays do, so they are written only to the output folder.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use opencv::core::{Mat, Point, Rect, Scalar, Vector, CV_8UC1};
+use opencv::imgcodecs;
+use opencv::imgproc;
+use opencv::prelude::*;
+use plotters::prelude::*;
+
+use crate::eval::{self, BIN_NAMES};
+use crate::frame::{DepthMap, Frame};
+use crate::image_io::{self, PixelFormat};
+use crate::kitti::KittiLabel;
+use crate::output::{DetectionJson, FrameJson, TileJson};
+use crate::pipeline::Mode;
+use crate::report::{FrameRecord, ModeRun, Report};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("plots: no usable font ({0}); install fonts-dejavu-core or set FARSIGHT_FONT to a TTF file")]
+    Font(String),
+    #[error("plots: {0}")]
+    Draw(String),
+    #[error("plots: cannot write {0}")]
+    Write(String),
+    #[error("plots: opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+    #[error(transparent)]
+    Image(#[from] image_io::ImageError),
+}
+
+fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
+    PlotError::Draw(e.to_string())
+}
+
+const FONT: &str = "sans-serif";
+const FONT_PATHS: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+];
+
+/// Registers the chart font once per process.
+fn ensure_font() -> Result<(), PlotError> {
+    static DONE: OnceLock<Result<(), String>> = OnceLock::new();
+    DONE.get_or_init(|| {
+        let candidates: Vec<PathBuf> = std::env::var_os("FARSIGHT_FONT")
+            .map(PathBuf::from)
+            .into_iter()
+            .chain(FONT_PATHS.iter().map(PathBuf::from))
+            .collect();
+        let path = candidates
+            .iter()
+            .find(|p| p.is_file())
+            .ok_or_else(|| format!("none of {}", FONT_PATHS.join(", ")))?;
+        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        // plotters keeps fonts for the life of the process.
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font(FONT, FontStyle::Normal, bytes).map_err(|_| format!("{}: not a TrueType font", path.display()))
+    })
+    .clone()
+    .map_err(PlotError::Font)
+}
+
+/// Colours per mode, the same in every chart.
+fn mode_colour(mode: &str) -> RGBColor {
+    match mode {
+        "baseline" => RGBColor(31, 119, 180),
+        "near" => RGBColor(127, 127, 127),
+        "sahi" => RGBColor(255, 127, 14),
+        "full-sr" => RGBColor(214, 39, 40),
+        "static" => RGBColor(148, 103, 189),
+        "dynamic" => RGBColor(44, 160, 44),
+        "adaptive" => RGBColor(23, 190, 207),
+        _ => RGBColor(0, 0, 0),
+    }
+}
+
+/// Draws into a `w`×`h` RGB buffer and writes it as PNG.
+fn chart_png(
+    path: &Path,
+    (w, h): (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), PlotError>,
+) -> Result<(), PlotError> {
+    ensure_font()?;
+    let mut buf = vec![255u8; w as usize * h as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err)?;
+        draw(&root)?;
+        root.present().map_err(draw_err)?;
+    }
+    let img = image_io::raw_image("chart", &buf, w, h, 0, PixelFormat::Rgb8, w.max(h))?;
+    write_png(path, &img)
+}
+
+fn write_png(path: &Path, img: &Mat) -> Result<(), PlotError> {
+    let p = path
+        .to_str()
+        .ok_or_else(|| PlotError::Write(format!("{} (not UTF-8)", path.display())))?;
+    match imgcodecs::imwrite(p, img, &Vector::new()) {
+        Ok(true) => Ok(()),
+        Ok(false) => Err(PlotError::Write(p.into())),
+        Err(e) => Err(PlotError::Write(format!("{p}: {e}"))),
+    }
+}
+
+/// Grouped bars: true detections per distance bin and mode, ground truth as an outline.
+pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
+    let rows: Vec<(&str, Vec<usize>, Vec<usize>)> = report
+        .modes
+        .iter()
+        .filter_map(|m| {
+            let e = &m.eval.as_ref()?.iou;
+            Some((
+                m.mode.as_str(),
+                e.bins.iter().map(|b| b.tp).collect(),
+                e.bins.iter().map(|b| b.gt).collect(),
+            ))
+        })
+        .collect();
+    let Some(gt) = rows.first().map(|r| r.2.clone()) else {
+        return Ok(false);
+    };
+    let ymax = rows.iter().flat_map(|r| r.1.iter().chain(&r.2)).copied().max().unwrap_or(1).max(1) as f64 * 1.15;
+    let n = rows.len() as f64;
+    chart_png(path, (1000, 520), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!("True detections by range (IoU ≥ {}; outline: ground truth)", report.iou),
+                (FONT, 20),
+            )
+            .margin(14)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0f64..4f64, 0f64..ymax)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(9)
+            .x_label_formatter(&|x| {
+                let i = x.floor() as usize;
+                if (x - x.floor() - 0.5).abs() < 1e-6 && i < 4 {
+                    format!("{} m", BIN_NAMES[i])
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc("true detections")
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .label_style((FONT, 14))
+            .draw()
+            .map_err(draw_err)?;
+        chart
+            .draw_series((0..4).map(|b| Rectangle::new([(b as f64 + 0.04, 0.0), (b as f64 + 0.96, gt[b] as f64)], BLACK.stroke_width(1))))
+            .map_err(draw_err)?;
+        let w = 0.84 / n;
+        for (j, (mode, tp, _)) in rows.iter().enumerate() {
+            let c = mode_colour(mode);
+            let x0 = |b: usize| b as f64 + 0.08 + j as f64 * w;
+            chart
+                .draw_series((0..4).map(|b| Rectangle::new([(x0(b), 0.0), (x0(b) + w * 0.88, tp[b] as f64)], c.filled())))
+                .map_err(draw_err)?
+                .label(*mode)
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
+            chart
+                .draw_series((0..4).map(|b| {
+                    Text::new(
+                        tp[b].to_string(),
+                        (x0(b) + w * 0.2, tp[b] as f64 + ymax * 0.035),
+                        (FONT, 12).into_font(),
+                    )
+                }))
+                .map_err(draw_err)?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .label_font((FONT, 14))
+            .draw()
+            .map_err(draw_err)
+    })?;
+    Ok(true)
+}
+
+/// Per mode, the mean time of each stage: the serial path (stereo, tiling, SR, large detector on
+/// the SR tiles, fusion) stacked, the full-frame detector (which runs beside it) as a bar of its
+/// own, and the mean total as a black tick.
+pub fn latency_stacked(report: &Report, path: &Path) -> Result<(), PlotError> {
+    let mean = |m: &crate::report::ModeReport, s: &str| m.latency_ms.iter().find(|l| l.stage == s).map_or(0.0, |l| l.mean);
+    // The full-frame detector runs on its own thread beside stereo and the tile branch: the small
+    // one for the SR modes and `near`, the large one (`far`) for `baseline` and `sahi`.
+    let rows: Vec<(&str, [f64; 5], f64, f64)> = report
+        .modes
+        .iter()
+        .map(|m| {
+            let full_frame_large = matches!(m.mode.as_str(), "baseline" | "sahi");
+            let (tiling, sr) = (mean(m, "tiling"), mean(m, "sr"));
+            let tiles_det = if full_frame_large {
+                0.0
+            } else {
+                (mean(m, "far") - tiling - sr).max(0.0)
+            };
+            let beside = if full_frame_large { mean(m, "far") } else { mean(m, "near") };
+            (
+                m.mode.as_str(),
+                [mean(m, "stereo"), tiling, sr, tiles_det, mean(m, "fusion")],
+                beside,
+                mean(m, "total"),
+            )
+        })
+        .collect();
+    let ymax = rows.iter().map(|r| r.1.iter().sum::<f64>().max(r.2).max(r.3)).fold(1.0, f64::max) * 1.12;
+    let stages = [
+        ("stereo", RGBColor(120, 120, 120)),
+        ("tiling", RGBColor(188, 189, 34)),
+        ("SR", RGBColor(214, 39, 40)),
+        ("large detector on SR tiles", RGBColor(31, 119, 180)),
+        ("fusion", RGBColor(23, 190, 207)),
+    ];
+    let near_colour = RGBColor(44, 160, 44);
+    let n = rows.len().max(1);
+    chart_png(path, (1000, 520), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                "Mean time per frame by stage (left: serial path; right: full-frame detector beside it; tick: total)",
+                (FONT, 20),
+            )
+            .margin(14)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0f64..n as f64, 0f64..ymax)
+            .map_err(draw_err)?;
+        let names: Vec<String> = rows.iter().map(|r| r.0.to_string()).collect();
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(2 * n + 1)
+            .x_label_formatter(&|x| {
+                let i = x.floor() as usize;
+                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
+                    names[i].clone()
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc("milliseconds")
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .label_style((FONT, 14))
+            .draw()
+            .map_err(draw_err)?;
+        for (k, (stage, c)) in stages.iter().enumerate() {
+            let c = *c;
+            chart
+                .draw_series(rows.iter().enumerate().map(|(i, r)| {
+                    let below: f64 = r.1[..k].iter().sum();
+                    Rectangle::new([(i as f64 + 0.15, below), (i as f64 + 0.6, below + r.1[k])], c.filled())
+                }))
+                .map_err(draw_err)?
+                .label(*stage)
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
+        }
+        chart
+            .draw_series(
+                rows.iter()
+                    .enumerate()
+                    .map(|(i, r)| Rectangle::new([(i as f64 + 0.64, 0.0), (i as f64 + 0.85, r.2)], near_colour.filled())),
+            )
+            .map_err(draw_err)?
+            .label("full-frame detector, in parallel (large for baseline/sahi)")
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], near_colour.filled()));
+        chart
+            .draw_series(
+                rows.iter()
+                    .enumerate()
+                    .map(|(i, r)| PathElement::new(vec![(i as f64 + 0.1, r.3), (i as f64 + 0.9, r.3)], BLACK.stroke_width(2))),
+            )
+            .map_err(draw_err)?;
+        chart
+            .draw_series(rows.iter().enumerate().map(|(i, r)| {
+                Text::new(
+                    format!("{:.0} ms", r.3),
+                    (i as f64 + 0.15, r.3 + ymax * 0.04),
+                    (FONT, 12).into_font(),
+                )
+            }))
+            .map_err(draw_err)?;
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .label_font((FONT, 14))
+            .draw()
+            .map_err(draw_err)
+    })
+}
+
+/// Detections per frame across the sequence, one line per mode.
+pub fn detections_per_frame(report: &Report, path: &Path) -> Result<(), PlotError> {
+    let frames: Vec<String> = report
+        .modes
+        .first()
+        .map(|m| m.per_frame.iter().map(|f| f.frame.clone()).collect())
+        .unwrap_or_default();
+    let n = frames.len().max(2);
+    let ymax = report
+        .modes
+        .iter()
+        .flat_map(|m| m.per_frame.iter().map(|f| f.detections))
+        .max()
+        .unwrap_or(1)
+        .max(1) as f64
+        * 1.15;
+    chart_png(path, (1000, 480), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption("Detections per frame across the sequence", (FONT, 20))
+            .margin(14)
+            .x_label_area_size(50)
+            .y_label_area_size(50)
+            .build_cartesian_2d(-0.5f64..(n as f64 - 0.5), 0f64..ymax)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .x_labels(n.min(30))
+            .x_label_formatter(&|x| {
+                let i = x.round();
+                if (x - i).abs() < 1e-6 && i >= 0.0 {
+                    frames.get(i as usize).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .x_desc("frame")
+            .y_desc("detections")
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .label_style((FONT, 12))
+            .draw()
+            .map_err(draw_err)?;
+        for m in &report.modes {
+            let c = mode_colour(&m.mode);
+            let pts: Vec<(f64, f64)> = m
+                .per_frame
+                .iter()
+                .enumerate()
+                .map(|(i, f)| (i as f64, f.detections as f64))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
+                .map_err(draw_err)?
+                .label(m.mode.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], c.stroke_width(2)));
+            chart
+                .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled())))
+                .map_err(draw_err)?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .label_font((FONT, 13))
+            .draw()
+            .map_err(draw_err)
+    })
+}
+
+/// Up to `n` frames worth drawing: stereo frames first, then those with the most labelled
+/// objects at 30 m or more; in sequence order.
+pub fn overlay_frames(
+    ids: &[String],
+    stereo: impl Fn(&str) -> bool,
+    labels: &std::collections::BTreeMap<String, Vec<KittiLabel>>,
+    n: usize,
+) -> Vec<String> {
+    let far = |id: &str| {
+        labels.get(id).map_or(0, |ls| {
+            ls.iter()
+                .filter(|l| eval::kitti_group(&l.class, eval::Protocol::Kitti).is_some() && l.distance_m() >= 30.0)
+                .count()
+        })
+    };
+    let mut ranked: Vec<(usize, &String)> = ids.iter().enumerate().collect();
+    ranked.sort_by_key(|(i, id)| (std::cmp::Reverse((stereo(id), far(id))), *i));
+    let mut picked: Vec<(usize, &String)> = ranked.into_iter().take(n).collect();
+    picked.sort();
+    picked.into_iter().map(|(_, id)| id.clone()).collect()
+}
+
+/// The mode whose frames are drawn: the first SR mode run, preferring `dynamic`.
+pub fn overlay_mode(modes: &[Mode]) -> Option<Mode> {
+    [Mode::Dynamic, Mode::Adaptive, Mode::Static, Mode::FullSr]
+        .into_iter()
+        .find(|m| modes.contains(m))
+        .or_else(|| modes.first().copied())
+}
+
+fn record_json(mode: Mode, r: &FrameRecord) -> FrameJson {
+    FrameJson {
+        frame: r.frame_id.clone(),
+        mode: mode.as_str().into(),
+        detections: r
+            .detections
+            .iter()
+            .map(|d| DetectionJson {
+                bbox: d.bbox.to_array(),
+                score: d.score,
+                class: d.class_name.clone(),
+                class_id: d.class_id,
+                distance_m: d.distance_m,
+                branch: d.branch,
+            })
+            .collect(),
+        tiles: r
+            .tiles
+            .iter()
+            .map(|t| TileJson {
+                bbox: [t.x, t.y, t.x + t.width, t.y + t.height],
+                scale: t.scale,
+            })
+            .collect(),
+        timings_ms: r.timings.clone(),
+        decision: None,
+    }
+}
+
+fn caption(img: &mut Mat, text: &str) -> opencv::Result<()> {
+    let w = img.cols();
+    imgproc::rectangle(img, Rect::new(0, 0, w, 20), Scalar::all(0.0), imgproc::FILLED, imgproc::LINE_8, 0)?;
+    imgproc::put_text(
+        img,
+        text,
+        Point::new(6, 14),
+        imgproc::FONT_HERSHEY_SIMPLEX,
+        0.45,
+        Scalar::all(255.0),
+        1,
+        imgproc::LINE_AA,
+        false,
+    )
+}
+
+/// The depth map with the far field highlighted: nearer than `far_m` in grey (bright near, dark
+/// towards `far_m`), the far field in colour (yellow at `far_m` → red at 2·`far_m` and beyond)
+/// with its outline in white, unknown black. A sparse (lidar) map is thickened, keeping the
+/// nearest point of each neighbourhood.
+pub fn depth_panel(depth: &DepthMap, far_m: f32) -> Result<Mat, PlotError> {
+    let (w, h) = (depth.width(), depth.height());
+    let metres = depth.metres.try_clone()?;
+    // Work on inverse depth (0 = unknown), so a dilation keeps the nearest point.
+    let mut inv = Mat::new_rows_cols_with_default(h, w, opencv::core::CV_32F, Scalar::all(0.0))?;
+    for (d, &v) in inv.data_typed_mut::<f32>()?.iter_mut().zip(metres.data_typed::<f32>()?) {
+        *d = if v > 0.0 && v.is_finite() { 1.0 / v } else { 0.0 };
+    }
+    if depth.valid_share() < 0.3 {
+        let mut thick = Mat::default();
+        let kernel = imgproc::get_structuring_element(imgproc::MORPH_RECT, opencv::core::Size::new(5, 5), Point::new(-1, -1))?;
+        imgproc::dilate(
+            &inv,
+            &mut thick,
+            &kernel,
+            Point::new(-1, -1),
+            1,
+            opencv::core::BORDER_CONSTANT,
+            Scalar::all(0.0),
+        )?;
+        inv = thick;
+    }
+    let dist: Vec<f32> = inv
+        .data_typed::<f32>()?
+        .iter()
+        .map(|&iv| if iv > 0.0 { 1.0 / iv } else { 0.0 })
+        .collect();
+    let mut level = Mat::new_rows_cols_with_default(h, w, CV_8UC1, Scalar::all(0.0))?;
+    let mut far = Mat::new_rows_cols_with_default(h, w, CV_8UC1, Scalar::all(0.0))?;
+    for ((l, f), &d) in level.data_bytes_mut()?.iter_mut().zip(far.data_bytes_mut()?.iter_mut()).zip(&dist) {
+        let t = ((d - far_m) / far_m.max(1.0)).clamp(0.0, 1.0);
+        *l = (150.0 + 95.0 * t).round() as u8;
+        *f = if d > far_m { 255 } else { 0 };
+    }
+    let mut colour = Mat::default();
+    imgproc::apply_color_map(&level, &mut colour, imgproc::COLORMAP_TURBO)?;
+    for (px, &d) in colour.data_bytes_mut()?.chunks_exact_mut(3).zip(&dist) {
+        if d <= 0.0 {
+            px.fill(0);
+        } else if d <= far_m {
+            px.fill((60.0 + 170.0 * (1.0 - d / far_m)).round() as u8);
+        }
+    }
+    let mut contours = Vector::<Vector<Point>>::new();
+    imgproc::find_contours(
+        &far,
+        &mut contours,
+        imgproc::RETR_EXTERNAL,
+        imgproc::CHAIN_APPROX_SIMPLE,
+        Point::new(0, 0),
+    )?;
+    imgproc::draw_contours(
+        &mut colour,
+        &contours,
+        -1,
+        Scalar::all(255.0),
+        1,
+        imgproc::LINE_8,
+        &opencv::core::no_array(),
+        i32::MAX,
+        Point::new(0, 0),
+    )?;
+    caption(
+        &mut colour,
+        &format!(
+            "depth: grey nearer than {far_m:.0} m (bright = near); far field in colour, yellow {far_m:.0} m -> red {:.0}+ m; unknown black",
+            2.0 * far_m
+        ),
+    )?;
+    Ok(colour)
+}
+
+/// One frame drawn: the left image with labels (white), SR tiles (yellow), near (green) and far
+/// (magenta) boxes with distances; below it the depth panel when the record kept its depth.
+pub fn overlay(frame: &Frame, mode: Mode, rec: &FrameRecord, labels: Option<&[KittiLabel]>, far_m: f32) -> Result<Mat, PlotError> {
+    let mut left = frame.left().try_clone()?;
+    for l in labels.unwrap_or_default().iter().filter(|l| l.class != "DontCare") {
+        let b = l.bbox;
+        let r = Rect::new(b.x1 as i32, b.y1 as i32, (b.width() as i32).max(1), (b.height() as i32).max(1));
+        imgproc::rectangle(&mut left, r, Scalar::all(255.0), 1, imgproc::LINE_8, 0)?;
+    }
+    let mut top = crate::draw::overlay(&left, &record_json(mode, rec))?;
+    caption(
+        &mut top,
+        &format!(
+            "{} {}: labels white, SR tiles yellow, near green, far magenta ({} detections, {} tiles)",
+            rec.frame_id,
+            mode.as_str(),
+            rec.detections.len(),
+            rec.tiles.len()
+        ),
+    )?;
+    let Some(depth) = &rec.depth else { return Ok(top) };
+    let bottom = depth_panel(depth, far_m)?;
+    let mut out = Mat::default();
+    opencv::core::vconcat2(&top, &bottom, &mut out)?;
+    Ok(out)
+}
+
+/// Writes the three charts and the overlays of `overlay_ids` (their records of `overlay_mode`);
+/// `frame` reads a frame again for drawing. Returns the files written.
+#[allow(clippy::too_many_arguments)]
+pub fn write(
+    out: &Path,
+    report: &Report,
+    runs: &[ModeRun],
+    overlay_ids: &[String],
+    labels: &std::collections::BTreeMap<String, Vec<KittiLabel>>,
+    far_m: f32,
+    mut frame: impl FnMut(&str) -> Option<Frame>,
+) -> Result<Vec<PathBuf>, PlotError> {
+    let mut files = Vec::new();
+    let p = out.join("tp_by_range.png");
+    if tp_by_range(report, &p)? {
+        files.push(p);
+    }
+    let p = out.join("latency_stages.png");
+    latency_stacked(report, &p)?;
+    files.push(p);
+    let p = out.join("detections_per_frame.png");
+    detections_per_frame(report, &p)?;
+    files.push(p);
+    let modes: Vec<Mode> = runs.iter().map(|r| r.mode).collect();
+    if let Some(run) = overlay_mode(&modes).and_then(|m| runs.iter().find(|r| r.mode == m)) {
+        for id in overlay_ids {
+            let (Some(rec), Some(f)) = (run.frames.iter().find(|r| &r.frame_id == id), frame(id)) else {
+                continue;
+            };
+            let img = overlay(&f, run.mode, rec, labels.get(id).map(Vec::as_slice), far_m)?;
+            let p = out.join(format!("overlay_{}_{id}.png", run.mode.as_str()));
+            write_png(&p, &img)?;
+            files.push(p);
+        }
+    }
+    Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overlay_frames_prefer_stereo_then_far_labels() {
+        let ids: Vec<String> = ["a", "b", "c", "d"].iter().map(|s| s.to_string()).collect();
+        let far_car = KittiLabel {
+            class: "Car".into(),
+            truncated: 0.0,
+            occluded: 0,
+            bbox: crate::frame::BBox::new(0.0, 0.0, 10.0, 10.0),
+            location: [0.0, 0.0, 60.0],
+        };
+        let mut labels = std::collections::BTreeMap::new();
+        labels.insert("b".to_string(), vec![far_car.clone()]);
+        labels.insert("c".to_string(), vec![far_car.clone(), far_car]);
+        assert_eq!(overlay_frames(&ids, |id| id == "d", &labels, 2), vec!["c", "d"]);
+        assert_eq!(overlay_frames(&ids, |_| false, &labels, 3), vec!["a", "b", "c"]);
+        assert_eq!(overlay_mode(&[Mode::Baseline, Mode::Static, Mode::Adaptive]), Some(Mode::Adaptive));
+        assert_eq!(overlay_mode(&[Mode::Sahi]), Some(Mode::Sahi));
+    }
+}

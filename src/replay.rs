@@ -1,0 +1,379 @@
+//! Running a KITTI folder frame by frame, per mode: through a running sidecar's `DetectStream`
+//! ([`replay_mode`], `farsight replay`) or through the pipeline in this process
+//! ([`run_in_process`], `farsight eval`). Both give the same [`FrameRecord`]s, so one report
+//! serves both, and on the same frames both give identical detections:
+//!
+//! * requests carry the image files' own bytes (decoded by the same OpenCV call as a local read),
+//!   and frames without a right view carry the projected Velodyne depth as raw float32 metres, so
+//!   no depth is quantised on the way;
+//! * mode `adaptive` runs through [`Learners::run_adaptive`] in both: replay first resets the
+//!   sidecar's learner for its camera, the local run starts a fresh in-memory learner.
+
+use std::collections::HashSet;
+use std::time::Instant;
+
+use opencv::prelude::*;
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::frame::{BBox, Branch, Detection, FrameInput, Tile};
+use crate::image_io::{self, ImageError};
+use crate::kitti::{KittiError, KittiSource};
+use crate::learner::Learners;
+use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
+use crate::proto::v1 as pb;
+use crate::report::FrameRecord;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error(transparent)]
+    Kitti(#[from] KittiError),
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    #[error(transparent)]
+    Pipeline(#[from] PipelineError),
+    #[error("{path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("--server: cannot connect to {server}: {detail}")]
+    Connect { server: String, detail: String },
+    #[error("mode {mode}: {rpc}: {code:?}: {message}")]
+    Rpc {
+        mode: &'static str,
+        rpc: &'static str,
+        code: tonic::Code,
+        message: String,
+    },
+    #[error("mode {mode}: {detail}")]
+    Stream { mode: &'static str, detail: String },
+    #[error("replay: opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+}
+
+/// How frames are run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The camera id of every frame (the adaptive learner is per camera).
+    pub camera_id: String,
+    /// Largest accepted image side when reading frames.
+    pub max_dim: u32,
+    /// Frames whose depth map is kept in their record (for overlays).
+    pub keep_depth: HashSet<String>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        Self {
+            camera_id: "kitti".into(),
+            max_dim: 4096,
+            keep_depth: HashSet::new(),
+        }
+    }
+}
+
+/// What the caller knows of a frame beside its answer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameInfo {
+    pub frame_id: String,
+    pub width: i32,
+    pub height: i32,
+    pub stereo: bool,
+}
+
+fn read(path: &std::path::Path) -> Result<Vec<u8>, ReplayError> {
+    std::fs::read(path).map_err(|source| ReplayError::Read {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+fn encoded(bytes: Vec<u8>) -> pb::Image {
+    pb::Image {
+        data: Some(pb::image::Data::Encoded(bytes)),
+    }
+}
+
+/// The `DetectRequest` for one frame: the image files as they are; a frame without a right view
+/// as RGB-D with its Velodyne depth as raw float32 metres.
+pub fn request(
+    source: &KittiSource,
+    id: &str,
+    mode: Mode,
+    camera_id: &str,
+    return_depth: bool,
+    max_dim: u32,
+) -> Result<(pb::DetectRequest, FrameInfo), ReplayError> {
+    let left = read(&source.left_path(id))?;
+    let (width, height) = image_io::sniff_size("left", &left)?;
+    let stereo = source.has_stereo(id);
+    let (right, depth, calibration) = if stereo {
+        let calibration = source.frame_calibration(id)?;
+        (Some(encoded(read(&source.right_path(id))?)), None, calibration)
+    } else {
+        let frame = source.frame(id, max_dim)?;
+        let FrameInput::Rgbd { depth, .. } = &frame.input else {
+            return Err(ReplayError::Stream {
+                mode: mode.as_str(),
+                detail: format!("frame {id}: expected RGB-D input"),
+            });
+        };
+        let values = depth.metres.data_typed::<f32>()?;
+        let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let raw = pb::RawDepth {
+            width: depth.width() as u32,
+            height: depth.height() as u32,
+            data,
+        };
+        (
+            None,
+            Some(pb::Depth {
+                data: Some(pb::depth::Data::RawF32(raw)),
+            }),
+            frame.calibration,
+        )
+    };
+    let req = pb::DetectRequest {
+        camera_id: camera_id.into(),
+        frame_id: id.into(),
+        left: Some(encoded(left)),
+        right,
+        depth,
+        calibration: Some(pb::Calibration {
+            fx: calibration.fx,
+            fy: calibration.fy,
+            cx: calibration.cx,
+            cy: calibration.cy,
+            baseline_m: calibration.baseline_m,
+        }),
+        options: Some(pb::DetectOptions {
+            mode: mode.as_str().into(),
+            return_depth,
+            ..Default::default()
+        }),
+    };
+    let info = FrameInfo {
+        frame_id: id.into(),
+        width: width as i32,
+        height: height as i32,
+        stereo,
+    };
+    Ok((req, info))
+}
+
+/// A `DetectResponse` as a record: detections converted back to the pipeline's own type.
+pub fn record_from_response(
+    mode: Mode,
+    r: pb::DetectResponse,
+    info: &FrameInfo,
+    client_ms: f64,
+    max_dim: u32,
+) -> Result<FrameRecord, ReplayError> {
+    let missing = |what: &str| ReplayError::Stream {
+        mode: mode.as_str(),
+        detail: format!("frame {}: {what} without a box", info.frame_id),
+    };
+    let detections = r
+        .detections
+        .into_iter()
+        .map(|d| {
+            let b = d.r#box.ok_or_else(|| missing("detection"))?;
+            Ok(Detection {
+                bbox: BBox::new(b.x1, b.y1, b.x2, b.y2),
+                score: d.score,
+                class_id: d.class_id,
+                class_name: d.class_name,
+                distance_m: d.distance_m,
+                branch: if d.branch == pb::Branch::Far as i32 {
+                    Branch::Far
+                } else {
+                    Branch::Near
+                },
+            })
+        })
+        .collect::<Result<Vec<_>, ReplayError>>()?;
+    let tiles = r
+        .tiles
+        .iter()
+        .map(|t| {
+            let b = t.r#box.ok_or_else(|| missing("tile"))?;
+            Ok(Tile {
+                x: b.x1 as i32,
+                y: b.y1 as i32,
+                width: (b.x2 - b.x1) as i32,
+                height: (b.y2 - b.y1) as i32,
+                scale: t.scale,
+                depth_m: None,
+            })
+        })
+        .collect::<Result<Vec<_>, ReplayError>>()?;
+    let t = r.timings.unwrap_or_default();
+    let depth = if r.depth_png.is_empty() {
+        None
+    } else {
+        Some(image_io::decode_depth_png("depth_png", &r.depth_png, max_dim)?)
+    };
+    Ok(FrameRecord {
+        frame_id: info.frame_id.clone(),
+        width: info.width,
+        height: info.height,
+        stereo: info.stereo,
+        detections,
+        tiles,
+        timings: StageTimings {
+            stereo: t.stereo_ms,
+            tiling: t.tiling_ms,
+            sr: t.sr_ms,
+            near: t.near_ms,
+            far: t.far_ms,
+            fusion: t.fusion_ms,
+            total: t.total_ms,
+        },
+        client_ms,
+        depth,
+    })
+}
+
+/// A pipeline result as a record.
+pub fn record_from_result(mut r: FrameResult, info: &FrameInfo, client_ms: f64, keep_depth: bool) -> FrameRecord {
+    FrameRecord {
+        frame_id: info.frame_id.clone(),
+        width: info.width,
+        height: info.height,
+        stereo: info.stereo,
+        detections: std::mem::take(&mut r.detections),
+        tiles: std::mem::take(&mut r.tiles),
+        timings: r.timings.clone(),
+        client_ms,
+        depth: if keep_depth { r.depth.take() } else { None },
+    }
+}
+
+/// Connects to a sidecar (messages up to 64 MiB each way).
+pub async fn connect(server: &str) -> Result<pb::perception_client::PerceptionClient<tonic::transport::Channel>, ReplayError> {
+    let client = pb::perception_client::PerceptionClient::connect(server.to_string())
+        .await
+        .map_err(|e| ReplayError::Connect {
+            server: server.into(),
+            detail: e.to_string(),
+        })?;
+    Ok(client.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20))
+}
+
+/// Streams `ids` through the sidecar's `DetectStream` in `mode`, one answer per frame in order.
+/// Requests are built on a blocking thread a frame or two ahead of the answers, so reading and
+/// projecting never stall the stream. `on_frame` sees each record as it arrives.
+pub async fn replay_mode(
+    client: &mut pb::perception_client::PerceptionClient<tonic::transport::Channel>,
+    source: &KittiSource,
+    ids: &[String],
+    mode: Mode,
+    opts: &RunOptions,
+    mut on_frame: impl FnMut(&FrameRecord),
+) -> Result<Vec<FrameRecord>, ReplayError> {
+    let name = mode.as_str();
+    let rpc_err = |rpc: &'static str| {
+        move |s: tonic::Status| ReplayError::Rpc {
+            mode: name,
+            rpc,
+            code: s.code(),
+            message: s.message().to_string(),
+        }
+    };
+    if mode == Mode::Adaptive {
+        client
+            .reset_learner(pb::ResetLearnerRequest {
+                camera_id: opts.camera_id.clone(),
+            })
+            .await
+            .map_err(rpc_err("ResetLearner"))?;
+    }
+    let (req_tx, req_rx) = tokio::sync::mpsc::channel::<pb::DetectRequest>(2);
+    let (info_tx, mut info_rx) = tokio::sync::mpsc::unbounded_channel::<Result<FrameInfo, ReplayError>>();
+    let producer = {
+        let (source, ids, opts) = (source.clone(), ids.to_vec(), opts.clone());
+        tokio::task::spawn_blocking(move || {
+            for id in &ids {
+                match request(&source, id, mode, &opts.camera_id, opts.keep_depth.contains(id), opts.max_dim) {
+                    Ok((req, info)) => {
+                        if info_tx.send(Ok(info)).is_err() || req_tx.blocking_send(req).is_err() {
+                            return;
+                        }
+                    }
+                    Err(e) => {
+                        let _ = info_tx.send(Err(e));
+                        return;
+                    }
+                }
+            }
+        })
+    };
+    let mut inbound = client
+        .detect_stream(ReceiverStream::new(req_rx))
+        .await
+        .map_err(rpc_err("DetectStream"))?
+        .into_inner();
+    let mut out = Vec::with_capacity(ids.len());
+    let mut last = Instant::now();
+    while let Some(info) = info_rx.recv().await {
+        let info = info?;
+        let resp = inbound
+            .message()
+            .await
+            .map_err(rpc_err("DetectStream"))?
+            .ok_or_else(|| ReplayError::Stream {
+                mode: name,
+                detail: format!("the stream ended after {} of {} frames", out.len(), ids.len()),
+            })?;
+        let now = Instant::now();
+        let client_ms = (now - last).as_secs_f64() * 1000.0;
+        last = now;
+        if resp.frame_id != info.frame_id {
+            return Err(ReplayError::Stream {
+                mode: name,
+                detail: format!("answer for frame {:?} where {:?} was expected", resp.frame_id, info.frame_id),
+            });
+        }
+        let rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
+        on_frame(&rec);
+        out.push(rec);
+    }
+    drop(inbound);
+    producer.await.map_err(|e| ReplayError::Stream {
+        mode: name,
+        detail: format!("request builder failed: {e}"),
+    })?;
+    Ok(out)
+}
+
+/// Runs `ids` through `pipeline` in this process, as the sidecar would (adaptive: a fresh
+/// in-memory learner for `opts.camera_id`).
+pub fn run_in_process(
+    pipeline: &Pipeline,
+    source: &KittiSource,
+    ids: &[String],
+    mode: Mode,
+    opts: &RunOptions,
+    mut on_frame: impl FnMut(&FrameRecord),
+) -> Result<Vec<FrameRecord>, ReplayError> {
+    let cfg = pipeline.config();
+    let learners = (mode == Mode::Adaptive).then(|| Learners::new(&cfg.learner, cfg.tiling.max_tiles, Vec::new()));
+    let mut out = Vec::with_capacity(ids.len());
+    for id in ids {
+        let mut frame = source.frame(id, opts.max_dim)?;
+        frame.camera_id = opts.camera_id.clone();
+        let info = FrameInfo {
+            frame_id: id.clone(),
+            width: frame.left().cols(),
+            height: frame.left().rows(),
+            stereo: matches!(frame.input, FrameInput::Stereo { .. }),
+        };
+        let t = Instant::now();
+        let r = match &learners {
+            Some(l) => l.run_adaptive(pipeline, &frame, &opts.camera_id)?.0,
+            None => pipeline.run(&frame, mode)?,
+        };
+        let client_ms = t.elapsed().as_secs_f64() * 1000.0;
+        let rec = record_from_result(r, &info, client_ms, opts.keep_depth.contains(id));
+        on_frame(&rec);
+        out.push(rec);
+    }
+    Ok(out)
+}
