@@ -1,0 +1,352 @@
+//! `farsight replay` / `farsight eval`: the same frames over a real sidecar's DetectStream and in
+//! process give identical detections; the KITTI raw layout on a synthetic drive; the report files.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use farsight::eval::Protocol;
+use farsight::frame::FrameInput;
+use farsight::kitti::KittiSource;
+use farsight::pipeline::Mode;
+use farsight::replay::{self, RunOptions};
+use farsight::report::{self, DatasetInfo, ModeRun};
+use opencv::core::{Mat, Scalar, Vector, CV_8UC3};
+use opencv::imgcodecs;
+use opencv::prelude::*;
+
+fn server() -> &'static common::TestServer {
+    static S: OnceLock<common::TestServer> = OnceLock::new();
+    S.get_or_init(|| common::TestServer::start(common::config()))
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("farsight-replay-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Both paths over the same frames and modes; returns (replayed, in process).
+fn both(source: &KittiSource, ids: &[String], modes: &[Mode], opts: &RunOptions) -> (Vec<ModeRun>, Vec<ModeRun>) {
+    let url = server().url();
+    let replayed = rt().block_on(async {
+        let mut client = replay::connect(&url).await.unwrap();
+        let mut runs = Vec::new();
+        for &mode in modes {
+            let frames = replay::replay_mode(&mut client, source, ids, mode, opts, |_| {}).await.unwrap();
+            runs.push(ModeRun { mode, frames });
+        }
+        runs
+    });
+    let local = modes
+        .iter()
+        .map(|&mode| ModeRun {
+            mode,
+            frames: replay::run_in_process(common::pipeline(), source, ids, mode, opts, |_| {}).unwrap(),
+        })
+        .collect();
+    (replayed, local)
+}
+
+#[test]
+fn replay_and_eval_give_identical_detections() {
+    let Some(data) = common::require_shared("replay_and_eval_give_identical_detections") else {
+        return;
+    };
+    let dir = data.join("kitti/object");
+    let source = KittiSource::open(&dir).unwrap();
+    // One stereo frame and one RGB-D frame (depth projected from the Velodyne scan).
+    let ids = vec!["000107".to_string(), "000000".to_string()];
+    assert!(source.has_stereo("000107") && !source.has_stereo("000000"));
+    let modes = [Mode::Baseline, Mode::Dynamic, Mode::Adaptive];
+    let opts = RunOptions {
+        camera_id: "replay-test".into(),
+        ..Default::default()
+    };
+    let (replayed, local) = both(&source, &ids, &modes, &opts);
+    for (r, l) in replayed.iter().zip(&local) {
+        assert_eq!(r.frames.len(), ids.len());
+        for (fr, fl) in r.frames.iter().zip(&l.frames) {
+            assert_eq!(fr.frame_id, fl.frame_id);
+            assert_eq!((fr.width, fr.height, fr.stereo), (fl.width, fl.height, fl.stereo));
+            assert!(!fr.detections.is_empty(), "{} {}: no detections", r.mode, fr.frame_id);
+            assert_eq!(fr.detections, fl.detections, "{} {}", r.mode, fr.frame_id);
+            assert_eq!(
+                fr.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
+                fl.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
+                "{} {}",
+                r.mode,
+                fr.frame_id
+            );
+        }
+    }
+    // SR ran where it should: none for baseline, dynamic tiles on 000107's far field.
+    assert!(replayed[0].frames.iter().all(|f| f.tiles.is_empty()));
+    assert!(!replayed[1].frames[0].tiles.is_empty());
+
+    // And so the reports agree on every figure but the timings.
+    let mut labels = BTreeMap::new();
+    for id in &ids {
+        labels.insert(id.clone(), source.labels(id).unwrap().unwrap());
+    }
+    let info = DatasetInfo {
+        path: dir.display().to_string(),
+        layout: "object".into(),
+        frames: 2,
+        labelled_frames: 2,
+        stereo_frames: 1,
+    };
+    let a = report::build("replay", info.clone(), &replayed, &labels, Protocol::Kitti, 0.5);
+    let b = report::build("eval", info, &local, &labels, Protocol::Kitti, 0.5);
+    for (ma, mb) in a.modes.iter().zip(&b.modes) {
+        let (ea, eb) = (ma.eval.as_ref().unwrap(), mb.eval.as_ref().unwrap());
+        assert_eq!(ea.iou, eb.iou);
+        assert_eq!(ea.kitti_iou, eb.kitti_iou);
+        assert_eq!(
+            (ma.sr_activation_ratio, ma.sr_pixel_share),
+            (mb.sr_activation_ratio, mb.sr_pixel_share)
+        );
+        eprintln!(
+            "{}: true by bin {:?}, FP {}, AP40 {:?}; {:.0} ms/frame over gRPC",
+            ma.mode,
+            ea.iou.bins.iter().map(|s| s.tp).collect::<Vec<_>>(),
+            ea.iou.all.fp,
+            ea.iou.all.ap40,
+            ma.latency_ms.iter().find(|l| l.stage == "client").unwrap().mean
+        );
+    }
+    // The dynamic mode finds more beyond 30 m than the baseline on these frames (000107's cars).
+    let far = |m: &report::ModeReport| m.eval.as_ref().unwrap().iou.bins[1..].iter().map(|s| s.tp).sum::<usize>();
+    assert!(far(&a.modes[1]) > far(&a.modes[0]));
+}
+
+#[test]
+fn replay_cli_writes_the_report_for_every_mode() {
+    let Some(data) = common::require_shared("replay_cli_writes_the_report_for_every_mode") else {
+        return;
+    };
+    let dir = data.join("kitti/object");
+    let out = tmpdir("cli");
+    let status = Command::new(env!("CARGO_BIN_EXE_farsight"))
+        .args(["replay", "--server", &server().url(), "--kitti", dir.to_str().unwrap()])
+        .args([
+            "--frames",
+            "000107,000001",
+            "--modes",
+            "baseline,dynamic",
+            "--overlays",
+            "1",
+            "--out",
+        ])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    for f in [
+        "report.json",
+        "report.md",
+        "gt_coco.json",
+        "results_baseline.json",
+        "results_dynamic.json",
+        "tp_by_range.png",
+        "latency_stages.png",
+        "detections_per_frame.png",
+        "overlay_dynamic_000107.png",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing in {}", out.display());
+    }
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["dataset"]["frames"], 2);
+    assert_eq!(report["protocol"], "kitti");
+    let modes = report["modes"].as_array().unwrap();
+    assert_eq!(
+        modes.iter().map(|m| m["mode"].as_str().unwrap()).collect::<Vec<_>>(),
+        ["baseline", "dynamic"]
+    );
+    for m in modes {
+        let e = &m["eval"]["iou"];
+        assert_eq!(e["bins"].as_array().unwrap().len(), 4);
+        assert_eq!(e["difficulty"].as_array().unwrap().len(), 3);
+        assert!(e["all"]["gt"].as_u64().unwrap() > 0);
+        let stages: Vec<&str> = m["latency_ms"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|l| l["stage"].as_str().unwrap())
+            .collect();
+        assert_eq!(stages, ["stereo", "tiling", "sr", "near", "far", "fusion", "total", "client"]);
+    }
+    assert_eq!(modes[0]["sr_activation_ratio"], 0.0);
+    assert!(modes[1]["sr_pixel_share"].as_f64().unwrap() > 0.0);
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("| *ground truth* |") && md.contains("## By KITTI difficulty"), "{md}");
+    // COCO: results reference the ground truth's image ids.
+    let gt: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("gt_coco.json")).unwrap()).unwrap();
+    let ids: Vec<u64> = gt["images"].as_array().unwrap().iter().map(|i| i["id"].as_u64().unwrap()).collect();
+    let res: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("results_dynamic.json")).unwrap()).unwrap();
+    assert!(res
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|r| ids.contains(&r["image_id"].as_u64().unwrap())));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn reference_protocol_reproduces_the_models_md_counts() {
+    let Some(data) = common::require_shared("reference_protocol_reproduces_the_models_md_counts") else {
+        return;
+    };
+    let source = KittiSource::open(&data.join("kitti/object")).unwrap();
+    let ids = source.frame_ids().unwrap();
+    assert_eq!(ids.len(), 17);
+    let mut labels = BTreeMap::new();
+    for id in &ids {
+        labels.insert(id.clone(), source.labels(id).unwrap().unwrap());
+    }
+    let runs = [ModeRun {
+        mode: Mode::Baseline,
+        frames: replay::run_in_process(common::pipeline(), &source, &ids, Mode::Baseline, &RunOptions::default(), |_| {}).unwrap(),
+    }];
+    let info = DatasetInfo {
+        path: String::new(),
+        layout: "object".into(),
+        frames: 17,
+        labelled_frames: 17,
+        stereo_frames: 1,
+    };
+    let eval = |p: Protocol| {
+        report::build("eval", info.clone(), &runs, &labels, p, 0.5).modes[0]
+            .eval
+            .clone()
+            .unwrap()
+            .iou
+    };
+    let (reference, kitti) = (eval(Protocol::Reference), eval(Protocol::Kitti));
+    let col = |e: &farsight::eval::EvalSummary, f: fn(&farsight::eval::SliceStats) -> usize| e.bins.iter().map(f).collect::<Vec<_>>();
+    // MODELS.md: ground truth 36 / 14 / 9 / 0 over the 17 frames; the letterboxed CenterNet finds
+    // 28 / 8 / 3 / 0 (README's measured baseline).
+    assert_eq!(col(&reference, |s| s.gt), [36, 14, 9, 0]);
+    assert_eq!(col(&reference, |s| s.tp), [28, 8, 3, 0]);
+    // The default protocol drops Misc from the ground truth and ignores detections on DontCare.
+    let (gk, gr) = (col(&kitti, |s| s.gt), col(&reference, |s| s.gt));
+    assert!(
+        gk.iter().zip(&gr).all(|(k, r)| k <= r) && gk.iter().sum::<usize>() < gr.iter().sum::<usize>(),
+        "{gk:?}"
+    );
+    assert!(kitti.all.fp < reference.all.fp, "{} vs {}", kitti.all.fp, reference.all.fp);
+    assert_eq!(
+        kitti.all.fp + kitti.all.ignored,
+        reference.all.fp + col(&reference, |s| s.tp).iter().sum::<usize>() - kitti.all.tp
+    );
+    eprintln!(
+        "baseline, 17 frames: reference gt {gr:?} tp {:?} fp {}; kitti gt {gk:?} tp {:?} fp {} ignored {}",
+        col(&reference, |s| s.tp),
+        reference.all.fp,
+        col(&kitti, |s| s.tp),
+        kitti.all.fp,
+        kitti.all.ignored
+    );
+}
+
+/// A textured synthetic image (never KITTI data).
+fn synthetic_png(path: &Path, w: i32, h: i32, shift: i32) {
+    let mut m = Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(0.0)).unwrap();
+    let data = m.data_bytes_mut().unwrap();
+    for y in 0..h {
+        for x in 0..w {
+            let v = (((x + shift) * 37 + y * 91) % 251) as u8;
+            let i = (y * w + x) as usize * 3;
+            data[i..i + 3].copy_from_slice(&[v, v / 2 + 40, 255 - v]);
+        }
+    }
+    assert!(imgcodecs::imwrite(path.to_str().unwrap(), &m, &Vector::new()).unwrap());
+}
+
+/// A raw drive as the KITTI archives unpack: `<date>/calib_*.txt` and `<date>/<drive>/image_0x/data`.
+/// Frame …0 has both views; frame …1 only the left view and a Velodyne scan of one point 30 m ahead.
+fn synthetic_raw_drive() -> PathBuf {
+    let date = tmpdir("raw").join("2011_09_26");
+    let drive = date.join("2011_09_26_drive_0001_sync");
+    for d in ["image_02/data", "image_03/data", "velodyne_points/data"] {
+        std::fs::create_dir_all(drive.join(d)).unwrap();
+    }
+    std::fs::write(
+        date.join("calib_cam_to_cam.txt"),
+        "calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\n\
+         R_rect_00: 1 0 0 0 1 0 0 0 1\n\
+         P_rect_00: 360 0 320 0 0 360 96 0 0 0 1 0\n\
+         P_rect_02: 360 0 320 0 0 360 96 0 0 0 1 0\n\
+         P_rect_03: 360 0 320 -192 0 360 96 0 0 0 1 0\n",
+    )
+    .unwrap();
+    std::fs::write(
+        date.join("calib_velo_to_cam.txt"),
+        "calib_time: 15-Mar-2012 11:37:16\nR: 0 -1 0 0 0 -1 1 0 0\nT: 0 0 0\ndelta_f: 0 0\ndelta_c: 0 0\n",
+    )
+    .unwrap();
+    synthetic_png(&drive.join("image_02/data/0000000000.png"), 640, 192, 0);
+    synthetic_png(&drive.join("image_03/data/0000000000.png"), 640, 192, 8);
+    synthetic_png(&drive.join("image_02/data/0000000001.png"), 640, 192, 3);
+    let point: Vec<u8> = [30.0f32, 0.0, 0.0, 0.5].iter().flat_map(|v| v.to_le_bytes()).collect();
+    std::fs::write(drive.join("velodyne_points/data/0000000001.bin"), point).unwrap();
+    drive
+}
+
+#[test]
+fn raw_layout_reads_stereo_and_velodyne_frames_without_labels() {
+    let drive = synthetic_raw_drive();
+    let source = KittiSource::open(&drive).unwrap();
+    assert_eq!(source.layout(), "raw");
+    let ids = source.frame_ids().unwrap();
+    assert_eq!(ids, ["0000000000", "0000000001"]);
+    assert!(source.labels(&ids[0]).unwrap().is_none());
+    let c = source.frame_calibration(&ids[0]).unwrap();
+    assert_eq!((c.fx, c.cx, c.cy), (360.0, 320.0, 96.0));
+    assert!((c.baseline_m - 192.0 / 360.0).abs() < 1e-12);
+
+    let stereo = source.frame(&ids[0], 4096).unwrap();
+    assert!(matches!(stereo.input, FrameInput::Stereo { .. }));
+    let rgbd = source.frame(&ids[1], 4096).unwrap();
+    let FrameInput::Rgbd { depth, .. } = &rgbd.input else {
+        panic!("frame 1 should be RGB-D")
+    };
+    // The lidar point 30 m straight ahead lands on the principal point, 30 m deep.
+    assert_eq!(depth.at(320, 96), Some(30.0));
+    assert!((depth.valid_share() - 1.0 / (640.0 * 192.0)).abs() < 1e-9);
+
+    // Through the sidecar and in process alike: records for both frames, no ground truth.
+    let opts = RunOptions::default();
+    let (replayed, local) = both(&source, &ids, &[Mode::Baseline], &opts);
+    assert_eq!(replayed[0].frames.len(), 2);
+    assert_eq!(replayed[0].frames[0].detections, local[0].frames[0].detections);
+    assert_eq!(replayed[0].frames[1].detections, local[0].frames[1].detections);
+    assert_eq!((replayed[0].frames[0].stereo, replayed[0].frames[1].stereo), (true, false));
+
+    // `farsight eval` on it: detection counts and latency only.
+    let out = drive.join("report");
+    let status = Command::new(env!("CARGO_BIN_EXE_farsight"))
+        .args(["eval", "--kitti", drive.to_str().unwrap(), "--modes", "baseline,near", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["dataset"]["layout"], "raw");
+    assert_eq!(report["dataset"]["labelled_frames"], 0);
+    assert_eq!(report["dataset"]["stereo_frames"], 1);
+    assert!(report["modes"][0]["eval"].is_null());
+    assert!(out.join("results_near.json").is_file() && out.join("latency_stages.png").is_file());
+    assert!(!out.join("gt_coco.json").exists() && !out.join("tp_by_range.png").exists());
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("| mode | detections/frame |") && !md.contains("ground truth"), "{md}");
+    let _ = std::fs::remove_dir_all(drive.parent().unwrap().parent().unwrap());
+}
