@@ -440,30 +440,16 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
 fn client_cmd(cfg: &Config, a: &ClientArgs) -> Result<()> {
     use farsight::proto::v1 as pb;
     let max_dim = cfg.limits.max_dim as u32;
-    let (frame_id, left, right, depth, calibration) = client_inputs(&a.input, max_dim)?;
-    let req = pb::DetectRequest {
-        camera_id: a.camera_id.clone(),
-        frame_id,
-        left: Some(pb::Image {
-            data: Some(pb::image::Data::Encoded(left)),
-        }),
-        right: right.map(|r| pb::Image {
-            data: Some(pb::image::Data::Encoded(r)),
-        }),
-        depth: depth.map(|d| pb::Depth {
-            data: Some(pb::depth::Data::PngU16(d)),
-        }),
-        calibration: Some(pb::Calibration {
-            fx: calibration.fx,
-            fy: calibration.fy,
-            cx: calibration.cx,
-            cy: calibration.cy,
-            baseline_m: calibration.baseline_m,
-        }),
-        options: Some(pb::DetectOptions {
-            mode: a.mode.clone(),
-            ..Default::default()
-        }),
+    let options = pb::DetectOptions {
+        mode: a.mode.clone(),
+        ..Default::default()
+    };
+    let req = match &a.input.kitti {
+        Some(dir) => {
+            let id = a.input.frame.as_deref().context("--frame is required with --kitti")?;
+            replay::request(&KittiSource::open(dir).context("--kitti")?, id, &a.camera_id, options, max_dim)?.0
+        }
+        None => file_request(&a.input, &a.camera_id, options)?,
     };
     let server = a.server.clone();
     let timeout = a.timeout_ms;
@@ -515,40 +501,35 @@ fn response_json(r: &farsight::proto::v1::DetectResponse) -> serde_json::Value {
     })
 }
 
-type ClientInputs = (String, Vec<u8>, Option<Vec<u8>>, Option<Vec<u8>>, Calibration);
-
-/// Encoded bytes for a request: files as they are; a KITTI frame without image_3 as RGB-D with
-/// its Velodyne depth encoded as a uint16 PNG.
-fn client_inputs(a: &InputArgs, max_dim: u32) -> Result<ClientInputs> {
+/// A request from files as they are (`--left` with `--right` or `--depth`, `--calib`).
+fn file_request(a: &InputArgs, camera_id: &str, options: farsight::proto::v1::DetectOptions) -> Result<farsight::proto::v1::DetectRequest> {
+    use farsight::proto::v1 as pb;
     let read = |p: &Path| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
-    if let Some(dir) = &a.kitti {
-        let id = a.frame.as_deref().context("--frame is required with --kitti")?;
-        let k = KittiDir::new(dir);
-        let calib = k.calib(id)?.calibration();
-        let left = read(&dir.join("image_2").join(format!("{id}.png")))?;
-        if k.has_stereo(id) {
-            let right = read(&dir.join("image_3").join(format!("{id}.png")))?;
-            return Ok((id.to_string(), left, Some(right), None, calib));
-        }
-        let frame = k.frame(id, max_dim)?;
-        let FrameInput::Rgbd { depth, .. } = &frame.input else {
-            bail!("frame {id}: expected RGB-D")
-        };
-        return Ok((id.to_string(), left, None, Some(image_io::encode_depth_png(depth)?), calib));
-    }
+    let encoded = |bytes: Vec<u8>| pb::Image {
+        data: Some(pb::image::Data::Encoded(bytes)),
+    };
     let left_path = a
         .left
         .as_deref()
         .context("give --left with --right or --depth, or --kitti DIR --frame ID")?;
-    let calib = read_calib(a.calib.as_deref().context("--calib is required with --left")?)?;
-    let id = left_path.file_stem().and_then(|s| s.to_str()).unwrap_or("frame").to_string();
-    Ok((
-        id,
-        read(left_path)?,
-        a.right.as_deref().map(read).transpose()?,
-        a.depth.as_deref().map(read).transpose()?,
-        calib,
-    ))
+    let calibration = read_calib(a.calib.as_deref().context("--calib is required with --left")?)?;
+    Ok(pb::DetectRequest {
+        camera_id: camera_id.into(),
+        frame_id: left_path.file_stem().and_then(|s| s.to_str()).unwrap_or("frame").to_string(),
+        left: Some(encoded(read(left_path)?)),
+        right: a.right.as_deref().map(read).transpose()?.map(encoded),
+        depth: a.depth.as_deref().map(read).transpose()?.map(|d| pb::Depth {
+            data: Some(pb::depth::Data::PngU16(d)),
+        }),
+        calibration: Some(pb::Calibration {
+            fx: calibration.fx,
+            fy: calibration.fy,
+            cx: calibration.cx,
+            cy: calibration.cy,
+            baseline_m: calibration.baseline_m,
+        }),
+        options: Some(options),
+    })
 }
 
 fn soak_cmd(cfg: &Config, a: &SoakArgs) -> Result<()> {

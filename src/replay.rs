@@ -96,9 +96,8 @@ fn encoded(bytes: Vec<u8>) -> pb::Image {
 pub fn request(
     source: &KittiSource,
     id: &str,
-    mode: Mode,
     camera_id: &str,
-    return_depth: bool,
+    options: pb::DetectOptions,
     max_dim: u32,
 ) -> Result<(pb::DetectRequest, FrameInfo), ReplayError> {
     let left = read(&source.left_path(id))?;
@@ -110,10 +109,11 @@ pub fn request(
     } else {
         let frame = source.frame(id, max_dim)?;
         let FrameInput::Rgbd { depth, .. } = &frame.input else {
-            return Err(ReplayError::Stream {
-                mode: mode.as_str(),
-                detail: format!("frame {id}: expected RGB-D input"),
-            });
+            return Err(KittiError::Frame {
+                id: id.into(),
+                detail: "has no right view but was read as stereo".into(),
+            }
+            .into());
         };
         let values = depth.metres.data_typed::<f32>()?;
         let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
@@ -143,11 +143,7 @@ pub fn request(
             cy: calibration.cy,
             baseline_m: calibration.baseline_m,
         }),
-        options: Some(pb::DetectOptions {
-            mode: mode.as_str().into(),
-            return_depth,
-            ..Default::default()
-        }),
+        options: Some(options),
     };
     let info = FrameInfo {
         frame_id: id.into(),
@@ -291,7 +287,12 @@ pub async fn replay_mode(
         let (source, ids, opts) = (source.clone(), ids.to_vec(), opts.clone());
         tokio::task::spawn_blocking(move || {
             for id in &ids {
-                match request(&source, id, mode, &opts.camera_id, opts.keep_depth.contains(id), opts.max_dim) {
+                let options = pb::DetectOptions {
+                    mode: mode.as_str().into(),
+                    return_depth: opts.keep_depth.contains(id),
+                    ..Default::default()
+                };
+                match request(&source, id, &opts.camera_id, options, opts.max_dim) {
                     Ok((req, info)) => {
                         if info_tx.send(Ok(info)).is_err() || req_tx.blocking_send(req).is_err() {
                             return;
