@@ -2,7 +2,7 @@
 # farsight set-up for a fresh Debian 12 machine. Idempotent: a second run with everything present
 # takes seconds. Installs
 #   1. the system packages the build needs (OpenCV 4.6 dev, clang/libclang for the opencv crate's
-#      binding generator, protoc, pkg-config, SQLite);
+#      binding generator, protoc, pkg-config, SQLite; DejaVu Sans for the report charts);
 #   2. ONNX Runtime's shared library, the three models and two test photos into
 #      ${FARSIGHT_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/farsight} (deploy/models.sh; SHA-256 checked);
 #   3. Debian's `prometheus` package (the `prometheus` and `promtool` binaries for
@@ -16,7 +16,8 @@ set -euo pipefail
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 log() { printf '[setup] %s\n' "$*" >&2; }
 
-APT_PACKAGES=(libopencv-dev clang libclang-dev protobuf-compiler pkg-config libsqlite3-dev python3-venv)
+# fonts-dejavu-core: the TrueType font the report charts of `farsight replay`/`eval --out` draw text with.
+APT_PACKAGES=(libopencv-dev clang libclang-dev protobuf-compiler pkg-config libsqlite3-dev python3-venv fonts-dejavu-core)
 # Debian's prometheus (2.42) brings `prometheus` and `promtool`. Only the tests use it.
 [ "${FARSIGHT_SETUP_SKIP_PROMETHEUS:-0}" = 1 ] || APT_PACKAGES+=(prometheus)
 
