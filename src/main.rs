@@ -6,8 +6,6 @@ use std::process::ExitCode;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use std::collections::BTreeMap;
-
 use farsight::config::Config;
 use farsight::eval::Protocol;
 use farsight::frame::{Calibration, Frame, FrameInput};
@@ -15,8 +13,8 @@ use farsight::image_io;
 use farsight::kitti::{KittiCalib, KittiDir, KittiSource};
 use farsight::output::{self, FrameJson};
 use farsight::pipeline::{Mode, Pipeline};
-use farsight::replay::{self, RunOptions};
-use farsight::report::{self, DatasetInfo, FrameRecord, ModeRun, Report};
+use farsight::replay::{self, Plan, RunOptions};
+use farsight::report::{self, FrameRecord, ModeRun, Report};
 
 #[derive(Parser)]
 #[command(name = "farsight", version, about = "Stereo-guided selective super-resolution perception")]
@@ -288,44 +286,18 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
     let modes = parse_modes(&a.modes)?;
     let protocol: Protocol = a.protocol.parse().map_err(anyhow::Error::msg).context("--protocol")?;
     let max_dim = cfg.limits.max_dim as u32;
-    let source = KittiSource::open(&a.kitti).context("--kitti")?;
-    let ids = if a.frames.is_empty() {
-        source.frame_ids()?
-    } else {
-        a.frames.clone()
-    };
-    if ids.is_empty() {
-        bail!("--kitti: no frames in {}", a.kitti.display());
-    }
-    let mut labels = BTreeMap::new();
-    for id in &ids {
-        if let Some(l) = source.labels(id)? {
-            labels.insert(id.clone(), l);
-        }
-    }
-    let overlay_ids = match &a.out {
-        Some(_) => farsight::plots::overlay_frames(&ids, |id| source.has_stereo(id), &labels, a.overlays),
-        None => Vec::new(),
-    };
-    let overlay_mode = farsight::plots::overlay_mode(&modes);
+    let overlays = if a.out.is_some() { a.overlays } else { 0 };
+    let plan = Plan::open(&a.kitti, &a.frames, &modes, overlays).context("--kitti")?;
     let style = indicatif::ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} frames  {msg}  {elapsed}")
         .context("progress template")?
         .progress_chars("=> ");
     let mut runs = Vec::new();
-    for mode in modes {
-        let opts = RunOptions {
-            camera_id: a.camera_id.clone(),
-            max_dim,
-            keep_depth: if Some(mode) == overlay_mode {
-                overlay_ids.iter().cloned().collect()
-            } else {
-                Default::default()
-            },
-        };
-        let bar = indicatif::ProgressBar::new(ids.len() as u64)
+    for &mode in &plan.modes {
+        let bar = indicatif::ProgressBar::new(plan.ids.len() as u64)
             .with_style(style.clone())
             .with_prefix(mode.as_str());
-        let frames = run(mode, &source, &ids, &opts, &mut |r| {
+        let opts = plan.options(mode, &a.camera_id, max_dim);
+        let frames = run(mode, &plan.source, &plan.ids, &opts, &mut |r| {
             bar.set_message(format!("{} {:.0} ms", r.frame_id, r.client_ms));
             bar.inc(1);
         })?;
@@ -334,25 +306,18 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
         tracing::info!(mode = mode.as_str(), frames = frames.len(), ms_per_frame = ms, "mode done");
         runs.push(ModeRun { mode, frames });
     }
-    let dataset = DatasetInfo {
-        path: a.kitti.display().to_string(),
-        layout: source.layout().into(),
-        frames: ids.len(),
-        labelled_frames: labels.len(),
-        stereo_frames: ids.iter().filter(|id| source.has_stereo(id)).count(),
-    };
-    let report = report::build(how, dataset, &runs, &labels, protocol, a.iou);
+    let report = report::build(how, plan.dataset(), &runs, &plan.labels, protocol, a.iou);
     print!("{}", report.headline_table());
     if let Some(out) = &a.out {
-        let mut files = report::write(out, &report, &runs, &labels)?;
+        let mut files = report::write(out, &report, &runs, &plan.labels)?;
         files.extend(farsight::plots::write(
             out,
             &report,
             &runs,
-            &overlay_ids,
-            &labels,
+            &plan.overlay_ids,
+            &plan.labels,
             cfg.stereo.far_m,
-            |id| source.frame(id, max_dim).ok(),
+            |id| plan.source.frame(id, max_dim).ok(),
         )?);
         eprintln!("wrote {} files into {}", files.len(), out.display());
     }

@@ -9,7 +9,7 @@
 //! * mode `adaptive` runs through [`Learners::run_adaptive`] in both: replay first resets the
 //!   sidecar's learner for its camera, the local run starts a fresh in-memory learner.
 
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::time::Instant;
 
 use opencv::prelude::*;
@@ -17,11 +17,11 @@ use tokio_stream::wrappers::ReceiverStream;
 
 use crate::frame::{BBox, Branch, Detection, FrameInput, Tile};
 use crate::image_io::{self, ImageError};
-use crate::kitti::{KittiError, KittiSource};
+use crate::kitti::{KittiError, KittiLabel, KittiSource};
 use crate::learner::Learners;
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
 use crate::proto::v1 as pb;
-use crate::report::FrameRecord;
+use crate::report::{DatasetInfo, FrameRecord};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -65,6 +65,72 @@ impl Default for RunOptions {
             camera_id: "kitti".into(),
             max_dim: 4096,
             keep_depth: HashSet::new(),
+        }
+    }
+}
+
+/// What a run over a KITTI folder covers: its frames, their labels, the modes, and which frames
+/// of which mode are drawn as overlays.
+#[derive(Debug)]
+pub struct Plan {
+    pub source: KittiSource,
+    pub ids: Vec<String>,
+    /// Ground truth of the frames that have a label file.
+    pub labels: BTreeMap<String, Vec<KittiLabel>>,
+    pub modes: Vec<Mode>,
+    pub overlay_ids: Vec<String>,
+    pub overlay_mode: Option<Mode>,
+}
+
+impl Plan {
+    /// Opens `root` (either layout); `frames` empty = every frame; `overlays` frames to draw.
+    pub fn open(root: &std::path::Path, frames: &[String], modes: &[Mode], overlays: usize) -> Result<Self, ReplayError> {
+        let source = KittiSource::open(root)?;
+        let ids = if frames.is_empty() { source.frame_ids()? } else { frames.to_vec() };
+        if ids.is_empty() {
+            return Err(KittiError::Frame {
+                id: "*".into(),
+                detail: format!("no frames in {}", root.display()),
+            }
+            .into());
+        }
+        let mut labels = BTreeMap::new();
+        for id in &ids {
+            if let Some(l) = source.labels(id)? {
+                labels.insert(id.clone(), l);
+            }
+        }
+        let overlay_ids = crate::plots::overlay_frames(&ids, |id| source.has_stereo(id), &labels, overlays);
+        Ok(Self {
+            overlay_mode: crate::plots::overlay_mode(modes),
+            source,
+            ids,
+            labels,
+            modes: modes.to_vec(),
+            overlay_ids,
+        })
+    }
+
+    /// The options for one mode: depth maps kept for the overlay frames of the overlay mode.
+    pub fn options(&self, mode: Mode, camera_id: &str, max_dim: u32) -> RunOptions {
+        RunOptions {
+            camera_id: camera_id.into(),
+            max_dim,
+            keep_depth: if Some(mode) == self.overlay_mode {
+                self.overlay_ids.iter().cloned().collect()
+            } else {
+                HashSet::new()
+            },
+        }
+    }
+
+    pub fn dataset(&self) -> DatasetInfo {
+        DatasetInfo {
+            path: self.source.root().display().to_string(),
+            layout: self.source.layout().into(),
+            frames: self.ids.len(),
+            labelled_frames: self.labels.len(),
+            stereo_frames: self.ids.iter().filter(|id| self.source.has_stereo(id)).count(),
         }
     }
 }
