@@ -7,12 +7,14 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use farsight::config::Config;
-use farsight::eval::{self, Counts, MatchConfig, BIN_NAMES};
+use farsight::eval::Protocol;
 use farsight::frame::{Calibration, Frame, FrameInput};
 use farsight::image_io;
-use farsight::kitti::{KittiCalib, KittiDir};
+use farsight::kitti::{KittiCalib, KittiDir, KittiSource};
 use farsight::output::{self, FrameJson};
 use farsight::pipeline::{Mode, Pipeline};
+use farsight::replay::{self, Plan, RunOptions};
+use farsight::report::{self, FrameRecord, ModeRun, Report};
 
 #[derive(Parser)]
 #[command(name = "farsight", version, about = "Stereo-guided selective super-resolution perception")]
@@ -28,8 +30,10 @@ struct Cli {
 enum Cmd {
     /// Detect objects in one frame and print them with distances.
     Detect(DetectArgs),
-    /// Run modes over a KITTI folder and count true detections by distance against label_2.
+    /// Run modes over a KITTI folder in process and evaluate them against label_2 by distance.
     Eval(EvalArgs),
+    /// Stream a KITTI folder through a running sidecar's DetectStream, per mode, and evaluate it.
+    Replay(ReplayArgs),
     /// Per-stage timings of each mode on the same frames, and the tracked ratios.
     Bench(BenchArgs),
     /// Run the sidecar: gRPC + HTTP (health, readiness, metrics, detect).
@@ -128,23 +132,53 @@ struct DetectArgs {
     draw: Option<PathBuf>,
 }
 
+/// What `eval` and `replay` share: the frames, the modes, the evaluation and the outputs.
 #[derive(Args)]
-struct EvalArgs {
-    /// A KITTI object folder with label_2.
+struct RunArgs {
+    /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne) or a raw
+    /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels).
     #[arg(long)]
     kitti: PathBuf,
-    /// Comma-separated modes.
-    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic", value_delimiter = ',')]
+    /// Comma-separated modes, or `all`.
+    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic,adaptive", value_delimiter = ',')]
     modes: Vec<String>,
-    /// Only these frame ids (default: all of image_2).
+    /// Only these frame ids (default: every frame of the folder).
     #[arg(long, value_delimiter = ',')]
     frames: Vec<String>,
-    /// IoU for a true detection.
+    /// IoU for a true detection (KITTI's 0.7 for vehicles is reported beside it).
     #[arg(long, default_value_t = 0.5)]
     iou: f32,
-    /// Write the counts as JSON here.
+    /// `kitti`: vehicles = Car/Van/Truck/Tram, detections on DontCare ignored; `reference`: the
+    /// counting of MODELS.md's reference figures (Misc is a vehicle, detections on DontCare false).
+    #[arg(long, default_value = "kitti")]
+    protocol: String,
+    /// Write the report here: report.json, report.md, charts, overlays, COCO files.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Frames drawn as overlays into --out.
+    #[arg(long, default_value_t = 3)]
+    overlays: usize,
+    /// Camera id of the frames (the adaptive learner is per camera).
+    #[arg(long, default_value = "kitti")]
+    camera_id: String,
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// Also write report.json's content here.
     #[arg(long)]
     json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    #[command(flatten)]
+    run: RunArgs,
+    /// The sidecar's gRPC address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    server: String,
 }
 
 #[derive(Args)]
@@ -182,6 +216,9 @@ fn init_tracing(cfg: &Config) {
 }
 
 fn parse_modes(v: &[String]) -> Result<Vec<Mode>> {
+    if v.len() == 1 && v[0] == "all" {
+        return Ok(Mode::ALL.to_vec());
+    }
     v.iter().map(|m| m.parse::<Mode>().map_err(anyhow::Error::msg)).collect()
 }
 
@@ -245,50 +282,72 @@ fn detect(cfg: &Config, a: &DetectArgs) -> Result<()> {
     Ok(())
 }
 
-fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
+/// How one mode runs over the frames (in process or over gRPC), reporting each record.
+type RunMode<'a> = dyn FnMut(Mode, &KittiSource, &[String], &RunOptions, &mut dyn FnMut(&FrameRecord)) -> Result<Vec<FrameRecord>> + 'a;
+
+/// Runs every mode over the frames with `run`, prints the headline table and writes the report.
+fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<Report> {
     let modes = parse_modes(&a.modes)?;
-    let dir = KittiDir::new(&a.kitti);
-    let ids = if a.frames.is_empty() { dir.frame_ids()? } else { a.frames.clone() };
+    let protocol: Protocol = a.protocol.parse().map_err(anyhow::Error::msg).context("--protocol")?;
+    let max_dim = cfg.limits.max_dim as u32;
+    let overlays = if a.out.is_some() { a.overlays } else { 0 };
+    let plan = Plan::open(&a.kitti, &a.frames, &modes, overlays).context("--kitti")?;
+    let style = indicatif::ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} frames  {msg}  {elapsed}")
+        .context("progress template")?
+        .progress_chars("=> ");
+    let mut runs = Vec::new();
+    for &mode in &plan.modes {
+        let bar = indicatif::ProgressBar::new(plan.ids.len() as u64)
+            .with_style(style.clone())
+            .with_prefix(mode.as_str());
+        let opts = plan.options(mode, &a.camera_id, max_dim);
+        let frames = run(mode, &plan.source, &plan.ids, &opts, &mut |r| {
+            bar.set_message(format!("{} {:.0} ms", r.frame_id, r.client_ms));
+            bar.inc(1);
+        })?;
+        bar.finish_and_clear();
+        let ms = frames.iter().map(|f| f.client_ms).sum::<f64>() / frames.len().max(1) as f64;
+        tracing::info!(mode = mode.as_str(), frames = frames.len(), ms_per_frame = ms, "mode done");
+        runs.push(ModeRun { mode, frames });
+    }
+    let report = report::build(how, plan.dataset(), &runs, &plan.labels, protocol, a.iou);
+    print!("{}", report.headline_table());
+    if let Some(out) = &a.out {
+        let mut files = report::write(out, &report, &runs, &plan.labels)?;
+        files.extend(farsight::plots::write(
+            out,
+            &report,
+            &runs,
+            &plan.overlay_ids,
+            &plan.labels,
+            cfg.stereo.far_m,
+            |id| plan.source.frame(id, max_dim).ok(),
+        )?);
+        eprintln!("wrote {} files into {}", files.len(), out.display());
+    }
+    Ok(report)
+}
+
+fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
     let pipeline = Pipeline::new(cfg)?;
-    let mcfg = MatchConfig {
-        iou: a.iou,
-        ..Default::default()
-    };
-    let mut rows = Vec::new();
-    for mode in &modes {
-        let mut total = Counts::default();
-        let mut ms = 0.0;
-        for id in &ids {
-            let frame = dir.frame(id, cfg.limits.max_dim as u32)?;
-            let labels = dir.labels(id)?;
-            let r = pipeline.run(&frame, *mode)?;
-            ms += r.timings.total;
-            total.add(&eval::match_frame(&r.detections, &labels, &mcfg));
-        }
-        let per_frame = ms / ids.len().max(1) as f64;
-        tracing::info!(mode = mode.as_str(), ms_per_frame = per_frame, "eval mode done");
-        rows.push((mode.as_str().to_string(), total, per_frame));
-    }
-    println!(
-        "{:<9} {}  {:>5} {:>8}",
-        "mode",
-        BIN_NAMES.map(|b| format!("{b:>9}")).join(" "),
-        "FP",
-        "ms/frame"
-    );
-    if let Some((_, c, _)) = rows.first() {
-        println!("{:<9} {}", "(gt)", c.gt.map(|g| format!("{g:>9}")).join(" "));
-    }
-    for (m, c, t) in &rows {
-        println!("{:<9} {}  {:>5} {:>8.0}", m, c.tp.map(|v| format!("{v:>9}")).join(" "), c.fp, t);
-    }
+    let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, ids, opts, on_frame| {
+        Ok(replay::run_in_process(&pipeline, source, ids, mode, opts, on_frame)?)
+    })?;
     if let Some(p) = &a.json {
-        let v: Vec<_> = rows
-            .iter()
-            .map(|(m, c, t)| serde_json::json!({"mode": m, "counts": c, "ms_per_frame": t}))
-            .collect();
-        std::fs::write(p, serde_json::to_string_pretty(&v)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
     }
+    Ok(())
+}
+
+fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
+    let rt = runtime()?;
+    let mut client = rt.block_on(replay::connect(&a.server))?;
+    evaluate(
+        cfg,
+        &a.run,
+        &format!("replay over gRPC DetectStream ({})", a.server),
+        &mut |mode, source, ids, opts, on_frame| Ok(rt.block_on(replay::replay_mode(&mut client, source, ids, mode, opts, on_frame))?),
+    )?;
     Ok(())
 }
 
@@ -308,17 +367,10 @@ fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
     let report = farsight::bench::run(&pipeline, &frames, &modes, a.repeat)?;
     print!("{}", farsight::bench::table(&report));
     let sidecar = if a.sidecar_calls > 0 {
+        let source = KittiSource::open(&a.kitti).context("--kitti")?;
         let mut reqs = Vec::new();
         for id in &ids {
-            let input = InputArgs {
-                left: None,
-                right: None,
-                depth: None,
-                calib: None,
-                kitti: Some(a.kitti.clone()),
-                frame: Some(id.clone()),
-            };
-            reqs.push(detect_request(&input, cfg.limits.max_dim as u32, "", "bench")?);
+            reqs.push(replay::request(&source, id, "bench", Default::default(), cfg.limits.max_dim as u32)?.0);
         }
         let exe = std::env::current_exe().context("current executable")?;
         let s = farsight::bench::sidecar(&exe, &pipeline, &reqs, Mode::Dynamic, a.sidecar_calls)?;
@@ -374,7 +426,18 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
 
 fn client_cmd(cfg: &Config, a: &ClientArgs) -> Result<()> {
     use farsight::proto::v1 as pb;
-    let req = detect_request(&a.input, cfg.limits.max_dim as u32, &a.mode, &a.camera_id)?;
+    let max_dim = cfg.limits.max_dim as u32;
+    let options = pb::DetectOptions {
+        mode: a.mode.clone(),
+        ..Default::default()
+    };
+    let req = match &a.input.kitti {
+        Some(dir) => {
+            let id = a.input.frame.as_deref().context("--frame is required with --kitti")?;
+            replay::request(&KittiSource::open(dir).context("--kitti")?, id, &a.camera_id, options, max_dim)?.0
+        }
+        None => file_request(&a.input, &a.camera_id, options)?,
+    };
     let server = a.server.clone();
     let timeout = a.timeout_ms;
     let resp = runtime()?.block_on(async move {
@@ -425,20 +488,24 @@ fn response_json(r: &farsight::proto::v1::DetectResponse) -> serde_json::Value {
     })
 }
 
-/// A `DetectRequest` from command-line inputs.
-fn detect_request(input: &InputArgs, max_dim: u32, mode: &str, camera_id: &str) -> Result<farsight::proto::v1::DetectRequest> {
+/// A request from files as they are (`--left` with `--right` or `--depth`, `--calib`).
+fn file_request(a: &InputArgs, camera_id: &str, options: farsight::proto::v1::DetectOptions) -> Result<farsight::proto::v1::DetectRequest> {
     use farsight::proto::v1 as pb;
-    let (frame_id, left, right, depth, calibration) = client_inputs(input, max_dim)?;
+    let read = |p: &Path| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
+    let encoded = |bytes: Vec<u8>| pb::Image {
+        data: Some(pb::image::Data::Encoded(bytes)),
+    };
+    let left_path = a
+        .left
+        .as_deref()
+        .context("give --left with --right or --depth, or --kitti DIR --frame ID")?;
+    let calibration = read_calib(a.calib.as_deref().context("--calib is required with --left")?)?;
     Ok(pb::DetectRequest {
-        camera_id: camera_id.to_string(),
-        frame_id,
-        left: Some(pb::Image {
-            data: Some(pb::image::Data::Encoded(left)),
-        }),
-        right: right.map(|r| pb::Image {
-            data: Some(pb::image::Data::Encoded(r)),
-        }),
-        depth: depth.map(|d| pb::Depth {
+        camera_id: camera_id.into(),
+        frame_id: left_path.file_stem().and_then(|s| s.to_str()).unwrap_or("frame").to_string(),
+        left: Some(encoded(read(left_path)?)),
+        right: a.right.as_deref().map(read).transpose()?.map(encoded),
+        depth: a.depth.as_deref().map(read).transpose()?.map(|d| pb::Depth {
             data: Some(pb::depth::Data::PngU16(d)),
         }),
         calibration: Some(pb::Calibration {
@@ -448,47 +515,8 @@ fn detect_request(input: &InputArgs, max_dim: u32, mode: &str, camera_id: &str) 
             cy: calibration.cy,
             baseline_m: calibration.baseline_m,
         }),
-        options: Some(pb::DetectOptions {
-            mode: mode.to_string(),
-            ..Default::default()
-        }),
+        options: Some(options),
     })
-}
-
-type ClientInputs = (String, Vec<u8>, Option<Vec<u8>>, Option<Vec<u8>>, Calibration);
-
-/// Encoded bytes for a request: files as they are; a KITTI frame without image_3 as RGB-D with
-/// its Velodyne depth encoded as a uint16 PNG.
-fn client_inputs(a: &InputArgs, max_dim: u32) -> Result<ClientInputs> {
-    let read = |p: &Path| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
-    if let Some(dir) = &a.kitti {
-        let id = a.frame.as_deref().context("--frame is required with --kitti")?;
-        let k = KittiDir::new(dir);
-        let calib = k.calib(id)?.calibration();
-        let left = read(&dir.join("image_2").join(format!("{id}.png")))?;
-        if k.has_stereo(id) {
-            let right = read(&dir.join("image_3").join(format!("{id}.png")))?;
-            return Ok((id.to_string(), left, Some(right), None, calib));
-        }
-        let frame = k.frame(id, max_dim)?;
-        let FrameInput::Rgbd { depth, .. } = &frame.input else {
-            bail!("frame {id}: expected RGB-D")
-        };
-        return Ok((id.to_string(), left, None, Some(image_io::encode_depth_png(depth)?), calib));
-    }
-    let left_path = a
-        .left
-        .as_deref()
-        .context("give --left with --right or --depth, or --kitti DIR --frame ID")?;
-    let calib = read_calib(a.calib.as_deref().context("--calib is required with --left")?)?;
-    let id = left_path.file_stem().and_then(|s| s.to_str()).unwrap_or("frame").to_string();
-    Ok((
-        id,
-        read(left_path)?,
-        a.right.as_deref().map(read).transpose()?,
-        a.depth.as_deref().map(read).transpose()?,
-        calib,
-    ))
 }
 
 fn soak_cmd(cfg: &Config, a: &SoakArgs) -> Result<()> {
@@ -540,6 +568,7 @@ fn main() -> ExitCode {
         match &cli.cmd {
             Cmd::Detect(a) => detect(&cfg, a),
             Cmd::Eval(a) => eval_cmd(&cfg, a),
+            Cmd::Replay(a) => replay_cmd(&cfg, a),
             Cmd::Bench(a) => bench_cmd(&cfg, a),
             Cmd::Serve(a) => serve_cmd(cfg, a),
             Cmd::Client(a) => client_cmd(&cfg, a),

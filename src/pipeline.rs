@@ -519,7 +519,10 @@ impl Pipeline {
     /// Crops the tiles, super-resolves them (timed as `sr`, the tiles' scale set) and runs the far
     /// detector on them; boxes in frame pixels.
     fn super_resolve_and_detect(&self, left: &Mat, tiles: &mut [Tile], timings: &mut StageTimings) -> Result<Vec<Scored>, PipelineError> {
-        let crops = tiles.iter().map(|tl| detect::crop(left, tl.rect())).collect::<Result<Vec<Mat>, _>>()?;
+        let crops = tiles
+            .iter()
+            .map(|tl| detect::crop(left, tl.rect()))
+            .collect::<Result<Vec<Mat>, _>>()?;
         let t = Instant::now();
         let upscaled = self.sr.upscale(&crops)?;
         timings.sr = ms(t);
