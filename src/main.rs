@@ -317,7 +317,7 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
             &plan.overlay_ids,
             &plan.labels,
             cfg.stereo.far_m,
-            |id| plan.source.frame(id, max_dim).ok(),
+            |id| plan.source.frame(id, max_dim),
         )?);
         eprintln!("wrote {} files into {}", files.len(), out.display());
     }

@@ -4,7 +4,7 @@
 
 use serde::Serialize;
 
-use crate::frame::Branch;
+use crate::frame::{Branch, Detection, Tile};
 use crate::pipeline::{FrameResult, StageTimings};
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -41,13 +41,20 @@ fn round2(v: f32) -> f32 {
     (v * 100.0).round() / 100.0
 }
 
-impl From<&FrameResult> for FrameJson {
-    fn from(r: &FrameResult) -> Self {
+impl FrameJson {
+    /// The JSON of one frame's detections and tiles (boxes to 0.01 px, scores to 1e-4).
+    pub fn from_parts(
+        frame: &str,
+        mode: &str,
+        detections: &[Detection],
+        tiles: &[Tile],
+        timings: &StageTimings,
+        decision: Option<&crate::decision::Decision>,
+    ) -> Self {
         FrameJson {
-            frame: r.frame_id.clone(),
-            mode: r.mode.as_str().to_string(),
-            detections: r
-                .detections
+            frame: frame.into(),
+            mode: mode.into(),
+            detections: detections
                 .iter()
                 .map(|d| DetectionJson {
                     bbox: d.bbox.to_array().map(round2),
@@ -58,17 +65,29 @@ impl From<&FrameResult> for FrameJson {
                     branch: d.branch,
                 })
                 .collect(),
-            tiles: r
-                .tiles
+            tiles: tiles
                 .iter()
                 .map(|t| TileJson {
                     bbox: [t.x, t.y, t.x + t.width, t.y + t.height],
                     scale: t.scale,
                 })
                 .collect(),
-            timings_ms: r.timings.clone(),
-            decision: r.decision.clone(),
+            timings_ms: timings.clone(),
+            decision: decision.cloned(),
         }
+    }
+}
+
+impl From<&FrameResult> for FrameJson {
+    fn from(r: &FrameResult) -> Self {
+        FrameJson::from_parts(
+            &r.frame_id,
+            r.mode.as_str(),
+            &r.detections,
+            &r.tiles,
+            &r.timings,
+            r.decision.as_ref(),
+        )
     }
 }
 

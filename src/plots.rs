@@ -17,7 +17,7 @@ use crate::eval::{self, BIN_NAMES};
 use crate::frame::{DepthMap, Frame};
 use crate::image_io::{self, PixelFormat};
 use crate::kitti::KittiLabel;
-use crate::output::{DetectionJson, FrameJson, TileJson};
+use crate::output::FrameJson;
 use crate::pipeline::Mode;
 use crate::report::{FrameRecord, ModeRun, Report};
 
@@ -33,6 +33,8 @@ pub enum PlotError {
     OpenCv(#[from] opencv::Error),
     #[error(transparent)]
     Image(#[from] image_io::ImageError),
+    #[error(transparent)]
+    Kitti(#[from] crate::kitti::KittiError),
 }
 
 fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
@@ -404,35 +406,6 @@ pub fn overlay_mode(modes: &[Mode]) -> Option<Mode> {
         .or_else(|| modes.first().copied())
 }
 
-fn record_json(mode: Mode, r: &FrameRecord) -> FrameJson {
-    FrameJson {
-        frame: r.frame_id.clone(),
-        mode: mode.as_str().into(),
-        detections: r
-            .detections
-            .iter()
-            .map(|d| DetectionJson {
-                bbox: d.bbox.to_array(),
-                score: d.score,
-                class: d.class_name.clone(),
-                class_id: d.class_id,
-                distance_m: d.distance_m,
-                branch: d.branch,
-            })
-            .collect(),
-        tiles: r
-            .tiles
-            .iter()
-            .map(|t| TileJson {
-                bbox: [t.x, t.y, t.x + t.width, t.y + t.height],
-                scale: t.scale,
-            })
-            .collect(),
-        timings_ms: r.timings.clone(),
-        decision: None,
-    }
-}
-
 fn caption(img: &mut Mat, text: &str) -> opencv::Result<()> {
     let w = img.cols();
     imgproc::rectangle(img, Rect::new(0, 0, w, 20), Scalar::all(0.0), imgproc::FILLED, imgproc::LINE_8, 0)?;
@@ -534,7 +507,8 @@ pub fn overlay(frame: &Frame, mode: Mode, rec: &FrameRecord, labels: Option<&[Ki
         let r = Rect::new(b.x1 as i32, b.y1 as i32, (b.width() as i32).max(1), (b.height() as i32).max(1));
         imgproc::rectangle(&mut left, r, Scalar::all(255.0), 1, imgproc::LINE_8, 0)?;
     }
-    let mut top = crate::draw::overlay(&left, &record_json(mode, rec))?;
+    let json = FrameJson::from_parts(&rec.frame_id, mode.as_str(), &rec.detections, &rec.tiles, &rec.timings, None);
+    let mut top = crate::draw::overlay(&left, &json)?;
     caption(
         &mut top,
         &format!(
@@ -562,7 +536,7 @@ pub fn write(
     overlay_ids: &[String],
     labels: &std::collections::BTreeMap<String, Vec<KittiLabel>>,
     far_m: f32,
-    mut frame: impl FnMut(&str) -> Option<Frame>,
+    mut frame: impl FnMut(&str) -> Result<Frame, crate::kitti::KittiError>,
 ) -> Result<Vec<PathBuf>, PlotError> {
     let mut files = Vec::new();
     let p = out.join("tp_by_range.png");
@@ -578,10 +552,10 @@ pub fn write(
     let modes: Vec<Mode> = runs.iter().map(|r| r.mode).collect();
     if let Some(run) = overlay_mode(&modes).and_then(|m| runs.iter().find(|r| r.mode == m)) {
         for id in overlay_ids {
-            let (Some(rec), Some(f)) = (run.frames.iter().find(|r| &r.frame_id == id), frame(id)) else {
+            let Some(rec) = run.frames.iter().find(|r| &r.frame_id == id) else {
                 continue;
             };
-            let img = overlay(&f, run.mode, rec, labels.get(id).map(Vec::as_slice), far_m)?;
+            let img = overlay(&frame(id)?, run.mode, rec, labels.get(id).map(Vec::as_slice), far_m)?;
             let p = out.join(format!("overlay_{}_{id}.png", run.mode.as_str()));
             write_png(&p, &img)?;
             files.push(p);
