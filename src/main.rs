@@ -477,7 +477,7 @@ fn file_request(a: &InputArgs, camera_id: &str, options: farsight::proto::v1::De
         .left
         .as_deref()
         .context("give --left with --right or --depth, or --kitti DIR --frame ID")?;
-    let calibration = read_calib(a.calib.as_deref().context("--calib is required with --left")?)?;
+    let calibration = replay::calibration_message(&read_calib(a.calib.as_deref().context("--calib is required with --left")?)?);
     Ok(pb::DetectRequest {
         camera_id: camera_id.into(),
         frame_id: left_path.file_stem().and_then(|s| s.to_str()).unwrap_or("frame").to_string(),
@@ -486,13 +486,7 @@ fn file_request(a: &InputArgs, camera_id: &str, options: farsight::proto::v1::De
         depth: a.depth.as_deref().map(read).transpose()?.map(|d| pb::Depth {
             data: Some(pb::depth::Data::PngU16(d)),
         }),
-        calibration: Some(pb::Calibration {
-            fx: calibration.fx,
-            fy: calibration.fy,
-            cx: calibration.cx,
-            cy: calibration.cy,
-            baseline_m: calibration.baseline_m,
-        }),
+        calibration: Some(calibration),
         options: Some(options),
     })
 }

@@ -113,6 +113,31 @@ fn write_png(path: &Path, img: &Mat) -> Result<(), PlotError> {
     }
 }
 
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+
+/// The series legend, boxed on white.
+fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, position: SeriesLabelPosition, size: u32) -> Result<(), PlotError> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font((FONT, size))
+        .draw()
+        .map_err(draw_err)
+}
+
+/// Axis label of categories placed at `i + centre`: the name of category `i` there, else nothing.
+fn category_label(x: f64, names: &[String], centre: f64) -> String {
+    let i = (x - centre).round();
+    if (x - centre - i).abs() < 1e-6 && i >= 0.0 {
+        names.get(i as usize).cloned().unwrap_or_default()
+    } else {
+        String::new()
+    }
+}
+
 /// Grouped bars: true detections per distance bin and mode, ground truth as an outline.
 pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
     let rows: Vec<(&str, Vec<usize>, Vec<usize>)> = report
@@ -132,6 +157,7 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
     };
     let ymax = rows.iter().flat_map(|r| r.1.iter().chain(&r.2)).copied().max().unwrap_or(1).max(1) as f64 * 1.15;
     let n = rows.len() as f64;
+    let bins: Vec<String> = BIN_NAMES.iter().map(|b| format!("{b} m")).collect();
     chart_png(path, (1000, 520), |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(
@@ -147,14 +173,7 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
             .configure_mesh()
             .disable_x_mesh()
             .x_labels(9)
-            .x_label_formatter(&|x| {
-                let i = x.floor() as usize;
-                if (x - x.floor() - 0.5).abs() < 1e-6 && i < 4 {
-                    format!("{} m", BIN_NAMES[i])
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|x| category_label(*x, &bins, 0.5))
             .y_desc("true detections")
             .y_label_formatter(&|y| format!("{y:.0}"))
             .label_style((FONT, 14))
@@ -182,14 +201,7 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
                 }))
                 .map_err(draw_err)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .label_font((FONT, 14))
-            .draw()
-            .map_err(draw_err)
+        legend(&mut chart, SeriesLabelPosition::UpperRight, 14)
     })?;
     Ok(true)
 }
@@ -247,14 +259,7 @@ pub fn latency_stacked(report: &Report, path: &Path) -> Result<(), PlotError> {
             .configure_mesh()
             .disable_x_mesh()
             .x_labels(2 * n + 1)
-            .x_label_formatter(&|x| {
-                let i = x.floor() as usize;
-                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
-                    names[i].clone()
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|x| category_label(*x, &names, 0.5))
             .y_desc("milliseconds")
             .y_label_formatter(&|y| format!("{y:.0}"))
             .label_style((FONT, 14))
@@ -296,14 +301,7 @@ pub fn latency_stacked(report: &Report, path: &Path) -> Result<(), PlotError> {
                 )
             }))
             .map_err(draw_err)?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .label_font((FONT, 14))
-            .draw()
-            .map_err(draw_err)
+        legend(&mut chart, SeriesLabelPosition::UpperLeft, 14)
     })
 }
 
@@ -334,14 +332,7 @@ pub fn detections_per_frame(report: &Report, path: &Path) -> Result<(), PlotErro
         chart
             .configure_mesh()
             .x_labels(n.min(30))
-            .x_label_formatter(&|x| {
-                let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 {
-                    frames.get(i as usize).cloned().unwrap_or_default()
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|x| category_label(*x, &frames, 0.0))
             .x_desc("frame")
             .y_desc("detections")
             .y_label_formatter(&|y| format!("{y:.0}"))
@@ -365,14 +356,7 @@ pub fn detections_per_frame(report: &Report, path: &Path) -> Result<(), PlotErro
                 .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled())))
                 .map_err(draw_err)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .label_font((FONT, 13))
-            .draw()
-            .map_err(draw_err)
+        legend(&mut chart, SeriesLabelPosition::UpperRight, 13)
     })
 }
 

@@ -15,7 +15,7 @@ use std::time::Instant;
 use opencv::prelude::*;
 use tokio_stream::wrappers::ReceiverStream;
 
-use crate::frame::{BBox, Branch, Detection, FrameInput, Tile};
+use crate::frame::{BBox, Branch, Calibration, Detection, FrameInput, Tile};
 use crate::image_io::{self, ImageError};
 use crate::kitti::{KittiError, KittiLabel, KittiSource};
 use crate::learner::Learners;
@@ -157,6 +157,17 @@ fn encoded(bytes: Vec<u8>) -> pb::Image {
     }
 }
 
+/// A calibration as its request message.
+pub fn calibration_message(c: &Calibration) -> pb::Calibration {
+    pb::Calibration {
+        fx: c.fx,
+        fy: c.fy,
+        cx: c.cx,
+        cy: c.cy,
+        baseline_m: c.baseline_m,
+    }
+}
+
 /// The `DetectRequest` for one frame: the image files as they are; a frame without a right view
 /// as RGB-D with its Velodyne depth as raw float32 metres.
 pub fn request(
@@ -202,13 +213,7 @@ pub fn request(
         left: Some(encoded(left)),
         right,
         depth,
-        calibration: Some(pb::Calibration {
-            fx: calibration.fx,
-            fy: calibration.fy,
-            cx: calibration.cx,
-            cy: calibration.cy,
-            baseline_m: calibration.baseline_m,
-        }),
+        calibration: Some(calibration_message(&calibration)),
         options: Some(options),
     };
     let info = FrameInfo {
