@@ -17,7 +17,7 @@ use crate::eval::{self, BIN_NAMES};
 use crate::frame::{DepthMap, Frame};
 use crate::image_io::{self, PixelFormat};
 use crate::kitti::KittiLabel;
-use crate::output::{DetectionJson, FrameJson, TileJson};
+use crate::output::FrameJson;
 use crate::pipeline::Mode;
 use crate::report::{FrameRecord, ModeRun, Report};
 
@@ -33,6 +33,8 @@ pub enum PlotError {
     OpenCv(#[from] opencv::Error),
     #[error(transparent)]
     Image(#[from] image_io::ImageError),
+    #[error(transparent)]
+    Kitti(#[from] crate::kitti::KittiError),
 }
 
 fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
@@ -111,6 +113,31 @@ fn write_png(path: &Path, img: &Mat) -> Result<(), PlotError> {
     }
 }
 
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+
+/// The series legend, boxed on white.
+fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, position: SeriesLabelPosition, size: u32) -> Result<(), PlotError> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font((FONT, size))
+        .draw()
+        .map_err(draw_err)
+}
+
+/// Axis label of categories placed at `i + centre`: the name of category `i` there, else nothing.
+fn category_label(x: f64, names: &[String], centre: f64) -> String {
+    let i = (x - centre).round();
+    if (x - centre - i).abs() < 1e-6 && i >= 0.0 {
+        names.get(i as usize).cloned().unwrap_or_default()
+    } else {
+        String::new()
+    }
+}
+
 /// Grouped bars: true detections per distance bin and mode, ground truth as an outline.
 pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
     let rows: Vec<(&str, Vec<usize>, Vec<usize>)> = report
@@ -130,6 +157,7 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
     };
     let ymax = rows.iter().flat_map(|r| r.1.iter().chain(&r.2)).copied().max().unwrap_or(1).max(1) as f64 * 1.15;
     let n = rows.len() as f64;
+    let bins: Vec<String> = BIN_NAMES.iter().map(|b| format!("{b} m")).collect();
     chart_png(path, (1000, 520), |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(
@@ -145,14 +173,7 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
             .configure_mesh()
             .disable_x_mesh()
             .x_labels(9)
-            .x_label_formatter(&|x| {
-                let i = x.floor() as usize;
-                if (x - x.floor() - 0.5).abs() < 1e-6 && i < 4 {
-                    format!("{} m", BIN_NAMES[i])
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|x| category_label(*x, &bins, 0.5))
             .y_desc("true detections")
             .y_label_formatter(&|y| format!("{y:.0}"))
             .label_style((FONT, 14))
@@ -180,14 +201,7 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
                 }))
                 .map_err(draw_err)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .label_font((FONT, 14))
-            .draw()
-            .map_err(draw_err)
+        legend(&mut chart, SeriesLabelPosition::UpperRight, 14)
     })?;
     Ok(true)
 }
@@ -245,14 +259,7 @@ pub fn latency_stacked(report: &Report, path: &Path) -> Result<(), PlotError> {
             .configure_mesh()
             .disable_x_mesh()
             .x_labels(2 * n + 1)
-            .x_label_formatter(&|x| {
-                let i = x.floor() as usize;
-                if (x - x.floor() - 0.5).abs() < 1e-6 && i < names.len() {
-                    names[i].clone()
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|x| category_label(*x, &names, 0.5))
             .y_desc("milliseconds")
             .y_label_formatter(&|y| format!("{y:.0}"))
             .label_style((FONT, 14))
@@ -294,14 +301,7 @@ pub fn latency_stacked(report: &Report, path: &Path) -> Result<(), PlotError> {
                 )
             }))
             .map_err(draw_err)?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .label_font((FONT, 14))
-            .draw()
-            .map_err(draw_err)
+        legend(&mut chart, SeriesLabelPosition::UpperLeft, 14)
     })
 }
 
@@ -332,14 +332,7 @@ pub fn detections_per_frame(report: &Report, path: &Path) -> Result<(), PlotErro
         chart
             .configure_mesh()
             .x_labels(n.min(30))
-            .x_label_formatter(&|x| {
-                let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 {
-                    frames.get(i as usize).cloned().unwrap_or_default()
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|x| category_label(*x, &frames, 0.0))
             .x_desc("frame")
             .y_desc("detections")
             .y_label_formatter(&|y| format!("{y:.0}"))
@@ -363,14 +356,7 @@ pub fn detections_per_frame(report: &Report, path: &Path) -> Result<(), PlotErro
                 .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled())))
                 .map_err(draw_err)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .label_font((FONT, 13))
-            .draw()
-            .map_err(draw_err)
+        legend(&mut chart, SeriesLabelPosition::UpperRight, 13)
     })
 }
 
@@ -402,35 +388,6 @@ pub fn overlay_mode(modes: &[Mode]) -> Option<Mode> {
         .into_iter()
         .find(|m| modes.contains(m))
         .or_else(|| modes.first().copied())
-}
-
-fn record_json(mode: Mode, r: &FrameRecord) -> FrameJson {
-    FrameJson {
-        frame: r.frame_id.clone(),
-        mode: mode.as_str().into(),
-        detections: r
-            .detections
-            .iter()
-            .map(|d| DetectionJson {
-                bbox: d.bbox.to_array(),
-                score: d.score,
-                class: d.class_name.clone(),
-                class_id: d.class_id,
-                distance_m: d.distance_m,
-                branch: d.branch,
-            })
-            .collect(),
-        tiles: r
-            .tiles
-            .iter()
-            .map(|t| TileJson {
-                bbox: [t.x, t.y, t.x + t.width, t.y + t.height],
-                scale: t.scale,
-            })
-            .collect(),
-        timings_ms: r.timings.clone(),
-        decision: None,
-    }
 }
 
 fn caption(img: &mut Mat, text: &str) -> opencv::Result<()> {
@@ -534,7 +491,8 @@ pub fn overlay(frame: &Frame, mode: Mode, rec: &FrameRecord, labels: Option<&[Ki
         let r = Rect::new(b.x1 as i32, b.y1 as i32, (b.width() as i32).max(1), (b.height() as i32).max(1));
         imgproc::rectangle(&mut left, r, Scalar::all(255.0), 1, imgproc::LINE_8, 0)?;
     }
-    let mut top = crate::draw::overlay(&left, &record_json(mode, rec))?;
+    let json = FrameJson::from_parts(&rec.frame_id, mode.as_str(), &rec.detections, &rec.tiles, &rec.timings, None);
+    let mut top = crate::draw::overlay(&left, &json)?;
     caption(
         &mut top,
         &format!(
@@ -562,7 +520,7 @@ pub fn write(
     overlay_ids: &[String],
     labels: &std::collections::BTreeMap<String, Vec<KittiLabel>>,
     far_m: f32,
-    mut frame: impl FnMut(&str) -> Option<Frame>,
+    mut frame: impl FnMut(&str) -> Result<Frame, crate::kitti::KittiError>,
 ) -> Result<Vec<PathBuf>, PlotError> {
     let mut files = Vec::new();
     let p = out.join("tp_by_range.png");
@@ -578,10 +536,10 @@ pub fn write(
     let modes: Vec<Mode> = runs.iter().map(|r| r.mode).collect();
     if let Some(run) = overlay_mode(&modes).and_then(|m| runs.iter().find(|r| r.mode == m)) {
         for id in overlay_ids {
-            let (Some(rec), Some(f)) = (run.frames.iter().find(|r| &r.frame_id == id), frame(id)) else {
+            let Some(rec) = run.frames.iter().find(|r| &r.frame_id == id) else {
                 continue;
             };
-            let img = overlay(&f, run.mode, rec, labels.get(id).map(Vec::as_slice), far_m)?;
+            let img = overlay(&frame(id)?, run.mode, rec, labels.get(id).map(Vec::as_slice), far_m)?;
             let p = out.join(format!("overlay_{}_{id}.png", run.mode.as_str()));
             write_png(&p, &img)?;
             files.push(p);
