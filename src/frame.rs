@@ -47,7 +47,14 @@ pub enum ValidationError {
     Calibration { field: &'static str, value: f64 },
     #[error("calibration.{field}: {value} lies outside the image (0..{limit})")]
     PrincipalPoint { field: &'static str, value: f64, limit: i32 },
+    #[error("calibration.{field}: {value:e} is not a plausible value (at most {max:e})")]
+    Implausible { field: &'static str, value: f64, max: f64 },
 }
+
+/// Largest accepted focal length, pixels (a 4096-px-wide image with a 0.4° field of view).
+pub const MAX_FOCAL_PX: f64 = 1e6;
+/// Largest accepted stereo baseline, metres.
+pub const MAX_BASELINE_M: f64 = 100.0;
 
 impl Calibration {
     /// Checks that every value is finite and positive, and that the principal point lies inside
@@ -62,6 +69,16 @@ impl Calibration {
         ] {
             if !value.is_finite() || value <= 0.0 {
                 return Err(ValidationError::Calibration { field, value });
+            }
+        }
+        // Absurd values would overflow f·b (computed in f32) into infinite depths.
+        for (field, value, max) in [
+            ("fx", self.fx, MAX_FOCAL_PX),
+            ("fy", self.fy, MAX_FOCAL_PX),
+            ("baseline_m", self.baseline_m, MAX_BASELINE_M),
+        ] {
+            if value > max {
+                return Err(ValidationError::Implausible { field, value, max });
             }
         }
         if self.cx >= f64::from(width) {

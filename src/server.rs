@@ -31,15 +31,25 @@ pub enum ServerError {
     Reflection(#[from] tonic_reflection::server::Error),
 }
 
-/// tonic answers a too-large message with OUT_OF_RANGE; clients expect RESOURCE_EXHAUSTED.
-fn too_large_is_resource_exhausted<B>(mut resp: ::http::Response<B>) -> ::http::Response<B> {
+/// Client mistakes that tonic reports with codes meant for server faults: a too-large message
+/// (OUT_OF_RANGE; clients expect RESOURCE_EXHAUSTED) and a body that is not the RPC's protobuf
+/// message (INTERNAL, gRPC's library default; here INVALID_ARGUMENT naming the request, so that
+/// INTERNAL stays reserved for faults of the server).
+fn client_errors_are_client_codes<B>(mut resp: ::http::Response<B>) -> ::http::Response<B> {
     let h = resp.headers();
-    let too_large = h.get("grpc-status").is_some_and(|v| v == "11")
-        && h.get("grpc-message")
-            .and_then(|m| m.to_str().ok())
-            .is_some_and(|m| m.contains("message%20length%20too%20large") || m.contains("message length too large"));
+    let status = h.get("grpc-status").and_then(|v| v.to_str().ok()).unwrap_or("0");
+    let message = h.get("grpc-message").and_then(|m| m.to_str().ok()).unwrap_or("");
+    let too_large = status == "11" && (message.contains("message%20length%20too%20large") || message.contains("message length too large"));
+    let malformed = status == "13" && crate::api::grpc::is_decode_error(message);
     if too_large {
         resp.headers_mut().insert("grpc-status", ::http::HeaderValue::from_static("8"));
+    } else if malformed {
+        // The original message (already percent-encoded) names the protobuf field.
+        let text = format!("request: malformed protobuf message: {message}");
+        if let Ok(v) = ::http::HeaderValue::from_str(&text) {
+            resp.headers_mut().insert("grpc-message", v);
+        }
+        resp.headers_mut().insert("grpc-status", ::http::HeaderValue::from_static("3"));
     }
     resp
 }
@@ -128,7 +138,7 @@ pub async fn run(
     };
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()
-            .layer(tower::util::MapResponseLayer::new(too_large_is_resource_exhausted))
+            .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
             .add_service(health_service)
             .add_service(reflection)
             .add_service(perception)

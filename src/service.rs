@@ -7,6 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use opencv::core::MatTraitConst;
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, oneshot, Notify};
 
@@ -304,65 +305,10 @@ impl Service {
         Ok(l)
     }
 
-    /// Cheap checks before any decoding: identifiers, options, presence of inputs.
+    /// Cheap checks before any decoding (see [`check_request`]).
     fn check(&self, input: &mut DetectInput) -> Result<Checked, ServeError> {
-        if input.camera_id.is_empty() {
-            input.camera_id = "default".into();
-        }
-        let max = self.cfg.server.max_camera_id_len;
-        if input.camera_id.len() > max {
-            return Err(ServeError::Invalid(format!(
-                "camera_id: {} bytes, at most {max}",
-                input.camera_id.len()
-            )));
-        }
-        if input.camera_id.chars().any(char::is_control) {
-            return Err(ServeError::Invalid("camera_id: control characters are not allowed".into()));
-        }
-        if input.frame_id.len() > 256 {
-            return Err(ServeError::Invalid("frame_id: at most 256 bytes".into()));
-        }
-        let mode = if input.mode.is_empty() {
-            self.default_mode
-        } else {
-            input
-                .mode
-                .parse()
-                .map_err(|e: String| ServeError::Invalid(format!("options.mode: {e}")))?
-        };
-        if !(input.min_score.is_finite() && (0.0..=1.0).contains(&input.min_score)) {
-            return Err(ServeError::Invalid(format!(
-                "options.min_score: {} is not within 0..=1",
-                input.min_score
-            )));
-        }
-        {
-            let names = self.class_names.lock().unwrap_or_else(|p| p.into_inner());
-            for c in &input.classes {
-                if !names.is_empty() && !names.contains(c) {
-                    return Err(ServeError::Invalid(format!("options.classes: unknown class {c:?}")));
-                }
-            }
-        }
-        if input.left.is_none() {
-            return Err(ServeError::Invalid("left: missing".into()));
-        }
-        match (&input.right, &input.depth) {
-            (Some(_), Some(_)) => {
-                return Err(ServeError::Invalid(
-                    "right/depth: give exactly one (stereo or RGB-D), not both".into(),
-                ))
-            }
-            (None, None) => {
-                return Err(ServeError::Invalid(
-                    "right/depth: missing (stereo needs right, RGB-D needs depth)".into(),
-                ))
-            }
-            _ => {}
-        }
-        if input.calibration.is_none() {
-            return Err(ServeError::Invalid("calibration: missing".into()));
-        }
+        let names = self.class_names.lock().unwrap_or_else(|p| p.into_inner());
+        let mode = check_request(input, &self.cfg.server, self.default_mode, &names)?;
         Ok(Checked { mode })
     }
 
@@ -418,6 +364,98 @@ impl Service {
         }
     }
 }
+
+/// At most this much of a client's value is quoted back in an error message (a long value must
+/// not turn into a huge `grpc-message` header).
+const ECHO_MAX: usize = 64;
+
+/// `value` quoted for an error message, cut at [`ECHO_MAX`] bytes.
+fn echo(value: &str) -> String {
+    if value.len() <= ECHO_MAX {
+        return format!("{value:?}");
+    }
+    let mut cut = ECHO_MAX;
+    while !value.is_char_boundary(cut) {
+        cut -= 1;
+    }
+    format!("{:?}… ({} bytes)", &value[..cut], value.len())
+}
+
+/// The request checks done before queueing, without decoding anything: identifiers, options and
+/// the presence of inputs. An empty `camera_id` becomes `default`. `known_classes` empty means
+/// the detectors are not loaded yet (classes are then not checked). Returns the mode to run.
+pub fn check_request(
+    input: &mut DetectInput,
+    server: &ServerConfig,
+    default_mode: Mode,
+    known_classes: &HashSet<String>,
+) -> Result<Mode, ServeError> {
+    if input.camera_id.is_empty() {
+        input.camera_id = "default".into();
+    }
+    let max = server.max_camera_id_len;
+    if input.camera_id.len() > max {
+        return Err(ServeError::Invalid(format!(
+            "camera_id: {} bytes, at most {max}",
+            input.camera_id.len()
+        )));
+    }
+    if input.camera_id.chars().any(char::is_control) {
+        return Err(ServeError::Invalid("camera_id: control characters are not allowed".into()));
+    }
+    if input.frame_id.len() > 256 {
+        return Err(ServeError::Invalid("frame_id: at most 256 bytes".into()));
+    }
+    let mode = if input.mode.is_empty() {
+        default_mode
+    } else {
+        input
+            .mode
+            .parse()
+            .map_err(|_: String| ServeError::Invalid(format!("options.mode: unknown mode {} ({MODES})", echo(&input.mode))))?
+    };
+    if !(input.min_score.is_finite() && (0.0..=1.0).contains(&input.min_score)) {
+        return Err(ServeError::Invalid(format!(
+            "options.min_score: {} is not within 0..=1",
+            input.min_score
+        )));
+    }
+    if input.classes.len() > MAX_CLASSES {
+        return Err(ServeError::Invalid(format!(
+            "options.classes: {} names, at most {MAX_CLASSES}",
+            input.classes.len()
+        )));
+    }
+    for c in &input.classes {
+        if !known_classes.is_empty() && !known_classes.contains(c) {
+            return Err(ServeError::Invalid(format!("options.classes: unknown class {}", echo(c))));
+        }
+    }
+    if input.left.is_none() {
+        return Err(ServeError::Invalid("left: missing".into()));
+    }
+    match (&input.right, &input.depth) {
+        (Some(_), Some(_)) => {
+            return Err(ServeError::Invalid(
+                "right/depth: give exactly one (stereo or RGB-D), not both".into(),
+            ))
+        }
+        (None, None) => {
+            return Err(ServeError::Invalid(
+                "right/depth: missing (stereo needs right, RGB-D needs depth)".into(),
+            ))
+        }
+        _ => {}
+    }
+    if input.calibration.is_none() {
+        return Err(ServeError::Invalid("calibration: missing".into()));
+    }
+    Ok(mode)
+}
+
+const MODES: &str = "baseline, near, sahi, full-sr, static, dynamic, adaptive";
+/// Class names in one request's filter (more than any detector has).
+const MAX_CLASSES: usize = 1024;
 
 struct InflightGuard<'a>(&'a Service);
 
@@ -527,18 +565,35 @@ pub fn build_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeErro
     })
 }
 
-fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Result<DetectOutput, ServeError> {
-    let metrics = &shared.metrics;
-    let frame = build_frame(&job.input, max_dim)?;
-    frame.validate(max_dim as i32).map_err(|e| ServeError::Invalid(e.to_string()))?;
+/// Everything a worker does to a request before the pipeline: decoding ([`build_frame`]) and
+/// validating sizes, calibration and formats. No file system, no models.
+pub fn prepare_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeError> {
     // A grey left with a colour right (raw inputs) is almost surely a client bug.
-    if let (Some(ImageInput::Raw { format: Some(a), .. }), Some(ImageInput::Raw { format: Some(b), .. })) =
-        (&job.input.left, &job.input.right)
-    {
+    if let (Some(ImageInput::Raw { format: Some(a), .. }), Some(ImageInput::Raw { format: Some(b), .. })) = (&input.left, &input.right) {
         if (*a == PixelFormat::Gray8) != (*b == PixelFormat::Gray8) {
             return Err(ServeError::Invalid(
                 "right.raw.format: grey and colour images cannot be matched; send both in one format".into(),
             ));
+        }
+    }
+    let frame = build_frame(input, max_dim)?;
+    frame.validate(max_dim as i32).map_err(|e| ServeError::Invalid(e.to_string()))?;
+    Ok(frame)
+}
+
+fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Result<DetectOutput, ServeError> {
+    let metrics = &shared.metrics;
+    let frame = prepare_frame(&job.input, max_dim)?;
+    if let FrameInput::Stereo { left, .. } = &frame.input {
+        // SGBM cannot match a pair narrower than its disparity range (OpenCV would abort).
+        let min = pipeline.stereo().min_width();
+        if left.cols() < min {
+            return Err(ServeError::Invalid(format!(
+                "left: a stereo pair must be at least {min} px wide for stereo.num_disparities = {}; got {}x{} (send a wider pair, or depth instead of right)",
+                pipeline.stereo().config().num_disparities,
+                left.cols(),
+                left.rows()
+            )));
         }
     }
     let input = &job.input;
@@ -602,6 +657,14 @@ pub fn parse_grpc_timeout(v: &str) -> Option<Duration> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn echoed_values_are_bounded() {
+        assert_eq!(echo("car"), "\"car\"");
+        let long = "é".repeat(100);
+        let e = echo(&long);
+        assert!(e.len() < 100 && e.ends_with("(200 bytes)"), "{e}");
+    }
 
     #[test]
     fn grpc_timeouts_parse() {

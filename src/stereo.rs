@@ -77,6 +77,8 @@ pub enum StereoError {
     Config { field: &'static str, detail: String },
     #[error("stereo: opencv: {0}")]
     OpenCv(#[from] opencv::Error),
+    #[error("stereo: a pair {width} px wide is narrower than SGBM needs ({min} px for stereo.num_disparities and stereo.downscale)")]
+    TooNarrow { width: i32, min: i32 },
 }
 
 /// The output of the stereo stage.
@@ -157,6 +159,14 @@ impl Stereo {
         &self.cfg
     }
 
+    /// The narrowest pair SGBM can match with this configuration, full-resolution pixels: the
+    /// matcher needs more columns than its disparity range (on narrower images OpenCV 4.6 throws
+    /// from a destructor and aborts the whole process).
+    pub fn min_width(&self) -> i32 {
+        let s = self.cfg.downscale.max(1);
+        (round16(self.cfg.num_disparities / s) + 1) * s
+    }
+
     /// A bare SGBM matcher with this configuration for images of `cn` channels and a disparity
     /// range of `num_disp`.
     fn matcher(&self, cn: i32, num_disp: i32) -> Result<core::Ptr<StereoSGBM>, StereoError> {
@@ -181,6 +191,13 @@ impl Stereo {
     /// Raw SGBM disparity in pixels (`CV_32F`) of a pair already converted for matching — the
     /// "bare OpenCV call" the benchmarks compare the stage against.
     pub fn disparity(&self, left: &Mat, right: &Mat) -> Result<Mat, StereoError> {
+        let min = self.min_width();
+        if left.cols() < min || right.cols() < min {
+            return Err(StereoError::TooNarrow {
+                width: left.cols().min(right.cols()),
+                min,
+            });
+        }
         let (l, r) = (self.prepare(left)?, self.prepare(right)?);
         let s = self.cfg.downscale;
         let full = left.size()?;
@@ -345,6 +362,24 @@ mod tests {
             ..Default::default()
         };
         assert!(Stereo::new(&cfg).unwrap_err().to_string().contains("mode"));
+    }
+
+    #[test]
+    fn pairs_narrower_than_the_disparity_range_are_refused() {
+        let s = Stereo::new(&StereoConfig::default()).unwrap();
+        assert_eq!(s.min_width(), 129);
+        let half = Stereo::new(&StereoConfig {
+            downscale: 2,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(half.min_width(), 130);
+        for w in [16, 64, 128] {
+            let m = Mat::new_rows_cols_with_default(48, w, core::CV_8UC3, 80.into()).unwrap();
+            assert!(matches!(s.disparity(&m, &m), Err(StereoError::TooNarrow { min: 129, .. })), "{w}");
+        }
+        let m = Mat::new_rows_cols_with_default(16, 129, core::CV_8UC3, 80.into()).unwrap();
+        assert!(s.disparity(&m, &m).is_ok());
     }
 
     #[test]

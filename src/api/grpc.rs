@@ -27,6 +27,24 @@ pub fn status(e: ServeError) -> Status {
     }
 }
 
+/// Whether a status message is tonic's report of a body that is not the expected protobuf
+/// message (plain or percent-encoded as in a `grpc-message` header).
+pub fn is_decode_error(message: &str) -> bool {
+    message.contains("failed to decode Protobuf message") || message.contains("failed%20to%20decode%20Protobuf%20message")
+}
+
+/// A stream's read error as the client should see it: too large is RESOURCE_EXHAUSTED, a
+/// malformed message INVALID_ARGUMENT (tonic says OUT_OF_RANGE and INTERNAL).
+fn inbound_error(s: Status) -> Status {
+    if s.code() == tonic::Code::OutOfRange && s.message().contains("message length too large") {
+        Status::resource_exhausted(s.message().to_string())
+    } else if s.code() == tonic::Code::Internal && is_decode_error(s.message()) {
+        Status::invalid_argument(format!("request: malformed protobuf message: {}", s.message()))
+    } else {
+        s
+    }
+}
+
 fn image(field: &str, img: Option<pb::Image>) -> Result<Option<ImageInput>, ServeError> {
     let Some(img) = img else { return Ok(None) };
     Ok(Some(match img.data {
@@ -241,11 +259,7 @@ impl pb::perception_server::Perception for GrpcApi {
                     Ok(Some(m)) => m,
                     Ok(None) => return, // each frame was counted as it was answered
                     Err(s) => {
-                        let s = if s.code() == tonic::Code::OutOfRange && s.message().contains("message length too large") {
-                            Status::resource_exhausted(s.message().to_string())
-                        } else {
-                            s
-                        };
+                        let s = inbound_error(s);
                         api.record::<()>("DetectStream", &Err(s.clone()));
                         let _ = tx.send(Err(s)).await;
                         return;
