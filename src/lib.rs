@@ -23,7 +23,8 @@
 //! [`output`] (the stable JSON), [`draw`] (overlays), [`bench`] (the benchmark command).
 //!
 //! The sidecar: [`service`] (worker pool, admission, deadlines), [`api`] (thin gRPC and HTTP
-//! layers), [`server`] (listeners, readiness, graceful shutdown), [`metrics`] (Prometheus).
+//! layers), [`server`] (listeners, readiness, graceful shutdown), [`metrics`] (Prometheus),
+//! [`load`] (the bounded load generator).
 
 pub mod api;
 pub mod bench;
@@ -38,6 +39,7 @@ pub mod image_io;
 pub mod inference;
 pub mod kitti;
 pub mod learner;
+pub mod load;
 pub mod metrics;
 pub mod output;
 pub mod pipeline;

@@ -36,6 +36,9 @@ enum Cmd {
     Serve(ServeArgs),
     /// Call a running sidecar's Detect over gRPC and print the same JSON as `detect`.
     Client(ClientArgs),
+    /// Bounded load on a sidecar (or one it starts): N concurrent DetectStream/Detect loops for S
+    /// seconds; prints answers per status code, latency p50/p99 and the server's peak RSS.
+    Load(LoadArgs),
     /// Diagnostics: hammer the learner database with synthetic frames, one transaction per frame,
     /// printing `committed <camera> <frames_seen> <threshold>` after each commit (crash tests).
     #[command(hide = true)]
@@ -84,6 +87,51 @@ struct ClientArgs {
     /// gRPC deadline, milliseconds (0 = none).
     #[arg(long, default_value_t = 0)]
     timeout_ms: u64,
+}
+
+#[derive(Args)]
+struct LoadArgs {
+    /// The sidecar's gRPC address (not with --spawn).
+    #[arg(long, default_value = "http://127.0.0.1:50051", conflicts_with = "spawn")]
+    server: String,
+    /// Start `farsight serve` on ephemeral loopback ports as a child, load it, then stop it with SIGTERM.
+    #[arg(long)]
+    spawn: bool,
+    /// Learner database of the spawned server (default: a fresh file in the temporary directory).
+    #[arg(long, requires = "spawn")]
+    db: Option<PathBuf>,
+    /// Process id of the server, for its memory (/proc/PID/status); the child with --spawn.
+    #[arg(long, conflicts_with = "spawn")]
+    pid: Option<u32>,
+    /// Concurrent loops, each on its own connection with one frame in flight.
+    #[arg(long, default_value_t = 8)]
+    streams: usize,
+    /// How long to send, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+    /// stream (DetectStream: waits for a worker slot), unary (Detect: refused when the queue is full), mixed (half each).
+    #[arg(long, default_value = "mixed")]
+    rpc: String,
+    /// Without --kitti/--left: a synthetic random-texture stereo pair of this size.
+    #[arg(long, default_value = "640x192")]
+    synthetic: String,
+    #[command(flatten)]
+    input: InputArgs,
+    /// Mode ("" = the server's default).
+    #[arg(long, default_value = "")]
+    mode: String,
+    /// Camera id prefix (each loop appends its index).
+    #[arg(long, default_value = "load")]
+    camera_id: String,
+    /// A frame unanswered for this long counts as HUNG, milliseconds.
+    #[arg(long, default_value_t = 60_000)]
+    frame_timeout_ms: u64,
+    /// Pause after a RESOURCE_EXHAUSTED answer, milliseconds.
+    #[arg(long, default_value_t = 20)]
+    backoff_ms: u64,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -457,6 +505,152 @@ fn client_inputs(a: &InputArgs, max_dim: u32) -> Result<ClientInputs> {
     ))
 }
 
+/// A `farsight serve` child on ephemeral loopback ports; SIGKILLed if dropped before [`Spawned::stop`].
+struct Spawned {
+    child: std::process::Child,
+    grpc: String,
+    /// Kept open: the server must never write into a closed pipe.
+    _stdout: std::io::BufReader<std::process::ChildStdout>,
+}
+
+impl Spawned {
+    fn start(config: Option<&Path>, db: &Path) -> Result<Spawned> {
+        use std::io::BufRead;
+        let exe = std::env::current_exe().context("--spawn: cannot find this executable")?;
+        let mut cmd = std::process::Command::new(exe);
+        if let Some(c) = config {
+            cmd.arg("--config").arg(c);
+        }
+        cmd.args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--db"])
+            .arg(db)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::piped());
+        let mut child = cmd.spawn().context("--spawn: cannot start farsight serve")?;
+        let mut line = String::new();
+        let out = child.stdout.take().context("--spawn: no stdout")?;
+        let mut reader = std::io::BufReader::new(out);
+        let read = reader.read_line(&mut line);
+        let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).map(str::to_string);
+        match (read, grpc) {
+            (Ok(_), Some(grpc)) => Ok(Spawned {
+                child,
+                grpc,
+                _stdout: reader,
+            }),
+            _ => {
+                let _ = child.kill();
+                let status = child.wait().ok();
+                bail!("--spawn: farsight serve did not start ({status:?}; see its log above)")
+            }
+        }
+    }
+
+    /// SIGTERM, then up to 30 s for a clean exit.
+    fn stop(mut self) -> Result<std::process::ExitStatus> {
+        let pid = libc::pid_t::try_from(self.child.id()).context("pid")?;
+        // SAFETY: kill(2) on our own child's pid; no memory is involved.
+        unsafe {
+            libc::kill(pid, libc::SIGTERM);
+        }
+        let start = std::time::Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait()? {
+                return Ok(s);
+            }
+            if start.elapsed() > std::time::Duration::from_secs(30) {
+                bail!("--spawn: the server did not exit within 30 s of SIGTERM");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()> {
+    let rpc: farsight::load::Rpc = a.rpc.parse().map_err(anyhow::Error::msg)?;
+    let request = if a.input.kitti.is_some() || a.input.left.is_some() {
+        let (frame_id, left, right, depth, c) = client_inputs(&a.input, cfg.limits.max_dim as u32)?;
+        farsight::proto::v1::DetectRequest {
+            camera_id: a.camera_id.clone(),
+            frame_id,
+            left: Some(farsight::proto::v1::Image {
+                data: Some(farsight::proto::v1::image::Data::Encoded(left)),
+            }),
+            right: right.map(|r| farsight::proto::v1::Image {
+                data: Some(farsight::proto::v1::image::Data::Encoded(r)),
+            }),
+            depth: depth.map(|d| farsight::proto::v1::Depth {
+                data: Some(farsight::proto::v1::depth::Data::PngU16(d)),
+            }),
+            calibration: Some(farsight::proto::v1::Calibration {
+                fx: c.fx,
+                fy: c.fy,
+                cx: c.cx,
+                cy: c.cy,
+                baseline_m: c.baseline_m,
+            }),
+            options: Some(farsight::proto::v1::DetectOptions {
+                mode: a.mode.clone(),
+                ..Default::default()
+            }),
+        }
+    } else {
+        let (w, h) = a
+            .synthetic
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+            .with_context(|| format!("--synthetic: {:?} is not WIDTHxHEIGHT", a.synthetic))?;
+        farsight::load::synthetic_request(w, h, &a.camera_id, &a.mode)?
+    };
+    let spawned = if a.spawn {
+        let db =
+            a.db.clone()
+                .unwrap_or_else(|| std::env::temp_dir().join(format!("farsight-load-{}.db", std::process::id())));
+        Some(Spawned::start(cli_config, &db)?)
+    } else {
+        None
+    };
+    let opts = farsight::load::LoadOptions {
+        server: spawned.as_ref().map_or(a.server.clone(), |s| format!("http://{}", s.grpc)),
+        streams: a.streams,
+        duration: std::time::Duration::try_from_secs_f64(a.seconds)
+            .map_err(|_| anyhow::anyhow!("--seconds: {} is not a duration", a.seconds))?,
+        rpc,
+        request,
+        frame_timeout: std::time::Duration::from_millis(a.frame_timeout_ms.max(1)),
+        backoff: std::time::Duration::from_millis(a.backoff_ms),
+        pid: spawned.as_ref().map(|s| s.child.id()).or(a.pid),
+    };
+    let report = runtime()?.block_on(farsight::load::run(&opts))?;
+    let exit = spawned.map(Spawned::stop).transpose()?;
+    print!("{}", report.table());
+    if let Some(s) = exit {
+        println!("  spawned server exited: {s}");
+    }
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
+    }
+    let bad = report.unexpected_codes();
+    if !bad.is_empty() {
+        bail!(
+            "answers other than OK/RESOURCE_EXHAUSTED: {bad:?}; first messages: {:?}",
+            report.unexpected
+        );
+    }
+    if exit.is_some_and(|s| !s.success()) {
+        bail!("the spawned server exited with {exit:?}");
+    }
+    Ok(())
+}
+
 fn soak_cmd(cfg: &Config, a: &SoakArgs) -> Result<()> {
     use farsight::learner::{store::Store, Learners, Observation};
     use std::io::Write;
@@ -509,6 +703,7 @@ fn main() -> ExitCode {
             Cmd::Bench(a) => bench_cmd(&cfg, a),
             Cmd::Serve(a) => serve_cmd(cfg, a),
             Cmd::Client(a) => client_cmd(&cfg, a),
+            Cmd::Load(a) => load_cmd(cli.config.as_deref(), &cfg, a),
             Cmd::SoakLearner(a) => soak_cmd(&cfg, a),
         }
     };

@@ -1,0 +1,474 @@
+//! `farsight load`: a bounded load generator for a running sidecar. N concurrent loops, each on
+//! its own connection with at most one frame in flight — `DetectStream` streams (which wait for
+//! a worker slot) and/or unary `Detect` loops (refused with RESOURCE_EXHAUSTED when the queue is
+//! full, then retried after a short back-off, as a well-behaved client does) — for S seconds.
+//! It counts answers per status code, measures client-side latency of the answered frames, and
+//! samples the server's memory from `/proc/<pid>/status` when it knows the server's pid.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::proto::v1 as pb;
+use pb::perception_client::PerceptionClient;
+
+/// Which RPC the loops use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rpc {
+    /// `DetectStream`: one stream per loop, one frame in flight.
+    Stream,
+    /// `Detect` in a loop.
+    Unary,
+    /// Half the loops stream, half call `Detect`.
+    Mixed,
+}
+
+impl std::str::FromStr for Rpc {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "stream" => Ok(Rpc::Stream),
+            "unary" => Ok(Rpc::Unary),
+            "mixed" => Ok(Rpc::Mixed),
+            other => Err(format!("--rpc: unknown value {other:?} (stream, unary, mixed)")),
+        }
+    }
+}
+
+impl Rpc {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Rpc::Stream => "stream",
+            Rpc::Unary => "unary",
+            Rpc::Mixed => "mixed",
+        }
+    }
+}
+
+/// Most loops and seconds one run may ask for (the generator itself stays bounded).
+pub const MAX_STREAMS: usize = 256;
+pub const MAX_SECONDS: f64 = 3600.0;
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct LoadOptions {
+    /// gRPC address, `http://HOST:PORT`.
+    pub server: String,
+    /// Concurrent loops (connections).
+    pub streams: usize,
+    pub duration: Duration,
+    pub rpc: Rpc,
+    /// The frame every loop sends (its camera id gets the loop's index appended).
+    pub request: pb::DetectRequest,
+    /// A frame unanswered for this long is counted as `HUNG` and its loop starts over.
+    pub frame_timeout: Duration,
+    /// Pause after a RESOURCE_EXHAUSTED answer before the loop sends again.
+    pub backoff: Duration,
+    /// The server's process id, for its memory figures.
+    pub pid: Option<u32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error("{0}")]
+    Invalid(String),
+    #[error("--server {server}: cannot connect: {detail}")]
+    Connect { server: String, detail: String },
+    #[error("synthetic frame: {0}")]
+    Synthetic(String),
+}
+
+/// Latency percentiles, milliseconds.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct Latency {
+    pub count: usize,
+    pub p50: f64,
+    pub p90: f64,
+    pub p99: f64,
+    pub max: f64,
+    pub mean: f64,
+}
+
+impl Latency {
+    /// Nearest-rank percentiles of `v` (milliseconds).
+    pub fn of(v: &[f64]) -> Latency {
+        if v.is_empty() {
+            return Latency::default();
+        }
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        let q = |p: f64| s[((p * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1];
+        Latency {
+            count: s.len(),
+            p50: q(0.50),
+            p90: q(0.90),
+            p99: q(0.99),
+            max: s[s.len() - 1],
+            mean: s.iter().sum::<f64>() / s.len() as f64,
+        }
+    }
+}
+
+/// What a run measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadReport {
+    pub server: String,
+    pub streams: usize,
+    pub rpc: String,
+    pub seconds: f64,
+    /// Answers per status code name (`OK`, `RESOURCE_EXHAUSTED`, …; `HUNG` for a frame never
+    /// answered within the frame timeout, `STREAM_ENDED` for a stream the server closed early).
+    pub codes: BTreeMap<String, u64>,
+    pub requests: u64,
+    pub ok_frames_per_s: f64,
+    /// Latency of the answered (OK) frames, client side, queueing included.
+    pub ok_latency_ms: Latency,
+    /// Latency of the RESOURCE_EXHAUSTED answers (how fast a refusal comes).
+    pub rejected_latency_ms: Latency,
+    /// Server resident memory at the start, the largest sample during the run (every 250 ms),
+    /// and the kernel's high-water mark (VmHWM, the process's peak since it started), KiB.
+    pub server_rss_start_kib: Option<u64>,
+    pub server_rss_max_sampled_kib: Option<u64>,
+    pub server_peak_rss_kib: Option<u64>,
+    /// The first few messages of answers that were neither OK nor RESOURCE_EXHAUSTED.
+    pub unexpected: Vec<String>,
+}
+
+impl LoadReport {
+    /// Codes other than OK and RESOURCE_EXHAUSTED (the only two the design allows under load).
+    pub fn unexpected_codes(&self) -> Vec<(&str, u64)> {
+        self.codes
+            .iter()
+            .filter(|(c, _)| !matches!(c.as_str(), "OK" | "RESOURCE_EXHAUSTED"))
+            .map(|(c, n)| (c.as_str(), *n))
+            .collect()
+    }
+
+    /// A plain-text summary.
+    pub fn table(&self) -> String {
+        let mut out = format!(
+            "load: {} {} loops for {:.1} s against {}\n",
+            self.streams, self.rpc, self.seconds, self.server
+        );
+        for (code, n) in &self.codes {
+            out.push_str(&format!("  {code:<20} {n:>8}\n"));
+        }
+        let l = &self.ok_latency_ms;
+        out.push_str(&format!(
+            "  OK frames/s {:.2}; latency ms p50 {:.0} p90 {:.0} p99 {:.0} max {:.0} (n = {})\n",
+            self.ok_frames_per_s, l.p50, l.p90, l.p99, l.max, l.count
+        ));
+        if self.rejected_latency_ms.count > 0 {
+            let r = &self.rejected_latency_ms;
+            out.push_str(&format!("  refusals answered in ms p50 {:.1} p99 {:.1}\n", r.p50, r.p99));
+        }
+        let kib = |v: Option<u64>| v.map_or("?".to_string(), |k| format!("{:.0} MiB", k as f64 / 1024.0));
+        out.push_str(&format!(
+            "  server RSS start {}, max sampled {}, peak (VmHWM) {}\n",
+            kib(self.server_rss_start_kib),
+            kib(self.server_rss_max_sampled_kib),
+            kib(self.server_peak_rss_kib)
+        ));
+        out
+    }
+}
+
+/// A `/proc/<pid>/status` field in KiB (`VmRSS`, `VmHWM`).
+pub fn proc_status_kib(pid: u32, field: &str) -> Option<u64> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+}
+
+fn code_name(c: tonic::Code) -> String {
+    format!("{c:?}")
+        .chars()
+        .enumerate()
+        .flat_map(|(i, ch)| {
+            let sep = (i > 0 && ch.is_uppercase()).then_some('_');
+            sep.into_iter().chain(std::iter::once(ch.to_ascii_uppercase()))
+        })
+        .collect()
+}
+
+/// One answer: status code name and latency.
+type Sample = (String, f64);
+
+struct Loop {
+    index: usize,
+    stream: bool,
+    opts: LoadOptions,
+    until: Instant,
+}
+
+impl Loop {
+    fn request(&self, n: u64) -> pb::DetectRequest {
+        let mut r = self.opts.request.clone();
+        r.camera_id = format!("{}-{}", r.camera_id, self.index);
+        r.frame_id = format!("load-{}-{n}", self.index);
+        r
+    }
+
+    async fn run(self, mut client: PerceptionClient<tonic::transport::Channel>) -> (Vec<Sample>, Vec<String>) {
+        let mut samples = Vec::new();
+        let mut unexpected = Vec::new();
+        let note = |s: &tonic::Status, unexpected: &mut Vec<String>| {
+            if !matches!(s.code(), tonic::Code::ResourceExhausted) && unexpected.len() < 8 {
+                unexpected.push(format!("{:?}: {}", s.code(), s.message()));
+            }
+        };
+        let mut n = 0u64;
+        while Instant::now() < self.until {
+            if self.stream {
+                let (tx, rx) = mpsc::channel(1);
+                let mut inbound = match client.detect_stream(ReceiverStream::new(rx)).await {
+                    Ok(r) => r.into_inner(),
+                    Err(s) => {
+                        note(&s, &mut unexpected);
+                        samples.push((code_name(s.code()), 0.0));
+                        tokio::time::sleep(self.opts.backoff).await;
+                        continue;
+                    }
+                };
+                while Instant::now() < self.until {
+                    n += 1;
+                    let t = Instant::now();
+                    if tx.send(self.request(n)).await.is_err() {
+                        break;
+                    }
+                    match tokio::time::timeout(self.opts.frame_timeout, inbound.message()).await {
+                        Ok(Ok(Some(_))) => samples.push(("OK".into(), ms(t))),
+                        Ok(Ok(None)) => {
+                            samples.push(("STREAM_ENDED".into(), ms(t)));
+                            break;
+                        }
+                        Ok(Err(s)) => {
+                            note(&s, &mut unexpected);
+                            samples.push((code_name(s.code()), ms(t)));
+                            if s.code() == tonic::Code::ResourceExhausted {
+                                tokio::time::sleep(self.opts.backoff).await;
+                            }
+                            break;
+                        }
+                        Err(_) => {
+                            samples.push(("HUNG".into(), ms(t)));
+                            break;
+                        }
+                    }
+                }
+                drop(tx);
+            } else {
+                n += 1;
+                let t = Instant::now();
+                match tokio::time::timeout(self.opts.frame_timeout, client.detect(self.request(n))).await {
+                    Ok(Ok(_)) => samples.push(("OK".into(), ms(t))),
+                    Ok(Err(s)) => {
+                        note(&s, &mut unexpected);
+                        samples.push((code_name(s.code()), ms(t)));
+                        if s.code() == tonic::Code::ResourceExhausted {
+                            tokio::time::sleep(self.opts.backoff).await;
+                        }
+                    }
+                    Err(_) => samples.push(("HUNG".into(), ms(t))),
+                }
+            }
+        }
+        (samples, unexpected)
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1000.0
+}
+
+/// Runs the load and reports. Every loop opens its own connection first; a server that cannot
+/// be reached is an error before any load is sent.
+pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
+    if opts.streams == 0 || opts.streams > MAX_STREAMS {
+        return Err(LoadError::Invalid(format!(
+            "--streams: {} is not within 1..={MAX_STREAMS}",
+            opts.streams
+        )));
+    }
+    let secs = opts.duration.as_secs_f64();
+    if !(secs > 0.0 && secs <= MAX_SECONDS) {
+        return Err(LoadError::Invalid(format!("--seconds: {secs} is not within (0, {MAX_SECONDS}]")));
+    }
+    let mut clients = Vec::with_capacity(opts.streams);
+    for _ in 0..opts.streams {
+        let c = PerceptionClient::connect(opts.server.clone())
+            .await
+            .map_err(|e| LoadError::Connect {
+                server: opts.server.clone(),
+                detail: e.to_string(),
+            })?
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20);
+        clients.push(c);
+    }
+    let rss_start = opts.pid.and_then(|p| proc_status_kib(p, "VmRSS"));
+    let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
+    let sampler = opts.pid.map(|pid| {
+        tokio::spawn(async move {
+            let mut max = 0u64;
+            loop {
+                if let Some(k) = proc_status_kib(pid, "VmRSS") {
+                    max = max.max(k);
+                }
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_millis(250)) => {}
+                    _ = stop_rx.wait_for(|s| *s) => return max,
+                }
+            }
+        })
+    });
+    let start = Instant::now();
+    let until = start + opts.duration;
+    let mut set = tokio::task::JoinSet::new();
+    for (index, client) in clients.into_iter().enumerate() {
+        let stream = match opts.rpc {
+            Rpc::Stream => true,
+            Rpc::Unary => false,
+            Rpc::Mixed => index % 2 == 0,
+        };
+        let l = Loop {
+            index,
+            stream,
+            opts: opts.clone(),
+            until,
+        };
+        set.spawn(l.run(client));
+    }
+    let mut samples: Vec<Sample> = Vec::new();
+    let mut unexpected = Vec::new();
+    while let Some(r) = set.join_next().await {
+        match r {
+            Ok((s, u)) => {
+                samples.extend(s);
+                unexpected.extend(u);
+            }
+            Err(e) => unexpected.push(format!("load loop failed: {e}")),
+        }
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    let _ = stop_tx.send(true);
+    let rss_max = match sampler {
+        Some(h) => h.await.ok().filter(|k| *k > 0),
+        None => None,
+    };
+    let mut codes = BTreeMap::new();
+    for (c, _) in &samples {
+        *codes.entry(c.clone()).or_insert(0u64) += 1;
+    }
+    let lat = |code: &str| samples.iter().filter(|(c, _)| c == code).map(|(_, l)| *l).collect::<Vec<_>>();
+    let ok = lat("OK");
+    unexpected.truncate(16);
+    Ok(LoadReport {
+        server: opts.server.clone(),
+        streams: opts.streams,
+        rpc: opts.rpc.as_str().to_string(),
+        seconds: elapsed,
+        requests: samples.len() as u64,
+        ok_frames_per_s: ok.len() as f64 / elapsed.max(1e-9),
+        ok_latency_ms: Latency::of(&ok),
+        rejected_latency_ms: Latency::of(&lat("RESOURCE_EXHAUSTED")),
+        codes,
+        server_rss_start_kib: rss_start,
+        server_rss_max_sampled_kib: rss_max,
+        server_peak_rss_kib: opts.pid.and_then(|p| proc_status_kib(p, "VmHWM")),
+        unexpected,
+    })
+}
+
+/// A synthetic stereo frame: a random texture and the same texture shifted by 8 pixels (so SGBM
+/// finds a disparity), as PNGs, with a plausible calibration.
+pub fn synthetic_request(width: u32, height: u32, camera_id: &str, mode: &str) -> Result<pb::DetectRequest, LoadError> {
+    use opencv::core::{Vector, VectorToVec};
+    use opencv::imgcodecs;
+    let bad = |e: opencv::Error| LoadError::Synthetic(e.to_string());
+    if !(crate::frame::MIN_DIM as u32..=4096).contains(&width) || !(crate::frame::MIN_DIM as u32..=4096).contains(&height) {
+        return Err(LoadError::Synthetic(format!(
+            "--synthetic: {width}x{height} is not within 16..=4096"
+        )));
+    }
+    let (w, h) = (width as usize, height as usize);
+    let mut seed = 0x2545_F491_4F6C_DD1Du64;
+    let mut texture = vec![0u8; (w + 8) * h];
+    for v in texture.iter_mut() {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        *v = (seed >> 56) as u8;
+    }
+    let view = |shift: usize| -> Vec<u8> {
+        let mut out = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            for x in 0..w {
+                let g = texture[y * (w + 8) + x + shift];
+                out.extend_from_slice(&[g, g, g]);
+            }
+        }
+        out
+    };
+    let png = |data: Vec<u8>| -> Result<Vec<u8>, LoadError> {
+        let m = crate::image_io::raw_image("left", &data, width, height, 0, crate::image_io::PixelFormat::Bgr8, 4096)
+            .map_err(|e| LoadError::Synthetic(e.to_string()))?;
+        let mut buf = Vector::<u8>::new();
+        imgcodecs::imencode(".png", &m, &mut buf, &Vector::new()).map_err(bad)?;
+        Ok(buf.to_vec())
+    };
+    let image = |b: Vec<u8>| pb::Image {
+        data: Some(pb::image::Data::Encoded(b)),
+    };
+    Ok(pb::DetectRequest {
+        camera_id: camera_id.to_string(),
+        frame_id: String::new(),
+        left: Some(image(png(view(8))?)),
+        right: Some(image(png(view(0))?)),
+        depth: None,
+        calibration: Some(pb::Calibration {
+            fx: f64::from(width),
+            fy: f64::from(width),
+            cx: f64::from(width) / 2.0,
+            cy: f64::from(height) / 2.0,
+            baseline_m: 0.54,
+        }),
+        options: Some(pb::DetectOptions {
+            mode: mode.to_string(),
+            ..Default::default()
+        }),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_are_nearest_rank() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        let l = Latency::of(&v);
+        assert_eq!((l.p50, l.p90, l.p99, l.max, l.count), (50.0, 90.0, 99.0, 100.0, 100));
+        assert_eq!(Latency::of(&[]), Latency::default());
+        assert_eq!(Latency::of(&[7.0]).p99, 7.0);
+    }
+
+    #[test]
+    fn code_names_are_grpc_names() {
+        assert_eq!(code_name(tonic::Code::ResourceExhausted), "RESOURCE_EXHAUSTED");
+        assert_eq!(code_name(tonic::Code::Ok), "OK");
+        assert_eq!(code_name(tonic::Code::InvalidArgument), "INVALID_ARGUMENT");
+    }
+
+    #[test]
+    fn proc_status_reads_this_process() {
+        let pid = std::process::id();
+        assert!(proc_status_kib(pid, "VmRSS").is_some_and(|k| k > 0));
+        assert!(proc_status_kib(pid, "VmHWM").is_some_and(|k| k > 0));
+        assert!(proc_status_kib(pid, "NoSuchField").is_none());
+    }
+}
