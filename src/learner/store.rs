@@ -18,6 +18,10 @@ pub enum StoreError {
     Corrupt { path: String, detail: String },
     #[error("learner database {path}: {detail}")]
     Query { path: String, detail: String },
+    #[error("learner database {path}: locked by another process (is another farsight using this file?): {detail}")]
+    Locked { path: String, detail: String },
+    #[error("learner database {path}: cannot be written: {detail}")]
+    Unwritable { path: String, detail: String },
 }
 
 /// The learner database.
@@ -82,16 +86,15 @@ impl Store {
             .busy_timeout(Duration::from_secs(2));
         let corrupt = |e: sqlx::Error| {
             let s = e.to_string();
+            let path = name.clone();
             if s.contains("not a database") || s.contains("malformed") || s.contains("corrupt") {
-                StoreError::Corrupt {
-                    path: name.clone(),
-                    detail: s,
-                }
+                StoreError::Corrupt { path, detail: s }
+            } else if s.contains("database is locked") || s.contains("database table is locked") {
+                StoreError::Locked { path, detail: s }
+            } else if s.contains("readonly") || s.contains("read-only") {
+                StoreError::Unwritable { path, detail: s }
             } else {
-                StoreError::Open {
-                    path: name.clone(),
-                    detail: s,
-                }
+                StoreError::Open { path, detail: s }
             }
         };
         let pool = SqlitePoolOptions::new()
@@ -108,6 +111,18 @@ impl Store {
             });
         }
         sqlx::migrate!("./migrations").run(&pool).await.map_err(|e| corrupt(e.into()))?;
+        // One write, rolled back: a database another process holds (BEGIN IMMEDIATE waits
+        // busy_timeout, then fails) or one that opened read-only is a clear start-up error
+        // rather than a stream of failed writes later.
+        {
+            let mut conn = pool.acquire().await.map_err(corrupt)?;
+            let mut tx = sqlx::Connection::begin_with(&mut *conn, "BEGIN IMMEDIATE").await.map_err(corrupt)?;
+            sqlx::query("CREATE TABLE farsight_write_probe (x INTEGER)")
+                .execute(&mut *tx)
+                .await
+                .map_err(corrupt)?;
+            tx.rollback().await.map_err(corrupt)?;
+        }
         Ok(Store {
             pool,
             path: path.to_path_buf(),
@@ -167,7 +182,20 @@ impl Store {
         if states.is_empty() && history.is_empty() {
             return Ok(());
         }
-        let mut tx = self.pool.begin().await.map_err(|e| self.err(e))?;
+        let mut conn = self.pool.acquire().await.map_err(|e| self.err(e))?;
+        let r = self.write(&mut conn, states, history).await;
+        if r.is_err() {
+            // When COMMIT fails (disk full, I/O error) SQLite rolls the transaction back, but
+            // sqlx still counts it as open and would turn the next BEGIN into a SAVEPOINT of
+            // it: later writes would report success and never reach the file. A fresh
+            // connection starts clean.
+            let _ = conn.close().await;
+        }
+        r
+    }
+
+    async fn write(&self, conn: &mut sqlx::SqliteConnection, states: &[CameraLearner], history: &[UpdateRecord]) -> Result<(), StoreError> {
+        let mut tx = sqlx::Connection::begin(conn).await.map_err(|e| self.err(e))?;
         for s in states {
             let window = serde_json::to_string(&s.window).map_err(|e| StoreError::Query {
                 path: self.path.display().to_string(),
