@@ -33,6 +33,7 @@ pub struct Config {
     pub log: LogConfig,
     pub server: crate::service::ServerConfig,
     pub learner: crate::learner::LearnerConfig,
+    pub tls: crate::tls::TlsConfig,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -171,6 +172,7 @@ impl Config {
         if !matches!(self.log.format.as_str(), "text" | "json") {
             return Err(ConfigError::Invalid("log.format must be text or json".into()));
         }
+        self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         Ok(())
     }
 }
@@ -251,6 +253,28 @@ mod tests {
             toml::Value::try_from(&cfg.detect.near).unwrap(),
             toml::Value::try_from(DetectorConfig::default()).unwrap()
         );
+        assert_eq!(cfg.tls, crate::tls::TlsConfig::default());
+        assert_eq!(
+            toml::Value::try_from(&cfg.server).unwrap(),
+            toml::Value::try_from(crate::service::ServerConfig::default()).unwrap()
+        );
+        assert_eq!(
+            toml::Value::try_from(&cfg.learner).unwrap(),
+            toml::Value::try_from(crate::learner::LearnerConfig::default()).unwrap()
+        );
+    }
+
+    #[test]
+    fn tls_settings_are_checked_by_name() {
+        let env = vec![("FARSIGHT__TLS__ENABLED".to_string(), "true".to_string())];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert_eq!(e, "config: tls.cert: required when tls.enabled = true");
+        let env = vec![
+            ("FARSIGHT__TLS__ENABLED".to_string(), "true".to_string()),
+            ("FARSIGHT__TLS__CERT".to_string(), "/etc/farsight/cert.pem".to_string()),
+        ];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert_eq!(e, "config: tls.key: required when tls.enabled = true");
     }
 
     #[test]

@@ -24,7 +24,7 @@
 //!
 //! The sidecar: [`service`] (worker pool, admission, deadlines), [`api`] (thin gRPC and HTTP
 //! layers), [`server`] (listeners, readiness, graceful shutdown), [`metrics`] (Prometheus),
-//! [`load`] (the bounded load generator).
+//! [`tls`] (optional TLS / mutual TLS for both listeners), [`load`] (the bounded load generator).
 
 pub mod api;
 pub mod bench;
@@ -50,3 +50,4 @@ pub mod service;
 pub mod sr;
 pub mod stereo;
 pub mod tiling;
+pub mod tls;

@@ -29,6 +29,8 @@ pub enum ServerError {
     Http(std::io::Error),
     #[error("reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
+    #[error("start-up: {0}")]
+    Tls(#[from] crate::tls::TlsError),
 }
 
 /// Client mistakes that tonic reports with codes meant for server faults: a too-large message
@@ -95,6 +97,16 @@ pub async fn run(
 ) -> Result<(), ServerError> {
     let grpc_addr = grpc.local_addr().map_err(|e| ServerError::Startup(e.to_string()))?;
     let http_addr = http_listener.local_addr().map_err(|e| ServerError::Startup(e.to_string()))?;
+    // Certificates first: a bad file is a start-up error naming its key, before anything loads.
+    let tls = crate::tls::TlsMaterial::load(&cfg.tls)?;
+    for (key, addr) in [("server.grpc_addr", grpc_addr), ("server.http_addr", http_addr)] {
+        if tls.is_none() && !addr.ip().is_loopback() {
+            tracing::warn!(%addr, key, "listening beyond loopback in plaintext; set [tls] enabled = true with cert and key");
+        }
+    }
+    if let Some(t) = &tls {
+        tracing::info!(mutual = t.mutual(), "TLS on for gRPC and HTTP");
+    }
     let metrics = Arc::new(Metrics::new(cfg.server.activation_window, cfg.server.max_cameras)?);
     let db = learner_db_path(&cfg);
     let store = Store::open(&db, opts.reset_learner)
@@ -136,8 +148,12 @@ pub async fn run(
     let wait_stop = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(t) = &tls {
+        builder = builder.tls_config(t.grpc())?;
+    }
     let grpc_task = tokio::spawn(
-        tonic::transport::Server::builder()
+        builder
             .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
             .add_service(health_service)
             .add_service(reflection)
@@ -145,8 +161,17 @@ pub async fn run(
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), wait_stop(stop_rx.clone())),
     );
     let app = http::router(service.clone());
-    let http_server = axum::serve(http_listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
-    let http_task = tokio::spawn(async move { http_server.await });
+    let http_task = match &tls {
+        Some(t) => {
+            let listener = crate::tls::TlsListener::new(http_listener, t.http()).map_err(ServerError::Http)?;
+            let http_server = axum::serve(listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
+            tokio::spawn(async move { http_server.await })
+        }
+        None => {
+            let http_server = axum::serve(http_listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
+            tokio::spawn(async move { http_server.await })
+        }
+    };
 
     // Load the models off the reactor; a failure is a start-up error.
     let loaded = tokio::task::spawn_blocking(move || loading.wait())
