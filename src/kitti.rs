@@ -118,6 +118,10 @@ impl KittiCalib {
         let data = depth.metres.data_typed_mut::<f32>()?;
         let (t, r, p) = (&self.tr_velo_to_cam, &self.r0_rect, &self.p2);
         for pt in points {
+            // A corrupt scan may hold NaN/∞ (NaN passes every `<=` test below and lands on pixel 0,0).
+            if !(pt[0].is_finite() && pt[1].is_finite() && pt[2].is_finite()) {
+                continue;
+            }
             let (x, y, z) = (f64::from(pt[0]), f64::from(pt[1]), f64::from(pt[2]));
             // camera (unrectified) = Tr · [x y z 1]
             let c0 = t[0] * x + t[1] * y + t[2] * z + t[3];
@@ -127,14 +131,15 @@ impl KittiCalib {
             let r0 = r[0] * c0 + r[1] * c1 + r[2] * c2;
             let r1 = r[3] * c0 + r[4] * c1 + r[5] * c2;
             let r2 = r[6] * c0 + r[7] * c1 + r[8] * c2;
-            if r2 <= 0.5 {
+            if !(r2 > 0.5 && r2.is_finite()) {
                 continue;
             }
             // image = P2 · [r 1]
             let u = p[0] * r0 + p[1] * r1 + p[2] * r2 + p[3];
             let v = p[4] * r0 + p[5] * r1 + p[6] * r2 + p[7];
             let w = p[8] * r0 + p[9] * r1 + p[10] * r2 + p[11];
-            if w <= 0.0 {
+            // Finite but huge calibration values overflow to ∞ and NaN here.
+            if !(w > 0.0 && w.is_finite() && (w as f32).is_finite() && (u / w).is_finite() && (v / w).is_finite()) {
                 continue;
             }
             let (px, py) = ((u / w).round() as i64, (v / w).round() as i64);
@@ -359,6 +364,19 @@ Tr_imu_to_velo: 9.999976e-01 7.553071e-04 -2.035826e-03 -8.086759e-01 -7.854027e
             "Car 0.00 0 -1.57 x 156.40 629.75 189.25 2.85 2.63 12.34 0.47 1.49 69.44 -1.56\n"
         )
         .is_err());
+    }
+
+    #[test]
+    fn corrupt_lidar_points_are_skipped() {
+        let c = KittiCalib::parse("t", CALIB).unwrap();
+        let d = c
+            .project_velodyne(
+                &[[f32::NAN, 0.0, 0.0, 0.0], [f32::INFINITY, 1.0, 0.0, 0.0], [1e30, 1e30, 1e30, 0.0]],
+                64,
+                32,
+            )
+            .unwrap();
+        assert_eq!(d.valid_share(), 0.0);
     }
 
     #[test]
