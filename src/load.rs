@@ -61,8 +61,8 @@ pub struct LoadOptions {
     pub streams: usize,
     pub duration: Duration,
     pub rpc: Rpc,
-    /// The frame every loop sends (its camera id gets the loop's index appended).
-    pub request: pb::DetectRequest,
+    /// The frames every loop sends in turn (their camera id gets the loop's index appended).
+    pub requests: Vec<pb::DetectRequest>,
     /// A frame unanswered for this long is counted as `HUNG` and its loop starts over.
     pub frame_timeout: Duration,
     /// Pause after a RESOURCE_EXHAUSTED answer before the loop sends again.
@@ -133,6 +133,8 @@ pub struct LoadReport {
     pub server_rss_start_kib: Option<u64>,
     pub server_rss_max_sampled_kib: Option<u64>,
     pub server_peak_rss_kib: Option<u64>,
+    /// Resident memory at ten even points of the run, MiB (a plateau means bounded).
+    pub server_rss_timeline_mib: Vec<u64>,
     /// The first few messages of answers that were neither OK nor RESOURCE_EXHAUSTED.
     pub unexpected: Vec<String>,
 }
@@ -172,6 +174,10 @@ impl LoadReport {
             kib(self.server_rss_max_sampled_kib),
             kib(self.server_peak_rss_kib)
         ));
+        if !self.server_rss_timeline_mib.is_empty() {
+            let t: Vec<String> = self.server_rss_timeline_mib.iter().map(u64::to_string).collect();
+            out.push_str(&format!("  server RSS over the run, MiB: {}\n", t.join(" ")));
+        }
         out
     }
 }
@@ -207,7 +213,8 @@ struct Loop {
 
 impl Loop {
     fn request(&self, n: u64) -> pb::DetectRequest {
-        let mut r = self.opts.request.clone();
+        let all = &self.opts.requests;
+        let mut r = all[(n as usize + self.index) % all.len()].clone();
         r.camera_id = format!("{}-{}", r.camera_id, self.index);
         r.frame_id = format!("load-{}-{n}", self.index);
         r
@@ -294,6 +301,9 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
             opts.streams
         )));
     }
+    if opts.requests.is_empty() {
+        return Err(LoadError::Invalid("no frames to send".into()));
+    }
     let secs = opts.duration.as_secs_f64();
     if !(secs > 0.0 && secs <= MAX_SECONDS) {
         return Err(LoadError::Invalid(format!("--seconds: {secs} is not within (0, {MAX_SECONDS}]")));
@@ -314,14 +324,14 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
     let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
     let sampler = opts.pid.map(|pid| {
         tokio::spawn(async move {
-            let mut max = 0u64;
+            let mut samples = Vec::new();
             loop {
                 if let Some(k) = proc_status_kib(pid, "VmRSS") {
-                    max = max.max(k);
+                    samples.push(k);
                 }
                 tokio::select! {
                     _ = tokio::time::sleep(Duration::from_millis(250)) => {}
-                    _ = stop_rx.wait_for(|s| *s) => return max,
+                    _ = stop_rx.wait_for(|s| *s) => return samples,
                 }
             }
         })
@@ -356,9 +366,14 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
     }
     let elapsed = start.elapsed().as_secs_f64();
     let _ = stop_tx.send(true);
-    let rss_max = match sampler {
-        Some(h) => h.await.ok().filter(|k| *k > 0),
-        None => None,
+    let rss = match sampler {
+        Some(h) => h.await.unwrap_or_default(),
+        None => Vec::new(),
+    };
+    let timeline = if rss.is_empty() {
+        Vec::new()
+    } else {
+        (1..=10).map(|i| rss[(i * rss.len() / 10).clamp(1, rss.len()) - 1] / 1024).collect()
     };
     let mut codes = BTreeMap::new();
     for (c, _) in &samples {
@@ -378,7 +393,8 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
         rejected_latency_ms: Latency::of(&lat("RESOURCE_EXHAUSTED")),
         codes,
         server_rss_start_kib: rss_start,
-        server_rss_max_sampled_kib: rss_max,
+        server_rss_max_sampled_kib: rss.iter().copied().max(),
+        server_rss_timeline_mib: timeline,
         server_peak_rss_kib: opts.pid.and_then(|p| proc_status_kib(p, "VmHWM")),
         unexpected,
     })

@@ -112,7 +112,7 @@ struct LoadArgs {
     /// stream (DetectStream: waits for a worker slot), unary (Detect: refused when the queue is full), mixed (half each).
     #[arg(long, default_value = "mixed")]
     rpc: String,
-    /// Without --kitti/--left: a synthetic random-texture stereo pair of this size.
+    /// Without --kitti/--left: a synthetic random-texture stereo pair of this size (--kitti DIR without --frame sends every frame of DIR in turn).
     #[arg(long, default_value = "640x192")]
     synthetic: String,
     #[command(flatten)]
@@ -576,39 +576,58 @@ impl Drop for Spawned {
 
 fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()> {
     let rpc: farsight::load::Rpc = a.rpc.parse().map_err(anyhow::Error::msg)?;
-    let request = if a.input.kitti.is_some() || a.input.left.is_some() {
-        let (frame_id, left, right, depth, c) = client_inputs(&a.input, cfg.limits.max_dim as u32)?;
-        farsight::proto::v1::DetectRequest {
+    let request = |input: &InputArgs| -> Result<farsight::proto::v1::DetectRequest> {
+        use farsight::proto::v1 as pb;
+        let (frame_id, left, right, depth, c) = client_inputs(input, cfg.limits.max_dim as u32)?;
+        let image = |b: Vec<u8>| pb::Image {
+            data: Some(pb::image::Data::Encoded(b)),
+        };
+        Ok(pb::DetectRequest {
             camera_id: a.camera_id.clone(),
             frame_id,
-            left: Some(farsight::proto::v1::Image {
-                data: Some(farsight::proto::v1::image::Data::Encoded(left)),
+            left: Some(image(left)),
+            right: right.map(image),
+            depth: depth.map(|d| pb::Depth {
+                data: Some(pb::depth::Data::PngU16(d)),
             }),
-            right: right.map(|r| farsight::proto::v1::Image {
-                data: Some(farsight::proto::v1::image::Data::Encoded(r)),
-            }),
-            depth: depth.map(|d| farsight::proto::v1::Depth {
-                data: Some(farsight::proto::v1::depth::Data::PngU16(d)),
-            }),
-            calibration: Some(farsight::proto::v1::Calibration {
+            calibration: Some(pb::Calibration {
                 fx: c.fx,
                 fy: c.fy,
                 cx: c.cx,
                 cy: c.cy,
                 baseline_m: c.baseline_m,
             }),
-            options: Some(farsight::proto::v1::DetectOptions {
+            options: Some(pb::DetectOptions {
                 mode: a.mode.clone(),
                 ..Default::default()
             }),
+        })
+    };
+    let requests = match (&a.input.kitti, &a.input.frame) {
+        // --kitti without --frame: every frame of the folder, in turn.
+        (Some(dir), None) => KittiDir::new(dir)
+            .frame_ids()?
+            .into_iter()
+            .map(|id| {
+                request(&InputArgs {
+                    left: None,
+                    right: None,
+                    depth: None,
+                    calib: None,
+                    kitti: Some(dir.clone()),
+                    frame: Some(id),
+                })
+            })
+            .collect::<Result<Vec<_>>>()?,
+        _ if a.input.kitti.is_some() || a.input.left.is_some() => vec![request(&a.input)?],
+        _ => {
+            let (w, h) = a
+                .synthetic
+                .split_once('x')
+                .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+                .with_context(|| format!("--synthetic: {:?} is not WIDTHxHEIGHT", a.synthetic))?;
+            vec![farsight::load::synthetic_request(w, h, &a.camera_id, &a.mode)?]
         }
-    } else {
-        let (w, h) = a
-            .synthetic
-            .split_once('x')
-            .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
-            .with_context(|| format!("--synthetic: {:?} is not WIDTHxHEIGHT", a.synthetic))?;
-        farsight::load::synthetic_request(w, h, &a.camera_id, &a.mode)?
     };
     let spawned = if a.spawn {
         let db =
@@ -624,7 +643,7 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
         duration: std::time::Duration::try_from_secs_f64(a.seconds)
             .map_err(|_| anyhow::anyhow!("--seconds: {} is not a duration", a.seconds))?,
         rpc,
-        request,
+        requests,
         frame_timeout: std::time::Duration::from_millis(a.frame_timeout_ms.max(1)),
         backoff: std::time::Duration::from_millis(a.backoff_ms),
         pid: spawned.as_ref().map(|s| s.child.id()).or(a.pid),
