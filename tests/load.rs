@@ -38,7 +38,11 @@ fn overload_answers_only_ok_or_resource_exhausted() {
     let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let codes = r["codes"].as_object().unwrap();
     for (code, n) in codes {
-        assert!(matches!(code.as_str(), "OK" | "RESOURCE_EXHAUSTED"), "{code}: {n} ({:?})", r["unexpected"]);
+        assert!(
+            matches!(code.as_str(), "OK" | "RESOURCE_EXHAUSTED"),
+            "{code}: {n} ({:?})",
+            r["unexpected"]
+        );
     }
     let ok = codes.get("OK").and_then(|v| v.as_u64()).unwrap_or(0);
     assert!(ok >= 4, "only {ok} frames answered in 8 s");
