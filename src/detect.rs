@@ -586,7 +586,11 @@ impl Detector {
             return Err(bad(format!("output shape {shape:?}")));
         }
         let (d1, d2) = (shape[1] as usize, shape[2] as usize);
-        let img = &v[b * d1 * d2..(b + 1) * d1 * d2];
+        let Some(img) = v.get(b * d1 * d2..(b + 1) * d1 * d2) else {
+            return Err(bad(format!(
+                "output shape {shape:?} holds no image {b} of the batch (the model's batch size is fixed?)"
+            )));
+        };
         let mut out = Vec::new();
         match self.layout {
             OutputLayout::YoloRaw { num_classes } => {
@@ -816,7 +820,7 @@ pub fn parse_names(s: &str) -> Vec<String> {
             break;
         };
         let after = after.trim_start();
-        let quote = after.chars().next().unwrap_or('\'');
+        let Some(quote) = after.chars().next() else { break };
         if quote != '\'' && quote != '"' {
             break;
         }
@@ -867,6 +871,8 @@ mod tests {
             parse_names("{0: 'person', 1: 'traffic light', 2: \"it's\"}"),
             vec!["person", "traffic light", "it's"]
         );
+        assert_eq!(parse_names("{0:"), Vec::<String>::new());
+        assert_eq!(parse_names("{0: 'a', 1:"), vec!["a"]);
         assert_eq!(parse_imgsz("[640, 640]"), Some((640, 640)));
         assert_eq!(parse_imgsz("[384, 640]"), Some((384, 640)));
     }

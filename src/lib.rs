@@ -28,7 +28,8 @@
 //! `report.json`/`report.md`, COCO files), [`plots`] (charts and overlays).
 //!
 //! The sidecar: [`service`] (worker pool, admission, deadlines), [`api`] (thin gRPC and HTTP
-//! layers), [`server`] (listeners, readiness, graceful shutdown), [`metrics`] (Prometheus).
+//! layers), [`server`] (listeners, readiness, graceful shutdown), [`metrics`] (Prometheus),
+//! [`tls`] (optional TLS / mutual TLS for both listeners), [`load`] (the bounded load generator).
 
 pub mod api;
 pub mod bench;
@@ -43,6 +44,7 @@ pub mod image_io;
 pub mod inference;
 pub mod kitti;
 pub mod learner;
+pub mod load;
 pub mod metrics;
 pub mod output;
 pub mod pipeline;
@@ -56,3 +58,4 @@ pub mod service;
 pub mod sr;
 pub mod stereo;
 pub mod tiling;
+pub mod tls;
