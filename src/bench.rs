@@ -298,13 +298,15 @@ pub fn sidecar(
         .collect();
     let n = calls.max(2);
     // In process: decode + pipeline, the same work the sidecar does per request.
+    // Both sides first see every request once (ONNX Runtime plans each new tile shape once).
+    let warm = reqs.len();
     let mut local = Vec::new();
-    for i in 0..n + 1 {
+    for i in 0..warm + n {
         let input = crate::api::grpc::input_from_proto(reqs[i % reqs.len()].clone()).map_err(|e| err(&e))?;
         let t = Instant::now();
         let frame = crate::service::build_frame(&input, pipeline.config().limits.max_dim as u32).map_err(|e| err(&e))?;
         pipeline.run(&frame, mode)?;
-        if i > 0 {
+        if i >= warm {
             local.push(t.elapsed().as_secs_f64() * 1000.0);
         }
     }
@@ -323,10 +325,10 @@ pub fn sidecar(
         };
         let mut c = connect().await?;
         let mut rtts = Vec::new();
-        for i in 0..n + 1 {
+        for i in 0..warm + n {
             let t = Instant::now();
             c.detect(reqs[i % reqs.len()].clone()).await.map_err(|e| err(&e))?;
-            if i > 0 {
+            if i >= warm {
                 rtts.push(t.elapsed().as_secs_f64() * 1000.0);
             }
         }
