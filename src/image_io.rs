@@ -163,16 +163,8 @@ fn read_file(field: &'static str, path: &Path) -> Result<Vec<u8>, ImageError> {
     })
 }
 
-/// Wraps a raw pixel buffer (rows of `stride` bytes) as 8-bit BGR.
-pub fn raw_image(
-    field: &'static str,
-    data: &[u8],
-    width: u32,
-    height: u32,
-    stride: u32,
-    format: PixelFormat,
-    max_dim: u32,
-) -> Result<Mat, ImageError> {
+/// Declared size of a raw buffer: not zero, within the limit.
+fn check_raw_dims(field: &'static str, width: u32, height: u32, max_dim: u32) -> Result<(), ImageError> {
     if width == 0 || height == 0 {
         return Err(ImageError::Raw {
             field,
@@ -187,6 +179,20 @@ pub fn raw_image(
             limit: max_dim,
         });
     }
+    Ok(())
+}
+
+/// Wraps a raw pixel buffer (rows of `stride` bytes) as 8-bit BGR.
+pub fn raw_image(
+    field: &'static str,
+    data: &[u8],
+    width: u32,
+    height: u32,
+    stride: u32,
+    format: PixelFormat,
+    max_dim: u32,
+) -> Result<Mat, ImageError> {
+    check_raw_dims(field, width, height, max_dim)?;
     let row = width as usize * format.channels();
     let stride = if stride == 0 { row } else { stride as usize };
     if stride < row {
@@ -256,20 +262,7 @@ pub fn read_depth_png(field: &'static str, path: &Path, max_dim: u32) -> Result<
 /// Wraps raw little-endian float32 metres (row-major, `width·height` values) as a depth map;
 /// non-finite and non-positive values mean unknown.
 pub fn raw_depth_f32(field: &'static str, data: &[u8], width: u32, height: u32, max_dim: u32) -> Result<DepthMap, ImageError> {
-    if width == 0 || height == 0 {
-        return Err(ImageError::Raw {
-            field,
-            detail: format!("has zero size {width}x{height}"),
-        });
-    }
-    if width > max_dim || height > max_dim {
-        return Err(ImageError::TooLarge {
-            field,
-            width,
-            height,
-            limit: max_dim,
-        });
-    }
+    check_raw_dims(field, width, height, max_dim)?;
     let need = width as usize * height as usize * 4;
     if data.len() != need {
         return Err(ImageError::Raw {
