@@ -7,13 +7,13 @@
 
 use std::collections::HashSet;
 
-use farsight::api::grpc::input_from_proto;
+use farsight::eval::kitti::{self, KittiCalib};
 use farsight::frame::FrameInput;
 use farsight::image_io::{self, PixelFormat};
-use farsight::kitti::{self, KittiCalib};
 use farsight::pipeline::Mode;
 use farsight::proto::v1 as pb;
-use farsight::service::{self, ServeError, ServerConfig};
+use farsight::serve::api::grpc::input_from_proto;
+use farsight::serve::service::{self, ServeError, ServerConfig};
 use opencv::core::MatTraitConst;
 use opencv::prelude::MatTraitConstManual;
 use prost::Message;

@@ -1,18 +1,24 @@
 //! Configuration: the embedded `config/default.toml`, then an optional file, then environment
 //! overrides `FARSIGHT__<SECTION>__<KEY>=value` (nested tables by more `__`; values parsed as TOML,
-//! else taken as strings). Each stage owns its config struct; this module only composes them.
+//! else taken as strings). Each subsystem owns its config struct next to its code; this module
+//! only composes them, and hands each consumer its sections ([`PipelineSettings`] for the pipeline).
 
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::detect::DetectorConfig;
-use crate::fusion::FusionConfig;
-use crate::inference::RuntimeConfig;
-use crate::pipeline::SahiConfig;
-use crate::sr::SrConfig;
-use crate::stereo::StereoConfig;
-use crate::tiling::TilingConfig;
+use crate::frame::LimitsConfig;
+use crate::inference::{ModelsConfig, RuntimeConfig};
+use crate::learner::LearnerConfig;
+use crate::logging::LogConfig;
+use crate::pipeline::{PipelineConfig, PipelineSettings, SahiConfig};
+use crate::serve::service::ServerConfig;
+use crate::serve::tls::TlsConfig;
+use crate::stages::detect::DetectConfig;
+use crate::stages::fusion::FusionConfig;
+use crate::stages::sr::SrConfig;
+use crate::stages::stereo::StereoConfig;
+use crate::stages::tiling::TilingConfig;
 
 /// The embedded default configuration (`config/default.toml`).
 pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
@@ -31,76 +37,25 @@ pub struct Config {
     pub fusion: FusionConfig,
     pub sahi: SahiConfig,
     pub log: LogConfig,
-    pub server: crate::service::ServerConfig,
-    pub learner: crate::learner::LearnerConfig,
-    pub tls: crate::tls::TlsConfig,
+    pub server: ServerConfig,
+    pub learner: LearnerConfig,
+    pub tls: TlsConfig,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields, default)]
-pub struct ModelsConfig {
-    /// Directory of relative model paths; empty = the set-up cache's `models/`.
-    pub dir: String,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LimitsConfig {
-    /// Largest accepted image width or height, pixels.
-    pub max_dim: i32,
-}
-
-impl Default for LimitsConfig {
-    fn default() -> Self {
-        Self { max_dim: 4096 }
-    }
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PipelineConfig {
-    /// Default mode: baseline, near, sahi, full-sr, static, dynamic or adaptive.
-    pub mode: String,
-    /// Pack the SR tiles into detector-sized mosaics (one far-detector call per canvas instead of
-    /// one per tile).
-    pub far_mosaic: bool,
-    /// Padding between tiles in a mosaic, pixels.
-    pub mosaic_gap_px: i32,
-}
-
-impl Default for PipelineConfig {
-    fn default() -> Self {
-        Self {
-            mode: "adaptive".into(),
-            far_mosaic: true,
-            mosaic_gap_px: 16,
-        }
-    }
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-pub struct DetectConfig {
-    /// The small detector, full frame (near/mid range).
-    pub near: DetectorConfig,
-    /// The large detector, on SR tiles (far range), and alone in `baseline`/`sahi`.
-    pub far: DetectorConfig,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LogConfig {
-    /// `text` or `json`.
-    pub format: String,
-    /// A `tracing` filter such as `info` or `farsight=debug` (`RUST_LOG` wins when set).
-    pub level: String,
-}
-
-impl Default for LogConfig {
-    fn default() -> Self {
-        Self {
-            format: "text".into(),
-            level: "info".into(),
+impl From<&Config> for PipelineSettings {
+    fn from(c: &Config) -> Self {
+        PipelineSettings {
+            models_dir: c.models.dir.clone(),
+            runtime: c.runtime.clone(),
+            limits: c.limits.clone(),
+            pipeline: c.pipeline.clone(),
+            stereo: c.stereo.clone(),
+            tiling: c.tiling.clone(),
+            sr: c.sr.clone(),
+            detect: c.detect.clone(),
+            fusion: c.fusion.clone(),
+            sahi: c.sahi.clone(),
+            initial_decision: c.learner.initial_params(c.tiling.max_tiles),
         }
     }
 }
@@ -256,20 +211,20 @@ mod tests {
         );
         assert_eq!(
             toml::Value::try_from(&cfg.detect.far).unwrap(),
-            toml::Value::try_from(DetectorConfig::default()).unwrap()
+            toml::Value::try_from(crate::stages::detect::DetectorConfig::default()).unwrap()
         );
         assert_eq!(
             toml::Value::try_from(&cfg.detect.near).unwrap(),
-            toml::Value::try_from(DetectorConfig::default()).unwrap()
+            toml::Value::try_from(crate::stages::detect::DetectorConfig::default()).unwrap()
         );
-        assert_eq!(cfg.tls, crate::tls::TlsConfig::default());
+        assert_eq!(cfg.tls, TlsConfig::default());
         assert_eq!(
             toml::Value::try_from(&cfg.server).unwrap(),
-            toml::Value::try_from(crate::service::ServerConfig::default()).unwrap()
+            toml::Value::try_from(ServerConfig::default()).unwrap()
         );
         assert_eq!(
             toml::Value::try_from(&cfg.learner).unwrap(),
-            toml::Value::try_from(crate::learner::LearnerConfig::default()).unwrap()
+            toml::Value::try_from(LearnerConfig::default()).unwrap()
         );
     }
 

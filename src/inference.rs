@@ -1,4 +1,5 @@
-//! ONNX Runtime: loading the shared library once, execution providers, threads, sessions.
+//! ONNX Runtime: loading the shared library once, execution providers, threads, sessions, and
+//! the image ↔ planar RGB tensor conversions both model stages (detect, SR) use.
 //!
 //! `ort` is built with `load-dynamic`: the library named by `runtime.ort_dylib` (or the
 //! `ORT_DYLIB_PATH` environment variable, or the set-up script's cache) is opened at start-up.
@@ -8,6 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use opencv::core::{Mat, MatTraitConst, MatTraitConstManual, MatTraitManual, CV_8UC3};
 use ort::session::builder::GraphOptimizationLevel;
 use ort::session::Session;
 use serde::{Deserialize, Serialize};
@@ -195,6 +197,43 @@ pub fn model_path(models_dir: &str, file: &str) -> PathBuf {
     dir.join(p)
 }
 
+/// The `[models]` section.
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelsConfig {
+    /// Directory of relative model paths; empty = the set-up cache's `models/`.
+    pub dir: String,
+}
+
+/// Writes a BGR 8-bit image as planar RGB floats (`value · scale`) into `dst` (`3·H·W`).
+pub fn bgr_to_planar_rgb(m: &Mat, dst: &mut [f32], scale: f32) -> opencv::Result<()> {
+    let (w, h) = (m.cols() as usize, m.rows() as usize);
+    let cont = if m.is_continuous() { m.clone() } else { m.try_clone()? };
+    let src = cont.data_bytes()?;
+    let plane = w * h;
+    for i in 0..plane {
+        let p = &src[i * 3..i * 3 + 3];
+        dst[i] = f32::from(p[2]) * scale;
+        dst[plane + i] = f32::from(p[1]) * scale;
+        dst[2 * plane + i] = f32::from(p[0]) * scale;
+    }
+    Ok(())
+}
+
+/// Planar RGB floats (0..255, overshoot clamped and rounded) → BGR 8-bit image.
+pub fn planar_rgb_to_bgr(src: &[f32], w: usize, h: usize) -> opencv::Result<Mat> {
+    let mut m = Mat::new_rows_cols_with_default(h as i32, w as i32, CV_8UC3, 0.into())?;
+    let dst = m.data_bytes_mut()?;
+    let plane = w * h;
+    let q = |v: f32| v.clamp(0.0, 255.0).round() as u8;
+    for i in 0..plane {
+        dst[i * 3] = q(src[2 * plane + i]);
+        dst[i * 3 + 1] = q(src[plane + i]);
+        dst[i * 3 + 2] = q(src[i]);
+    }
+    Ok(m)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -203,5 +242,20 @@ mod tests {
     fn relative_models_resolve_under_the_dir() {
         assert_eq!(model_path("/m", "a.onnx"), PathBuf::from("/m/a.onnx"));
         assert_eq!(model_path("/m", "/abs/a.onnx"), PathBuf::from("/abs/a.onnx"));
+    }
+
+    #[test]
+    fn planar_round_trip_clamps() {
+        let mut m = Mat::new_rows_cols_with_default(2, 3, CV_8UC3, 0.into()).unwrap();
+        m.data_bytes_mut()
+            .unwrap()
+            .copy_from_slice(&[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18]);
+        let mut planar = vec![0f32; 18];
+        bgr_to_planar_rgb(&m, &mut planar, 1.0).unwrap();
+        assert_eq!(planar[0], 3.0); // R of pixel 0
+        planar[1] = 300.0; // overshoot
+        let back = planar_rgb_to_bgr(&planar, 3, 2).unwrap();
+        assert_eq!(back.data_bytes().unwrap()[5], 255);
+        assert_eq!(back.data_bytes().unwrap()[0], 1);
     }
 }

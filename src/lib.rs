@@ -6,56 +6,33 @@
 //! with a distance per box.
 //!
 //! # Layout
-//! One module per pipeline stage, plain functions and structs over images and numbers:
-//! - [`stereo`] — OpenCV StereoSGBM, median filter, `D = f·b/d`, far mask.
-//! - [`scene`] — curvature, density, visibility and stability scores.
-//! - [`decision`] — `S = 0.35(1−Sκ) + 0.35(1−Sρ) + 0.20·Sv + 0.10·Sh` against the learned θ.
-//! - [`learner`] — init / learn / optimize per camera, persisted in SQLite.
-//! - [`tiling`] — static grid or depth-guided dynamic tiles.
-//! - [`sr`] — ONNX super-resolution (ESRGAN-slim ×4) or bicubic.
-//! - [`detect`] — ONNX detectors: raw YOLO head and end-to-end layouts.
-//! - [`fusion`] — distances, depth-consistency filter, NMS / GREEDYNMM across branches.
-//! - [`pipeline`] — composes the stages per [`pipeline::Mode`], timing each.
+//! Folders by layer; dependencies point one way, down this list
+//! (transports → service → learner → pipeline → stages → frame):
+//! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS.
+//! - [`eval`] — replays and evaluation: KITTI reader, matching, replay, report, plots, drawing.
+//! - [`commands`] — `farsight bench` and `farsight load`.
+//! - [`learner`] — per-camera init / learn / optimize of the decision parameters, in SQLite.
+//! - [`pipeline`] — composes the stages for one frame per [`pipeline::Mode`], timing each;
+//!   [`output`] is its stable JSON.
+//! - [`stages`] — the paper's stages, one file each: stereo, scene, decision, tiling, sr, detect,
+//!   fusion. They never use each other.
+//! - [`frame`] — typed inputs and outputs, boxes and NMS ([`frame::boxes`]), crops, far mask and
+//!   road-user band ([`frame::region`]).
 //!
-//! Around them: [`frame`] (typed inputs/outputs and coordinate transforms), [`image_io`]
-//! (decoding with size checks before allocation), [`kitti`] (dataset reader), [`eval`]
-//! (ground-truth matching, AP40 by distance and difficulty), [`config`] (layered configuration),
-//! [`inference`] (ONNX Runtime), [`output`] (the stable JSON), [`draw`] (overlays), [`bench`] (the
-//! benchmark command).
-//!
-//! Evaluation: [`replay`] (a KITTI folder through a sidecar's `DetectStream`, or through the
-//! pipeline in process — the same records either way), [`report`] (the figures per mode,
-//! `report.json`/`report.md`, COCO files), [`plots`] (charts and overlays).
-//!
-//! The sidecar: [`service`] (worker pool, admission, deadlines), [`api`] (thin gRPC and HTTP
-//! layers), [`server`] (listeners, readiness, graceful shutdown), [`metrics`] (Prometheus),
-//! [`tls`] (optional TLS / mutual TLS for both listeners), [`load`] (the bounded load generator).
+//! At the bottom, beside [`frame`]: [`image_io`] (decoding with size checks before allocation),
+//! [`inference`] (ONNX Runtime and image ↔ tensor), [`proto`] (the generated gRPC types),
+//! [`logging`]. [`config`] composes every subsystem's own config section.
 
-pub mod api;
-pub mod bench;
+pub mod commands;
 pub mod config;
-pub mod decision;
-pub mod detect;
-pub mod draw;
 pub mod eval;
 pub mod frame;
-pub mod fusion;
 pub mod image_io;
 pub mod inference;
-pub mod kitti;
 pub mod learner;
-pub mod load;
-pub mod metrics;
+pub mod logging;
 pub mod output;
 pub mod pipeline;
-pub mod plots;
 pub mod proto;
-pub mod replay;
-pub mod report;
-pub mod scene;
-pub mod server;
-pub mod service;
-pub mod sr;
-pub mod stereo;
-pub mod tiling;
-pub mod tls;
+pub mod serve;
+pub mod stages;

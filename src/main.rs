@@ -7,14 +7,14 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use farsight::config::Config;
-use farsight::eval::Protocol;
+use farsight::eval::kitti::{KittiCalib, KittiDir, KittiSource};
+use farsight::eval::matching::Protocol;
+use farsight::eval::replay::{self, Plan, RunOptions};
+use farsight::eval::report::{self, FrameRecord, ModeRun, Report};
 use farsight::frame::{Calibration, Frame, FrameInput};
 use farsight::image_io;
-use farsight::kitti::{KittiCalib, KittiDir, KittiSource};
 use farsight::output::{self, FrameJson};
 use farsight::pipeline::{Mode, Pipeline};
-use farsight::replay::{self, Plan, RunOptions};
-use farsight::report::{self, FrameRecord, ModeRun, Report};
 
 #[derive(Parser)]
 #[command(name = "farsight", version, about = "Stereo-guided selective super-resolution perception")]
@@ -252,17 +252,6 @@ struct BenchArgs {
     json: Option<PathBuf>,
 }
 
-fn init_tracing(cfg: &Config) {
-    let filter =
-        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cfg.log.level));
-    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    let _ = if cfg.log.format == "json" {
-        b.json().try_init()
-    } else {
-        b.try_init()
-    };
-}
-
 fn parse_modes(v: &[String]) -> Result<Vec<Mode>> {
     if v.len() == 1 && v[0] == "all" {
         return Ok(Mode::ALL.to_vec());
@@ -320,8 +309,8 @@ fn detect(cfg: &Config, a: &DetectArgs) -> Result<()> {
     let result = pipeline.run(&frame, mode)?;
     let json = FrameJson::from(&result);
     if let Some(p) = &a.draw {
-        let img = farsight::draw::overlay(frame.left(), &json)?;
-        farsight::draw::write(p, &img).map_err(anyhow::Error::msg)?;
+        let img = farsight::eval::draw::overlay(frame.left(), &json)?;
+        farsight::eval::draw::write(p, &img).map_err(anyhow::Error::msg)?;
     }
     match a.format {
         Format::Json => println!("{}", serde_json::to_string(&json)?),
@@ -362,7 +351,7 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
     print!("{}", report.headline_table());
     if let Some(out) = &a.out {
         let mut files = report::write(out, &report, &runs, &plan.labels)?;
-        files.extend(farsight::plots::write(
+        files.extend(farsight::eval::plots::write(
             out,
             &report,
             &runs,
@@ -379,7 +368,7 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
 fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
     let pipeline = Pipeline::new(cfg)?;
     let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, ids, opts, on_frame| {
-        Ok(replay::run_in_process(&pipeline, source, ids, mode, opts, on_frame)?)
+        Ok(replay::run_in_process(&pipeline, &cfg.learner, source, ids, mode, opts, on_frame)?)
     })?;
     if let Some(p) = &a.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
@@ -412,8 +401,8 @@ fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
         .map(|id| dir.frame(id, cfg.limits.max_dim as u32))
         .collect::<Result<Vec<_>, _>>()?;
     let pipeline = Pipeline::new(cfg)?;
-    let report = farsight::bench::run(&pipeline, &frames, &modes, a.repeat)?;
-    print!("{}", farsight::bench::table(&report));
+    let report = farsight::commands::bench::run(&pipeline, &cfg.learner, &frames, &modes, a.repeat)?;
+    print!("{}", farsight::commands::bench::table(&report));
     let sidecar = if a.sidecar_calls > 0 {
         let source = KittiSource::open(&a.kitti).context("--kitti")?;
         let mut reqs = Vec::new();
@@ -421,8 +410,8 @@ fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
             reqs.push(replay::request(&source, id, "bench", Default::default(), cfg.limits.max_dim as u32)?.0);
         }
         let exe = std::env::current_exe().context("current executable")?;
-        let s = farsight::bench::sidecar(&exe, &pipeline, &reqs, Mode::Dynamic, a.sidecar_calls)?;
-        print!("{}", farsight::bench::sidecar_table(&s));
+        let s = farsight::commands::bench::sidecar(&exe, &pipeline, &reqs, Mode::Dynamic, a.sidecar_calls)?;
+        print!("{}", farsight::commands::bench::sidecar_table(&s));
         Some(s)
     } else {
         None
@@ -452,7 +441,7 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
     if let Some(db) = &a.db {
         cfg.learner.db = db.display().to_string();
     }
-    let opts = farsight::server::RunOptions {
+    let opts = farsight::serve::server::RunOptions {
         reset_learner: a.reset_learner,
     };
     runtime()?.block_on(async move {
@@ -462,7 +451,7 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
         let http = tokio::net::TcpListener::bind(&cfg.server.http_addr)
             .await
             .with_context(|| format!("server.http_addr: cannot bind {}", cfg.server.http_addr))?;
-        farsight::server::run(cfg, grpc, http, opts, farsight::server::shutdown_signal(), |g, h| {
+        farsight::serve::server::run(cfg, grpc, http, opts, farsight::serve::server::shutdown_signal(), |g, h| {
             use std::io::Write;
             println!("farsight serving grpc={g} http={h}");
             let _ = std::io::stdout().flush();
@@ -631,7 +620,7 @@ impl Drop for Spawned {
 }
 
 fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()> {
-    let rpc: farsight::load::Rpc = a.rpc.parse().map_err(anyhow::Error::msg)?;
+    let rpc: farsight::commands::load::Rpc = a.rpc.parse().map_err(anyhow::Error::msg)?;
     let request = |input: &InputArgs| -> Result<farsight::proto::v1::DetectRequest> {
         let options = farsight::proto::v1::DetectOptions {
             mode: a.mode.clone(),
@@ -672,7 +661,7 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
                 .split_once('x')
                 .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
                 .with_context(|| format!("--synthetic: {:?} is not WIDTHxHEIGHT", a.synthetic))?;
-            vec![farsight::load::synthetic_request(w, h, &a.camera_id, &a.mode)?]
+            vec![farsight::commands::load::synthetic_request(w, h, &a.camera_id, &a.mode)?]
         }
     };
     let spawned = if a.spawn {
@@ -683,7 +672,7 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
     } else {
         None
     };
-    let opts = farsight::load::LoadOptions {
+    let opts = farsight::commands::load::LoadOptions {
         server: spawned.as_ref().map_or(a.server.clone(), |s| format!("http://{}", s.grpc)),
         streams: a.streams,
         duration: std::time::Duration::try_from_secs_f64(a.seconds)
@@ -694,7 +683,7 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
         backoff: std::time::Duration::from_millis(a.backoff_ms),
         pid: spawned.as_ref().map(|s| s.child.id()).or(a.pid),
     };
-    let report = runtime()?.block_on(farsight::load::run(&opts))?;
+    let report = runtime()?.block_on(farsight::commands::load::run(&opts))?;
     let exit = spawned.map(Spawned::stop).transpose()?;
     print!("{}", report.table());
     if let Some(s) = exit {
@@ -761,7 +750,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let run = || -> Result<()> {
         let cfg = Config::load(cli.config.as_deref())?;
-        init_tracing(&cfg);
+        farsight::logging::init(&cfg.log);
         match &cli.cmd {
             Cmd::Detect(a) => detect(&cfg, a),
             Cmd::Eval(a) => eval_cmd(&cfg, a),

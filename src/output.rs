@@ -34,7 +34,7 @@ pub struct FrameJson {
     pub timings_ms: StageTimings,
     /// The adaptive decision record (mode `adaptive` only).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub decision: Option<crate::decision::Decision>,
+    pub decision: Option<crate::stages::decision::Decision>,
 }
 
 fn round2(v: f32) -> f32 {
@@ -49,7 +49,7 @@ impl FrameJson {
         detections: &[Detection],
         tiles: &[Tile],
         timings: &StageTimings,
-        decision: Option<&crate::decision::Decision>,
+        decision: Option<&crate::stages::decision::Decision>,
     ) -> Self {
         FrameJson {
             frame: frame.into(),

@@ -15,15 +15,18 @@ use std::time::Instant;
 use opencv::core::{Mat, MatTraitConst};
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
-use crate::decision::{self, Decision, DecisionParams};
-use crate::detect::{self, DetectError, Detector, Scored};
+use crate::frame::region::crop;
+use crate::frame::LimitsConfig;
+use crate::frame::Scored;
 use crate::frame::{Branch, DepthMap, Detection, Frame, FrameInput, Tile, ValidationError};
-use crate::fusion::{self, BranchBox, Fusion, FusionError};
-use crate::scene::{self, SceneScores};
-use crate::sr::{SrError, SuperResolution};
-use crate::stereo::{Stereo, StereoError};
-use crate::tiling::{self, Tiling, TilingError};
+use crate::inference::RuntimeConfig;
+use crate::stages::decision::{self, Decision, DecisionParams};
+use crate::stages::detect::{DetectConfig, DetectError, Detector};
+use crate::stages::fusion::{self, BranchBox, Fusion, FusionConfig, FusionError};
+use crate::stages::scene::{self, SceneScores};
+use crate::stages::sr::{SrConfig, SrError, SuperResolution};
+use crate::stages::stereo::{Stereo, StereoConfig, StereoError};
+use crate::stages::tiling::{self, Tiling, TilingConfig, TilingError};
 
 /// What the pipeline does with a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -92,6 +95,49 @@ impl std::fmt::Display for Mode {
     }
 }
 
+/// The `[pipeline]` section.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Default mode: baseline, near, sahi, full-sr, static, dynamic or adaptive.
+    pub mode: String,
+    /// Pack the SR tiles into detector-sized mosaics (one far-detector call per canvas instead of
+    /// one per tile).
+    pub far_mosaic: bool,
+    /// Padding between tiles in a mosaic, pixels.
+    pub mosaic_gap_px: i32,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            mode: "adaptive".into(),
+            far_mosaic: true,
+            mosaic_gap_px: 16,
+        }
+    }
+}
+
+/// Everything a pipeline is built from: the sections of the configuration its stages own, plus
+/// the decision parameters an `adaptive` frame uses when no learner supplies them (those of a
+/// camera's first frame). `config::Config` assembles it (`impl From<&Config>`).
+#[derive(Debug, Clone)]
+pub struct PipelineSettings {
+    /// Directory of relative model paths (`[models] dir`).
+    pub models_dir: String,
+    pub runtime: RuntimeConfig,
+    pub limits: LimitsConfig,
+    pub pipeline: PipelineConfig,
+    pub stereo: StereoConfig,
+    pub tiling: TilingConfig,
+    pub sr: SrConfig,
+    pub detect: DetectConfig,
+    pub fusion: FusionConfig,
+    pub sahi: SahiConfig,
+    /// Parameters of [`Pipeline::run`] in `adaptive` mode.
+    pub initial_decision: DecisionParams,
+}
+
 /// SAHI-style slicing for the `sahi` mode.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -143,7 +189,7 @@ pub enum PipelineError {
     #[error("pipeline: opencv: {0}")]
     OpenCv(#[from] opencv::Error),
     #[error(transparent)]
-    Scene(#[from] crate::scene::SceneError),
+    Scene(#[from] crate::stages::scene::SceneError),
     #[error("pipeline: the near branch stopped unexpectedly")]
     BranchPanicked,
 }
@@ -178,7 +224,7 @@ pub struct FrameResult {
 
 /// The loaded stages.
 pub struct Pipeline {
-    cfg: Config,
+    cfg: PipelineSettings,
     stereo: Stereo,
     tiling: Tiling,
     sr: SuperResolution,
@@ -204,8 +250,9 @@ fn ms(t: Instant) -> f64 {
 
 impl Pipeline {
     /// Validates the configuration and loads every model (with a warm-up run each).
-    pub fn new(cfg: &Config) -> Result<Self, PipelineError> {
-        let dir = cfg.models.dir.as_str();
+    pub fn new(settings: impl Into<PipelineSettings>) -> Result<Self, PipelineError> {
+        let cfg = &settings.into();
+        let dir = cfg.models_dir.as_str();
         let stereo = Stereo::new(&cfg.stereo)?;
         let tiling = Tiling::new(&cfg.tiling)?;
         let sr = SuperResolution::new(&cfg.sr, &cfg.runtime, dir)?;
@@ -250,7 +297,7 @@ impl Pipeline {
         })
     }
 
-    pub fn config(&self) -> &Config {
+    pub fn config(&self) -> &PipelineSettings {
         &self.cfg
     }
     pub fn stereo(&self) -> &Stereo {
@@ -266,11 +313,10 @@ impl Pipeline {
         &self.near
     }
 
-    /// Runs one frame in `mode`; `adaptive` uses the learner's initial parameters and no history.
+    /// Runs one frame in `mode`; `adaptive` uses [`PipelineSettings::initial_decision`] and no history.
     pub fn run(&self, frame: &Frame, mode: Mode) -> Result<FrameResult, PipelineError> {
         if mode == Mode::Adaptive {
-            let init = crate::learner::CameraLearner::new(&frame.camera_id, &self.cfg.learner, self.cfg.tiling.max_tiles);
-            return self.run_adaptive(frame, &init.params(&self.cfg.learner), &[]);
+            return self.run_adaptive(frame, &self.cfg.initial_decision, &[]);
         }
         self.run_mode(frame, mode)
     }
@@ -313,7 +359,7 @@ impl Pipeline {
         let stereo_input = matches!(frame.input, FrameInput::Stereo { .. });
         let scores =
             scene::characterise(left, &frame.calibration, &depth, stereo_input, &near_dets, recent).map_err(PipelineError::Scene)?;
-        let (top, bottom) = self.tiling.road_user_band(&frame.calibration, params.far_m, left.rows());
+        let (top, bottom) = self.tiling.road_band().rows(&frame.calibration, params.far_m, left.rows());
         let far_share = decision::far_share(&depth, params.far_m, top, bottom);
         let dec = decision::decide(&scores, far_share, params);
         let decide_ms = ms(t);
@@ -475,10 +521,7 @@ impl Pipeline {
                 let big = self.sr.upscale(std::slice::from_ref(left))?.pop().unwrap_or_default();
                 timings.sr = ms(t);
                 let grid = tiling::grid(big.cols(), big.rows(), self.cfg.tiling.static_cols, self.cfg.tiling.static_rows);
-                let crops = grid
-                    .iter()
-                    .map(|tl| detect::crop(&big, tl.rect()))
-                    .collect::<Result<Vec<Mat>, _>>()?;
+                let crops = grid.iter().map(|tl| crop(&big, tl.rect())).collect::<Result<Vec<Mat>, _>>()?;
                 let dets = self.far.detect_many(&crops)?;
                 let s = scale as f32;
                 let boxes = grid
@@ -519,10 +562,7 @@ impl Pipeline {
     /// Crops the tiles, super-resolves them (timed as `sr`, the tiles' scale set) and runs the far
     /// detector on them; boxes in frame pixels.
     fn super_resolve_and_detect(&self, left: &Mat, tiles: &mut [Tile], timings: &mut StageTimings) -> Result<Vec<Scored>, PipelineError> {
-        let crops = tiles
-            .iter()
-            .map(|tl| detect::crop(left, tl.rect()))
-            .collect::<Result<Vec<Mat>, _>>()?;
+        let crops = tiles.iter().map(|tl| crop(left, tl.rect())).collect::<Result<Vec<Mat>, _>>()?;
         let t = Instant::now();
         let upscaled = self.sr.upscale(&crops)?;
         timings.sr = ms(t);
@@ -562,7 +602,7 @@ impl Pipeline {
     fn sahi_boxes(&self, left: &Mat) -> Result<Vec<Scored>, PipelineError> {
         let s = &self.cfg.sahi;
         let rects = slice_rects(left.cols(), left.rows(), s.slice_width, s.slice_height, s.overlap);
-        let crops = rects.iter().map(|r| detect::crop(left, *r)).collect::<Result<Vec<Mat>, _>>()?;
+        let crops = rects.iter().map(|r| crop(left, *r)).collect::<Result<Vec<Mat>, _>>()?;
         let mut out = Vec::new();
         for (r, ds) in rects.iter().zip(self.far.detect_many(&crops)?) {
             out.extend(ds.into_iter().map(|d| {

@@ -4,9 +4,10 @@
 
 mod common;
 
-use farsight::detect::{Detector, DetectorConfig, OutputLayout, Scored};
 use farsight::frame::BBox;
+use farsight::frame::Scored;
 use farsight::image_io;
+use farsight::stages::detect::{Detector, DetectorConfig, OutputLayout};
 use serde_json::Value;
 
 fn reference(file: &str) -> Value {
@@ -105,7 +106,7 @@ fn centernet_end_to_end_layout_matches_reference() {
             class_id: *c,
         })
         .collect();
-    let kept = farsight::fusion::nms(scored, 0.5, true);
+    let kept = farsight::frame::boxes::nms(scored, 0.5, true);
     want.retain(|(b, _, _)| kept.iter().any(|k| k.bbox == *b));
     assert_matches(&got, &want, "bus.jpg");
     let people = got.iter().filter(|g| det.class_name(g.class_id) == "person").count();

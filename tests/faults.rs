@@ -108,7 +108,7 @@ impl Drop for Served {
 }
 
 fn frame(camera: &str, mode: &str) -> pb::DetectRequest {
-    farsight::load::synthetic_request(160, 64, camera, mode).unwrap()
+    farsight::commands::load::synthetic_request(160, 64, camera, mode).unwrap()
 }
 
 /// Sends `n` adaptive frames; every one must be answered OK.

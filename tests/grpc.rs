@@ -343,7 +343,7 @@ fn http_detect_answers_the_cli_json_and_rejects_bad_forms() {
     };
     let s = server();
     let dir = data.join("kitti/object");
-    let c = farsight::kitti::KittiDir::new(&dir).calib("000107").unwrap().calibration();
+    let c = farsight::eval::kitti::KittiDir::new(&dir).calib("000107").unwrap().calibration();
     let boundary = "farsightboundary42";
     let mut body = Vec::new();
     let mut part = |name: &str, file: bool, data: &[u8]| {

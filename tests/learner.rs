@@ -7,13 +7,13 @@ use std::io::BufRead;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use farsight::decision::{self, DecisionParams};
+use farsight::eval::kitti::KittiDir;
 use farsight::frame::{Frame, FrameInput};
-use farsight::kitti::KittiDir;
 use farsight::learner::store::Store;
 use farsight::learner::{CameraLearner, LearnerConfig, Observation, Phase};
 use farsight::proto::v1 as pb;
-use farsight::scene::{self, variants, SceneScores};
+use farsight::stages::decision::{self, DecisionParams};
+use farsight::stages::scene::{self, variants, SceneScores};
 
 /// Scene scores of a frame with the real near detector and depth.
 fn scores_of(frame: &Frame, recent: &[bool]) -> (SceneScores, f64) {
@@ -98,7 +98,7 @@ fn scene_scores_move_the_right_way_on_real_frames() {
     assert!(crowded.density > sparse.density, "{} vs {}", crowded.density, sparse.density);
     // A crop (the left half) is still scored within range.
     let f = dir.frame("000107", 4096).unwrap();
-    let crop = |m: &opencv::core::Mat| farsight::detect::crop(m, opencv::core::Rect::new(0, 0, 620, 375)).unwrap();
+    let crop = |m: &opencv::core::Mat| farsight::frame::region::crop(m, opencv::core::Rect::new(0, 0, 620, 375)).unwrap();
     let (c, _) = scores_of(&variant(&f, crop), &[]);
     assert!((0.0..=1.0).contains(&c.curvature) && (0.0..=1.0).contains(&c.visibility));
 }

@@ -2,9 +2,9 @@
 
 mod common;
 
-use farsight::eval::{self, MatchConfig};
+use farsight::eval::kitti::KittiDir;
+use farsight::eval::matching::{self, MatchConfig};
 use farsight::frame::{Branch, FrameInput};
-use farsight::kitti::KittiDir;
 use farsight::pipeline::Mode;
 
 #[test]
@@ -21,8 +21,8 @@ fn dynamic_finds_more_far_objects_than_baseline_on_000107() {
 
     let base = p.run(&frame, Mode::Baseline).unwrap();
     let dynamic = p.run(&frame, Mode::Dynamic).unwrap();
-    let cb = eval::match_frame(&base.detections, &labels, &mcfg);
-    let cd = eval::match_frame(&dynamic.detections, &labels, &mcfg);
+    let cb = matching::match_frame(&base.detections, &labels, &mcfg);
+    let cd = matching::match_frame(&dynamic.detections, &labels, &mcfg);
     eprintln!(
         "000107 true detections by bin: baseline {:?} (fp {}), dynamic {:?} (fp {})",
         cb.tp, cb.fp, cd.tp, cd.fp

@@ -291,7 +291,7 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
 
     // Replay: 16 KITTI frames through one DetectStream, alternating baseline (never SR) and
     // dynamic (SR of the far-field tiles), so the activation ratio is strictly between 0 and 1.
-    let ids = farsight::kitti::KittiDir::new(&kitti).frame_ids().unwrap();
+    let ids = farsight::eval::kitti::KittiDir::new(&kitti).frame_ids().unwrap();
     let reqs: Vec<pb::DetectRequest> = ids
         .iter()
         .take(16)

@@ -8,12 +8,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use farsight::eval::Protocol;
+use farsight::eval::kitti::KittiSource;
+use farsight::eval::matching::Protocol;
+use farsight::eval::replay::{self, RunOptions};
+use farsight::eval::report::{self, DatasetInfo, ModeRun};
 use farsight::frame::FrameInput;
-use farsight::kitti::KittiSource;
 use farsight::pipeline::Mode;
-use farsight::replay::{self, RunOptions};
-use farsight::report::{self, DatasetInfo, ModeRun};
 use opencv::core::{Mat, Scalar, Vector, CV_8UC3};
 use opencv::imgcodecs;
 use opencv::prelude::*;
@@ -50,7 +50,7 @@ fn both(source: &KittiSource, ids: &[String], modes: &[Mode], opts: &RunOptions)
         .iter()
         .map(|&mode| ModeRun {
             mode,
-            frames: replay::run_in_process(common::pipeline(), source, ids, mode, opts, |_| {}).unwrap(),
+            frames: replay::run_in_process(common::pipeline(), &common::config().learner, source, ids, mode, opts, |_| {}).unwrap(),
         })
         .collect();
     (replayed, local)
@@ -214,7 +214,16 @@ fn reference_protocol_reproduces_the_models_md_counts() {
     }
     let runs = [ModeRun {
         mode: Mode::Baseline,
-        frames: replay::run_in_process(common::pipeline(), &source, &ids, Mode::Baseline, &RunOptions::default(), |_| {}).unwrap(),
+        frames: replay::run_in_process(
+            common::pipeline(),
+            &common::config().learner,
+            &source,
+            &ids,
+            Mode::Baseline,
+            &RunOptions::default(),
+            |_| {},
+        )
+        .unwrap(),
     }];
     let info = DatasetInfo {
         path: String::new(),
@@ -231,9 +240,11 @@ fn reference_protocol_reproduces_the_models_md_counts() {
             .iou
     };
     let (reference, kitti) = (eval(Protocol::Reference), eval(Protocol::Kitti));
-    let col = |e: &farsight::eval::EvalSummary, f: fn(&farsight::eval::SliceStats) -> usize| e.bins.iter().map(f).collect::<Vec<_>>();
+    let col = |e: &farsight::eval::matching::EvalSummary, f: fn(&farsight::eval::matching::SliceStats) -> usize| {
+        e.bins.iter().map(f).collect::<Vec<_>>()
+    };
     // MODELS.md: ground truth 36 / 14 / 9 / 0 over the 17 frames; the letterboxed CenterNet finds
-    // 28 / 8 / 3 / 0 (README's measured baseline).
+    // 28 / 8 / 3 / 0 (docs/EVALUATION.md's measured baseline).
     assert_eq!(col(&reference, |s| s.gt), [36, 14, 9, 0]);
     assert_eq!(col(&reference, |s| s.tp), [28, 8, 3, 0]);
     // The default protocol drops Misc from the ground truth and ignores detections on DontCare.

@@ -5,7 +5,7 @@
 mod common;
 
 use farsight::image_io;
-use farsight::stereo::{bad_pixel_rate, fill_invalid_kitti, Stereo, StereoConfig};
+use farsight::stages::stereo::{bad_pixel_rate, fill_invalid_kitti, Stereo, StereoConfig};
 use opencv::core::{Mat, CV_16U, CV_32F};
 use opencv::imgcodecs;
 use opencv::prelude::*;

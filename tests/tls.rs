@@ -9,7 +9,7 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 
 use farsight::proto::v1 as pb;
-use farsight::tls::TlsConfig;
+use farsight::serve::tls::TlsConfig;
 use pb::perception_client::PerceptionClient;
 use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -195,7 +195,7 @@ fn tls_on_both_listeners_and_plaintext_is_refused() {
         // A real frame over TLS.
         let mut c = grpc(server.grpc, &pki.ca, None).await.unwrap();
         let r = c
-            .detect(farsight::load::synthetic_request(160, 64, "tls-cam", "near").unwrap())
+            .detect(farsight::commands::load::synthetic_request(160, 64, "tls-cam", "near").unwrap())
             .await
             .expect("Detect over TLS")
             .into_inner();

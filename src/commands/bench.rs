@@ -6,6 +6,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::frame::{Frame, FrameInput};
+use crate::learner::LearnerConfig;
 use crate::pipeline::{Mode, Pipeline, PipelineError, StageTimings};
 
 /// Medians of one mode's stage timings over the runs.
@@ -65,7 +66,14 @@ fn median_timings(all: &[StageTimings]) -> StageTimings {
 }
 
 /// Runs every mode `repeat` times over `frames` (after one warm-up frame per mode).
-pub fn run(pipeline: &Pipeline, frames: &[Frame], modes: &[Mode], repeat: usize) -> Result<BenchReport, PipelineError> {
+/// `adaptive` runs with a fresh learner (`learner`) fed by its own decisions, as in the sidecar.
+pub fn run(
+    pipeline: &Pipeline,
+    learner: &LearnerConfig,
+    frames: &[Frame],
+    modes: &[Mode],
+    repeat: usize,
+) -> Result<BenchReport, PipelineError> {
     let mut out = Vec::new();
     let mut mean_total = std::collections::HashMap::new();
     for &mode in modes {
@@ -76,7 +84,7 @@ pub fn run(pipeline: &Pipeline, frames: &[Frame], modes: &[Mode], repeat: usize)
         let (mut px, mut tiles, mut dets, mut sr_on) = (0, 0, 0, 0usize);
         let mut overlap = Vec::new();
         // Adaptive runs with a learner fed by its own decisions, as in the sidecar.
-        let lcfg = &pipeline.config().learner;
+        let lcfg = learner;
         let cap = pipeline.config().tiling.max_tiles;
         let mut learner = crate::learner::CameraLearner::new("bench", lcfg, cap);
         for _ in 0..repeat.max(1) {
@@ -302,9 +310,9 @@ pub fn sidecar(
     let warm = reqs.len();
     let mut local = Vec::new();
     for i in 0..warm + n {
-        let input = crate::api::grpc::input_from_proto(reqs[i % reqs.len()].clone()).map_err(|e| err(&e))?;
+        let input = crate::serve::api::grpc::input_from_proto(reqs[i % reqs.len()].clone()).map_err(|e| err(&e))?;
         let t = Instant::now();
-        let frame = crate::service::build_frame(&input, pipeline.config().limits.max_dim as u32).map_err(|e| err(&e))?;
+        let frame = crate::serve::service::build_frame(&input, pipeline.config().limits.max_dim as u32).map_err(|e| err(&e))?;
         pipeline.run(&frame, mode)?;
         if i >= warm {
             local.push(t.elapsed().as_secs_f64() * 1000.0);

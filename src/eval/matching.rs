@@ -25,18 +25,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::frame::{BBox, Detection};
-use crate::kitti::KittiLabel;
-
-/// Lower edges of the distance bins, metres.
-pub const BIN_EDGES: [f32; 4] = [0.0, 30.0, 50.0, 100.0];
-/// Bin labels.
-pub const BIN_NAMES: [&str; 4] = ["0-30", "30-50", "50-100", "100+"];
-
-/// Index of the bin holding `d` metres.
-pub fn bin_of(d: f32) -> usize {
-    BIN_EDGES.iter().rposition(|&e| d >= e).unwrap_or(0)
-}
+use crate::eval::kitti::KittiLabel;
+use crate::frame::{bin_of, BBox, Detection, BIN_EDGES, BIN_NAMES};
 
 /// Which side of the COCO ↔ KITTI mapping a class is on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -13,13 +13,14 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use plotters::prelude::*;
 
-use crate::eval::{self, BIN_NAMES};
+use crate::eval::kitti::KittiLabel;
+use crate::eval::matching;
+use crate::eval::report::{FrameRecord, ModeRun, Report};
+use crate::frame::BIN_NAMES;
 use crate::frame::{DepthMap, Frame};
 use crate::image_io::{self, PixelFormat};
-use crate::kitti::KittiLabel;
 use crate::output::FrameJson;
 use crate::pipeline::Mode;
-use crate::report::{FrameRecord, ModeRun, Report};
 
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
@@ -34,7 +35,7 @@ pub enum PlotError {
     #[error(transparent)]
     Image(#[from] image_io::ImageError),
     #[error(transparent)]
-    Kitti(#[from] crate::kitti::KittiError),
+    Kitti(#[from] crate::eval::kitti::KittiError),
 }
 
 fn draw_err<E: std::fmt::Display>(e: E) -> PlotError {
@@ -210,7 +211,7 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
 /// the SR tiles, fusion) stacked, the full-frame detector (which runs beside it) as a bar of its
 /// own, and the mean total as a black tick.
 pub fn latency_stacked(report: &Report, path: &Path) -> Result<(), PlotError> {
-    let mean = |m: &crate::report::ModeReport, s: &str| m.latency_ms.iter().find(|l| l.stage == s).map_or(0.0, |l| l.mean);
+    let mean = |m: &crate::eval::report::ModeReport, s: &str| m.latency_ms.iter().find(|l| l.stage == s).map_or(0.0, |l| l.mean);
     // The full-frame detector runs on its own thread beside stereo and the tile branch: the small
     // one for the SR modes and `near`, the large one (`far`) for `baseline` and `sahi`.
     let rows: Vec<(&str, [f64; 5], f64, f64)> = report
@@ -371,7 +372,7 @@ pub fn overlay_frames(
     let far = |id: &str| {
         labels.get(id).map_or(0, |ls| {
             ls.iter()
-                .filter(|l| eval::kitti_group(&l.class, eval::Protocol::Kitti).is_some() && l.distance_m() >= 30.0)
+                .filter(|l| matching::kitti_group(&l.class, matching::Protocol::Kitti).is_some() && l.distance_m() >= 30.0)
                 .count()
         })
     };
@@ -492,7 +493,7 @@ pub fn overlay(frame: &Frame, mode: Mode, rec: &FrameRecord, labels: Option<&[Ki
         imgproc::rectangle(&mut left, r, Scalar::all(255.0), 1, imgproc::LINE_8, 0)?;
     }
     let json = FrameJson::from_parts(&rec.frame_id, mode.as_str(), &rec.detections, &rec.tiles, &rec.timings, None);
-    let mut top = crate::draw::overlay(&left, &json)?;
+    let mut top = crate::eval::draw::overlay(&left, &json)?;
     caption(
         &mut top,
         &format!(
@@ -520,7 +521,7 @@ pub fn write(
     overlay_ids: &[String],
     labels: &std::collections::BTreeMap<String, Vec<KittiLabel>>,
     far_m: f32,
-    mut frame: impl FnMut(&str) -> Result<Frame, crate::kitti::KittiError>,
+    mut frame: impl FnMut(&str) -> Result<Frame, crate::eval::kitti::KittiError>,
 ) -> Result<Vec<PathBuf>, PlotError> {
     let mut files = Vec::new();
     let p = out.join("tp_by_range.png");

@@ -15,13 +15,13 @@ use std::time::Instant;
 use opencv::prelude::*;
 use tokio_stream::wrappers::ReceiverStream;
 
+use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
+use crate::eval::report::{DatasetInfo, FrameRecord};
 use crate::frame::{BBox, Branch, Calibration, Detection, FrameInput, Tile};
 use crate::image_io::{self, ImageError};
-use crate::kitti::{KittiError, KittiLabel, KittiSource};
-use crate::learner::Learners;
+use crate::learner::{LearnerConfig, Learners};
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
 use crate::proto::v1 as pb;
-use crate::report::{DatasetInfo, FrameRecord};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -100,9 +100,9 @@ impl Plan {
                 labels.insert(id.clone(), l);
             }
         }
-        let overlay_ids = crate::plots::overlay_frames(&ids, |id| source.has_stereo(id), &labels, overlays);
+        let overlay_ids = crate::eval::plots::overlay_frames(&ids, |id| source.has_stereo(id), &labels, overlays);
         Ok(Self {
-            overlay_mode: crate::plots::overlay_mode(modes),
+            overlay_mode: crate::eval::plots::overlay_mode(modes),
             source,
             ids,
             labels,
@@ -416,17 +416,18 @@ pub async fn replay_mode(
 }
 
 /// Runs `ids` through `pipeline` in this process, as the sidecar would (adaptive: a fresh
-/// in-memory learner for `opts.camera_id`).
+/// in-memory learner with `learner`'s settings for `opts.camera_id`).
 pub fn run_in_process(
     pipeline: &Pipeline,
+    learner: &LearnerConfig,
     source: &KittiSource,
     ids: &[String],
     mode: Mode,
     opts: &RunOptions,
     mut on_frame: impl FnMut(&FrameRecord),
 ) -> Result<Vec<FrameRecord>, ReplayError> {
-    let cfg = pipeline.config();
-    let learners = (mode == Mode::Adaptive).then(|| Learners::new(&cfg.learner, cfg.tiling.max_tiles, Vec::new()));
+    let max_tiles = pipeline.config().tiling.max_tiles;
+    let learners = (mode == Mode::Adaptive).then(|| Learners::new(learner, max_tiles, Vec::new()));
     let mut out = Vec::with_capacity(ids.len());
     for id in ids {
         let mut frame = source.frame(id, opts.max_dim)?;

@@ -14,9 +14,10 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::eval::{self, Difficulty, EvalSummary, Evaluator, Group, MatchConfig, Protocol, SliceStats, BIN_NAMES, DIFFICULTIES};
+use crate::eval::kitti::KittiLabel;
+use crate::eval::matching::{self, Difficulty, EvalSummary, Evaluator, Group, MatchConfig, Protocol, SliceStats, DIFFICULTIES};
+use crate::frame::BIN_NAMES;
 use crate::frame::{DepthMap, Detection, Tile};
-use crate::kitti::KittiLabel;
 use crate::pipeline::{Mode, StageTimings};
 
 #[derive(Debug, thiserror::Error)]
@@ -499,10 +500,10 @@ pub fn coco_ground_truth(frames: &[FrameRecord], labels: &BTreeMap<String, Vec<K
                 annotations.push(serde_json::json!({
                     "id": annotations.len() + 1, "image_id": image_id, "category_id": category, "bbox": coco_box(&l.bbox),
                     "area": l.bbox.area(), "iscrowd": crowd, "kitti_class": l.class, "distance_m": l.distance_m(),
-                    "difficulty": eval::difficulty_of(l).map(|d| DIFFICULTIES[d].name),
+                    "difficulty": matching::difficulty_of(l).map(|d| DIFFICULTIES[d].name),
                 }));
             };
-            match eval::kitti_group(&l.class, protocol) {
+            match matching::kitti_group(&l.class, protocol) {
                 Some(g) => push(coco_category(g), 0),
                 None if l.class == "DontCare" && protocol == Protocol::Kitti => {
                     for g in Group::ALL {
@@ -528,7 +529,7 @@ pub fn coco_results(run: &ModeRun) -> serde_json::Value {
     for f in &run.frames {
         let image_id = ids.get(f.frame_id.as_str()).copied().unwrap_or(0);
         for d in &f.detections {
-            if let Some(g) = eval::detection_group(&d.class_name) {
+            if let Some(g) = matching::detection_group(&d.class_name) {
                 out.push(serde_json::json!({
                     "image_id": image_id, "category_id": coco_category(g), "bbox": coco_box(&d.bbox), "score": d.score,
                     "class": d.class_name, "distance_m": d.distance_m, "branch": d.branch.as_str(),

@@ -1,5 +1,15 @@
-//! Typed inputs and outputs of the pipeline: frames, calibration, depth maps, boxes, tiles and
-//! the coordinate transforms that carry boxes from a model's input back to the left image.
+//! Typed inputs and outputs of the pipeline: frames, calibration, depth maps, detections, tiles
+//! and the distance bins every report and metric uses.
+//!
+//! Below them, shared by every stage without the stages using each other:
+//! - [`boxes`] — boxes, scored boxes, NMS and the coordinate transforms that carry boxes from a
+//!   model's input back to the left image;
+//! - [`region`] — operations on image regions: crops, the far-field mask, the road-user band.
+
+pub mod boxes;
+pub mod region;
+
+pub use boxes::{BBox, Scored, Transform};
 
 use opencv::core::{Mat, MatTraitConst, Size, CV_32F, CV_8UC3};
 use opencv::prelude::*;
@@ -197,6 +207,20 @@ impl Frame {
     }
 }
 
+/// The `[limits]` section: bounds on every accepted frame.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsConfig {
+    /// Largest accepted image width or height, pixels.
+    pub max_dim: i32,
+}
+
+impl Default for LimitsConfig {
+    fn default() -> Self {
+        Self { max_dim: 4096 }
+    }
+}
+
 /// The smallest image the pipeline accepts (SGBM's block and the median filter need room).
 pub const MIN_DIM: i32 = 16;
 
@@ -224,121 +248,14 @@ fn check_dims(field: &'static str, m: &Mat, max_dim: i32) -> Result<(), Validati
     Ok(())
 }
 
-/// An axis-aligned box in pixels, `x1 < x2`, `y1 < y2`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct BBox {
-    pub x1: f32,
-    pub y1: f32,
-    pub x2: f32,
-    pub y2: f32,
-}
+/// Lower edges of the distance bins, metres.
+pub const BIN_EDGES: [f32; 4] = [0.0, 30.0, 50.0, 100.0];
+/// Bin labels.
+pub const BIN_NAMES: [&str; 4] = ["0-30", "30-50", "50-100", "100+"];
 
-impl BBox {
-    pub fn new(x1: f32, y1: f32, x2: f32, y2: f32) -> Self {
-        Self { x1, y1, x2, y2 }
-    }
-    pub fn width(&self) -> f32 {
-        (self.x2 - self.x1).max(0.0)
-    }
-    pub fn height(&self) -> f32 {
-        (self.y2 - self.y1).max(0.0)
-    }
-    pub fn area(&self) -> f32 {
-        self.width() * self.height()
-    }
-    pub fn intersection(&self, o: &BBox) -> f32 {
-        let w = (self.x2.min(o.x2) - self.x1.max(o.x1)).max(0.0);
-        let h = (self.y2.min(o.y2) - self.y1.max(o.y1)).max(0.0);
-        w * h
-    }
-    /// Intersection over union.
-    pub fn iou(&self, o: &BBox) -> f32 {
-        let inter = self.intersection(o);
-        let union = self.area() + o.area() - inter;
-        if union <= 0.0 {
-            0.0
-        } else {
-            inter / union
-        }
-    }
-    /// Intersection over the smaller box (SAHI's IOS).
-    pub fn ios(&self, o: &BBox) -> f32 {
-        let smaller = self.area().min(o.area());
-        if smaller <= 0.0 {
-            0.0
-        } else {
-            self.intersection(o) / smaller
-        }
-    }
-    /// The smallest box holding both.
-    pub fn union_box(&self, o: &BBox) -> BBox {
-        BBox::new(self.x1.min(o.x1), self.y1.min(o.y1), self.x2.max(o.x2), self.y2.max(o.y2))
-    }
-    /// Clamped to `0..w`, `0..h`.
-    pub fn clamp(&self, w: f32, h: f32) -> BBox {
-        BBox::new(
-            self.x1.clamp(0.0, w),
-            self.y1.clamp(0.0, h),
-            self.x2.clamp(0.0, w),
-            self.y2.clamp(0.0, h),
-        )
-    }
-    pub fn to_array(self) -> [f32; 4] {
-        [self.x1, self.y1, self.x2, self.y2]
-    }
-}
-
-/// An affine map `src = dst · 1/scale − pad + offset` per axis: how a point in some derived image
-/// (a letterboxed model input, an SR tile) maps back to the left image.
-///
-/// The pre-process that made the derived image returns this; the post-process applies it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Transform {
-    /// Derived pixels per source pixel, x.
-    pub scale_x: f32,
-    /// Derived pixels per source pixel, y.
-    pub scale_y: f32,
-    /// Padding added in the derived image before the content starts (x, y), derived pixels.
-    pub pad_x: f32,
-    pub pad_y: f32,
-    /// Where the source region starts in the left image (x, y), source pixels.
-    pub offset_x: f32,
-    pub offset_y: f32,
-}
-
-impl Transform {
-    pub const IDENTITY: Transform = Transform {
-        scale_x: 1.0,
-        scale_y: 1.0,
-        pad_x: 0.0,
-        pad_y: 0.0,
-        offset_x: 0.0,
-        offset_y: 0.0,
-    };
-
-    /// Maps a box in the derived image back to the source.
-    pub fn to_source(&self, b: &BBox) -> BBox {
-        BBox::new(
-            (b.x1 - self.pad_x) / self.scale_x + self.offset_x,
-            (b.y1 - self.pad_y) / self.scale_y + self.offset_y,
-            (b.x2 - self.pad_x) / self.scale_x + self.offset_x,
-            (b.y2 - self.pad_y) / self.scale_y + self.offset_y,
-        )
-    }
-
-    /// `self` applied after `inner`: a box in `self`'s derived image, mapped through `self` into
-    /// `inner`'s derived image, then through `inner` to the source.
-    pub fn then(&self, inner: &Transform) -> Transform {
-        // x_src = ((x - pad_o)/s_o + off_o - pad_i)/s_i + off_i
-        Transform {
-            scale_x: self.scale_x * inner.scale_x,
-            scale_y: self.scale_y * inner.scale_y,
-            pad_x: self.pad_x + (inner.pad_x - self.offset_x) * self.scale_x,
-            pad_y: self.pad_y + (inner.pad_y - self.offset_y) * self.scale_y,
-            offset_x: inner.offset_x,
-            offset_y: inner.offset_y,
-        }
-    }
+/// Index of the distance bin holding `d` metres.
+pub fn bin_of(d: f32) -> usize {
+    BIN_EDGES.iter().rposition(|&e| d >= e).unwrap_or(0)
 }
 
 /// Which detector produced a detection.
@@ -413,42 +330,6 @@ pub fn bgr_image(width: i32, height: i32) -> opencv::Result<Mat> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn iou_and_ios() {
-        let a = BBox::new(0.0, 0.0, 10.0, 10.0);
-        let b = BBox::new(5.0, 0.0, 15.0, 10.0);
-        assert!((a.iou(&b) - 50.0 / 150.0).abs() < 1e-6);
-        let c = BBox::new(2.0, 2.0, 4.0, 4.0);
-        assert!((a.ios(&c) - 1.0).abs() < 1e-6);
-        assert_eq!(a.iou(&BBox::new(20.0, 20.0, 30.0, 30.0)), 0.0);
-    }
-
-    #[test]
-    fn transform_chain_round_trips() {
-        // A tile at (100, 50) upscaled x4, then letterboxed into a model input at 0.5 with 10 px pad.
-        let tile = Transform {
-            scale_x: 4.0,
-            scale_y: 4.0,
-            pad_x: 0.0,
-            pad_y: 0.0,
-            offset_x: 100.0,
-            offset_y: 50.0,
-        };
-        let letterbox = Transform {
-            scale_x: 0.5,
-            scale_y: 0.5,
-            pad_x: 0.0,
-            pad_y: 10.0,
-            offset_x: 0.0,
-            offset_y: 0.0,
-        };
-        let chained = letterbox.then(&tile);
-        // A point at (20, 30) in the model input: in the SR tile (40, 40), in the source (110, 60).
-        let b = chained.to_source(&BBox::new(20.0, 30.0, 20.0, 30.0));
-        assert!((b.x1 - 110.0).abs() < 1e-4, "{b:?}");
-        assert!((b.y1 - 60.0).abs() < 1e-4, "{b:?}");
-    }
 
     #[test]
     fn calibration_errors_name_the_field() {

@@ -22,9 +22,9 @@ use std::sync::Mutex;
 
 use serde::{Deserialize, Serialize};
 
-use crate::decision::{Decision, DecisionParams};
 use crate::frame::Frame;
 use crate::pipeline::{FrameResult, Pipeline, PipelineError};
+use crate::stages::decision::{Decision, DecisionParams};
 
 /// The `[learner]` section.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -78,6 +78,13 @@ pub struct LearnerConfig {
     pub persist_every_s: f64,
     /// Cameras tracked at once (beyond: new cameras share the `other` learner).
     pub max_cameras: usize,
+}
+
+impl LearnerConfig {
+    /// The decision parameters of a camera's first frame (init phase, `max_tiles` tiles).
+    pub fn initial_params(&self, max_tiles: usize) -> DecisionParams {
+        CameraLearner::new("", self, max_tiles).params(self)
+    }
 }
 
 impl Default for LearnerConfig {

@@ -1,5 +1,5 @@
 //! Every Prometheus metric, registered once at start-up. Names are a contract (documented in
-//! README): `farsight_<what>_<unit>[_total]`, bounded labels — camera ids beyond
+//! docs/API.md, "Metrics"): `farsight_<what>_<unit>[_total]`, bounded labels — camera ids beyond
 //! `max_cameras` distinct values are reported as `other`.
 
 use std::collections::{HashMap, HashSet, VecDeque};
@@ -182,7 +182,7 @@ impl Metrics {
             self.sr_activation_ratio.with_label_values(&[&cam]).set(ratio);
         }
         for d in &r.detections {
-            let range = d.distance_m.map_or("unknown", |z| crate::eval::BIN_NAMES[crate::eval::bin_of(z)]);
+            let range = d.distance_m.map_or("unknown", |z| crate::frame::BIN_NAMES[crate::frame::bin_of(z)]);
             self.detections_total
                 .with_label_values(&[d.branch.as_str(), &d.class_name, range])
                 .inc();
@@ -190,7 +190,7 @@ impl Metrics {
     }
 
     /// Records an adaptive decision and the camera's learner state.
-    pub fn observe_decision(&self, camera: &str, d: &crate::decision::Decision, learner: Option<&crate::learner::CameraLearner>) {
+    pub fn observe_decision(&self, camera: &str, d: &crate::stages::decision::Decision, learner: Option<&crate::learner::CameraLearner>) {
         self.decision_score.observe(d.score);
         let cam = self.camera_label(camera);
         if let Some(l) = learner {

@@ -9,13 +9,14 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio_stream::wrappers::TcpListenerStream;
 
-use crate::api::{grpc::GrpcApi, http};
 use crate::config::Config;
 use crate::learner::store::Store;
 use crate::learner::Learners;
-use crate::metrics::Metrics;
+use crate::pipeline::PipelineSettings;
 use crate::proto::v1::perception_server::PerceptionServer;
-use crate::service::Service;
+use crate::serve::api::{grpc::GrpcApi, http};
+use crate::serve::metrics::Metrics;
+use crate::serve::service::Service;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -30,7 +31,7 @@ pub enum ServerError {
     #[error("reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
     #[error("start-up: {0}")]
-    Tls(#[from] crate::tls::TlsError),
+    Tls(#[from] crate::serve::tls::TlsError),
 }
 
 /// Client mistakes that tonic reports with codes meant for server faults: a too-large message
@@ -42,7 +43,7 @@ fn client_errors_are_client_codes<B>(mut resp: ::http::Response<B>) -> ::http::R
     let status = h.get("grpc-status").and_then(|v| v.to_str().ok()).unwrap_or("0");
     let message = h.get("grpc-message").and_then(|m| m.to_str().ok()).unwrap_or("");
     let too_large = status == "11" && (message.contains("message%20length%20too%20large") || message.contains("message length too large"));
-    let malformed = status == "13" && crate::api::grpc::is_decode_error(message);
+    let malformed = status == "13" && crate::serve::api::grpc::is_decode_error(message);
     if too_large {
         resp.headers_mut().insert("grpc-status", ::http::HeaderValue::from_static("8"));
     } else if malformed {
@@ -98,7 +99,7 @@ pub async fn run(
     let grpc_addr = grpc.local_addr().map_err(|e| ServerError::Startup(e.to_string()))?;
     let http_addr = http_listener.local_addr().map_err(|e| ServerError::Startup(e.to_string()))?;
     // Certificates first: a bad file is a start-up error naming its key, before anything loads.
-    let tls = crate::tls::TlsMaterial::load(&cfg.tls)?;
+    let tls = crate::serve::tls::TlsMaterial::load(&cfg.tls)?;
     for (key, addr) in [("server.grpc_addr", grpc_addr), ("server.http_addr", http_addr)] {
         if tls.is_none() && !addr.ip().is_loopback() {
             tracing::warn!(%addr, key, "listening beyond loopback in plaintext; set [tls] enabled = true with cert and key");
@@ -115,7 +116,8 @@ pub async fn run(
     let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
     tracing::info!(db = %db.display(), cameras = loaded.len(), "learner database open");
     let learners = Arc::new(Learners::new(&cfg.learner, cfg.tiling.max_tiles, loaded));
-    let (service, loading) = Service::start(&cfg, metrics.clone(), learners.clone()).map_err(|e| ServerError::Startup(e.to_string()))?;
+    let (service, loading) = Service::start(&cfg.server, &PipelineSettings::from(&cfg), metrics.clone(), learners.clone())
+        .map_err(|e| ServerError::Startup(e.to_string()))?;
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;
@@ -163,7 +165,7 @@ pub async fn run(
     let app = http::router(service.clone());
     let http_task = match &tls {
         Some(t) => {
-            let listener = crate::tls::TlsListener::new(http_listener, t.http()).map_err(ServerError::Http)?;
+            let listener = crate::serve::tls::TlsListener::new(http_listener, t.http()).map_err(ServerError::Http)?;
             let http_server = axum::serve(listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
             tokio::spawn(async move { http_server.await })
         }

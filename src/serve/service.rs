@@ -11,12 +11,11 @@ use opencv::core::MatTraitConst;
 use serde::{Deserialize, Serialize};
 use tokio::sync::{mpsc, oneshot, Notify};
 
-use crate::config::Config;
 use crate::frame::{Calibration, Frame, FrameInput};
 use crate::image_io::{self, ImageError, PixelFormat};
 use crate::learner::Learners;
-use crate::metrics::Metrics;
-use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError};
+use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, PipelineSettings};
+use crate::serve::metrics::Metrics;
 
 /// The `[server]` section.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -162,7 +161,7 @@ struct Checked {
 
 /// The running core: workers, queue, readiness, metrics.
 pub struct Service {
-    cfg: Config,
+    cfg: ServerConfig,
     jobs: mpsc::Sender<Job>,
     metrics: Arc<Metrics>,
     ready: Arc<AtomicBool>,
@@ -212,10 +211,15 @@ impl Loading {
 impl Service {
     /// Starts the workers (each loads its own pipeline in the background). The service is ready
     /// once [`Loading::wait`] has returned `Ok` and [`Service::set_ready`] was called.
-    pub fn start(cfg: &Config, metrics: Arc<Metrics>, learners: Arc<Learners>) -> Result<(Arc<Service>, Loading), ServeError> {
-        let default_mode: Mode = cfg.pipeline.mode.parse().map_err(ServeError::Invalid)?;
-        let workers = cfg.server.workers.max(1);
-        let (tx, rx) = mpsc::channel::<Job>(cfg.server.queue_depth.max(1));
+    pub fn start(
+        cfg: &ServerConfig,
+        pipeline: &PipelineSettings,
+        metrics: Arc<Metrics>,
+        learners: Arc<Learners>,
+    ) -> Result<(Arc<Service>, Loading), ServeError> {
+        let default_mode: Mode = pipeline.pipeline.mode.parse().map_err(ServeError::Invalid)?;
+        let workers = cfg.workers.max(1);
+        let (tx, rx) = mpsc::channel::<Job>(cfg.queue_depth.max(1));
         let rx = Arc::new(Mutex::new(rx));
         let (load_tx, load_rx) = std::sync::mpsc::channel();
         let class_names = Arc::new(Mutex::new(HashSet::new()));
@@ -227,10 +231,10 @@ impl Service {
             flush: flush.clone(),
         });
         for i in 0..workers {
-            let (rx, load_tx, cfg, shared) = (rx.clone(), load_tx.clone(), cfg.clone(), shared.clone());
+            let (rx, load_tx, settings, shared) = (rx.clone(), load_tx.clone(), pipeline.clone(), shared.clone());
             std::thread::Builder::new()
                 .name(format!("farsight-worker-{i}"))
-                .spawn(move || worker(i, cfg, rx, load_tx, shared))
+                .spawn(move || worker(i, settings, rx, load_tx, shared))
                 .map_err(|e| ServeError::Internal(format!("cannot start worker: {e}")))?;
         }
         let svc = Arc::new(Service {
@@ -258,7 +262,8 @@ impl Service {
     pub fn flush_signal(&self) -> &Arc<Notify> {
         &self.flush
     }
-    pub fn config(&self) -> &Config {
+    /// The `[server]` section it runs with.
+    pub fn config(&self) -> &ServerConfig {
         &self.cfg
     }
     pub fn is_ready(&self) -> bool {
@@ -279,7 +284,7 @@ impl Service {
     }
 
     fn check_camera(&self, camera: &str) -> Result<(), ServeError> {
-        let max = self.cfg.server.max_camera_id_len;
+        let max = self.cfg.max_camera_id_len;
         if camera.is_empty() {
             return Err(ServeError::Invalid("camera_id: missing".into()));
         }
@@ -308,7 +313,7 @@ impl Service {
     /// Cheap checks before any decoding (see [`check_request`]).
     fn check(&self, input: &mut DetectInput) -> Result<Checked, ServeError> {
         let names = self.class_names.lock().unwrap_or_else(|p| p.into_inner());
-        let mode = check_request(input, &self.cfg.server, self.default_mode, &names)?;
+        let mode = check_request(input, &self.cfg, self.default_mode, &names)?;
         Ok(Checked { mode })
     }
 
@@ -341,7 +346,7 @@ impl Service {
         let _guard = InflightGuard(self);
         match admission {
             Admission::TryNow => self.jobs.try_send(job).map_err(|e| match e {
-                mpsc::error::TrySendError::Full(_) => ServeError::Overloaded(self.cfg.server.queue_depth),
+                mpsc::error::TrySendError::Full(_) => ServeError::Overloaded(self.cfg.queue_depth),
                 mpsc::error::TrySendError::Closed(_) => ServeError::Unavailable("workers stopped".into()),
             })?,
             Admission::Wait => self
@@ -468,13 +473,13 @@ impl Drop for InflightGuard<'_> {
 
 fn worker(
     index: usize,
-    cfg: Config,
+    cfg: PipelineSettings,
     rx: Arc<Mutex<mpsc::Receiver<Job>>>,
     load_tx: std::sync::mpsc::Sender<Result<(), String>>,
     shared: Arc<Shared>,
 ) {
     let metrics = &shared.metrics;
-    let pipeline = match Pipeline::new(&cfg) {
+    let pipeline = match Pipeline::new(cfg.clone()) {
         Ok(p) => p,
         Err(e) => {
             let _ = load_tx.send(Err(e.to_string()));

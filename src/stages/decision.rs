@@ -6,7 +6,7 @@ use opencv::prelude::*;
 use serde::Serialize;
 
 use crate::frame::DepthMap;
-use crate::scene::SceneScores;
+use crate::stages::scene::SceneScores;
 
 /// Weights of the decision score.
 pub const W_CURVATURE: f64 = 0.35;

@@ -20,8 +20,8 @@ use ort::session::Session;
 use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 
-use crate::frame::{BBox, Transform};
-use crate::fusion;
+use crate::frame::boxes::nms;
+use crate::frame::{BBox, Scored, Transform};
 use crate::inference::{self, InferenceError, RuntimeConfig};
 
 /// The 80 COCO class names in the order COCO-trained detectors use.
@@ -174,6 +174,16 @@ impl Default for DetectorConfig {
     }
 }
 
+/// The `[detect]` section: both branches' detectors.
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct DetectConfig {
+    /// The small detector, full frame (near/mid range).
+    pub near: DetectorConfig,
+    /// The large detector, on SR tiles (far range), and alone in `baseline`/`sahi`.
+    pub far: DetectorConfig,
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum DetectError {
     #[error("{section}.{field}: {detail}")]
@@ -267,7 +277,7 @@ impl Preprocess {
     /// Writes the model-input image as floats in the model's layout into `dst`.
     fn write_tensor(&self, img: &Mat, dst: &mut [f32]) -> opencv::Result<()> {
         if self.nchw {
-            return crate::sr::bgr_to_planar_rgb(img, dst, self.value_scale);
+            return crate::inference::bgr_to_planar_rgb(img, dst, self.value_scale);
         }
         let src = img.data_bytes()?;
         for (i, p) in src.chunks_exact(3).enumerate() {
@@ -277,14 +287,6 @@ impl Preprocess {
         }
         Ok(())
     }
-}
-
-/// A detection before fusion: a box in source-image pixels, a score and a class.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Scored {
-    pub bbox: BBox,
-    pub score: f32,
-    pub class_id: u32,
 }
 
 /// A loaded detector.
@@ -566,7 +568,7 @@ impl Detector {
                     })
                     .filter(|s| s.bbox.width() >= 1.0 && s.bbox.height() >= 1.0)
                     .collect();
-                let mut kept = fusion::nms(mapped, self.iou, true);
+                let mut kept = nms(mapped, self.iou, true);
                 kept.truncate(self.max_det);
                 out.push(kept);
             }
@@ -850,14 +852,6 @@ pub fn parse_imgsz(s: &str) -> Option<(i64, i64)> {
         [s] => Some((*s, *s)),
         _ => None,
     }
-}
-
-/// Crops `rect` out of `img` as an owned, continuous matrix.
-pub fn crop(img: &Mat, rect: Rect) -> opencv::Result<Mat> {
-    let roi = Mat::roi(img, rect)?;
-    let mut out = Mat::default();
-    roi.copy_to(&mut out)?;
-    Ok(out)
 }
 
 #[cfg(test)]

@@ -10,7 +10,8 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::detect::Scored;
+use crate::frame::region::median;
+use crate::frame::Scored;
 use crate::frame::{BBox, Branch, Calibration, DepthMap, Detection};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -203,16 +204,6 @@ impl Fusion {
     }
 }
 
-/// Median of the values (sorted in place); `None` when empty.
-pub fn median(v: &mut [f32]) -> Option<f32> {
-    if v.is_empty() {
-        return None;
-    }
-    let mid = v.len() / 2;
-    let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
-    Some(*m)
-}
-
 /// Robust distance of a box: the median of the known depth in its central `core` fraction, or in
 /// the whole box when the core holds fewer than 3 samples (sparse depth such as lidar).
 pub fn box_distance(depth: &DepthMap, b: &BBox, core: f32) -> Option<f32> {
@@ -237,21 +228,6 @@ pub fn box_distance(depth: &DepthMap, b: &BBox, core: f32) -> Option<f32> {
         v = collect(b);
     }
     median(&mut v)
-}
-
-/// Greedy class-aware (or agnostic) NMS over scored boxes.
-pub fn nms(mut boxes: Vec<Scored>, iou: f32, class_aware: bool) -> Vec<Scored> {
-    boxes.sort_by(|a, b| b.score.total_cmp(&a.score));
-    let mut keep: Vec<Scored> = Vec::with_capacity(boxes.len());
-    for b in boxes {
-        if keep
-            .iter()
-            .all(|k| (class_aware && k.class_id != b.class_id) || k.bbox.iou(&b.bbox) <= iou)
-        {
-            keep.push(b);
-        }
-    }
-    keep
 }
 
 /// Class-aware merge of detections: NMS keeps the best box of each group; GREEDYNMM (SAHI) grows the
@@ -285,6 +261,7 @@ pub fn merge_detections(mut dets: Vec<Detection>, merge: Merge, metric: Metric, 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frame::boxes::nms;
     use opencv::core::{Mat, CV_32F};
     use opencv::prelude::*;
 

@@ -10,12 +10,11 @@ use std::sync::Mutex;
 
 use opencv::core::{Mat, MatTraitConst, Size, CV_8UC3};
 use opencv::imgproc;
-use opencv::prelude::*;
 use ort::session::Session;
 use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 
-use crate::inference::{self, InferenceError, RuntimeConfig};
+use crate::inference::{self, bgr_to_planar_rgb, planar_rgb_to_bgr, InferenceError, RuntimeConfig};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -216,53 +215,9 @@ fn describe_input(session: &Session, path: &Path) -> Result<(String, bool), SrEr
     Ok((input.name.clone(), shape[0] == -1))
 }
 
-/// Writes a BGR 8-bit image as planar RGB floats (`value · scale`) into `dst` (`3·H·W`).
-pub fn bgr_to_planar_rgb(m: &Mat, dst: &mut [f32], scale: f32) -> opencv::Result<()> {
-    let (w, h) = (m.cols() as usize, m.rows() as usize);
-    let cont = if m.is_continuous() { m.clone() } else { m.try_clone()? };
-    let src = cont.data_bytes()?;
-    let plane = w * h;
-    for i in 0..plane {
-        let p = &src[i * 3..i * 3 + 3];
-        dst[i] = f32::from(p[2]) * scale;
-        dst[plane + i] = f32::from(p[1]) * scale;
-        dst[2 * plane + i] = f32::from(p[0]) * scale;
-    }
-    Ok(())
-}
-
-/// Planar RGB floats (0..255, overshoot clamped and rounded) → BGR 8-bit image.
-pub fn planar_rgb_to_bgr(src: &[f32], w: usize, h: usize) -> opencv::Result<Mat> {
-    let mut m = Mat::new_rows_cols_with_default(h as i32, w as i32, CV_8UC3, 0.into())?;
-    let dst = m.data_bytes_mut()?;
-    let plane = w * h;
-    let q = |v: f32| v.clamp(0.0, 255.0).round() as u8;
-    for i in 0..plane {
-        dst[i * 3] = q(src[2 * plane + i]);
-        dst[i * 3 + 1] = q(src[plane + i]);
-        dst[i * 3 + 2] = q(src[i]);
-    }
-    Ok(m)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn planar_round_trip_clamps() {
-        let mut m = Mat::new_rows_cols_with_default(2, 3, CV_8UC3, 0.into()).unwrap();
-        m.data_bytes_mut()
-            .unwrap()
-            .copy_from_slice(&[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18]);
-        let mut planar = vec![0f32; 18];
-        bgr_to_planar_rgb(&m, &mut planar, 1.0).unwrap();
-        assert_eq!(planar[0], 3.0); // R of pixel 0
-        planar[1] = 300.0; // overshoot
-        let back = planar_rgb_to_bgr(&planar, 3, 2).unwrap();
-        assert_eq!(back.data_bytes().unwrap()[5], 255);
-        assert_eq!(back.data_bytes().unwrap()[0], 1);
-    }
 
     #[test]
     fn bicubic_engine_scales() {

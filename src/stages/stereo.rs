@@ -2,7 +2,7 @@
 //! `D = f·b / disparity` and the far-field mask `D > far_m`.
 
 use opencv::calib3d::{self, StereoSGBM};
-use opencv::core::{self, Mat, MatTraitConst, Size, CV_32F, CV_8U};
+use opencv::core::{self, Mat, MatTraitConst, Size, CV_32F};
 use opencv::imgproc;
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -280,17 +280,6 @@ pub fn disparity_to_depth(disp: &Mat, focal_baseline: f32, max_depth_m: f32) -> 
     Ok(DepthMap { metres })
 }
 
-/// The far-field mask (`CV_8U`, 255 where `D > far_m`).
-pub fn far_mask(depth: &DepthMap, far_m: f32) -> Result<Mat, opencv::Error> {
-    let mut mask = Mat::zeros(depth.height(), depth.width(), CV_8U)?.to_mat()?;
-    let src = depth.metres.data_typed::<f32>()?;
-    let dst = mask.data_typed_mut::<u8>()?;
-    for (o, &d) in dst.iter_mut().zip(src) {
-        *o = if d > far_m { 255 } else { 0 };
-    }
-    Ok(mask)
-}
-
 /// A disparity without an estimate (invalid marker, zero or NaN).
 fn no_estimate(d: f32) -> bool {
     d.is_nan() || d <= 0.0
@@ -349,6 +338,7 @@ pub fn bad_pixel_rate(estimate: &Mat, ground_truth: &Mat, threshold: f32) -> Res
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::frame::region::far_mask;
 
     #[test]
     fn bad_config_names_the_field() {

@@ -11,6 +11,7 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::frame::region::{far_mask, median, RoadBand};
 use crate::frame::{Calibration, DepthMap, Tile};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -102,26 +103,24 @@ impl Tiling {
         grid(width, height, self.cfg.static_cols, self.cfg.static_rows)
     }
 
-    /// Rows `[top, bottom)` where a road user farther than `far_m` can appear: between the top of
-    /// the tallest object and the road contact point at `far_m`, plus a margin.
-    pub fn road_user_band(&self, calib: &Calibration, far_m: f32, height: i32) -> (i32, i32) {
-        let (fy, cy) = (calib.fy as f32, calib.cy as f32);
-        let above = fy * (self.cfg.max_object_height_m - self.cfg.camera_height_m).max(0.0) / far_m;
-        let below = fy * self.cfg.camera_height_m / far_m;
-        let top = (cy - above) as i32 - self.cfg.band_margin_px;
-        let bottom = (cy + below) as i32 + self.cfg.band_margin_px;
-        (top.clamp(0, height), bottom.clamp(0, height))
+    /// The road-user band's geometry from this section's camera height, object height and margin.
+    pub fn road_band(&self) -> RoadBand {
+        RoadBand {
+            camera_height_m: self.cfg.camera_height_m,
+            max_object_height_m: self.cfg.max_object_height_m,
+            margin_px: self.cfg.band_margin_px,
+        }
     }
 
     /// Depth-guided tiles around connected far-field regions, at most `max_tiles` (0 = the
     /// configured `max_tiles`).
     pub fn dynamic_tiles(&self, depth: &DepthMap, calib: &Calibration, far_m: f32, max_tiles: usize) -> Result<Vec<Tile>, TilingError> {
         let (w, h) = (depth.width(), depth.height());
-        let (top, bottom) = self.road_user_band(calib, far_m, h);
+        let (top, bottom) = self.road_band().rows(calib, far_m, h);
         if bottom - top < 2 {
             return Ok(Vec::new());
         }
-        let mut mask = crate::stereo::far_mask(depth, far_m)?;
+        let mut mask = far_mask(depth, far_m)?;
         // Blank everything outside the band.
         {
             let data = mask.data_typed_mut::<u8>()?;
@@ -303,7 +302,7 @@ fn far_stats(depth: &DepthMap, r: Rect, far_m: f32) -> (usize, Option<f32>) {
         }
     }
     let n = v.len();
-    (n, crate::fusion::median(&mut v))
+    (n, median(&mut v))
 }
 
 #[cfg(test)]

@@ -77,11 +77,11 @@ impl TestServer {
                 let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
                 let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
                 let tx = ready_tx.clone();
-                let r = farsight::server::run(
+                let r = farsight::serve::server::run(
                     cfg,
                     grpc,
                     http,
-                    farsight::server::RunOptions::default(),
+                    farsight::serve::server::RunOptions::default(),
                     async {
                         let _ = stop_rx.await;
                     },
@@ -126,7 +126,7 @@ impl Drop for TestServer {
 /// A `DetectRequest` for a KITTI frame (stereo when image_3 exists, else RGB-D from Velodyne).
 pub fn kitti_request(dir: &std::path::Path, id: &str, camera: &str, mode: &str) -> farsight::proto::v1::DetectRequest {
     use farsight::proto::v1 as pb;
-    let k = farsight::kitti::KittiDir::new(dir);
+    let k = farsight::eval::kitti::KittiDir::new(dir);
     let c = k.calib(id).unwrap().calibration();
     let left = std::fs::read(dir.join("image_2").join(format!("{id}.png"))).unwrap();
     let (right, depth) = if k.has_stereo(id) {

@@ -13,7 +13,7 @@ use crate::frame::{Branch, Calibration};
 use crate::image_io::PixelFormat;
 use crate::learner::CameraLearner;
 use crate::proto::v1 as pb;
-use crate::service::{parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, ServeError, Service};
+use crate::serve::service::{parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, ServeError, Service};
 
 /// Maps a service error to a gRPC status.
 pub fn status(e: ServeError) -> Status {

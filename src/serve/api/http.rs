@@ -10,7 +10,7 @@ use axum::{Json, Router};
 
 use crate::frame::Calibration;
 use crate::output::FrameJson;
-use crate::service::{Admission, DepthInput, DetectInput, ImageInput, ServeError, Service};
+use crate::serve::service::{Admission, DepthInput, DetectInput, ImageInput, ServeError, Service};
 
 /// A service error as an HTTP response with a JSON body `{"error": "..."}`.
 pub struct ApiError(StatusCode, String);
@@ -37,7 +37,7 @@ impl IntoResponse for ApiError {
 
 /// The router; state is the shared service.
 pub fn router(service: Arc<Service>) -> Router {
-    let limit = service.config().server.max_message_bytes;
+    let limit = service.config().max_message_bytes;
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/readyz", get(readyz))

@@ -1,0 +1,5 @@
+//! Commands of the `farsight` binary that are more than a call into the library: `farsight bench`
+//! ([`bench`]) and `farsight load` ([`load`]). The other commands live in `src/main.rs`.
+
+pub mod bench;
+pub mod load;

@@ -1,0 +1,14 @@
+//! The sidecar: everything between a socket and the pipeline.
+//!
+//! - [`service`] — transport-neutral core: the bounded worker pool, admission, deadlines,
+//!   panic isolation; each worker owns a [`crate::pipeline::Pipeline`].
+//! - [`api`] — thin gRPC ([`api::grpc`]) and HTTP ([`api::http`]) layers over the service.
+//! - [`server`] — listeners, readiness, learner persistence, graceful shutdown.
+//! - [`metrics`] — every Prometheus metric, registered once.
+//! - [`tls`] — optional TLS / mutual TLS for both listeners.
+
+pub mod api;
+pub mod metrics;
+pub mod server;
+pub mod service;
+pub mod tls;
