@@ -11,7 +11,7 @@
 # Stage 2 (runtime): Debian 12 slim with the OpenCV 4.6 runtime libraries, the binary, ONNX
 #   Runtime (21 MB) and the two models the default configuration uses (CenterNet 8 MB,
 #   ESRGAN-slim 1 MB); no compilers, venvs or downloads. Own models: mount them and point
-#   FARSIGHT__DETECT__FAR__MODEL etc. at them (README, "Your own YOLO weights").
+#   FARSIGHT__DETECT__FAR__MODEL etc. at them (docs/CONFIG.md, "Your own YOLO weights").
 
 # The locked dependencies (tonic 0.14, opencv 0.101) need Rust >= 1.88.
 ARG RUST_VERSION=1.88

@@ -16,7 +16,7 @@ services:
     image: farsight:latest
     restart: unless-stopped
     environment:
-      # Any configuration key: FARSIGHT__<SECTION>__<KEY> (README, "Configuration").
+      # Any configuration key: FARSIGHT__<SECTION>__<KEY> (docs/CONFIG.md).
       FARSIGHT__LOG__FORMAT: json
       FARSIGHT__SERVER__WORKERS: "2"
     ports:
