@@ -5,9 +5,11 @@
 
 mod common;
 
-use std::io::{BufRead, Read, Write};
+use common::Served;
+
+use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use farsight::learner::store::Store;
@@ -17,14 +19,6 @@ use tonic::Code;
 
 fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
-}
-
-/// `farsight serve` as a child on ephemeral ports, its log in a file.
-struct Served {
-    child: Child,
-    grpc: String,
-    http: std::net::SocketAddr,
-    log: PathBuf,
 }
 
 /// Environment of every child: one worker, a write per frame, bicubic SR (fast), info logs.
@@ -44,67 +38,14 @@ fn serve_cmd(db: &Path) -> Command {
     cmd
 }
 
-impl Served {
-    fn start(mut cmd: Command, log: PathBuf) -> Served {
-        let mut child = cmd
-            .stdout(Stdio::piped())
-            .stderr(std::fs::File::create(&log).unwrap())
-            .spawn()
-            .unwrap();
-        let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        let addr = |k: &str| {
-            line.split_whitespace()
-                .find_map(|w| w.strip_prefix(k))
-                .unwrap_or_else(|| panic!("no {k} in {line:?}; log: {}", std::fs::read_to_string(&log).unwrap_or_default()))
-                .to_string()
-        };
-        let grpc = addr("grpc=");
-        let http = addr("http=").parse().unwrap();
-        Served { child, grpc, http, log }
-    }
-
-    fn url(&self) -> String {
-        format!("http://{}", self.grpc)
-    }
-
-    fn metrics(&self) -> String {
-        let mut s = std::net::TcpStream::connect(self.http).unwrap();
-        write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
-        let mut out = String::new();
-        s.read_to_string(&mut out).unwrap();
-        out
-    }
-
-    fn write_errors(&self) -> f64 {
-        self.metrics()
-            .lines()
-            .find_map(|l| l.strip_prefix("farsight_learner_write_errors_total "))
-            .and_then(|v| v.trim().parse().ok())
-            .unwrap_or(0.0)
-    }
-
-    /// SIGTERM; the exit status.
-    fn stop(mut self) -> (std::process::ExitStatus, String) {
-        let pid = self.child.id().to_string();
-        assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
-        let start = Instant::now();
-        let status = loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                break s;
-            }
-            assert!(start.elapsed() < Duration::from_secs(60), "no exit after SIGTERM");
-            std::thread::sleep(Duration::from_millis(50));
-        };
-        (status, std::fs::read_to_string(&self.log).unwrap_or_default())
-    }
-}
-
-impl Drop for Served {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+/// `farsight_learner_write_errors_total` of a served child.
+fn write_errors(served: &Served) -> f64 {
+    served
+        .metrics()
+        .lines()
+        .find_map(|l| l.strip_prefix("farsight_learner_write_errors_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(0.0)
 }
 
 fn frame(camera: &str, mode: &str) -> pb::DetectRequest {
@@ -186,10 +127,10 @@ fn survive(name: &str, start_fault: impl FnOnce(&Path) -> Box<dyn std::any::Any>
     });
     let fault = start_fault(&db);
     send(&served.url(), &camera, 4);
-    wait_for("a counted write error", Duration::from_secs(30), || served.write_errors() >= 1.0);
+    wait_for("a counted write error", Duration::from_secs(30), || write_errors(&served) >= 1.0);
     drop(fault);
     send(&served.url(), &camera, 1);
-    let errors = served.write_errors();
+    let errors = write_errors(&served);
     let (status, log) = served.stop();
     assert!(status.success(), "{name}: exit {status:?}\n{log}");
     assert!(log.contains("learner state not written"), "{name}: no error in the log:\n{log}");
@@ -275,8 +216,8 @@ fn a_full_disk_while_serving() {
     for _ in 0..5 {
         send(&served.url(), camera, 3);
     }
-    wait_for("a counted write error", Duration::from_secs(30), || served.write_errors() >= 1.0);
-    let errors = served.write_errors();
+    wait_for("a counted write error", Duration::from_secs(30), || write_errors(&served) >= 1.0);
+    let errors = write_errors(&served);
     let (status, log) = served.stop();
     assert!(status.success(), "exit {status:?}\n{log}");
     assert!(log.contains("learner state not written"), "{log}");

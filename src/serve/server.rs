@@ -121,10 +121,17 @@ pub async fn run(
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Reflection v1 and v1alpha (most tools still speak v1alpha: grpcurl ≤ 1.8, grpcui,
+    // Postman, Python's grpcio-reflection), each listing both.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .include_reflection_service(false)
+            .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET)
+    };
+    let (reflection_v1, reflection_v1alpha) = (reflection().build_v1()?, reflection().build_v1alpha()?);
     let max = cfg.server.max_message_bytes;
     let perception = PerceptionServer::new(GrpcApi { service: service.clone() })
         .max_decoding_message_size(max)
@@ -158,7 +165,8 @@ pub async fn run(
         builder
             .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
             .add_service(health_service)
-            .add_service(reflection)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
             .add_service(perception)
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), wait_stop(stop_rx.clone())),
     );

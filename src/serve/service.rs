@@ -508,6 +508,8 @@ fn worker(
             let _ = job.reply.send(Err(ServeError::Deadline));
             continue;
         }
+        // Every line logged while this frame is worked on carries its ids (`log.format = "json"`: span fields).
+        let _frame = frame_span(index, &job).entered();
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_job(&pipeline, &job, max_dim, &shared)));
         let outcome = outcome.unwrap_or_else(|p| {
             let msg = p
@@ -518,7 +520,25 @@ fn worker(
             tracing::error!(worker = index, panic = %msg, "pipeline panicked on a request");
             Err(ServeError::Internal("the pipeline failed on this request".into()))
         });
+        log_outcome(&outcome);
         let _ = job.reply.send(outcome);
+    }
+}
+
+/// The span of one frame's work on a worker.
+fn frame_span(worker: usize, job: &Job) -> tracing::Span {
+    tracing::info_span!("frame", camera_id = %job.input.camera_id, frame_id = %job.input.frame_id, mode = job.mode.as_str(), worker)
+}
+
+/// One debug line per frame, inside its span.
+fn log_outcome(outcome: &Result<DetectOutput, ServeError>) {
+    match outcome {
+        Ok(o) => tracing::debug!(
+            detections = o.result.detections.len(),
+            total_ms = o.result.timings.total,
+            "frame done"
+        ),
+        Err(e) => tracing::debug!(error = %e, "frame failed"),
     }
 }
 

@@ -171,3 +171,70 @@ pub fn kitti_request(dir: &std::path::Path, id: &str, camera: &str, mode: &str) 
         }),
     }
 }
+
+/// `farsight serve` as a child on ephemeral ports, its log in a file.
+pub struct Served {
+    pub child: std::process::Child,
+    pub grpc: String,
+    pub http: std::net::SocketAddr,
+    pub log: PathBuf,
+}
+
+impl Served {
+    /// Starts `cmd` (a `farsight serve` command line) with stdout piped and stderr into `log`;
+    /// returns once it printed its addresses.
+    pub fn start(mut cmd: std::process::Command, log: PathBuf) -> Served {
+        let mut child = cmd
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
+        let addr = |k: &str| {
+            line.split_whitespace()
+                .find_map(|w| w.strip_prefix(k))
+                .unwrap_or_else(|| panic!("no {k} in {line:?}; log: {}", std::fs::read_to_string(&log).unwrap_or_default()))
+                .to_string()
+        };
+        let grpc = addr("grpc=");
+        let http = addr("http=").parse().unwrap();
+        Served { child, grpc, http, log }
+    }
+
+    pub fn url(&self) -> String {
+        format!("http://{}", self.grpc)
+    }
+
+    /// The raw `/metrics` response.
+    pub fn metrics(&self) -> String {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(self.http).unwrap();
+        write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
+        let mut out = String::new();
+        s.read_to_string(&mut out).unwrap();
+        out
+    }
+
+    /// SIGTERM; the exit status.
+    pub fn stop(mut self) -> (std::process::ExitStatus, String) {
+        let pid = self.child.id().to_string();
+        assert!(std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+        let start = std::time::Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break s;
+            }
+            assert!(start.elapsed() < std::time::Duration::from_secs(60), "no exit after SIGTERM");
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        };
+        (status, std::fs::read_to_string(&self.log).unwrap_or_default())
+    }
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
