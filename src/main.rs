@@ -78,9 +78,11 @@ struct ServeArgs {
 
 #[derive(Args)]
 struct ClientArgs {
-    /// The sidecar's gRPC address.
+    /// The sidecar's gRPC address (https:// for TLS, with --tls-ca).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
+    #[command(flatten)]
+    tls: TlsArgs,
     #[command(flatten)]
     input: InputArgs,
     /// Mode override ("" = the server's default).
@@ -93,11 +95,37 @@ struct ClientArgs {
     timeout_ms: u64,
 }
 
+/// TLS for an `https://` server (`farsight client`, `load`, `replay`).
+#[derive(Args)]
+struct TlsArgs {
+    /// PEM CA certificate(s) the server's certificate must be signed by (required with https://).
+    #[arg(long, value_name = "FILE")]
+    tls_ca: Option<PathBuf>,
+    /// PEM client certificate, for a server with mutual TLS (with --tls-key).
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+}
+
+impl TlsArgs {
+    fn client(&self) -> farsight::serve::client::ClientTls {
+        farsight::serve::client::ClientTls {
+            ca: self.tls_ca.clone(),
+            cert: self.tls_cert.clone(),
+            key: self.tls_key.clone(),
+        }
+    }
+}
+
 #[derive(Args)]
 struct LoadArgs {
-    /// The sidecar's gRPC address (not with --spawn).
+    /// The sidecar's gRPC address (not with --spawn; https:// for TLS, with --tls-ca).
     #[arg(long, default_value = "http://127.0.0.1:50051", conflicts_with = "spawn")]
     server: String,
+    #[command(flatten)]
+    tls: TlsArgs,
     /// Start `farsight serve` on ephemeral loopback ports as a child, load it, then stop it with SIGTERM.
     #[arg(long)]
     spawn: bool,
@@ -224,9 +252,11 @@ struct EvalArgs {
 struct ReplayArgs {
     #[command(flatten)]
     run: RunArgs,
-    /// The sidecar's gRPC address.
+    /// The sidecar's gRPC address (https:// for TLS, with --tls-ca).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
+    #[command(flatten)]
+    tls: TlsArgs,
 }
 
 #[derive(Args)]
@@ -378,7 +408,7 @@ fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
 
 fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
     let rt = runtime()?;
-    let mut client = rt.block_on(replay::connect(&a.server))?;
+    let mut client = rt.block_on(farsight::serve::client::perception(&a.server, &a.tls.client()))?;
     evaluate(
         cfg,
         &a.run,
@@ -475,14 +505,10 @@ fn client_cmd(cfg: &Config, a: &ClientArgs) -> Result<()> {
         }
         None => file_request(&a.input, &a.camera_id, options)?,
     };
-    let server = a.server.clone();
+    let (server, tls) = (a.server.clone(), a.tls.client());
     let timeout = a.timeout_ms;
     let resp = runtime()?.block_on(async move {
-        let mut client = pb::perception_client::PerceptionClient::connect(server.clone())
-            .await
-            .with_context(|| format!("--server: cannot connect to {server}"))?
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20);
+        let mut client = farsight::serve::client::perception(&server, &tls).await?;
         let mut request = tonic::Request::new(req);
         if timeout > 0 {
             request.set_timeout(std::time::Duration::from_millis(timeout));
@@ -664,6 +690,9 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
             vec![farsight::commands::load::synthetic_request(w, h, &a.camera_id, &a.mode)?]
         }
     };
+    if a.spawn && a.tls.client() != Default::default() {
+        bail!("--tls-ca/--tls-cert/--tls-key: not with --spawn (the spawned server is plaintext on loopback)");
+    }
     let spawned = if a.spawn {
         let db =
             a.db.clone()
@@ -674,6 +703,7 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
     };
     let opts = farsight::commands::load::LoadOptions {
         server: spawned.as_ref().map_or(a.server.clone(), |s| format!("http://{}", s.grpc)),
+        tls: a.tls.client(),
         streams: a.streams,
         duration: std::time::Duration::try_from_secs_f64(a.seconds)
             .map_err(|_| anyhow::anyhow!("--seconds: {} is not a duration", a.seconds))?,

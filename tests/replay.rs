@@ -38,7 +38,7 @@ fn tmpdir(name: &str) -> PathBuf {
 fn both(source: &KittiSource, ids: &[String], modes: &[Mode], opts: &RunOptions) -> (Vec<ModeRun>, Vec<ModeRun>) {
     let url = server().url();
     let replayed = rt().block_on(async {
-        let mut client = replay::connect(&url).await.unwrap();
+        let mut client = farsight::serve::client::perception(&url, &Default::default()).await.unwrap();
         let mut runs = Vec::new();
         for &mode in modes {
             let frames = replay::replay_mode(&mut client, source, ids, mode, opts, |_| {}).await.unwrap();

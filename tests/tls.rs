@@ -42,9 +42,9 @@ impl Ca {
         }
     }
 
-    /// (certificate PEM, key PEM) for `localhost`, as a server or a client.
-    fn leaf(&self, server: bool) -> (String, String) {
-        let mut p = CertificateParams::new(vec!["localhost".to_string()]).unwrap();
+    /// (certificate PEM, key PEM) for these names, as a server or a client.
+    fn leaf(&self, server: bool, names: &[&str]) -> (String, String) {
+        let mut p = CertificateParams::new(names.iter().map(|n| n.to_string()).collect::<Vec<_>>()).unwrap();
         p.distinguished_name
             .push(DnType::CommonName, if server { "farsight" } else { "client" });
         p.extended_key_usages = vec![if server {
@@ -73,15 +73,24 @@ impl Pki {
         std::fs::create_dir_all(&dir).unwrap();
         let ca = Ca::new("farsight test CA");
         let rogue = Ca::new("another CA");
-        let (cert, key) = ca.leaf(true);
-        std::fs::write(dir.join("server.pem"), cert).unwrap();
-        std::fs::write(dir.join("server.key"), key).unwrap();
+        let write = |name: &str, (cert, key): (String, String)| {
+            std::fs::write(dir.join(format!("{name}.pem")), cert).unwrap();
+            std::fs::write(dir.join(format!("{name}.key")), key).unwrap();
+        };
+        // The TLS sidecar's certificate names localhost and 127.0.0.1; the mTLS sidecar's only
+        // localhost (so https://127.0.0.1 to it is a name mismatch).
+        write("server", ca.leaf(true, &["localhost", "127.0.0.1"]));
+        write("named", ca.leaf(true, &["localhost"]));
+        write("other", rogue.leaf(true, &["localhost"]));
+        let client = ca.leaf(false, &["localhost"]);
+        let rogue_client = rogue.leaf(false, &["localhost"]);
+        write("client", client.clone());
+        write("rogue-client", rogue_client.clone());
         std::fs::write(dir.join("ca.pem"), &ca.pem).unwrap();
-        let (other_cert, _) = rogue.leaf(true);
-        std::fs::write(dir.join("other.pem"), other_cert).unwrap();
+        std::fs::write(dir.join("rogue-ca.pem"), &rogue.pem).unwrap();
         Pki {
-            client: ca.leaf(false),
-            rogue_client: rogue.leaf(false),
+            client,
+            rogue_client,
             rogue_ca: rogue.pem.clone(),
             ca: ca.pem,
             dir,
@@ -97,8 +106,8 @@ impl Pki {
         cfg.server.workers = 1;
         cfg.tls = TlsConfig {
             enabled: true,
-            cert: self.path("server.pem"),
-            key: self.path("server.key"),
+            cert: self.path(if mutual { "named.pem" } else { "server.pem" }),
+            key: self.path(if mutual { "named.key" } else { "server.key" }),
             client_ca: if mutual { self.path("ca.pem") } else { String::new() },
         };
         cfg
@@ -182,6 +191,76 @@ fn plain_http(addr: SocketAddr) -> String {
     String::from_utf8_lossy(&out).to_string()
 }
 
+/// `farsight ARGS`: (success, stdout, stderr).
+fn cli(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_farsight"))
+        .args(args)
+        .env("RUST_LOG", "off")
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    let text = |b: &[u8]| String::from_utf8_lossy(b).trim().to_string();
+    (out.status.success(), text(&out.stdout), text(&out.stderr))
+}
+
+/// `farsight client` on KITTI 000107 (near mode): its JSON, or the error line.
+fn client(server: &str, tls: &[&str], data: &std::path::Path) -> Result<serde_json::Value, String> {
+    let kitti = data.join("kitti/object");
+    let mut args = vec!["client", "--server", server];
+    args.extend_from_slice(tls);
+    args.extend_from_slice(&["--kitti", kitti.to_str().unwrap(), "--frame", "000107", "--mode", "near"]);
+    let (ok, out, err) = cli(&args);
+    if ok {
+        Ok(serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}")))
+    } else {
+        Err(err)
+    }
+}
+
+/// The one error line of a client that must fail before sending a frame; it names `needles`.
+fn refused(args: &[&str], needles: &[&str]) {
+    let (ok, out, err) = cli(args);
+    assert!(!ok, "{args:?} succeeded: {out}");
+    eprintln!("{err}");
+    assert_eq!(err.lines().count(), 1, "{args:?}: {err}");
+    assert!(err.starts_with("error: "), "{err}");
+    for n in needles {
+        assert!(err.contains(n), "{args:?}: {err:?} lacks {n:?}");
+    }
+}
+
+/// `farsight load` that must fail at connecting.
+fn refused_load(server: &str, tls: &[&str], needles: &[&str]) {
+    let mut a = vec!["load", "--server", server];
+    a.extend_from_slice(tls);
+    a.extend_from_slice(&["--synthetic", "160x64", "--streams", "1", "--seconds", "1"]);
+    refused(&a, needles);
+}
+
+/// `farsight load` for a second, unary near-mode frames: the answers per status code.
+fn load(server: &str, tls: &[&str], json: &std::path::Path) -> serde_json::Value {
+    let mut args = vec!["load", "--server", server];
+    args.extend_from_slice(tls);
+    let json_s = json.to_str().unwrap();
+    args.extend_from_slice(&[
+        "--streams",
+        "1",
+        "--seconds",
+        "1",
+        "--rpc",
+        "unary",
+        "--synthetic",
+        "160x64",
+        "--mode",
+        "near",
+        "--json",
+        json_s,
+    ]);
+    let (ok, out, err) = cli(&args);
+    assert!(ok, "{args:?}: {out}\n{err}");
+    serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(json).unwrap()).unwrap()["codes"].clone()
+}
+
 fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
 }
@@ -224,6 +303,34 @@ fn tls_on_both_listeners_and_plaintext_is_refused() {
     });
     let p = plain_http(server.http);
     assert!(!p.starts_with("HTTP/1.1 200"), "plaintext HTTP answered: {p:?}");
+
+    // The project's own clients over TLS.
+    let https = format!("https://{}", server.grpc);
+    let (ca, rogue_ca) = (pki.path("ca.pem"), pki.path("rogue-ca.pem"));
+    let codes = load(&https, &["--tls-ca", &ca], &pki.dir.join("load-tls.json"));
+    assert!(codes["OK"].as_u64().unwrap_or(0) >= 1, "farsight load over TLS: {codes}");
+    if let Some(data) = common::require_shared("farsight client over TLS on KITTI 000107") {
+        let v = client(&https, &["--tls-ca", &ca], &data).unwrap();
+        assert_eq!(v["frame"], "000107");
+        assert!(!v["detections"].as_array().unwrap().is_empty(), "no detections over TLS: {v}");
+    }
+    refused_load(&https, &["--tls-ca", &rogue_ca], &["unknown CA", "--tls-ca", "rogue-ca.pem"]);
+    refused_load(&https, &[], &["--tls-ca: required with an https:// server"]);
+    let plain = format!("http://{}", server.grpc);
+    refused_load(&plain, &[], &["--server http://", "use https://"]);
+    refused_load(&plain, &["--tls-ca", &ca], &["--server: ", "use https://"]);
+    refused(
+        &[
+            "load",
+            "--server",
+            &https,
+            "--tls-ca",
+            &pki.path("server.key"),
+            "--synthetic",
+            "160x64",
+        ],
+        &["--tls-ca: ", "no PEM certificate"],
+    );
 }
 
 #[test]
@@ -248,6 +355,44 @@ fn mutual_tls_requires_a_client_certificate_from_the_ca() {
         // The listener still serves after refusing.
         assert!(ok_200(&https_get(server.http, "/readyz", &pki.ca, Some(&pki.client)).await));
     });
+
+    // The project's own clients with mutual TLS: the certificate names localhost only.
+    let port = server.grpc.port();
+    let https = format!("https://localhost:{port}");
+    let ca = pki.path("ca.pem");
+    let (cert, key) = (pki.path("client.pem"), pki.path("client.key"));
+    let (rogue_cert, rogue_key) = (pki.path("rogue-client.pem"), pki.path("rogue-client.key"));
+    let identity = ["--tls-ca", ca.as_str(), "--tls-cert", cert.as_str(), "--tls-key", key.as_str()];
+    let codes = load(&https, &identity, &pki.dir.join("load-mtls.json"));
+    assert!(codes["OK"].as_u64().unwrap_or(0) >= 1, "farsight load over mTLS: {codes}");
+    if let Some(data) = common::require_shared("farsight client and replay over mTLS on KITTI 000107") {
+        let v = client(&https, &identity, &data).unwrap();
+        assert!(!v["detections"].as_array().unwrap().is_empty(), "no detections over mTLS: {v}");
+        let kitti = data.join("kitti/object");
+        let mut args = vec!["replay", "--server", &https];
+        args.extend_from_slice(&identity);
+        args.extend_from_slice(&["--kitti", kitti.to_str().unwrap(), "--frames", "000107", "--modes", "near"]);
+        let (ok, out, err) = cli(&args);
+        assert!(ok && out.contains("near"), "replay over mTLS: {out}\n{err}");
+    }
+    refused_load(
+        &https,
+        &["--tls-ca", &ca],
+        &["missing client certificate", "--tls-cert FILE --tls-key FILE"],
+    );
+    refused_load(
+        &https,
+        &["--tls-ca", &ca, "--tls-cert", &rogue_cert, "--tls-key", &rogue_key],
+        &["refused the client certificate", "rogue-client.pem"],
+    );
+    refused_load(
+        &format!("https://127.0.0.1:{port}"),
+        &identity,
+        &["name mismatch", "--server https://127.0.0.1"],
+    );
+    // A certificate without its key is a usage error before anything connects.
+    let (ok, _, err) = cli(&["client", "--server", &https, "--tls-ca", &ca, "--tls-cert", &cert]);
+    assert!(!ok && err.contains("--tls-key"), "{err}");
 }
 
 fn startup_error(env: &[(&str, String)]) -> String {

@@ -326,9 +326,8 @@ pub fn sidecar(
     let (rtts, one, two) = rt.block_on(async {
         use crate::proto::v1::perception_client::PerceptionClient;
         let connect = || async {
-            PerceptionClient::connect(format!("http://{addr}"))
+            crate::serve::client::perception(&format!("http://{addr}"), &Default::default())
                 .await
-                .map(|c| c.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20))
                 .map_err(|e| err(&e))
         };
         let mut c = connect().await?;

@@ -55,8 +55,10 @@ pub const MAX_SECONDS: f64 = 3600.0;
 /// What to run.
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
-    /// gRPC address, `http://HOST:PORT`.
+    /// gRPC address, `http://HOST:PORT` or `https://HOST:PORT`.
     pub server: String,
+    /// TLS files for an `https://` server.
+    pub tls: crate::serve::client::ClientTls,
     /// Concurrent loops (connections).
     pub streams: usize,
     pub duration: Duration,
@@ -75,8 +77,8 @@ pub struct LoadOptions {
 pub enum LoadError {
     #[error("{0}")]
     Invalid(String),
-    #[error("--server {server}: cannot connect: {detail}")]
-    Connect { server: String, detail: String },
+    #[error(transparent)]
+    Connect(#[from] crate::serve::client::ClientError),
     #[error("synthetic frame: {0}")]
     Synthetic(String),
 }
@@ -310,15 +312,7 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
     }
     let mut clients = Vec::with_capacity(opts.streams);
     for _ in 0..opts.streams {
-        let c = PerceptionClient::connect(opts.server.clone())
-            .await
-            .map_err(|e| LoadError::Connect {
-                server: opts.server.clone(),
-                detail: e.to_string(),
-            })?
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20);
-        clients.push(c);
+        clients.push(crate::serve::client::perception(&opts.server, &opts.tls).await?);
     }
     let rss_start = opts.pid.and_then(|p| proc_status_kib(p, "VmRSS"));
     let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);

@@ -33,8 +33,6 @@ pub enum ReplayError {
     Pipeline(#[from] PipelineError),
     #[error("{path}: {source}")]
     Read { path: String, source: std::io::Error },
-    #[error("--server: cannot connect to {server}: {detail}")]
-    Connect { server: String, detail: String },
     #[error("mode {mode}: {rpc}: {code:?}: {message}")]
     Rpc {
         mode: &'static str,
@@ -311,17 +309,6 @@ pub fn record_from_result(mut r: FrameResult, info: &FrameInfo, client_ms: f64, 
         client_ms,
         depth: if keep_depth { r.depth.take() } else { None },
     }
-}
-
-/// Connects to a sidecar (messages up to 64 MiB each way).
-pub async fn connect(server: &str) -> Result<pb::perception_client::PerceptionClient<tonic::transport::Channel>, ReplayError> {
-    let client = pb::perception_client::PerceptionClient::connect(server.to_string())
-        .await
-        .map_err(|e| ReplayError::Connect {
-            server: server.into(),
-            detail: e.to_string(),
-        })?;
-    Ok(client.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20))
 }
 
 /// Streams `ids` through the sidecar's `DetectStream` in `mode`, one answer per frame in order.

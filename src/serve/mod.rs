@@ -6,8 +6,10 @@
 //! - [`server`] — listeners, readiness, learner persistence, graceful shutdown.
 //! - [`metrics`] — every Prometheus metric, registered once.
 //! - [`tls`] — optional TLS / mutual TLS for both listeners.
+//! - [`client`] — the project's own clients' connections (`http://`, `https://`, mutual TLS).
 
 pub mod api;
+pub mod client;
 pub mod metrics;
 pub mod server;
 pub mod service;
