@@ -736,11 +736,14 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
 }
 
 fn soak_cmd(cfg: &Config, a: &SoakArgs) -> Result<()> {
-    use farsight::learner::{store::Store, Learners, Observation};
+    use farsight::learner::{
+        store::{Retention, Store},
+        Learners, Observation,
+    };
     use std::io::Write;
     let cfg = cfg.clone();
     runtime()?.block_on(async move {
-        let store = Store::open(&a.db, false).await?;
+        let store = Store::open(&a.db, false).await?.with_retention(Retention::of(&cfg.learner)).await?;
         let learners = Learners::new(&cfg.learner, cfg.tiling.max_tiles, store.load_all().await?);
         let mut seed: u64 = 0x9E37_79B9_7F4A_7C15 ^ u64::from(std::process::id());
         let mut rnd = move || {

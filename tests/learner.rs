@@ -371,3 +371,81 @@ fn corrupt_database_is_a_startup_error_unless_reset() {
         .any(|e| e.file_name().to_string_lossy().contains("corrupt"));
     assert!(aside);
 }
+
+/// `learner.history_max_rows` bounds a camera's history at every commit, across restarts of the
+/// process; a bound lowered across a restart applies at open; `history_max_age_days` removes
+/// rows by age. Real learner and SQLite through the `soak-learner` diagnostics command.
+#[test]
+fn history_retention_holds_across_restarts() {
+    let db = common::temp_db();
+    let soak = |frames: u64, env: &[(&str, &str)]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_farsight"));
+        cmd.args([
+            "soak-learner",
+            "--db",
+            db.to_str().unwrap(),
+            "--frames",
+            &frames.to_string(),
+            "--camera-id",
+            "ret",
+        ])
+        .env("RUST_LOG", "off")
+        .stdout(Stdio::null());
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        assert!(cmd.status().unwrap().success());
+    };
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let ids = || {
+        rt.block_on(async {
+            let store = Store::open(&db, false).await.unwrap();
+            let s = store.history_ids("ret").await.unwrap();
+            store.close().await;
+            s
+        })
+    };
+    let five = [("FARSIGHT__LEARNER__HISTORY_MAX_ROWS", "5")];
+    let mut newest = 0;
+    for run in 0..2 {
+        // 250 frames: init, then an update row every 10 frames (learn) or 20 (optimize).
+        soak(250, &five);
+        let s = ids();
+        assert_eq!(s.len(), 5, "run {run}: {s:?}");
+        let last = *s.last().unwrap();
+        assert!(
+            last >= newest + 10,
+            "run {run}: more than five rows written: {s:?} (after {newest})"
+        );
+        assert_eq!(s, ((last - 4)..=last).collect::<Vec<_>>(), "run {run}: the newest five, in order");
+        newest = last;
+    }
+    // No bound: the history grows; a lower bound at the next start trims it at once.
+    soak(100, &[("FARSIGHT__LEARNER__HISTORY_MAX_ROWS", "0")]);
+    assert!(ids().len() > 5);
+    soak(1, &[("FARSIGHT__LEARNER__HISTORY_MAX_ROWS", "3")]);
+    assert_eq!(ids().len(), 3);
+    // By age: every row written before this point is older than 0.2 s when the next run opens.
+    let before = *ids().last().unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    soak(
+        40,
+        &[
+            ("FARSIGHT__LEARNER__HISTORY_MAX_ROWS", "0"),
+            ("FARSIGHT__LEARNER__HISTORY_MAX_AGE_DAYS", "0.0000023"),
+        ],
+    );
+    let s = ids();
+    assert!(
+        s.iter().all(|&id| id > before),
+        "rows older than the age bound remain: {s:?} (last old {before})"
+    );
+    // A bad age is a config error naming the key.
+    let out = Command::new(env!("CARGO_BIN_EXE_farsight"))
+        .args(["soak-learner", "--db", db.to_str().unwrap(), "--frames", "1"])
+        .env("FARSIGHT__LEARNER__HISTORY_MAX_AGE_DAYS", "-1")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("learner.history_max_age_days"), "{err}");
+}

@@ -78,14 +78,36 @@ pub struct LearnerConfig {
     pub persist_every_s: f64,
     /// Cameras tracked at once (beyond: new cameras share the `other` learner).
     pub max_cameras: usize,
+    /// Update history rows kept per camera (newest first; 0 = no limit). See docs/CONFIG.md
+    /// for the disk this takes.
+    pub history_max_rows: u64,
+    /// History rows older than this many days are deleted (0 = no age limit).
+    pub history_max_age_days: f64,
 }
 
 impl LearnerConfig {
+    /// Checks that need nothing else; the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.history_max_age_days.is_finite() && self.history_max_age_days >= 0.0) {
+            return Err(format!(
+                "learner.history_max_age_days must be a number of days ≥ 0 (0 = no age limit), got {}",
+                self.history_max_age_days
+            ));
+        }
+        Ok(())
+    }
+
     /// The decision parameters of a camera's first frame (init phase, `max_tiles` tiles).
     pub fn initial_params(&self, max_tiles: usize) -> DecisionParams {
         CameraLearner::new("", self, max_tiles).params(self)
     }
 }
+
+/// The default of `learner.history_max_rows`: at one update row per 20 frames (optimize, the
+/// steady phase) and 10 frames/s, 555 hours of driving per camera (about 2.3 months of 8-hour
+/// days) in about 240 MB of SQLite per camera (242 bytes a row, indexes included, measured; see
+/// docs/CONFIG.md).
+pub const HISTORY_MAX_ROWS: u64 = 1_000_000;
 
 impl Default for LearnerConfig {
     fn default() -> Self {
@@ -119,6 +141,8 @@ impl Default for LearnerConfig {
             persist_every_frames: 20,
             persist_every_s: 5.0,
             max_cameras: 64,
+            history_max_rows: HISTORY_MAX_ROWS,
+            history_max_age_days: 90.0,
         }
     }
 }

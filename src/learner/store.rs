@@ -1,5 +1,6 @@
 //! Every SQL statement of the learner: SQLite through sqlx, WAL mode, `synchronous = FULL`, one
-//! transaction per write. Migrations in `migrations/` are embedded and run on open.
+//! transaction per write. Migrations in `migrations/` are embedded and run on open. The update
+//! history is bounded per camera by [`Retention`].
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -24,11 +25,37 @@ pub enum StoreError {
     Unwritable { path: String, detail: String },
 }
 
+/// How much update history is kept per camera. Old rows go in the same transaction that adds
+/// new ones (and, for every camera, when the database is opened).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Retention {
+    /// Newest rows kept per camera; 0 = no row limit.
+    pub max_rows: u64,
+    /// Rows older than this many days go; 0 = no age limit.
+    pub max_age_days: f64,
+}
+
+impl Retention {
+    /// `learner.history_max_rows` and `learner.history_max_age_days`.
+    pub fn of(cfg: &super::LearnerConfig) -> Retention {
+        Retention {
+            max_rows: cfg.history_max_rows,
+            max_age_days: cfg.history_max_age_days,
+        }
+    }
+
+    /// SQLite's date modifier for the age cut-off, e.g. `-90.000000 days`.
+    fn age_modifier(&self) -> Option<String> {
+        (self.max_age_days > 0.0 && self.max_age_days.is_finite()).then(|| format!("-{:.6} days", self.max_age_days))
+    }
+}
+
 /// The learner database.
 #[derive(Debug, Clone)]
 pub struct Store {
     pool: SqlitePool,
     path: PathBuf,
+    retention: Retention,
 }
 
 /// The default database path: `${XDG_STATE_HOME:-~/.local/state}/farsight/learner.db`.
@@ -126,7 +153,52 @@ impl Store {
         Ok(Store {
             pool,
             path: path.to_path_buf(),
+            retention: Retention::default(),
         })
+    }
+
+    /// Applies `retention` from now on, and at once to every camera's history (a bound lowered
+    /// across a restart, a camera that has gone quiet).
+    pub async fn with_retention(mut self, retention: Retention) -> Result<Store, StoreError> {
+        self.retention = retention;
+        if retention != Retention::default() {
+            let cameras: Vec<String> = sqlx::query_scalar("SELECT DISTINCT camera_id FROM learner_history")
+                .fetch_all(&self.pool)
+                .await
+                .map_err(|e| self.err(e))?;
+            let mut tx = self.pool.begin().await.map_err(|e| self.err(e))?;
+            for c in &cameras {
+                self.prune(&mut tx, c).await?;
+            }
+            tx.commit().await.map_err(|e| self.err(e))?;
+        }
+        Ok(self)
+    }
+
+    /// Deletes the camera's history rows beyond the retention bounds (inside the caller's
+    /// transaction). Each delete is one range of an index, (camera_id, seq) or (camera_id, at):
+    /// its cost grows with the rows deleted, not with the rows kept.
+    async fn prune(&self, conn: &mut sqlx::SqliteConnection, camera: &str) -> Result<(), StoreError> {
+        if self.retention.max_rows > 0 {
+            let keep = i64::try_from(self.retention.max_rows).unwrap_or(i64::MAX);
+            sqlx::query(
+                "DELETE FROM learner_history WHERE camera_id = ?1 AND seq <= (SELECT MAX(seq) FROM learner_history WHERE camera_id = ?1) - ?2",
+            )
+            .bind(camera)
+            .bind(keep)
+            .execute(&mut *conn)
+            .await
+            .map_err(|e| self.err(e))?;
+        }
+        if let Some(age) = self.retention.age_modifier() {
+            sqlx::query("DELETE FROM learner_history WHERE camera_id = ?1 AND at < strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ?2)")
+                .bind(camera)
+                .bind(age)
+                .execute(&mut *conn)
+                .await
+                .map_err(|e| self.err(e))?;
+        }
+        Ok(())
     }
 
     pub fn path(&self) -> &Path {
@@ -230,8 +302,8 @@ impl Store {
         }
         for h in history {
             sqlx::query(
-                "INSERT INTO learner_history (camera_id, at, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, activation_ratio, reason)
-                 VALUES (?1, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
+                "INSERT INTO learner_history (camera_id, seq, at, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, activation_ratio, reason)
+                 VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM learner_history WHERE camera_id = ?1), strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
             )
             .bind(&h.camera_id)
             .bind(h.phase.as_str())
@@ -248,7 +320,23 @@ impl Store {
             .await
             .map_err(|e| self.err(e))?;
         }
+        // Retention in the same transaction: the bound holds at every commit.
+        let mut cameras: Vec<&str> = history.iter().map(|h| h.camera_id.as_str()).collect();
+        cameras.sort_unstable();
+        cameras.dedup();
+        for c in cameras {
+            self.prune(&mut tx, c).await?;
+        }
         tx.commit().await.map_err(|e| self.err(e))
+    }
+
+    /// The row ids of a camera's history (never reused), oldest first (for tests and status).
+    pub async fn history_ids(&self, camera: &str) -> Result<Vec<i64>, StoreError> {
+        sqlx::query_scalar("SELECT id FROM learner_history WHERE camera_id = ?1 ORDER BY seq")
+            .bind(camera)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(|e| self.err(e))
     }
 
     /// Number of history rows (for tests and status).

@@ -10,7 +10,7 @@ use tokio::sync::watch;
 use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
-use crate::learner::store::Store;
+use crate::learner::store::{Retention, Store};
 use crate::learner::Learners;
 use crate::pipeline::PipelineSettings;
 use crate::proto::v1::perception_server::PerceptionServer;
@@ -111,6 +111,9 @@ pub async fn run(
     let metrics = Arc::new(Metrics::new(cfg.server.activation_window, cfg.server.max_cameras)?);
     let db = learner_db_path(&cfg);
     let store = Store::open(&db, opts.reset_learner)
+        .await
+        .map_err(|e| ServerError::Startup(e.to_string()))?
+        .with_retention(Retention::of(&cfg.learner))
         .await
         .map_err(|e| ServerError::Startup(e.to_string()))?;
     let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
