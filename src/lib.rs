@@ -8,7 +8,8 @@
 //! # Layout
 //! Folders by layer; dependencies point one way, down this list
 //! (transports → service → learner → pipeline → stages → frame):
-//! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS.
+//! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS, and
+//!   the connections of the project's own clients.
 //! - [`eval`] — replays and evaluation: KITTI reader, matching, replay, report, plots, drawing.
 //! - [`commands`] — `farsight bench` and `farsight load`.
 //! - [`learner`] — per-camera init / learn / optimize of the decision parameters, in SQLite.
