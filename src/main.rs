@@ -197,7 +197,8 @@ struct RunArgs {
     #[arg(long, default_value_t = 0.5)]
     iou: f32,
     /// `kitti`: vehicles = Car/Van/Truck/Tram, detections on DontCare ignored; `reference`: the
-    /// counting of MODELS.md's reference figures (Misc is a vehicle, detections on DontCare false).
+    /// counting of MODELS.md's reference figures (Misc is a vehicle, detections on DontCare false);
+    /// `kitti-official`: as `kitti`, plus KITTI's own per-class 2-D AP_R40 (docs/EVALUATION.md).
     #[arg(long, default_value = "kitti")]
     protocol: String,
     /// Write the report here: report.json, report.md, charts, overlays, COCO files.

@@ -12,6 +12,8 @@
 //! unmatched detection lying mostly (≥ 50 % of its area) inside a DontCare region is ignored.
 //! [`Protocol::Reference`] reproduces the reference figures of the shared `MODELS.md`: Misc counts
 //! as a vehicle and detections on DontCare regions count as false.
+//! [`Protocol::KittiOfficial`] groups as `kitti` here and adds KITTI's own per-class protocol
+//! (module `official`) beside it.
 //!
 //! **Slices.** One matching, then sliced: a distance bin holds its labels, the true detections of
 //! those labels and the false detections whose own estimated distance (`distance_m`) falls in the
@@ -56,6 +58,10 @@ pub enum Protocol {
     Kitti,
     /// `MODELS.md`'s reference counting: Misc is a vehicle; detections on DontCare are false.
     Reference,
+    /// The grouped figures as [`Protocol::Kitti`], plus KITTI's own per-class protocol
+    /// (module `official`).
+    #[serde(rename = "kitti-official")]
+    KittiOfficial,
 }
 
 impl Protocol {
@@ -63,6 +69,7 @@ impl Protocol {
         match self {
             Protocol::Kitti => "kitti",
             Protocol::Reference => "reference",
+            Protocol::KittiOfficial => "kitti-official",
         }
     }
 }
@@ -73,7 +80,8 @@ impl std::str::FromStr for Protocol {
         match s {
             "kitti" => Ok(Protocol::Kitti),
             "reference" => Ok(Protocol::Reference),
-            _ => Err(format!("unknown protocol {s:?} (kitti, reference)")),
+            "kitti-official" => Ok(Protocol::KittiOfficial),
+            _ => Err(format!("unknown protocol {s:?} (kitti, reference, kitti-official)")),
         }
     }
 }
@@ -310,7 +318,7 @@ pub fn match_detections(dets: &[Detection], labels: &[KittiLabel], cfg: &MatchCo
                 gt[i].matched_by = Some(index);
                 Outcome::True(i)
             }
-            None if cfg.protocol == Protocol::Kitti && dontcare.iter().any(|dc| d.bbox.intersection(dc) >= 0.5 * d.bbox.area()) => {
+            None if cfg.protocol != Protocol::Reference && dontcare.iter().any(|dc| d.bbox.intersection(dc) >= 0.5 * d.bbox.area()) => {
                 Outcome::Ignored
             }
             None => Outcome::False,

@@ -16,6 +16,7 @@ use serde::Serialize;
 
 use crate::eval::kitti::KittiLabel;
 use crate::eval::matching::{self, Difficulty, EvalSummary, Evaluator, Group, MatchConfig, Protocol, SliceStats, DIFFICULTIES};
+use crate::eval::official::{OfficialEvaluator, OfficialSummary};
 use crate::frame::BIN_NAMES;
 use crate::frame::{DepthMap, Detection, Tile};
 use crate::pipeline::{Mode, StageTimings};
@@ -89,6 +90,9 @@ pub struct Latency {
 pub struct ModeEval {
     pub iou: EvalSummary,
     pub kitti_iou: EvalSummary,
+    /// KITTI's own per-class protocol (`--protocol kitti-official` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub official: Option<OfficialSummary>,
 }
 
 /// One frame's row in the report.
@@ -189,12 +193,16 @@ pub fn build(
             let n = run.frames.len().max(1) as f64;
             let mut at_iou = Evaluator::new(MatchConfig::new(protocol, iou));
             let mut at_kitti = Evaluator::new(MatchConfig::kitti_iou(protocol));
+            let mut official = (protocol == Protocol::KittiOfficial).then(OfficialEvaluator::new);
             let mut per_frame = Vec::with_capacity(run.frames.len());
             for f in &run.frames {
                 let (tp, fp) = match labels.get(&f.frame_id) {
                     Some(l) => {
                         let c = at_iou.add_frame(&f.detections, l).counts();
                         at_kitti.add_frame(&f.detections, l);
+                        if let Some(o) = official.as_mut() {
+                            o.add_frame(&f.detections, l);
+                        }
                         (Some(c.tp.iter().sum()), Some(c.fp))
                     }
                     None => (None, None),
@@ -227,6 +235,7 @@ pub fn build(
                 eval: (!labels.is_empty()).then(|| ModeEval {
                     iou: at_iou.summary(),
                     kitti_iou: at_kitti.summary(),
+                    official: official.as_ref().map(OfficialEvaluator::summary),
                 }),
                 per_frame,
             }
@@ -427,6 +436,7 @@ impl Report {
                     .collect();
                 let _ = writeln!(s, "| {} | {} |", m.mode, cells.join(" | "));
             }
+            s.push_str(&official_table(&labelled));
         }
 
         let _ = writeln!(s, "\n## Cost\n");
@@ -467,6 +477,35 @@ impl Report {
     }
 }
 
+/// The section of protocol `kitti-official` (empty under the grouped protocols).
+fn official_table(labelled: &[(&ModeReport, &ModeEval)]) -> String {
+    let rows: Vec<(&str, &OfficialSummary)> = labelled
+        .iter()
+        .filter_map(|(m, e)| e.official.as_ref().map(|o| (m.mode.as_str(), o)))
+        .collect();
+    let Some((_, first)) = rows.first() else {
+        return String::new();
+    };
+    let mut s = String::from(
+        "\n## KITTI official protocol (2-D boxes, AP_R40 at real recall steps)\n\n\
+         Per class and difficulty, each matched on its own (IoU > 0.7 Car, > 0.5 Pedestrian/Cyclist; Van and \
+         Person_sitting ignored; boxes up to the minimum height ignored; DontCare absorbs false detections it \
+         covers by more than the IoU). Cells: AP_R40 · true/valid labels · false. On a set this small the \
+         official code's own AP_R40 is deflated: do not quote it (docs/EVALUATION.md).\n\n",
+    );
+    let heads: Vec<String> = first.rows.iter().map(|r| format!("{} {}", r.class, r.difficulty)).collect();
+    let _ = writeln!(s, "| mode | {} |\n|---|{}", heads.join(" | "), "---|".repeat(heads.len()));
+    for (mode, o) in &rows {
+        let cells: Vec<String> = o
+            .rows
+            .iter()
+            .map(|r| format!("{} · {}/{} · {}", opt(r.ap_r40, 3), r.tp, r.gt, r.fp))
+            .collect();
+        let _ = writeln!(s, "| {mode} | {} |", cells.join(" | "));
+    }
+    s
+}
+
 /// The COCO category of a group (1 vehicle, 2 person).
 pub fn coco_category(g: Group) -> u32 {
     match g {
@@ -505,7 +544,7 @@ pub fn coco_ground_truth(frames: &[FrameRecord], labels: &BTreeMap<String, Vec<K
             };
             match matching::kitti_group(&l.class, protocol) {
                 Some(g) => push(coco_category(g), 0),
-                None if l.class == "DontCare" && protocol == Protocol::Kitti => {
+                None if l.class == "DontCare" && protocol != Protocol::Reference => {
                     for g in Group::ALL {
                         push(coco_category(g), 1);
                     }
