@@ -43,10 +43,125 @@ enum Cmd {
     /// Bounded load on a sidecar (or one it starts): N concurrent DetectStream/Detect loops for S
     /// seconds; prints answers per status code, latency p50/p99 and the server's peak RSS.
     Load(LoadArgs),
+    /// Learned state between vehicles: export, import and merge learner documents (docs/FLEET.md).
+    #[command(subcommand)]
+    Learner(LearnerCmd),
+    /// Reports of runs: `report merge` puts the reports of sharded runs together.
+    #[command(subcommand)]
+    Report(ReportCmd),
     /// Diagnostics: hammer the learner database with synthetic frames, one transaction per frame,
     /// printing `committed <camera> <frames_seen> <threshold>` after each commit (crash tests).
     #[command(hide = true)]
     SoakLearner(SoakArgs),
+}
+
+#[derive(Subcommand)]
+enum ReportCmd {
+    /// Combine the --out folders of `eval|replay --shard I/N` (all N shards of one run) into the
+    /// report, COCO files and charts one unsharded run gives.
+    Merge(ReportMergeArgs),
+}
+
+#[derive(Args)]
+struct ReportMergeArgs {
+    /// The shards' --out folders (each holds shard.json).
+    #[arg(required = true)]
+    dirs: Vec<PathBuf>,
+    /// Write the merged report here.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write report.json's content here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(Subcommand)]
+enum LearnerCmd {
+    /// Print the learned state of every camera (or of --camera) as a versioned JSON document.
+    Export(LearnerExportArgs),
+    /// Write a document's cameras into a database (used by nothing else) or a running sidecar
+    /// (started with --allow-import), all in one transaction.
+    Import(LearnerImportArgs),
+    /// Combine cameras of several documents into one seed camera: the median of each parameter.
+    Merge(LearnerMergeArgs),
+}
+
+/// A learner database, or a running sidecar.
+#[derive(Args)]
+struct LearnerTargetArgs {
+    /// Learner SQLite database (default: learner.db, else ~/.local/state/farsight/learner.db).
+    #[arg(long, conflicts_with = "server")]
+    db: Option<PathBuf>,
+    /// A running sidecar's gRPC address instead of a database (https:// for TLS, with --tls-ca).
+    #[arg(long)]
+    server: Option<String>,
+    #[command(flatten)]
+    tls: TlsArgs,
+}
+
+impl LearnerTargetArgs {
+    fn target(&self, cfg: &Config) -> farsight::commands::learner::Target {
+        use farsight::commands::learner::Target;
+        match (&self.server, &self.db) {
+            (Some(url), _) => Target::Server {
+                url: url.clone(),
+                tls: self.tls.client(),
+            },
+            (None, Some(db)) => Target::Db(db.clone()),
+            (None, None) => Target::Db(farsight::serve::server::learner_db_path(cfg)),
+        }
+    }
+}
+
+#[derive(Args)]
+struct LearnerExportArgs {
+    #[command(flatten)]
+    target: LearnerTargetArgs,
+    /// Only this camera.
+    #[arg(long)]
+    camera: Option<String>,
+    /// Write the document here instead of standard output.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ImportPhase {
+    Learn,
+    Optimize,
+}
+
+#[derive(Args)]
+struct LearnerImportArgs {
+    #[command(flatten)]
+    target: LearnerTargetArgs,
+    /// The document (`-` = standard input).
+    file: PathBuf,
+    /// Import the document's only camera under this camera id.
+    #[arg(long = "as", value_name = "CAMERA")]
+    as_camera: Option<String>,
+    /// Start the imported cameras in this phase (default: the document's).
+    #[arg(long, value_enum)]
+    phase: Option<ImportPhase>,
+    /// Overwrite cameras that already have learned state.
+    #[arg(long)]
+    replace: bool,
+}
+
+#[derive(Args)]
+struct LearnerMergeArgs {
+    /// Learner documents (`-` = standard input).
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    /// Only cameras with this id.
+    #[arg(long)]
+    camera: Option<String>,
+    /// Camera id of the seed.
+    #[arg(long = "as", value_name = "CAMERA", default_value = "fleet-seed")]
+    as_camera: String,
+    /// Write the seed here instead of standard output.
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -74,6 +189,9 @@ struct ServeArgs {
     /// Move an unusable learner database aside and start anew.
     #[arg(long)]
     reset_learner: bool,
+    /// Accept ImportLearner (it overwrites learned state; off by default).
+    #[arg(long)]
+    allow_import: bool,
 }
 
 #[derive(Args)]
@@ -238,6 +356,13 @@ struct RunArgs {
     /// Camera id of the frames (the adaptive learner is per camera).
     #[arg(long, default_value = "kitti")]
     camera_id: String,
+    /// Only every N-th frame of the list, starting at the I-th (1-based); with --out, also
+    /// writes shard.json for `farsight report merge` (docs/FLEET.md).
+    #[arg(long, value_name = "I/N")]
+    shard: Option<replay::Shard>,
+    /// Print the frame ids the run would process (after --frames and --shard), one a line, and stop.
+    #[arg(long, env = "FARSIGHT_LIST_FRAMES", value_parser = clap::builder::BoolishValueParser::new())]
+    list_frames: bool,
 }
 
 #[derive(Args)]
@@ -359,7 +484,11 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
     let protocol: Protocol = a.protocol.parse().map_err(anyhow::Error::msg).context("--protocol")?;
     let max_dim = cfg.limits.max_dim as u32;
     let overlays = if a.out.is_some() { a.overlays } else { 0 };
-    let plan = Plan::open(&a.kitti, &a.frames, &modes, overlays).context("--kitti")?;
+    let mut plan = Plan::open(&a.kitti, &a.frames, &modes, overlays).context("--kitti")?;
+    let shard = a.shard.map(|s| plan.select_shard(s));
+    if shard.is_some() && modes.contains(&Mode::Adaptive) {
+        eprintln!("note: --shard: mode adaptive's learner sees only this shard's frames, so its figures are not those of an unsharded run");
+    }
     let style = indicatif::ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} frames  {msg}  {elapsed}")
         .context("progress template")?
         .progress_chars("=> ");
@@ -379,24 +508,119 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
         runs.push(ModeRun { mode, frames });
     }
     let report = report::build(how, plan.dataset(), &runs, &plan.labels, protocol, a.iou);
-    print!("{}", report.headline_table());
-    if let Some(out) = &a.out {
-        let mut files = report::write(out, &report, &runs, &plan.labels)?;
-        files.extend(farsight::eval::plots::write(
-            out,
-            &report,
-            &runs,
-            &plan.overlay_ids,
-            &plan.labels,
-            cfg.stereo.far_m,
-            |id| plan.source.frame(id, max_dim),
-        )?);
-        eprintln!("wrote {} files into {}", files.len(), out.display());
+    publish(
+        cfg,
+        &report,
+        &runs,
+        &plan.labels,
+        a.out.as_deref(),
+        &plan.overlay_ids,
+        Some(&plan.source),
+    )?;
+    if let (Some(info), Some(out)) = (&shard, &a.out) {
+        let meta = farsight::eval::merge::RunMeta {
+            source: how.to_string(),
+            dataset: plan.dataset(),
+            protocol,
+            iou: a.iou,
+            camera_id: a.camera_id.clone(),
+        };
+        let files = farsight::eval::merge::write(out, info, &meta, &plan.labels, &runs)?;
+        eprintln!(
+            "shard {}: {} of {} frames; wrote {} more files into {} for `farsight report merge`",
+            info.shard,
+            info.positions.len(),
+            info.total_frames,
+            files.len(),
+            out.display()
+        );
     }
     Ok(report)
 }
 
+/// Prints the headline table and writes the report, COCO files, charts and overlays into `out`:
+/// the same for `eval`, `replay` and `report merge`. `source` reads frames for the overlays.
+fn publish(
+    cfg: &Config,
+    report: &Report,
+    runs: &[ModeRun],
+    labels: &std::collections::BTreeMap<String, Vec<farsight::eval::kitti::KittiLabel>>,
+    out: Option<&Path>,
+    overlay_ids: &[String],
+    source: Option<&KittiSource>,
+) -> Result<()> {
+    let max_dim = cfg.limits.max_dim as u32;
+    print!("{}", report.headline_table());
+    if let Some(out) = out {
+        let mut files = report::write(out, report, runs, labels)?;
+        let overlay_ids = if source.is_some() { overlay_ids } else { &[] };
+        files.extend(farsight::eval::plots::write(
+            out,
+            report,
+            runs,
+            overlay_ids,
+            labels,
+            cfg.stereo.far_m,
+            |id| match source {
+                Some(s) => s.frame(id, max_dim),
+                None => Err(farsight::eval::kitti::KittiError::Frame {
+                    id: id.into(),
+                    detail: "no dataset to draw from".into(),
+                }),
+            },
+        )?);
+        eprintln!("wrote {} files into {}", files.len(), out.display());
+    }
+    Ok(())
+}
+
+/// `--list-frames`: the frame ids a run would process.
+fn list_frames(a: &RunArgs) -> Result<()> {
+    let modes = parse_modes(&a.modes)?;
+    let mut plan = Plan::open(&a.kitti, &a.frames, &modes, 0).context("--kitti")?;
+    if let Some(s) = a.shard {
+        plan.select_shard(s);
+    }
+    let mut text = plan.ids.join("\n");
+    text.push('\n');
+    write_or_print(None, &text)
+}
+
+fn report_cmd(cfg: &Config, cmd: &ReportCmd) -> Result<()> {
+    let ReportCmd::Merge(a) = cmd;
+    for d in &a.dirs {
+        if d == &a.out
+            || std::fs::canonicalize(d)
+                .ok()
+                .is_some_and(|c| std::fs::canonicalize(&a.out).ok() == Some(c))
+        {
+            bail!(
+                "--out: {} is one of the shard folders; write the merged report elsewhere",
+                a.out.display()
+            );
+        }
+    }
+    let m = farsight::eval::merge::merge(&a.dirs)?;
+    let source = KittiSource::open(std::path::Path::new(&m.run.dataset.path)).ok();
+    if source.is_none() && !m.overlay_ids.is_empty() {
+        eprintln!(
+            "note: {} is not readable here: the merged report has no overlays (the charts and figures are complete)",
+            m.run.dataset.path
+        );
+    }
+    let how = format!("{}, {} shards merged", m.run.source, m.shards);
+    let report = report::build(&how, m.run.dataset.clone(), &m.runs, &m.labels, m.run.protocol, m.run.iou);
+    publish(cfg, &report, &m.runs, &m.labels, Some(&a.out), &m.overlay_ids, source.as_ref())?;
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
+    }
+    Ok(())
+}
+
 fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
+    if a.run.list_frames {
+        return list_frames(&a.run);
+    }
     let pipeline = Pipeline::new(cfg)?;
     let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, ids, opts, on_frame| {
         Ok(replay::run_in_process(&pipeline, &cfg.learner, source, ids, mode, opts, on_frame)?)
@@ -408,6 +632,9 @@ fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
 }
 
 fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
+    if a.run.list_frames {
+        return list_frames(&a.run);
+    }
     let rt = runtime()?;
     let mut client = rt.block_on(farsight::serve::client::perception(&a.server, &a.tls.client()))?;
     evaluate(
@@ -474,6 +701,7 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
     }
     let opts = farsight::serve::server::RunOptions {
         reset_learner: a.reset_learner,
+        allow_import: a.allow_import,
     };
     runtime()?.block_on(async move {
         let grpc = tokio::net::TcpListener::bind(&cfg.server.grpc_addr)
@@ -736,6 +964,57 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
     Ok(())
 }
 
+fn write_or_print(out: Option<&Path>, text: &str) -> Result<()> {
+    match out {
+        Some(p) => std::fs::write(p, text).with_context(|| format!("--out: cannot write {}", p.display())),
+        None => {
+            use std::io::Write;
+            let mut so = std::io::stdout().lock();
+            so.write_all(text.as_bytes()).and_then(|()| so.flush()).context("standard output")
+        }
+    }
+}
+
+fn learner_cmd(cfg: &Config, cmd: &LearnerCmd) -> Result<()> {
+    use farsight::commands::learner as lc;
+    let limits = farsight::learner::transfer::Limits {
+        max_tiles: cfg.tiling.max_tiles,
+        max_camera_id_len: cfg.server.max_camera_id_len,
+    };
+    match cmd {
+        LearnerCmd::Export(a) => {
+            let target = a.target.target(cfg);
+            let doc = runtime()?.block_on(lc::export(&target, a.camera.as_deref()))?;
+            write_or_print(a.out.as_deref(), &doc.to_json())
+        }
+        LearnerCmd::Import(a) => {
+            let target = a.target.target(cfg);
+            let text = lc::read_document(&a.file)?;
+            let opts = farsight::learner::transfer::ImportOptions {
+                rename: a.as_camera.clone(),
+                phase: a.phase.map(|p| match p {
+                    ImportPhase::Learn => farsight::learner::Phase::Learn,
+                    ImportPhase::Optimize => farsight::learner::Phase::Optimize,
+                }),
+                replace: a.replace,
+            };
+            let origin = a.file.display().to_string();
+            let done = runtime()?.block_on(lc::import(&target, &origin, &text, &opts, &cfg.learner, &limits))?;
+            for c in &done.cameras {
+                println!(
+                    "imported {} into {}: phase {}, threshold {:.4}, {} frames seen",
+                    c.camera_id, done.target, c.phase, c.threshold, c.frames_seen
+                );
+            }
+            Ok(())
+        }
+        LearnerCmd::Merge(a) => {
+            let doc = lc::merge(&a.files, a.camera.as_deref(), &a.as_camera, &limits)?;
+            write_or_print(a.out.as_deref(), &doc.to_json())
+        }
+    }
+}
+
 fn soak_cmd(cfg: &Config, a: &SoakArgs) -> Result<()> {
     use farsight::learner::{
         store::{Retention, Store},
@@ -793,6 +1072,8 @@ fn main() -> ExitCode {
             Cmd::Serve(a) => serve_cmd(cfg, a),
             Cmd::Client(a) => client_cmd(&cfg, a),
             Cmd::Load(a) => load_cmd(cli.config.as_deref(), &cfg, a),
+            Cmd::Learner(a) => learner_cmd(&cfg, a),
+            Cmd::Report(a) => report_cmd(&cfg, a),
             Cmd::SoakLearner(a) => soak_cmd(&cfg, a),
         }
     };

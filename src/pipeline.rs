@@ -195,7 +195,7 @@ pub enum PipelineError {
 }
 
 /// Milliseconds spent per stage on one frame. `near` and `far` overlap in time.
-#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct StageTimings {
     pub stereo: f64,
     pub tiling: f64,

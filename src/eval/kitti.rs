@@ -154,7 +154,7 @@ pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 4]>, KittiError> {
 }
 
 /// One line of a KITTI `label_2` file.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct KittiLabel {
     /// Car, Van, Truck, Pedestrian, Person_sitting, Cyclist, Tram, Misc or DontCare.
     pub class: String,

@@ -7,10 +7,12 @@
 //! - [`replay`] — a drive per mode through `DetectStream` or the pipeline, as the same records.
 //! - [`report`] — the figures per mode: `report.json`, `report.md`, COCO files.
 //! - [`plots`] — charts and overlays (plotters); [`draw`] — boxes drawn on a frame.
+//! - [`merge`] — what a `--shard` run leaves for `farsight report merge`, and the merge.
 
 pub mod draw;
 pub mod kitti;
 pub mod matching;
+pub mod merge;
 pub mod official;
 pub mod plots;
 pub mod replay;

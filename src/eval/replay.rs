@@ -133,6 +133,76 @@ impl Plan {
     }
 }
 
+/// `--shard I/N`: the frames at positions I−1, I−1+N, I−1+2N, … of the run's frame list (every
+/// N-th frame starting at the I-th, 1-based), in that list's order — the sorted frame ids of the
+/// folder, or `--frames` as given. The N shards of a list hold each of its frames exactly once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Shard {
+    /// 1..=count.
+    pub index: usize,
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("{s:?} is not I/N with 1 ≤ I ≤ N (e.g. 1/4)");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count): (usize, usize) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if index == 0 || count == 0 || index > count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+impl Shard {
+    /// Whether the frame at 0-based `position` of the full list is this shard's.
+    pub fn contains(&self, position: usize) -> bool {
+        position % self.count == self.index - 1
+    }
+}
+
+/// What a shard keeps of the full run: the positions of its frames in the full list.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShardInfo {
+    pub shard: Shard,
+    /// Frames of the full list.
+    pub total_frames: usize,
+    /// 0-based position in the full list of each of the shard's frames (in `Plan::ids` order).
+    pub positions: Vec<usize>,
+    /// The overlay frames chosen over the full list (a shard draws those it holds).
+    pub overlay_ids: Vec<String>,
+}
+
+impl Plan {
+    /// Keeps only `shard`'s frames (and their labels). The overlay frames stay those chosen over
+    /// the full list, so the shards together draw what one run would.
+    pub fn select_shard(&mut self, shard: Shard) -> ShardInfo {
+        let total_frames = self.ids.len();
+        let (positions, ids): (Vec<usize>, Vec<String>) = std::mem::take(&mut self.ids)
+            .into_iter()
+            .enumerate()
+            .filter(|(p, _)| shard.contains(*p))
+            .unzip();
+        let kept: HashSet<&String> = ids.iter().collect();
+        self.labels.retain(|id, _| kept.contains(id));
+        self.ids = ids;
+        ShardInfo {
+            shard,
+            total_frames,
+            positions,
+            overlay_ids: self.overlay_ids.clone(),
+        }
+    }
+}
+
 /// What the caller knows of a frame beside its answer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameInfo {

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::eval::kitti::KittiLabel;
 use crate::eval::matching::{self, Difficulty, EvalSummary, Evaluator, Group, MatchConfig, Protocol, SliceStats, DIFFICULTIES};
@@ -29,8 +29,10 @@ pub enum ReportError {
     Json(#[from] serde_json::Error),
 }
 
-/// One frame's answer, from the pipeline or from a `DetectResponse`.
-#[derive(Debug)]
+/// One frame's answer, from the pipeline or from a `DetectResponse`. A sharded run keeps its
+/// records in `shard.json` (without depth maps) and `report merge` builds the report again from
+/// them ([`crate::eval::merge`]): every field here travels through a sharded run.
+#[derive(Debug, Serialize, Deserialize)]
 pub struct FrameRecord {
     pub frame_id: String,
     pub width: i32,
@@ -42,7 +44,9 @@ pub struct FrameRecord {
     /// Time per frame as the caller saw it, milliseconds: the pipeline call (eval), or the time
     /// between consecutive answers on the stream, transport and decoding included (replay).
     pub client_ms: f64,
-    /// The depth map, kept only for frames drawn as overlays.
+    /// The depth map, kept only for frames drawn as overlays (a shard writes it beside
+    /// `shard.json` as a float TIFF).
+    #[serde(skip)]
     pub depth: Option<DepthMap>,
 }
 
@@ -58,14 +62,14 @@ impl FrameRecord {
 }
 
 /// One mode's records over the frames, in order.
-#[derive(Debug)]
+#[derive(Debug, Serialize, Deserialize)]
 pub struct ModeRun {
     pub mode: Mode,
     pub frames: Vec<FrameRecord>,
 }
 
 /// What was replayed.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetInfo {
     pub path: String,
     /// `object` or `raw`.

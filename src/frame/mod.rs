@@ -278,7 +278,7 @@ impl Branch {
 }
 
 /// One detected object in left-image pixels.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Detection {
     #[serde(rename = "box")]
     pub bbox: BBox,
@@ -292,7 +292,7 @@ pub struct Detection {
 }
 
 /// A region of the left image sent through super-resolution, with how it maps back.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Tile {
     /// Region in left-image pixels (integers).
     pub x: i32,

@@ -16,6 +16,7 @@
 //! All state lives in [`CameraLearner`] (plain data, serde), persisted by [`store`].
 
 pub mod store;
+pub mod transfer;
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::Mutex;
@@ -183,6 +184,7 @@ impl Phase {
 
 /// What one frame tells the learner.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Observation {
     pub score: f64,
     /// `1 − Sκ`, `1 − Sρ`, `Sv`.
@@ -472,6 +474,11 @@ impl Learners {
         &self.cfg
     }
 
+    /// The largest tile budget (`tiling.max_tiles`).
+    pub fn tiles_cap(&self) -> usize {
+        self.tiles_cap
+    }
+
     fn lock(&self) -> std::sync::MutexGuard<'_, LearnersInner> {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
@@ -547,6 +554,39 @@ impl Learners {
         inner.history.push(fresh.record("reset".into()));
         inner.dirty.insert(camera.to_string(), 1);
         fresh
+    }
+
+    /// Puts imported cameras in (all or none): refused when one already has state and not
+    /// `replace`, or when they would make more than `learner.max_cameras` cameras. Persisted
+    /// with the next write, as any change.
+    pub fn import(
+        &self,
+        origin: &str,
+        doc: &transfer::LearnerDocument,
+        opts: &transfer::ImportOptions,
+        limits: &transfer::Limits,
+    ) -> Result<Vec<CameraLearner>, transfer::TransferError> {
+        let mut inner = self.lock();
+        let existing: std::collections::HashSet<String> = inner.cameras.keys().cloned().collect();
+        let (states, history) = transfer::plan_import(origin, doc, opts, limits, &existing, "this sidecar")?;
+        let added = states.iter().filter(|s| !existing.contains(&s.camera_id)).count();
+        let max = self.cfg.max_cameras.max(1);
+        if existing.len() + added > max {
+            return Err(transfer::TransferError::Field {
+                origin: origin.into(),
+                field: "cameras".into(),
+                detail: format!(
+                    "{added} new cameras would make {} here, learner.max_cameras is {max}",
+                    existing.len() + added
+                ),
+            });
+        }
+        for s in &states {
+            inner.cameras.insert(s.camera_id.clone(), s.clone());
+            inner.dirty.insert(s.camera_id.clone(), 1);
+        }
+        inner.history.extend(history);
+        Ok(states)
     }
 
     /// Takes what must be written: changed cameras' states and new history.

@@ -23,6 +23,52 @@ pub enum StoreError {
     Locked { path: String, detail: String },
     #[error("learner database {path}: cannot be written: {detail}")]
     Unwritable { path: String, detail: String },
+    #[error("learner database {path}: in use by another process ({lock} is locked: a running farsight serve? Stop it, or import through its ImportLearner RPC)")]
+    InUse { path: String, lock: String },
+}
+
+/// Holds `<database>.lock` exclusively (an advisory lock, released when dropped or when the
+/// process ends, however it ends): `farsight serve` for as long as it runs, `farsight learner
+/// import` while it writes. SQLite's own locks last one transaction only, so they cannot tell
+/// a writer that a sidecar is about to overwrite what it imports.
+#[derive(Debug)]
+pub struct DbLock {
+    _file: std::fs::File,
+}
+
+impl DbLock {
+    /// The lock file beside `db`.
+    pub fn path_of(db: &Path) -> PathBuf {
+        let mut p = db.as_os_str().to_owned();
+        p.push(".lock");
+        PathBuf::from(p)
+    }
+
+    /// Takes the lock, or fails at once with [`StoreError::InUse`].
+    pub fn acquire(db: &Path) -> Result<DbLock, StoreError> {
+        let lock = Self::path_of(db);
+        let name = db.display().to_string();
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock)
+            .map_err(|e| StoreError::Open {
+                path: name.clone(),
+                detail: format!("cannot create {}: {e}", lock.display()),
+            })?;
+        match fs4::FileExt::try_lock(&file) {
+            Ok(()) => Ok(DbLock { _file: file }),
+            Err(fs4::TryLockError::WouldBlock) => Err(StoreError::InUse {
+                path: name,
+                lock: lock.display().to_string(),
+            }),
+            Err(fs4::TryLockError::Error(e)) => Err(StoreError::Open {
+                path: name,
+                detail: format!("cannot lock {}: {e}", lock.display()),
+            }),
+        }
+    }
 }
 
 /// How much update history is kept per camera. Old rows go in the same transaction that adds
@@ -247,6 +293,14 @@ impl Store {
             });
         }
         Ok(out)
+    }
+
+    /// The cameras that have a stored state.
+    pub async fn camera_ids(&self) -> Result<Vec<String>, StoreError> {
+        sqlx::query_scalar("SELECT camera_id FROM learner_state ORDER BY camera_id")
+            .fetch_all(&self.pool)
+            .await
+            .map_err(|e| self.err(e))
     }
 
     /// Writes states and history in one transaction.

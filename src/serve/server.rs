@@ -10,7 +10,7 @@ use tokio::sync::watch;
 use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
-use crate::learner::store::{Retention, Store};
+use crate::learner::store::{DbLock, Retention, Store};
 use crate::learner::Learners;
 use crate::pipeline::PipelineSettings;
 use crate::proto::v1::perception_server::PerceptionServer;
@@ -62,6 +62,8 @@ fn client_errors_are_client_codes<B>(mut resp: ::http::Response<B>) -> ::http::R
 pub struct RunOptions {
     /// Move an unusable learner database aside and start anew instead of failing.
     pub reset_learner: bool,
+    /// Accept `ImportLearner` (off by default: it overwrites what the sidecar learned).
+    pub allow_import: bool,
 }
 
 /// Writes pending learner state; a failure is logged and counted, and retried next time.
@@ -116,11 +118,14 @@ pub async fn run(
         .with_retention(Retention::of(&cfg.learner))
         .await
         .map_err(|e| ServerError::Startup(e.to_string()))?;
+    // Held until this function returns: `farsight learner import` refuses the file meanwhile.
+    let _db_lock = DbLock::acquire(&db).map_err(|e| ServerError::Startup(e.to_string()))?;
     let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
     tracing::info!(db = %db.display(), cameras = loaded.len(), "learner database open");
     let learners = Arc::new(Learners::new(&cfg.learner, cfg.tiling.max_tiles, loaded));
     let (service, loading) = Service::start(&cfg.server, &PipelineSettings::from(&cfg), metrics.clone(), learners.clone())
         .map_err(|e| ServerError::Startup(e.to_string()))?;
+    service.set_allow_import(opts.allow_import);
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;

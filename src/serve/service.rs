@@ -75,6 +75,12 @@ pub enum ServeError {
     /// Nothing known under that name (`NOT_FOUND`, HTTP 404).
     #[error("{0}")]
     NotFound(String),
+    /// It exists already and the request did not ask to replace it (`ALREADY_EXISTS`, HTTP 409).
+    #[error("{0}")]
+    AlreadyExists(String),
+    /// Switched off on this server (`PERMISSION_DENIED`, HTTP 403).
+    #[error("{0}")]
+    PermissionDenied(String),
     /// A bug or an inference failure (`INTERNAL`, HTTP 500).
     #[error("internal error: {0}")]
     Internal(String),
@@ -171,6 +177,8 @@ pub struct Service {
     inflight: AtomicUsize,
     learners: Arc<Learners>,
     flush: Arc<Notify>,
+    /// `farsight serve --allow-import`: ImportLearner is allowed.
+    allow_import: AtomicBool,
 }
 
 /// What the workers share.
@@ -248,6 +256,7 @@ impl Service {
             inflight: AtomicUsize::new(0),
             learners,
             flush,
+            allow_import: AtomicBool::new(false),
         });
         Ok((svc, Loading { rx: load_rx, workers }))
     }
@@ -308,6 +317,52 @@ impl Service {
         let l = self.learners.reset(camera);
         self.flush.notify_one();
         Ok(l)
+    }
+
+    /// Allows (or forbids, the default) [`Service::import_learner`].
+    pub fn set_allow_import(&self, allow: bool) {
+        self.allow_import.store(allow, Ordering::SeqCst);
+    }
+
+    fn transfer_limits(&self) -> crate::learner::transfer::Limits {
+        crate::learner::transfer::Limits {
+            max_tiles: self.learners.tiles_cap(),
+            max_camera_id_len: self.cfg.max_camera_id_len,
+        }
+    }
+
+    /// Every camera's learned state (`camera` "" ) or one camera's, as a learner document.
+    pub fn export_learner(&self, camera: &str) -> Result<crate::learner::transfer::LearnerDocument, ServeError> {
+        let cameras = if camera.is_empty() {
+            self.learners.all()
+        } else {
+            vec![self.learner_state(camera)?]
+        };
+        Ok(crate::learner::transfer::export(&cameras, "ExportLearner"))
+    }
+
+    /// Imports a learner document (see [`Learners::import`]); persisted at the next write, which
+    /// is asked for at once.
+    pub fn import_learner(
+        &self,
+        json: &str,
+        opts: &crate::learner::transfer::ImportOptions,
+    ) -> Result<Vec<crate::learner::CameraLearner>, ServeError> {
+        use crate::learner::transfer::{self, TransferError};
+        if !self.allow_import.load(Ordering::SeqCst) {
+            return Err(ServeError::PermissionDenied(
+                "ImportLearner is off on this sidecar (start it with farsight serve --allow-import)".into(),
+            ));
+        }
+        let limits = self.transfer_limits();
+        let to_serve = |e: TransferError| match e {
+            TransferError::Exists { .. } => ServeError::AlreadyExists(e.to_string()),
+            other => ServeError::Invalid(other.to_string()),
+        };
+        let doc = transfer::parse("json", json, &limits).map_err(to_serve)?;
+        let states = self.learners.import("json", &doc, opts, &limits).map_err(to_serve)?;
+        self.flush.notify_one();
+        Ok(states)
     }
 
     /// Cheap checks before any decoding (see [`check_request`]).

@@ -23,6 +23,8 @@ pub fn status(e: ServeError) -> Status {
         ServeError::Deadline => Status::deadline_exceeded(e.to_string()),
         ServeError::Unavailable(m) => Status::unavailable(m),
         ServeError::NotFound(m) => Status::not_found(m),
+        ServeError::AlreadyExists(m) => Status::already_exists(m),
+        ServeError::PermissionDenied(m) => Status::permission_denied(m),
         ServeError::Internal(m) => Status::internal(m),
     }
 }
@@ -198,6 +200,8 @@ fn code_name(s: &Status) -> &'static str {
         tonic::Code::Unimplemented => "UNIMPLEMENTED",
         tonic::Code::NotFound => "NOT_FOUND",
         tonic::Code::Cancelled => "CANCELLED",
+        tonic::Code::AlreadyExists => "ALREADY_EXISTS",
+        tonic::Code::PermissionDenied => "PERMISSION_DENIED",
         _ => "OTHER",
     }
 }
@@ -301,4 +305,54 @@ impl pb::perception_server::Perception for GrpcApi {
         self.record("ResetLearner", &r);
         r
     }
+
+    async fn export_learner(&self, request: Request<pb::ExportLearnerRequest>) -> Result<Response<pb::LearnerDocument>, Status> {
+        let camera = request.into_inner().camera_id;
+        let r = self
+            .service
+            .export_learner(&camera)
+            .map(|d| {
+                Response::new(pb::LearnerDocument {
+                    cameras: d.cameras.len() as u32,
+                    json: d.to_json(),
+                })
+            })
+            .map_err(status);
+        self.record("ExportLearner", &r);
+        r
+    }
+
+    async fn import_learner(&self, request: Request<pb::ImportLearnerRequest>) -> Result<Response<pb::ImportLearnerResponse>, Status> {
+        let req = request.into_inner();
+        let r = import_options(&req)
+            .and_then(|opts| self.service.import_learner(&req.json, &opts))
+            .map(|states| {
+                Response::new(pb::ImportLearnerResponse {
+                    cameras: states.iter().map(learner_state).collect(),
+                })
+            })
+            .map_err(status);
+        self.record("ImportLearner", &r);
+        r
+    }
+}
+
+/// The options of an `ImportLearnerRequest`.
+fn import_options(req: &pb::ImportLearnerRequest) -> Result<crate::learner::transfer::ImportOptions, ServeError> {
+    use crate::learner::Phase;
+    let phase = match req.phase.as_str() {
+        "" => None,
+        "learn" => Some(Phase::Learn),
+        "optimize" => Some(Phase::Optimize),
+        other => {
+            return Err(ServeError::Invalid(format!(
+                "phase: {other:?} is not learn or optimize (\"\" keeps the document's)"
+            )))
+        }
+    };
+    Ok(crate::learner::transfer::ImportOptions {
+        rename: (!req.as_camera_id.is_empty()).then(|| req.as_camera_id.clone()),
+        phase,
+        replace: req.replace,
+    })
 }

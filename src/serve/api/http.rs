@@ -23,6 +23,8 @@ impl From<ServeError> for ApiError {
             ServeError::Deadline => StatusCode::GATEWAY_TIMEOUT,
             ServeError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::NotFound(_) => StatusCode::NOT_FOUND,
+            ServeError::AlreadyExists(_) => StatusCode::CONFLICT,
+            ServeError::PermissionDenied(_) => StatusCode::FORBIDDEN,
             ServeError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
         ApiError(code, e.to_string())
