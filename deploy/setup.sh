@@ -7,7 +7,8 @@
 #      ${FARSIGHT_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/farsight} (deploy/models.sh; SHA-256 checked);
 #   3. Debian's `prometheus` package (the `prometheus` and `promtool` binaries for
 #      tests/prometheus.rs; its system service is kept from running, see below);
-#   4. the Python client's venv and gRPC stubs into the same cache (deploy/python-client.sh).
+#   4. the Python client's venv and gRPC stubs into the same cache (deploy/python-client.sh), and
+#      the Kubernetes manifest checker's venv (deploy/k8s-tools.sh: kubernetes-validate).
 # FARSIGHT_SETUP_SKIP_PROMETHEUS=1 skips step 3 and FARSIGHT_SETUP_SKIP_CLIENT=1 step 4 (the
 # container build, deploy/Dockerfile, needs neither).
 # Needs a Rust toolchain (cargo), python3 (CPython 3.11) with pip and venv, and node/npm.
@@ -61,4 +62,5 @@ done
 
 bash "$HERE/models.sh"
 [ "${FARSIGHT_SETUP_SKIP_CLIENT:-0}" = 1 ] || bash "$HERE/python-client.sh"
+[ "${FARSIGHT_SETUP_SKIP_CLIENT:-0}" = 1 ] || bash "$HERE/k8s-tools.sh"
 log "done"

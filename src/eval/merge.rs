@@ -109,9 +109,13 @@ pub fn write(
         labels,
         runs,
     };
+    // Written last and renamed into place: a shard.json that exists is complete (the merge Job
+    // of deploy/k8s waits for them).
     let p = out.join(SHARD_FILE);
+    let tmp = out.join(format!(".{SHARD_FILE}.{}", std::process::id()));
     let bytes = serde_json::to_vec(&doc).map_err(|e| werr(&p, e.to_string()))?;
-    std::fs::write(&p, bytes).map_err(|e| werr(&p, e.to_string()))?;
+    std::fs::write(&tmp, bytes).map_err(|e| werr(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, &p).map_err(|e| werr(&p, e.to_string()))?;
     files.push(p);
     Ok(files)
 }
