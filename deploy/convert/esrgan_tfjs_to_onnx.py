@@ -6,14 +6,24 @@ Uses only onnx + numpy. Supported layers: InputLayer, Conv2D (stride 1 or more, 
 UpSampling2D (nearest). Weights are read in weightsManifest order (float32, optionally
 float16/uint8-quantised) and kernels transposed HWIO -> OIHW.
 
+--d2s rewrites a nearest upsampling by s followed by a 'same' k x k convolution C -> O (ESRGAN's
+tail: x4 upsample, then 3x3 48 -> 3 at 16x the pixels) into the exactly equivalent convolution
+C -> O*s*s at the input resolution followed by DepthToSpace(blocksize s, mode CRD). Output pixel
+(s*y + py, s*x + px) of the original reads upsampled rows s*y + py + dy, i.e. low-resolution rows
+y + floor((py + dy) / s); so the kernel of output channel o*s*s + py*s + px sums the original taps
+that land on the same low-resolution neighbour (zero padding maps to zero padding). Same
+multiply-adds, but no 16x-sized 48-channel tensor and a conv with 48 outputs instead of 3.
+
 ONNX contract: input `input` float32 [N,3,H,W] RGB 0..255 (any N, H, W), output `output`
 float32 [N,3,sH,sW] (s = the model's upsampling factor). The raw output overshoots 0..255:
 clamp and round.
 
-    esrgan_tfjs_to_onnx.py model.json out.onnx [--check LR.png SR.png]
+    esrgan_tfjs_to_onnx.py model.json out.onnx [--d2s] [--check LR.png SR.png] [--against REF.onnx]
 
 --check runs the converted model with onnxruntime on LR.png and requires that the clamped,
-rounded output matches SR.png (the package's own sample) to within rounding.
+rounded output matches SR.png (the package's own sample) to within rounding. --against (with
+--check) also requires that it matches REF.onnx (the model converted without --d2s) on LR.png
+to within 1 grey level.
 """
 import argparse
 import json
@@ -70,7 +80,26 @@ def same_pads(k, stride, dilation):
     return total // 2, total - total // 2  # TF puts the extra pixel at the end
 
 
-def convert(model_json_path):
+def d2s_kernel(w, s):
+    """OIHW kernel w (odd k x k, 'same') applied after a nearest upsampling by s -> the OIHW kernel
+    [O*s*s, C, 2r+1, 2r+1] applied at the input resolution before DepthToSpace(s, CRD)."""
+    o_n, c_n, kh, kw = w.shape
+    if kh != kw or kh % 2 == 0:
+        raise SystemExit(f"--d2s needs an odd square kernel, got {kh}x{kw}")
+    p = kh // 2
+    r = max(-((-p) // s), (s - 1 + p) // s)  # largest |floor((phase + d) / s)|
+    out = np.zeros((o_n, s, s, c_n, 2 * r + 1, 2 * r + 1), np.float64)
+    for py in range(s):
+        for dy in range(-p, p + 1):
+            ey = (py + dy) // s
+            for px in range(s):
+                for dx in range(-p, p + 1):
+                    ex = (px + dx) // s
+                    out[:, py, px, :, ey + r, ex + r] += w[:, :, dy + p, dx + p]
+    return out.reshape(o_n * s * s, c_n, 2 * r + 1, 2 * r + 1).astype(np.float32), r
+
+
+def convert(model_json_path, d2s=False):
     model = json.load(open(model_json_path))
     if model.get("format") != "layers-model":
         raise SystemExit(f"not a TF.js layers model: format={model.get('format')}")
@@ -99,6 +128,13 @@ def convert(model_json_path):
             nodes.append(helper.make_node("Relu", [x], [out], name=out))
             return out
         raise SystemExit(f"unsupported activation {act} in {name}")
+
+    consumers = {}
+    for layer in cfg["layers"]:
+        for node in layer["inbound_nodes"]:
+            for x in node:
+                consumers.setdefault(x[0], []).append(layer)
+    deferred = {}  # --d2s: UpSampling2D layer name -> (its input tensor, factor)
 
     (input_layer,) = [l for l in cfg["input_layers"]]
     for layer in cfg["layers"]:
@@ -129,18 +165,38 @@ def convert(model_json_path):
             used.add(f"{name}/kernel")
             if k.shape[:2] != (kh, kw) or k.shape[3] != lc["filters"]:
                 raise SystemExit(f"{name}: kernel shape {k.shape} does not match the config")
-            wname = f"{name}/W"
-            inits.append(numpy_helper.from_array(np.ascontiguousarray(k.transpose(3, 2, 0, 1)), wname))
-            conv_in = [ins[0], wname]
+            w = np.ascontiguousarray(k.transpose(3, 2, 0, 1))
+            b = None
             if lc.get("use_bias", True):
                 b = weights[f"{name}/bias"]
                 used.add(f"{name}/bias")
+            src = layer["inbound_nodes"][0][0][0]
+            fold = deferred.get(src)
+            if fold is not None:
+                if lc["padding"] != "same" or (sh, sw, dh, dw) != (1, 1, 1, 1):
+                    raise SystemExit(f"{name}: --d2s needs a stride-1, undilated 'same' conv after the upsampling")
+                conv_src, s = fold
+                w, r = d2s_kernel(w, s)
+                if b is not None:
+                    b = np.repeat(b, s * s)
+                kh = kw = 2 * r + 1
+                pt = pb = pl = pr = r
+            else:
+                conv_src = ins[0]
+            wname = f"{name}/W"
+            inits.append(numpy_helper.from_array(w, wname))
+            conv_in = [conv_src, wname]
+            if b is not None:
                 inits.append(numpy_helper.from_array(b, f"{name}/B"))
                 conv_in.append(f"{name}/B")
             out = f"{name}/conv"
             nodes.append(helper.make_node(
                 "Conv", conv_in, [out], name=name, kernel_shape=[kh, kw], strides=[sh, sw],
                 dilations=[dh, dw], pads=[pt, pl, pb, pr]))
+            if fold is not None:
+                nodes.append(helper.make_node("DepthToSpace", [out], [f"{name}/d2s"], name=f"{name}/d2s",
+                                              blocksize=fold[1], mode="CRD"))
+                out = f"{name}/d2s"
             tensor[name] = activation(name, lc.get("activation"), out)
         elif cls == "Activation":
             tensor[name] = activation(name, lc["activation"], ins[0])
@@ -162,6 +218,13 @@ def convert(model_json_path):
             scale *= fh
             if fh != fw:
                 raise SystemExit(f"{name}: non-square upsampling")
+            if d2s:
+                users = consumers.get(name, [])
+                if len(users) != 1 or users[0]["class_name"] != "Conv2D":
+                    raise SystemExit(f"{name}: --d2s needs the upsampling to feed exactly one Conv2D")
+                deferred[name] = (ins[0], fh)
+                tensor[name] = None  # folded into the next convolution
+                continue
             sname = f"{name}/scales"
             inits.append(numpy_helper.from_array(np.array([1, 1, fh, fw], np.float32), sname))
             # asymmetric + floor == Keras' repeat-each-pixel nearest upsampling
@@ -187,21 +250,28 @@ def convert(model_json_path):
     m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
                           producer_name="farsight esrgan_tfjs_to_onnx.py", producer_version="1")
     m.ir_version = 8
-    helper.set_model_props(m, {"scale": str(scale), "input_range": "0..255 RGB NCHW",
-                               "source": cfg.get("name", "")})
+    props = {"scale": str(scale), "input_range": "0..255 RGB NCHW", "source": cfg.get("name", "")}
+    if d2s:
+        props["tail"] = "conv + DepthToSpace (CRD), rewritten from nearest upsampling + conv"
+    helper.set_model_props(m, props)
     onnx.checker.check_model(m, full_check=True)
     return m, scale
 
 
-def check(onnx_path, lr_png, sr_png, scale):
+def run_png(onnx_path, lr):
     import onnxruntime as ort
+
+    sess = ort.InferenceSession(onnx_path, providers=["CPUExecutionProvider"])
+    out = sess.run(None, {"input": lr.transpose(2, 0, 1)[None]})[0][0]
+    return out, np.clip(np.round(out), 0, 255).astype(np.int16).transpose(1, 2, 0)
+
+
+def check(onnx_path, lr_png, sr_png, scale, against=None):
     from PIL import Image
 
     lr = np.asarray(Image.open(lr_png).convert("RGB"), np.float32)
     want = np.asarray(Image.open(sr_png).convert("RGB"), np.int16)
-    sess = ort.InferenceSession(onnx_path, providers=["CPUExecutionProvider"])
-    out = sess.run(None, {"input": lr.transpose(2, 0, 1)[None]})[0][0]
-    got = np.clip(np.round(out), 0, 255).astype(np.int16).transpose(1, 2, 0)
+    raw, got = run_png(onnx_path, lr)
     if got.shape != want.shape or want.shape[:2] != (lr.shape[0] * scale, lr.shape[1] * scale):
         raise SystemExit(f"check: output shape {got.shape}, sample {want.shape}")
     diff = np.abs(got - want)
@@ -209,18 +279,31 @@ def check(onnx_path, lr_png, sr_png, scale):
           f"{float((diff > 0).mean()) * 100:.3f}% of values differ by 1", file=sys.stderr)
     if diff.max() > 1:
         raise SystemExit("check: converted model does not reproduce the sample")
+    if against:
+        ref_raw, ref = run_png(against, lr)
+        d = np.abs(got - ref)
+        print(f"check: against {os.path.basename(against)} max |diff| {int(d.max())} grey levels "
+              f"(raw float max {float(np.abs(raw - ref_raw).max()):.2e}), "
+              f"{float((d > 0).mean()) * 100:.4f}% of values differ", file=sys.stderr)
+        if d.max() > 1:
+            raise SystemExit(f"check: output differs from {against} by more than 1 grey level")
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model_json")
     ap.add_argument("output")
+    ap.add_argument("--d2s", action="store_true",
+                    help="rewrite upsampling + conv as conv + DepthToSpace (same output)")
     ap.add_argument("--check", nargs=2, metavar=("LR_PNG", "SR_PNG"))
+    ap.add_argument("--against", metavar="REF_ONNX", help="with --check: also match REF_ONNX within 1 level")
     a = ap.parse_args()
-    m, scale = convert(a.model_json)
+    if a.against and not a.check:
+        ap.error("--against needs --check")
+    m, scale = convert(a.model_json, d2s=a.d2s)
     onnx.save(m, a.output)
     if a.check:
-        check(a.output, a.check[0], a.check[1], scale)
+        check(a.output, a.check[0], a.check[1], scale, a.against)
 
 
 if __name__ == "__main__":
