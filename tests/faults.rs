@@ -31,7 +31,8 @@ struct Served {
 fn base_env(cmd: &mut Command) {
     cmd.env("RUST_LOG", std::env::var("FARSIGHT_TEST_LOG").unwrap_or_else(|_| "info".into()))
         .env("FARSIGHT__SERVER__WORKERS", "1")
-        .env("FARSIGHT__SR__ENGINE", "\"bicubic\"")
+        .env("FARSIGHT__SR__X2__ENGINE", "\"bicubic\"")
+        .env("FARSIGHT__SR__X4__ENGINE", "\"bicubic\"")
         .env("FARSIGHT__LEARNER__PERSIST_EVERY_FRAMES", "1")
         .env("FARSIGHT__LEARNER__PERSIST_EVERY_S", "0.2");
 }
@@ -365,10 +366,10 @@ fn missing_or_corrupt_models_are_clear_startup_errors() {
             "model /nonexistent/near.onnx: not found",
         ),
         ("FARSIGHT__DETECT__FAR__MODEL", corrupt.display().to_string(), "cannot be loaded"),
-        ("FARSIGHT__SR__MODEL", corrupt.display().to_string(), "cannot be loaded"),
+        ("FARSIGHT__SR__X4__MODEL", corrupt.display().to_string(), "cannot be loaded"),
     ] {
         let mut cmd = serve_cmd(&common::temp_db());
-        cmd.env(key, &value).env("FARSIGHT__SR__ENGINE", "\"onnx\"");
+        cmd.env(key, &value).env("FARSIGHT__SR__X4__ENGINE", "\"onnx\"");
         let err = startup_error(cmd);
         assert!(err.contains(want) && err.contains(&value), "{key}: {err}");
         eprintln!("{key}: {err}");
@@ -521,7 +522,8 @@ fn a_panic_in_one_request_is_internal_for_that_request_only() {
     std::fs::write(&model, fixed_batch_detector()).unwrap();
     let mut cfg = common::config();
     cfg.server.workers = 1;
-    cfg.sr.engine = "bicubic".into();
+    cfg.sr.x2.engine = "bicubic".into();
+    cfg.sr.x4.engine = "bicubic".into();
     cfg.detect.far.model = model.display().to_string();
     let server = common::TestServer::start(cfg);
     rt().block_on(async {
