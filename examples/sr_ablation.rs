@@ -24,7 +24,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use opencv::core::{Mat, MatTraitConst, MatTraitManual, Rect, Scalar, CV_8UC3};
+use opencv::core::{Mat, MatTraitConst, Rect, Scalar, CV_8UC3};
 use opencv::imgcodecs;
 
 use farsight::config::Config;
@@ -107,6 +107,8 @@ fn cost(kitti: &KittiDir, engines: &[(Variant, SuperResolution)], reps: usize) -
         head.push_str(&format!(" {w}×{h} n=1 | {w}×{h} n=4 |"));
         rule.push_str("---:|---:|");
     }
+    head.push_str(" ÷ ESRGAN ×4 fp32 (median of the cases) |");
+    rule.push_str("---:|");
     println!("{head}\n{rule}");
     // cases: (size, batch); crops at four places along the road-user band of 000107.
     let mut cases = Vec::new();
@@ -133,13 +135,24 @@ fn cost(kitti: &KittiDir, engines: &[(Variant, SuperResolution)], reps: usize) -
             }
         }
     }
+    let reference = timed.iter().position(|(v, _)| v.label == "ESRGAN ×4 fp32");
     for (e, (v, _)) in timed.iter().enumerate() {
         let mut row = format!("| {} |", v.label);
+        let mut ratios = Vec::new();
         for (c, (w, h, _)) in cases.iter().enumerate() {
             for (b, n) in [1usize, 4].into_iter().enumerate() {
                 let mp = (n * (*w as usize) * (*h as usize)) as f64 / 1e6;
-                row.push_str(&format!(" {:.0} |", median(times[e][c][b].clone()) / mp));
+                let t = median(times[e][c][b].clone());
+                row.push_str(&format!(" {:.0} |", t / mp));
+                if let Some(r) = reference {
+                    ratios.push(t / median(times[r][c][b].clone()));
+                }
             }
+        }
+        if ratios.is_empty() {
+            row.push_str(" – |");
+        } else {
+            row.push_str(&format!(" {:.3} |", median(ratios)));
         }
         println!("{row}");
     }

@@ -132,7 +132,10 @@ fn bad_inputs_exit_nonzero_with_one_line() {
     std::fs::write(&bad_model, b"garbage").unwrap();
     fails_with(
         &["detect", "--left", &ls, "--right", &rs, "--calib", &cs],
-        &[("FARSIGHT__SR__X4__MODEL", &s(&bad_model))],
+        &[
+            ("FARSIGHT__SR__X4__ENGINE", "\"onnx\""),
+            ("FARSIGHT__SR__X4__MODEL", &s(&bad_model)),
+        ],
         &["bad.onnx", "cannot be loaded"],
     );
     // Unknown mode and a bad config value.

@@ -214,10 +214,8 @@ fn bad_sr_configs_name_the_field() {
     let e = sr.upscale_by(&[m], 4).unwrap_err().to_string();
     assert!(e.contains("×4 is not offered (offered: ×1, ×2"), "{e}");
     // Through the config layers: an environment override and a file with the old flat keys.
-    let e = Config::load_with_env(None, vec![("FARSIGHT__SR__X4__ENGINE".to_string(), "\"nearest\"".to_string())])
-        .and_then(|c| Ok(SuperResolution::new(&c.sr, &rt, "").map(|_| ()).map_err(|e| e.to_string())))
-        .unwrap()
-        .unwrap_err();
+    let cfg = Config::load_with_env(None, vec![("FARSIGHT__SR__X4__ENGINE".to_string(), "\"nearest\"".to_string())]).unwrap();
+    let e = err(cfg.sr);
     assert!(e.starts_with("sr.x4.engine: unknown engine \"nearest\""), "{e}");
     let old = common::temp_db().with_extension("old.toml");
     std::fs::write(&old, "[sr]\nengine = \"bicubic\"\n").unwrap();

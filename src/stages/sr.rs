@@ -47,9 +47,10 @@ pub struct SrEngineConfig {
 }
 
 impl SrEngineConfig {
-    fn onnx(model: &str) -> Self {
+    /// Bicubic, with `model` as the ONNX model to use when `engine` is switched to `onnx`.
+    fn bicubic(model: &str) -> Self {
         Self {
-            engine: "onnx".into(),
+            engine: "bicubic".into(),
             model: model.into(),
         }
     }
@@ -57,7 +58,7 @@ impl SrEngineConfig {
 
 impl Default for SrEngineConfig {
     fn default() -> Self {
-        Self::onnx("")
+        Self::bicubic("")
     }
 }
 
@@ -66,8 +67,10 @@ impl Default for SrConfig {
         Self {
             scale: 4,
             max_batch: 8,
-            x2: SrEngineConfig::onnx("esrgan-slim-x2-d2s-int8.onnx"),
-            x4: SrEngineConfig::onnx("esrgan-slim-x4-d2s-int8.onnx"),
+            // Bicubic at both scales: as many far objects found as ESRGAN at ×2, more at ×4, for
+            // under 1 % of its cost (docs/SR.md); the int8 models are the ONNX choice.
+            x2: SrEngineConfig::bicubic("esrgan-slim-x2-d2s-int8.onnx"),
+            x4: SrEngineConfig::bicubic("esrgan-slim-x4-d2s-int8.onnx"),
         }
     }
 }
@@ -387,7 +390,10 @@ mod tests {
         let e = SuperResolution::new(&bicubic_only(3), &rt, "").unwrap_err().to_string();
         assert!(e.starts_with("sr.scale: 3 is not"), "{e}");
         let mut cfg = bicubic_only(2);
-        cfg.x4 = SrEngineConfig::onnx(" ");
+        cfg.x4 = SrEngineConfig {
+            engine: "onnx".into(),
+            model: " ".into(),
+        };
         let e = SuperResolution::new(&cfg, &rt, "").unwrap_err().to_string();
         assert!(e.starts_with("sr.x4.model: empty"), "{e}");
     }
