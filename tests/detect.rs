@@ -1,13 +1,16 @@
 //! The detector decoders on real models and real photos, checked against boxes obtained
-//! independently with the Python onnxruntime API (`deploy/convert/*_reference.py`, stored in
-//! `tests/fixtures/`).
+//! independently: with the Python onnxruntime API (`deploy/convert/*_reference.py`, stored in
+//! `tests/fixtures/`), and for the CenterNet heads against the model's own built-in top-100.
+//! Input sizes (native, wide, stretch) map boxes back onto the labelled objects of a KITTI frame;
+//! settings a model cannot take are refused by name.
 
 mod common;
 
 use farsight::frame::BBox;
 use farsight::frame::Scored;
 use farsight::image_io;
-use farsight::stages::detect::{Detector, DetectorConfig, OutputLayout};
+use farsight::stages::detect::{Detector, DetectorConfig, OutputLayout, Resize};
+use opencv::prelude::*;
 use serde_json::Value;
 
 fn reference(file: &str) -> Value {
@@ -57,7 +60,13 @@ fn ultralytics_yolov8_export_finds_the_people_in_real_photos() {
         ..Default::default()
     };
     let det = Detector::new("detect.far", &cfg, &common::config().runtime, "").unwrap();
-    assert_eq!(det.layout(), OutputLayout::YoloRaw { num_classes: 2 });
+    assert_eq!(
+        det.layout(),
+        &OutputLayout::YoloRaw {
+            output: "output0".into(),
+            num_classes: 2
+        }
+    );
     // Names and input size come from the ONNX metadata.
     assert_eq!(det.class_names(), ["Normal", "Fall"]);
     assert_eq!((det.preprocess().width, det.preprocess().height), (640, 640));
@@ -91,7 +100,7 @@ fn centernet_end_to_end_layout_matches_reference() {
         ..Default::default()
     };
     let det = Detector::new("detect.far", &cfg, &common::config().runtime, "").unwrap();
-    assert_eq!(det.layout(), OutputLayout::EndToEnd);
+    assert_eq!(det.layout().kind(), "end2end");
     assert_eq!(det.class_names().len(), 80);
     let refs = reference("centernet_reference.json");
     let img = image_io::read_image("left", &common::cached("assets/bus.jpg"), 4096).unwrap();
@@ -131,4 +140,331 @@ fn missing_and_corrupt_models_are_clear_errors() {
     let err = Detector::new("detect.far", &cfg, &rt, "").unwrap_err().to_string();
     assert!(err.contains("cannot be loaded"), "{err}");
     std::fs::remove_file(bad).ok();
+}
+
+// ---- CenterNet heads, NanoDet, input sizes ----------------------------------------------------
+
+fn load(cfg: &DetectorConfig) -> Detector {
+    Detector::new("detect.far", cfg, &common::config().runtime, "").unwrap_or_else(|e| panic!("{}: {e}", cfg.model))
+}
+
+fn config_error(cfg: &DetectorConfig) -> String {
+    Detector::new("detect.far", cfg, &common::config().runtime, "")
+        .map(|_| ())
+        .unwrap_err()
+        .to_string()
+}
+
+/// The NanoDet settings of the original repository: BGR, mean/std per channel, NCHW.
+fn nanodet(resize: &str, width: i32, height: i32) -> DetectorConfig {
+    DetectorConfig {
+        model: "nanodet.onnx".into(),
+        preprocess: "custom".into(),
+        channel_order: "bgr".into(),
+        mean: vec![103.53, 116.28, 123.675],
+        std: vec![57.375, 57.12, 58.395],
+        resize: resize.into(),
+        input_width: width,
+        input_height: height,
+        classes: Vec::new(),
+        ..Default::default()
+    }
+}
+
+fn kitti_image(dir: &std::path::Path, id: &str) -> opencv::core::Mat {
+    image_io::read_image("left", &dir.join("kitti/object/image_2").join(format!("{id}.png")), 4096).unwrap()
+}
+
+/// Same detections one-to-one: same class, box corners within `px`, scores within `ds`.
+fn assert_same(got: &[Scored], want: &[(BBox, f32, u32)], px: f32, ds: f32, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: got {got:?}, want {want:?}");
+    let mut used = vec![false; got.len()];
+    for (b, s, c) in want {
+        let close = |g: &Scored| {
+            let d = [g.bbox.x1 - b.x1, g.bbox.y1 - b.y1, g.bbox.x2 - b.x2, g.bbox.y2 - b.y2];
+            g.class_id == *c && d.iter().all(|v| v.abs() <= px) && (g.score - s).abs() <= ds
+        };
+        let i = (0..got.len()).find(|&i| !used[i] && close(&got[i]));
+        let i = i.unwrap_or_else(|| panic!("{what}: no detection within {px} px / {ds} of {b:?} {s} class {c}; got {got:?}"));
+        used[i] = true;
+    }
+}
+
+#[test]
+fn centernet_heads_decoder_equals_the_models_own_top_100() {
+    // The full model's [1,100,6] output and the heads decoded in Rust, both at letterbox 512²,
+    // every class, no NMS (IoU threshold 1): the same detections above 0.3.
+    let base = DetectorConfig {
+        classes: Vec::new(),
+        iou_threshold: 1.0,
+        ..Default::default()
+    };
+    let full = load(&base);
+    let heads = load(&DetectorConfig {
+        model: "centernet-heads.onnx".into(),
+        input_width: 512,
+        input_height: 512,
+        ..base.clone()
+    });
+    assert_eq!(full.layout().kind(), "end2end");
+    assert!(
+        matches!(heads.layout(), OutputLayout::CenterNet { num_classes: 80, .. }),
+        "{:?}",
+        heads.layout()
+    );
+    let mut images = vec![(
+        "bus.jpg".to_string(),
+        image_io::read_image("left", &common::cached("assets/bus.jpg"), 4096).unwrap(),
+    )];
+    if let Some(d) = common::require_shared("centernet_heads_decoder_equals_the_models_own_top_100 (KITTI frames)") {
+        for id in ["000001", "000008", "000107"] {
+            images.push((id.to_string(), kitti_image(&d, id)));
+        }
+    }
+    let mut total = 0;
+    for (name, img) in &images {
+        let want: Vec<(BBox, f32, u32)> = full.detect(img).unwrap().iter().map(|s| (s.bbox, s.score, s.class_id)).collect();
+        let got = heads.detect(img).unwrap();
+        assert!(!want.is_empty(), "{name}: the full model finds nothing");
+        assert_same(&got, &want, 1.0, 0.01, name);
+        total += want.len();
+    }
+    eprintln!(
+        "centernet heads: {total} detections on {} images equal the built-in top-100",
+        images.len()
+    );
+}
+
+#[test]
+fn nanodet_decoder_matches_the_numpy_reference() {
+    let refs = reference("nanodet_reference.json");
+    let kitti = common::require_shared("nanodet_decoder_matches_the_numpy_reference (KITTI cases)");
+    let mut checked = 0;
+    for (case, want) in refs["images"].as_object().unwrap() {
+        let (image, how) = case.split_once('@').unwrap();
+        let cfg = match how.split_once('x') {
+            Some((w, h)) => nanodet("letterbox", w.parse().unwrap(), h.parse().unwrap()),
+            None => nanodet(how, 0, 0),
+        };
+        let img = match image.strip_prefix("kitti/") {
+            Some(file) => {
+                let Some(d) = &kitti else { continue };
+                image_io::read_image("left", &d.join("kitti/object/image_2").join(file), 4096).unwrap()
+            }
+            None => image_io::read_image("left", &common::cached(&format!("assets/{image}")), 4096).unwrap(),
+        };
+        let det = load(&cfg);
+        if checked == 0 {
+            let OutputLayout::Gfl { levels, num_classes, bins } = det.layout() else {
+                panic!("not GFL: {:?}", det.layout())
+            };
+            assert_eq!((levels.len(), *num_classes, *bins), (3, 80, 11));
+            assert_eq!(
+                (levels[0].scores.as_str(), levels[0].boxes.as_str()),
+                ("Identity:0", "Identity_3:0")
+            );
+            assert_eq!(det.stride(), 32);
+        }
+        let mut v = serde_json::Map::new();
+        v.insert(case.clone(), want.clone());
+        let want = ref_boxes(&Value::Object(v), case);
+        assert!(!want.is_empty(), "{case}: empty reference");
+        assert_same(&det.detect(&img).unwrap(), &want, 1.0, 0.01, case);
+        checked += 1;
+    }
+    assert!(checked >= 2, "only {checked} reference cases checked");
+}
+
+#[test]
+fn native_wide_and_stretched_inputs_map_boxes_onto_the_labels() {
+    let Some(d) = common::require_shared("native_wide_and_stretched_inputs_map_boxes_onto_the_labels") else {
+        return;
+    };
+    let img = kitti_image(&d, "000107");
+    let labels = farsight::eval::kitti::KittiDir::new(d.join("kitti/object"))
+        .labels("000107")
+        .unwrap();
+    let cars: Vec<BBox> = labels.iter().filter(|l| l.class == "Car").map(|l| l.bbox).collect();
+    let cases = [
+        ("native", 0, 0, (1248, 384)),
+        ("letterbox", 832, 256, (832, 256)),
+        ("stretch", 512, 160, (512, 160)),
+    ];
+    for model in ["centernet-heads.onnx", "nanodet.onnx"] {
+        for (resize, w, h, fed) in cases {
+            let base = if model == "nanodet.onnx" {
+                nanodet(resize, w, h)
+            } else {
+                DetectorConfig {
+                    model: model.into(),
+                    resize: resize.into(),
+                    input_width: w,
+                    input_height: h,
+                    ..Default::default()
+                }
+            };
+            let det = load(&base);
+            assert_eq!(det.input_size_for(1242, 375), fed, "{model} {resize}");
+            assert_eq!(det.preprocess().resize, Resize::parse(resize).unwrap());
+            let got = det.detect(&img).unwrap();
+            // Boxes are in the frame's pixels: they land on the labelled cars.
+            let hits = cars
+                .iter()
+                .filter(|c| {
+                    got.iter()
+                        .any(|g| ["car", "truck"].contains(&det.class_name(g.class_id).as_str()) && g.bbox.iou(c) >= 0.5)
+                })
+                .count();
+            let need = if resize == "stretch" { 2 } else { 4 };
+            assert!(hits >= need, "{model} {resize}: {hits} of {} cars found; got {got:?}", cars.len());
+            assert!(got.iter().all(|g| g.bbox.x2 <= 1242.0 && g.bbox.y2 <= 375.0));
+        }
+    }
+}
+
+#[test]
+fn native_mosaic_maps_boxes_back_into_each_crop() {
+    // Crops around the labelled cars of a real frame, packed by detect_mosaic into one native
+    // canvas: each crop's boxes come back in that crop's pixels, on its car.
+    let Some(d) = common::require_shared("native_mosaic_maps_boxes_back_into_each_crop") else {
+        return;
+    };
+    let img = kitti_image(&d, "000107");
+    let labels = farsight::eval::kitti::KittiDir::new(d.join("kitti/object"))
+        .labels("000107")
+        .unwrap();
+    let det = load(&nanodet("native", 0, 0));
+    let mut crops = Vec::new();
+    let mut cars = Vec::new();
+    for l in labels.iter().filter(|l| l.class == "Car" && l.bbox.height() < 100.0) {
+        let b = l.bbox;
+        let m = b.height().max(16.0);
+        let (x0, y0) = ((b.x1 - m).max(0.0) as i32, (b.y1 - m).max(0.0) as i32);
+        let (x1, y1) = ((b.x2 + m).min(img.cols() as f32) as i32, (b.y2 + m).min(img.rows() as f32) as i32);
+        let r = opencv::core::Rect::new(x0, y0, x1 - x0, y1 - y0);
+        crops.push(opencv::core::Mat::roi(&img, r).unwrap().try_clone().unwrap());
+        cars.push(BBox::new(
+            b.x1 - r.x as f32,
+            b.y1 - r.y as f32,
+            b.x2 - r.x as f32,
+            b.y2 - r.y as f32,
+        ));
+    }
+    assert!(crops.len() >= 4, "{} crops", crops.len());
+    let per_crop = det.detect_mosaic(&crops, 16).unwrap();
+    assert_eq!(per_crop.len(), crops.len());
+    let mut hits = 0;
+    for ((boxes, car), crop) in per_crop.iter().zip(&cars).zip(&crops) {
+        assert!(boxes
+            .iter()
+            .all(|b| b.bbox.x1 >= 0.0 && b.bbox.y1 >= 0.0 && b.bbox.x2 <= crop.cols() as f32 && b.bbox.y2 <= crop.rows() as f32));
+        hits += boxes.iter().any(|b| det.class_name(b.class_id) == "car" && b.bbox.iou(car) >= 0.5) as usize;
+    }
+    assert!(hits + 1 >= crops.len(), "{hits} of {} cars found: {per_crop:?}", crops.len());
+}
+
+#[test]
+fn input_settings_a_model_cannot_take_are_refused_by_name() {
+    let heads = |w: i32, h: i32| DetectorConfig {
+        model: "centernet-heads.onnx".into(),
+        input_width: w,
+        input_height: h,
+        ..Default::default()
+    };
+    let e = config_error(&heads(816, 256));
+    assert_eq!(e, "detect.far.input_width: 816 is not a multiple of the model's stride 32");
+    let e = config_error(&heads(832, 250));
+    assert_eq!(e, "detect.far.input_height: 250 is not a multiple of the model's stride 32");
+    let e = config_error(&heads(0, 0));
+    assert!(
+        e.starts_with("detect.far.input_width: the input size of centernet-heads.onnx is symbolic"),
+        "{e}"
+    );
+    let e = config_error(&heads(-5, 0));
+    assert!(e.starts_with("detect.far.input_width: -5"), "{e}");
+    let e = config_error(&DetectorConfig {
+        resize: "native".into(),
+        ..heads(100, 0)
+    });
+    assert_eq!(e, "detect.far.input_width: 100 is not a multiple of the model's stride 32");
+    // The full CenterNet and the YOLOv8 fixture (exported with fixed axes) take only their size.
+    let e = config_error(&DetectorConfig {
+        resize: "native".into(),
+        ..Default::default()
+    });
+    assert!(
+        e.starts_with("detect.far.resize: \"native\" needs a model whose input size is symbolic"),
+        "{e}"
+    );
+    let e = config_error(&DetectorConfig {
+        input_width: 832,
+        ..Default::default()
+    });
+    assert!(
+        e.starts_with("detect.far.input_width: 832, but the input size of centernet.onnx is fixed at 512x512"),
+        "{e}"
+    );
+    let yolo = common::cached("models/yolov8-fall.onnx").display().to_string();
+    let e = config_error(&DetectorConfig {
+        model: yolo.clone(),
+        resize: "native".into(),
+        classes: Vec::new(),
+        ..Default::default()
+    });
+    assert!(e.starts_with("detect.far.resize:") && e.contains("fixed at 640x640"), "{e}");
+    for (cfg, field) in [
+        (
+            DetectorConfig {
+                resize: "crop".into(),
+                ..Default::default()
+            },
+            "detect.far.resize: unknown value \"crop\"",
+        ),
+        (
+            DetectorConfig {
+                mean: vec![1.0, 2.0],
+                ..Default::default()
+            },
+            "detect.far.mean: [1.0, 2.0]",
+        ),
+        (
+            DetectorConfig {
+                std: vec![1.0, 0.0, 1.0],
+                ..Default::default()
+            },
+            "detect.far.std:",
+        ),
+        (
+            DetectorConfig {
+                channel_order: "grb".into(),
+                ..Default::default()
+            },
+            "detect.far.channel_order: unknown value \"grb\"",
+        ),
+        (
+            DetectorConfig {
+                reliable_height_px: 40.0,
+                max_height_px: 20.0,
+                ..Default::default()
+            },
+            "detect.far.max_height_px: 20 is below reliable_height_px 40",
+        ),
+        (
+            DetectorConfig {
+                layout: "nanodet".into(),
+                ..heads(512, 512)
+            },
+            "detect.far.layout: no GFL score",
+        ),
+        (
+            DetectorConfig {
+                layout: "centernet".into(),
+                ..nanodet("native", 0, 0)
+            },
+            "detect.far.layout: no NHWC heatmap",
+        ),
+    ] {
+        let e = config_error(&cfg);
+        assert!(e.starts_with(field), "want {field:?}, got {e:?}");
+    }
 }

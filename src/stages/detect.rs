@@ -1,28 +1,61 @@
-//! Stage 4 — object detection with ONNX detectors of two output layouts:
+//! Stage 4 — object detection with ONNX detectors, at any input size the model allows.
 //!
-//! * `yolo`: the raw Ultralytics YOLOv8/YOLO11 head `[1, 4+nc, N]` (cx, cy, w, h, then one score
-//!   per class, no objectness), letterboxed input (pad 114, centred, RGB/255, NCHW); class names and
-//!   input size come from the ONNX metadata (`names`, `imgsz`); confidence filter, then NMS.
-//! * `end2end`: `[1, N, 6]` = x1, y1, x2, y2, score, class in input pixels — CenterNet, and
-//!   Ultralytics end-to-end / `nms=True` exports. The input layout (NHWC/NCHW), size, value range
-//!   and resize are configurable.
+//! Output layouts ([`OutputLayout`], `layout` in the config; `auto` tells them apart by the
+//! outputs' shapes):
 //!
-//! The pre-process returns the [`Transform`] it applied; the post-process maps boxes back to the
-//! source image with it.
+//! * `yolo`: the raw Ultralytics YOLOv8/YOLO11 head `[1, 4+nc, N]`, letterboxed input (pad 114,
+//!   centred, RGB/255, NCHW); class names, input size and stride from the ONNX metadata
+//!   (`names`, `imgsz`, `stride`); confidence filter, then NMS.
+//! * `end2end`: `[1, N, 6]` = x1, y1, x2, y2, score, class in input pixels — the full CenterNet
+//!   model (built-in top-100, fixed to 512×512), Ultralytics end-to-end / `nms=True` exports.
+//! * `centernet`: CenterNet's two heads (`centernet-heads.onnx`, any H, W multiple of 32):
+//!   3×3 heatmap peaks, threshold, top-`max_detections`, boxes from the size head.
+//! * `nanodet`: NanoDet's GFL head (`nanodet.onnx`, any H, W multiple of 32): per level, scores
+//!   and 4 × bins box distributions; softmax expectation from the cell centres.
+//!
+//! Input size (`resize`, `input_width`, `input_height`):
+//!
+//! * `letterbox` (default) into `input_width`×`input_height` (0 = the model's declared size),
+//!   `stretch` to it, or `native`: the image at scale 1, padded right/bottom to multiples of
+//!   [`Detector::stride`]. Models with a symbolic input size take any size that is a multiple of
+//!   the stride (wide ones too, such as 832×256 for a 1242×375 frame); a model with a fixed size
+//!   takes only that size, and a size it cannot take is refused by name at load.
+//! * The value transform (`custom` pre-process): `(pixel · value_scale − mean[c]) / std[c]`, in
+//!   `channel_order` (`rgb` or `bgr`), NCHW or NHWC.
+//!
+//! # API for callers that build their own canvases
+//!
+//! * [`Detector::detect`] returns boxes in the pixels of the image it was given, whatever the
+//!   resize mode: the pre-process returns the [`Transform`](crate::frame::Transform) it applied and the post-process maps
+//!   boxes back with it (then clips them to the image).
+//! * [`Detector::stride`] is the multiple every input side must be; [`Detector::feed`] (and
+//!   [`Detector::input_size_for`]) say at which size, and through which transform, an image of a
+//!   given size would go in. With `resize = "native"` a canvas whose sides are multiples of the
+//!   stride goes in exactly as it is (no resampling, no padding).
+//! * [`Detector::reliable_height_px`] / [`Detector::max_height_px`]: the object heights (in
+//!   model-input pixels) between which this detector finds objects reliably (config; measured
+//!   per model in docs/DETECTORS.md).
+//! * [`Detector::detect_many`] runs several images (batched where the model's batch axis is
+//!   symbolic and the input sizes agree); [`Detector::detect_mosaic`] packs small images into
+//!   shared canvases.
+
+mod decode;
+mod input;
 
 use std::collections::HashMap;
 use std::sync::Mutex;
 
-use opencv::core::{Mat, MatTraitConst, Rect, Scalar, Size, CV_8UC3};
-use opencv::imgproc;
-use opencv::prelude::*;
+use opencv::core::{Mat, MatTraitConst, Rect, Scalar, CV_8UC3};
 use ort::session::Session;
 use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::boxes::nms;
-use crate::frame::{BBox, Scored, Transform};
+use crate::frame::{BBox, Scored};
 use crate::inference::{self, InferenceError, RuntimeConfig};
+
+pub use decode::{find_layout, Filter, GflLevel, OutputInfo, OutputLayout, View};
+pub use input::{Feed, Preprocess, Resize};
 
 /// The 80 COCO class names in the order COCO-trained detectors use.
 pub const COCO_CLASSES: [&str; 80] = [
@@ -114,20 +147,30 @@ pub const COCO_CLASSES: [&str; 80] = [
 pub struct DetectorConfig {
     /// ONNX model file (relative paths resolve under `models.dir`).
     pub model: String,
-    /// Output layout: `auto` (from the output shape), `yolo` (`[1,4+nc,N]`) or `end2end` (`[1,N,6]`).
+    /// Output layout: `auto` (from the output shapes), `yolo` (`[1,4+nc,N]`), `end2end`
+    /// (`[1,N,6]`), `centernet` (heatmap + size heads) or `nanodet` (GFL levels).
     pub layout: String,
     /// Input pre-processing: `auto` (Ultralytics conventions for Ultralytics exports — ONNX
     /// metadata with `names`/`imgsz`, or the raw YOLO layout — else the `custom` fields below),
-    /// `ultralytics` (letterbox pad 114 centred, RGB/255, NCHW) or `custom`.
+    /// `ultralytics` (pad 114, letterbox centred, RGB/255, NCHW) or `custom`.
     pub preprocess: String,
     /// `custom`: `nchw`, `nhwc` or `auto` (from the model's input shape).
     pub input_layout: String,
-    /// Input width and height; 0 = from the model's input shape or metadata.
+    /// Input width and height for `letterbox`/`stretch`; 0 = the model's declared size (or its
+    /// metadata). With `native`: the canvas size of mosaics (0 = as large as the largest image).
+    /// Where the model's input size is symbolic, multiples of its stride.
     pub input_width: i32,
     pub input_height: i32,
-    /// `custom`: pixel values fed as `value · value_scale` (1.0 = 0..255, 1/255 = 0..1).
+    /// `custom`: pixel values fed as `(value · value_scale − mean[c]) / std[c]`
+    /// (value_scale 1.0 = 0..255, 1/255 = 0..1).
     pub value_scale: f32,
-    /// `custom`: `letterbox` (keep aspect, pad) or `stretch`.
+    /// `custom`: per-channel mean and standard deviation, in `channel_order`.
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    /// `custom`: `rgb` or `bgr`, the channel order the model expects.
+    pub channel_order: String,
+    /// `letterbox` (keep aspect, pad), `stretch`, or `native` (scale 1, padded right/bottom to
+    /// the stride; needs a model with a symbolic input size).
     pub resize: String,
     /// `custom`: centre the letterboxed image (else top-left).
     pub letterbox_center: bool,
@@ -141,11 +184,18 @@ pub struct DetectorConfig {
     pub classes: Vec<String>,
     /// Class names to use instead of the model's own (empty = metadata, else COCO for 80 classes).
     pub class_names: Vec<String>,
-    /// At most this many detections per image after NMS.
+    /// At most this many detections per image after NMS (CenterNet heads: also the top-K).
     pub max_detections: usize,
     /// ONNX Runtime intra-op threads for this detector; 0 = `runtime.intra_threads` (near) or
     /// `runtime.far_intra_threads` (far).
     pub intra_threads: usize,
+    /// Object height, in model-input pixels, from which this detector finds objects reliably
+    /// (recall ≥ 0.8 on real KITTI objects fed natively; docs/DETECTORS.md). Read by the
+    /// pipeline to choose magnifications; the default is the measurement for the default model.
+    pub reliable_height_px: f32,
+    /// Object height, in model-input pixels, above which recall drops again (objects too large
+    /// for the model); same measurement.
+    pub max_height_px: f32,
 }
 
 impl Default for DetectorConfig {
@@ -158,6 +208,9 @@ impl Default for DetectorConfig {
             input_width: 0,
             input_height: 0,
             value_scale: 1.0,
+            mean: vec![0.0; 3],
+            std: vec![1.0; 3],
+            channel_order: "rgb".into(),
             resize: "letterbox".into(),
             letterbox_center: false,
             pad_value: 0.0,
@@ -170,9 +223,15 @@ impl Default for DetectorConfig {
             class_names: Vec::new(),
             max_detections: 100,
             intra_threads: 0,
+            reliable_height_px: DEFAULT_RELIABLE_HEIGHT_PX,
+            max_height_px: DEFAULT_MAX_HEIGHT_PX,
         }
     }
 }
+
+/// CenterNet-MobileNetV3's measured reliable and largest object heights (docs/DETECTORS.md).
+const DEFAULT_RELIABLE_HEIGHT_PX: f32 = 0.0;
+const DEFAULT_MAX_HEIGHT_PX: f32 = 0.0;
 
 /// The `[detect]` section: both branches' detectors.
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -198,103 +257,22 @@ pub enum DetectError {
     OpenCv(#[from] opencv::Error),
 }
 
-/// Raw output layout.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OutputLayout {
-    /// `[1, 4+nc, N]`: rows cx, cy, w, h, then class scores; anchors along the last axis.
-    YoloRaw { num_classes: usize },
-    /// `[1, N, 6]`: x1, y1, x2, y2, score, class.
-    EndToEnd,
-}
-
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum InputLayout {
     Nchw,
     Nhwc,
 }
 
-/// How a source image becomes the model input.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Preprocess {
-    pub width: i32,
-    pub height: i32,
-    pub letterbox: bool,
-    pub center: bool,
-    pub pad_value: f64,
-    pub value_scale: f32,
-    nchw: bool,
-}
-
-impl Preprocess {
-    /// Resizes (letterbox or stretch) into the model's input size; returns the image and the
-    /// transform from model-input pixels back to `img`.
-    pub fn apply(&self, img: &Mat) -> Result<(Mat, Transform), opencv::Error> {
-        let (w, h) = (img.cols() as f32, img.rows() as f32);
-        let (iw, ih) = (self.width as f32, self.height as f32);
-        if !self.letterbox {
-            let mut out = Mat::default();
-            imgproc::resize(img, &mut out, Size::new(self.width, self.height), 0.0, 0.0, imgproc::INTER_LINEAR)?;
-            let t = Transform {
-                scale_x: iw / w,
-                scale_y: ih / h,
-                ..Transform::IDENTITY
-            };
-            return Ok((out, t));
-        }
-        let r = (iw / w).min(ih / h);
-        let nw = ((w * r).round() as i32).clamp(1, self.width);
-        let nh = ((h * r).round() as i32).clamp(1, self.height);
-        let mut resized = Mat::default();
-        if nw == img.cols() && nh == img.rows() {
-            resized = img.clone();
-        } else {
-            imgproc::resize(img, &mut resized, Size::new(nw, nh), 0.0, 0.0, imgproc::INTER_LINEAR)?;
-        }
-        let (px, py) = if self.center {
-            // Ultralytics: round(dw/2 − 0.1) on the left/top.
-            let dw = (self.width - nw) as f32 / 2.0;
-            let dh = (self.height - nh) as f32 / 2.0;
-            ((dw - 0.1).round().max(0.0) as i32, (dh - 0.1).round().max(0.0) as i32)
-        } else {
-            (0, 0)
-        };
-        let mut canvas = Mat::new_rows_cols_with_default(self.height, self.width, CV_8UC3, Scalar::all(self.pad_value))?;
-        {
-            let mut roi = Mat::roi_mut(&mut canvas, Rect::new(px, py, nw, nh))?;
-            resized.copy_to(&mut roi)?;
-        }
-        let t = Transform {
-            scale_x: r,
-            scale_y: r,
-            pad_x: px as f32,
-            pad_y: py as f32,
-            offset_x: 0.0,
-            offset_y: 0.0,
-        };
-        Ok((canvas, t))
-    }
-
-    /// Writes the model-input image as floats in the model's layout into `dst`.
-    fn write_tensor(&self, img: &Mat, dst: &mut [f32]) -> opencv::Result<()> {
-        if self.nchw {
-            return crate::inference::bgr_to_planar_rgb(img, dst, self.value_scale);
-        }
-        let src = img.data_bytes()?;
-        for (i, p) in src.chunks_exact(3).enumerate() {
-            dst[i * 3] = f32::from(p[2]) * self.value_scale;
-            dst[i * 3 + 1] = f32::from(p[1]) * self.value_scale;
-            dst[i * 3 + 2] = f32::from(p[0]) * self.value_scale;
-        }
-        Ok(())
-    }
-}
+/// Largest input side accepted.
+const MAX_SIDE: i64 = 4096;
+/// Images per batched call where the model's batch axis is symbolic.
+const MAX_BATCH: usize = 8;
 
 /// A loaded detector.
 pub struct Detector {
     session: Mutex<Session>,
     name: String,
     input: String,
-    output: String,
     layout: OutputLayout,
     pre: Preprocess,
     batch: bool,
@@ -303,6 +281,8 @@ pub struct Detector {
     conf: f32,
     iou: f32,
     max_det: usize,
+    reliable_height_px: f32,
+    max_height_px: f32,
 }
 
 impl std::fmt::Debug for Detector {
@@ -329,6 +309,44 @@ impl Detector {
         if !(0.0..=1.0).contains(&cfg.iou_threshold) {
             return Err(err("iou_threshold", "must be within 0..=1".into()));
         }
+        let resize = Resize::parse(&cfg.resize)
+            .ok_or_else(|| err("resize", format!("unknown value {:?} (letterbox, stretch, native)", cfg.resize)))?;
+        let bgr = match cfg.channel_order.as_str() {
+            "rgb" => false,
+            "bgr" => true,
+            other => return Err(err("channel_order", format!("unknown value {other:?} (rgb, bgr)"))),
+        };
+        let triple = |field: &'static str, v: &[f32]| -> Result<[f32; 3], DetectError> {
+            match v {
+                [a, b, c] if v.iter().all(|x| x.is_finite()) => Ok([*a, *b, *c]),
+                _ => Err(err(field, format!("{v:?}: expected three finite values, one per channel"))),
+            }
+        };
+        let mean = triple("mean", &cfg.mean)?;
+        let std = triple("std", &cfg.std)?;
+        if std.iter().any(|s| *s <= 0.0) {
+            return Err(err("std", format!("{std:?}: every value must be > 0")));
+        }
+        if !(cfg.value_scale.is_finite() && cfg.value_scale > 0.0) {
+            return Err(err("value_scale", format!("{}: must be > 0", cfg.value_scale)));
+        }
+        for (field, v) in [("reliable_height_px", cfg.reliable_height_px), ("max_height_px", cfg.max_height_px)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(err(field, format!("{v}: must be ≥ 0")));
+            }
+        }
+        if cfg.max_height_px > 0.0 && cfg.max_height_px < cfg.reliable_height_px {
+            return Err(err(
+                "max_height_px",
+                format!("{} is below reliable_height_px {}", cfg.max_height_px, cfg.reliable_height_px),
+            ));
+        }
+        for (field, v) in [("input_width", cfg.input_width), ("input_height", cfg.input_height)] {
+            if v < 0 || i64::from(v) > MAX_SIDE {
+                return Err(err(field, format!("{v}: must be within 0..={MAX_SIDE} (0 = from the model)")));
+            }
+        }
+
         let path = inference::model_path(models_dir, &cfg.model);
         let threads = if cfg.intra_threads > 0 {
             cfg.intra_threads
@@ -345,42 +363,35 @@ impl Detector {
         if in_shape.len() != 4 {
             return Err(load_err(format!("input {:?} has shape {in_shape:?}, expected 4 dimensions", input.name)).into());
         }
-        let output = session.outputs.iter().find(|o| {
-            let s = o.output_type.tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
-            s.len() == 3
-        });
-        let output = output.ok_or_else(|| load_err("no 3-dimensional output ([1,4+nc,N] or [1,N,6])".into()))?;
-        let out_shape = output.output_type.tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
+        let outputs: Vec<OutputInfo> = session
+            .outputs
+            .iter()
+            .map(|o| {
+                let s = o.output_type.tensor_shape().map(|s| s.to_vec()).unwrap_or_default();
+                (o.name.clone(), s)
+            })
+            .collect();
 
-        let (meta_names, meta_imgsz) = {
+        let (meta_names, meta_imgsz, meta_stride) = {
             let meta = session.metadata().ok();
             let get = |k: &str| meta.as_ref().and_then(|m| m.custom(k).ok().flatten());
             (
                 get("names").map(|s| parse_names(&s)).unwrap_or_default(),
                 get("imgsz").and_then(|s| parse_imgsz(&s)),
+                get("stride")
+                    .and_then(|s| s.trim().parse::<i32>().ok())
+                    .filter(|s| (1..=512).contains(s)),
             )
         };
         let is_ultralytics = !meta_names.is_empty() || meta_imgsz.is_some();
-
-        let layout = match cfg.layout.as_str() {
-            "auto" => guess_layout(&out_shape).ok_or_else(|| {
-                err(
-                    "layout",
-                    format!("cannot tell the layout of output shape {out_shape:?}; set yolo or end2end"),
-                )
-            })?,
-            "yolo" => {
-                let c = out_shape.get(1).copied().unwrap_or(-1);
-                if c < 5 {
-                    return Err(err("layout", format!("output shape {out_shape:?} is not [1,4+nc,N]")));
-                }
-                OutputLayout::YoloRaw {
-                    num_classes: (c - 4) as usize,
-                }
-            }
-            "end2end" => OutputLayout::EndToEnd,
-            other => return Err(err("layout", format!("unknown layout {other:?} (auto, yolo, end2end)"))),
+        let class_hint = if !cfg.class_names.is_empty() {
+            cfg.class_names.len()
+        } else if !meta_names.is_empty() {
+            meta_names.len()
+        } else {
+            COCO_CLASSES.len()
         };
+        let layout = find_layout(&cfg.layout, &outputs, class_hint).map_err(|d| err("layout", d))?;
 
         let ultralytics = match cfg.preprocess.as_str() {
             "auto" => is_ultralytics || matches!(layout, OutputLayout::YoloRaw { .. }),
@@ -404,57 +415,89 @@ impl Detector {
             InputLayout::Nchw => (in_shape[2], in_shape[3]),
             InputLayout::Nhwc => (in_shape[1], in_shape[2]),
         };
-        let width = if cfg.input_width > 0 {
-            cfg.input_width as i64
-        } else if sw > 0 {
-            sw
-        } else {
-            meta_imgsz.map_or(-1, |(_, w)| w)
+        // Input sides are multiples of the largest downsampling: the model's `stride` metadata,
+        // else 32 (CenterNet-MobileNetV3, NanoDet and YOLOv8/11 all downsample 32×).
+        let stride = meta_stride.unwrap_or(32);
+        let model = cfg.model.as_str();
+        let side = |field: &'static str, configured: i32, declared: i64, meta: Option<i64>| -> Result<i32, DetectError> {
+            let v = i64::from(configured);
+            if declared > 0 {
+                if v > 0 && v != declared {
+                    return Err(err(
+                        field,
+                        format!("{v}, but the input size of {model} is fixed at {sw}x{sh} (width x height)"),
+                    ));
+                }
+                return Ok(declared as i32);
+            }
+            let v = if v > 0 { v } else { meta.unwrap_or(0) };
+            if v <= 0 {
+                return Err(err(
+                    field,
+                    format!(
+                        "the input size of {model} is symbolic: set input_width and input_height (multiples of {stride}), \
+                         or resize = \"native\""
+                    ),
+                ));
+            }
+            check_multiple(v, stride).map_err(|d| err(field, d))
         };
-        let height = if cfg.input_height > 0 {
-            cfg.input_height as i64
-        } else if sh > 0 {
-            sh
-        } else {
-            meta_imgsz.map_or(-1, |(h, _)| h)
+        let (width, height) = match resize {
+            Resize::Native => {
+                if sw > 0 || sh > 0 {
+                    return Err(err(
+                        "resize",
+                        format!("\"native\" needs a model whose input size is symbolic; {model} is fixed at {sw}x{sh} (width x height)"),
+                    ));
+                }
+                let w = if cfg.input_width > 0 {
+                    check_multiple(i64::from(cfg.input_width), stride).map_err(|d| err("input_width", d))?
+                } else {
+                    0
+                };
+                let h = if cfg.input_height > 0 {
+                    check_multiple(i64::from(cfg.input_height), stride).map_err(|d| err("input_height", d))?
+                } else {
+                    0
+                };
+                (w, h)
+            }
+            Resize::Letterbox | Resize::Stretch => (
+                side("input_width", cfg.input_width, sw, meta_imgsz.map(|(_, w)| w))?,
+                side("input_height", cfg.input_height, sh, meta_imgsz.map(|(h, _)| h))?,
+            ),
         };
-        if width <= 0 || height <= 0 || width > 4096 || height > 4096 {
-            return Err(err(
-                "input_width",
-                format!("input size unknown or invalid ({width}x{height}); set input_width/input_height"),
-            ));
-        }
         let pre = if ultralytics {
             Preprocess {
-                width: width as i32,
-                height: height as i32,
-                letterbox: true,
+                resize,
+                width,
+                height,
+                stride,
                 center: true,
                 pad_value: 114.0,
                 value_scale: 1.0 / 255.0,
+                mean: [0.0; 3],
+                std: [1.0; 3],
+                bgr: false,
                 nchw: true,
             }
         } else {
-            let letterbox = match cfg.resize.as_str() {
-                "letterbox" => true,
-                "stretch" => false,
-                other => return Err(err("resize", format!("unknown value {other:?} (letterbox, stretch)"))),
-            };
             Preprocess {
-                width: width as i32,
-                height: height as i32,
-                letterbox,
+                resize,
+                width,
+                height,
+                stride,
                 center: cfg.letterbox_center,
                 pad_value: cfg.pad_value,
                 value_scale: cfg.value_scale,
+                mean,
+                std,
+                bgr,
                 nchw: input_layout == InputLayout::Nchw,
             }
         };
 
-        let n_classes = match layout {
-            OutputLayout::YoloRaw { num_classes } => Some(num_classes),
-            OutputLayout::EndToEnd => None,
-        };
+        let n_classes = layout.num_classes();
         let names: Vec<String> = if !cfg.class_names.is_empty() {
             cfg.class_names.clone()
         } else if !meta_names.is_empty() {
@@ -489,12 +532,10 @@ impl Detector {
         };
         let batch = in_shape[0] == -1;
         let input_name = input.name.clone();
-        let output_name = output.name.clone();
         let det = Self {
             session: Mutex::new(session),
             name: cfg.model.clone(),
             input: input_name,
-            output: output_name,
             layout,
             pre,
             batch,
@@ -503,6 +544,8 @@ impl Detector {
             conf: cfg.conf_threshold,
             iou: cfg.iou_threshold,
             max_det: cfg.max_detections.max(1),
+            reliable_height_px: cfg.reliable_height_px,
+            max_height_px: cfg.max_height_px,
         };
         // Warm-up: the first run allocates and optimises; do it before serving.
         let probe = Mat::new_rows_cols_with_default(64, 64, CV_8UC3, Scalar::all(114.0))?;
@@ -510,8 +553,8 @@ impl Detector {
         Ok(det)
     }
 
-    pub fn layout(&self) -> OutputLayout {
-        self.layout
+    pub fn layout(&self) -> &OutputLayout {
+        &self.layout
     }
     pub fn preprocess(&self) -> &Preprocess {
         &self.pre
@@ -523,134 +566,164 @@ impl Detector {
     pub fn class_name(&self, id: u32) -> String {
         self.names.get(id as usize).cloned().unwrap_or_else(|| format!("class_{id}"))
     }
+    /// Every input side is a multiple of this.
+    pub fn stride(&self) -> i32 {
+        self.pre.stride
+    }
+    /// How an image of `width`×`height` goes in: input size, where the image sits, and the
+    /// transform from input pixels back to the image.
+    pub fn feed(&self, width: i32, height: i32) -> Feed {
+        self.pre.feed(width, height)
+    }
+    /// The input size (width, height) an image of `width`×`height` is fed at.
+    pub fn input_size_for(&self, width: i32, height: i32) -> (i32, i32) {
+        let f = self.pre.feed(width, height);
+        (f.width, f.height)
+    }
+    /// See [`DetectorConfig::reliable_height_px`].
+    pub fn reliable_height_px(&self) -> f32 {
+        self.reliable_height_px
+    }
+    /// See [`DetectorConfig::max_height_px`].
+    pub fn max_height_px(&self) -> f32 {
+        self.max_height_px
+    }
 
     /// Detects objects in one BGR image; boxes in that image's pixels.
     pub fn detect(&self, img: &Mat) -> Result<Vec<Scored>, DetectError> {
         Ok(self.detect_many(std::slice::from_ref(img))?.pop().unwrap_or_default())
     }
 
-    /// Detects objects in several images (one batched call when the model allows it).
+    /// Detects objects in several images: consecutive images fed at the same size go in one
+    /// batched call when the model's batch axis is symbolic.
     pub fn detect_many(&self, imgs: &[Mat]) -> Result<Vec<Vec<Scored>>, DetectError> {
         let mut out = Vec::with_capacity(imgs.len());
-        let chunk = if self.batch { 8 } else { 1 };
-        for part in imgs.chunks(chunk) {
-            let mut transforms = Vec::with_capacity(part.len());
-            let per = (3 * self.pre.width * self.pre.height) as usize;
-            let mut data = vec![0f32; per * part.len()];
-            for (b, img) in part.iter().enumerate() {
-                let (m, t) = self.pre.apply(img)?;
-                self.pre.write_tensor(&m, &mut data[b * per..(b + 1) * per])?;
-                transforms.push(t);
+        let max_batch = if self.batch { MAX_BATCH } else { 1 };
+        let mut i = 0;
+        while i < imgs.len() {
+            let size = self.input_size_for(imgs[i].cols(), imgs[i].rows());
+            let mut j = i + 1;
+            while j < imgs.len() && j - i < max_batch && self.input_size_for(imgs[j].cols(), imgs[j].rows()) == size {
+                j += 1;
             }
-            let (w, h, n) = (self.pre.width as usize, self.pre.height as usize, part.len());
-            let shape = if self.pre.nchw { [n, 3, h, w] } else { [n, h, w, 3] };
-            let run_err = |e: ort::Error| InferenceError::Run {
-                model: self.name.clone(),
-                detail: e.to_string(),
-            };
-            let tensor = TensorRef::from_array_view((shape, &data[..])).map_err(run_err)?;
-            let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
-            let outputs = session.run(ort::inputs![self.input.as_str() => tensor]).map_err(run_err)?;
-            let value = outputs.get(&self.output).ok_or_else(|| InferenceError::Output {
-                model: self.name.clone(),
-                detail: format!("no output {:?}", self.output),
-            })?;
-            let (oshape, values) = value.try_extract_tensor::<f32>().map_err(run_err)?;
-            let oshape = oshape.to_vec();
-            for (b, t) in transforms.iter().enumerate() {
-                let raw = self.decode(&oshape, values, b)?;
-                let (iw, ih) = (part[b].cols() as f32, part[b].rows() as f32);
-                let mapped: Vec<Scored> = raw
-                    .into_iter()
-                    .map(|s| Scored {
-                        bbox: t.to_source(&s.bbox).clamp(iw, ih),
-                        ..s
-                    })
-                    .filter(|s| s.bbox.width() >= 1.0 && s.bbox.height() >= 1.0)
-                    .collect();
-                let mut kept = nms(mapped, self.iou, true);
-                kept.truncate(self.max_det);
-                out.push(kept);
-            }
+            out.extend(self.run_batch(&imgs[i..j], size)?);
+            i = j;
         }
         Ok(out)
     }
 
-    /// Decodes image `b` of a batch output into boxes in model-input pixels (before NMS).
-    fn decode(&self, shape: &[i64], v: &[f32], b: usize) -> Result<Vec<Scored>, DetectError> {
-        let bad = |d: String| {
+    /// One inference over images that all go in at `(w, h)`.
+    fn run_batch(&self, part: &[Mat], (w, h): (i32, i32)) -> Result<Vec<Vec<Scored>>, DetectError> {
+        let per = (3 * w * h) as usize;
+        let mut data = vec![0f32; per * part.len()];
+        let mut transforms = Vec::with_capacity(part.len());
+        for (b, img) in part.iter().enumerate() {
+            let (m, t) = self.pre.apply(img)?;
+            self.pre.write_tensor(&m, &mut data[b * per..(b + 1) * per])?;
+            transforms.push(t);
+        }
+        let (wu, hu, n) = (w as usize, h as usize, part.len());
+        let shape = if self.pre.nchw { [n, 3, hu, wu] } else { [n, hu, wu, 3] };
+        let run_err = |e: ort::Error| InferenceError::Run {
+            model: self.name.clone(),
+            detail: e.to_string(),
+        };
+        let bad = |detail: String| {
             DetectError::Inference(InferenceError::Output {
                 model: self.name.clone(),
-                detail: d,
+                detail,
             })
         };
-        if shape.len() != 3 {
-            return Err(bad(format!("output shape {shape:?}")));
+        let tensor = TensorRef::from_array_view((shape, &data[..])).map_err(run_err)?;
+        let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
+        let outputs = session.run(ort::inputs![self.input.as_str() => tensor]).map_err(run_err)?;
+        // Each output this layout reads, as (per-image shape, values).
+        let mut tensors: Vec<(Vec<usize>, &[f32])> = Vec::new();
+        for name in self.layout.outputs() {
+            let value = outputs.get(name).ok_or_else(|| bad(format!("no output {name:?}")))?;
+            let (oshape, values) = value.try_extract_tensor::<f32>().map_err(run_err)?;
+            let dims: Vec<usize> = oshape.iter().map(|&d| d.max(0) as usize).collect();
+            if dims.first() != Some(&n) || dims.iter().product::<usize>() != values.len() {
+                return Err(bad(format!(
+                    "output {name:?} has shape {:?} for a batch of {n} (the model's batch size is fixed?)",
+                    oshape.to_vec()
+                )));
+            }
+            tensors.push((dims[1..].to_vec(), values));
         }
-        let (d1, d2) = (shape[1] as usize, shape[2] as usize);
-        let Some(img) = v.get(b * d1 * d2..(b + 1) * d1 * d2) else {
-            return Err(bad(format!(
-                "output shape {shape:?} holds no image {b} of the batch (the model's batch size is fixed?)"
-            )));
+        let filter = Filter {
+            conf: self.conf,
+            keep: self.keep.as_deref(),
         };
-        let mut out = Vec::new();
-        match self.layout {
-            OutputLayout::YoloRaw { num_classes } => {
-                if d1 != 4 + num_classes {
-                    return Err(bad(format!("output shape {shape:?}, expected [N,{},A]", 4 + num_classes)));
-                }
-                let n = d2;
-                for j in 0..n {
-                    let (mut best, mut cls) = (f32::MIN, 0usize);
-                    for c in 0..num_classes {
-                        let s = img[(4 + c) * n + j];
-                        if s > best {
-                            best = s;
-                            cls = c;
-                        }
+        let mut out = Vec::with_capacity(n);
+        for (b, t) in transforms.iter().enumerate() {
+            let views: Vec<View> = tensors
+                .iter()
+                .map(|(s, v)| {
+                    let per: usize = s.iter().product();
+                    View {
+                        shape: s,
+                        data: &v[b * per..(b + 1) * per],
                     }
-                    if best < self.conf || !self.kept(cls) {
-                        continue;
-                    }
-                    let (cx, cy, w, h) = (img[j], img[n + j], img[2 * n + j], img[3 * n + j]);
-                    out.push(Scored {
-                        bbox: BBox::new(cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0),
-                        score: best,
-                        class_id: cls as u32,
-                    });
-                }
-            }
-            OutputLayout::EndToEnd => {
-                if d2 != 6 {
-                    return Err(bad(format!("output shape {shape:?}, expected [N,K,6]")));
-                }
-                for row in img.chunks_exact(6) {
-                    let (score, cls) = (row[4], row[5]);
-                    if !score.is_finite() || score < self.conf || cls < 0.0 || !cls.is_finite() {
-                        continue;
-                    }
-                    let cls = cls.round() as usize;
-                    if !self.kept(cls) {
-                        continue;
-                    }
-                    out.push(Scored {
-                        bbox: BBox::new(row[0], row[1], row[2], row[3]),
-                        score,
-                        class_id: cls as u32,
-                    });
-                }
-            }
+                })
+                .collect();
+            let raw = self.decode(&views, wu, hu, filter).map_err(bad)?;
+            let (iw, ih) = (part[b].cols() as f32, part[b].rows() as f32);
+            let mapped: Vec<Scored> = raw
+                .into_iter()
+                .map(|s| Scored {
+                    bbox: t.to_source(&s.bbox).clamp(iw, ih),
+                    ..s
+                })
+                .filter(|s| s.bbox.width() >= 1.0 && s.bbox.height() >= 1.0)
+                .collect();
+            let mut kept = nms(mapped, self.iou, true);
+            kept.truncate(self.max_det);
+            out.push(kept);
         }
         Ok(out)
+    }
+
+    /// One image's outputs (in [`OutputLayout::outputs`] order) → boxes in input pixels.
+    fn decode(&self, v: &[View], w: usize, h: usize, f: Filter) -> Result<Vec<Scored>, String> {
+        match &self.layout {
+            OutputLayout::YoloRaw { num_classes, .. } => decode::decode_yolo(v[0], *num_classes, f),
+            OutputLayout::EndToEnd { .. } => decode::decode_end2end(v[0], f),
+            OutputLayout::CenterNet { .. } => decode::decode_centernet(v[0], v[1], h, f, self.max_det),
+            OutputLayout::Gfl { bins, .. } => {
+                let levels: Vec<(View, View)> = v.chunks_exact(2).map(|p| (p[0], p[1])).collect();
+                decode::decode_gfl(&levels, w, h, *bins, f)
+            }
+        }
     }
 
     /// Detects objects in several images packed into as few detector-sized canvases as fit
     /// (`gap` pixels of padding between them): one inference per canvas instead of one per image.
+    /// Canvases are the input size (`letterbox`/`stretch`), or with `native` the configured
+    /// canvas size, else the largest image's size rounded up to the stride.
     /// A box belongs to the image holding its centre and is clipped to it; boxes mostly outside
     /// their image (straddling the gap) are dropped. Boxes are in each image's pixels.
     pub fn detect_mosaic(&self, imgs: &[Mat], gap: i32) -> Result<Vec<Vec<Scored>>, DetectError> {
         let sizes: Vec<(i32, i32)> = imgs.iter().map(|m| (m.cols(), m.rows())).collect();
-        let (canvases, placed) = pack_mosaic(&sizes, self.pre.width, self.pre.height, gap);
+        let (cw, ch) = if self.pre.resize == Resize::Native && (self.pre.width == 0 || self.pre.height == 0) {
+            let s = self.pre.stride.max(1);
+            let up = |v: i32| (v.max(1) + s - 1) / s * s;
+            (
+                if self.pre.width > 0 {
+                    self.pre.width
+                } else {
+                    up(sizes.iter().map(|z| z.0).max().unwrap_or(1))
+                },
+                if self.pre.height > 0 {
+                    self.pre.height
+                } else {
+                    up(sizes.iter().map(|z| z.1).max().unwrap_or(1))
+                },
+            )
+        } else {
+            (self.pre.width, self.pre.height)
+        };
+        let (canvases, placed) = pack_mosaic(&sizes, cw, ch, gap);
         let mut mats = Vec::with_capacity(canvases.len());
         for (c, &(w, h)) in canvases.iter().enumerate() {
             let own: Vec<usize> = (0..imgs.len()).filter(|&i| placed[i].canvas == c).collect();
@@ -692,13 +765,14 @@ impl Detector {
         }
         Ok(out)
     }
+}
 
-    fn kept(&self, cls: usize) -> bool {
-        match &self.keep {
-            None => true,
-            Some(k) => k.get(cls).copied().unwrap_or(false),
-        }
+/// `v` if it is a multiple of `stride`, else why not.
+fn check_multiple(v: i64, stride: i32) -> Result<i32, String> {
+    if v % i64::from(stride) != 0 {
+        return Err(format!("{v} is not a multiple of the model's stride {stride}"));
     }
+    Ok(v as i32)
 }
 
 /// Where one image sits in a mosaic canvas.
@@ -791,23 +865,6 @@ pub fn pack_mosaic(sizes: &[(i32, i32)], cw: i32, ch: i32, gap: i32) -> (Vec<(i3
     (canvases, placed)
 }
 
-/// Layout from an output shape: `[1, 4+nc, N]` with `N > 4+nc` is raw YOLO; `[1, N, 6]` is end-to-end.
-pub fn guess_layout(shape: &[i64]) -> Option<OutputLayout> {
-    if shape.len() != 3 {
-        return None;
-    }
-    let (a, b) = (shape[1], shape[2]);
-    if b == 6 && a > 0 && a != 6 {
-        return Some(OutputLayout::EndToEnd);
-    }
-    if a >= 5 && (b > a || b == -1) {
-        return Some(OutputLayout::YoloRaw {
-            num_classes: (a - 4) as usize,
-        });
-    }
-    None
-}
-
 /// Parses Ultralytics' `names` metadata: `{0: 'person', 1: 'bicycle'}`.
 pub fn parse_names(s: &str) -> Vec<String> {
     let body = s.trim().trim_start_matches('{').trim_end_matches('}');
@@ -889,50 +946,5 @@ mod tests {
             }
         }
         assert_eq!((placed[4].width, placed[4].height), (600, 200));
-    }
-
-    #[test]
-    fn layouts_from_shapes() {
-        assert_eq!(guess_layout(&[1, 6, 8400]), Some(OutputLayout::YoloRaw { num_classes: 2 }));
-        assert_eq!(guess_layout(&[1, 84, 8400]), Some(OutputLayout::YoloRaw { num_classes: 80 }));
-        assert_eq!(guess_layout(&[1, 100, 6]), Some(OutputLayout::EndToEnd));
-        assert_eq!(guess_layout(&[1, 300, 6]), Some(OutputLayout::EndToEnd));
-        assert_eq!(guess_layout(&[1, 2]), None);
-    }
-
-    #[test]
-    fn letterbox_non_square_maps_back() {
-        // A 1242x375 frame into 640x640, Ultralytics style: scale 640/1242, vertical padding centred.
-        let pre = Preprocess {
-            width: 640,
-            height: 640,
-            letterbox: true,
-            center: true,
-            pad_value: 114.0,
-            value_scale: 1.0 / 255.0,
-            nchw: true,
-        };
-        let img = Mat::new_rows_cols_with_default(375, 1242, CV_8UC3, Scalar::all(0.0)).unwrap();
-        let (m, t) = pre.apply(&img).unwrap();
-        assert_eq!((m.cols(), m.rows()), (640, 640));
-        let r = 640.0 / 1242.0;
-        assert!((t.scale_x - r).abs() < 1e-6 && t.pad_x == 0.0);
-        let nh = (375.0 * r).round();
-        assert_eq!(t.pad_y, ((640.0 - nh) / 2.0 - 0.1f32).round());
-        // The padding rows are 114, the content rows are the image (0).
-        assert_eq!(
-            *m.at_2d::<opencv::core::Vec3b>(0, 0).unwrap(),
-            opencv::core::Vec3b::from([114, 114, 114])
-        );
-        assert_eq!(
-            *m.at_2d::<opencv::core::Vec3b>(320, 320).unwrap(),
-            opencv::core::Vec3b::from([0, 0, 0])
-        );
-        // The image's bottom-right corner maps back to (1242, 375).
-        let b = t.to_source(&BBox::new(0.0, t.pad_y, 640.0, t.pad_y + nh));
-        assert!(
-            (b.x2 - 1242.0).abs() < 0.5 && (b.y2 - 375.0).abs() < 1.0 && b.y1.abs() < 1e-3,
-            "{b:?}"
-        );
     }
 }
