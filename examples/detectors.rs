@@ -1,0 +1,312 @@
+//! Detector measurements behind docs/DETECTORS.md, on the labelled KITTI frames of
+//! `../shared/data/kitti/object` (or `--kitti DIR`):
+//!
+//! * `calls`: milliseconds per `detect()` call of each candidate (model × input size), all
+//!   candidates loaded at once and called in turn on every frame, so they share the same load;
+//!   true detections and false positives come from `farsight eval` (docs/DETECTORS.md has the
+//!   commands).
+//! * `heights`: each model's reliable object height. Every labelled car, van, truck, tram,
+//!   pedestrian and cyclist of KITTI's Hard difficulty (≥ 25 px tall, occlusion ≤ 2,
+//!   truncation ≤ 0.5) is cut out with half its height of context on every side, rescaled so
+//!   the object is h px tall (area interpolation when shrinking, bicubic when enlarging, at
+//!   most ×4 like the far path's SR), packed into 1248×384 canvases fed natively, and counted
+//!   found when a detection of its group has IoU ≥ 0.5 with the rescaled label.
+//!
+//! ```text
+//! cargo run --release --example detectors -- calls [--kitti DIR] [--rounds 2]
+//! cargo run --release --example detectors -- heights [--kitti DIR]
+//! ```
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use farsight::config::Config;
+use farsight::eval::kitti::{KittiDir, KittiLabel};
+use farsight::eval::matching::{detection_group, kitti_group, Group, Protocol, DIFFICULTIES};
+use farsight::frame::BBox;
+use farsight::image_io;
+use farsight::stages::detect::{Detector, DetectorConfig};
+use opencv::core::{Mat, Rect, Size};
+use opencv::imgproc;
+use opencv::prelude::*;
+
+/// A detector to measure: a name for the tables and its settings.
+struct Candidate {
+    name: &'static str,
+    cfg: DetectorConfig,
+}
+
+fn centernet(resize: &str, w: i32, h: i32) -> DetectorConfig {
+    DetectorConfig {
+        model: "centernet-heads.onnx".into(),
+        resize: resize.into(),
+        input_width: w,
+        input_height: h,
+        intra_threads: 1,
+        ..Default::default()
+    }
+}
+
+fn nanodet(resize: &str, w: i32, h: i32) -> DetectorConfig {
+    DetectorConfig {
+        model: "nanodet.onnx".into(),
+        preprocess: "custom".into(),
+        channel_order: "bgr".into(),
+        mean: vec![103.53, 116.28, 123.675],
+        std: vec![57.375, 57.12, 58.395],
+        ..centernet(resize, w, h)
+    }
+}
+
+/// Sizes from the frame geometry (1242×375): ×0.41 (the 512 letterbox's scale), ×2/3, native.
+fn candidates() -> Vec<Candidate> {
+    vec![
+        Candidate {
+            name: "CenterNet full model, letterbox 512x512",
+            cfg: DetectorConfig {
+                intra_threads: 1,
+                ..Default::default()
+            },
+        },
+        Candidate {
+            name: "CenterNet heads, letterbox 512x512",
+            cfg: centernet("letterbox", 512, 512),
+        },
+        Candidate {
+            name: "CenterNet heads, 512x160",
+            cfg: centernet("letterbox", 512, 160),
+        },
+        Candidate {
+            name: "CenterNet heads, 832x256",
+            cfg: centernet("letterbox", 832, 256),
+        },
+        Candidate {
+            name: "CenterNet heads, native (1248x384)",
+            cfg: centernet("native", 0, 0),
+        },
+        Candidate {
+            name: "NanoDet, letterbox 416x416",
+            cfg: nanodet("letterbox", 416, 416),
+        },
+        Candidate {
+            name: "NanoDet, 832x256",
+            cfg: nanodet("letterbox", 832, 256),
+        },
+        Candidate {
+            name: "NanoDet, native (1248x384)",
+            cfg: nanodet("native", 0, 0),
+        },
+    ]
+}
+
+fn load(cfg: &DetectorConfig, runtime: &farsight::inference::RuntimeConfig) -> Result<Detector> {
+    Detector::new("detect.far", cfg, runtime, "").with_context(|| cfg.model.clone())
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let flag = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
+    let kitti = flag("--kitti")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/kitti/object"));
+    let dir = KittiDir::new(&kitti);
+    let ids = dir.frame_ids().with_context(|| format!("--kitti {}", kitti.display()))?;
+    let runtime = Config::load_with_env(None, Vec::new())?.runtime;
+    match args.first().map(String::as_str) {
+        Some("calls") => {
+            let rounds: usize = flag("--rounds").map(|r| r.parse()).transpose()?.unwrap_or(2);
+            calls(&dir, &ids, &runtime, rounds)
+        }
+        Some("heights") => heights(&dir, &ids, &runtime),
+        _ => bail!("usage: detectors calls|heights [--kitti DIR] [--rounds N]"),
+    }
+}
+
+fn calls(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::RuntimeConfig, rounds: usize) -> Result<()> {
+    let cands = candidates();
+    let dets: Vec<Detector> = cands.iter().map(|c| load(&c.cfg, runtime)).collect::<Result<_>>()?;
+    let frames: Vec<Mat> = ids
+        .iter()
+        .map(|id| image_io::read_image("left", &dir.left_path(id), 4096).map_err(anyhow::Error::from))
+        .collect::<Result<_>>()?;
+    let mut ms = vec![Vec::new(); dets.len()];
+    for _ in 0..rounds {
+        for f in &frames {
+            // Each frame through every candidate in turn: they share whatever else the machine does.
+            for (d, m) in dets.iter().zip(ms.iter_mut()) {
+                let t = Instant::now();
+                d.detect(f)?;
+                m.push(t.elapsed().as_secs_f64() * 1000.0);
+            }
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let base = median(&mut ms[0].clone());
+    println!("| candidate | input for 1242x375 | ms per call (median) | mean | ÷ CenterNet 512 |");
+    println!("|---|---|---|---|---|");
+    for ((c, d), m) in cands.iter().zip(&dets).zip(ms.iter_mut()) {
+        let mean = m.iter().sum::<f64>() / m.len() as f64;
+        let med = median(m);
+        let (w, h) = d.input_size_for(1242, 375);
+        println!("| {} | {w}x{h} | {med:.1} | {mean:.1} | {:.2} |", c.name, med / base);
+    }
+    println!("\n{} frames x {rounds} rounds, 1 intra-op thread each.", frames.len());
+    Ok(())
+}
+
+/// Object heights (px) the harness rescales every object to.
+const LADDER: [f32; 12] = [8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 96.0, 128.0, 192.0, 256.0, 384.0];
+/// Largest magnification (the far path's SR goes up to ×4).
+const MAX_MAGNIFICATION: f32 = 4.0;
+
+struct Object {
+    crop: Mat,
+    /// The label in crop pixels.
+    bbox: BBox,
+    group: Group,
+}
+
+fn objects(dir: &KittiDir, ids: &[String]) -> Result<Vec<Object>> {
+    let hard = DIFFICULTIES[2];
+    let mut out = Vec::new();
+    for id in ids {
+        let img = image_io::read_image("left", &dir.left_path(id), 4096)?;
+        let (iw, ih) = (img.cols() as f32, img.rows() as f32);
+        let labels: Vec<KittiLabel> = dir.labels(id)?;
+        for l in &labels {
+            let Some(group) = kitti_group(&l.class, Protocol::Kitti) else {
+                continue;
+            };
+            let b = l.bbox;
+            if b.height() < hard.min_height_px || l.occluded > hard.max_occlusion || l.truncated > hard.max_truncation {
+                continue;
+            }
+            let m = 0.5 * b.height();
+            let (x0, y0) = ((b.x1 - m).max(0.0).floor() as i32, (b.y1 - m).max(0.0).floor() as i32);
+            let (x1, y1) = ((b.x2 + m).min(iw).ceil() as i32, (b.y2 + m).min(ih).ceil() as i32);
+            let r = Rect::new(x0, y0, x1 - x0, y1 - y0);
+            out.push(Object {
+                crop: Mat::roi(&img, r)?.try_clone()?,
+                bbox: BBox::new(b.x1 - x0 as f32, b.y1 - y0 as f32, b.x2 - x0 as f32, b.y2 - y0 as f32),
+                group,
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn heights(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::RuntimeConfig) -> Result<()> {
+    let objs = objects(dir, ids)?;
+    let models: Vec<(&str, DetectorConfig)> = vec![
+        ("CenterNet", centernet("native", 1248, 384)),
+        ("NanoDet", nanodet("native", 1248, 384)),
+    ];
+    let groups = [("vehicles", Some(Group::Vehicle)), ("people", Some(Group::Person)), ("all", None)];
+    println!(
+        "{} objects ({} vehicles, {} people) from {} frames\n",
+        objs.len(),
+        objs.iter().filter(|o| o.group == Group::Vehicle).count(),
+        objs.iter().filter(|o| o.group == Group::Person).count(),
+        ids.len()
+    );
+    for (name, cfg) in models {
+        let conf = cfg.conf_threshold;
+        let det = load(
+            &DetectorConfig {
+                max_detections: 1000,
+                ..cfg
+            },
+            runtime,
+        )?;
+        // found[rung][object] = Some(hit) where the object was measured at that height.
+        let mut found: Vec<Vec<Option<bool>>> = Vec::new();
+        for &h in &LADDER {
+            let mut crops = Vec::new();
+            let mut which = Vec::new();
+            for (i, o) in objs.iter().enumerate() {
+                let s = h / o.bbox.height();
+                if s > MAX_MAGNIFICATION {
+                    continue;
+                }
+                let size = Size::new(
+                    ((o.crop.cols() as f32 * s).round() as i32).max(1),
+                    ((o.crop.rows() as f32 * s).round() as i32).max(1),
+                );
+                let interp = if s < 1.0 { imgproc::INTER_AREA } else { imgproc::INTER_CUBIC };
+                let mut m = Mat::default();
+                imgproc::resize(&o.crop, &mut m, size, 0.0, 0.0, interp)?;
+                crops.push(m);
+                which.push(i);
+            }
+            let mut row = vec![None; objs.len()];
+            for (boxes, &i) in det.detect_mosaic(&crops, 16)?.iter().zip(&which) {
+                let o = &objs[i];
+                let s = h / o.bbox.height();
+                let want = BBox::new(o.bbox.x1 * s, o.bbox.y1 * s, o.bbox.x2 * s, o.bbox.y2 * s);
+                let hit = boxes
+                    .iter()
+                    .any(|b| detection_group(&det.class_name(b.class_id)) == Some(o.group) && b.bbox.iou(&want) >= 0.5);
+                row[i] = Some(hit);
+            }
+            found.push(row);
+        }
+        println!("### {name} (native, score >= {conf})\n");
+        print!("| group |");
+        for h in LADDER {
+            print!(" {h} |");
+        }
+        println!("\n|---|{}", "---|".repeat(LADDER.len()));
+        for (gname, g) in groups {
+            print!("| {gname} |");
+            let mut recalls = Vec::new();
+            for row in &found {
+                let (n, k) = row
+                    .iter()
+                    .zip(&objs)
+                    .filter(|(r, o)| r.is_some() && g.is_none_or(|g| o.group == g))
+                    .fold((0, 0), |(n, k), (r, _)| (n + 1, k + r.unwrap_or(false) as usize));
+                let rec = if n > 0 { k as f64 / n as f64 } else { f64::NAN };
+                recalls.push((rec, n));
+                print!(" {rec:.2} ({n}) |");
+            }
+            println!();
+            let band = |level: f64| reliable_band(&recalls, level);
+            let show = |b: Option<(f32, f32)>| b.map_or("none".to_string(), |(lo, hi)| format!("{lo}–{hi} px"));
+            eprintln!(
+                "{name} {gname}: recall >= 0.8 over {}, >= 0.5 over {}",
+                show(band(0.8)),
+                show(band(0.5))
+            );
+        }
+        println!();
+    }
+    println!("Cells: recall (objects measured at that height; magnification capped at x{MAX_MAGNIFICATION}).");
+    Ok(())
+}
+
+/// The longest run of ladder rungs over which recall stays ≥ `level` (rungs with fewer than 10
+/// objects are skipped): its first and last height.
+fn reliable_band(recalls: &[(f64, usize)], level: f64) -> Option<(f32, f32)> {
+    let mut best: Option<(usize, usize)> = None;
+    let mut run: Option<(usize, usize)> = None;
+    for (i, &(r, n)) in recalls.iter().enumerate() {
+        if n < 10 {
+            continue;
+        }
+        if r >= level {
+            run = Some(run.map_or((i, i), |(a, _)| (a, i)));
+            if let Some((a, b)) = run {
+                if best.is_none_or(|(x, y)| b - a > y - x) {
+                    best = Some((a, b));
+                }
+            }
+        } else {
+            run = None;
+        }
+    }
+    best.map(|(a, b)| (LADDER[a], LADDER[b]))
+}
