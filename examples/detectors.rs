@@ -213,6 +213,7 @@ fn heights(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::Runtim
         objs.iter().filter(|o| o.group == Group::Person).count(),
         ids.len()
     );
+    let mut bands = Vec::new();
     for (name, cfg) in models {
         let conf = cfg.conf_threshold;
         let det = load(
@@ -262,7 +263,7 @@ fn heights(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::Runtim
         println!("\n|---|{}", "---|".repeat(LADDER.len()));
         for (gname, g) in groups {
             print!("| {gname} |");
-            let mut recalls = Vec::new();
+            let mut cells = Vec::new();
             for row in &found {
                 let (n, k) = row
                     .iter()
@@ -270,39 +271,44 @@ fn heights(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::Runtim
                     .filter(|(r, o)| r.is_some() && g.is_none_or(|g| o.group == g))
                     .fold((0, 0), |(n, k), (r, _)| (n + 1, k + r.unwrap_or(false) as usize));
                 let rec = if n > 0 { k as f64 / n as f64 } else { f64::NAN };
-                recalls.push((rec, n));
+                cells.push((k, n));
                 print!(" {rec:.2} ({n}) |");
             }
             println!();
-            let band = |level: f64| reliable_band(&recalls, level);
             let show = |b: Option<(f32, f32)>| b.map_or("none".to_string(), |(lo, hi)| format!("{lo}–{hi} px"));
-            eprintln!(
-                "{name} {gname}: recall >= 0.8 over {}, >= 0.5 over {}",
-                show(band(0.8)),
-                show(band(0.5))
-            );
+            bands.push(format!(
+                "| {name} | {gname} | {} | {} | {} |",
+                show(reliable_band(&cells, 0.8, 0)),
+                show(reliable_band(&cells, 0.8, 1)),
+                show(reliable_band(&cells, 0.5, 0)),
+            ));
         }
         println!();
     }
-    println!("Cells: recall (objects measured at that height; magnification capped at x{MAX_MAGNIFICATION}).");
+    println!("Cells: recall (objects measured at that height; magnification capped at x{MAX_MAGNIFICATION}).\n");
+    println!("| model | group | recall >= 0.8 | >= 0.8 but for one object | recall >= 0.5 |");
+    println!("|---|---|---|---|---|");
+    for b in bands {
+        println!("{b}");
+    }
+    println!("\nBands: the longest run of heights (rungs of >= 10 objects) meeting the level.");
     Ok(())
 }
 
-/// The longest run of ladder rungs over which recall stays ≥ `level` (rungs with fewer than 10
-/// objects are skipped): its first and last height.
-fn reliable_band(recalls: &[(f64, usize)], level: f64) -> Option<(f32, f32)> {
+/// The longest run of ladder rungs over which recall stays ≥ `level`, allowing `slack` objects
+/// short of it (rungs with fewer than 10 objects are skipped): its first and last height.
+fn reliable_band(cells: &[(usize, usize)], level: f64, slack: usize) -> Option<(f32, f32)> {
     let mut best: Option<(usize, usize)> = None;
     let mut run: Option<(usize, usize)> = None;
-    for (i, &(r, n)) in recalls.iter().enumerate() {
+    for (i, &(k, n)) in cells.iter().enumerate() {
         if n < 10 {
             continue;
         }
-        if r >= level {
-            run = Some(run.map_or((i, i), |(a, _)| (a, i)));
-            if let Some((a, b)) = run {
-                if best.is_none_or(|(x, y)| b - a > y - x) {
-                    best = Some((a, b));
-                }
+        if (k + slack) as f64 >= level * n as f64 {
+            let (a, _) = run.unwrap_or((i, i));
+            run = Some((a, i));
+            if best.is_none_or(|(x, y)| i - a > y - x) {
+                best = Some((a, i));
             }
         } else {
             run = None;

@@ -229,9 +229,11 @@ impl Default for DetectorConfig {
     }
 }
 
-/// CenterNet-MobileNetV3's measured reliable and largest object heights (docs/DETECTORS.md).
-const DEFAULT_RELIABLE_HEIGHT_PX: f32 = 0.0;
-const DEFAULT_MAX_HEIGHT_PX: f32 = 0.0;
+/// CenterNet-MobileNetV3's measured reliable and largest object heights, fed natively: recall
+/// ≥ 0.8 (but for one object) over 48–128 px on 41 real KITTI objects (`cargo run --release
+/// --example detectors -- heights`; docs/DETECTORS.md). NanoDet: 32–128 px.
+const DEFAULT_RELIABLE_HEIGHT_PX: f32 = 48.0;
+const DEFAULT_MAX_HEIGHT_PX: f32 = 128.0;
 
 /// The `[detect]` section: both branches' detectors.
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
