@@ -204,6 +204,13 @@ fn heights(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::Runtim
     let models: Vec<(&str, DetectorConfig)> = vec![
         ("CenterNet", centernet("native", 1248, 384)),
         ("NanoDet", nanodet("native", 1248, 384)),
+        (
+            "NanoDet",
+            DetectorConfig {
+                conf_threshold: 0.4,
+                ..nanodet("native", 1248, 384)
+            },
+        ),
     ];
     let groups = [("vehicles", Some(Group::Vehicle)), ("people", Some(Group::Person)), ("all", None)];
     println!(
@@ -277,7 +284,7 @@ fn heights(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::Runtim
             println!();
             let show = |b: Option<(f32, f32)>| b.map_or("none".to_string(), |(lo, hi)| format!("{lo}–{hi} px"));
             bands.push(format!(
-                "| {name} | {gname} | {} | {} | {} |",
+                "| {name} (score >= {conf}) | {gname} | {} | {} | {} |",
                 show(reliable_band(&cells, 0.8, 0)),
                 show(reliable_band(&cells, 0.8, 1)),
                 show(reliable_band(&cells, 0.5, 0)),
