@@ -254,6 +254,24 @@ install_stamped() {
   printf '%s %s' "$(sha "$CACHE/$2")" "$3" >"$CACHE/stamps/$(basename "$2")"
 }
 
+# tf2onnx_tfjs WHAT DIR JSON OUT: convert the TF.js graph DIR/JSON with tf2onnx (opset 13).
+tf2onnx_tfjs() {
+  local log=$LOGS/$1-tf2onnx.log
+  log "converting $1 with tf2onnx (opset 13; log: $log)"
+  (cd "$2" && TF_CPP_MIN_LOG_LEVEL=2 "$VENV_TF/bin/python" -m tf2onnx.convert \
+      --tfjs "$3" --opset 13 --output "$4") >"$log" 2>&1 \
+    || { tail -n 30 "$log" >&2; die "tf2onnx failed on $1"; }
+}
+# check_reference WHAT SCRIPT MODEL: run the reference script's functional check on MODEL, against
+# tests/fixtures/WHAT_reference.json where the repository has it.
+check_reference() {
+  local expect=() fixture=$HERE/../tests/fixtures/$1_reference.json
+  [ -f "$fixture" ] && expect=(--expect "$fixture")
+  tools_python
+  "$VENV_TOOLS/bin/python" "$CONVERT/$2" --model "$3" --assets "$CACHE/assets" --check "${expect[@]}" >/dev/null \
+    || die "converted $1 failed its functional check"
+}
+
 # ---- CenterNet: fix the TF.js graph JSON, convert with tf2onnx -----------------------------
 # tf2onnx 1.16.1 is NOT byte-deterministic: repeated conversions of the same input (same
 # venv, even with PYTHONHASHSEED fixed) give different files (node order and generated node
@@ -286,17 +304,8 @@ install_centernet() {
   TF_CPP_MIN_LOG_LEVEL=2 "$VENV_TF/bin/python" "$CONVERT/centernet_tfjs_fix.py" \
     "$CACHE/$s/centernet.json" "$w/centernet.json" >"$LOGS/centernet-fix.log" 2>&1 \
     || { tail -n 30 "$LOGS/centernet-fix.log" >&2; die "centernet_tfjs_fix.py failed"; }
-  log "converting CenterNet with tf2onnx (opset 13; log: $LOGS/centernet-tf2onnx.log)"
-  (cd "$w" && TF_CPP_MIN_LOG_LEVEL=2 "$VENV_TF/bin/python" -m tf2onnx.convert \
-      --tfjs centernet.json --opset 13 --output "$w/centernet.onnx") >"$LOGS/centernet-tf2onnx.log" 2>&1 \
-    || { tail -n 30 "$LOGS/centernet-tf2onnx.log" >&2; die "tf2onnx failed"; }
-  tools_python
-  local expect=()
-  [ -f "$HERE/../tests/fixtures/centernet_reference.json" ] \
-    && expect=(--expect "$HERE/../tests/fixtures/centernet_reference.json")
-  "$VENV_TOOLS/bin/python" "$CONVERT/centernet_reference.py" --model "$w/centernet.onnx" \
-    --assets "$CACHE/assets" --check "${expect[@]}" >/dev/null \
-    || die "converted CenterNet failed its functional check"
+  tf2onnx_tfjs centernet "$w" centernet.json "$w/centernet.onnx"
+  check_reference centernet centernet_reference.py "$w/centernet.onnx"
   install_stamped "$w/centernet.onnx" "$name" "$recipe"
   log "ok  $CACHE/$name (functionally checked; tf2onnx output is not byte-deterministic)"
 }
@@ -325,7 +334,7 @@ nanodet_recipe() {
   local key
   pin_of src/human-models-3.0.4/nanodet.json; key=$PIN
   pin_of src/human-models-3.0.4/nanodet.bin; key="$key $PIN $(sha "$TF_LOCK") $(sha "$TOOLS_LOCK")"
-  key="$key $(sha "$CONVERT/nanodet_fix.py") $(sha "$CONVERT/nanodet_reference.py")"
+  key="$key $(sha "$CONVERT/nanodet_fix.py")"
   printf '%s' "$key" | sha256sum | cut -d' ' -f1
 }
 
@@ -339,19 +348,11 @@ install_nanodet() {
   local w=$TMP/nanodet
   mkdir -p "$w"
   cp "$CACHE/$s/nanodet.json" "$CACHE/$s/nanodet.bin" "$w/"
-  log "converting NanoDet with tf2onnx (opset 13; log: $LOGS/nanodet-tf2onnx.log)"
-  (cd "$w" && TF_CPP_MIN_LOG_LEVEL=2 "$VENV_TF/bin/python" -m tf2onnx.convert \
-      --tfjs nanodet.json --opset 13 --output "$w/converted.onnx") >"$LOGS/nanodet-tf2onnx.log" 2>&1 \
-    || { tail -n 30 "$LOGS/nanodet-tf2onnx.log" >&2; die "tf2onnx failed on NanoDet"; }
+  tf2onnx_tfjs nanodet "$w" nanodet.json "$w/converted.onnx"
   tools_python
   "$VENV_TOOLS/bin/python" "$CONVERT/nanodet_fix.py" "$w/converted.onnx" "$w/nanodet.onnx" \
     || die "making NanoDet's input size symbolic failed"
-  local expect=()
-  [ -f "$HERE/../tests/fixtures/nanodet_reference.json" ] \
-    && expect=(--expect "$HERE/../tests/fixtures/nanodet_reference.json")
-  "$VENV_TOOLS/bin/python" "$CONVERT/nanodet_reference.py" --model "$w/nanodet.onnx" \
-    --assets "$CACHE/assets" --check "${expect[@]}" >/dev/null \
-    || die "converted NanoDet failed its functional check"
+  check_reference nanodet nanodet_reference.py "$w/nanodet.onnx"
   install_stamped "$w/nanodet.onnx" "$name" "$recipe"
   log "ok  $CACHE/$name (functionally checked; tf2onnx output is not byte-deterministic)"
 }

@@ -50,12 +50,11 @@ fn centernet(resize: &str, w: i32, h: i32) -> DetectorConfig {
 
 fn nanodet(resize: &str, w: i32, h: i32) -> DetectorConfig {
     DetectorConfig {
-        model: "nanodet.onnx".into(),
-        preprocess: "custom".into(),
-        channel_order: "bgr".into(),
-        mean: vec![103.53, 116.28, 123.675],
-        std: vec![57.375, 57.12, 58.395],
-        ..centernet(resize, w, h)
+        resize: resize.into(),
+        input_width: w,
+        input_height: h,
+        intra_threads: 1,
+        ..DetectorConfig::nanodet()
     }
 }
 

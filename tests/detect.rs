@@ -155,19 +155,14 @@ fn config_error(cfg: &DetectorConfig) -> String {
         .to_string()
 }
 
-/// The NanoDet settings of the original repository: BGR, mean/std per channel, NCHW.
+/// The bundled NanoDet preset, every class.
 fn nanodet(resize: &str, width: i32, height: i32) -> DetectorConfig {
     DetectorConfig {
-        model: "nanodet.onnx".into(),
-        preprocess: "custom".into(),
-        channel_order: "bgr".into(),
-        mean: vec![103.53, 116.28, 123.675],
-        std: vec![57.375, 57.12, 58.395],
         resize: resize.into(),
         input_width: width,
         input_height: height,
         classes: Vec::new(),
-        ..Default::default()
+        ..DetectorConfig::nanodet()
     }
 }
 

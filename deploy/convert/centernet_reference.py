@@ -25,7 +25,7 @@ import numpy as np
 import onnxruntime as ort
 
 sys.dont_write_bytecode = True  # keep deploy/convert free of __pycache__
-from refcommon import cache_dir, det, dumps, load_rgb, resize_bilinear
+from refcommon import cache_dir, check_bus, det, dumps, load_rgb, resize_bilinear
 
 IMAGES = ["bus.jpg", "zidane.jpg"]
 SIZE = 512
@@ -101,12 +101,7 @@ def main():
         check_contract(sess)
     res = {name: detect(sess, load_rgb(os.path.join(a.assets, name))) for name in IMAGES}
     if a.check:
-        bus = res["bus.jpg"]
-        persons = [d for d in bus if d["class_id"] == 0 and d["score"] >= 0.5]
-        buses = [d for d in bus if d["class_id"] == 5 and d["score"] >= 0.4]
-        print(f"check: bus.jpg {len(persons)} persons >= 0.5, {len(buses)} buses >= 0.4", file=sys.stderr)
-        if len(persons) < 3 or not buses:
-            raise SystemExit("check: converted CenterNet does not find the people and the bus in bus.jpg")
+        check_bus(res["bus.jpg"], "CenterNet")
         if a.expect:
             problems = compare(res, json.load(open(a.expect)))
             for p in problems:

@@ -31,7 +31,7 @@ import onnxruntime as ort
 
 sys.dont_write_bytecode = True  # keep deploy/convert free of __pycache__
 from centernet_reference import compare
-from refcommon import batched_nms, cache_dir, det, load_rgb, resize_bilinear
+from refcommon import batched_nms, cache_dir, check_bus, det, load_rgb, resize_bilinear
 
 MEAN_BGR = np.array([103.53, 116.28, 123.675], np.float32)
 STD_BGR = np.array([57.375, 57.12, 58.395], np.float32)
@@ -128,12 +128,7 @@ def main():
             continue
         res[case_name(image, how)] = detect(sess, load_rgb(path), how)
     if a.check:
-        bus = res["bus.jpg@416x416"]
-        persons = [d for d in bus if d["class_id"] == 0 and d["score"] >= 0.5]
-        buses = [d for d in bus if d["class_id"] == 5 and d["score"] >= 0.5]
-        print(f"check: bus.jpg {len(persons)} persons >= 0.5, {len(buses)} buses >= 0.5", file=sys.stderr)
-        if len(persons) < 2 or not buses:
-            raise SystemExit("check: converted NanoDet does not find the people and the bus in bus.jpg")
+        check_bus(res["bus.jpg@416x416"], "NanoDet", persons=2, bus_score=0.5)
         if a.expect:
             want = json.load(open(a.expect))["images"]
             problems = compare(res, {k: v for k, v in want.items() if k in res})

@@ -100,3 +100,14 @@ def dumps(result):
         body = ",\n".join("    " + json.dumps(d) for d in dets)
         parts.append(f"  {json.dumps(name)}: [\n{body}\n  ]" if dets else f"  {json.dumps(name)}: []")
     return "{\n" + ",\n".join(parts) + "\n}"
+
+
+def check_bus(dets, model, persons=3, person_score=0.5, bus_score=0.4):
+    """Exit unless `dets` (bus.jpg) hold `persons` persons >= person_score and a bus >= bus_score."""
+    import sys
+
+    p = [d for d in dets if d["class_id"] == 0 and d["score"] >= person_score]
+    b = [d for d in dets if d["class_id"] == 5 and d["score"] >= bus_score]
+    print(f"check: bus.jpg {len(p)} persons >= {person_score}, {len(b)} buses >= {bus_score}", file=sys.stderr)
+    if len(p) < persons or not b:
+        raise SystemExit(f"check: converted {model} does not find the people and the bus in bus.jpg")

@@ -229,6 +229,24 @@ impl Default for DetectorConfig {
     }
 }
 
+impl DetectorConfig {
+    /// The bundled NanoDet (`nanodet.onnx`) with the original repository's pre-processing (BGR,
+    /// per-channel mean/std, NCHW) and its measured reliable heights; letterbox at the model's
+    /// input size is not defined (its size is symbolic), so set `resize`/`input_width`/`input_height`.
+    pub fn nanodet() -> Self {
+        Self {
+            model: "nanodet.onnx".into(),
+            preprocess: "custom".into(),
+            channel_order: "bgr".into(),
+            mean: vec![103.53, 116.28, 123.675],
+            std: vec![57.375, 57.12, 58.395],
+            reliable_height_px: 32.0,
+            max_height_px: 128.0,
+            ..Self::default()
+        }
+    }
+}
+
 /// CenterNet-MobileNetV3's measured reliable and largest object heights, fed natively: recall
 /// ≥ 0.8 (but for one object) over 48–128 px on 41 real KITTI objects (`cargo run --release
 /// --example detectors -- heights`; docs/DETECTORS.md). NanoDet: 32–128 px.
