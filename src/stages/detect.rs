@@ -665,8 +665,9 @@ impl Detector {
             let dims: Vec<usize> = oshape.iter().map(|&d| d.max(0) as usize).collect();
             if dims.first() != Some(&n) || dims.iter().product::<usize>() != values.len() {
                 return Err(bad(format!(
-                    "output {name:?} has shape {:?} for a batch of {n} (the model's batch size is fixed?)",
-                    oshape.to_vec()
+                    "output {name:?} of shape {:?} holds no image {} of a batch of {n} (the model's batch size is fixed?)",
+                    oshape.to_vec(),
+                    n - 1
                 )));
             }
             tensors.push((dims[1..].to_vec(), values));
