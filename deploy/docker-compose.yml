@@ -19,6 +19,8 @@ services:
       # Any configuration key: FARSIGHT__<SECTION>__<KEY> (docs/CONFIG.md).
       FARSIGHT__LOG__FORMAT: json
       FARSIGHT__SERVER__WORKERS: "2"
+      # The `vehicle` label on every metric (docs/FLEET.md): this vehicle's name.
+      FARSIGHT__SERVER__VEHICLE: dev
     ports:
       - "127.0.0.1:50051:50051"      # gRPC
       - "127.0.0.1:8080:8080"        # HTTP: /healthz, /readyz, /metrics, POST /v1/detect
@@ -41,7 +43,7 @@ services:
       - --storage.tsdb.path=/prometheus
       - --storage.tsdb.retention.time=15d
     volumes:
-      - ./prometheus:/etc/prometheus:ro    # prometheus.yml (scrapes farsight:8080) + alerts.yml
+      - ./prometheus:/etc/prometheus:ro    # prometheus.yml (scrapes farsight:8080) + alerts.yml + fleet.yml
       - prometheus-data:/prometheus
     ports:
       - "127.0.0.1:9090:9090"

@@ -14,12 +14,17 @@ global:
 # Alerting and recording rules (relative paths resolve against this file's folder).
 rule_files:
   - alerts.yml
+  # The fleet view's recording rules (docs/FLEET.md); remote-write.example.yml sends them on.
+  - fleet.yml
 
 scrape_configs:
   - job_name: farsight
     # The sidecar's HTTP listener (server.http_addr) serves the Prometheus text at /metrics.
     metrics_path: /metrics
     scheme: http
+    # A sidecar with server.vehicle set labels its metrics itself; that label wins over the
+    # target's `vehicle` below, which then only names sidecars that set none.
+    honor_labels: true
     # scrape_timeout defaults to the scrape interval here (the global default, 10 s, is longer).
     static_configs:
       # The compose service name; on a vehicle, the sidecar's HTTP address (default 127.0.0.1:8080).
