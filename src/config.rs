@@ -138,6 +138,7 @@ impl Config {
         }
         self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.learner.validate().map_err(ConfigError::Invalid)?;
+        self.server.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
 }
@@ -256,6 +257,16 @@ mod tests {
         assert_eq!(cfg.models.dir, "123");
         let bad = Config::load_with_env(None, vec![("FARSIGHT__STEREO__NO_SUCH".to_string(), "1".to_string())]);
         assert!(bad.unwrap_err().to_string().contains("no_such"));
+    }
+
+    #[test]
+    fn vehicle_comes_from_the_environment_and_is_checked() {
+        let env = |v: &str| vec![("FARSIGHT__SERVER__VEHICLE".to_string(), v.to_string())];
+        assert_eq!(Config::load_with_env(None, env("car-7")).unwrap().server.vehicle, "car-7");
+        let e = Config::load_with_env(None, env("car 7")).unwrap_err().to_string();
+        assert!(e.contains("server.vehicle: ' ' is not allowed"), "{e}");
+        let e = Config::load_with_env(None, env(&"x".repeat(65))).unwrap_err().to_string();
+        assert!(e.contains("server.vehicle: 65 bytes"), "{e}");
     }
 
     #[test]

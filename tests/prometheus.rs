@@ -51,6 +51,21 @@ fn promtool_accepts_config_rules_and_rule_tests() {
     assert!(out.contains("SUCCESS"), "{out}");
     let out = run_ok(Command::new(&promtool).args(["test", "rules"]).arg(dir.join("alerts.test.yml")));
     assert!(out.contains("SUCCESS"), "{out}");
+    // The fleet view (docs/FLEET.md): its recording rules, their unit tests, the remote-write
+    // example (with the rule files it loads).
+    let out = run_ok(Command::new(&promtool).args(["check", "rules"]).arg(dir.join("fleet.yml")));
+    assert!(out.contains("SUCCESS"), "{out}");
+    let out = run_ok(Command::new(&promtool).args(["test", "rules"]).arg(dir.join("fleet.test.yml")));
+    assert!(out.contains("SUCCESS"), "{out}");
+    let out = run_ok(
+        Command::new(&promtool)
+            .args(["check", "config"])
+            .arg(dir.join("remote-write.example.yml")),
+    );
+    assert!(
+        out.contains("is valid prometheus config file syntax") && out.contains("fleet.yml"),
+        "{out}"
+    );
 }
 
 /// A temporary folder removed on drop.
@@ -142,7 +157,9 @@ impl Prometheus {
                 test_config(&std::fs::read_to_string(shipped.join("prometheus.yml")).unwrap(), target),
             )
             .unwrap();
-            std::fs::copy(shipped.join("alerts.yml"), dir.0.join("alerts.yml")).unwrap();
+            for rules in ["alerts.yml", "fleet.yml"] {
+                std::fs::copy(shipped.join(rules), dir.0.join(rules)).unwrap();
+            }
             let port = free_port();
             let addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
             let log = dir.0.join("prometheus.log");
@@ -237,12 +254,12 @@ fn http_get(addr: SocketAddr, path: &str) -> Option<(u16, String)> {
     Some((code, body))
 }
 
-/// Every PromQL expression of the provisioned Grafana dashboard, with Grafana's variables
-/// replaced the way Grafana would for "All" and a short range.
-fn dashboard_queries() -> Vec<(String, String)> {
-    let path = repo().join("deploy/grafana/dashboards/farsight-sr.json");
+/// Every PromQL expression of a provisioned Grafana dashboard (`uid`.json), with Grafana's
+/// variables replaced the way Grafana would for "All" and a short range.
+fn dashboard_queries(uid: &str) -> Vec<(String, String)> {
+    let path = repo().join(format!("deploy/grafana/dashboards/{uid}.json"));
     let d: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).expect("dashboard JSON");
-    assert_eq!(d["uid"], "farsight-sr");
+    assert_eq!(d["uid"], uid);
     let mut out = Vec::new();
     fn walk(panels: &serde_json::Value, out: &mut Vec<(String, String)>) {
         for p in panels.as_array().into_iter().flatten() {
@@ -262,6 +279,7 @@ fn dashboard_queries() -> Vec<(String, String)> {
                 .replace("$__range", "5m")
                 .replace("$job", ".*")
                 .replace("$instance", ".*")
+                .replace("$vehicle", ".*")
                 .replace("$camera", ".*");
             assert!(!e.contains('$'), "{title}: unreplaced variable in {e}");
             (title, e)
@@ -276,10 +294,15 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
     };
     let t0 = Instant::now();
     let kitti = data.join("kitti/object");
-    let queries = dashboard_queries();
+    let queries = dashboard_queries("farsight-sr");
     assert!(queries.len() >= 10, "dashboard has {} queries", queries.len());
+    let fleet_queries = dashboard_queries("farsight-fleet");
+    assert!(fleet_queries.len() >= 8, "fleet dashboard has {} queries", fleet_queries.len());
 
-    let server = common::TestServer::start(common::config());
+    // The sidecar names its vehicle (server.vehicle); that label wins over the scrape target's.
+    let mut cfg = common::config();
+    cfg.server.vehicle = "test-car".into();
+    let server = common::TestServer::start(cfg);
     eprintln!("farsight ready after {:.1} s (http {})", t0.elapsed().as_secs_f64(), server.http);
     let prom = Prometheus::start(server.http);
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -390,6 +413,26 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
         }
     }
 
+    // The fleet view: the recording rules of fleet.yml under the sidecar's vehicle label, and
+    // every query of the fleet dashboard (the learner panels need mode adaptive).
+    let fleet_ratio = prom.poll(
+        r#"vehicle_camera:farsight_sr_activation:ratio_rate5m{camera="prom-cam"}"#,
+        deadline,
+        |r| {
+            let v = r.first().map(sample_value)?;
+            (v.is_finite() && r.len() == 1).then(|| (v, r[0]["metric"]["vehicle"].clone()))
+        },
+    );
+    eprintln!("prometheus: fleet SR activation {fleet_ratio:?}");
+    assert_eq!(fleet_ratio.1, "test-car");
+    assert!(fleet_ratio.0 > 0.0 && fleet_ratio.0 <= 1.0, "{fleet_ratio:?}");
+    for (title, q) in &fleet_queries {
+        let r = prom.poll(q, deadline, |r| {
+            (title.contains("Learner") || r.iter().any(|x| sample_value(x).is_finite())).then_some(r.len())
+        });
+        eprintln!("fleet panel {title:?}: {r} series");
+    }
+
     // The alert and recording rules loaded and evaluate without errors.
     let (code, body) = http_get(prom.addr, "/api/v1/rules").expect("rules API");
     assert_eq!(code, 200, "{body}");
@@ -406,6 +449,8 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
         "FarsightFrameLatencyOverBudget",
         "FarsightErrorRateHigh",
         "farsight:frame_duration_seconds:p95_5m",
+        "vehicle_camera:farsight_sr_activation:ratio_rate5m",
+        "fleet_phase:farsight_learner_cameras:count",
     ] {
         assert!(names.contains(&want), "{want} not loaded: {names:?}");
     }

@@ -31,7 +31,7 @@ pub enum ReportError {
 
 /// One frame's answer, from the pipeline or from a `DetectResponse`. A sharded run keeps its
 /// records in `shard.json` (without depth maps) and `report merge` builds the report again from
-/// them ([`crate::eval::merge`]): every field here travels through a sharded run.
+/// them (`eval/merge.rs`): every field here travels through a sharded run.
 #[derive(Debug, Serialize, Deserialize)]
 pub struct FrameRecord {
     pub frame_id: String,

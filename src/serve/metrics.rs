@@ -48,7 +48,14 @@ const LATENCY_BUCKETS: [f64; 14] = [0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 
 impl Metrics {
     /// `window`: frames in the SR activation ratio; `max_cameras`: distinct camera labels kept.
     pub fn new(window: usize, max_cameras: usize) -> Result<Self, prometheus::Error> {
-        let registry = Registry::new();
+        Self::for_vehicle(window, max_cameras, "")
+    }
+
+    /// As [`Metrics::new`], every metric labelled `vehicle="<vehicle>"` unless it is empty
+    /// (`server.vehicle`; docs/FLEET.md).
+    pub fn for_vehicle(window: usize, max_cameras: usize, vehicle: &str) -> Result<Self, prometheus::Error> {
+        let labels = (!vehicle.is_empty()).then(|| HashMap::from([("vehicle".to_string(), vehicle.to_string())]));
+        let registry = Registry::new_custom(None, labels)?;
         let frames_total = IntCounterVec::new(
             Opts::new("farsight_frames_total", "Frames processed, by mode and camera"),
             &["mode", "camera"],
@@ -228,5 +235,21 @@ mod tests {
         assert_eq!(m.camera_label("a"), "a");
         m.observe_request("Detect", "OK");
         assert!(m.render().contains("farsight_requests_total{code=\"OK\",rpc=\"Detect\"} 1"));
+    }
+
+    #[test]
+    fn vehicle_labels_every_metric() {
+        let m = Metrics::for_vehicle(10, 2, "car-7").unwrap();
+        m.observe_request("Detect", "OK");
+        m.learner_write_errors_total.inc();
+        let text = m.render();
+        assert!(
+            text.contains("farsight_requests_total{code=\"OK\",rpc=\"Detect\",vehicle=\"car-7\"} 1"),
+            "{text}"
+        );
+        assert!(text.contains("farsight_learner_write_errors_total{vehicle=\"car-7\"} 1"), "{text}");
+        for l in text.lines().filter(|l| !l.starts_with('#')) {
+            assert!(l.contains("vehicle=\"car-7\""), "{l}");
+        }
     }
 }

@@ -110,7 +110,11 @@ pub async fn run(
     if let Some(t) = &tls {
         tracing::info!(mutual = t.mutual(), "TLS on for gRPC and HTTP");
     }
-    let metrics = Arc::new(Metrics::new(cfg.server.activation_window, cfg.server.max_cameras)?);
+    let metrics = Arc::new(Metrics::for_vehicle(
+        cfg.server.activation_window,
+        cfg.server.max_cameras,
+        &cfg.server.vehicle,
+    )?);
     let db = learner_db_path(&cfg);
     let store = Store::open(&db, opts.reset_learner)
         .await

@@ -39,6 +39,9 @@ pub struct ServerConfig {
     pub activation_window: usize,
     /// Distinct camera label values in metrics before the rest are reported as `other`.
     pub max_cameras: usize,
+    /// This sidecar's vehicle: the `vehicle` label on every metric ("" = no label; the fleet
+    /// view, docs/FLEET.md). One value per process, so it adds no series.
+    pub vehicle: String,
 }
 
 impl Default for ServerConfig {
@@ -53,7 +56,25 @@ impl Default for ServerConfig {
             max_camera_id_len: 128,
             activation_window: 100,
             max_cameras: 64,
+            vehicle: String::new(),
         }
+    }
+}
+
+/// Longest `server.vehicle`, bytes.
+pub const MAX_VEHICLE_LEN: usize = 64;
+
+impl ServerConfig {
+    /// `server.vehicle`: at most [`MAX_VEHICLE_LEN`] bytes of `A-Z a-z 0-9 . _ -`.
+    pub fn validate(&self) -> Result<(), String> {
+        let v = &self.vehicle;
+        if v.len() > MAX_VEHICLE_LEN {
+            return Err(format!("server.vehicle: {} bytes, at most {MAX_VEHICLE_LEN}", v.len()));
+        }
+        if let Some(c) = v.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))) {
+            return Err(format!("server.vehicle: {c:?} is not allowed (only A-Z, a-z, 0-9, '.', '_', '-')"));
+        }
+        Ok(())
     }
 }
 
