@@ -482,7 +482,11 @@ impl Pipeline {
     /// Depth for the frame: SGBM for stereo input, as given for RGB-D.
     pub fn depth(&self, frame: &Frame) -> Result<DepthMap, PipelineError> {
         Ok(match &frame.input {
-            FrameInput::Stereo { left, right } => self.stereo.run(left, right, &frame.calibration)?.depth,
+            FrameInput::Stereo { left, right } => {
+                // Full-resolution SGBM only in the rows where a road user beyond far_m can appear.
+                let band = self.tiling.road_band().rows(&frame.calibration, self.cfg.stereo.far_m, left.rows());
+                self.stereo.run(left, right, &frame.calibration, Some(band))?.depth
+            }
             FrameInput::Rgbd { depth, .. } => DepthMap {
                 metres: depth.metres.clone(),
             },

@@ -435,12 +435,13 @@ fn grpc_cases() -> Vec<Case> {
         case(
             "stereo pair narrower than the disparity range",
             with(|r| {
-                // Used to abort the whole process inside OpenCV's SGBM.
-                r.left = enc(png(64, 48));
-                r.right = enc(png(64, 48));
-                r.calibration.as_mut().unwrap().cx = 32.0;
+                // Used to abort the whole process inside OpenCV's SGBM. The automatic disparity
+                // range shrinks to the width, down to 16 disparities: 17 px at least.
+                r.left = enc(png(16, 48));
+                r.right = enc(png(16, 48));
+                r.calibration.as_mut().unwrap().cx = 8.0;
             }),
-            "left: a stereo pair must be at least 129 px wide",
+            "left: a stereo pair must be at least 17 px wide",
         ),
         case(
             "depth map wrong size",

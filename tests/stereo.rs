@@ -1,14 +1,21 @@
 //! SGBM accuracy against ground-truth disparity: both KITTI 2015 pairs and Middlebury Motorcycle.
 //! Reports the share of valid ground-truth pixels off by more than 3 px (pixels the matcher left
-//! without an estimate count as errors) and asserts a bound.
+//! without an estimate count as errors) and asserts a bound. Band-limited SGBM (full resolution in
+//! the road-user band, half elsewhere) inside and outside the band, the automatic disparity range at
+//! twice the resolution, and bad settings (docs/STEREO.md).
 
 mod common;
 
+use farsight::config::Config;
+use farsight::eval::kitti::KittiCalib;
+use farsight::frame::region::{crop, median};
+use farsight::frame::Calibration;
 use farsight::image_io;
 use farsight::stages::stereo::{bad_pixel_rate, fill_invalid_kitti, Stereo, StereoConfig};
-use opencv::core::{Mat, CV_16U, CV_32F};
-use opencv::imgcodecs;
+use farsight::stages::tiling::{Tiling, TilingConfig};
+use opencv::core::{Mat, Rect, Size, CV_16U, CV_32F};
 use opencv::prelude::*;
+use opencv::{imgcodecs, imgproc};
 
 fn kitti_gt(path: &std::path::Path) -> Mat {
     let raw = imgcodecs::imread(path.to_str().unwrap(), imgcodecs::IMREAD_UNCHANGED).unwrap();
@@ -48,18 +55,26 @@ fn read_pfm(path: &std::path::Path) -> Mat {
     m
 }
 
+/// The calibration assumed for the KITTI 2015 pairs (their calib files are not shared).
+const KITTI_2015: Calibration = Calibration {
+    fx: 721.0,
+    fy: 721.0,
+    cx: 600.0,
+    cy: 180.0,
+    baseline_m: 0.54,
+};
+
+/// The rows the pipeline passes to the stage: the road-user band for `stereo.far_m`.
+fn road_band(calib: &Calibration, height: i32) -> (i32, i32) {
+    let tiling = Tiling::new(&TilingConfig::default()).unwrap();
+    tiling.road_band().rows(calib, StereoConfig::default().far_m, height)
+}
+
 /// (raw share, share after the KITTI devkit's background fill of pixels without an estimate).
 fn bad3(stereo: &Stereo, left: &std::path::Path, right: &std::path::Path, gt: &Mat) -> (f64, f64) {
     let l = image_io::read_image("left", left, 4096).unwrap();
     let r = image_io::read_image("right", right, 4096).unwrap();
-    let calib = farsight::frame::Calibration {
-        fx: 721.0,
-        fy: 721.0,
-        cx: 600.0,
-        cy: 180.0,
-        baseline_m: 0.54,
-    };
-    let out = stereo.run(&l, &r, &calib).unwrap();
+    let out = stereo.run(&l, &r, &KITTI_2015, None).unwrap();
     let (bad, valid) = bad_pixel_rate(&out.disparity, gt, 3.0).unwrap();
     assert!(valid > 10_000);
     let (filled, _) = bad_pixel_rate(&fill_invalid_kitti(&out.disparity).unwrap(), gt, 3.0).unwrap();
@@ -109,4 +124,187 @@ fn sgbm_on_middlebury_motorcycle_is_within_bound() {
         filled * 100.0
     );
     assert!(bad <= 0.30, "bad-3 share {bad}");
+}
+
+/// Bad-3 pixels and ground-truth pixels in rows `[a, b)`.
+fn bad3_rows(est: &Mat, gt: &Mat, a: i32, b: i32) -> (f64, usize) {
+    if b <= a {
+        return (0.0, 0);
+    }
+    let r = Rect::new(0, a, est.cols(), b - a);
+    let (share, n) = bad_pixel_rate(&crop(est, r).unwrap(), &crop(gt, r).unwrap(), 3.0).unwrap();
+    (share * n as f64, n)
+}
+
+/// Bad-3 share of the ground-truth pixels in rows `[a, b)`.
+fn bad3_share(est: &Mat, gt: &Mat, a: i32, b: i32) -> f64 {
+    let (bad, n) = bad3_rows(est, gt, a, b);
+    assert!(n > 1000, "{n} ground-truth pixels in rows {a}..{b}");
+    bad / n as f64
+}
+
+/// Bad-3 share inside rows `[a, b)` and outside them.
+fn bad3_in_and_out(est: &Mat, gt: &Mat, (a, b): (i32, i32)) -> (f64, f64) {
+    let (ba, na) = bad3_rows(est, gt, 0, a);
+    let (bb, nb) = bad3_rows(est, gt, b, est.rows());
+    assert!(na + nb > 10_000, "{} ground-truth pixels outside the band", na + nb);
+    (bad3_share(est, gt, a, b), (ba + bb) / (na + nb) as f64)
+}
+
+#[test]
+fn band_limited_sgbm_on_kitti_2015_keeps_the_full_frame_error_inside_the_band() {
+    let Some(data) = common::require_shared("band_limited_sgbm_on_kitti_2015_keeps_the_full_frame_error_inside_the_band") else {
+        return;
+    };
+    let dir = data.join("kitti/stereo2015");
+    let l = image_io::read_image("left", &dir.join("image_2/000046_10.png"), 4096).unwrap();
+    let r = image_io::read_image("right", &dir.join("image_3/000046_10.png"), 4096).unwrap();
+    let gt = kitti_gt(&dir.join("disp_occ_0/000046_10.png"));
+    let band = road_band(&KITTI_2015, l.rows());
+    let stereo = Stereo::new(&StereoConfig::default()).unwrap();
+    let full = stereo.run(&l, &r, &KITTI_2015, None).unwrap().disparity;
+    let limited = stereo.run(&l, &r, &KITTI_2015, Some(band)).unwrap().disparity;
+    let (full_in, full_out) = bad3_in_and_out(&full, &gt, band);
+    let (in_band, out_band) = bad3_in_and_out(&limited, &gt, band);
+    let (filled_in, filled_out) = bad3_in_and_out(&fill_invalid_kitti(&limited).unwrap(), &gt, band);
+    eprintln!(
+        "KITTI 2015 000046, band rows {band:?}: bad-3 inside {:.1} % (full frame {:.1} %), outside {:.1} % (full frame {:.1} %); filled {:.1} % / {:.1} %",
+        in_band * 100.0,
+        full_in * 100.0,
+        out_band * 100.0,
+        full_out * 100.0,
+        filled_in * 100.0,
+        filled_out * 100.0
+    );
+    // Inside the band: today's full-frame bound, and no worse than full-frame SGBM there.
+    assert!(in_band <= 0.15, "inside the band: bad-3 share {in_band}");
+    assert!(
+        in_band <= full_in + 0.005,
+        "inside the band: {in_band} against full frame {full_in}"
+    );
+    // Outside, at half resolution: the documented looser bounds (docs/STEREO.md).
+    assert!(out_band <= 0.13, "outside the band: bad-3 share {out_band}");
+    assert!(filled_out <= 0.03, "outside the band, filled: bad-3 share {filled_out}");
+    // The edges: in the 16 rows inside each edge of the band, the full-resolution pass (the band
+    // plus its context rows) agrees with full-frame SGBM. Without context rows 1.4 % of the top
+    // rows' pixels differ by > 1 px (docs/STEREO.md); the ground truth has 12 pixels there.
+    let raw_full = stereo.disparity(&l, &r, &KITTI_2015).unwrap();
+    let raw_band = stereo.band_disparity(&l, &r, &KITTI_2015, Some(band)).unwrap();
+    let (top, bottom) = band;
+    for (name, a) in [("top", top), ("bottom", bottom - 16)] {
+        let (off, coverage_band, coverage_full) = disagreement(&raw_band, &raw_full, a, a + 16);
+        eprintln!(
+            "band's {name} 16 rows: {:.2} % differ by > 1 px from the full frame; estimates for {:.1} % of the pixels (full frame {:.1} %)",
+            off * 100.0,
+            coverage_band * 100.0,
+            coverage_full * 100.0
+        );
+        assert!(off <= 0.01, "{name} edge: {off}");
+        assert!(
+            coverage_band >= coverage_full - 0.05,
+            "{name} edge: {coverage_band} against {coverage_full}"
+        );
+    }
+}
+
+/// Two disparities compared in rows `[a, b)`: the share of pixels with an estimate in both that
+/// differ by more than 1 px, and the share of pixels with an estimate in each.
+fn disagreement(x: &Mat, y: &Mat, a: i32, b: i32) -> (f64, f64, f64) {
+    let w = x.cols() as usize;
+    let (xs, ys) = (x.data_typed::<f32>().unwrap(), y.data_typed::<f32>().unwrap());
+    let range = a as usize * w..b as usize * w;
+    let (mut in_x, mut in_y, mut both, mut off) = (0usize, 0usize, 0usize, 0usize);
+    for i in range.clone() {
+        let (p, q) = (xs[i] > 0.0, ys[i] > 0.0);
+        in_x += usize::from(p);
+        in_y += usize::from(q);
+        if p && q {
+            both += 1;
+            off += usize::from((xs[i] - ys[i]).abs() > 1.0);
+        }
+    }
+    let n = range.len() as f64;
+    (off as f64 / both.max(1) as f64, in_x as f64 / n, in_y as f64 / n)
+}
+
+/// Median depth over the central half of a box (pixels with an estimate).
+fn median_depth(depth: &farsight::frame::DepthMap, (x0, y0, x1, y1): (i32, i32, i32, i32)) -> Option<f32> {
+    let (w, h) = (x1 - x0, y1 - y0);
+    let mut v: Vec<f32> = (y0 + h / 4..y1 - h / 4)
+        .flat_map(|y| (x0 + w / 4..x1 - w / 4).map(move |x| (x, y)))
+        .filter_map(|(x, y)| depth.at(x, y))
+        .collect();
+    (v.len() > 100).then(|| median(&mut v)).flatten()
+}
+
+#[test]
+fn automatic_disparities_at_twice_the_resolution_keep_a_near_cars_depth() {
+    let Some(data) = common::require_shared("automatic_disparities_at_twice_the_resolution_keep_a_near_cars_depth") else {
+        return;
+    };
+    let dir = data.join("kitti/object");
+    let l = image_io::read_image("left", &dir.join("image_2/000107.png"), 4096).unwrap();
+    let r = image_io::read_image("right", &dir.join("image_3/000107.png"), 4096).unwrap();
+    let calib_path = dir.join("calib/000107.txt");
+    let text = std::fs::read_to_string(&calib_path).unwrap();
+    let calib = KittiCalib::parse("000107", &text).unwrap().calibration();
+    // The nearest labelled car of 000107 (label z = 4.3 m, truncated at the right edge), its box
+    // in the left image: 89 px of disparity at 1×, 178 px at 2×.
+    let car = (813, 184, 1241, 374);
+    let stereo = Stereo::new(&StereoConfig::default()).unwrap();
+    let band = road_band(&calib, l.rows());
+    let z1 = median_depth(&stereo.run(&l, &r, &calib, Some(band)).unwrap().depth, car).expect("1×: the car has depth");
+
+    // The pair at twice the resolution, its calibration scaled to match.
+    let size = Size::new(l.cols() * 2, l.rows() * 2);
+    let (mut l2, mut r2) = (Mat::default(), Mat::default());
+    imgproc::resize(&l, &mut l2, size, 0.0, 0.0, imgproc::INTER_CUBIC).unwrap();
+    imgproc::resize(&r, &mut r2, size, 0.0, 0.0, imgproc::INTER_CUBIC).unwrap();
+    let calib2 = Calibration {
+        fx: calib.fx * 2.0,
+        fy: calib.fy * 2.0,
+        cx: calib.cx * 2.0,
+        cy: calib.cy * 2.0,
+        ..calib
+    };
+    let car2 = (car.0 * 2, car.1 * 2, car.2 * 2, car.3 * 2);
+    let band2 = road_band(&calib2, l2.rows());
+    let z2 = median_depth(&stereo.run(&l2, &r2, &calib2, Some(band2)).unwrap().depth, car2);
+    // The range that used to be fixed stops at 6 m at this resolution.
+    let fixed = Stereo::new(&StereoConfig {
+        num_disparities: 128,
+        ..Default::default()
+    })
+    .unwrap();
+    let z2_fixed = median_depth(&fixed.run(&l2, &r2, &calib2, Some(band2)).unwrap().depth, car2);
+    eprintln!(
+        "000107 near car: 1× {z1:.2} m; 2× auto ({} disparities) {z2:?} m; 2× with 128 disparities {z2_fixed:?} m",
+        stereo.num_disparities(&calib2, l2.cols(), 1).unwrap()
+    );
+    let z2 = z2.expect("2×: the car has depth");
+    assert!((z2 - z1).abs() <= 0.10 * z1, "2× {z2} m against 1× {z1} m");
+    assert!(
+        z2_fixed.is_none_or(|z| (z - z1).abs() > 0.10 * z1),
+        "128 disparities reached the car at 2×"
+    );
+}
+
+#[test]
+fn bad_stereo_settings_name_the_field() {
+    for (key, value, field) in [
+        ("MIN_DEPTH_M", "0.0", "stereo.min_depth_m"),
+        ("MIN_DEPTH_M", "-2.5", "stereo.min_depth_m"),
+        ("NUM_DISPARITIES", "8", "stereo.num_disparities"),
+        ("NUM_DISPARITIES", "1024", "stereo.num_disparities"),
+        ("OUTSIDE_BAND_DOWNSCALE", "0", "stereo.outside_band_downscale"),
+        ("OUTSIDE_BAND_DOWNSCALE", "8", "stereo.outside_band_downscale"),
+    ] {
+        let env = vec![(format!("FARSIGHT__STEREO__{key}"), value.to_string())];
+        let cfg = Config::load_with_env(None, env).unwrap();
+        let e = Stereo::new(&cfg.stereo).unwrap_err().to_string();
+        assert!(e.starts_with(field), "{key} = {value}: {e}");
+    }
+    let env = vec![("FARSIGHT__STEREO__MIN_DEPTH_M".to_string(), "\"near\"".to_string())];
+    let e = Config::load_with_env(None, env).unwrap_err().to_string();
+    assert!(e.contains("min_depth_m"), "{e}");
 }

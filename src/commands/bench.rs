@@ -34,7 +34,8 @@ pub struct BenchReport {
     pub total_ratio_dynamic_vs_sahi: Option<f64>,
     /// Mean total time of `adaptive` ÷ `sahi` (means: adaptive mixes SR and non-SR frames).
     pub total_ratio_adaptive_vs_sahi: Option<f64>,
-    /// Median stereo stage ÷ a bare SGBM `compute` on the same pair (stereo frames only).
+    /// Median stereo stage (band-limited SGBM) ÷ a bare full-frame SGBM `compute` on the same
+    /// pair (stereo frames only).
     pub stereo_ratio_vs_bare_sgbm: Option<f64>,
     pub bare_sgbm_ms: Option<f64>,
 }
@@ -147,7 +148,7 @@ pub fn run(
             let (mut b, mut s) = (Vec::new(), Vec::new());
             for _ in 0..repeat.max(3) {
                 let t = Instant::now();
-                pipeline.stereo().disparity(left, right)?;
+                pipeline.stereo().disparity(left, right, &f.calibration)?;
                 b.push(t.elapsed().as_secs_f64() * 1000.0);
                 let t = Instant::now();
                 pipeline.depth(f)?;
@@ -208,7 +209,7 @@ pub fn table(r: &BenchReport) -> String {
         f(r.total_ratio_adaptive_vs_sahi)
     ));
     s.push_str(&format!(
-        "stereo stage / bare SGBM ({} ms): {}\n",
+        "stereo stage (band-limited) / bare full-frame SGBM ({} ms): {}\n",
         f(r.bare_sgbm_ms),
         f(r.stereo_ratio_vs_bare_sgbm)
     ));

@@ -594,8 +594,8 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         let min = pipeline.stereo().min_width();
         if left.cols() < min {
             return Err(ServeError::Invalid(format!(
-                "left: a stereo pair must be at least {min} px wide for stereo.num_disparities = {}; got {}x{} (send a wider pair, or depth instead of right)",
-                pipeline.stereo().config().num_disparities,
+                "left: a stereo pair must be at least {min} px wide for {}; got {}x{} (send a wider pair, or depth instead of right)",
+                pipeline.stereo().range_setting(),
                 left.cols(),
                 left.rows()
             )));

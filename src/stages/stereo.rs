@@ -1,20 +1,30 @@
 //! Stage 1 — stereo depth: OpenCV StereoSGBM on the rectified pair, a median filter, then
 //! `D = f·b / disparity` and the far-field mask `D > far_m`.
+//!
+//! Band-limited: given the rows of the road-user band (where far road users can appear; the
+//! caller computes them from calibration and camera height), SGBM runs at full resolution
+//! (`downscale`) only there, with [`BAND_CONTEXT_PX`] rows of context around it, and at
+//! `outside_band_downscale` elsewhere, where near distances are forgiving. The disparity range
+//! follows the calibration, the resolution and `min_depth_m` when `num_disparities = 0`.
 
 use opencv::calib3d::{self, StereoSGBM};
-use opencv::core::{self, Mat, MatTraitConst, Size, CV_32F};
+use opencv::core::{self, Mat, MatTraitConst, Rect, Size, CV_32F};
 use opencv::imgproc;
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::frame::region::crop;
 use crate::frame::{Calibration, DepthMap};
 
 /// StereoSGBM parameters and the far-field threshold.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StereoConfig {
-    /// Disparity search range in pixels (rounded up to a multiple of 16).
+    /// Disparity search range in full-resolution pixels (rounded up to a multiple of 16);
+    /// 0 = auto: `f·b / min_depth_m` rounded up to 16, capped by the image width and 512.
     pub num_disparities: i32,
+    /// Nearest distance that keeps its depth when `num_disparities = 0`, metres.
+    pub min_depth_m: f32,
     /// Matched block size (odd, 1..=11).
     pub block_size: i32,
     /// Smoothness penalty for ±1 disparity changes; 0 = `8·cn·block_size²`.
@@ -40,6 +50,9 @@ pub struct StereoConfig {
     pub normalize: String,
     /// Run SGBM on images shrunk by this integer factor (1 = full resolution).
     pub downscale: i32,
+    /// Outside the road-user band, SGBM runs on images shrunk by this factor (upsampled back,
+    /// disparities × factor); a value ≤ `downscale` matches the whole frame at `downscale`.
+    pub outside_band_downscale: i32,
     /// Median filter aperture applied to the disparity (0 or 1 disables; 3 or 5).
     pub median_ksize: i32,
     /// Far-field threshold in metres: pixels with `D > far_m` form the far mask (any depth source).
@@ -51,7 +64,8 @@ pub struct StereoConfig {
 impl Default for StereoConfig {
     fn default() -> Self {
         Self {
-            num_disparities: 128,
+            num_disparities: 0,
+            min_depth_m: 3.0,
             block_size: 5,
             p1: 0,
             p2: 0,
@@ -64,6 +78,7 @@ impl Default for StereoConfig {
             use_color: false,
             normalize: "none".into(),
             downscale: 1,
+            outside_band_downscale: 2,
             median_ksize: 5,
             far_m: 40.0,
             max_depth_m: 250.0,
@@ -77,8 +92,8 @@ pub enum StereoError {
     Config { field: &'static str, detail: String },
     #[error("stereo: opencv: {0}")]
     OpenCv(#[from] opencv::Error),
-    #[error("stereo: a pair {width} px wide is narrower than SGBM needs ({min} px for stereo.num_disparities and stereo.downscale)")]
-    TooNarrow { width: i32, min: i32 },
+    #[error("stereo: a pair {width} px wide is narrower than SGBM needs ({min} px for {range})")]
+    TooNarrow { width: i32, min: i32, range: String },
 }
 
 /// The output of the stereo stage.
@@ -110,10 +125,16 @@ impl Stereo {
                 })
             }
         };
-        if cfg.num_disparities < 16 || cfg.num_disparities > 512 {
+        if cfg.num_disparities != 0 && !(16..=MAX_DISPARITIES).contains(&cfg.num_disparities) {
             return Err(StereoError::Config {
                 field: "num_disparities",
-                detail: "must be within 16..=512".into(),
+                detail: format!("must be 0 (auto from min_depth_m) or within 16..={MAX_DISPARITIES}"),
+            });
+        }
+        if !(cfg.min_depth_m.is_finite() && cfg.min_depth_m > 0.0) {
+            return Err(StereoError::Config {
+                field: "min_depth_m",
+                detail: format!("must be finite and > 0 (got {})", cfg.min_depth_m),
             });
         }
         if cfg.block_size < 1 || cfg.block_size > 11 || cfg.block_size % 2 == 0 {
@@ -140,6 +161,12 @@ impl Stereo {
                 detail: "must be 1..=4".into(),
             });
         }
+        if !(1..=4).contains(&cfg.outside_band_downscale) {
+            return Err(StereoError::Config {
+                field: "outside_band_downscale",
+                detail: "must be 1..=4".into(),
+            });
+        }
         if ![0, 1, 3, 5].contains(&cfg.median_ksize) {
             return Err(StereoError::Config {
                 field: "median_ksize",
@@ -161,10 +188,52 @@ impl Stereo {
 
     /// The narrowest pair SGBM can match with this configuration, full-resolution pixels: the
     /// matcher needs more columns than its disparity range (on narrower images OpenCV 4.6 throws
-    /// from a destructor and aborts the whole process).
+    /// from a destructor and aborts the whole process). An automatic range shrinks to the width,
+    /// down to 16 disparities; the coarse pass outside the band is skipped where it does not fit.
     pub fn min_width(&self) -> i32 {
-        let s = self.cfg.downscale.max(1);
-        (round16(self.cfg.num_disparities / s) + 1) * s
+        let s = self.cfg.downscale;
+        if self.cfg.num_disparities == 0 {
+            (16 + 1) * s
+        } else {
+            (round16(self.cfg.num_disparities / s) + 1) * s
+        }
+    }
+
+    /// The setting that fixes the disparity range, for messages.
+    pub fn range_setting(&self) -> String {
+        if self.cfg.num_disparities == 0 {
+            format!("stereo.min_depth_m = {} (stereo.num_disparities = 0, auto)", self.cfg.min_depth_m)
+        } else {
+            format!("stereo.num_disparities = {}", self.cfg.num_disparities)
+        }
+    }
+
+    /// The factor SGBM shrinks the image by outside the band (≥ `downscale`).
+    pub fn coarse_factor(&self) -> i32 {
+        self.cfg.outside_band_downscale.max(self.cfg.downscale)
+    }
+
+    /// Disparities SGBM searches on a `width`-px-wide pair shrunk by `factor`: the configured range
+    /// at that resolution, or, when automatic, `f·b / min_depth_m` rounded up to 16 at full
+    /// resolution, divided by `factor` (rounded up to 16) and capped by the shrunk width and
+    /// [`MAX_DISPARITIES`]. `None` when the shrunk pair is too narrow for the range.
+    pub fn num_disparities(&self, calib: &Calibration, width: i32, factor: i32) -> Option<i32> {
+        let cols = width / factor;
+        let n = if self.cfg.num_disparities > 0 {
+            round16(self.cfg.num_disparities / factor)
+        } else {
+            let full = (calib.focal_baseline() / f64::from(self.cfg.min_depth_m)).ceil();
+            let n = (full / f64::from(factor)).ceil().min(f64::from(MAX_DISPARITIES / factor)) as i32;
+            round16(n).min(((cols - 1) / 16) * 16)
+        };
+        (n >= 16 && cols > n).then_some(n)
+    }
+
+    /// The nearest depth with an estimate at `factor`, metres: SGBM's largest disparity is
+    /// `num_disparities − 1` at that resolution. `None` when the pair is too narrow.
+    pub fn nearest_depth_m(&self, calib: &Calibration, width: i32, factor: i32) -> Option<f64> {
+        let n = self.num_disparities(calib, width, factor)?;
+        Some(calib.focal_baseline() / f64::from((n - 1) * factor))
     }
 
     /// A bare SGBM matcher with this configuration for images of `cn` channels and a disparity
@@ -188,38 +257,82 @@ impl Stereo {
         )?)
     }
 
-    /// Raw SGBM disparity in pixels (`CV_32F`) of a pair already converted for matching — the
-    /// "bare OpenCV call" the benchmarks compare the stage against.
-    pub fn disparity(&self, left: &Mat, right: &Mat) -> Result<Mat, StereoError> {
-        let min = self.min_width();
-        if left.cols() < min || right.cols() < min {
-            return Err(StereoError::TooNarrow {
-                width: left.cols().min(right.cols()),
-                min,
-            });
-        }
-        let (l, r) = (self.prepare(left)?, self.prepare(right)?);
-        let s = self.cfg.downscale;
-        let full = left.size()?;
-        let (l, r, num_disp) = if s > 1 {
-            let small = Size::new((full.width / s).max(1), (full.height / s).max(1));
-            let (mut ls, mut rs) = (Mat::default(), Mat::default());
-            imgproc::resize(&l, &mut ls, small, 0.0, 0.0, imgproc::INTER_AREA)?;
-            imgproc::resize(&r, &mut rs, small, 0.0, 0.0, imgproc::INTER_AREA)?;
-            (ls, rs, round16(self.cfg.num_disparities / s))
+    /// One SGBM pass over prepared images shrunk by `factor` with `num_disp` disparities: the
+    /// disparity in full-resolution pixels (`CV_32F`), the input's size.
+    fn pass(&self, l: &Mat, r: &Mat, factor: i32, num_disp: i32) -> Result<Mat, StereoError> {
+        let full = l.size()?;
+        let (mut ls, mut rs) = (Mat::default(), Mat::default());
+        let (l, r) = if factor > 1 {
+            let small = Size::new((full.width / factor).max(1), (full.height / factor).max(1));
+            imgproc::resize(l, &mut ls, small, 0.0, 0.0, imgproc::INTER_AREA)?;
+            imgproc::resize(r, &mut rs, small, 0.0, 0.0, imgproc::INTER_AREA)?;
+            (&ls, &rs)
         } else {
-            (l, r, round16(self.cfg.num_disparities))
+            (l, r)
         };
         let mut m = self.matcher(l.channels(), num_disp)?;
         let mut raw = Mat::default();
-        m.compute(&l, &r, &mut raw)?;
+        m.compute(l, r, &mut raw)?;
         let mut disp = Mat::default();
         // Fixed point ×16 → pixels, rescaled to full resolution.
-        raw.convert_to(&mut disp, CV_32F, f64::from(s) / 16.0, 0.0)?;
-        if s > 1 {
+        raw.convert_to(&mut disp, CV_32F, f64::from(factor) / 16.0, 0.0)?;
+        if factor > 1 {
             let mut up = Mat::default();
             imgproc::resize(&disp, &mut up, full, 0.0, 0.0, imgproc::INTER_NEAREST)?;
             disp = up;
+        }
+        Ok(disp)
+    }
+
+    fn too_narrow(&self, width: i32) -> StereoError {
+        StereoError::TooNarrow {
+            width,
+            min: self.min_width(),
+            range: self.range_setting(),
+        }
+    }
+
+    /// Raw full-frame SGBM disparity in pixels (`CV_32F`) at `downscale` — the "bare OpenCV call"
+    /// the benchmarks compare the stage against.
+    pub fn disparity(&self, left: &Mat, right: &Mat, calib: &Calibration) -> Result<Mat, StereoError> {
+        self.band_disparity(left, right, calib, None)
+    }
+
+    /// Raw SGBM disparity (`CV_32F`, full-resolution pixels), full resolution (`downscale`) in
+    /// rows `[top, bottom)` of `band` (clamped to the image) and `outside_band_downscale`
+    /// elsewhere; `None` = the whole frame at `downscale`.
+    pub fn band_disparity(&self, left: &Mat, right: &Mat, calib: &Calibration, band: Option<(i32, i32)>) -> Result<Mat, StereoError> {
+        let width = left.cols().min(right.cols());
+        let s = self.cfg.downscale;
+        let fine_disp = match self.num_disparities(calib, width, s) {
+            Some(n) if width >= self.min_width() => n,
+            _ => return Err(self.too_narrow(width)),
+        };
+        let (l, r) = (self.prepare(left)?, self.prepare(right)?);
+        let h = l.rows();
+        let k = self.coarse_factor();
+        let coarse_disp = self.num_disparities(calib, width, k);
+        let band = band.map(|(t, b)| {
+            let t = t.clamp(0, h);
+            (t, b.clamp(t, h))
+        });
+        let (top, bottom, coarse_disp) = match (band, coarse_disp) {
+            (Some((t, b)), Some(n)) if k > s && (t > 0 || b < h) => (t, b, n),
+            _ => return self.pass(&l, &r, s, fine_disp),
+        };
+        let mut disp = self.pass(&l, &r, k, coarse_disp)?;
+        if bottom > top {
+            // Context rows for SGBM's block window and its vertical aggregation paths, aligned to
+            // the shrink factor so both passes sample the same rows.
+            let t0 = ((top - BAND_CONTEXT_PX).max(0) / s) * s;
+            let b0 = (bottom + BAND_CONTEXT_PX).min(h);
+            let rows = Rect::new(0, t0, l.cols(), b0 - t0);
+            let fine = self.pass(&crop(&l, rows)?, &crop(&r, rows)?, s, fine_disp)?;
+            let w = l.cols() as usize;
+            let src = fine.data_typed::<f32>()?;
+            let dst = disp.data_typed_mut::<f32>()?;
+            let (from, to) = ((top - t0) as usize * w, (bottom - t0) as usize * w);
+            dst[top as usize * w..bottom as usize * w].copy_from_slice(&src[from..to]);
         }
         Ok(disp)
     }
@@ -251,9 +364,10 @@ impl Stereo {
         }
     }
 
-    /// SGBM → median filter → depth.
-    pub fn run(&self, left: &Mat, right: &Mat, calib: &Calibration) -> Result<StereoOutput, StereoError> {
-        let mut disp = self.disparity(left, right)?;
+    /// SGBM (band-limited where `band` gives the road-user band's rows `[top, bottom)`, see
+    /// [`Stereo::band_disparity`]) → median filter → depth.
+    pub fn run(&self, left: &Mat, right: &Mat, calib: &Calibration, band: Option<(i32, i32)>) -> Result<StereoOutput, StereoError> {
+        let mut disp = self.band_disparity(left, right, calib, band)?;
         if self.cfg.median_ksize > 1 {
             let mut f = Mat::default();
             imgproc::median_blur(&disp, &mut f, self.cfg.median_ksize)?;
@@ -263,6 +377,13 @@ impl Stereo {
         Ok(StereoOutput { disparity: disp, depth })
     }
 }
+
+/// Largest disparity range, pixels at full resolution (an explicit value or the automatic one).
+pub const MAX_DISPARITIES: i32 = 512;
+
+/// Rows of full-resolution context SGBM gets above and below the road-user band: its block
+/// window and the vertical aggregation paths need them to settle (measured in docs/STEREO.md).
+pub const BAND_CONTEXT_PX: i32 = 32;
 
 fn round16(n: i32) -> i32 {
     ((n.max(16) + 15) / 16) * 16
@@ -352,24 +473,139 @@ mod tests {
             ..Default::default()
         };
         assert!(Stereo::new(&cfg).unwrap_err().to_string().contains("mode"));
+        for (cfg, field) in [
+            (
+                StereoConfig {
+                    num_disparities: 8,
+                    ..Default::default()
+                },
+                "stereo.num_disparities",
+            ),
+            (
+                StereoConfig {
+                    num_disparities: -16,
+                    ..Default::default()
+                },
+                "stereo.num_disparities",
+            ),
+            (
+                StereoConfig {
+                    num_disparities: 528,
+                    ..Default::default()
+                },
+                "stereo.num_disparities",
+            ),
+            (
+                StereoConfig {
+                    min_depth_m: 0.0,
+                    ..Default::default()
+                },
+                "stereo.min_depth_m",
+            ),
+            (
+                StereoConfig {
+                    min_depth_m: f32::NAN,
+                    ..Default::default()
+                },
+                "stereo.min_depth_m",
+            ),
+            (
+                StereoConfig {
+                    outside_band_downscale: 0,
+                    ..Default::default()
+                },
+                "stereo.outside_band_downscale",
+            ),
+            (
+                StereoConfig {
+                    outside_band_downscale: 5,
+                    ..Default::default()
+                },
+                "stereo.outside_band_downscale",
+            ),
+        ] {
+            let e = Stereo::new(&cfg).unwrap_err().to_string();
+            assert!(e.starts_with(field), "{field}: {e}");
+        }
+    }
+
+    fn kitti() -> Calibration {
+        Calibration {
+            fx: 721.0,
+            fy: 721.0,
+            cx: 600.0,
+            cy: 180.0,
+            baseline_m: 0.54,
+        }
     }
 
     #[test]
     fn pairs_narrower_than_the_disparity_range_are_refused() {
-        let s = Stereo::new(&StereoConfig::default()).unwrap();
+        let explicit = StereoConfig {
+            num_disparities: 128,
+            ..Default::default()
+        };
+        let s = Stereo::new(&explicit).unwrap();
         assert_eq!(s.min_width(), 129);
         let half = Stereo::new(&StereoConfig {
             downscale: 2,
-            ..Default::default()
+            ..explicit.clone()
         })
         .unwrap();
         assert_eq!(half.min_width(), 130);
         for w in [16, 64, 128] {
             let m = Mat::new_rows_cols_with_default(48, w, core::CV_8UC3, 80.into()).unwrap();
-            assert!(matches!(s.disparity(&m, &m), Err(StereoError::TooNarrow { min: 129, .. })), "{w}");
+            let e = s.disparity(&m, &m, &kitti()).unwrap_err();
+            assert!(matches!(e, StereoError::TooNarrow { min: 129, .. }), "{w}");
+            assert!(e.to_string().contains("stereo.num_disparities = 128"), "{e}");
         }
         let m = Mat::new_rows_cols_with_default(16, 129, core::CV_8UC3, 80.into()).unwrap();
-        assert!(s.disparity(&m, &m).is_ok());
+        assert!(s.disparity(&m, &m, &kitti()).is_ok());
+        // The automatic range shrinks to the width: only a pair under 17 px is refused.
+        let auto = Stereo::new(&StereoConfig::default()).unwrap();
+        assert_eq!(auto.min_width(), 17);
+        let m = Mat::new_rows_cols_with_default(48, 16, core::CV_8UC3, 80.into()).unwrap();
+        let e = auto.run(&m, &m, &kitti(), Some((10, 30))).unwrap_err();
+        assert!(e.to_string().contains("stereo.min_depth_m"), "{e}");
+        for w in [17, 33, 64] {
+            let m = Mat::new_rows_cols_with_default(48, w, core::CV_8UC3, 80.into()).unwrap();
+            let out = auto.run(&m, &m, &kitti(), Some((10, 30))).unwrap();
+            assert_eq!((out.disparity.cols(), out.disparity.rows()), (w, 48));
+        }
+    }
+
+    #[test]
+    fn automatic_range_follows_calibration_resolution_and_width() {
+        let auto = Stereo::new(&StereoConfig::default()).unwrap();
+        let c = kitti();
+        // f·b = 389.3 → 129.8 px at 3 m → 144 at full resolution, 65 → 80 at half.
+        assert_eq!(auto.num_disparities(&c, 1242, 1), Some(144));
+        assert_eq!(auto.num_disparities(&c, 1242, 2), Some(80));
+        assert!(auto.nearest_depth_m(&c, 1242, 1).unwrap() <= 3.0);
+        assert!(auto.nearest_depth_m(&c, 1242, 2).unwrap() <= 3.0);
+        // Twice the resolution: twice the disparities for the same nearest distance.
+        let c2 = Calibration {
+            fx: 1442.0,
+            fy: 1442.0,
+            ..c
+        };
+        assert_eq!(auto.num_disparities(&c2, 2484, 1), Some(272));
+        assert!(auto.nearest_depth_m(&c2, 2484, 1).unwrap() <= 3.0);
+        // Capped by the width and by MAX_DISPARITIES.
+        assert_eq!(auto.num_disparities(&c, 100, 1), Some(96));
+        assert_eq!(auto.num_disparities(&c, 100, 2), Some(48));
+        assert_eq!(auto.num_disparities(&c, 33, 2), None);
+        let c8 = Calibration { fx: 8000.0, ..c };
+        assert_eq!(auto.num_disparities(&c8, 4000, 1), Some(MAX_DISPARITIES));
+        // An explicit range stays as set.
+        let fixed = Stereo::new(&StereoConfig {
+            num_disparities: 128,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(fixed.num_disparities(&c2, 2484, 1), Some(128));
+        assert_eq!(fixed.num_disparities(&c2, 2484, 2), Some(64));
+        assert!(fixed.nearest_depth_m(&c2, 2484, 1).unwrap() > 6.0);
     }
 
     #[test]
