@@ -27,30 +27,33 @@ struct Setting {
 }
 
 fn settings() -> Result<Vec<Setting>> {
-    let today = StereoConfig {
+    let before = StereoConfig {
         num_disparities: 128,
         ..Default::default()
     };
-    let auto = StereoConfig::default();
+    let full_range = StereoConfig {
+        band_min_depth_m: 0.0,
+        ..Default::default()
+    };
     Ok(vec![
         Setting {
             name: "full frame, 128 disparities (before)",
-            stereo: Stereo::new(&today)?,
+            stereo: Stereo::new(&before)?,
             band: false,
         },
         Setting {
             name: "full frame, auto disparities",
-            stereo: Stereo::new(&auto)?,
+            stereo: Stereo::new(&StereoConfig::default())?,
             band: false,
         },
         Setting {
-            name: "band-limited, 128 disparities",
-            stereo: Stereo::new(&today)?,
+            name: "band-limited, full range in the band",
+            stereo: Stereo::new(&full_range)?,
             band: true,
         },
         Setting {
-            name: "band-limited, auto disparities (default)",
-            stereo: Stereo::new(&auto)?,
+            name: "band-limited, depths > 15 m in the band (default)",
+            stereo: Stereo::new(&StereoConfig::default())?,
             band: true,
         },
     ])
@@ -144,11 +147,16 @@ fn time_table(title: &str, pairs: &[Pair], repeats: usize, set: &[Setting]) -> R
         p.left.rows(),
         pairs.len()
     );
-    println!("| setting | SGBM stage ms/frame | ÷ before | ÷ full frame, same range |");
+    println!("| setting | SGBM stage ms/frame | ÷ before | ÷ full frame, auto |");
     println!("|---|---|---|---|");
     for (i, s) in set.iter().enumerate() {
-        let same_range = if i >= 2 { mean[i] / mean[i - 2] } else { 1.0 };
-        println!("| {} | {:.1} | {:.2} | {:.2} |", s.name, mean[i], mean[i] / mean[0], same_range);
+        println!(
+            "| {} | {:.1} | {:.2} | {:.2} |",
+            s.name,
+            mean[i],
+            mean[i] / mean[0],
+            mean[i] / mean[1]
+        );
     }
     Ok(())
 }
@@ -228,14 +236,19 @@ fn main() -> Result<()> {
     // against the full frame, in the 16 rows inside each edge (raw disparity, no median).
     // The band's edges: the full-resolution pass alone on the band plus `ctx` context rows,
     // against the full frame (raw disparity, no median filter).
-    println!("### Band edges against context rows (KITTI 2015, auto disparities, raw SGBM)\n");
+    println!("### Band edges against context rows (KITTI 2015, the band's range, raw SGBM)\n");
     println!("Each cell: share of pixels with an estimate in both that differ by > 1 px / share with an estimate in only one.\n");
     println!("| pair | context rows | top 16 rows | bottom 16 rows | whole band |");
     println!("|---|---|---|---|---|");
-    let auto = &set[1].stereo;
     for (id, p, _) in &pairs2015 {
         let h = p.left.rows();
         let (top, bottom) = band(&p.calib, h);
+        // The band's full-resolution pass: its disparity range, on the whole frame for reference.
+        let n = set[3].stereo.band_disparities(&p.calib, p.left.cols()).context("band range")?;
+        let auto = Stereo::new(&StereoConfig {
+            num_disparities: n,
+            ..Default::default()
+        })?;
         let full = auto.disparity(&p.left, &p.right, &p.calib)?;
         for ctx in [0, 4, 8, 16, 24, 32, 48, 64] {
             let (a, b) = ((top - ctx).max(0), (bottom + ctx).min(h));
@@ -297,14 +310,17 @@ fn main() -> Result<()> {
                 (Some(z), Some(n)) => format!("{z:.2} m ({n} at 1/{f})"),
                 _ => "too narrow".into(),
             };
-            let outside = if s.band { st.coarse_factor() } else { fine };
-            println!(
-                "| {name} | {:.0} | {} | {} | {} |",
-                p.calib.focal_baseline(),
-                s.name,
-                show(fine),
-                show(outside)
-            );
+            let (inside, outside) = if s.band {
+                let n = st.band_disparities(&p.calib, w).context("band range")?;
+                let z = p.calib.focal_baseline() / f64::from((n - 1) * fine);
+                (
+                    format!("{z:.1} m ({n} at 1/{fine}); nearer: {}", show(st.coarse_factor())),
+                    show(st.coarse_factor()),
+                )
+            } else {
+                (show(fine), show(fine))
+            };
+            println!("| {name} | {:.0} | {} | {inside} | {outside} |", p.calib.focal_baseline(), s.name);
         }
     }
 

@@ -178,31 +178,28 @@ fn band_limited_sgbm_on_kitti_2015_keeps_the_full_frame_error_inside_the_band() 
     );
     // Inside the band: today's full-frame bound, and no worse than full-frame SGBM there.
     assert!(in_band <= 0.15, "inside the band: bad-3 share {in_band}");
-    assert!(
-        in_band <= full_in + 0.005,
-        "inside the band: {in_band} against full frame {full_in}"
-    );
+    assert!(in_band <= full_in, "inside the band: {in_band} against full frame {full_in}");
     // Outside, at half resolution: the documented looser bounds (docs/STEREO.md).
     assert!(out_band <= 0.13, "outside the band: bad-3 share {out_band}");
     assert!(filled_out <= 0.03, "outside the band, filled: bad-3 share {filled_out}");
-    // The edges: in the 16 rows inside each edge of the band, the full-resolution pass (the band
-    // plus its context rows) agrees with full-frame SGBM. Without context rows 1.4 % of the top
-    // rows' pixels differ by > 1 px (docs/STEREO.md); the ground truth has 12 pixels there.
-    let raw_full = stereo.disparity(&l, &r, &KITTI_2015).unwrap();
-    let raw_band = stereo.band_disparity(&l, &r, &KITTI_2015, Some(band)).unwrap();
+    // The edges: the band's first and last 16 rows agree with the same rows computed inside a band
+    // 64 rows taller on each side, where they are far from any edge (docs/STEREO.md: without
+    // context rows 1.4 % of the top rows' pixels differ by > 1 px).
     let (top, bottom) = band;
+    let raw_band = stereo.band_disparity(&l, &r, &KITTI_2015, Some(band)).unwrap();
+    let wider = stereo.band_disparity(&l, &r, &KITTI_2015, Some((top - 64, bottom + 64))).unwrap();
     for (name, a) in [("top", top), ("bottom", bottom - 16)] {
-        let (off, coverage_band, coverage_full) = disagreement(&raw_band, &raw_full, a, a + 16);
+        let (off, coverage_band, coverage_wider) = disagreement(&raw_band, &wider, a, a + 16);
         eprintln!(
-            "band's {name} 16 rows: {:.2} % differ by > 1 px from the full frame; estimates for {:.1} % of the pixels (full frame {:.1} %)",
+            "band's {name} 16 rows: {:.2} % differ by > 1 px from a taller band; estimates for {:.1} % of the pixels ({:.1} %)",
             off * 100.0,
             coverage_band * 100.0,
-            coverage_full * 100.0
+            coverage_wider * 100.0
         );
         assert!(off <= 0.01, "{name} edge: {off}");
         assert!(
-            coverage_band >= coverage_full - 0.05,
-            "{name} edge: {coverage_band} against {coverage_full}"
+            (coverage_band - coverage_wider).abs() <= 0.03,
+            "{name} edge: {coverage_band} against {coverage_wider}"
         );
     }
 }

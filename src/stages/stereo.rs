@@ -2,10 +2,12 @@
 //! `D = f·b / disparity` and the far-field mask `D > far_m`.
 //!
 //! Band-limited: given the rows of the road-user band (where far road users can appear; the
-//! caller computes them from calibration and camera height), SGBM runs at full resolution
-//! (`downscale`) only there, with [`BAND_CONTEXT_PX`] rows of context around it, and at
-//! `outside_band_downscale` elsewhere, where near distances are forgiving. The disparity range
-//! follows the calibration, the resolution and `min_depth_m` when `num_disparities = 0`.
+//! caller computes them from calibration and camera height), SGBM runs on the whole frame at
+//! `outside_band_downscale`, where near distances are forgiving, and at full resolution
+//! (`downscale`) only in the band, with [`BAND_CONTEXT_PX`] rows of context around it, over the
+//! disparities of depths beyond `band_min_depth_m`; the band's near pixels keep the coarse
+//! disparity. The disparity range follows the calibration, the resolution and `min_depth_m` when
+//! `num_disparities = 0`. docs/STEREO.md has the measurements.
 
 use opencv::calib3d::{self, StereoSGBM};
 use opencv::core::{self, Mat, MatTraitConst, Rect, Size, CV_32F};
@@ -53,6 +55,11 @@ pub struct StereoConfig {
     /// Outside the road-user band, SGBM runs on images shrunk by this factor (upsampled back,
     /// disparities × factor); a value ≤ `downscale` matches the whole frame at `downscale`.
     pub outside_band_downscale: i32,
+    /// Inside the band, the full-resolution pass searches only the disparities of depths beyond
+    /// this, metres (`f·b / band_min_depth_m` rounded up to 16, at most the full range); pixels the
+    /// coarse pass puts nearer, or that the full-resolution pass leaves without an estimate, take
+    /// the coarse disparity. 0 = the full range.
+    pub band_min_depth_m: f32,
     /// Median filter aperture applied to the disparity (0 or 1 disables; 3 or 5).
     pub median_ksize: i32,
     /// Far-field threshold in metres: pixels with `D > far_m` form the far mask (any depth source).
@@ -79,6 +86,7 @@ impl Default for StereoConfig {
             normalize: "none".into(),
             downscale: 1,
             outside_band_downscale: 2,
+            band_min_depth_m: 15.0,
             median_ksize: 5,
             far_m: 40.0,
             max_depth_m: 250.0,
@@ -167,6 +175,12 @@ impl Stereo {
                 detail: "must be 1..=4".into(),
             });
         }
+        if !(cfg.band_min_depth_m.is_finite() && cfg.band_min_depth_m >= 0.0) {
+            return Err(StereoError::Config {
+                field: "band_min_depth_m",
+                detail: format!("must be finite and >= 0 (got {})", cfg.band_min_depth_m),
+            });
+        }
         if ![0, 1, 3, 5].contains(&cfg.median_ksize) {
             return Err(StereoError::Config {
                 field: "median_ksize",
@@ -227,6 +241,18 @@ impl Stereo {
             round16(n).min(((cols - 1) / 16) * 16)
         };
         (n >= 16 && cols > n).then_some(n)
+    }
+
+    /// Disparities of the full-resolution pass inside the band on a `width`-px-wide pair: those of
+    /// depths beyond `band_min_depth_m`, at most [`Stereo::num_disparities`] at `downscale`.
+    pub fn band_disparities(&self, calib: &Calibration, width: i32) -> Option<i32> {
+        let s = self.cfg.downscale;
+        let full = self.num_disparities(calib, width, s)?;
+        if self.cfg.band_min_depth_m <= 0.0 {
+            return Some(full);
+        }
+        let n = (calib.focal_baseline() / f64::from(self.cfg.band_min_depth_m * s as f32)).ceil();
+        Some(round16(n.min(f64::from(full)) as i32).min(full))
     }
 
     /// The nearest depth with an estimate at `factor`, metres: SGBM's largest disparity is
@@ -298,13 +324,14 @@ impl Stereo {
         self.band_disparity(left, right, calib, None)
     }
 
-    /// Raw SGBM disparity (`CV_32F`, full-resolution pixels), full resolution (`downscale`) in
-    /// rows `[top, bottom)` of `band` (clamped to the image) and `outside_band_downscale`
-    /// elsewhere; `None` = the whole frame at `downscale`.
+    /// Raw SGBM disparity (`CV_32F`, full-resolution pixels): the whole frame at
+    /// `outside_band_downscale`, and in rows `[top, bottom)` of `band` (clamped to the image) a
+    /// full-resolution (`downscale`) pass over [`Stereo::band_disparities`] wherever the coarse
+    /// pass does not find the pixel near; `None` = the whole frame at `downscale`, full range.
     pub fn band_disparity(&self, left: &Mat, right: &Mat, calib: &Calibration, band: Option<(i32, i32)>) -> Result<Mat, StereoError> {
         let width = left.cols().min(right.cols());
         let s = self.cfg.downscale;
-        let fine_disp = match self.num_disparities(calib, width, s) {
+        let full_disp = match self.num_disparities(calib, width, s) {
             Some(n) if width >= self.min_width() => n,
             _ => return Err(self.too_narrow(width)),
         };
@@ -318,21 +345,29 @@ impl Stereo {
         });
         let (top, bottom, coarse_disp) = match (band, coarse_disp) {
             (Some((t, b)), Some(n)) if k > s && (t > 0 || b < h) => (t, b, n),
-            _ => return self.pass(&l, &r, s, fine_disp),
+            _ => return self.pass(&l, &r, s, full_disp),
         };
         let mut disp = self.pass(&l, &r, k, coarse_disp)?;
         if bottom > top {
+            let fine_disp = self.band_disparities(calib, width).unwrap_or(full_disp);
             // Context rows for SGBM's block window and its vertical aggregation paths, aligned to
             // the shrink factor so both passes sample the same rows.
             let t0 = ((top - BAND_CONTEXT_PX).max(0) / s) * s;
             let b0 = (bottom + BAND_CONTEXT_PX).min(h);
             let rows = Rect::new(0, t0, l.cols(), b0 - t0);
             let fine = self.pass(&crop(&l, rows)?, &crop(&r, rows)?, s, fine_disp)?;
+            // Near pixels (the coarse disparity within 80 % of the fine range's largest) and pixels
+            // the fine pass leaves without an estimate keep the coarse disparity.
+            let near = NEAR_SHARE * ((fine_disp - 1) * s) as f32;
             let w = l.cols() as usize;
             let src = fine.data_typed::<f32>()?;
             let dst = disp.data_typed_mut::<f32>()?;
-            let (from, to) = ((top - t0) as usize * w, (bottom - t0) as usize * w);
-            dst[top as usize * w..bottom as usize * w].copy_from_slice(&src[from..to]);
+            let from = (top - t0) as usize * w;
+            for (o, &f) in dst[top as usize * w..bottom as usize * w].iter_mut().zip(&src[from..]) {
+                if *o < near && !no_estimate(f) {
+                    *o = f;
+                }
+            }
         }
         Ok(disp)
     }
@@ -380,6 +415,11 @@ impl Stereo {
 
 /// Largest disparity range, pixels at full resolution (an explicit value or the automatic one).
 pub const MAX_DISPARITIES: i32 = 512;
+
+/// Inside the band, a pixel whose coarse disparity reaches this share of the full-resolution
+/// pass's largest disparity is near (beyond that pass's range, or close to it) and keeps the coarse
+/// disparity.
+const NEAR_SHARE: f32 = 0.8;
 
 /// Rows of full-resolution context SGBM gets above and below the road-user band: its block
 /// window and the vertical aggregation paths need them to settle (measured in docs/STEREO.md).
@@ -523,6 +563,20 @@ mod tests {
                 },
                 "stereo.outside_band_downscale",
             ),
+            (
+                StereoConfig {
+                    band_min_depth_m: -1.0,
+                    ..Default::default()
+                },
+                "stereo.band_min_depth_m",
+            ),
+            (
+                StereoConfig {
+                    band_min_depth_m: f32::INFINITY,
+                    ..Default::default()
+                },
+                "stereo.band_min_depth_m",
+            ),
         ] {
             let e = Stereo::new(&cfg).unwrap_err().to_string();
             assert!(e.starts_with(field), "{field}: {e}");
@@ -606,6 +660,22 @@ mod tests {
         assert_eq!(fixed.num_disparities(&c2, 2484, 1), Some(128));
         assert_eq!(fixed.num_disparities(&c2, 2484, 2), Some(64));
         assert!(fixed.nearest_depth_m(&c2, 2484, 1).unwrap() > 6.0);
+        // Inside the band: the disparities of depths beyond band_min_depth_m (15 m).
+        assert_eq!(auto.band_disparities(&c, 1242), Some(32));
+        assert_eq!(auto.band_disparities(&c2, 2484), Some(64));
+        assert_eq!(fixed.band_disparities(&c, 1242), Some(32));
+        let whole = Stereo::new(&StereoConfig {
+            band_min_depth_m: 0.0,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(whole.band_disparities(&c, 1242), Some(144));
+        let short = Stereo::new(&StereoConfig {
+            band_min_depth_m: 1.0,
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(short.band_disparities(&c, 1242), Some(144));
     }
 
     #[test]
