@@ -12,12 +12,12 @@ use anyhow::{Context, Result};
 use farsight::eval::kitti::KittiCalib;
 use farsight::frame::region::crop;
 use farsight::frame::Calibration;
-use farsight::image_io::read_image;
-use farsight::stages::stereo::{bad_pixel_rate, fill_invalid_kitti, Stereo, StereoConfig, BAND_CONTEXT_PX};
+use farsight::image_io::{read_depth_png, read_image};
+use farsight::stages::stereo::{agreement, bad_pixels_in_rows, fill_invalid_kitti, Stereo, StereoConfig, BAND_CONTEXT_PX};
 use farsight::stages::tiling::{Tiling, TilingConfig};
-use opencv::core::{Mat, Rect, Size, CV_16U, CV_32F};
+use opencv::core::{Mat, Rect, Size, CV_32F};
+use opencv::imgproc;
 use opencv::prelude::*;
-use opencv::{imgcodecs, imgproc};
 
 /// One stereo setting: a configuration and whether the pipeline's band is passed.
 struct Setting {
@@ -161,50 +161,12 @@ fn time_table(title: &str, pairs: &[Pair], repeats: usize, set: &[Setting]) -> R
     Ok(())
 }
 
-/// Bad-3 share in rows `[a, b)`: (bad pixels, valid ground-truth pixels).
-fn bad_in_rows(est: &Mat, gt: &Mat, a: i32, b: i32) -> Result<(f64, usize)> {
-    if b <= a {
-        return Ok((0.0, 0));
-    }
-    let r = Rect::new(0, a, est.cols(), b - a);
-    let (share, n) = bad_pixel_rate(&crop(est, r)?, &crop(gt, r)?, 3.0)?;
-    Ok((share * n as f64, n))
-}
-
-/// Bad-3 share inside and outside the band.
+/// Bad-3 share inside the band and outside it.
 fn bad_split(est: &Mat, gt: &Mat, top: i32, bottom: i32) -> Result<(f64, f64)> {
-    let h = est.rows();
-    let (bi, ni) = bad_in_rows(est, gt, top, bottom)?;
-    let (ba, na) = bad_in_rows(est, gt, 0, top)?;
-    let (bb, nb) = bad_in_rows(est, gt, bottom, h)?;
-    Ok((bi / ni.max(1) as f64, (ba + bb) / (na + nb).max(1) as f64))
-}
-
-fn kitti_gt(path: &Path) -> Result<Mat> {
-    let raw = imgcodecs::imread(path, imgcodecs::IMREAD_UNCHANGED)?;
-    anyhow::ensure!(raw.typ() == CV_16U, "{}: not 16-bit", path.display());
-    let mut gt = Mat::default();
-    raw.convert_to(&mut gt, CV_32F, 1.0 / 256.0, 0.0)?;
-    Ok(gt)
-}
-
-/// Two disparities compared in rows `[a, b)`: the share of pixels with an estimate in both that
-/// differ by more than 1 px, and the share of pixels with an estimate in either that have one in
-/// only one of them.
-fn disagreement(x: &Mat, y: &Mat, a: i32, b: i32) -> Result<(f64, f64)> {
-    let w = x.cols() as usize;
-    let (xs, ys) = (x.data_typed::<f32>()?, y.data_typed::<f32>()?);
-    let (mut either, mut only_one, mut both, mut off) = (0usize, 0usize, 0usize, 0usize);
-    for i in a as usize * w..b as usize * w {
-        let (p, q) = (xs[i] > 0.0, ys[i] > 0.0);
-        either += usize::from(p || q);
-        only_one += usize::from(p != q);
-        if p && q {
-            both += 1;
-            off += usize::from((xs[i] - ys[i]).abs() > 1.0);
-        }
-    }
-    Ok((off as f64 / both.max(1) as f64, only_one as f64 / either.max(1) as f64))
+    let (bi, ni) = bad_pixels_in_rows(est, gt, 3.0, (top, bottom))?;
+    let (ba, na) = bad_pixels_in_rows(est, gt, 3.0, (0, top))?;
+    let (bb, nb) = bad_pixels_in_rows(est, gt, 3.0, (bottom, est.rows()))?;
+    Ok((bi as f64 / ni.max(1) as f64, (ba + bb) as f64 / (na + nb).max(1) as f64))
 }
 
 fn main() -> Result<()> {
@@ -224,11 +186,9 @@ fn main() -> Result<()> {
         .iter()
         .map(|id| -> Result<_> {
             let name = format!("{id}.png");
-            Ok((
-                *id,
-                kitti_pair(&sdir, &name, kitti_calib)?,
-                kitti_gt(&sdir.join("disp_occ_0").join(&name))?,
-            ))
+            // KITTI's disparity PNGs use the depth PNG encoding: uint16, value / 256, 0 = unknown.
+            let gt = read_depth_png("disp_occ_0", &sdir.join("disp_occ_0").join(&name), 4096)?.metres;
+            Ok((*id, kitti_pair(&sdir, &name, kitti_calib)?, gt))
         })
         .collect::<Result<_>>()?;
 
@@ -262,8 +222,8 @@ fn main() -> Result<()> {
                 dst[a as usize * w..b as usize * w].copy_from_slice(part.data_typed::<f32>()?);
             }
             let cell = |a: i32, b: i32| -> Result<String> {
-                let (off, only) = disagreement(&e, &full, a, b)?;
-                Ok(format!("{:.2} % / {:.1} %", off * 100.0, only * 100.0))
+                let g = agreement(&e, &full, (a, b))?;
+                Ok(format!("{:.2} % / {:.1} %", g.differ * 100.0, g.only_one * 100.0))
             };
             println!(
                 "| {id} | {ctx}{} | {} | {} | {} |",

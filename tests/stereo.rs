@@ -8,12 +8,12 @@ mod common;
 
 use farsight::config::Config;
 use farsight::eval::kitti::KittiCalib;
-use farsight::frame::region::{crop, median};
+use farsight::frame::region::median;
 use farsight::frame::Calibration;
 use farsight::image_io;
-use farsight::stages::stereo::{bad_pixel_rate, fill_invalid_kitti, Stereo, StereoConfig};
+use farsight::stages::stereo::{agreement, bad_pixel_rate, bad_pixels_in_rows, fill_invalid_kitti, Stereo, StereoConfig};
 use farsight::stages::tiling::{Tiling, TilingConfig};
-use opencv::core::{Mat, Rect, Size, CV_16U, CV_32F};
+use opencv::core::{Mat, Size, CV_16U, CV_32F};
 use opencv::prelude::*;
 use opencv::{imgcodecs, imgproc};
 
@@ -128,27 +128,23 @@ fn sgbm_on_middlebury_motorcycle_is_within_bound() {
 
 /// Bad-3 pixels and ground-truth pixels in rows `[a, b)`.
 fn bad3_rows(est: &Mat, gt: &Mat, a: i32, b: i32) -> (f64, usize) {
-    if b <= a {
-        return (0.0, 0);
-    }
-    let r = Rect::new(0, a, est.cols(), b - a);
-    let (share, n) = bad_pixel_rate(&crop(est, r).unwrap(), &crop(gt, r).unwrap(), 3.0).unwrap();
-    (share * n as f64, n)
-}
-
-/// Bad-3 share of the ground-truth pixels in rows `[a, b)`.
-fn bad3_share(est: &Mat, gt: &Mat, a: i32, b: i32) -> f64 {
-    let (bad, n) = bad3_rows(est, gt, a, b);
-    assert!(n > 1000, "{n} ground-truth pixels in rows {a}..{b}");
-    bad / n as f64
+    let (bad, n) = bad_pixels_in_rows(est, gt, 3.0, (a, b)).unwrap();
+    (bad as f64, n)
 }
 
 /// Bad-3 share inside rows `[a, b)` and outside them.
 fn bad3_in_and_out(est: &Mat, gt: &Mat, (a, b): (i32, i32)) -> (f64, f64) {
+    let (bi, ni) = bad3_rows(est, gt, a, b);
     let (ba, na) = bad3_rows(est, gt, 0, a);
     let (bb, nb) = bad3_rows(est, gt, b, est.rows());
-    assert!(na + nb > 10_000, "{} ground-truth pixels outside the band", na + nb);
-    (bad3_share(est, gt, a, b), (ba + bb) / (na + nb) as f64)
+    assert!(ni > 10_000 && na + nb > 10_000, "{ni} / {} ground-truth pixels", na + nb);
+    (bi / ni as f64, (ba + bb) / (na + nb) as f64)
+}
+
+/// The left and right images of a KITTI pair (`image_2`, `image_3`).
+fn read_pair(dir: &std::path::Path, name: &str) -> (Mat, Mat) {
+    let read = |side: &str| image_io::read_image("image", &dir.join(side).join(name), 4096).unwrap();
+    (read("image_2"), read("image_3"))
 }
 
 #[test]
@@ -157,8 +153,7 @@ fn band_limited_sgbm_on_kitti_2015_keeps_the_full_frame_error_inside_the_band() 
         return;
     };
     let dir = data.join("kitti/stereo2015");
-    let l = image_io::read_image("left", &dir.join("image_2/000046_10.png"), 4096).unwrap();
-    let r = image_io::read_image("right", &dir.join("image_3/000046_10.png"), 4096).unwrap();
+    let (l, r) = read_pair(&dir, "000046_10.png");
     let gt = kitti_gt(&dir.join("disp_occ_0/000046_10.png"));
     let band = road_band(&KITTI_2015, l.rows());
     let stereo = Stereo::new(&StereoConfig::default()).unwrap();
@@ -189,7 +184,8 @@ fn band_limited_sgbm_on_kitti_2015_keeps_the_full_frame_error_inside_the_band() 
     let raw_band = stereo.band_disparity(&l, &r, &KITTI_2015, Some(band)).unwrap();
     let wider = stereo.band_disparity(&l, &r, &KITTI_2015, Some((top - 64, bottom + 64))).unwrap();
     for (name, a) in [("top", top), ("bottom", bottom - 16)] {
-        let (off, coverage_band, coverage_wider) = disagreement(&raw_band, &wider, a, a + 16);
+        let edge = agreement(&raw_band, &wider, (a, a + 16)).unwrap();
+        let (off, (coverage_band, coverage_wider)) = (edge.differ, edge.coverage);
         eprintln!(
             "band's {name} 16 rows: {:.2} % differ by > 1 px from a taller band; estimates for {:.1} % of the pixels ({:.1} %)",
             off * 100.0,
@@ -202,26 +198,6 @@ fn band_limited_sgbm_on_kitti_2015_keeps_the_full_frame_error_inside_the_band() 
             "{name} edge: {coverage_band} against {coverage_wider}"
         );
     }
-}
-
-/// Two disparities compared in rows `[a, b)`: the share of pixels with an estimate in both that
-/// differ by more than 1 px, and the share of pixels with an estimate in each.
-fn disagreement(x: &Mat, y: &Mat, a: i32, b: i32) -> (f64, f64, f64) {
-    let w = x.cols() as usize;
-    let (xs, ys) = (x.data_typed::<f32>().unwrap(), y.data_typed::<f32>().unwrap());
-    let range = a as usize * w..b as usize * w;
-    let (mut in_x, mut in_y, mut both, mut off) = (0usize, 0usize, 0usize, 0usize);
-    for i in range.clone() {
-        let (p, q) = (xs[i] > 0.0, ys[i] > 0.0);
-        in_x += usize::from(p);
-        in_y += usize::from(q);
-        if p && q {
-            both += 1;
-            off += usize::from((xs[i] - ys[i]).abs() > 1.0);
-        }
-    }
-    let n = range.len() as f64;
-    (off as f64 / both.max(1) as f64, in_x as f64 / n, in_y as f64 / n)
 }
 
 /// Median depth over the central half of a box (pixels with an estimate).
@@ -240,8 +216,7 @@ fn automatic_disparities_at_twice_the_resolution_keep_a_near_cars_depth() {
         return;
     };
     let dir = data.join("kitti/object");
-    let l = image_io::read_image("left", &dir.join("image_2/000107.png"), 4096).unwrap();
-    let r = image_io::read_image("right", &dir.join("image_3/000107.png"), 4096).unwrap();
+    let (l, r) = read_pair(&dir, "000107.png");
     let calib_path = dir.join("calib/000107.txt");
     let text = std::fs::read_to_string(&calib_path).unwrap();
     let calib = KittiCalib::parse("000107", &text).unwrap().calibration();

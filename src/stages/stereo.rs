@@ -482,8 +482,18 @@ pub fn fill_invalid_kitti(disp: &Mat) -> Result<Mat, opencv::Error> {
 /// Share of ground-truth pixels (`gt > 0`, finite) whose estimate is off by more than
 /// `threshold` pixels; pixels without an estimate count as errors. Returns (bad share, valid GT count).
 pub fn bad_pixel_rate(estimate: &Mat, ground_truth: &Mat, threshold: f32) -> Result<(f64, usize), opencv::Error> {
-    let est = estimate.data_typed::<f32>()?;
-    let gt = ground_truth.data_typed::<f32>()?;
+    let (bad, valid) = bad_pixels_in_rows(estimate, ground_truth, threshold, (0, estimate.rows()))?;
+    Ok((if valid == 0 { 1.0 } else { bad as f64 / valid as f64 }, valid))
+}
+
+/// [`bad_pixel_rate`]'s counts in rows `[top, bottom)` (clamped): (bad pixels, valid GT pixels).
+pub fn bad_pixels_in_rows(
+    estimate: &Mat,
+    ground_truth: &Mat,
+    threshold: f32,
+    (top, bottom): (i32, i32),
+) -> Result<(usize, usize), opencv::Error> {
+    let (est, gt) = (rows_of(estimate, top, bottom)?, rows_of(ground_truth, top, bottom)?);
     let (mut valid, mut bad) = (0usize, 0usize);
     for (&e, &g) in est.iter().zip(gt) {
         if g > 0.0 && g.is_finite() {
@@ -493,7 +503,48 @@ pub fn bad_pixel_rate(estimate: &Mat, ground_truth: &Mat, threshold: f32) -> Res
             }
         }
     }
-    Ok((if valid == 0 { 1.0 } else { bad as f64 / valid as f64 }, valid))
+    Ok((bad, valid))
+}
+
+/// How two disparity maps of one size agree in a band of rows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Agreement {
+    /// Share of the pixels with an estimate in both that differ by more than 1 px.
+    pub differ: f64,
+    /// Share of the pixels with an estimate in either that have one in only one of them.
+    pub only_one: f64,
+    /// Share of all pixels with an estimate in the first and in the second map.
+    pub coverage: (f64, f64),
+}
+
+/// Compares two disparity maps in rows `[top, bottom)` (clamped).
+pub fn agreement(a: &Mat, b: &Mat, (top, bottom): (i32, i32)) -> Result<Agreement, opencv::Error> {
+    let (xs, ys) = (rows_of(a, top, bottom)?, rows_of(b, top, bottom)?);
+    let n = xs.len().max(1) as f64;
+    let (mut in_a, mut in_b, mut both, mut off) = (0usize, 0usize, 0usize, 0usize);
+    for (&x, &y) in xs.iter().zip(ys) {
+        let (p, q) = (!no_estimate(x), !no_estimate(y));
+        in_a += usize::from(p);
+        in_b += usize::from(q);
+        if p && q {
+            both += 1;
+            off += usize::from((x - y).abs() > 1.0);
+        }
+    }
+    let either = in_a + in_b - both;
+    Ok(Agreement {
+        differ: off as f64 / both.max(1) as f64,
+        only_one: (either - both) as f64 / either.max(1) as f64,
+        coverage: (in_a as f64 / n, in_b as f64 / n),
+    })
+}
+
+/// Rows `[top, bottom)` (clamped) of a continuous `CV_32F` matrix.
+fn rows_of(m: &Mat, top: i32, bottom: i32) -> Result<&[f32], opencv::Error> {
+    let (w, h) = (m.cols() as usize, m.rows());
+    let top = top.clamp(0, h) as usize;
+    let bottom = (bottom.clamp(0, h) as usize).max(top);
+    Ok(&m.data_typed::<f32>()?[top * w..bottom * w])
 }
 
 #[cfg(test)]
