@@ -399,6 +399,16 @@ fn k8s_manifests_validate_and_their_indices_cover_every_frame_once() {
     }
     assert_eq!(seen.len(), all.len(), "some frames in no shard");
     assert!(seen.values().all(|&c| c == 1), "frames in two shards: {seen:?}");
+    // A --shard that is not I/N with 1 ≤ I ≤ N is a usage error naming the option.
+    for bad in ["0/2", "3/2", "1/0", "a/b", "2", "1/2/3"] {
+        let o = farsight(&["eval", "--list-frames", "--shard", bad, "--kitti"])
+            .arg(&kitti)
+            .output()
+            .unwrap();
+        let t = text(&o);
+        assert!(!o.status.success() && !t.contains("panicked"), "--shard {bad}: {t}");
+        assert!(t.contains("--shard") && t.contains("is not I/N"), "--shard {bad}: {t}");
+    }
 }
 
 fn report(path: &Path) -> serde_json::Value {
@@ -516,5 +526,18 @@ fn two_shards_merged_equal_the_unsharded_eval() {
         .output()
         .unwrap();
     assert!(!o.status.success() && text(&o).contains("error:"), "{}", text(&o));
+    // A shard missing, a folder that is no shard, a damaged shard.json: refused naming it.
+    let merge = |dirs: &[PathBuf]| {
+        let mut c = farsight(&["report", "merge", "--out"]);
+        c.arg(results.join("x")).args(dirs);
+        c
+    };
+    refused(&mut merge(&[results.join("t/shard-1")]), "report merge");
+    refused(&mut merge(&[results.join("t/shard-1"), whole.clone()]), "shard.json");
+    let broken = results.join("t/broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    let s2 = std::fs::read_to_string(results.join("t/shard-2/shard.json")).unwrap();
+    std::fs::write(broken.join("shard.json"), &s2[..s2.len() / 2]).unwrap();
+    refused(&mut merge(&[results.join("t/shard-1"), broken.clone()]), "broken/shard.json");
     let _ = std::fs::remove_dir_all(&results);
 }
