@@ -183,8 +183,9 @@ struct DetectArgs {
 /// What `eval` and `replay` share: the frames, the modes, the evaluation and the outputs.
 #[derive(Args)]
 struct RunArgs {
-    /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne) or a raw
-    /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels).
+    /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne), a raw
+    /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels) or an
+    /// odometry sequence (sequences/NN: image_2, image_3, calib.txt, times.txt; no labels).
     #[arg(long)]
     kitti: PathBuf,
     /// Comma-separated modes, or `all`.
@@ -209,6 +210,13 @@ struct RunArgs {
     /// Camera id of the frames (the adaptive learner is per camera).
     #[arg(long, default_value = "kitti")]
     camera_id: String,
+    /// The mode every other mode is compared with (paired bootstrap, who found what; default:
+    /// sahi when it runs, else baseline).
+    #[arg(long)]
+    reference: Option<String>,
+    /// Also write every mode's detections as KITTI object result files, DIR/<mode>/<frame>.txt.
+    #[arg(long, value_name = "DIR")]
+    kitti_results: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -227,6 +235,10 @@ struct ReplayArgs {
     /// The sidecar's gRPC address.
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
+    /// Send each frame when the sequence's times.txt says it is due (an odometry sequence), and
+    /// count the frames answered after the next one was due.
+    #[arg(long)]
+    realtime: bool,
 }
 
 #[derive(Args)]
@@ -323,12 +335,28 @@ fn detect(cfg: &Config, a: &DetectArgs) -> Result<()> {
 type RunMode<'a> = dyn FnMut(Mode, &KittiSource, &[String], &RunOptions, &mut dyn FnMut(&FrameRecord)) -> Result<Vec<FrameRecord>> + 'a;
 
 /// Runs every mode over the frames with `run`, prints the headline table and writes the report.
-fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<Report> {
+fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut RunMode) -> Result<Report> {
     let modes = parse_modes(&a.modes)?;
     let protocol: Protocol = a.protocol.parse().map_err(anyhow::Error::msg).context("--protocol")?;
+    let reference = match &a.reference {
+        Some(r) => {
+            let m: Mode = r.parse().map_err(anyhow::Error::msg).context("--reference")?;
+            if !modes.contains(&m) {
+                bail!("--reference: mode {r} is not among --modes");
+            }
+            Some(m)
+        }
+        None => None,
+    };
     let max_dim = cfg.limits.max_dim as u32;
     let overlays = if a.out.is_some() { a.overlays } else { 0 };
     let plan = Plan::open(&a.kitti, &a.frames, &modes, overlays).context("--kitti")?;
+    if realtime && plan.ids.iter().any(|id| plan.source.time_s(id).is_none()) {
+        bail!(
+            "--realtime: {} has no time stamps for its frames (a KITTI odometry sequence with times.txt has)",
+            a.kitti.display()
+        );
+    }
     let style = indicatif::ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} frames  {msg}  {elapsed}")
         .context("progress template")?
         .progress_chars("=> ");
@@ -337,7 +365,8 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
         let bar = indicatif::ProgressBar::new(plan.ids.len() as u64)
             .with_style(style.clone())
             .with_prefix(mode.as_str());
-        let opts = plan.options(mode, &a.camera_id, max_dim);
+        let mut opts = plan.options(mode, &a.camera_id, max_dim);
+        opts.realtime = realtime;
         let frames = run(mode, &plan.source, &plan.ids, &opts, &mut |r| {
             bar.set_message(format!("{} {:.0} ms", r.frame_id, r.client_ms));
             bar.inc(1);
@@ -347,8 +376,15 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
         tracing::info!(mode = mode.as_str(), frames = frames.len(), ms_per_frame = ms, "mode done");
         runs.push(ModeRun { mode, frames });
     }
-    let report = report::build(how, plan.dataset(), &runs, &plan.labels, protocol, a.iou);
+    let report = report::build(how, plan.dataset(), &runs, &plan.labels, protocol, a.iou, reference);
     print!("{}", report.headline_table());
+    if !report.comparisons.is_empty() {
+        print!("{}", report.comparison_table());
+    }
+    if let Some(dir) = &a.kitti_results {
+        let folders = farsight::eval::kitti_results::write(dir, &runs)?;
+        eprintln!("wrote KITTI result files into {} folders under {}", folders.len(), dir.display());
+    }
     if let Some(out) = &a.out {
         let mut files = report::write(out, &report, &runs, &plan.labels)?;
         files.extend(farsight::eval::plots::write(
@@ -360,6 +396,9 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
             cfg.stereo.far_m,
             |id| plan.source.frame(id, max_dim),
         )?);
+        files.extend(farsight::eval::gallery::write(out, &report, &plan.labels, |id| {
+            image_io::read_image("left", &plan.source.left_path(id), max_dim)
+        })?);
         eprintln!("wrote {} files into {}", files.len(), out.display());
     }
     Ok(report)
@@ -367,7 +406,7 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
 
 fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
     let pipeline = Pipeline::new(cfg)?;
-    let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, ids, opts, on_frame| {
+    let report = evaluate(cfg, &a.run, "eval (in process)", false, &mut |mode, source, ids, opts, on_frame| {
         Ok(replay::run_in_process(&pipeline, &cfg.learner, source, ids, mode, opts, on_frame)?)
     })?;
     if let Some(p) = &a.json {
@@ -382,7 +421,12 @@ fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
     evaluate(
         cfg,
         &a.run,
-        &format!("replay over gRPC DetectStream ({})", a.server),
+        &format!(
+            "replay over gRPC DetectStream ({}{})",
+            a.server,
+            if a.realtime { ", paced by times.txt" } else { "" }
+        ),
+        a.realtime,
         &mut |mode, source, ids, opts, on_frame| Ok(rt.block_on(replay::replay_mode(&mut client, source, ids, mode, opts, on_frame))?),
     )?;
     Ok(())

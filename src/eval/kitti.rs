@@ -4,7 +4,9 @@
 //!
 //! A frame with a right view (`image_3/<id>.png`, `image_03/data/<id>.png`) is read as a stereo
 //! pair; one without is read as RGB-D with the depth projected from its Velodyne scan through
-//! `P2 · R0_rect · Tr_velo_to_cam`. [`KittiSource`] opens either layout.
+//! `P2 · R0_rect · Tr_velo_to_cam`. The odometry layout (`sequences/NN/` with `image_2/`,
+//! `image_3/`, `calib.txt` and `times.txt`; no labels) is read as a timed stereo sequence.
+//! [`KittiSource`] opens any of the three.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -25,6 +27,10 @@ pub enum KittiError {
     Velodyne { path: String, detail: String },
     #[error("frame {id}: {detail}")]
     Frame { id: String, detail: String },
+    #[error("times {path}: {detail}")]
+    Times { path: String, detail: String },
+    #[error("{path}: {source}")]
+    ImageFile { path: String, source: ImageError },
     #[error(transparent)]
     Image(#[from] ImageError),
     #[error("opencv: {0}")]
@@ -442,38 +448,164 @@ impl KittiRawDir {
     }
 }
 
-/// Either KITTI layout, chosen by what the folder holds.
+/// A KITTI odometry sequence folder (`sequences/NN/`): `image_2/<id>.png` and `image_3/<id>.png`
+/// (rectified left and right views, the same ids in both), `calib.txt` (`P0:` … `P3:`, maybe
+/// `Tr:`) and `times.txt` (one time stamp in seconds per line, the n-th for the n-th image). No
+/// labels. Everything but the images is checked when it is opened.
+#[derive(Debug, Clone)]
+pub struct KittiOdometryDir {
+    pub root: PathBuf,
+    pub calib: KittiCalib,
+    ids: Vec<String>,
+    times: HashMap<String, f64>,
+}
+
+impl KittiOdometryDir {
+    /// Opens a sequence folder: reads `calib.txt` and `times.txt` and checks that both views hold
+    /// the same frames and that every frame has a time stamp.
+    pub fn open(root: impl Into<PathBuf>) -> Result<Self, KittiError> {
+        let root = root.into();
+        let calib_path = root.join("calib.txt");
+        let text = std::fs::read_to_string(&calib_path).map_err(|e| KittiError::Calib {
+            path: calib_path.display().to_string(),
+            detail: format!("{e} (an odometry sequence has P0–P3 in calib.txt; an object folder has calib/)"),
+        })?;
+        let calib = KittiCalib::parse(&calib_path.display().to_string(), &text)?;
+        let (left_dir, right_dir) = (root.join("image_2"), root.join("image_3"));
+        let ids = png_stems(&left_dir)?;
+        let right = png_stems(&right_dir)?;
+        if ids != right {
+            let only = |a: &[String], b: &[String], dir: &Path| {
+                a.iter()
+                    .find(|id| !b.contains(id))
+                    .map(|id| format!("{} is only in {}", id, dir.display()))
+            };
+            let which = only(&ids, &right, &left_dir)
+                .or_else(|| only(&right, &ids, &right_dir))
+                .unwrap_or_default();
+            return Err(KittiError::Frame {
+                id: "*".into(),
+                detail: format!(
+                    "{} holds {} images but {} holds {}: left and right views must pair up ({which})",
+                    left_dir.display(),
+                    ids.len(),
+                    right_dir.display(),
+                    right.len()
+                ),
+            });
+        }
+        let times_path = root.join("times.txt");
+        let times_err = |detail: String| KittiError::Times {
+            path: times_path.display().to_string(),
+            detail,
+        };
+        let text = std::fs::read_to_string(&times_path).map_err(|e| times_err(e.to_string()))?;
+        let mut times = Vec::new();
+        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let t = line
+                .trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|t| t.is_finite())
+                .ok_or_else(|| times_err(format!("line {}: {:?} is not a time in seconds", i + 1, line.trim())))?;
+            if times.last().is_some_and(|&last| t < last) {
+                return Err(times_err(format!(
+                    "line {}: time {t} goes back from {}",
+                    i + 1,
+                    times[times.len() - 1]
+                )));
+            }
+            times.push(t);
+        }
+        if times.len() < ids.len() {
+            return Err(times_err(format!(
+                "{} time stamps for {} images in {}",
+                times.len(),
+                ids.len(),
+                left_dir.display()
+            )));
+        }
+        let times = ids.iter().cloned().zip(times).collect();
+        Ok(Self { root, calib, ids, times })
+    }
+
+    /// Frame ids (the images' stems), sorted.
+    pub fn frame_ids(&self) -> Vec<String> {
+        self.ids.clone()
+    }
+
+    /// The frame's time stamp, seconds (`None` for an id not in the sequence).
+    pub fn time_s(&self, id: &str) -> Option<f64> {
+        self.times.get(id).copied()
+    }
+
+    pub fn left_path(&self, id: &str) -> PathBuf {
+        self.root.join("image_2").join(format!("{id}.png"))
+    }
+
+    pub fn right_path(&self, id: &str) -> PathBuf {
+        self.root.join("image_3").join(format!("{id}.png"))
+    }
+
+    /// Reads a frame as a stereo pair; an unreadable image is named in the error.
+    pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
+        let read = |field: &'static str, path: PathBuf| {
+            image_io::read_image(field, &path, max_dim).map_err(|source| KittiError::ImageFile {
+                path: path.display().to_string(),
+                source,
+            })
+        };
+        let left = read("left", self.left_path(id))?;
+        let right = read("right", self.right_path(id))?;
+        Ok(Frame {
+            frame_id: id.to_string(),
+            camera_id: "kitti".into(),
+            input: FrameInput::Stereo { left, right },
+            calibration: self.calib.calibration(),
+        })
+    }
+}
+
+/// Any KITTI layout, chosen by what the folder holds.
 #[derive(Debug, Clone)]
 pub enum KittiSource {
-    /// `image_2/` (+ `label_2/`, …): the object-detection layout.
+    /// `image_2/` and `calib/` (+ `label_2/`, …): the object-detection layout.
     Object(KittiDir),
     /// `image_02/data/`: a raw drive, without labels.
     Raw(Box<KittiRawDir>),
+    /// `image_2/` without `calib/`: an odometry sequence (`calib.txt`, `times.txt`), without labels.
+    Odometry(Box<KittiOdometryDir>),
 }
 
 impl KittiSource {
-    /// Opens `root`: the object layout when it has `image_2/`, the raw layout when it has `image_02/data/`.
+    /// Opens `root`: the object layout when it has `image_2/` and `calib/` or `label_2/`, the
+    /// odometry layout when it has `image_2/` without them, the raw layout when it has `image_02/data/`.
     pub fn open(root: &Path) -> Result<Self, KittiError> {
         if root.join("image_2").is_dir() {
-            Ok(Self::Object(KittiDir::new(root)))
+            if root.join("calib").is_dir() || root.join("label_2").is_dir() {
+                Ok(Self::Object(KittiDir::new(root)))
+            } else {
+                Ok(Self::Odometry(Box::new(KittiOdometryDir::open(root)?)))
+            }
         } else if root.join("image_02").join("data").is_dir() {
             Ok(Self::Raw(Box::new(KittiRawDir::open(root)?)))
         } else {
             Err(KittiError::Frame {
                 id: "*".into(),
                 detail: format!(
-                    "{} is neither a KITTI object folder (image_2/) nor a raw drive folder (image_02/data/)",
+                    "{} is neither a KITTI object folder or odometry sequence (image_2/) nor a raw drive folder (image_02/data/)",
                     root.display()
                 ),
             })
         }
     }
 
-    /// `object` or `raw`.
+    /// `object`, `raw` or `odometry`.
     pub fn layout(&self) -> &'static str {
         match self {
             Self::Object(_) => "object",
             Self::Raw(_) => "raw",
+            Self::Odometry(_) => "odometry",
         }
     }
 
@@ -481,6 +613,7 @@ impl KittiSource {
         match self {
             Self::Object(d) => &d.root,
             Self::Raw(d) => &d.root,
+            Self::Odometry(d) => &d.root,
         }
     }
 
@@ -488,6 +621,7 @@ impl KittiSource {
         match self {
             Self::Object(d) => d.frame_ids(),
             Self::Raw(d) => d.frame_ids(),
+            Self::Odometry(d) => Ok(d.frame_ids()),
         }
     }
 
@@ -495,6 +629,7 @@ impl KittiSource {
         match self {
             Self::Object(d) => d.frame(id, max_dim),
             Self::Raw(d) => d.frame(id, max_dim),
+            Self::Odometry(d) => d.frame(id, max_dim),
         }
     }
 
@@ -503,6 +638,7 @@ impl KittiSource {
         match self {
             Self::Object(d) => Ok(d.calib(id)?.calibration()),
             Self::Raw(d) => Ok(d.calib.calibration()),
+            Self::Odometry(d) => Ok(d.calib.calibration()),
         }
     }
 
@@ -511,6 +647,7 @@ impl KittiSource {
         match self {
             Self::Object(d) => d.left_path(id),
             Self::Raw(d) => d.left_path(id),
+            Self::Odometry(d) => d.left_path(id),
         }
     }
 
@@ -519,6 +656,15 @@ impl KittiSource {
         match self {
             Self::Object(d) => d.right_path(id),
             Self::Raw(d) => d.right_path(id),
+            Self::Odometry(d) => d.right_path(id),
+        }
+    }
+
+    /// The frame's time stamp in its sequence, seconds (odometry sequences only).
+    pub fn time_s(&self, id: &str) -> Option<f64> {
+        match self {
+            Self::Odometry(d) => d.time_s(id),
+            _ => None,
         }
     }
 

@@ -1,15 +1,33 @@
 //! Evaluation: recorded drives through the pipeline (in process) or a sidecar (gRPC), scored
 //! against ground truth.
 //!
-//! - [`kitti`] — the KITTI object and raw layouts: calibration, labels, Velodyne → depth.
-//! - [`matching`] — ground-truth matching, recall / precision / AP40 by distance and difficulty.
-//! - [`replay`] — a drive per mode through `DetectStream` or the pipeline, as the same records.
-//! - [`report`] — the figures per mode: `report.json`, `report.md`, COCO files.
-//! - [`plots`] — charts and overlays (plotters); [`draw`] — boxes drawn on a frame.
+//! - [`kitti`] — the KITTI object, raw and odometry layouts: calibration, labels, time stamps,
+//!   Velodyne → depth.
+//! - [`replay`] — a drive per mode through `DetectStream` or the pipeline, as [`record`]s
+//!   (optionally paced by the sequence's time stamps).
+//! - [`matching`] — ground-truth matching, recall / precision / AP40 by distance and difficulty;
+//!   [`matched`] — each run's frames matched once for what follows.
+//! - [`bootstrap`] — percentiles and the paired bootstrap; [`compare`] — every mode against a
+//!   reference mode with 95 % intervals.
+//! - [`objects`] — who found what, and far false positives; [`pr`] — precision–recall curves;
+//!   [`timeline`] — per-frame latency, SR and learner state, late frames.
+//! - [`report`] — the figures per mode from the records alone: `report.json`, `report.md`, COCO
+//!   files; [`kitti_results`] — KITTI object result files.
+//! - [`plots`] — charts and overlays (plotters); [`gallery`] — who-found-what crops; [`draw`] —
+//!   boxes drawn on a frame.
 
+pub mod bootstrap;
+pub mod compare;
 pub mod draw;
+pub mod gallery;
 pub mod kitti;
+pub mod kitti_results;
+pub mod matched;
 pub mod matching;
+pub mod objects;
 pub mod plots;
+pub mod pr;
+pub mod record;
 pub mod replay;
 pub mod report;
+pub mod timeline;

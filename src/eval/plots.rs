@@ -2,7 +2,9 @@
 //! text in DejaVu Sans or `$FARSIGHT_FONT`), and overlays of a few frames — boxes by branch, SR
 //! tiles and labels over the left image, above the depth map with the far field highlighted.
 //!
-//! Charts carry no imagery; overlays do, so they are written only to the output folder.
+//! Charts carry no imagery; overlays do, so they are written only to the output folder. The
+//! charts: true detections by range, time per stage, detections per frame, precision–recall
+//! per range ([`pr_curves`]) and the sequence timeline ([`timeline`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -114,11 +116,12 @@ fn write_png(path: &Path, img: &Mat) -> Result<(), PlotError> {
     }
 }
 
-type Chart<'a, 'b> =
-    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
-
 /// The series legend, boxed on white.
-fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, position: SeriesLabelPosition, size: u32) -> Result<(), PlotError> {
+fn legend<'a, 'b: 'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, BitMapBackend<'b>, CT>,
+    position: SeriesLabelPosition,
+    size: u32,
+) -> Result<(), PlotError> {
     chart
         .configure_series_labels()
         .position(position)
@@ -534,6 +537,14 @@ pub fn write(
     let p = out.join("detections_per_frame.png");
     detections_per_frame(report, &p)?;
     files.push(p);
+    let p = out.join("pr_curves.png");
+    if pr_curves(report, &p)? {
+        files.push(p);
+    }
+    let p = out.join("timeline.png");
+    if timeline(report, &p)? {
+        files.push(p);
+    }
     let modes: Vec<Mode> = runs.iter().map(|r| r.mode).collect();
     if let Some(run) = overlay_mode(&modes).and_then(|m| runs.iter().find(|r| r.mode == m)) {
         for id in overlay_ids {
@@ -547,6 +558,356 @@ pub fn write(
         }
     }
     Ok(files)
+}
+
+/// Text drawn over an image by [`write_annotated`]: top-left corner in pixels, size, RGB colour.
+#[derive(Debug, Clone)]
+pub struct Caption {
+    pub text: String,
+    pub x: i32,
+    pub y: i32,
+    pub size: u32,
+    pub rgb: (u8, u8, u8),
+}
+
+/// Writes a BGR image as PNG with `captions` drawn over it in the charts' font.
+pub fn write_annotated(path: &Path, bgr: &Mat, captions: &[Caption]) -> Result<(), PlotError> {
+    ensure_font()?;
+    let (w, h) = (bgr.cols() as u32, bgr.rows() as u32);
+    let mut rgb = Mat::default();
+    imgproc::cvt_color_def(bgr, &mut rgb, imgproc::COLOR_BGR2RGB)?;
+    let mut buf = rgb.data_bytes()?.to_vec();
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        for c in captions {
+            let style = (FONT, c.size).into_font().color(&RGBColor(c.rgb.0, c.rgb.1, c.rgb.2));
+            root.draw(&Text::new(c.text.as_str(), (c.x, c.y), style)).map_err(draw_err)?;
+        }
+        root.present().map_err(draw_err)?;
+    }
+    let img = image_io::raw_image("annotated", &buf, w, h, 0, PixelFormat::Rgb8, w.max(h))?;
+    write_png(path, &img)
+}
+
+/// Precision–recall per distance bin and over all ranges, one panel each, a line per mode: the
+/// best precision at recall ≥ r (what AP40 averages) in full, the raw curve faint; AP40 in the
+/// legend. `false` (nothing written) without labels.
+pub fn pr_curves(report: &Report, path: &Path) -> Result<bool, PlotError> {
+    let runs: Vec<(&str, &[crate::eval::pr::PrCurve])> = report
+        .modes
+        .iter()
+        .filter_map(|m| Some((m.mode.as_str(), m.eval.as_ref()?.pr_curves.as_slice())))
+        .collect();
+    if runs.is_empty() {
+        return Ok(false);
+    }
+    chart_png(path, (1500, 920), |root| {
+        let (title, body) = root.split_vertically(44);
+        title
+            .draw(&Text::new(
+                format!(
+                    "Precision–recall by range (IoU ≥ {}; bold: best precision at recall ≥ r, as AP40 averages it; faint: raw)",
+                    report.iou
+                ),
+                (14, 12),
+                (FONT, 20),
+            ))
+            .map_err(draw_err)?;
+        let panels = body.split_evenly((2, 3));
+        for (k, panel) in panels.iter().enumerate() {
+            let Some(range) = crate::eval::compare::RANGES.get(k) else {
+                // The sixth panel: how to read the chart.
+                let lines = [
+                    "Each point: recall and precision after",
+                    "the next detection by score.",
+                    "True detections are binned by the",
+                    "label's distance, false ones by their",
+                    "own estimated distance.",
+                    "AP40: mean of the bold curve at",
+                    "recall 1/40, 2/40, …, 1.",
+                ];
+                for (i, l) in lines.iter().enumerate() {
+                    panel.draw(&Text::new(*l, (30, 40 + 26 * i as i32), (FONT, 17))).map_err(draw_err)?;
+                }
+                continue;
+            };
+            let gt = runs.first().and_then(|r| r.1.get(k)).map_or(0, |c| c.gt);
+            let name = if *range == "all" {
+                "all ranges".to_string()
+            } else {
+                format!("{} m", range.replace('-', "–"))
+            };
+            let mut chart = ChartBuilder::on(panel)
+                .caption(format!("{name} ({gt} objects)"), (FONT, 18))
+                .margin(10)
+                .x_label_area_size(36)
+                .y_label_area_size(48)
+                .build_cartesian_2d(0f64..1.0f64, 0f64..1.05f64)
+                .map_err(draw_err)?;
+            chart
+                .configure_mesh()
+                .light_line_style(WHITE.mix(0.0))
+                .x_desc("recall")
+                .y_desc("precision")
+                .x_labels(6)
+                .y_labels(6)
+                .label_style((FONT, 13))
+                .x_label_formatter(&|x| format!("{x:.1}"))
+                .y_label_formatter(&|y| format!("{y:.1}"))
+                .draw()
+                .map_err(draw_err)?;
+            if gt == 0 {
+                chart
+                    .draw_series(std::iter::once(Text::new("no ground truth here", (0.3, 0.55), (FONT, 17))))
+                    .map_err(draw_err)?;
+                continue;
+            }
+            for (mode, curves) in &runs {
+                let Some(c) = curves.get(k) else { continue };
+                let colour = mode_colour(mode);
+                let raw: Vec<(f64, f64)> = c.points.iter().map(|p| (p[0], p[1])).collect();
+                chart
+                    .draw_series(LineSeries::new(raw.clone(), colour.mix(0.3).stroke_width(1)))
+                    .map_err(draw_err)?;
+                // Best precision at recall ≥ r, drawn as steps from recall 0.
+                let mut env = raw.clone();
+                let mut best = 0.0f64;
+                for p in env.iter_mut().rev() {
+                    best = best.max(p.1);
+                    p.1 = best;
+                }
+                let mut steps = vec![(0.0, env.first().map_or(0.0, |p| p.1))];
+                for (i, p) in env.iter().enumerate() {
+                    steps.push(*p);
+                    if let Some(next) = env.get(i + 1) {
+                        steps.push((p.0, next.1));
+                    }
+                }
+                let ap = c.ap40.map_or("–".into(), |a| format!("{a:.3}"));
+                chart
+                    .draw_series(LineSeries::new(steps, colour.stroke_width(3)))
+                    .map_err(draw_err)?
+                    .label(format!("{mode}  AP40 {ap}"))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(3)));
+            }
+            legend(&mut chart, SeriesLabelPosition::LowerLeft, 14)?;
+        }
+        Ok(())
+    })?;
+    Ok(true)
+}
+
+/// Over the sequence (time stamps, else frame numbers): each mode's latency on a log scale with
+/// the frame interval dashed and late frames crossed; SR on or off per mode; the adaptive
+/// learner's threshold and activation ratio with its phase. `false` without frames.
+pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
+    let Some(first) = report.modes.iter().find(|m| !m.timeline.is_empty()) else {
+        return Ok(false);
+    };
+    let timed = report.modes.iter().all(|m| m.timeline.iter().all(|t| t.t_s.is_some()));
+    let xs = |m: &crate::eval::report::ModeReport| -> Vec<f64> {
+        m.timeline
+            .iter()
+            .enumerate()
+            .map(|(i, t)| if timed { t.t_s.unwrap_or(0.0) } else { i as f64 })
+            .collect()
+    };
+    let x0 = xs(first);
+    let gaps: Vec<f64> = x0.windows(2).map(|w| w[1] - w[0]).collect();
+    let step = if gaps.is_empty() {
+        1.0
+    } else {
+        crate::eval::report::percentile(&gaps, 0.5).max(1e-6)
+    };
+    let (xmin, xmax) = (
+        x0.first().copied().unwrap_or(0.0) - step / 2.0,
+        x0.last().copied().unwrap_or(0.0) + step / 2.0,
+    );
+    let interval_ms = report
+        .modes
+        .iter()
+        .find_map(|m| m.realtime.as_ref().map(|r| r.interval_ms))
+        .or_else(|| timed.then_some(step * 1000.0));
+    let lat: Vec<f64> = report.modes.iter().flat_map(|m| m.timeline.iter().map(|t| t.latency_ms)).collect();
+    let lo = lat
+        .iter()
+        .chain(interval_ms.iter())
+        .copied()
+        .filter(|v| *v > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    let hi = lat.iter().chain(interval_ms.iter()).copied().fold(1.0, f64::max);
+    let (lo, hi) = (if lo.is_finite() { lo / 1.6 } else { 1.0 }, hi * 1.6);
+    let x_desc = if timed { "time in the sequence (s, times.txt)" } else { "frame" };
+    let learners: Vec<&crate::eval::report::ModeReport> = report
+        .modes
+        .iter()
+        .filter(|m| m.timeline.iter().any(|t| t.threshold.is_some()))
+        .collect();
+    chart_png(path, (1300, 980), |root| {
+        let (top, rest) = root.split_vertically(430);
+        let (mid, bottom) = rest.split_vertically(190);
+        let caption = match interval_ms {
+            Some(i) => {
+                format!("Latency per frame (log scale; dashed: the frame interval, {i:.0} ms; ×: answered after the next frame was due)")
+            }
+            None => "Latency per frame (log scale)".to_string(),
+        };
+        let mut chart = ChartBuilder::on(&top)
+            .caption(caption, (FONT, 18))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(64)
+            .build_cartesian_2d(xmin..xmax, (lo..hi).log_scale())
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .x_desc(x_desc)
+            .y_desc("ms")
+            .y_labels(8)
+            .light_line_style(WHITE.mix(0.0))
+            .label_style((FONT, 13))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .x_label_formatter(&|x| if timed { format!("{x:.1}") } else { format!("{x:.0}") })
+            .draw()
+            .map_err(draw_err)?;
+        if let Some(i) = interval_ms {
+            chart
+                .draw_series(DashedLineSeries::new(vec![(xmin, i), (xmax, i)], 8, 6, BLACK.stroke_width(2)))
+                .map_err(draw_err)?
+                .label("frame interval")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(2)));
+        }
+        for m in &report.modes {
+            let c = mode_colour(&m.mode);
+            let pts: Vec<(f64, f64)> = xs(m).into_iter().zip(m.timeline.iter().map(|t| t.latency_ms.max(lo))).collect();
+            chart
+                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
+                .map_err(draw_err)?
+                .label(m.mode.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+            chart
+                .draw_series(pts.iter().map(|p| Circle::new(*p, 3, c.filled())))
+                .map_err(draw_err)?;
+            let late = m.realtime.as_ref().map(|r| r.late.clone()).unwrap_or_default();
+            chart
+                .draw_series(
+                    m.timeline
+                        .iter()
+                        .zip(&pts)
+                        .filter(|(t, _)| late.contains(&t.frame))
+                        .map(|(_, p)| Cross::new(*p, 7, RGBColor(200, 0, 0).stroke_width(2))),
+                )
+                .map_err(draw_err)?;
+        }
+        legend(&mut chart, SeriesLabelPosition::UpperLeft, 13)?;
+
+        // SR on/off, one row per mode.
+        let n = report.modes.len();
+        let mut chart = ChartBuilder::on(&mid)
+            .caption("SR per frame (filled: on, with its tile count; hollow: off)", (FONT, 18))
+            .margin(12)
+            .x_label_area_size(10)
+            .y_label_area_size(64)
+            .build_cartesian_2d(xmin..xmax, -0.5f64..(n as f64 - 0.5))
+            .map_err(draw_err)?;
+        let names: Vec<String> = report.modes.iter().map(|m| m.mode.clone()).collect();
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .y_labels(2 * n + 1)
+            .y_label_formatter(&|y| category_label(*y, &names, 0.0))
+            .x_label_formatter(&|_| String::new())
+            .label_style((FONT, 13))
+            .draw()
+            .map_err(draw_err)?;
+        for (j, m) in report.modes.iter().enumerate() {
+            let c = mode_colour(&m.mode);
+            let y = j as f64;
+            chart
+                .draw_series(xs(m).into_iter().zip(&m.timeline).map(|(x, t)| {
+                    let style = if t.sr_on { c.filled() } else { c.stroke_width(1) };
+                    Circle::new((x, y), if t.sr_on { 7 } else { 4 }, style)
+                }))
+                .map_err(draw_err)?;
+            chart
+                .draw_series(
+                    xs(m)
+                        .into_iter()
+                        .zip(&m.timeline)
+                        .filter(|(_, t)| t.sr_on)
+                        .map(|(x, t)| Text::new(t.tiles.to_string(), (x + step * 0.12, y + 0.12), (FONT, 12))),
+                )
+                .map_err(draw_err)?;
+        }
+
+        // The learner.
+        let mut chart = ChartBuilder::on(&bottom)
+            .caption(
+                if learners.is_empty() {
+                    "Learner: no adaptive mode in this run".to_string()
+                } else {
+                    "Learner (adaptive): threshold θ and activation ratio over the frames; phase changes marked".to_string()
+                },
+                (FONT, 18),
+            )
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(64)
+            .build_cartesian_2d(xmin..xmax, 0f64..1.15f64)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .x_desc(x_desc)
+            .light_line_style(WHITE.mix(0.0))
+            .label_style((FONT, 13))
+            .y_label_formatter(&|y| format!("{y:.1}"))
+            .x_label_formatter(&|x| if timed { format!("{x:.1}") } else { format!("{x:.0}") })
+            .draw()
+            .map_err(draw_err)?;
+        for m in &learners {
+            let c = mode_colour(&m.mode);
+            let x = xs(m);
+            let series = |f: fn(&crate::eval::timeline::TimelineEntry) -> Option<f64>| -> Vec<(f64, f64)> {
+                x.iter()
+                    .zip(&m.timeline)
+                    .filter_map(|(x, t)| f(t).filter(|v| v.is_finite()).map(|v| (*x, v)))
+                    .collect()
+            };
+            chart
+                .draw_series(LineSeries::new(series(|t| t.threshold), c.stroke_width(3)))
+                .map_err(draw_err)?
+                .label(format!("{} threshold θ", m.mode))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(3)));
+            let grey = RGBColor(90, 90, 90);
+            chart
+                .draw_series(DashedLineSeries::new(series(|t| t.activation_ratio), 6, 4, grey.stroke_width(2)))
+                .map_err(draw_err)?
+                .label(format!("{} activation ratio", m.mode))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], grey.stroke_width(2)));
+            let mut last: Option<&str> = None;
+            for (xv, t) in x.iter().zip(&m.timeline) {
+                let phase = t.phase.as_deref().unwrap_or("");
+                if last != Some(phase) {
+                    chart
+                        .draw_series(std::iter::once(PathElement::new(vec![(*xv, 0.0), (*xv, 1.15)], BLACK.mix(0.4))))
+                        .map_err(draw_err)?;
+                    chart
+                        .draw_series(std::iter::once(Text::new(
+                            format!("phase: {phase}"),
+                            (*xv + step * 0.1, 1.13),
+                            (FONT, 14),
+                        )))
+                        .map_err(draw_err)?;
+                    last = Some(phase);
+                }
+            }
+        }
+        if !learners.is_empty() {
+            legend(&mut chart, SeriesLabelPosition::LowerRight, 13)?;
+        }
+        Ok(())
+    })?;
+    Ok(true)
 }
 
 #[cfg(test)]

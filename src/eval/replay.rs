@@ -8,6 +8,10 @@
 //!   no depth is quantised on the way;
 //! * mode `adaptive` runs through [`Learners::run_adaptive`] in both: replay first resets the
 //!   sidecar's learner for its camera, the local run starts a fresh in-memory learner.
+//!
+//! With [`RunOptions::realtime`] (`replay --realtime`, a sequence with time stamps) each frame is
+//! sent when it is due by `times.txt`, counted from the first frame's sending, whatever the
+//! answers do; each record keeps when it was due and when its answer came ([`Paced`]).
 
 use std::collections::{BTreeMap, HashSet};
 use std::time::Instant;
@@ -16,7 +20,8 @@ use opencv::prelude::*;
 use tokio_stream::wrappers::ReceiverStream;
 
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
-use crate::eval::report::{DatasetInfo, FrameRecord};
+use crate::eval::record::{FrameRecord, LearnerSample, Paced};
+use crate::eval::report::DatasetInfo;
 use crate::frame::{BBox, Branch, Calibration, Detection, FrameInput, Tile};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
@@ -46,6 +51,10 @@ pub enum ReplayError {
     Stream { mode: &'static str, detail: String },
     #[error("replay: opencv: {0}")]
     OpenCv(#[from] opencv::Error),
+    #[error("{path}: {source}")]
+    ImageFile { path: String, source: ImageError },
+    #[error("--realtime: {0}")]
+    Realtime(String),
 }
 
 /// How frames are run.
@@ -57,6 +66,8 @@ pub struct RunOptions {
     pub max_dim: u32,
     /// Frames whose depth map is kept in their record (for overlays).
     pub keep_depth: HashSet<String>,
+    /// Send each frame when `times.txt` says it is due (replay over a sequence only).
+    pub realtime: bool,
 }
 
 impl Default for RunOptions {
@@ -65,6 +76,7 @@ impl Default for RunOptions {
             camera_id: "kitti".into(),
             max_dim: 4096,
             keep_depth: HashSet::new(),
+            realtime: false,
         }
     }
 }
@@ -121,6 +133,7 @@ impl Plan {
             } else {
                 HashSet::new()
             },
+            realtime: false,
         }
     }
 
@@ -142,6 +155,8 @@ pub struct FrameInfo {
     pub width: i32,
     pub height: i32,
     pub stereo: bool,
+    /// The frame's time stamp in its sequence, seconds.
+    pub t_s: Option<f64>,
 }
 
 fn read(path: &std::path::Path) -> Result<Vec<u8>, ReplayError> {
@@ -177,12 +192,20 @@ pub fn request(
     options: pb::DetectOptions,
     max_dim: u32,
 ) -> Result<(pb::DetectRequest, FrameInfo), ReplayError> {
-    let left = read(&source.left_path(id))?;
-    let (width, height) = image_io::sniff_size("left", &left)?;
+    // Headers are checked here, so a broken file is named before it is sent.
+    let sniffed = |field: &'static str, path: std::path::PathBuf| -> Result<(Vec<u8>, (u32, u32)), ReplayError> {
+        let bytes = read(&path)?;
+        let size = image_io::sniff_size(field, &bytes).map_err(|source| ReplayError::ImageFile {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Ok((bytes, size))
+    };
+    let (left, (width, height)) = sniffed("left", source.left_path(id))?;
     let stereo = source.has_stereo(id);
     let (right, depth, calibration) = if stereo {
         let calibration = source.frame_calibration(id)?;
-        (Some(encoded(read(&source.right_path(id))?)), None, calibration)
+        (Some(encoded(sniffed("right", source.right_path(id))?.0)), None, calibration)
     } else {
         let frame = source.frame(id, max_dim)?;
         let FrameInput::Rgbd { depth, .. } = &frame.input else {
@@ -221,6 +244,7 @@ pub fn request(
         width: width as i32,
         height: height as i32,
         stereo,
+        t_s: source.time_s(id),
     };
     Ok((req, info))
 }
@@ -272,6 +296,11 @@ pub fn record_from_response(
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
     let t = r.timings.unwrap_or_default();
+    let learner = r.decision.map(|d| LearnerSample {
+        phase: d.phase,
+        threshold: d.threshold,
+        activation_ratio: d.activation_ratio,
+    });
     let depth = if r.depth_png.is_empty() {
         None
     } else {
@@ -295,11 +324,25 @@ pub fn record_from_response(
         },
         client_ms,
         depth,
+        t_s: info.t_s,
+        learner,
+        paced: None,
     })
 }
 
-/// A pipeline result as a record.
-pub fn record_from_result(mut r: FrameResult, info: &FrameInfo, client_ms: f64, keep_depth: bool) -> FrameRecord {
+/// A pipeline result as a record; `activation_ratio` is the learner's after an adaptive frame.
+pub fn record_from_result(
+    mut r: FrameResult,
+    info: &FrameInfo,
+    client_ms: f64,
+    keep_depth: bool,
+    activation_ratio: Option<f64>,
+) -> FrameRecord {
+    let learner = r.decision.as_ref().map(|d| LearnerSample {
+        phase: d.phase.clone(),
+        threshold: d.threshold,
+        activation_ratio: activation_ratio.unwrap_or(f64::NAN),
+    });
     FrameRecord {
         frame_id: info.frame_id.clone(),
         width: info.width,
@@ -310,6 +353,9 @@ pub fn record_from_result(mut r: FrameResult, info: &FrameInfo, client_ms: f64, 
         timings: r.timings.clone(),
         client_ms,
         depth: if keep_depth { r.depth.take() } else { None },
+        t_s: info.t_s,
+        learner,
+        paced: None,
     }
 }
 
@@ -326,7 +372,8 @@ pub async fn connect(server: &str) -> Result<pb::perception_client::PerceptionCl
 
 /// Streams `ids` through the sidecar's `DetectStream` in `mode`, one answer per frame in order.
 /// Requests are built on a blocking thread a frame or two ahead of the answers, so reading and
-/// projecting never stall the stream. `on_frame` sees each record as it arrives.
+/// projecting never stall the stream; with `opts.realtime` that thread holds each request until
+/// the frame is due. `on_frame` sees each record as it arrives.
 pub async fn replay_mode(
     client: &mut pb::perception_client::PerceptionClient<tonic::transport::Channel>,
     source: &KittiSource,
@@ -352,12 +399,16 @@ pub async fn replay_mode(
             .await
             .map_err(rpc_err("ResetLearner"))?;
     }
+    let offsets = if opts.realtime { Some(due_offsets(source, ids)?) } else { None };
     let (req_tx, req_rx) = tokio::sync::mpsc::channel::<pb::DetectRequest>(2);
-    let (info_tx, mut info_rx) = tokio::sync::mpsc::unbounded_channel::<Result<FrameInfo, ReplayError>>();
+    // Each frame's facts, and (paced) the stream's start and the frame's due time.
+    type Sent = (FrameInfo, Option<(Instant, Instant)>);
+    let (info_tx, mut info_rx) = tokio::sync::mpsc::unbounded_channel::<Result<Sent, ReplayError>>();
     let producer = {
         let (source, ids, opts) = (source.clone(), ids.to_vec(), opts.clone());
         tokio::task::spawn_blocking(move || {
-            for id in &ids {
+            let mut start = None;
+            for (k, id) in ids.iter().enumerate() {
                 let options = pb::DetectOptions {
                     mode: mode.as_str().into(),
                     return_depth: opts.keep_depth.contains(id),
@@ -365,7 +416,15 @@ pub async fn replay_mode(
                 };
                 match request(&source, id, &opts.camera_id, options, opts.max_dim) {
                     Ok((req, info)) => {
-                        if info_tx.send(Ok(info)).is_err() || req_tx.blocking_send(req).is_err() {
+                        let paced = offsets.as_ref().map(|o| {
+                            let s = *start.get_or_insert_with(Instant::now);
+                            let due = s + std::time::Duration::try_from_secs_f64(o[k]).unwrap_or_default();
+                            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                                std::thread::sleep(wait);
+                            }
+                            (s, due)
+                        });
+                        if info_tx.send(Ok((info, paced))).is_err() || req_tx.blocking_send(req).is_err() {
                             return;
                         }
                     }
@@ -384,12 +443,17 @@ pub async fn replay_mode(
         .into_inner();
     let mut out = Vec::with_capacity(ids.len());
     let mut last = Instant::now();
-    while let Some(info) = info_rx.recv().await {
-        let info = info?;
+    while let Some(sent) = info_rx.recv().await {
+        let (info, paced) = sent?;
         let resp = inbound
             .message()
             .await
-            .map_err(rpc_err("DetectStream"))?
+            .map_err(|s| ReplayError::Rpc {
+                mode: name,
+                rpc: "DetectStream",
+                code: s.code(),
+                message: format!("frame {}: {}", info.frame_id, s.message()),
+            })?
             .ok_or_else(|| ReplayError::Stream {
                 mode: name,
                 detail: format!("the stream ended after {} of {} frames", out.len(), ids.len()),
@@ -403,7 +467,11 @@ pub async fn replay_mode(
                 detail: format!("answer for frame {:?} where {:?} was expected", resp.frame_id, info.frame_id),
             });
         }
-        let rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
+        let mut rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
+        rec.paced = paced.map(|(start, due)| Paced {
+            due_s: (due - start).as_secs_f64(),
+            answered_s: (now - start).as_secs_f64(),
+        });
         on_frame(&rec);
         out.push(rec);
     }
@@ -413,6 +481,22 @@ pub async fn replay_mode(
         detail: format!("request builder failed: {e}"),
     })?;
     Ok(out)
+}
+
+/// When each frame is due, seconds after the first: its time stamp minus the first frame's.
+fn due_offsets(source: &KittiSource, ids: &[String]) -> Result<Vec<f64>, ReplayError> {
+    let times = ids
+        .iter()
+        .map(|id| source.time_s(id))
+        .collect::<Option<Vec<f64>>>()
+        .ok_or_else(|| {
+            ReplayError::Realtime(format!(
+                "{} has no time stamps for its frames (a KITTI odometry sequence with times.txt has)",
+                source.root().display()
+            ))
+        })?;
+    let t0 = times.first().copied().unwrap_or(0.0);
+    Ok(times.iter().map(|t| (t - t0).max(0.0)).collect())
 }
 
 /// Runs `ids` through `pipeline` in this process, as the sidecar would (adaptive: a fresh
@@ -437,6 +521,7 @@ pub fn run_in_process(
             width: frame.left().cols(),
             height: frame.left().rows(),
             stereo: matches!(frame.input, FrameInput::Stereo { .. }),
+            t_s: source.time_s(id),
         };
         let t = Instant::now();
         let r = match &learners {
@@ -444,7 +529,8 @@ pub fn run_in_process(
             None => pipeline.run(&frame, mode)?,
         };
         let client_ms = t.elapsed().as_secs_f64() * 1000.0;
-        let rec = record_from_result(r, &info, client_ms, opts.keep_depth.contains(id));
+        let activation = learners.as_ref().and_then(|l| l.get(&opts.camera_id)).map(|c| c.activation_ratio());
+        let rec = record_from_result(r, &info, client_ms, opts.keep_depth.contains(id), activation);
         on_frame(&rec);
         out.push(rec);
     }

@@ -14,10 +14,17 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+pub use crate::eval::bootstrap::percentile;
+use crate::eval::bootstrap::{self, Interval};
+use crate::eval::compare::{self, Comparison, Metric, RANGES};
 use crate::eval::kitti::KittiLabel;
+use crate::eval::matched::{self, MatchedRun};
 use crate::eval::matching::{self, Difficulty, EvalSummary, Evaluator, Group, MatchConfig, Protocol, SliceStats, DIFFICULTIES};
+use crate::eval::objects::{self, FalsePositive, ObjectRow};
+use crate::eval::pr::{self, PrCurve};
+pub use crate::eval::record::{FrameRecord, LearnerSample, ModeRun, Paced};
+use crate::eval::timeline::{self, Realtime, TimelineEntry};
 use crate::frame::BIN_NAMES;
-use crate::frame::{DepthMap, Detection, Tile};
 use crate::pipeline::{Mode, StageTimings};
 
 #[derive(Debug, thiserror::Error)]
@@ -26,41 +33,6 @@ pub enum ReportError {
     Write { path: String, source: std::io::Error },
     #[error("report: cannot serialise: {0}")]
     Json(#[from] serde_json::Error),
-}
-
-/// One frame's answer, from the pipeline or from a `DetectResponse`.
-#[derive(Debug)]
-pub struct FrameRecord {
-    pub frame_id: String,
-    pub width: i32,
-    pub height: i32,
-    pub stereo: bool,
-    pub detections: Vec<Detection>,
-    pub tiles: Vec<Tile>,
-    pub timings: StageTimings,
-    /// Time per frame as the caller saw it, milliseconds: the pipeline call (eval), or the time
-    /// between consecutive answers on the stream, transport and decoding included (replay).
-    pub client_ms: f64,
-    /// The depth map, kept only for frames drawn as overlays.
-    pub depth: Option<DepthMap>,
-}
-
-impl FrameRecord {
-    /// Pixels of the frame that went through SR (the full frame for `full-sr`).
-    pub fn sr_pixels(&self) -> i64 {
-        self.tiles.iter().map(Tile::area).sum()
-    }
-    /// SR ran on this frame (as `farsight_sr_activations_total` counts it: at least one tile).
-    pub fn sr_on(&self) -> bool {
-        !self.tiles.is_empty()
-    }
-}
-
-/// One mode's records over the frames, in order.
-#[derive(Debug)]
-pub struct ModeRun {
-    pub mode: Mode,
-    pub frames: Vec<FrameRecord>,
 }
 
 /// What was replayed.
@@ -89,6 +61,8 @@ pub struct Latency {
 pub struct ModeEval {
     pub iou: EvalSummary,
     pub kitti_iou: EvalSummary,
+    /// Precision–recall per distance bin and over all, at the chosen IoU.
+    pub pr_curves: Vec<PrCurve>,
 }
 
 /// One frame's row in the report.
@@ -120,6 +94,22 @@ pub struct ModeReport {
     pub latency_ms: Vec<Latency>,
     pub eval: Option<ModeEval>,
     pub per_frame: Vec<FrameRow>,
+    /// One entry per frame: time stamp, latency, SR, tiles, the learner's state.
+    pub timeline: Vec<TimelineEntry>,
+    /// `replay --realtime` only: frames answered after the next was due.
+    pub realtime: Option<Realtime>,
+    /// False positives at 30 m or more by their own distance estimate (labelled frames only).
+    pub far_false_positives: Vec<FalsePositive>,
+}
+
+/// How the comparisons' intervals were drawn.
+#[derive(Debug, Clone, Serialize)]
+pub struct BootstrapInfo {
+    /// Frames resampled with replacement, the same frames for the mode and its reference.
+    pub method: &'static str,
+    pub resamples: usize,
+    pub seed: u64,
+    pub confidence: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -132,18 +122,13 @@ pub struct Report {
     pub bins: [&'static str; 4],
     pub difficulties: [Difficulty; 3],
     pub modes: Vec<ModeReport>,
-}
-
-/// Linear-interpolated percentile (`q` in 0..=1) of unsorted values; NaN when empty.
-pub fn percentile(values: &[f64], q: f64) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+    /// The mode every other mode is compared with (labelled frames only).
+    pub reference: Option<String>,
+    pub bootstrap: BootstrapInfo,
+    /// Every mode minus the reference, per range and metric, with 95 % intervals.
+    pub comparisons: Vec<Comparison>,
+    /// Who found what: every ground-truth object and each mode's outcome on it.
+    pub objects: Vec<ObjectRow>,
 }
 
 fn latency(stage: &str, values: &[f64]) -> Latency {
@@ -174,7 +159,9 @@ pub const STAGES: [(&str, StageTime); 7] = [
     ("total", |t| t.total),
 ];
 
-/// Builds the report. `labels` holds the frames that have ground truth.
+/// Builds the report from the records alone. `labels` holds the frames that have ground truth;
+/// `reference` is the mode the others are compared with (`None`, or a mode that did not run:
+/// [`compare::default_reference`]).
 pub fn build(
     source: &str,
     dataset: DatasetInfo,
@@ -182,56 +169,19 @@ pub fn build(
     labels: &BTreeMap<String, Vec<KittiLabel>>,
     protocol: Protocol,
     iou: f32,
+    reference: Option<Mode>,
 ) -> Report {
+    let matched = matched::match_runs(runs, labels, &MatchConfig::new(protocol, iou));
     let modes = runs
         .iter()
-        .map(|run| {
-            let n = run.frames.len().max(1) as f64;
-            let mut at_iou = Evaluator::new(MatchConfig::new(protocol, iou));
-            let mut at_kitti = Evaluator::new(MatchConfig::kitti_iou(protocol));
-            let mut per_frame = Vec::with_capacity(run.frames.len());
-            for f in &run.frames {
-                let (tp, fp) = match labels.get(&f.frame_id) {
-                    Some(l) => {
-                        let c = at_iou.add_frame(&f.detections, l).counts();
-                        at_kitti.add_frame(&f.detections, l);
-                        (Some(c.tp.iter().sum()), Some(c.fp))
-                    }
-                    None => (None, None),
-                };
-                per_frame.push(FrameRow {
-                    frame: f.frame_id.clone(),
-                    detections: f.detections.len(),
-                    tiles: f.tiles.len(),
-                    sr_pixels: f.sr_pixels(),
-                    total_ms: f.timings.total,
-                    client_ms: f.client_ms,
-                    tp,
-                    fp,
-                });
-            }
-            let pixels: i64 = run.frames.iter().map(|f| i64::from(f.width) * i64::from(f.height)).sum();
-            let mut latency_ms: Vec<Latency> = STAGES
-                .iter()
-                .map(|(name, get)| latency(name, &run.frames.iter().map(|f| get(&f.timings)).collect::<Vec<_>>()))
-                .collect();
-            latency_ms.push(latency("client", &run.frames.iter().map(|f| f.client_ms).collect::<Vec<_>>()));
-            ModeReport {
-                mode: run.mode.as_str().into(),
-                frames: run.frames.len(),
-                detections_per_frame: run.frames.iter().map(|f| f.detections.len()).sum::<usize>() as f64 / n,
-                tiles_per_frame: run.frames.iter().map(|f| f.tiles.len()).sum::<usize>() as f64 / n,
-                sr_activation_ratio: run.frames.iter().filter(|f| f.sr_on()).count() as f64 / n,
-                sr_pixel_share: run.frames.iter().map(FrameRecord::sr_pixels).sum::<i64>() as f64 / pixels.max(1) as f64,
-                latency_ms,
-                eval: (!labels.is_empty()).then(|| ModeEval {
-                    iou: at_iou.summary(),
-                    kitti_iou: at_kitti.summary(),
-                }),
-                per_frame,
-            }
-        })
+        .zip(&matched)
+        .map(|(run, m)| mode_report(run, m, MatchConfig::new(protocol, iou), !labels.is_empty()))
         .collect();
+    let ran: Vec<Mode> = runs.iter().map(|r| r.mode).collect();
+    let reference = reference
+        .filter(|r| ran.contains(r))
+        .or_else(|| compare::default_reference(&ran))
+        .filter(|_| !labels.is_empty());
     Report {
         source: source.into(),
         dataset,
@@ -240,6 +190,76 @@ pub fn build(
         bins: BIN_NAMES,
         difficulties: DIFFICULTIES,
         modes,
+        reference: reference.map(|r| r.as_str().to_string()),
+        bootstrap: BootstrapInfo {
+            method: "paired: frames resampled with replacement, the same frames for both modes",
+            resamples: bootstrap::RESAMPLES,
+            seed: bootstrap::SEED,
+            confidence: 0.95,
+        },
+        comparisons: reference.map(|r| compare::compare(&matched, r)).unwrap_or_default(),
+        objects: if reference.is_some() {
+            objects::who_found_what(&matched)
+        } else {
+            Vec::new()
+        },
+    }
+}
+
+/// One mode's figures; `matched` holds its labelled frames, matched at the chosen IoU.
+fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labelled: bool) -> ModeReport {
+    let n = run.frames.len().max(1) as f64;
+    let mut at_iou = Evaluator::new(cfg);
+    let mut at_kitti = Evaluator::new(MatchConfig::kitti_iou(cfg.protocol));
+    let mut per_frame = Vec::with_capacity(run.frames.len());
+    for f in &run.frames {
+        let (tp, fp) = match matched.frame(&f.frame_id) {
+            Some(m) => {
+                let c = m.matching.counts();
+                at_iou.add(&m.matching);
+                at_kitti.add_frame(&f.detections, m.labels);
+                (Some(c.tp.iter().sum()), Some(c.fp))
+            }
+            None => (None, None),
+        };
+        per_frame.push(FrameRow {
+            frame: f.frame_id.clone(),
+            detections: f.detections.len(),
+            tiles: f.tiles.len(),
+            sr_pixels: f.sr_pixels(),
+            total_ms: f.timings.total,
+            client_ms: f.client_ms,
+            tp,
+            fp,
+        });
+    }
+    let pixels: i64 = run.frames.iter().map(|f| i64::from(f.width) * i64::from(f.height)).sum();
+    let mut latency_ms: Vec<Latency> = STAGES
+        .iter()
+        .map(|(name, get)| latency(name, &run.frames.iter().map(|f| get(&f.timings)).collect::<Vec<_>>()))
+        .collect();
+    latency_ms.push(latency("client", &run.frames.iter().map(|f| f.client_ms).collect::<Vec<_>>()));
+    ModeReport {
+        mode: run.mode.as_str().into(),
+        frames: run.frames.len(),
+        detections_per_frame: run.frames.iter().map(|f| f.detections.len()).sum::<usize>() as f64 / n,
+        tiles_per_frame: run.frames.iter().map(|f| f.tiles.len()).sum::<usize>() as f64 / n,
+        sr_activation_ratio: run.frames.iter().filter(|f| f.sr_on()).count() as f64 / n,
+        sr_pixel_share: run.frames.iter().map(FrameRecord::sr_pixels).sum::<i64>() as f64 / pixels.max(1) as f64,
+        latency_ms,
+        eval: labelled.then(|| ModeEval {
+            iou: at_iou.summary(),
+            kitti_iou: at_kitti.summary(),
+            pr_curves: pr::pr_curves(matched),
+        }),
+        per_frame,
+        timeline: timeline::timeline(&run.frames),
+        realtime: timeline::realtime(&run.frames),
+        far_false_positives: if labelled {
+            objects::far_false_positives(matched)
+        } else {
+            Vec::new()
+        },
     }
 }
 
@@ -338,6 +358,8 @@ impl Report {
         );
         let _ = writeln!(s, "## True detections by range (IoU ≥ {})\n", self.iou);
         s.push_str(&self.headline_table());
+        s.push_str(&self.comparison_section());
+        s.push_str(&self.who_found_what_section());
         let labelled = self.labelled();
         if !labelled.is_empty() {
             let bins: Vec<String> = BIN_NAMES.iter().map(|b| bin_title(b)).collect();
@@ -463,7 +485,158 @@ impl Report {
                 cells.join(" | ")
             );
         }
+        s.push_str(&self.timeline_section());
         s
+    }
+
+    /// The comparisons as a table: per mode and metric, the difference from the reference in each
+    /// range with its 95 % interval, "within noise" where the interval holds 0.
+    pub fn comparison_table(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "| mode − {} | {} | all |\n|---|{}---|",
+            self.reference.as_deref().unwrap_or("reference"),
+            BIN_NAMES.iter().map(|b| bin_title(b)).collect::<Vec<_>>().join(" | "),
+            "---|".repeat(4)
+        );
+        let mut modes: Vec<&str> = self.comparisons.iter().map(|c| c.mode.as_str()).collect();
+        modes.dedup();
+        for mode in modes {
+            for metric in Metric::ALL {
+                let cells: Vec<String> = RANGES
+                    .iter()
+                    .map(|r| {
+                        self.comparisons
+                            .iter()
+                            .find(|c| c.mode == mode && c.metric == metric && c.range == *r)
+                            .map_or("–".into(), |c| interval_cell(&c.interval()))
+                    })
+                    .collect();
+                let _ = writeln!(s, "| {mode}: {} | {} |", metric.as_str().replace('_', " "), cells.join(" | "));
+            }
+        }
+        s
+    }
+
+    fn comparison_section(&self) -> String {
+        let (Some(reference), false) = (&self.reference, self.comparisons.is_empty()) else {
+            return String::new();
+        };
+        format!(
+            "\n## Differences from `{reference}` (paired bootstrap, 95 % interval)\n\n\
+             Mode minus `{reference}`, summed over the {} labelled frames, with the 2.5th–97.5th percentile of {} \
+             resamples of the frames (with replacement, the same frames for both modes; seed {:#x}). \
+             *within noise*: the interval holds 0. True detections by the label's distance, false positives by \
+             their own estimated distance.\n\n{}",
+            self.dataset.labelled_frames,
+            self.bootstrap.resamples,
+            self.bootstrap.seed,
+            self.comparison_table()
+        )
+    }
+
+    /// Per mode against the reference: objects both found, only one found, neither found.
+    fn who_found_what_section(&self) -> String {
+        let Some(reference) = &self.reference else { return String::new() };
+        if self.objects.is_empty() {
+            return String::new();
+        }
+        let mut s = format!(
+            "\n## Who found what (against `{reference}`)\n\n\
+             Ground-truth objects by who found them (all ranges / at 30 m or more). `report.json` lists every object \
+             with each mode's score; `missed_<mode>_vs_{reference}.png` shows the objects one found and the other \
+             missed, `fp_far_<mode>.png` each mode's false positives at 30 m or more.\n\n\
+             | mode | found by both | only `{reference}` | only the mode | by neither | false positives ≥ 30 m |\n\
+             |---|---|---|---|---|---|\n"
+        );
+        for m in self.modes.iter().filter(|m| &m.mode != reference) {
+            let count = |a: bool, b: bool| {
+                let sel = |far: bool| {
+                    self.objects
+                        .iter()
+                        .filter(|o| o.found(reference) == a && o.found(&m.mode) == b && (!far || o.distance_m >= objects::FAR_FP_M))
+                        .count()
+                };
+                format!("{} / {}", sel(false), sel(true))
+            };
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {} |",
+                m.mode,
+                count(true, true),
+                count(true, false),
+                count(false, true),
+                count(false, false),
+                m.far_false_positives.len()
+            );
+        }
+        s
+    }
+
+    /// Paced runs (late frames) and the learner's course over the frames.
+    fn timeline_section(&self) -> String {
+        let mut s = String::new();
+        let paced: Vec<(&ModeReport, &Realtime)> = self.modes.iter().filter_map(|m| m.realtime.as_ref().map(|r| (m, r))).collect();
+        if !paced.is_empty() {
+            let _ = writeln!(
+                s,
+                "\n## Real time (frames sent at the pace of times.txt)\n\n\
+                 Latency: from the frame being due to its answer. Late: answered after the next frame was due.\n\n\
+                 | mode | frames | frame interval | late frames | latency p50 | latency p95 | latency max |\n|---|---|---|---|---|---|---|"
+            );
+            for (m, r) in paced {
+                let l: Vec<f64> = m.timeline.iter().map(|t| t.latency_ms).collect();
+                let max = l.iter().copied().fold(f64::NAN, f64::max);
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {:.0} ms | {} | {:.0} ms | {:.0} ms | {:.0} ms |",
+                    m.mode,
+                    r.frames,
+                    r.interval_ms,
+                    r.late_frames,
+                    percentile(&l, 0.5),
+                    percentile(&l, 0.95),
+                    max
+                );
+            }
+        }
+        for m in &self.modes {
+            let (Some(first), Some(last)) = (m.timeline.first(), m.timeline.last()) else {
+                continue;
+            };
+            if let (Some(p0), Some(p1), Some(t0), Some(t1)) = (&first.phase, &last.phase, first.threshold, last.threshold) {
+                let _ = writeln!(
+                    s,
+                    "\n`{}`'s learner: phase {p0} → {p1}, threshold {t0:.3} → {t1:.3}, activation ratio {:.2} at the end \
+                     (timeline.png).",
+                    m.mode,
+                    last.activation_ratio.unwrap_or(f64::NAN)
+                );
+            }
+        }
+        s
+    }
+}
+
+/// A signed count: `+3`, `-2`, `0`; halves where an interval end falls between two counts.
+fn signed(x: f64) -> String {
+    if x == 0.0 {
+        "0".into()
+    } else if (x - x.round()).abs() < 1e-9 {
+        format!("{x:+.0}")
+    } else {
+        format!("{x:+.1}")
+    }
+}
+
+/// `+3 [+1, +5]`, or `+1 [-1, +3] within noise`.
+fn interval_cell(i: &Interval) -> String {
+    let cell = format!("{} [{}, {}]", signed(i.diff), signed(i.ci95[0]), signed(i.ci95[1]));
+    if i.within_noise() {
+        format!("{cell} within noise")
+    } else {
+        format!("**{cell}**")
     }
 }
 
@@ -586,7 +759,7 @@ pub fn write(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frame::{BBox, Branch};
+    use crate::frame::{BBox, Branch, Detection, Tile};
 
     fn record(id: &str, dets: Vec<Detection>, tiles: Vec<Tile>, total: f64) -> FrameRecord {
         FrameRecord {
@@ -602,17 +775,10 @@ mod tests {
             },
             client_ms: total + 1.0,
             depth: None,
+            t_s: None,
+            learner: None,
+            paced: None,
         }
-    }
-
-    #[test]
-    fn percentiles_interpolate() {
-        let v = [4.0, 1.0, 3.0, 2.0];
-        assert_eq!(percentile(&v, 0.5), 2.5);
-        assert_eq!(percentile(&v, 0.0), 1.0);
-        assert_eq!(percentile(&v, 1.0), 4.0);
-        assert!((percentile(&v, 0.95) - 3.85).abs() < 1e-12);
-        assert!(percentile(&[], 0.5).is_nan());
     }
 
     #[test]
@@ -665,7 +831,7 @@ mod tests {
             labelled_frames: 2,
             stereo_frames: 0,
         };
-        let r = build("test", info, std::slice::from_ref(&run), &labels, Protocol::Kitti, 0.5);
+        let r = build("test", info, std::slice::from_ref(&run), &labels, Protocol::Kitti, 0.5, None);
         let m = &r.modes[0];
         assert_eq!(m.detections_per_frame, 1.0);
         assert_eq!(m.sr_activation_ratio, 0.5);
@@ -694,5 +860,123 @@ mod tests {
         assert_eq!(res[0]["bbox"], serde_json::json!([0.0, 0.0, 10.0, 10.0]));
         let reference = coco_ground_truth(&run.frames, &labels, Protocol::Reference);
         assert_eq!(reference["annotations"].as_array().unwrap().len(), 2);
+    }
+
+    #[test]
+    fn comparisons_objects_and_curves_from_the_records() {
+        let det = |class: &str, b: [f32; 4], s: f32, z: f32| Detection {
+            bbox: BBox::new(b[0], b[1], b[2], b[3]),
+            score: s,
+            class_id: 0,
+            class_name: class.into(),
+            distance_m: Some(z),
+            branch: Branch::Far,
+        };
+        let label = |b: [f32; 4], z: f32| KittiLabel {
+            class: "Car".into(),
+            truncated: 0.0,
+            occluded: 0,
+            bbox: BBox::new(b[0], b[1], b[2], b[3]),
+            location: [0.0, 0.0, z],
+        };
+        // Six frames, each with a near car (both modes find it) and a far car at 60 m: `dynamic`
+        // finds the far car on every frame, `sahi` on none but gets a loose box near it (IoU 0.33)
+        // and, on frame 0, a false positive at 40 m.
+        let ids: Vec<String> = (0..6).map(|i| format!("f{i}")).collect();
+        let mut labels = BTreeMap::new();
+        for id in &ids {
+            labels.insert(
+                id.clone(),
+                vec![label([0., 0., 40., 40.], 12.0), label([200., 0., 210., 10.], 60.0)],
+            );
+        }
+        let frames = |far: bool| -> Vec<FrameRecord> {
+            ids.iter()
+                .enumerate()
+                .map(|(i, id)| {
+                    let mut d = vec![det("car", [0., 0., 40., 40.], 0.9, 12.0)];
+                    if far {
+                        d.push(det("car", [200., 0., 210., 10.], 0.6, 58.0));
+                    } else {
+                        d.push(det("car", [200., 0., 230., 10.], 0.5, 58.0));
+                        if i == 0 {
+                            d.push(det("truck", [400., 0., 420., 10.], 0.3, 40.0));
+                        }
+                    }
+                    record(id, d, vec![], 10.0)
+                })
+                .collect()
+        };
+        let runs = [
+            ModeRun {
+                mode: Mode::Dynamic,
+                frames: frames(true),
+            },
+            ModeRun {
+                mode: Mode::Sahi,
+                frames: frames(false),
+            },
+        ];
+        let info = DatasetInfo {
+            path: "x".into(),
+            layout: "object".into(),
+            frames: 6,
+            labelled_frames: 6,
+            stereo_frames: 0,
+        };
+        let r = build("test", info.clone(), &runs, &labels, Protocol::Kitti, 0.5, None);
+        assert_eq!(r.reference.as_deref(), Some("sahi"));
+        assert_eq!(r.comparisons.len(), 10);
+        let find = |range: &str, metric: Metric| r.comparisons.iter().find(|c| c.range == range && c.metric == metric).unwrap();
+        // +1 far car on every frame: +6, and every resample says +6.
+        let far = find("50-100", Metric::TrueDetections);
+        assert_eq!((far.mode.as_str(), far.diff, far.ci95), ("dynamic", 6.0, [6.0, 6.0]));
+        assert_eq!(find("0-30", Metric::TrueDetections).ci95, [0.0, 0.0]);
+        // sahi's loose boxes are false at 58 m, its truck at 40 m: dynamic has 7 fewer in all.
+        assert_eq!(find("all", Metric::FalsePositives).diff, -7.0);
+        let fp40 = find("30-50", Metric::FalsePositives);
+        assert_eq!(fp40.diff, -1.0);
+        assert!(fp40.interval().within_noise());
+        let json = serde_json::to_value(&r.comparisons[0]).unwrap();
+        let keys: Vec<&str> = json.as_object().unwrap().keys().map(String::as_str).collect();
+        assert_eq!(keys, ["ci95", "diff", "metric", "mode", "range", "reference"]);
+        assert_eq!(json["metric"], "true_detections");
+        let md = r.markdown();
+        assert!(
+            md.contains("| dynamic: true detections | 0 [0, 0] within noise | 0 [0, 0] within noise | **+6 [+6, +6]** |"),
+            "{md}"
+        );
+        assert!(md.contains("| dynamic | 6 / 0 | 0 / 0 | 6 / 6 | 0 / 0 | 0 |"), "{md}");
+
+        // Who found what: the far cars, found by dynamic only; sahi's near miss is on record.
+        assert_eq!(r.objects.len(), 12);
+        let o = r.objects.iter().find(|o| o.frame == "f2" && o.label_index == 1).unwrap();
+        assert_eq!((o.bin, o.found_by.clone()), ("50-100", vec!["dynamic".to_string()]));
+        let miss = o.outcome("sahi").unwrap();
+        assert_eq!((miss.found, miss.score), (false, Some(0.5)));
+        assert!((miss.iou.unwrap() - 1.0 / 3.0).abs() < 1e-6);
+        // The far false positives: sahi's 7 (six at 58 m, the truck at 40 m), highest score first.
+        let sahi = r.mode("sahi").unwrap();
+        assert_eq!(sahi.far_false_positives.len(), 7);
+        assert_eq!(sahi.far_false_positives[6].class, "truck");
+        assert!(r.mode("dynamic").unwrap().far_false_positives.is_empty());
+
+        // The curves end where the tables do, and their AP40 is the tables' AP40.
+        for m in &r.modes {
+            let e = m.eval.as_ref().unwrap();
+            for (c, b) in e.pr_curves.iter().zip(e.iou.bins.iter().chain(std::iter::once(&e.iou.all))) {
+                assert_eq!((c.gt, c.ap40), (b.gt, b.ap40), "{} {}", m.mode, c.range);
+                if let Some(last) = c.points.last() {
+                    assert_eq!(Some(last[0]), b.recall);
+                    assert_eq!(Some(last[1]), b.precision);
+                }
+            }
+        }
+        // An explicit reference; one that did not run falls back to the default.
+        let r = build("test", info.clone(), &runs, &labels, Protocol::Kitti, 0.5, Some(Mode::Dynamic));
+        assert_eq!((r.reference.as_deref(), r.comparisons[0].mode.as_str()), (Some("dynamic"), "sahi"));
+        let r = build("test", info, &runs, &BTreeMap::new(), Protocol::Kitti, 0.5, Some(Mode::Baseline));
+        assert!(r.reference.is_none() && r.comparisons.is_empty() && r.objects.is_empty());
+        assert_eq!(r.modes[0].timeline.len(), 6);
     }
 }

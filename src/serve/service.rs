@@ -136,6 +136,8 @@ pub struct DetectOutput {
     pub camera_id: String,
     pub result: FrameResult,
     pub depth_png: Option<Vec<u8>>,
+    /// Mode `adaptive`: the camera's learner activation ratio after this frame.
+    pub activation_ratio: Option<f64>,
 }
 
 /// How a request waits for a worker.
@@ -602,13 +604,16 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         }
     }
     let input = &job.input;
+    let mut activation_ratio = None;
     let mut result = if job.mode == Mode::Adaptive {
         let (r, flush) = shared.learners.run_adaptive(pipeline, &frame, &input.camera_id)?;
         if flush {
             shared.flush.notify_one();
         }
         if let Some(d) = &r.decision {
-            metrics.observe_decision(&input.camera_id, d, shared.learners.get(&input.camera_id).as_ref());
+            let learner = shared.learners.get(&input.camera_id);
+            activation_ratio = learner.as_ref().map(|l| l.activation_ratio());
+            metrics.observe_decision(&input.camera_id, d, learner.as_ref());
         }
         r
     } else {
@@ -635,6 +640,7 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         camera_id: input.camera_id.clone(),
         result,
         depth_png,
+        activation_ratio,
     })
 }
 

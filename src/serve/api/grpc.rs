@@ -166,6 +166,7 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
             reason: d.reason.clone(),
             phase: d.phase.clone(),
             far_distance_m: d.far_distance_m,
+            activation_ratio: out.activation_ratio.unwrap_or_default(),
         }),
     }
 }

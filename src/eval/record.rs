@@ -1,0 +1,67 @@
+//! What a run leaves behind: one [`FrameRecord`] per frame and mode, from the pipeline in process
+//! (`farsight eval`) or from a `DetectResponse` (`farsight replay`). Every figure, table and chart
+//! of the report is computed from these records (and the labels) alone, so reports of separate
+//! runs over parts of a sequence can be built again from their records.
+
+use crate::frame::{DepthMap, Detection, Tile};
+use crate::pipeline::{Mode, StageTimings};
+
+/// Mode `adaptive`: the learner's side of one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnerSample {
+    /// `init`, `learn` or `optimize`: the phase the decision was taken in.
+    pub phase: String,
+    /// The learned threshold θ the decision score was compared with.
+    pub threshold: f64,
+    /// The learner's share of its recent frames with SR on, this frame included.
+    pub activation_ratio: f64,
+}
+
+/// `replay --realtime`: when a frame was due and when its answer came, in seconds after the
+/// first frame of the stream was sent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Paced {
+    pub due_s: f64,
+    pub answered_s: f64,
+}
+
+/// One frame's answer, from the pipeline or from a `DetectResponse`.
+#[derive(Debug)]
+pub struct FrameRecord {
+    pub frame_id: String,
+    pub width: i32,
+    pub height: i32,
+    pub stereo: bool,
+    pub detections: Vec<Detection>,
+    pub tiles: Vec<Tile>,
+    pub timings: StageTimings,
+    /// Time per frame as the caller saw it, milliseconds: the pipeline call (eval), or the time
+    /// between consecutive answers on the stream, transport and decoding included (replay).
+    pub client_ms: f64,
+    /// The depth map, kept only for frames drawn as overlays.
+    pub depth: Option<DepthMap>,
+    /// The frame's time stamp in its sequence (`times.txt`), seconds; `None` outside a sequence.
+    pub t_s: Option<f64>,
+    /// Mode `adaptive` only.
+    pub learner: Option<LearnerSample>,
+    /// `replay --realtime` only.
+    pub paced: Option<Paced>,
+}
+
+impl FrameRecord {
+    /// Pixels of the frame that went through SR (the full frame for `full-sr`).
+    pub fn sr_pixels(&self) -> i64 {
+        self.tiles.iter().map(Tile::area).sum()
+    }
+    /// SR ran on this frame (as `farsight_sr_activations_total` counts it: at least one tile).
+    pub fn sr_on(&self) -> bool {
+        !self.tiles.is_empty()
+    }
+}
+
+/// One mode's records over the frames, in order.
+#[derive(Debug)]
+pub struct ModeRun {
+    pub mode: Mode,
+    pub frames: Vec<FrameRecord>,
+}
