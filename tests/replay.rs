@@ -1,10 +1,11 @@
 //! `farsight replay` / `farsight eval`: the same frames over a real sidecar's DetectStream and in
-//! process give identical detections; the KITTI raw layout on a synthetic drive; the report files.
+//! process give identical detections; the KITTI raw layout on a synthetic drive; the report files;
+//! `replay --realtime` over the real odometry sequence.
 
 mod common;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use std::sync::OnceLock;
 
@@ -14,9 +15,6 @@ use farsight::eval::replay::{self, RunOptions};
 use farsight::eval::report::{self, DatasetInfo, ModeRun};
 use farsight::frame::FrameInput;
 use farsight::pipeline::Mode;
-use opencv::core::{Mat, Scalar, Vector, CV_8UC3};
-use opencv::imgcodecs;
-use opencv::prelude::*;
 
 fn server() -> &'static common::TestServer {
     static S: OnceLock<common::TestServer> = OnceLock::new();
@@ -79,6 +77,10 @@ fn replay_and_eval_give_identical_detections() {
             assert_eq!((fr.width, fr.height, fr.stereo), (fl.width, fl.height, fl.stereo));
             assert!(!fr.detections.is_empty(), "{} {}: no detections", r.mode, fr.frame_id);
             assert_eq!(fr.detections, fl.detections, "{} {}", r.mode, fr.frame_id);
+            // The learner's side (phase, threshold, activation ratio) comes back through the
+            // response's decision as the in-process learner has it.
+            assert_eq!(fr.learner, fl.learner, "{} {}", r.mode, fr.frame_id);
+            assert_eq!(fr.learner.is_some(), r.mode == Mode::Adaptive);
             assert_eq!(
                 fr.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
                 fl.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
@@ -104,8 +106,8 @@ fn replay_and_eval_give_identical_detections() {
         labelled_frames: 2,
         stereo_frames: 1,
     };
-    let a = report::build("replay", info.clone(), &replayed, &labels, Protocol::Kitti, 0.5);
-    let b = report::build("eval", info, &local, &labels, Protocol::Kitti, 0.5);
+    let a = report::build("replay", info.clone(), &replayed, &labels, Protocol::Kitti, 0.5, None);
+    let b = report::build("eval", info, &local, &labels, Protocol::Kitti, 0.5, None);
     for (ma, mb) in a.modes.iter().zip(&b.modes) {
         let (ea, eb) = (ma.eval.as_ref().unwrap(), mb.eval.as_ref().unwrap());
         assert_eq!(ea.iou, eb.iou);
@@ -233,7 +235,7 @@ fn reference_protocol_reproduces_the_models_md_counts() {
         stereo_frames: 1,
     };
     let eval = |p: Protocol| {
-        report::build("eval", info.clone(), &runs, &labels, p, 0.5).modes[0]
+        report::build("eval", info.clone(), &runs, &labels, p, 0.5, None).modes[0]
             .eval
             .clone()
             .unwrap()
@@ -268,20 +270,6 @@ fn reference_protocol_reproduces_the_models_md_counts() {
     );
 }
 
-/// A textured synthetic image (never KITTI data).
-fn synthetic_png(path: &Path, w: i32, h: i32, shift: i32) {
-    let mut m = Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(0.0)).unwrap();
-    let data = m.data_bytes_mut().unwrap();
-    for y in 0..h {
-        for x in 0..w {
-            let v = (((x + shift) * 37 + y * 91) % 251) as u8;
-            let i = (y * w + x) as usize * 3;
-            data[i..i + 3].copy_from_slice(&[v, v / 2 + 40, 255 - v]);
-        }
-    }
-    assert!(imgcodecs::imwrite(path.to_str().unwrap(), &m, &Vector::new()).unwrap());
-}
-
 /// A raw drive as the KITTI archives unpack: `<date>/calib_*.txt` and `<date>/<drive>/image_0x/data`.
 /// Frame …0 has both views; frame …1 only the left view and a Velodyne scan of one point 30 m ahead.
 fn synthetic_raw_drive() -> PathBuf {
@@ -304,9 +292,9 @@ fn synthetic_raw_drive() -> PathBuf {
         "calib_time: 15-Mar-2012 11:37:16\nR: 0 -1 0 0 0 -1 1 0 0\nT: 0 0 0\ndelta_f: 0 0\ndelta_c: 0 0\n",
     )
     .unwrap();
-    synthetic_png(&drive.join("image_02/data/0000000000.png"), 640, 192, 0);
-    synthetic_png(&drive.join("image_03/data/0000000000.png"), 640, 192, 8);
-    synthetic_png(&drive.join("image_02/data/0000000001.png"), 640, 192, 3);
+    common::synthetic_png(&drive.join("image_02/data/0000000000.png"), 640, 192, 0);
+    common::synthetic_png(&drive.join("image_03/data/0000000000.png"), 640, 192, 8);
+    common::synthetic_png(&drive.join("image_02/data/0000000001.png"), 640, 192, 3);
     let point: Vec<u8> = [30.0f32, 0.0, 0.0, 0.5].iter().flat_map(|v| v.to_le_bytes()).collect();
     std::fs::write(drive.join("velodyne_points/data/0000000001.bin"), point).unwrap();
     drive
@@ -360,4 +348,89 @@ fn raw_layout_reads_stereo_and_velodyne_frames_without_labels() {
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("| mode | detections/frame |") && !md.contains("ground truth"), "{md}");
     let _ = std::fs::remove_dir_all(drive.parent().unwrap().parent().unwrap());
+}
+
+#[test]
+fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
+    let Some(data) = common::require_shared("replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline") else {
+        return;
+    };
+    let seq = data.join("kitti/odometry/sequences/00");
+    let times: Vec<f64> = std::fs::read_to_string(seq.join("times.txt"))
+        .unwrap()
+        .lines()
+        .map(|l| l.trim().parse().unwrap())
+        .collect();
+    let out = tmpdir("realtime");
+    let frames = "000000,000001,000002,000003";
+    let run = |kitti: &std::path::Path, out: &std::path::Path| {
+        Command::new(env!("CARGO_BIN_EXE_farsight"))
+            .args(["replay", "--server", &server().url(), "--realtime", "--modes", "baseline,adaptive"])
+            .args(["--frames", frames, "--camera-id", "realtime-test", "--kitti"])
+            .arg(kitti)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    // The object layout has no time stamps: a clear error before any frame is sent.
+    let bad = run(&data.join("kitti/object"), &out.join("bad"));
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && stderr.contains("error: --realtime:") && stderr.contains("times.txt"),
+        "{stderr}"
+    );
+
+    let o = run(&seq, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["dataset"]["layout"], "odometry");
+    assert_eq!(report["dataset"]["labelled_frames"], 0);
+    assert!(report["comparisons"].as_array().unwrap().is_empty() && report["reference"].is_null());
+    for m in report["modes"].as_array().unwrap() {
+        let mode = m["mode"].as_str().unwrap();
+        assert!(m["eval"].is_null());
+        let tl = m["timeline"].as_array().unwrap();
+        assert_eq!(tl.len(), 4, "{mode}");
+        let rt = &m["realtime"];
+        assert_eq!(rt["frames"], 4);
+        let interval = rt["interval_ms"].as_f64().unwrap();
+        assert!((interval - 103.6).abs() < 0.5, "{mode}: interval {interval}");
+        let late: Vec<&str> = rt["late"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+        assert_eq!(rt["late_frames"].as_u64().unwrap() as usize, late.len());
+        for (k, t) in tl.iter().enumerate() {
+            assert_eq!(t["t_s"].as_f64().unwrap(), times[k], "{mode} {k}");
+            let latency = t["latency_ms"].as_f64().unwrap();
+            assert!(latency > 0.0, "{mode} {k}: {latency}");
+            // Late: answered after the next frame was due (the last: one median interval on).
+            let gap_ms = if k + 1 < tl.len() {
+                (times[k + 1] - times[k]) * 1000.0
+            } else {
+                interval
+            };
+            let frame = t["frame"].as_str().unwrap();
+            if (latency - gap_ms).abs() > 1.0 {
+                assert_eq!(late.contains(&frame), latency > gap_ms, "{mode} {frame}: {latency} ms vs {gap_ms}");
+            }
+            let tiles = t["tiles"].as_u64().unwrap();
+            assert_eq!(t["sr_on"].as_bool().unwrap(), tiles > 0);
+            if mode == "adaptive" {
+                assert_eq!(t["phase"], "init");
+                assert!(t["threshold"].as_f64().unwrap() > 0.0);
+                let a = t["activation_ratio"].as_f64().unwrap();
+                assert!((0.0..=1.0).contains(&a), "{a}");
+            } else {
+                assert!(t["phase"].is_null() && t["threshold"].is_null() && t["activation_ratio"].is_null());
+                assert_eq!(tiles, 0);
+            }
+        }
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("## Real time") && !md.contains("Recall") && !md.contains("ground truth"),
+        "{md}"
+    );
+    assert!(out.join("timeline.png").is_file() && !out.join("pr_curves.png").exists());
+    eprintln!("{}", md.split("## Real time").nth(1).unwrap_or(""));
+    let _ = std::fs::remove_dir_all(&out);
 }

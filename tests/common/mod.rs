@@ -171,3 +171,19 @@ pub fn kitti_request(dir: &std::path::Path, id: &str, camera: &str, mode: &str) 
         }),
     }
 }
+
+/// A textured synthetic image written as PNG (never KITTI data); `shift` moves the texture sideways.
+pub fn synthetic_png(path: &std::path::Path, w: i32, h: i32, shift: i32) {
+    use opencv::core::{Mat, Scalar, Vector, CV_8UC3};
+    use opencv::prelude::*;
+    let mut m = Mat::new_rows_cols_with_default(h, w, CV_8UC3, Scalar::all(0.0)).unwrap();
+    let data = m.data_bytes_mut().unwrap();
+    for y in 0..h {
+        for x in 0..w {
+            let v = (((x + shift) * 37 + y * 91) % 251) as u8;
+            let i = (y * w + x) as usize * 3;
+            data[i..i + 3].copy_from_slice(&[v, v / 2 + 40, 255 - v]);
+        }
+    }
+    assert!(opencv::imgcodecs::imwrite(path.to_str().unwrap(), &m, &Vector::new()).unwrap());
+}
