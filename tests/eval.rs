@@ -218,6 +218,10 @@ fn the_odometry_sequence_reads_and_evaluates_without_labels() {
         .map(|t| t["t_s"].as_f64().unwrap())
         .collect();
     assert_eq!(t, [0.0, 0.1036117]);
+    // Not adaptive: no learner fields; no SR in baseline.
+    let first = &m["timeline"][0];
+    assert!(first["phase"].is_null() && first["threshold"].is_null() && first["activation_ratio"].is_null());
+    assert_eq!((first["sr_on"].as_bool(), first["tiles"].as_u64()), (Some(false), Some(0)));
     let md = std::fs::read_to_string(out.join("r/report.md")).unwrap();
     assert!(
         md.contains("| mode | detections/frame |") && !md.contains("Recall") && !md.contains("Differences from"),

@@ -362,10 +362,10 @@ fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
         .map(|l| l.trim().parse().unwrap())
         .collect();
     let out = tmpdir("realtime");
-    let frames = "000000,000001,000002,000003";
+    let frames = "000000,000001,000002";
     let run = |kitti: &std::path::Path, out: &std::path::Path| {
         Command::new(env!("CARGO_BIN_EXE_farsight"))
-            .args(["replay", "--server", &server().url(), "--realtime", "--modes", "baseline,adaptive"])
+            .args(["replay", "--server", &server().url(), "--realtime", "--modes", "adaptive"])
             .args(["--frames", frames, "--camera-id", "realtime-test", "--kitti"])
             .arg(kitti)
             .arg("--out")
@@ -387,13 +387,15 @@ fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
     assert_eq!(report["dataset"]["layout"], "odometry");
     assert_eq!(report["dataset"]["labelled_frames"], 0);
     assert!(report["comparisons"].as_array().unwrap().is_empty() && report["reference"].is_null());
-    for m in report["modes"].as_array().unwrap() {
+    let modes = report["modes"].as_array().unwrap();
+    assert_eq!(modes.len(), 1);
+    for m in modes {
         let mode = m["mode"].as_str().unwrap();
         assert!(m["eval"].is_null());
         let tl = m["timeline"].as_array().unwrap();
-        assert_eq!(tl.len(), 4, "{mode}");
+        assert_eq!(tl.len(), 3, "{mode}");
         let rt = &m["realtime"];
-        assert_eq!(rt["frames"], 4);
+        assert_eq!(rt["frames"], 3);
         let interval = rt["interval_ms"].as_f64().unwrap();
         assert!((interval - 103.6).abs() < 0.5, "{mode}: interval {interval}");
         let late: Vec<&str> = rt["late"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
@@ -412,17 +414,12 @@ fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
             if (latency - gap_ms).abs() > 1.0 {
                 assert_eq!(late.contains(&frame), latency > gap_ms, "{mode} {frame}: {latency} ms vs {gap_ms}");
             }
-            let tiles = t["tiles"].as_u64().unwrap();
-            assert_eq!(t["sr_on"].as_bool().unwrap(), tiles > 0);
-            if mode == "adaptive" {
-                assert_eq!(t["phase"], "init");
-                assert!(t["threshold"].as_f64().unwrap() > 0.0);
-                let a = t["activation_ratio"].as_f64().unwrap();
-                assert!((0.0..=1.0).contains(&a), "{a}");
-            } else {
-                assert!(t["phase"].is_null() && t["threshold"].is_null() && t["activation_ratio"].is_null());
-                assert_eq!(tiles, 0);
-            }
+            assert_eq!(t["sr_on"].as_bool().unwrap(), t["tiles"].as_u64().unwrap() > 0);
+            // The learner's side, from each response's decision.
+            assert_eq!(t["phase"], "init");
+            assert!(t["threshold"].as_f64().unwrap() > 0.0);
+            let a = t["activation_ratio"].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&a), "{a}");
         }
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();

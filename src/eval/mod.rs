@@ -6,7 +6,8 @@
 //! - [`replay`] — a drive per mode through `DetectStream` or the pipeline, as [`record`]s
 //!   (optionally paced by the sequence's time stamps).
 //! - [`matching`] — ground-truth matching, recall / precision / AP40 by distance and difficulty;
-//!   [`matched`] — each run's frames matched once for what follows.
+//!   [`matched`] — each run's frames matched once for what follows; [`official`] — KITTI's own
+//!   protocol: per class and difficulty, AP_R40 at real recall steps.
 //! - [`bootstrap`] — percentiles and the paired bootstrap; [`compare`] — every mode against a
 //!   reference mode with 95 % intervals.
 //! - [`objects`] — who found what, and far false positives; [`pr`] — precision–recall curves;
@@ -25,6 +26,7 @@ pub mod kitti_results;
 pub mod matched;
 pub mod matching;
 pub mod objects;
+pub mod official;
 pub mod plots;
 pub mod pr;
 pub mod record;

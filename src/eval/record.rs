@@ -26,7 +26,7 @@ pub struct Paced {
 }
 
 /// One frame's answer, from the pipeline or from a `DetectResponse`.
-#[derive(Debug)]
+#[derive(Debug, Default)]
 pub struct FrameRecord {
     pub frame_id: String,
     pub width: i32,

@@ -21,6 +21,7 @@ use crate::eval::kitti::KittiLabel;
 use crate::eval::matched::{self, MatchedRun};
 use crate::eval::matching::{self, Difficulty, EvalSummary, Evaluator, Group, MatchConfig, Protocol, SliceStats, DIFFICULTIES};
 use crate::eval::objects::{self, FalsePositive, ObjectRow};
+use crate::eval::official::{OfficialEvaluator, OfficialSummary};
 use crate::eval::pr::{self, PrCurve};
 pub use crate::eval::record::{FrameRecord, LearnerSample, ModeRun, Paced};
 use crate::eval::timeline::{self, Realtime, TimelineEntry};
@@ -63,6 +64,9 @@ pub struct ModeEval {
     pub kitti_iou: EvalSummary,
     /// Precision–recall per distance bin and over all, at the chosen IoU.
     pub pr_curves: Vec<PrCurve>,
+    /// KITTI's own per-class protocol (`--protocol kitti-official` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub official: Option<OfficialSummary>,
 }
 
 /// One frame's row in the report.
@@ -211,6 +215,7 @@ fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labelled: 
     let n = run.frames.len().max(1) as f64;
     let mut at_iou = Evaluator::new(cfg);
     let mut at_kitti = Evaluator::new(MatchConfig::kitti_iou(cfg.protocol));
+    let mut official = (cfg.protocol == Protocol::KittiOfficial).then(OfficialEvaluator::new);
     let mut per_frame = Vec::with_capacity(run.frames.len());
     for f in &run.frames {
         let (tp, fp) = match matched.frame(&f.frame_id) {
@@ -218,6 +223,9 @@ fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labelled: 
                 let c = m.matching.counts();
                 at_iou.add(&m.matching);
                 at_kitti.add_frame(&f.detections, m.labels);
+                if let Some(o) = official.as_mut() {
+                    o.add_frame(&f.detections, m.labels);
+                }
                 (Some(c.tp.iter().sum()), Some(c.fp))
             }
             None => (None, None),
@@ -251,6 +259,7 @@ fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labelled: 
             iou: at_iou.summary(),
             kitti_iou: at_kitti.summary(),
             pr_curves: pr::pr_curves(matched),
+            official: official.as_ref().map(OfficialEvaluator::summary),
         }),
         per_frame,
         timeline: timeline::timeline(&run.frames),
@@ -449,6 +458,7 @@ impl Report {
                     .collect();
                 let _ = writeln!(s, "| {} | {} |", m.mode, cells.join(" | "));
             }
+            s.push_str(&official_table(&labelled));
         }
 
         let _ = writeln!(s, "\n## Cost\n");
@@ -640,6 +650,35 @@ fn interval_cell(i: &Interval) -> String {
     }
 }
 
+/// The section of protocol `kitti-official` (empty under the grouped protocols).
+fn official_table(labelled: &[(&ModeReport, &ModeEval)]) -> String {
+    let rows: Vec<(&str, &OfficialSummary)> = labelled
+        .iter()
+        .filter_map(|(m, e)| e.official.as_ref().map(|o| (m.mode.as_str(), o)))
+        .collect();
+    let Some((_, first)) = rows.first() else {
+        return String::new();
+    };
+    let mut s = String::from(
+        "\n## KITTI official protocol (2-D boxes, AP_R40 at real recall steps)\n\n\
+         Per class and difficulty, each matched on its own (IoU > 0.7 Car, > 0.5 Pedestrian/Cyclist; Van and \
+         Person_sitting ignored; boxes up to the minimum height ignored; DontCare absorbs false detections it \
+         covers by more than the IoU). Cells: AP_R40 · true/valid labels · false. On a set this small the \
+         official code's own AP_R40 is deflated: do not quote it (docs/EVALUATION.md).\n\n",
+    );
+    let heads: Vec<String> = first.rows.iter().map(|r| format!("{} {}", r.class, r.difficulty)).collect();
+    let _ = writeln!(s, "| mode | {} |\n|---|{}", heads.join(" | "), "---|".repeat(heads.len()));
+    for (mode, o) in &rows {
+        let cells: Vec<String> = o
+            .rows
+            .iter()
+            .map(|r| format!("{} · {}/{} · {}", opt(r.ap_r40, 3), r.tp, r.gt, r.fp))
+            .collect();
+        let _ = writeln!(s, "| {mode} | {} |", cells.join(" | "));
+    }
+    s
+}
+
 /// The COCO category of a group (1 vehicle, 2 person).
 pub fn coco_category(g: Group) -> u32 {
     match g {
@@ -678,7 +717,7 @@ pub fn coco_ground_truth(frames: &[FrameRecord], labels: &BTreeMap<String, Vec<K
             };
             match matching::kitti_group(&l.class, protocol) {
                 Some(g) => push(coco_category(g), 0),
-                None if l.class == "DontCare" && protocol == Protocol::Kitti => {
+                None if l.class == "DontCare" && protocol != Protocol::Reference => {
                     for g in Group::ALL {
                         push(coco_category(g), 1);
                     }
