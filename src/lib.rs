@@ -9,7 +9,8 @@
 //! Folders by layer; dependencies point one way, down this list
 //! (transports → service → learner → pipeline → stages → frame):
 //! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS.
-//! - [`eval`] — replays and evaluation: KITTI reader, matching, KITTI's official protocol, replay, report, plots, drawing.
+//! - [`eval`] — replays and evaluation: KITTI readers (object, raw, odometry), matching, KITTI's official
+//!   protocol, replay (optionally paced), paired comparisons, who found what, report, plots, galleries.
 //! - [`commands`] — `farsight bench` and `farsight load`.
 //! - [`learner`] — per-camera init / learn / optimize of the decision parameters, in SQLite.
 //! - [`pipeline`] — composes the stages for one frame per [`pipeline::Mode`], timing each;

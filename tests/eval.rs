@@ -155,10 +155,12 @@ fn eval_writes_comparisons_galleries_curves_and_kitti_files() {
                 assert_eq!(l.class, types[r["class"].as_str().unwrap()]);
                 let b: Vec<f64> = r["bbox"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
                 let back = [l.bbox.x1, l.bbox.y1, l.bbox.x2, l.bbox.y2].map(f64::from);
-                for (got, want) in back.iter().zip([b[0], b[1], b[0] + b[2], b[1] + b[3]]) {
-                    assert!((got - want).abs() < 0.006, "{mode} {frame}: {back:?} vs {b:?}");
+                // Exact: both files write each f32 as its shortest decimal (COCO's w, h are differences).
+                assert_eq!((l.bbox.x1, l.bbox.y1), (b[0] as f32, b[1] as f32), "{mode} {frame}");
+                for (got, want) in back[2..].iter().zip([b[0] + b[2], b[1] + b[3]]) {
+                    assert!((got - want).abs() < 1e-3, "{mode} {frame}: {back:?} vs {b:?}");
                 }
-                assert!((s - r["score"].as_f64().unwrap()).abs() < 6e-5);
+                assert_eq!(*s as f32, r["score"].as_f64().unwrap() as f32);
             }
             total += read.len();
         }

@@ -3,10 +3,12 @@
 //! devkit or `kitti-object-eval-python` can score them.
 //!
 //! One line per detection, 16 fields separated by spaces: type, truncated `-1`, occluded `-1`,
-//! alpha `-10`, the 2-D box `x1 y1 x2 y2` (pixels, 2 decimals), dimensions `-1 -1 -1`, location
-//! `-1000 -1000 -1000`, rotation_y `-10`, score (4 decimals; higher is surer).
+//! alpha `-10`, the 2-D box `x1 y1 x2 y2` (pixels), dimensions `-1 -1 -1`, location
+//! `-1000 -1000 -1000`, rotation_y `-10`, score (higher is surer). Numbers are written as the
+//! shortest decimal that reads back as the same `f32`, so an evaluator reading the files sees
+//! exactly the boxes and scores the report scored (see [`crate::eval::official::as_read`]).
 //!
-//! Types ([`kitti_type`]): car → Car, truck → Truck, bus → Van (KITTI has no bus type; Van is the
+//! Types ([`kitti_type`], shared with the official protocol): car → Car, truck → Truck, bus → Van (KITTI has no bus type; Van is the
 //! type its minibuses carry, and the official Car evaluation ignores Vans rather than counting
 //! them false), person → Pedestrian, bicycle → Cyclist. Detections of other classes (motorcycle
 //! included: KITTI has no motorbike type) are not written.
@@ -14,6 +16,7 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+pub use crate::eval::official::kitti_type;
 use crate::eval::record::{FrameRecord, ModeRun};
 use crate::frame::Detection;
 
@@ -23,24 +26,12 @@ pub enum KittiResultsError {
     Write { path: String, source: std::io::Error },
 }
 
-/// The KITTI type a detector class is written as (`None`: not written).
-pub fn kitti_type(class: &str) -> Option<&'static str> {
-    match class {
-        "car" => Some("Car"),
-        "truck" => Some("Truck"),
-        "bus" => Some("Van"),
-        "person" => Some("Pedestrian"),
-        "bicycle" => Some("Cyclist"),
-        _ => None,
-    }
-}
-
 /// One detection as a result line (no newline); `None` for classes not written.
 pub fn line(d: &Detection) -> Option<String> {
     let t = kitti_type(&d.class_name)?;
     let b = &d.bbox;
     Some(format!(
-        "{t} -1 -1 -10 {:.2} {:.2} {:.2} {:.2} -1 -1 -1 -1000 -1000 -1000 -10 {:.4}",
+        "{t} -1 -1 -10 {} {} {} {} -1 -1 -1 -1000 -1000 -1000 -10 {}",
         b.x1, b.y1, b.x2, b.y2, d.score
     ))
 }
@@ -92,7 +83,7 @@ mod tests {
             branch: Branch::Far,
         };
         let l = line(&d("bus")).unwrap();
-        assert_eq!(l, "Van -1 -1 -10 10.00 20.50 30.25 40.00 -1 -1 -1 -1000 -1000 -1000 -10 0.8765");
+        assert_eq!(l, "Van -1 -1 -10 10 20.5 30.25 40 -1 -1 -1 -1000 -1000 -1000 -10 0.87654");
         assert_eq!(l.split(' ').count(), 16);
         for (c, t) in [("car", "Car"), ("truck", "Truck"), ("person", "Pedestrian"), ("bicycle", "Cyclist")] {
             assert!(line(&d(c)).unwrap().starts_with(&format!("{t} ")));
