@@ -8,7 +8,8 @@
 //! # Layout
 //! Folders by layer; dependencies point one way, down this list
 //! (transports → service → learner → pipeline → stages → frame):
-//! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS.
+//! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS, and
+//!   the connections of the project's own clients.
 //! - [`eval`] — replays and evaluation: KITTI readers (object, raw, odometry), matching, KITTI's official
 //!   protocol, replay (optionally paced), paired comparisons, who found what, report, plots, galleries.
 //! - [`commands`] — `farsight bench` and `farsight load`.
