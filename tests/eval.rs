@@ -226,7 +226,12 @@ fn the_odometry_sequence_reads_and_evaluates_without_labels() {
     assert_eq!((first["sr_on"].as_bool(), first["tiles"].as_u64()), (Some(false), Some(0)));
     let md = std::fs::read_to_string(out.join("r/report.md")).unwrap();
     assert!(
-        md.contains("| mode | detections/frame |") && !md.contains("Recall") && !md.contains("Differences from"),
+        md.contains("all stereo; 0 with labels")
+            && md.contains("## Detections (no labels)")
+            && md.contains("| mode | detections/frame |")
+            && !md.contains("True detections")
+            && !md.contains("Recall")
+            && !md.contains("Differences from"),
         "{md}"
     );
     assert!(out.join("r/timeline.png").is_file() && !out.join("r/missed_baseline_vs_sahi.png").exists());

@@ -351,25 +351,33 @@ impl Report {
         let d = &self.dataset;
         let mut s = String::new();
         let _ = writeln!(s, "# farsight evaluation report\n");
+        let stereo = if d.stereo_frames == d.frames {
+            "all stereo".to_string()
+        } else {
+            format!("{} stereo, the rest RGB-D from Velodyne", d.stereo_frames)
+        };
         let _ = writeln!(
             s,
-            "{} frames of `{}` (KITTI {} layout; {} stereo, the rest RGB-D from Velodyne; {} with labels), run by {}. \
+            "{} frames of `{}` (KITTI {} layout; {stereo}; {} with labels), run by {}. \
              Protocol `{}`, IoU ≥ {} (KITTI IoU: 0.7 vehicles, 0.5 persons). Distance bins by the label's 3D distance; \
              false detections by their estimated distance.\n",
             d.frames,
             d.path,
             d.layout,
-            d.stereo_frames,
             d.labelled_frames,
             self.source,
             self.protocol.as_str(),
             self.iou
         );
-        let _ = writeln!(s, "## True detections by range (IoU ≥ {})\n", self.iou);
+        let labelled = self.labelled();
+        if labelled.is_empty() {
+            let _ = writeln!(s, "## Detections (no labels)\n");
+        } else {
+            let _ = writeln!(s, "## True detections by range (IoU ≥ {})\n", self.iou);
+        }
         s.push_str(&self.headline_table());
         s.push_str(&self.comparison_section());
         s.push_str(&self.who_found_what_section());
-        let labelled = self.labelled();
         if !labelled.is_empty() {
             let bins: Vec<String> = BIN_NAMES.iter().map(|b| bin_title(b)).collect();
             let per_bin = |title: &str, pick: &dyn Fn(&SliceStats) -> String, which: &dyn Fn(&ModeEval) -> &EvalSummary| {
