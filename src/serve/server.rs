@@ -167,6 +167,7 @@ pub async fn run(
     let grpc_task = tokio::spawn(
         builder
             .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
+            .layer(tower::util::MapRequestLayer::new(crate::serve::api::grpc::stamp_arrival))
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)

@@ -218,6 +218,16 @@ impl GrpcApi {
     }
 }
 
+/// When a gRPC request's headers arrived, before its body was read: a deadline counts from here.
+#[derive(Clone, Copy)]
+pub(crate) struct Arrival(Instant);
+
+/// Stamps each gRPC request with its [`Arrival`] (a layer on the gRPC server).
+pub(crate) fn stamp_arrival<B>(mut req: ::http::Request<B>) -> ::http::Request<B> {
+    req.extensions_mut().insert(Arrival(Instant::now()));
+    req
+}
+
 type DetectStreamOut = Pin<Box<dyn Stream<Item = Result<pb::DetectResponse, Status>> + Send + 'static>>;
 
 #[tonic::async_trait]
@@ -228,8 +238,12 @@ impl pb::perception_server::Perception for GrpcApi {
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
             .and_then(parse_grpc_timeout)
-            // Finish a little before tonic's own timer, which would answer CANCELLED.
-            .map(|d| Instant::now() + d.mul_f64(0.9).saturating_sub(std::time::Duration::from_millis(5)));
+            // Counted from the request's arrival (tonic's own timer starts there too, before the body is read) and
+            // finished a little before that timer, which would answer CANCELLED rather than DEADLINE_EXCEEDED.
+            .map(|d| {
+                let arrived = request.extensions().get::<Arrival>().map_or_else(Instant::now, |a| a.0);
+                arrived + d.mul_f64(0.9).saturating_sub(std::time::Duration::from_millis(5))
+            });
         let run = async {
             let input = input_from_proto(request.into_inner()).map_err(status)?;
             let out = self.service.detect(input, Admission::TryNow, deadline).await.map_err(status)?;
