@@ -233,7 +233,7 @@ fn the_report_gains_the_official_section_only_under_kitti_official() {
                 tiles: Vec::new(),
                 timings: StageTimings::default(),
                 client_ms: 0.0,
-                depth: None,
+                ..Default::default()
             })
             .collect(),
     }];
@@ -244,7 +244,7 @@ fn the_report_gains_the_official_section_only_under_kitti_official() {
         labelled_frames: 17,
         stereo_frames: 1,
     };
-    let build = |p: Protocol| report::build("test", info.clone(), &runs, &labels, p, 0.5);
+    let build = |p: Protocol| report::build("test", info.clone(), &runs, &labels, p, 0.5, None);
     let (grouped, official) = (build(Protocol::Kitti), build(Protocol::KittiOfficial));
     let (gj, oj) = (serde_json::to_value(&grouped).unwrap(), serde_json::to_value(&official).unwrap());
     // The grouped figures stay those of `kitti`; the official ones come only with `kitti-official`.
