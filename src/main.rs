@@ -329,8 +329,9 @@ struct DetectArgs {
 /// What `eval` and `replay` share: the frames, the modes, the evaluation and the outputs.
 #[derive(Args)]
 struct RunArgs {
-    /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne) or a raw
-    /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels).
+    /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne), a raw
+    /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels) or an
+    /// odometry sequence (sequences/NN: image_2, image_3, calib.txt, times.txt; no labels).
     #[arg(long)]
     kitti: PathBuf,
     /// Comma-separated modes, or `all`.
@@ -363,6 +364,13 @@ struct RunArgs {
     /// Print the frame ids the run would process (after --frames and --shard), one a line, and stop.
     #[arg(long, env = "FARSIGHT_LIST_FRAMES", value_parser = clap::builder::BoolishValueParser::new())]
     list_frames: bool,
+    /// The mode every other mode is compared with (paired bootstrap, who found what; default:
+    /// sahi when it runs, else baseline).
+    #[arg(long)]
+    reference: Option<String>,
+    /// Also write every mode's detections as KITTI object result files, DIR/<mode>/<frame>.txt.
+    #[arg(long, value_name = "DIR")]
+    kitti_results: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -381,6 +389,10 @@ struct ReplayArgs {
     /// The sidecar's gRPC address (https:// for TLS, with --tls-ca).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
+    /// Send each frame when the sequence's times.txt says it is due (an odometry sequence), and
+    /// count the frames answered after the next one was due.
+    #[arg(long)]
+    realtime: bool,
     #[command(flatten)]
     tls: TlsArgs,
 }
@@ -479,12 +491,28 @@ fn detect(cfg: &Config, a: &DetectArgs) -> Result<()> {
 type RunMode<'a> = dyn FnMut(Mode, &KittiSource, &[String], &RunOptions, &mut dyn FnMut(&FrameRecord)) -> Result<Vec<FrameRecord>> + 'a;
 
 /// Runs every mode over the frames with `run`, prints the headline table and writes the report.
-fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<Report> {
+fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut RunMode) -> Result<Report> {
     let modes = parse_modes(&a.modes)?;
     let protocol: Protocol = a.protocol.parse().map_err(anyhow::Error::msg).context("--protocol")?;
+    let reference = match &a.reference {
+        Some(r) => {
+            let m: Mode = r.parse().map_err(anyhow::Error::msg).context("--reference")?;
+            if !modes.contains(&m) {
+                bail!("--reference: mode {r} is not among --modes");
+            }
+            Some(m)
+        }
+        None => None,
+    };
     let max_dim = cfg.limits.max_dim as u32;
     let overlays = if a.out.is_some() { a.overlays } else { 0 };
     let mut plan = Plan::open(&a.kitti, &a.frames, &modes, overlays).context("--kitti")?;
+    if realtime && plan.ids.iter().any(|id| plan.source.time_s(id).is_none()) {
+        bail!(
+            "--realtime: {} has no time stamps for its frames (a KITTI odometry sequence with times.txt has)",
+            a.kitti.display()
+        );
+    }
     let shard = a.shard.map(|s| plan.select_shard(s));
     if shard.is_some() && modes.contains(&Mode::Adaptive) {
         eprintln!("note: --shard: mode adaptive's learner sees only this shard's frames, so its figures are not those of an unsharded run");
@@ -497,7 +525,8 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
         let bar = indicatif::ProgressBar::new(plan.ids.len() as u64)
             .with_style(style.clone())
             .with_prefix(mode.as_str());
-        let opts = plan.options(mode, &a.camera_id, max_dim);
+        let mut opts = plan.options(mode, &a.camera_id, max_dim);
+        opts.realtime = realtime;
         let frames = run(mode, &plan.source, &plan.ids, &opts, &mut |r| {
             bar.set_message(format!("{} {:.0} ms", r.frame_id, r.client_ms));
             bar.inc(1);
@@ -507,7 +536,11 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
         tracing::info!(mode = mode.as_str(), frames = frames.len(), ms_per_frame = ms, "mode done");
         runs.push(ModeRun { mode, frames });
     }
-    let report = report::build(how, plan.dataset(), &runs, &plan.labels, protocol, a.iou);
+    let report = report::build(how, plan.dataset(), &runs, &plan.labels, protocol, a.iou, reference);
+    if let Some(dir) = &a.kitti_results {
+        let folders = farsight::eval::kitti_results::write(dir, &runs)?;
+        eprintln!("wrote KITTI result files into {} folders under {}", folders.len(), dir.display());
+    }
     publish(
         cfg,
         &report,
@@ -551,6 +584,9 @@ fn publish(
 ) -> Result<()> {
     let max_dim = cfg.limits.max_dim as u32;
     print!("{}", report.headline_table());
+    if !report.comparisons.is_empty() {
+        print!("{}", report.comparison_table());
+    }
     if let Some(out) = out {
         let mut files = report::write(out, report, runs, labels)?;
         let overlay_ids = if source.is_some() { overlay_ids } else { &[] };
@@ -569,6 +605,11 @@ fn publish(
                 }),
             },
         )?);
+        if let Some(src) = source {
+            files.extend(farsight::eval::gallery::write(out, report, labels, |id| {
+                image_io::read_image("left", &src.left_path(id), max_dim)
+            })?);
+        }
         eprintln!("wrote {} files into {}", files.len(), out.display());
     }
     Ok(())
@@ -609,7 +650,7 @@ fn report_cmd(cfg: &Config, cmd: &ReportCmd) -> Result<()> {
         );
     }
     let how = format!("{}, {} shards merged", m.run.source, m.shards);
-    let report = report::build(&how, m.run.dataset.clone(), &m.runs, &m.labels, m.run.protocol, m.run.iou);
+    let report = report::build(&how, m.run.dataset.clone(), &m.runs, &m.labels, m.run.protocol, m.run.iou, None);
     publish(cfg, &report, &m.runs, &m.labels, Some(&a.out), &m.overlay_ids, source.as_ref())?;
     if let Some(p) = &a.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
@@ -622,7 +663,7 @@ fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
         return list_frames(&a.run);
     }
     let pipeline = Pipeline::new(cfg)?;
-    let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, ids, opts, on_frame| {
+    let report = evaluate(cfg, &a.run, "eval (in process)", false, &mut |mode, source, ids, opts, on_frame| {
         Ok(replay::run_in_process(&pipeline, &cfg.learner, source, ids, mode, opts, on_frame)?)
     })?;
     if let Some(p) = &a.json {
@@ -640,7 +681,12 @@ fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
     evaluate(
         cfg,
         &a.run,
-        &format!("replay over gRPC DetectStream ({})", a.server),
+        &format!(
+            "replay over gRPC DetectStream ({}{})",
+            a.server,
+            if a.realtime { ", paced by times.txt" } else { "" }
+        ),
+        a.realtime,
         &mut |mode, source, ids, opts, on_frame| Ok(rt.block_on(replay::replay_mode(&mut client, source, ids, mode, opts, on_frame))?),
     )?;
     Ok(())
