@@ -236,6 +236,7 @@ fn request_bytes(left: pb::Image, right: Option<pb::Image>, depth: Option<pb::De
             min_score: 0.25,
             return_depth: false,
         }),
+        capture_time_unix_ns: 0,
     }
     .encode_to_vec()
 }

@@ -137,6 +137,7 @@ impl Config {
             return Err(ConfigError::Invalid("log.format must be text or json".into()));
         }
         self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        self.server.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
 }

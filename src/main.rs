@@ -548,6 +548,7 @@ fn file_request(a: &InputArgs, camera_id: &str, options: farsight::proto::v1::De
         }),
         calibration: Some(calibration),
         options: Some(options),
+        capture_time_unix_ns: 0,
     })
 }
 
@@ -696,7 +697,7 @@ fn load_cmd(cli_config: Option<&Path>, cfg: &Config, a: &LoadArgs) -> Result<()>
     let bad = report.unexpected_codes();
     if !bad.is_empty() {
         bail!(
-            "answers other than OK/RESOURCE_EXHAUSTED: {bad:?}; first messages: {:?}",
+            "answers other than OK/SKIPPED/RESOURCE_EXHAUSTED: {bad:?}; first messages: {:?}",
             report.unexpected
         );
     }

@@ -240,6 +240,7 @@ fn valid_request() -> pb::DetectRequest {
             mode: "baseline".into(),
             ..Default::default()
         }),
+        capture_time_unix_ns: 0,
     }
 }
 

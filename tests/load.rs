@@ -3,10 +3,19 @@
 //! 4-frame queue (more loops than slots: unary calls get refused), and stops the server with
 //! SIGTERM. Only OK and RESOURCE_EXHAUSTED may occur,
 //! the server's memory stays bounded and it exits cleanly.
+//!
+//! Real-time streams: with `server.max_frame_age_ms = 500`, 8 DetectStream loops against one
+//! worker are served within 500 ms plus one frame's time, the rest answered as skipped, in
+//! order, and counted by the server exactly as the client counted them.
 
 mod common;
 
 use std::process::Command;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use farsight::commands::load::{self, LoadOptions, Rpc};
+use farsight::proto::v1 as pb;
+use pb::perception_client::PerceptionClient;
 
 #[test]
 fn overload_answers_only_ok_or_resource_exhausted() {
@@ -53,4 +62,113 @@ fn overload_answers_only_ok_or_resource_exhausted() {
     let peak = r["server_peak_rss_kib"].as_u64().expect("peak RSS of the spawned server");
     assert!(peak > 0 && peak < 3 * 1024 * 1024, "peak RSS {peak} KiB");
     assert!(stdout.contains("spawned server exited: exit status: 0"), "{stdout}");
+}
+
+fn unix_ns(t: SystemTime) -> u64 {
+    t.duration_since(UNIX_EPOCH).unwrap().as_nanos() as u64
+}
+
+/// Sum of `farsight_frames_skipped_total` over the cameras whose label starts with `camera`.
+fn skipped_in_metrics(http: std::net::SocketAddr, camera: &str, reason: &str) -> u64 {
+    let (code, body) = common::http_get(http, "/metrics").expect("/metrics");
+    assert_eq!(code, 200);
+    body.lines()
+        .filter(|l| {
+            l.starts_with("farsight_frames_skipped_total{")
+                && l.contains(&format!("camera=\"{camera}"))
+                && l.contains(&format!("reason=\"{reason}\""))
+        })
+        .map(|l| l.rsplit(' ').next().unwrap().parse::<u64>().unwrap())
+        .sum()
+}
+
+#[test]
+fn stale_stream_frames_are_skipped_in_order() {
+    let mut cfg = common::config();
+    cfg.server.max_frame_age_ms = 500;
+    let server = common::TestServer::start(cfg);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        // How the age is measured: by the capture time when given (one hour old: skipped at
+        // once; one hour ahead, a fast sender clock: counts as captured on arrival), else from
+        // the server's receive time. The stream goes on after a skip, answers stay in order.
+        let now = SystemTime::now();
+        let hour = Duration::from_secs(3600);
+        let frame = |id: &str, capture: u64| {
+            let mut r = load::synthetic_request(320, 96, "age-cam", "near").unwrap();
+            r.frame_id = id.into();
+            r.capture_time_unix_ns = capture;
+            r
+        };
+        let reqs = vec![
+            frame("old", unix_ns(now - hour)),
+            frame("fresh", unix_ns(now)),
+            frame("ahead", unix_ns(now + hour)),
+            frame("unstamped", 0),
+        ];
+        let mut c = PerceptionClient::connect(server.url()).await.unwrap();
+        let t = Instant::now();
+        let mut s = c.detect_stream(tokio_stream::iter(reqs)).await.unwrap().into_inner();
+        let old = s.message().await.unwrap().expect("answer to old");
+        let old_ms = t.elapsed().as_millis();
+        let mut rest = Vec::new();
+        while let Some(r) = s.message().await.unwrap() {
+            rest.push(r);
+        }
+        assert_eq!((old.frame_id.as_str(), old.skipped.as_str()), ("old", "arrived_stale"));
+        assert!(old.detections.is_empty() && old.timings.unwrap_or_default().total_ms == 0.0 && old.camera_id == "age-cam");
+        assert!(old_ms < 2000, "a stale frame is answered at once, not after {old_ms} ms");
+        let got: Vec<(&str, &str)> = rest.iter().map(|r| (r.frame_id.as_str(), r.skipped.as_str())).collect();
+        assert_eq!(got, [("fresh", ""), ("ahead", ""), ("unstamped", "")]);
+        assert!(rest
+            .iter()
+            .all(|r| r.mode == "near" && r.timings.unwrap_or_default().total_ms > 0.0));
+        // Unary calls never skip: the caller's deadline bounds them instead.
+        let unary = c.detect(frame("unary-old", unix_ns(now - hour))).await.unwrap().into_inner();
+        assert_eq!((unary.frame_id.as_str(), unary.skipped.as_str()), ("unary-old", ""));
+        assert_eq!(skipped_in_metrics(server.http, "age-cam", "arrived_stale"), 1);
+
+        // Overload: 8 loops, one worker, a 4-frame queue; every frame carries its capture time.
+        let opts = LoadOptions {
+            server: server.url(),
+            streams: 8,
+            duration: Duration::from_secs(8),
+            rpc: Rpc::Stream,
+            requests: vec![load::synthetic_request(320, 96, "rt", "").unwrap()],
+            frame_timeout: Duration::from_secs(60),
+            backoff: Duration::from_millis(20),
+            pid: None,
+        };
+        let r = load::run(&opts).await.unwrap();
+        eprintln!("{}", r.table());
+        assert!(r.unexpected_codes().is_empty(), "{:?} {:?}", r.codes, r.unexpected);
+        let served = r.codes.get("OK").copied().unwrap_or(0);
+        let skipped = r.codes.get("SKIPPED").copied().unwrap_or(0);
+        assert!(
+            served >= 3 && skipped >= 8,
+            "served {served}, skipped {skipped}: 8 loops on one worker must skip"
+        );
+        assert_eq!(r.skipped.values().sum::<u64>(), skipped);
+        // Served: waited under 500 ms, then one frame's time (slack for a shared machine).
+        let (lat, frame_ms) = (&r.ok_latency_ms, r.ok_pipeline_ms.max);
+        assert!(
+            lat.p99 <= 500.0 + frame_ms + 300.0,
+            "served p99 {} ms, frame time up to {frame_ms} ms",
+            lat.p99
+        );
+        // Skipped: answered when the age passed, not earlier and not after a frame's work.
+        let k = &r.skipped_latency_ms;
+        assert!(
+            k.p50 >= 480.0 && k.p99 <= 500.0 + 400.0,
+            "skips answered in p50 {} p99 {} ms",
+            k.p50,
+            k.p99
+        );
+        let in_metrics = skipped_in_metrics(server.http, "rt-", "queue_wait") + skipped_in_metrics(server.http, "rt-", "arrived_stale");
+        assert_eq!(in_metrics, skipped, "the server counts every skip the client saw");
+    });
 }

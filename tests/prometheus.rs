@@ -8,8 +8,7 @@
 
 mod common;
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::net::{SocketAddr, TcpListener};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -171,7 +170,7 @@ impl Prometheus {
                     );
                     break;
                 }
-                if http_get(addr, "/-/ready").is_some_and(|(c, _)| c == 200) {
+                if common::http_get(addr, "/-/ready").is_some_and(|(c, _)| c == 200) {
                     eprintln!("prometheus ready on {addr} after {:.1} s", t0.elapsed().as_secs_f64());
                     return p;
                 }
@@ -188,7 +187,7 @@ impl Prometheus {
     /// An instant query; the `data.result` array (panics on an API error).
     fn query(&self, promql: &str) -> Vec<serde_json::Value> {
         let path = format!("/api/v1/query?query={}", urlencode(promql));
-        let (code, body) = http_get(self.addr, &path).unwrap_or_else(|| panic!("prometheus {} did not answer {path}", self.addr));
+        let (code, body) = common::http_get(self.addr, &path).unwrap_or_else(|| panic!("prometheus {} did not answer {path}", self.addr));
         let v: serde_json::Value =
             serde_json::from_str(&body).unwrap_or_else(|e| panic!("query {promql:?}: HTTP {code}, not JSON ({e}): {body}"));
         assert_eq!((code, v["status"].as_str()), (200, Some("success")), "query {promql:?}: {body}");
@@ -222,19 +221,6 @@ fn urlencode(s: &str) -> String {
             _ => format!("%{b:02X}"),
         })
         .collect()
-}
-
-/// GET over HTTP/1.0 (no chunked bodies); `None` if nothing listens or the answer is garbled.
-fn http_get(addr: SocketAddr, path: &str) -> Option<(u16, String)> {
-    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(20))).ok()?;
-    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
-    let mut out = Vec::new();
-    s.read_to_end(&mut out).ok()?;
-    let text = String::from_utf8_lossy(&out).to_string();
-    let code = text.split_whitespace().nth(1)?.parse().ok()?;
-    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_string())?;
-    Some((code, body))
 }
 
 /// Every PromQL expression of the provisioned Grafana dashboard, with Grafana's variables
@@ -391,7 +377,7 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
     }
 
     // The alert and recording rules loaded and evaluate without errors.
-    let (code, body) = http_get(prom.addr, "/api/v1/rules").expect("rules API");
+    let (code, body) = common::http_get(prom.addr, "/api/v1/rules").expect("rules API");
     assert_eq!(code, 200, "{body}");
     let rules: serde_json::Value = serde_json::from_str(&body).unwrap();
     let names: Vec<&str> = rules["data"]["groups"]
@@ -420,7 +406,7 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
             .collect()
     };
     loop {
-        let (_, body) = http_get(prom.addr, "/api/v1/rules").expect("rules API");
+        let (_, body) = common::http_get(prom.addr, "/api/v1/rules").expect("rules API");
         let bad = unhealthy(&serde_json::from_str(&body).unwrap());
         if bad.is_empty() {
             break;

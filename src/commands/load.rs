@@ -2,8 +2,10 @@
 //! its own connection with at most one frame in flight — `DetectStream` streams (which wait for
 //! a worker slot) and/or unary `Detect` loops (refused with RESOURCE_EXHAUSTED when the queue is
 //! full, then retried after a short back-off, as a well-behaved client does) — for S seconds.
-//! It counts answers per status code, measures client-side latency of the answered frames, and
-//! samples the server's memory from `/proc/<pid>/status` when it knows the server's pid.
+//! Every frame carries its capture time (now, when it is sent). It counts answers per status
+//! code, counts the frames the server answered as skipped (`server.max_frame_age_ms`) by reason,
+//! measures client-side latency of the served frames apart from the skipped ones, and samples the
+//! server's memory from `/proc/<pid>/status` when it knows the server's pid.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -119,13 +121,20 @@ pub struct LoadReport {
     pub streams: usize,
     pub rpc: String,
     pub seconds: f64,
-    /// Answers per status code name (`OK`, `RESOURCE_EXHAUSTED`, …; `HUNG` for a frame never
-    /// answered within the frame timeout, `STREAM_ENDED` for a stream the server closed early).
+    /// Answers per status code name (`OK` for a served frame, `RESOURCE_EXHAUSTED`, …;
+    /// `SKIPPED` for a frame answered without processing, `HUNG` for a frame never answered
+    /// within the frame timeout, `STREAM_ENDED` for a stream the server closed early).
     pub codes: BTreeMap<String, u64>,
     pub requests: u64,
     pub ok_frames_per_s: f64,
-    /// Latency of the answered (OK) frames, client side, queueing included.
+    /// Latency of the served (OK, not skipped) frames, client side, queueing included.
     pub ok_latency_ms: Latency,
+    /// The server's pipeline time of the served frames (`timings.total_ms`: one frame's time).
+    pub ok_pipeline_ms: Latency,
+    /// Frames answered as skipped, by reason (`arrived_stale`, `queue_wait`).
+    pub skipped: BTreeMap<String, u64>,
+    /// How long a skipped frame took to be answered (about `server.max_frame_age_ms`).
+    pub skipped_latency_ms: Latency,
     /// Latency of the RESOURCE_EXHAUSTED answers (how fast a refusal comes).
     pub rejected_latency_ms: Latency,
     /// Server resident memory at the start, the largest sample during the run (every 250 ms),
@@ -140,11 +149,12 @@ pub struct LoadReport {
 }
 
 impl LoadReport {
-    /// Codes other than OK and RESOURCE_EXHAUSTED (the only two the design allows under load).
+    /// Codes other than OK, SKIPPED and RESOURCE_EXHAUSTED (the only ones the design allows
+    /// under load).
     pub fn unexpected_codes(&self) -> Vec<(&str, u64)> {
         self.codes
             .iter()
-            .filter(|(c, _)| !matches!(c.as_str(), "OK" | "RESOURCE_EXHAUSTED"))
+            .filter(|(c, _)| !matches!(c.as_str(), "OK" | "SKIPPED" | "RESOURCE_EXHAUSTED"))
             .map(|(c, n)| (c.as_str(), *n))
             .collect()
     }
@@ -160,9 +170,20 @@ impl LoadReport {
         }
         let l = &self.ok_latency_ms;
         out.push_str(&format!(
-            "  OK frames/s {:.2}; latency ms p50 {:.0} p90 {:.0} p99 {:.0} max {:.0} (n = {})\n",
-            self.ok_frames_per_s, l.p50, l.p90, l.p99, l.max, l.count
+            "  served frames/s {:.2}; latency ms p50 {:.0} p90 {:.0} p99 {:.0} max {:.0} (n = {}; pipeline p50 {:.0} max {:.0})\n",
+            self.ok_frames_per_s, l.p50, l.p90, l.p99, l.max, l.count, self.ok_pipeline_ms.p50, self.ok_pipeline_ms.max
         ));
+        if !self.skipped.is_empty() {
+            let why: Vec<String> = self.skipped.iter().map(|(r, n)| format!("{r} {n}")).collect();
+            let k = &self.skipped_latency_ms;
+            out.push_str(&format!(
+                "  skipped {} ({}), answered in ms p50 {:.0} p99 {:.0}\n",
+                k.count,
+                why.join(", "),
+                k.p50,
+                k.p99
+            ));
+        }
         if self.rejected_latency_ms.count > 0 {
             let r = &self.rejected_latency_ms;
             out.push_str(&format!("  refusals answered in ms p50 {:.1} p99 {:.1}\n", r.p50, r.p99));
@@ -201,8 +222,46 @@ fn code_name(c: tonic::Code) -> String {
         .collect()
 }
 
-/// One answer: status code name and latency.
-type Sample = (String, f64);
+/// One answer: status code name (`SKIPPED` with its reason) and latency; the server's pipeline
+/// time of a served frame.
+struct Sample {
+    code: String,
+    ms: f64,
+    skipped: Option<String>,
+    pipeline_ms: Option<f64>,
+}
+
+impl Sample {
+    fn code(code: impl Into<String>, ms: f64) -> Sample {
+        Sample {
+            code: code.into(),
+            ms,
+            skipped: None,
+            pipeline_ms: None,
+        }
+    }
+
+    fn answer(r: &pb::DetectResponse, ms: f64) -> Sample {
+        if r.skipped.is_empty() {
+            Sample {
+                pipeline_ms: r.timings.map(|t| t.total_ms),
+                ..Sample::code("OK", ms)
+            }
+        } else {
+            Sample {
+                skipped: Some(r.skipped.clone()),
+                ..Sample::code("SKIPPED", ms)
+            }
+        }
+    }
+}
+
+/// Now on the wall clock, nanoseconds since the Unix epoch (a frame's capture time).
+fn unix_ns_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
 
 struct Loop {
     index: usize,
@@ -217,6 +276,7 @@ impl Loop {
         let mut r = all[(n as usize + self.index) % all.len()].clone();
         r.camera_id = format!("{}-{}", r.camera_id, self.index);
         r.frame_id = format!("load-{}-{n}", self.index);
+        r.capture_time_unix_ns = unix_ns_now();
         r
     }
 
@@ -236,7 +296,7 @@ impl Loop {
                     Ok(r) => r.into_inner(),
                     Err(s) => {
                         note(&s, &mut unexpected);
-                        samples.push((code_name(s.code()), 0.0));
+                        samples.push(Sample::code(code_name(s.code()), 0.0));
                         tokio::time::sleep(self.opts.backoff).await;
                         continue;
                     }
@@ -248,21 +308,21 @@ impl Loop {
                         break;
                     }
                     match tokio::time::timeout(self.opts.frame_timeout, inbound.message()).await {
-                        Ok(Ok(Some(_))) => samples.push(("OK".into(), ms(t))),
+                        Ok(Ok(Some(r))) => samples.push(Sample::answer(&r, ms(t))),
                         Ok(Ok(None)) => {
-                            samples.push(("STREAM_ENDED".into(), ms(t)));
+                            samples.push(Sample::code("STREAM_ENDED", ms(t)));
                             break;
                         }
                         Ok(Err(s)) => {
                             note(&s, &mut unexpected);
-                            samples.push((code_name(s.code()), ms(t)));
+                            samples.push(Sample::code(code_name(s.code()), ms(t)));
                             if s.code() == tonic::Code::ResourceExhausted {
                                 tokio::time::sleep(self.opts.backoff).await;
                             }
                             break;
                         }
                         Err(_) => {
-                            samples.push(("HUNG".into(), ms(t)));
+                            samples.push(Sample::code("HUNG", ms(t)));
                             break;
                         }
                     }
@@ -272,15 +332,15 @@ impl Loop {
                 n += 1;
                 let t = Instant::now();
                 match tokio::time::timeout(self.opts.frame_timeout, client.detect(self.request(n))).await {
-                    Ok(Ok(_)) => samples.push(("OK".into(), ms(t))),
+                    Ok(Ok(r)) => samples.push(Sample::answer(r.get_ref(), ms(t))),
                     Ok(Err(s)) => {
                         note(&s, &mut unexpected);
-                        samples.push((code_name(s.code()), ms(t)));
+                        samples.push(Sample::code(code_name(s.code()), ms(t)));
                         if s.code() == tonic::Code::ResourceExhausted {
                             tokio::time::sleep(self.opts.backoff).await;
                         }
                     }
-                    Err(_) => samples.push(("HUNG".into(), ms(t))),
+                    Err(_) => samples.push(Sample::code("HUNG", ms(t))),
                 }
             }
         }
@@ -376,11 +436,16 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
         (1..=10).map(|i| rss[(i * rss.len() / 10).clamp(1, rss.len()) - 1] / 1024).collect()
     };
     let mut codes = BTreeMap::new();
-    for (c, _) in &samples {
-        *codes.entry(c.clone()).or_insert(0u64) += 1;
+    let mut skipped = BTreeMap::new();
+    for s in &samples {
+        *codes.entry(s.code.clone()).or_insert(0u64) += 1;
+        if let Some(r) = &s.skipped {
+            *skipped.entry(r.clone()).or_insert(0u64) += 1;
+        }
     }
-    let lat = |code: &str| samples.iter().filter(|(c, _)| c == code).map(|(_, l)| *l).collect::<Vec<_>>();
+    let lat = |code: &str| samples.iter().filter(|s| s.code == code).map(|s| s.ms).collect::<Vec<_>>();
     let ok = lat("OK");
+    let pipeline: Vec<f64> = samples.iter().filter_map(|s| s.pipeline_ms).collect();
     unexpected.truncate(16);
     Ok(LoadReport {
         server: opts.server.clone(),
@@ -390,6 +455,9 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
         requests: samples.len() as u64,
         ok_frames_per_s: ok.len() as f64 / elapsed.max(1e-9),
         ok_latency_ms: Latency::of(&ok),
+        ok_pipeline_ms: Latency::of(&pipeline),
+        skipped,
+        skipped_latency_ms: Latency::of(&lat("SKIPPED")),
         rejected_latency_ms: Latency::of(&lat("RESOURCE_EXHAUSTED")),
         codes,
         server_rss_start_kib: rss_start,
@@ -457,6 +525,7 @@ pub fn synthetic_request(width: u32, height: u32, camera_id: &str, mode: &str) -
             mode: mode.to_string(),
             ..Default::default()
         }),
+        capture_time_unix_ns: 0,
     })
 }
 

@@ -215,6 +215,7 @@ pub fn request(
         depth,
         calibration: Some(calibration_message(&calibration)),
         options: Some(options),
+        capture_time_unix_ns: 0,
     };
     let info = FrameInfo {
         frame_id: id.into(),

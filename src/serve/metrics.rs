@@ -27,6 +27,7 @@ pub struct Metrics {
     pub learner_phase: GaugeVec,
     pub decision_score: Histogram,
     pub learner_write_errors_total: IntCounter,
+    pub frames_skipped_total: IntCounterVec,
     cameras: Mutex<CameraLabels>,
     window: usize,
     recent: Mutex<HashMap<String, VecDeque<bool>>>,
@@ -112,6 +113,14 @@ impl Metrics {
         registry.register(Box::new(learner_phase.clone()))?;
         registry.register(Box::new(decision_score.clone()))?;
         registry.register(Box::new(learner_write_errors_total.clone()))?;
+        let frames_skipped_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_frames_skipped_total",
+                "Stream frames answered without processing (older than server.max_frame_age_ms), by camera and reason",
+            ),
+            &["camera", "reason"],
+        )?;
+        registry.register(Box::new(frames_skipped_total.clone()))?;
         Ok(Self {
             registry,
             frames_total,
@@ -128,6 +137,7 @@ impl Metrics {
             learner_phase,
             decision_score,
             learner_write_errors_total,
+            frames_skipped_total,
             cameras: Mutex::new(CameraLabels {
                 known: HashSet::new(),
                 max: max_cameras.max(1),
@@ -197,6 +207,12 @@ impl Metrics {
             self.learner_threshold.with_label_values(&[&cam]).set(l.threshold);
             self.learner_phase.with_label_values(&[&cam]).set(l.phase.index() as f64);
         }
+    }
+
+    /// Counts a frame answered as skipped (`reason`: `arrived_stale` or `queue_wait`).
+    pub fn observe_skip(&self, camera: &str, reason: &str) {
+        let cam = self.camera_label(camera);
+        self.frames_skipped_total.with_label_values(&[&cam, reason]).inc();
     }
 
     /// Counts a finished request.

@@ -6,8 +6,11 @@
 //! - [`server`] — listeners, readiness, learner persistence, graceful shutdown.
 //! - [`metrics`] — every Prometheus metric, registered once.
 //! - [`tls`] — optional TLS / mutual TLS for both listeners.
+//! - [`conn`] — connection limits of both listeners (cap, handshake, header-read and keep-alive
+//!   timeouts, streams per connection).
 
 pub mod api;
+pub mod conn;
 pub mod metrics;
 pub mod server;
 pub mod service;

@@ -7,7 +7,6 @@ use std::time::Duration;
 
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
 use crate::learner::store::Store;
@@ -15,8 +14,10 @@ use crate::learner::Learners;
 use crate::pipeline::PipelineSettings;
 use crate::proto::v1::perception_server::PerceptionServer;
 use crate::serve::api::{grpc::GrpcApi, http};
+use crate::serve::conn::{self, Limits};
 use crate::serve::metrics::Metrics;
 use crate::serve::service::Service;
+use crate::serve::tls::TlsListener;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -150,29 +151,31 @@ pub async fn run(
     let wait_stop = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
-    let mut builder = tonic::transport::Server::builder();
-    if let Some(t) = &tls {
-        builder = builder.tls_config(t.grpc())?;
-    }
-    let grpc_task = tokio::spawn(
-        builder
-            .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
-            .add_service(health_service)
-            .add_service(reflection)
-            .add_service(perception)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), wait_stop(stop_rx.clone())),
-    );
+    // Connection limits (crate::serve::conn); TLS is done by the listeners.
+    let limits = Limits::from(&cfg.server);
+    let grpc_router = conn::grpc_server(&limits)
+        .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(perception);
+    let grpc_task = match &tls {
+        Some(t) => {
+            let listener = TlsListener::new(grpc, t.grpc(), limits.handshake, "gRPC").map_err(ServerError::Http)?;
+            let incoming = conn::grpc_incoming(listener, &limits);
+            tokio::spawn(grpc_router.serve_with_incoming_shutdown(incoming, wait_stop(stop_rx.clone())))
+        }
+        None => {
+            let incoming = conn::grpc_incoming(grpc, &limits);
+            tokio::spawn(grpc_router.serve_with_incoming_shutdown(incoming, wait_stop(stop_rx.clone())))
+        }
+    };
     let app = http::router(service.clone());
     let http_task = match &tls {
         Some(t) => {
-            let listener = crate::serve::tls::TlsListener::new(http_listener, t.http()).map_err(ServerError::Http)?;
-            let http_server = axum::serve(listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
-            tokio::spawn(async move { http_server.await })
+            let listener = TlsListener::new(http_listener, t.http(), limits.handshake, "HTTP").map_err(ServerError::Http)?;
+            tokio::spawn(conn::serve_http(listener, app, limits, wait_stop(stop_rx.clone())))
         }
-        None => {
-            let http_server = axum::serve(http_listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
-            tokio::spawn(async move { http_server.await })
-        }
+        None => tokio::spawn(conn::serve_http(http_listener, app, limits, wait_stop(stop_rx.clone()))),
     };
 
     // Load the models off the reactor; a failure is a start-up error.

@@ -3,9 +3,9 @@
 //! panic isolation, and metrics. `api::grpc` and `api::http` are thin layers over [`Service`].
 
 use std::collections::HashSet;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 
 use opencv::core::MatTraitConst;
 use serde::{Deserialize, Serialize};
@@ -39,6 +39,21 @@ pub struct ServerConfig {
     pub activation_window: usize,
     /// Distinct camera label values in metrics before the rest are reported as `other`.
     pub max_cameras: usize,
+    /// A `DetectStream` frame older than this (milliseconds, from its capture time when given,
+    /// else from its arrival) before a worker takes it is answered at once as skipped; 0 = off.
+    pub max_frame_age_ms: u64,
+    /// HTTP/1: a request's headers (and a new connection's first bytes) must arrive within this, seconds.
+    pub header_read_timeout_s: f64,
+    /// A new connection's handshake (TLS; on gRPC also the HTTP/2 client preface) must finish within this, seconds.
+    pub handshake_timeout_s: f64,
+    /// HTTP/2, both listeners: ping a connection after this long without a frame from it, seconds.
+    pub keepalive_interval_s: f64,
+    /// HTTP/2: close the connection when the ping is not answered within this, seconds.
+    pub keepalive_timeout_s: f64,
+    /// Open connections per listener; more wait in the kernel's backlog until one closes.
+    pub max_connections: usize,
+    /// Concurrent HTTP/2 streams per connection (SETTINGS_MAX_CONCURRENT_STREAMS).
+    pub max_streams_per_connection: u32,
 }
 
 impl Default for ServerConfig {
@@ -53,7 +68,51 @@ impl Default for ServerConfig {
             max_camera_id_len: 128,
             activation_window: 100,
             max_cameras: 64,
+            max_frame_age_ms: 0,
+            header_read_timeout_s: 10.0,
+            handshake_timeout_s: 10.0,
+            keepalive_interval_s: 30.0,
+            keepalive_timeout_s: 10.0,
+            max_connections: 256,
+            max_streams_per_connection: 100,
         }
+    }
+}
+
+impl ServerConfig {
+    /// The connection settings are usable (each error names its key).
+    pub fn validate(&self) -> Result<(), String> {
+        for (key, v) in [
+            ("header_read_timeout_s", self.header_read_timeout_s),
+            ("handshake_timeout_s", self.handshake_timeout_s),
+            ("keepalive_interval_s", self.keepalive_interval_s),
+            ("keepalive_timeout_s", self.keepalive_timeout_s),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 86_400.0) {
+                return Err(format!("server.{key}: {v} is not within (0, 86400] seconds"));
+            }
+        }
+        if !(1..=1 << 20).contains(&self.max_connections) {
+            return Err(format!(
+                "server.max_connections: {} is not within 1..=1048576",
+                self.max_connections
+            ));
+        }
+        if self.max_streams_per_connection == 0 {
+            return Err("server.max_streams_per_connection: must be at least 1".into());
+        }
+        if self.max_frame_age_ms > 3_600_000 {
+            return Err(format!(
+                "server.max_frame_age_ms: {} is more than an hour (0 = off)",
+                self.max_frame_age_ms
+            ));
+        }
+        Ok(())
+    }
+
+    /// `max_frame_age_ms` as a duration; `None` when off.
+    pub fn max_frame_age(&self) -> Option<Duration> {
+        (self.max_frame_age_ms > 0).then(|| Duration::from_millis(self.max_frame_age_ms))
     }
 }
 
@@ -128,6 +187,65 @@ pub struct DetectInput {
     pub classes: Vec<String>,
     pub min_score: f32,
     pub return_depth: bool,
+    /// When the frame was captured, nanoseconds since the Unix epoch on the sender's clock; 0 = not given.
+    pub capture_time_unix_ns: u64,
+    /// When the server had read the request (`None`: when [`Service::detect`] is called).
+    pub received: Option<Received>,
+}
+
+/// When a request had been read, on both clocks: the monotonic one measures waiting, the wall
+/// clock is compared once with a sender's capture time.
+#[derive(Debug, Clone, Copy)]
+pub struct Received {
+    pub at: Instant,
+    pub wall: SystemTime,
+}
+
+impl Received {
+    pub fn now() -> Received {
+        Received {
+            at: Instant::now(),
+            wall: SystemTime::now(),
+        }
+    }
+}
+
+/// Why a frame was answered without being processed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SkipReason {
+    /// Already older than `server.max_frame_age_ms` when it arrived (its capture time says so).
+    ArrivedStale,
+    /// Its age passed `server.max_frame_age_ms` while it waited for a worker.
+    QueueWait,
+}
+
+impl SkipReason {
+    /// The name in the response's `skipped` field and the metric's `reason` label.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            SkipReason::ArrivedStale => "arrived_stale",
+            SkipReason::QueueWait => "queue_wait",
+        }
+    }
+}
+
+/// A skipped frame: why, and how old it was when the server received it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Skip {
+    pub reason: SkipReason,
+    /// The frame's age on arrival (capture time to receive time; 0 without a capture time).
+    pub age_on_arrival: Duration,
+}
+
+/// The age of a frame when the server received it: `received − capture` on the wall clock; a
+/// capture time ahead of the server's clock (the sender's clock runs fast) counts as captured on
+/// arrival, never as a negative age. `capture_unix_ns` 0 (not given) is age 0.
+pub fn age_on_arrival(capture_unix_ns: u64, received: SystemTime) -> Duration {
+    if capture_unix_ns == 0 {
+        return Duration::ZERO;
+    }
+    let captured = SystemTime::UNIX_EPOCH + Duration::from_nanos(capture_unix_ns);
+    received.duration_since(captured).unwrap_or(Duration::ZERO)
 }
 
 /// What a request gets back.
@@ -136,6 +254,8 @@ pub struct DetectOutput {
     pub camera_id: String,
     pub result: FrameResult,
     pub depth_png: Option<Vec<u8>>,
+    /// Set when the frame was answered without being processed (`result` is then empty).
+    pub skipped: Option<Skip>,
 }
 
 /// How a request waits for a worker.
@@ -143,15 +263,28 @@ pub struct DetectOutput {
 pub enum Admission {
     /// Refuse at once when the queue is full (unary calls).
     TryNow,
-    /// Wait for a queue slot (streams: the stream itself is the backpressure).
+    /// Wait for a queue slot (streams: the stream itself is the backpressure); a frame older
+    /// than `server.max_frame_age_ms` before a worker takes it is answered as skipped.
     Wait,
 }
+
+/// A job's [`Job::state`]: waiting in the queue, taken by a worker, or given up by its caller.
+const QUEUED: u8 = 0;
+const TAKEN: u8 = 1;
+const ABANDONED: u8 = 2;
 
 struct Job {
     input: DetectInput,
     mode: Mode,
     deadline: Option<Instant>,
     reply: oneshot::Sender<Result<DetectOutput, ServeError>>,
+    /// QUEUED → TAKEN (a worker starts it) or QUEUED → ABANDONED (its age limit passed first):
+    /// whichever side swaps first decides, so a frame is never both skipped and processed.
+    state: Arc<AtomicU8>,
+    /// Stream frames with `server.max_frame_age_ms`: the instant the frame becomes too old.
+    too_old_at: Option<Instant>,
+    /// The frame's age when it arrived (for a skip's answer).
+    arrival_age: Duration,
 }
 
 /// The request-independent checks, done before queueing.
@@ -334,39 +467,100 @@ impl Service {
         if deadline.is_some_and(|d| d <= Instant::now()) {
             return Err(ServeError::Deadline);
         }
+        // Streams only: the instant the frame becomes too old to be worth processing.
+        let received = input.received.unwrap_or_else(Received::now);
+        let arrival_age = age_on_arrival(input.capture_time_unix_ns, received.wall);
+        let mode = checked.mode;
+        let too_old_at = match (admission, self.cfg.max_frame_age()) {
+            (Admission::Wait, Some(max)) => {
+                if arrival_age >= max {
+                    return Ok(skip(
+                        &self.metrics,
+                        &input.camera_id,
+                        &input.frame_id,
+                        mode,
+                        SkipReason::ArrivedStale,
+                        arrival_age,
+                    ));
+                }
+                Some((received.at + (max - arrival_age), input.camera_id.clone(), input.frame_id.clone()))
+            }
+            _ => None,
+        };
+        let queue_wait =
+            |(_, camera, frame): &(Instant, String, String)| skip(&self.metrics, camera, frame, mode, SkipReason::QueueWait, arrival_age);
         let (reply, rx) = oneshot::channel();
+        let state = Arc::new(AtomicU8::new(QUEUED));
         let job = Job {
             input,
-            mode: checked.mode,
+            mode,
             deadline,
             reply,
+            state: state.clone(),
+            too_old_at: too_old_at.as_ref().map(|t| t.0),
+            arrival_age,
         };
         self.inflight.fetch_add(1, Ordering::SeqCst);
         self.metrics.inflight_requests.inc();
         let _guard = InflightGuard(self);
-        match admission {
-            Admission::TryNow => self.jobs.try_send(job).map_err(|e| match e {
+        let unavailable = || ServeError::Unavailable("workers stopped".into());
+        match (admission, &too_old_at) {
+            (Admission::TryNow, _) => self.jobs.try_send(job).map_err(|e| match e {
                 mpsc::error::TrySendError::Full(_) => ServeError::Overloaded(self.cfg.queue_depth),
-                mpsc::error::TrySendError::Closed(_) => ServeError::Unavailable("workers stopped".into()),
+                mpsc::error::TrySendError::Closed(_) => unavailable(),
             })?,
-            Admission::Wait => self
-                .jobs
-                .send(job)
-                .await
-                .map_err(|_| ServeError::Unavailable("workers stopped".into()))?,
+            // Waiting for a queue slot counts towards the age too; a skipped frame never enters.
+            (Admission::Wait, Some(limit)) => match tokio::time::timeout_at(limit.0.into(), self.jobs.send(job)).await {
+                Err(_) => return Ok(queue_wait(limit)),
+                Ok(sent) => sent.map_err(|_| unavailable())?,
+            },
+            (Admission::Wait, None) => self.jobs.send(job).await.map_err(|_| unavailable())?,
         }
         self.metrics.queue_depth.inc();
-        let wait = async {
+        let mut rx = std::pin::pin!(async {
             rx.await
                 .map_err(|_| ServeError::Internal("the worker dropped the request".into()))?
-        };
+        });
+        if let Some(limit) = &too_old_at {
+            tokio::select! {
+                r = &mut rx => return r,
+                _ = tokio::time::sleep_until(limit.0.into()) => {
+                    // Too old now, unless a worker has already started it (then it is answered)
+                    // or found it too old itself (then the worker's answer is the skip).
+                    if state.compare_exchange(QUEUED, ABANDONED, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
+                        return Ok(queue_wait(limit));
+                    }
+                }
+            }
+        }
         match deadline {
             Some(d) => {
                 let left = d.saturating_duration_since(Instant::now());
-                tokio::time::timeout(left, wait).await.map_err(|_| ServeError::Deadline)?
+                tokio::time::timeout(left, rx).await.map_err(|_| ServeError::Deadline)?
             }
-            None => wait.await,
+            None => rx.await,
         }
+    }
+}
+
+/// The answer for a frame that is not processed, counted in `farsight_frames_skipped_total`.
+fn skip(metrics: &Metrics, camera: &str, frame_id: &str, mode: Mode, reason: SkipReason, age_on_arrival: Duration) -> DetectOutput {
+    metrics.observe_skip(camera, reason.as_str());
+    DetectOutput {
+        camera_id: camera.to_string(),
+        result: FrameResult {
+            frame_id: frame_id.to_string(),
+            mode,
+            detections: Vec::new(),
+            tiles: Vec::new(),
+            timings: Default::default(),
+            sr_pixels: 0,
+            depth: None,
+            decision: None,
+            scene: None,
+        },
+        depth_png: None,
+        skipped: Some(Skip { reason, age_on_arrival }),
     }
 }
 
@@ -504,6 +698,34 @@ fn worker(
         if job.reply.is_closed() {
             continue; // the caller left (deadline or disconnect): drop the work
         }
+        // server.max_frame_age_ms: never start a frame that is too old (the caller's timer may
+        // be late on a busy machine); whoever swaps the state first answers.
+        if job.too_old_at.is_some_and(|t| Instant::now() >= t) {
+            if job
+                .state
+                .compare_exchange(QUEUED, ABANDONED, Ordering::SeqCst, Ordering::SeqCst)
+                .is_ok()
+            {
+                let input = &job.input;
+                let out = skip(
+                    metrics,
+                    &input.camera_id,
+                    &input.frame_id,
+                    job.mode,
+                    SkipReason::QueueWait,
+                    job.arrival_age,
+                );
+                let _ = job.reply.send(Ok(out));
+            }
+            continue;
+        }
+        if job
+            .state
+            .compare_exchange(QUEUED, TAKEN, Ordering::SeqCst, Ordering::SeqCst)
+            .is_err()
+        {
+            continue; // answered as skipped meanwhile
+        }
         if job.deadline.is_some_and(|d| Instant::now() >= d) {
             let _ = job.reply.send(Err(ServeError::Deadline));
             continue;
@@ -635,6 +857,7 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         camera_id: input.camera_id.clone(),
         result,
         depth_png,
+        skipped: None,
     })
 }
 
@@ -666,6 +889,43 @@ mod tests {
         let long = "é".repeat(100);
         let e = echo(&long);
         assert!(e.len() < 100 && e.ends_with("(200 bytes)"), "{e}");
+    }
+
+    #[test]
+    fn frame_age_is_measured_against_the_server_clock() {
+        let now = SystemTime::now();
+        let ns = |t: SystemTime| t.duration_since(SystemTime::UNIX_EPOCH).unwrap().as_nanos() as u64;
+        assert_eq!(age_on_arrival(0, now), Duration::ZERO, "no capture time: aged from arrival");
+        let age = age_on_arrival(ns(now - Duration::from_millis(300)), now);
+        assert!(age.abs_diff(Duration::from_millis(300)) < Duration::from_micros(1), "{age:?}");
+        // A sender clock ahead of the server's never makes a negative age.
+        assert_eq!(age_on_arrival(ns(now + Duration::from_secs(5)), now), Duration::ZERO);
+        // Another epoch (nanoseconds since boot, say) is just very old.
+        assert!(age_on_arrival(5_000_000_000, now) > Duration::from_secs(3600 * 24 * 365 * 50));
+        assert_eq!(age_on_arrival(u64::MAX, now), Duration::ZERO);
+    }
+
+    #[test]
+    fn connection_settings_are_checked_by_name() {
+        assert!(ServerConfig::default().validate().is_ok());
+        assert_eq!(ServerConfig::default().max_frame_age(), None);
+        let bad = |f: fn(&mut ServerConfig)| {
+            let mut c = ServerConfig::default();
+            f(&mut c);
+            c.validate().unwrap_err()
+        };
+        assert!(bad(|c| c.header_read_timeout_s = 0.0).starts_with("server.header_read_timeout_s: 0 "));
+        assert!(bad(|c| c.handshake_timeout_s = f64::NAN).starts_with("server.handshake_timeout_s: NaN "));
+        assert!(bad(|c| c.keepalive_interval_s = -1.0).starts_with("server.keepalive_interval_s:"));
+        assert!(bad(|c| c.keepalive_timeout_s = f64::INFINITY).starts_with("server.keepalive_timeout_s:"));
+        assert!(bad(|c| c.max_connections = 0).starts_with("server.max_connections: 0 "));
+        assert!(bad(|c| c.max_streams_per_connection = 0).starts_with("server.max_streams_per_connection:"));
+        assert!(bad(|c| c.max_frame_age_ms = 3_600_001).starts_with("server.max_frame_age_ms:"));
+        let c = ServerConfig {
+            max_frame_age_ms: 500,
+            ..Default::default()
+        };
+        assert_eq!(c.max_frame_age(), Some(Duration::from_millis(500)));
     }
 
     #[test]

@@ -1,5 +1,7 @@
-//! Optional TLS and mutual TLS for both listeners (rustls with ring): tonic's own acceptor for
-//! gRPC, and [`TlsListener`] (concurrent, time-bounded handshakes) under axum for HTTP. Off by
+//! Optional TLS and mutual TLS for both listeners (rustls with ring): [`TlsListener`]
+//! (concurrent handshakes, each bounded by `server.handshake_timeout_s`) under both the gRPC and
+//! the HTTP server, so that the connection limits of [`crate::serve::conn`] see the decrypted
+//! stream (ALPN `h2` on gRPC, `http/1.1` on HTTP). Off by
 //! default: a sidecar listens on loopback, where TLS buys nothing; turn it on when the listeners
 //! leave the machine.
 
@@ -65,17 +67,14 @@ impl TlsConfig {
 
 /// Certificates and key read once at start-up and checked against each other.
 pub struct TlsMaterial {
-    cert_pem: Vec<u8>,
-    key_pem: Vec<u8>,
-    client_ca_pem: Option<Vec<u8>>,
+    mutual: bool,
+    grpc: Arc<rustls::ServerConfig>,
     http: Arc<rustls::ServerConfig>,
 }
 
 impl std::fmt::Debug for TlsMaterial {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("TlsMaterial")
-            .field("mutual", &self.client_ca_pem.is_some())
-            .finish_non_exhaustive()
+        f.debug_struct("TlsMaterial").field("mutual", &self.mutual).finish_non_exhaustive()
     }
 }
 
@@ -128,29 +127,25 @@ impl TlsMaterial {
         let mut http = builder
             .with_single_cert(chain, key)
             .map_err(|e| invalid("key", format!("{} does not fit {}: {e}", cfg.key, cfg.cert)))?;
+        let mut grpc = http.clone();
+        grpc.alpn_protocols = vec![b"h2".to_vec()];
         http.alpn_protocols = vec![b"http/1.1".to_vec()];
         Ok(Some(TlsMaterial {
-            cert_pem,
-            key_pem,
-            client_ca_pem,
+            mutual: client_ca_pem.is_some(),
+            grpc: Arc::new(grpc),
             http: Arc::new(http),
         }))
     }
 
     /// Whether clients must present a certificate.
     pub fn mutual(&self) -> bool {
-        self.client_ca_pem.is_some()
+        self.mutual
     }
 
-    /// tonic's server TLS settings (client certificates required when mutual).
-    pub fn grpc(&self) -> tonic::transport::ServerTlsConfig {
-        let mut c = tonic::transport::ServerTlsConfig::new()
-            .identity(tonic::transport::Identity::from_pem(&self.cert_pem, &self.key_pem))
-            .timeout(HANDSHAKE_TIMEOUT);
-        if let Some(ca) = &self.client_ca_pem {
-            c = c.client_ca_root(tonic::transport::Certificate::from_pem(ca));
-        }
-        c
+    /// The rustls configuration of the gRPC listener (ALPN `h2`; client certificates required
+    /// when mutual).
+    pub fn grpc(&self) -> Arc<rustls::ServerConfig> {
+        self.grpc.clone()
     }
 
     /// The rustls configuration of the HTTP listener.
@@ -159,14 +154,12 @@ impl TlsMaterial {
     }
 }
 
-/// A TLS handshake that takes longer is dropped (a client that connects and stalls).
-pub const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 /// Handshakes in progress at once; further connections wait in the kernel's backlog.
 const MAX_HANDSHAKES: usize = 128;
 
 /// An [`axum::serve::Listener`] that accepts TCP connections and completes their TLS handshakes
-/// concurrently (each bounded by [`HANDSHAKE_TIMEOUT`]), so one slow client cannot stall the
-/// accept loop. A failed handshake (no or wrong client certificate, plaintext) is logged and dropped.
+/// concurrently (each bounded by a timeout: a client that connects and stalls is dropped), so one
+/// slow client cannot stall the accept loop. A failed handshake (no or wrong client certificate, plaintext) is logged and dropped.
 pub struct TlsListener {
     local: SocketAddr,
     rx: mpsc::Receiver<(tokio_rustls::server::TlsStream<TcpStream>, SocketAddr)>,
@@ -174,7 +167,13 @@ pub struct TlsListener {
 }
 
 impl TlsListener {
-    pub fn new(listener: TcpListener, config: Arc<rustls::ServerConfig>) -> std::io::Result<TlsListener> {
+    /// `name` (gRPC, HTTP) goes into the log lines.
+    pub fn new(
+        listener: TcpListener,
+        config: Arc<rustls::ServerConfig>,
+        handshake_timeout: Duration,
+        name: &'static str,
+    ) -> std::io::Result<TlsListener> {
         let local = listener.local_addr()?;
         let acceptor = tokio_rustls::TlsAcceptor::from(config);
         let (tx, rx) = mpsc::channel(MAX_HANDSHAKES);
@@ -187,7 +186,7 @@ impl TlsListener {
                 let (tcp, peer) = match listener.accept().await {
                     Ok(c) => c,
                     Err(e) => {
-                        tracing::warn!(error = %e, "HTTP accept failed");
+                        tracing::warn!(listener = name, error = %e, "accept failed");
                         tokio::time::sleep(Duration::from_millis(50)).await;
                         continue;
                     }
@@ -198,12 +197,12 @@ impl TlsListener {
                 let (acceptor, tx) = (acceptor.clone(), tx.clone());
                 tokio::spawn(async move {
                     let _permit = permit;
-                    match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
+                    match tokio::time::timeout(handshake_timeout, acceptor.accept(tcp)).await {
                         Ok(Ok(tls)) => {
                             let _ = tx.send((tls, peer)).await;
                         }
-                        Ok(Err(e)) => tracing::info!(%peer, error = %e, "HTTP TLS handshake refused"),
-                        Err(_) => tracing::info!(%peer, "HTTP TLS handshake timed out"),
+                        Ok(Err(e)) => tracing::info!(listener = name, %peer, error = %e, "TLS handshake refused"),
+                        Err(_) => tracing::info!(listener = name, %peer, "TLS handshake timed out (server.handshake_timeout_s)"),
                     }
                 });
             }

@@ -169,5 +169,20 @@ pub fn kitti_request(dir: &std::path::Path, id: &str, camera: &str, mode: &str) 
             mode: mode.into(),
             ..Default::default()
         }),
+        capture_time_unix_ns: 0,
     }
+}
+
+/// GET over HTTP/1.0 (no chunked bodies); `None` if nothing listens or the answer is garbled.
+pub fn http_get(addr: std::net::SocketAddr, path: &str) -> Option<(u16, String)> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect_timeout(&addr, std::time::Duration::from_secs(2)).ok()?;
+    s.set_read_timeout(Some(std::time::Duration::from_secs(20))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: {addr}\r\n\r\n").ok()?;
+    let mut out = Vec::new();
+    s.read_to_end(&mut out).ok()?;
+    let text = String::from_utf8_lossy(&out).to_string();
+    let code = text.split_whitespace().nth(1)?.parse().ok()?;
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_string())?;
+    Some((code, body))
 }

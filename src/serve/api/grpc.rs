@@ -13,7 +13,9 @@ use crate::frame::{Branch, Calibration};
 use crate::image_io::PixelFormat;
 use crate::learner::CameraLearner;
 use crate::proto::v1 as pb;
-use crate::serve::service::{parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, ServeError, Service};
+use crate::serve::service::{
+    parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, Received, ServeError, Service, SkipReason,
+};
 
 /// Maps a service error to a gRPC status.
 pub fn status(e: ServeError) -> Status {
@@ -100,6 +102,8 @@ pub fn input_from_proto(req: pb::DetectRequest) -> Result<DetectInput, ServeErro
         classes: options.classes,
         min_score: options.min_score,
         return_depth: options.return_depth,
+        capture_time_unix_ns: req.capture_time_unix_ns,
+        received: None,
     })
 }
 
@@ -167,6 +171,7 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
             phase: d.phase.clone(),
             far_distance_m: d.far_distance_m,
         }),
+        skipped: out.skipped.map(|s| s.reason.as_str().to_string()).unwrap_or_default(),
     }
 }
 
@@ -248,6 +253,7 @@ impl pb::perception_server::Perception for GrpcApi {
         let (tx, rx) = mpsc::channel::<Result<pb::DetectResponse, Status>>(1);
         let api = self.clone();
         tokio::spawn(async move {
+            let mut warned_stale = false;
             loop {
                 if api.service.is_shutting_down() {
                     let s = Status::unavailable("server is shutting down; the stream ends after the frames already answered");
@@ -265,8 +271,29 @@ impl pb::perception_server::Perception for GrpcApi {
                         return;
                     }
                 };
+                let received = Received::now();
                 let r = match input_from_proto(msg) {
-                    Ok(input) => api.service.detect(input, Admission::Wait, None).await.map(response).map_err(status),
+                    Ok(mut input) => {
+                        input.received = Some(received);
+                        let out = api.service.detect(input, Admission::Wait, None).await;
+                        if let Ok(DetectOutput {
+                            skipped: Some(s),
+                            camera_id,
+                            ..
+                        }) = &out
+                        {
+                            if s.reason == SkipReason::ArrivedStale && !warned_stale {
+                                warned_stale = true; // once per stream: a clock or the network, not load
+                                tracing::warn!(
+                                    camera = %camera_id,
+                                    age_on_arrival_ms = s.age_on_arrival.as_millis() as u64,
+                                    "stream frames arrive older than server.max_frame_age_ms by their capture time; \
+                                     check the sender's clock against the server's and the network"
+                                );
+                            }
+                        }
+                        out.map(response).map_err(status)
+                    }
                     Err(e) => Err(status(e)),
                 };
                 let failed = r.is_err();

@@ -1,0 +1,418 @@
+//! Idle, slow and half-open connections against the real `farsight serve` binary, with real
+//! sockets, and short limits so the test is quick: `header_read_timeout_s`, `handshake_timeout_s`
+//! = 2, HTTP/2 keep-alive 1 s + 1 s, `max_connections` = 1200 per listener,
+//! `max_streams_per_connection` = 50.
+//!
+//! 1. 2200 idle connections at once: 1000 partial HTTP/1.1 headers on the HTTP listener, 1000
+//!    HTTP/2 prefaces without SETTINGS on the gRPC listener, and 50 each of an h2c preface
+//!    without SETTINGS on HTTP, a preface with SETTINGS then silence (pings unanswered) on gRPC,
+//!    half a preface on gRPC, and HTTP/1 on gRPC (refused at once). Every other one is closed by
+//!    the server after its timeout (not before, not much after), both listeners advertise the stream limit, health keeps
+//!    answering on fresh and on long-lived connections, and the server's descriptors go back
+//!    to where they were.
+//! 2. At the cap: 1259 idle connections on the HTTP listener (cap 1200, one slot held by a
+//!    long-lived client) use at most 1200 descriptors; the long-lived clients keep being served,
+//!    the connections beyond the cap wait in the backlog and are served (and closed) once idle
+//!    ones are closed, and a fresh `/healthz` opened at the cap is answered.
+//!
+//! The test raises its own RLIMIT_NOFILE soft limit (to the hard limit, at most 16384) for the
+//! ~2200 client sockets; the server, its child, inherits it.
+
+mod common;
+
+use std::io::BufRead;
+use std::net::SocketAddr;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+
+const TIMEOUT_S: f64 = 2.0;
+const CAP: usize = 1200;
+const STREAMS: u32 = 50;
+const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
+/// An empty SETTINGS frame: length 0, type 4, no flags, stream 0.
+const EMPTY_SETTINGS: [u8; 9] = [0, 0, 0, 4, 0, 0, 0, 0, 0];
+
+fn raise_nofile() {
+    let mut l = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: getrlimit/setrlimit with a valid pointer to a local struct.
+    unsafe {
+        assert_eq!(libc::getrlimit(libc::RLIMIT_NOFILE, &mut l), 0);
+        let want = l.rlim_max.min(16384);
+        if l.rlim_cur < want {
+            l.rlim_cur = want;
+            assert_eq!(libc::setrlimit(libc::RLIMIT_NOFILE, &l), 0);
+        }
+    }
+    assert!(
+        l.rlim_cur >= 4096,
+        "RLIMIT_NOFILE {} (hard {}) is too small for this test",
+        l.rlim_cur,
+        l.rlim_max
+    );
+}
+
+struct Server {
+    child: Child,
+    grpc: SocketAddr,
+    http: SocketAddr,
+    _stdout: std::io::BufReader<std::process::ChildStdout>,
+}
+
+impl Server {
+    fn start() -> Server {
+        let dir = common::temp_db().with_extension("d");
+        std::fs::create_dir_all(&dir).unwrap();
+        let config = dir.join("connections.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "[server]\nheader_read_timeout_s = {TIMEOUT_S}\nhandshake_timeout_s = {TIMEOUT_S}\nkeepalive_interval_s = 1.0\n\
+                 keepalive_timeout_s = 1.0\nmax_connections = {CAP}\nmax_streams_per_connection = {STREAMS}\n"
+            ),
+        )
+        .unwrap();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_farsight"))
+            .arg("--config")
+            .arg(&config)
+            .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--db"])
+            .arg(dir.join("learner.db"))
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+        let mut line = String::new();
+        out.read_line(&mut line).unwrap();
+        let addr = |k: &str| -> SocketAddr {
+            let w = line.split_whitespace().find_map(|w| w.strip_prefix(k));
+            w.unwrap_or_else(|| panic!("no {k} in {line:?}")).parse().unwrap()
+        };
+        Server {
+            grpc: addr("grpc="),
+            http: addr("http="),
+            child,
+            _stdout: out,
+        }
+    }
+
+    fn fds(&self) -> usize {
+        std::fs::read_dir(format!("/proc/{}/fd", self.child.id())).unwrap().count()
+    }
+
+    fn stop(mut self) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe {
+            libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
+        }
+        let t = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                assert!(s.success(), "server exited with {s}");
+                return;
+            }
+            assert!(t.elapsed() < Duration::from_secs(30), "server did not stop");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+enum Kind {
+    /// HTTP listener: a request line and part of the headers.
+    Http1Partial,
+    /// gRPC listener: the HTTP/2 preface, no SETTINGS.
+    H2PrefaceGrpc,
+    /// HTTP listener: an h2c preface, no SETTINGS.
+    H2PrefaceHttp,
+    /// gRPC listener: preface and SETTINGS, then silence (keep-alive pings unanswered).
+    H2SilentGrpc,
+    /// gRPC listener: the first 16 bytes of the preface.
+    PartialPrefaceGrpc,
+    /// gRPC listener: HTTP/1, not a preface: refused at once.
+    Http1Grpc,
+}
+
+impl Kind {
+    fn bytes(self) -> Vec<u8> {
+        match self {
+            Kind::Http1Partial => b"GET /healthz HTTP/1.1\r\nHost: farsight\r\nUser-Agent: slo".to_vec(),
+            Kind::H2PrefaceGrpc | Kind::H2PrefaceHttp => PREFACE.to_vec(),
+            Kind::H2SilentGrpc => [PREFACE, &EMPTY_SETTINGS].concat(),
+            Kind::PartialPrefaceGrpc => PREFACE[..16].to_vec(),
+            Kind::Http1Grpc => b"GET / HTTP/1.1\r\n".to_vec(),
+        }
+    }
+}
+
+/// How one idle connection ended: seconds from the connection's establishment (the server's
+/// timers start at accept, at the earliest) to the server's close, and the first bytes it sent.
+struct Closed {
+    kind: Kind,
+    after_s: Option<f64>,
+    first: Vec<u8>,
+}
+
+/// Connects, writes `kind`'s bytes, then only reads (never answers) until the server closes.
+async fn idle(addr: SocketAddr, kind: Kind, written: Arc<AtomicUsize>) -> Closed {
+    let mut s = loop {
+        match TcpStream::connect(addr).await {
+            Ok(s) => break s,
+            Err(e) => panic!("connect {addr}: {e}"),
+        }
+    };
+    let t = Instant::now();
+    s.write_all(&kind.bytes()).await.unwrap();
+    written.fetch_add(1, Ordering::SeqCst);
+    let mut first = Vec::new();
+    let mut buf = [0u8; 4096];
+    let read_all = async {
+        loop {
+            match s.read(&mut buf).await {
+                Ok(0) | Err(_) => return,
+                Ok(n) => {
+                    if first.len() < 256 {
+                        first.extend_from_slice(&buf[..n]);
+                    }
+                }
+            }
+        }
+    };
+    let after_s = tokio::time::timeout(Duration::from_secs(30), read_all)
+        .await
+        .ok()
+        .map(|_| t.elapsed().as_secs_f64());
+    Closed { kind, after_s, first }
+}
+
+/// SETTINGS_MAX_CONCURRENT_STREAMS from the first frame the server sent, if it is SETTINGS.
+fn max_concurrent_streams(bytes: &[u8]) -> Option<u32> {
+    if bytes.len() < 9 {
+        return None;
+    }
+    let (len, kind) = (u32::from_be_bytes([0, bytes[0], bytes[1], bytes[2]]) as usize, bytes[3]);
+    if kind != 4 || bytes.len() < 9 + len {
+        return None;
+    }
+    bytes[9..9 + len]
+        .chunks(6)
+        .find(|c| c[..2] == [0, 3])
+        .map(|c| u32::from_be_bytes([c[2], c[3], c[4], c[5]]))
+}
+
+/// One HTTP/1.1 GET on a kept-alive connection; the status code.
+async fn keepalive_get(s: &mut TcpStream, path: &str) -> u16 {
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: farsight\r\n\r\n").as_bytes())
+        .await
+        .unwrap();
+    let mut head = Vec::new();
+    let mut b = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        assert_eq!(s.read(&mut b).await.unwrap(), 1, "connection closed mid-answer");
+        head.push(b[0]);
+    }
+    let head = String::from_utf8(head).unwrap();
+    let len: usize = head
+        .lines()
+        .find_map(|l| {
+            l.to_ascii_lowercase()
+                .strip_prefix("content-length:")
+                .map(|v| v.trim().parse().unwrap())
+        })
+        .expect("content-length");
+    let mut body = vec![0u8; len];
+    s.read_exact(&mut body).await.unwrap();
+    head.split_whitespace().nth(1).unwrap().parse().unwrap()
+}
+
+async fn grpc_health(ch: tonic::transport::Channel) -> bool {
+    let mut h = tonic_health::pb::health_client::HealthClient::new(ch);
+    let r = h.check(tonic_health::pb::HealthCheckRequest { service: String::new() }).await;
+    r.is_ok_and(|r| r.into_inner().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32)
+}
+
+/// Long-lived clients, one per listener, that ask for health every 300 ms until stopped; they
+/// return how many answers they got and the slowest one.
+fn long_lived(server: &Server, stop: tokio::sync::watch::Receiver<bool>) -> tokio::task::JoinHandle<(usize, f64)> {
+    let (http, grpc) = (server.http, server.grpc);
+    tokio::spawn(async move {
+        let mut s = TcpStream::connect(http).await.unwrap();
+        let ch = tonic::transport::Channel::from_shared(format!("http://{grpc}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let (mut n, mut slowest) = (0, 0.0f64);
+        while !*stop.borrow() {
+            let t = Instant::now();
+            assert_eq!(keepalive_get(&mut s, "/healthz").await, 200);
+            assert!(grpc_health(ch.clone()).await, "gRPC health on a long-lived channel");
+            slowest = slowest.max(t.elapsed().as_secs_f64());
+            n += 1;
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+        (n, slowest)
+    })
+}
+
+/// Waits (bounded) until the server holds at most `max` descriptors.
+async fn settle_fds(server: &Server, max: usize) -> usize {
+    let t = Instant::now();
+    loop {
+        let n = server.fds();
+        if n <= max || t.elapsed() > Duration::from_secs(5) {
+            return n;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[test]
+fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
+    raise_nofile();
+    let server = Server::start();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let clients = long_lived(&server, stop_rx);
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let baseline = server.fds();
+
+        // 1. 2150 idle connections on both listeners.
+        let start = Instant::now();
+        let written = Arc::new(AtomicUsize::new(0));
+        let mut set = tokio::task::JoinSet::new();
+        let plan = [
+            (Kind::Http1Partial, server.http, 1000),
+            (Kind::H2PrefaceGrpc, server.grpc, 1000),
+            (Kind::H2PrefaceHttp, server.http, 50),
+            (Kind::H2SilentGrpc, server.grpc, 50),
+            (Kind::PartialPrefaceGrpc, server.grpc, 50),
+            (Kind::Http1Grpc, server.grpc, 50),
+        ];
+        let total: usize = plan.iter().map(|p| p.2).sum();
+        for (kind, addr, n) in plan {
+            for _ in 0..n {
+                set.spawn(idle(addr, kind, written.clone()));
+            }
+        }
+        while written.load(Ordering::SeqCst) < total {
+            assert!(start.elapsed() < Duration::from_secs(30), "connecting took over 30 s");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let connected_s = start.elapsed().as_secs_f64();
+        let open_fds = server.fds();
+        // Health on fresh connections while they are open.
+        let t = Instant::now();
+        let http = server.http;
+        let (code, _) = tokio::task::spawn_blocking(move || common::http_get(http, "/healthz")).await.unwrap().expect("/healthz");
+        assert_eq!(code, 200);
+        let ch = tonic::transport::Channel::from_shared(format!("http://{}", server.grpc)).unwrap().connect().await.unwrap();
+        assert!(grpc_health(ch).await, "gRPC health on a fresh connection");
+        let fresh_health_s = t.elapsed().as_secs_f64();
+        let mut closed = Vec::new();
+        while let Some(c) = set.join_next().await {
+            closed.push(c.unwrap());
+        }
+        let mut by_kind = std::collections::BTreeMap::<Kind, (usize, f64, f64)>::new();
+        for c in &closed {
+            let after = c.after_s.unwrap_or_else(|| panic!("{:?}: still open after 30 s", c.kind));
+            let e = by_kind.entry(c.kind).or_insert((0, f64::MAX, 0.0));
+            *e = (e.0 + 1, e.1.min(after), e.2.max(after));
+        }
+        eprintln!(
+            "{total} idle connections written in {connected_s:.2} s; server fds {baseline} -> {open_fds}; fresh health answered in {fresh_health_s:.2} s"
+        );
+        for (kind, (n, lo, hi)) in &by_kind {
+            eprintln!("  {kind:?}: {n} closed by the server after {lo:.2}..{hi:.2} s");
+            if *kind == Kind::Http1Grpc {
+                assert!(*hi < 1.0, "HTTP/1 on the gRPC listener: closed after {hi:.2} s");
+                continue;
+            }
+            // Closed by the timeout (2 s; keep-alive 1 s + 1 s): not long before it (the client
+            // may see its connection established a little after the server accepted it), not
+            // long after.
+            assert!(*lo >= 0.75 * TIMEOUT_S && *hi <= TIMEOUT_S + 4.0, "{kind:?}: closed after {lo:.2}..{hi:.2} s");
+        }
+        for (kind, first) in [(Kind::H2PrefaceGrpc, "gRPC"), (Kind::H2PrefaceHttp, "HTTP")] {
+            let c = closed.iter().find(|c| c.kind == kind).unwrap();
+            assert_eq!(max_concurrent_streams(&c.first), Some(STREAMS), "{first} listener's SETTINGS: {:?}", c.first);
+        }
+        let after_fds = settle_fds(&server, baseline + 2).await;
+        assert!(after_fds <= baseline + 2, "server fds {baseline} before, {after_fds} after all closed");
+
+        // 2. At the cap of the HTTP listener (the long-lived client holds one slot).
+        let flood = CAP - 1 + 59;
+        let written = Arc::new(AtomicUsize::new(0));
+        let start = Instant::now();
+        let pid = server.child.id();
+        let (sampling, sampler_stop) = tokio::sync::watch::channel(false);
+        let sampler = tokio::spawn(async move {
+            let mut peak = 0;
+            while !*sampler_stop.borrow() {
+                peak = peak.max(std::fs::read_dir(format!("/proc/{pid}/fd")).map_or(0, |d| d.count()));
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            peak
+        });
+        for _ in 0..flood {
+            set.spawn(idle(server.http, Kind::Http1Partial, written.clone()));
+        }
+        while written.load(Ordering::SeqCst) < flood {
+            assert!(start.elapsed() < Duration::from_secs(30), "connecting took over 30 s");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let connected_s = start.elapsed().as_secs_f64();
+        let (answer, fresh_s) = tokio::task::spawn_blocking(move || {
+            let t = Instant::now();
+            (common::http_get(http, "/healthz"), t.elapsed().as_secs_f64())
+        })
+        .await
+        .unwrap();
+        assert_eq!(answer.expect("/healthz at the cap").0, 200);
+        let mut waited = 0;
+        let mut hist = [0; 20];
+        while let Some(c) = set.join_next().await {
+            let c = c.unwrap();
+            let after = c.after_s.expect("closed");
+            assert!(after <= 2.0 * TIMEOUT_S + 4.0, "closed after {after:.2} s");
+            if after >= 1.5 * TIMEOUT_S {
+                waited += 1;
+            }
+            hist[(after * 2.0) as usize % 20] += 1;
+        }
+        eprintln!("close-time histogram (0.5 s bins): {hist:?}");
+        let _ = sampling.send(true);
+        // Connections beyond the cap are not accepted: no descriptor for them.
+        let peak = sampler.await.unwrap();
+        eprintln!(
+            "at the cap: {flood} idle connections written in {connected_s:.2} s, server fds peak {peak} (baseline {baseline}, cap {CAP}); \
+             {waited} closed after 1.5x the timeout (accepted late; how many depends on the kernel's accept queue); a fresh /healthz was answered after {fresh_s:.2} s"
+        );
+        assert!(peak <= baseline + CAP + 2, "server fds peaked at {peak}: the cap is {CAP}");
+        assert!(peak >= baseline + CAP - 100, "the cap was not reached (peak {peak})");
+        assert!(fresh_s <= TIMEOUT_S + 4.0, "fresh /healthz at the cap after {fresh_s:.2} s");
+
+        let _ = stop_tx.send(true);
+        let (n, slowest) = clients.await.unwrap();
+        eprintln!("long-lived HTTP and gRPC clients: {n} health rounds, slowest {slowest:.2} s");
+        assert!(n >= 10 && slowest < 2.0, "{n} rounds, slowest {slowest:.2} s");
+    });
+    server.stop();
+}
