@@ -15,6 +15,11 @@
 //!    the connections beyond the cap wait in the backlog and are served (and closed) once idle
 //!    ones are closed, and a fresh `/healthz` opened at the cap is answered.
 //!
+//! 3. With TLS on both listeners: connections that never start TLS are closed at the handshake
+//!    timeout; connections that finish the handshake (ALPN `h2` on gRPC, `http/1.1` on HTTP) and
+//!    then send nothing are closed at the preface bound (gRPC) and the header-read timeout (HTTP):
+//!    the limits see the decrypted stream.
+//!
 //! The test raises its own RLIMIT_NOFILE soft limit (to the hard limit, at most 16384) for the
 //! ~2200 client sockets; the server, its child, inherits it.
 
@@ -162,17 +167,14 @@ impl Kind {
 struct Closed {
     kind: Kind,
     after_s: Option<f64>,
+    /// When the server closed it.
+    at: Instant,
     first: Vec<u8>,
 }
 
 /// Connects, writes `kind`'s bytes, then only reads (never answers) until the server closes.
 async fn idle(addr: SocketAddr, kind: Kind, written: Arc<AtomicUsize>) -> Closed {
-    let mut s = loop {
-        match TcpStream::connect(addr).await {
-            Ok(s) => break s,
-            Err(e) => panic!("connect {addr}: {e}"),
-        }
-    };
+    let mut s = TcpStream::connect(addr).await.unwrap_or_else(|e| panic!("connect {addr}: {e}"));
     let t = Instant::now();
     s.write_all(&kind.bytes()).await.unwrap();
     written.fetch_add(1, Ordering::SeqCst);
@@ -194,7 +196,12 @@ async fn idle(addr: SocketAddr, kind: Kind, written: Arc<AtomicUsize>) -> Closed
         .await
         .ok()
         .map(|_| t.elapsed().as_secs_f64());
-    Closed { kind, after_s, first }
+    Closed {
+        kind,
+        after_s,
+        at: Instant::now(),
+        first,
+    }
 }
 
 /// SETTINGS_MAX_CONCURRENT_STREAMS from the first frame the server sent, if it is SETTINGS.
@@ -267,6 +274,35 @@ fn long_lived(server: &Server, stop: tokio::sync::watch::Receiver<bool>) -> toki
     })
 }
 
+/// Opens `conns` in batches of 100, each once the server has accepted most of the batch before
+/// (at most `accepts` in all; the wait is bounded), so that the listen backlog (1024) never
+/// overflows: a connection dropped from a full accept queue looks open to the client but reaches
+/// the server only after SYN-ACK retransmissions, seconds later.
+async fn open_paced(
+    set: &mut tokio::task::JoinSet<Closed>,
+    conns: Vec<(Kind, SocketAddr)>,
+    server: &Server,
+    baseline: usize,
+    accepts: usize,
+    written: &Arc<AtomicUsize>,
+) {
+    let start = Instant::now();
+    let mut opened = 0;
+    for batch in conns.chunks(100) {
+        for &(kind, addr) in batch {
+            set.spawn(idle(addr, kind, written.clone()));
+        }
+        opened += batch.len();
+        let t = Instant::now();
+        while written.load(Ordering::SeqCst) < opened
+            || (server.fds() + 100 < baseline + opened.min(accepts) && t.elapsed() < Duration::from_millis(500))
+        {
+            assert!(start.elapsed() < Duration::from_secs(30), "connecting took over 30 s");
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+}
+
 /// Waits (bounded) until the server holds at most `max` descriptors.
 async fn settle_fds(server: &Server, max: usize) -> usize {
     let t = Instant::now();
@@ -307,15 +343,8 @@ fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
             (Kind::Http1Grpc, server.grpc, 50),
         ];
         let total: usize = plan.iter().map(|p| p.2).sum();
-        for (kind, addr, n) in plan {
-            for _ in 0..n {
-                set.spawn(idle(addr, kind, written.clone()));
-            }
-        }
-        while written.load(Ordering::SeqCst) < total {
-            assert!(start.elapsed() < Duration::from_secs(30), "connecting took over 30 s");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        let conns: Vec<(Kind, SocketAddr)> = plan.iter().flat_map(|&(k, a, n)| std::iter::repeat_n((k, a), n)).collect();
+        open_paced(&mut set, conns, &server, baseline, total, &written).await;
         let connected_s = start.elapsed().as_secs_f64();
         let open_fds = server.fds();
         // Health on fresh connections while they are open.
@@ -371,43 +400,40 @@ fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
             }
             peak
         });
-        for _ in 0..flood {
-            set.spawn(idle(server.http, Kind::Http1Partial, written.clone()));
-        }
-        while written.load(Ordering::SeqCst) < flood {
-            assert!(start.elapsed() < Duration::from_secs(30), "connecting took over 30 s");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        let conns = vec![(Kind::Http1Partial, server.http); flood];
+        open_paced(&mut set, conns, &server, baseline, CAP - 1, &written).await;
         let connected_s = start.elapsed().as_secs_f64();
-        let (answer, fresh_s) = tokio::task::spawn_blocking(move || {
+        let (answer, fresh_s, fresh_at) = tokio::task::spawn_blocking(move || {
             let t = Instant::now();
-            (common::http_get(http, "/healthz"), t.elapsed().as_secs_f64())
+            (common::http_get(http, "/healthz"), t.elapsed().as_secs_f64(), Instant::now())
         })
         .await
         .unwrap();
         assert_eq!(answer.expect("/healthz at the cap").0, 200);
-        let mut waited = 0;
-        let mut hist = [0; 20];
+        let mut closes = Vec::new();
         while let Some(c) = set.join_next().await {
             let c = c.unwrap();
             let after = c.after_s.expect("closed");
             assert!(after <= 2.0 * TIMEOUT_S + 4.0, "closed after {after:.2} s");
-            if after >= 1.5 * TIMEOUT_S {
-                waited += 1;
-            }
-            hist[(after * 2.0) as usize % 20] += 1;
+            closes.push(c.at);
         }
-        eprintln!("close-time histogram (0.5 s bins): {hist:?}");
+        // No slot is free before the first idle connection is closed; one accepted after that
+        // is closed a timeout later at the earliest.
+        let first_close = *closes.iter().min().unwrap();
+        let waited = closes.iter().filter(|&&at| at >= first_close + Duration::from_secs_f64(TIMEOUT_S - 0.1)).count();
         let _ = sampling.send(true);
         // Connections beyond the cap are not accepted: no descriptor for them.
         let peak = sampler.await.unwrap();
         eprintln!(
             "at the cap: {flood} idle connections written in {connected_s:.2} s, server fds peak {peak} (baseline {baseline}, cap {CAP}); \
-             {waited} closed after 1.5x the timeout (accepted late; how many depends on the kernel's accept queue); a fresh /healthz was answered after {fresh_s:.2} s"
+             {waited} closed a timeout after the first close (accepted once a slot was free); a fresh /healthz was answered after {fresh_s:.2} s"
         );
         assert!(peak <= baseline + CAP + 2, "server fds peaked at {peak}: the cap is {CAP}");
         assert!(peak >= baseline + CAP - 100, "the cap was not reached (peak {peak})");
+        // The connections beyond the cap, and the fresh request, waited for slots.
+        assert!(waited >= flood - (CAP - 1), "only {waited} connections waited for a slot");
         assert!(fresh_s <= TIMEOUT_S + 4.0, "fresh /healthz at the cap after {fresh_s:.2} s");
+        assert!(fresh_at >= first_close, "the fresh /healthz was answered before any slot was free");
 
         let _ = stop_tx.send(true);
         let (n, slowest) = clients.await.unwrap();
@@ -415,4 +441,99 @@ fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
         assert!(n >= 10 && slowest < 2.0, "{n} rounds, slowest {slowest:.2} s");
     });
     server.stop();
+}
+
+#[test]
+fn idle_tls_connections_are_closed() {
+    use tokio_rustls::rustls;
+    let dir = common::temp_db().with_extension("tls");
+    std::fs::create_dir_all(&dir).unwrap();
+    let ck = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    std::fs::write(dir.join("cert.pem"), ck.cert.pem()).unwrap();
+    std::fs::write(dir.join("key.pem"), ck.signing_key.serialize_pem()).unwrap();
+    let mut cfg = common::config();
+    cfg.tls.enabled = true;
+    cfg.tls.cert = dir.join("cert.pem").display().to_string();
+    cfg.tls.key = dir.join("key.pem").display().to_string();
+    cfg.server.header_read_timeout_s = TIMEOUT_S;
+    cfg.server.handshake_timeout_s = TIMEOUT_S;
+    let server = common::TestServer::start(cfg);
+    let mut roots = rustls::RootCertStore::empty();
+    roots.add(ck.cert.der().clone()).unwrap();
+    let client = |alpn: &[u8]| {
+        let mut c = rustls::ClientConfig::builder()
+            .with_root_certificates(roots.clone())
+            .with_no_client_auth();
+        c.alpn_protocols = vec![alpn.to_vec()];
+        tokio_rustls::TlsConnector::from(Arc::new(c))
+    };
+    let (grpc_tls, http_tls) = (client(b"h2"), client(b"http/1.1"));
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut set = tokio::task::JoinSet::new();
+        for (name, addr, tls, alpn) in [
+            ("gRPC", server.grpc, grpc_tls, &b"h2"[..]),
+            ("HTTP", server.http, http_tls, &b"http/1.1"[..]),
+        ] {
+            for i in 0..40 {
+                let tls = tls.clone();
+                set.spawn(async move {
+                    let tcp = TcpStream::connect(addr).await.unwrap();
+                    let t = Instant::now();
+                    let mut buf = [0u8; 1024];
+                    if i % 2 == 0 {
+                        // No ClientHello: the TLS handshake times out.
+                        let mut tcp = tcp;
+                        while !matches!(tcp.read(&mut buf).await, Ok(0) | Err(_)) {}
+                        return (name, "no handshake", t.elapsed().as_secs_f64());
+                    }
+                    let name_ = rustls::pki_types::ServerName::try_from("localhost").unwrap();
+                    let mut s = tls.connect(name_, tcp).await.unwrap();
+                    assert_eq!(s.get_ref().1.alpn_protocol(), Some(alpn), "{name}: ALPN");
+                    let t = Instant::now();
+                    while !matches!(s.read(&mut buf).await, Ok(0) | Err(_)) {}
+                    (name, "silent after the handshake", t.elapsed().as_secs_f64())
+                });
+            }
+        }
+        let mut seen = std::collections::BTreeMap::<(&str, &str), (usize, f64, f64)>::new();
+        while let Some(r) = set.join_next().await {
+            let (name, what, after) = r.unwrap();
+            let e = seen.entry((name, what)).or_insert((0, f64::MAX, 0.0));
+            *e = (e.0 + 1, e.1.min(after), e.2.max(after));
+        }
+        for ((name, what), (n, lo, hi)) in &seen {
+            eprintln!("  TLS {name}, {what}: {n} closed by the server after {lo:.2}..{hi:.2} s");
+            assert!(
+                *lo >= 0.75 * TIMEOUT_S && *hi <= TIMEOUT_S + 4.0,
+                "TLS {name}, {what}: {lo:.2}..{hi:.2} s"
+            );
+        }
+        assert_eq!(seen.len(), 4);
+        // Health still answers over TLS.
+        let mut s = http_tls_get(&server, &roots).await;
+        let mut out = Vec::new();
+        s.read_to_end(&mut out).await.unwrap();
+        assert!(out.starts_with(b"HTTP/1.1 200"), "{}", String::from_utf8_lossy(&out));
+    });
+}
+
+async fn http_tls_get(
+    server: &common::TestServer,
+    roots: &tokio_rustls::rustls::RootCertStore,
+) -> tokio_rustls::client::TlsStream<TcpStream> {
+    let c = tokio_rustls::rustls::ClientConfig::builder()
+        .with_root_certificates(roots.clone())
+        .with_no_client_auth();
+    let name = tokio_rustls::rustls::pki_types::ServerName::try_from("localhost").unwrap();
+    let tcp = TcpStream::connect(server.http).await.unwrap();
+    let mut s = tokio_rustls::TlsConnector::from(Arc::new(c)).connect(name, tcp).await.unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
+        .await
+        .unwrap();
+    s
 }

@@ -1,6 +1,6 @@
 //! Optional TLS and mutual TLS for both listeners (rustls with ring): [`TlsListener`]
 //! (concurrent handshakes, each bounded by `server.handshake_timeout_s`) under both the gRPC and
-//! the HTTP server, so that the connection limits of [`crate::serve::conn`] see the decrypted
+//! the HTTP server, so that the connection limits (`serve/conn.rs`) see the decrypted
 //! stream (ALPN `h2` on gRPC, `http/1.1` on HTTP). Off by
 //! default: a sidecar listens on loopback, where TLS buys nothing; turn it on when the listeners
 //! leave the machine.
