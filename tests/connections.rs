@@ -319,11 +319,7 @@ async fn settle_fds(server: &Server, max: usize) -> usize {
 fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
     raise_nofile();
     let server = Server::start();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = common::rt();
     rt.block_on(async {
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let clients = long_lived(&server, stop_rx);
@@ -468,11 +464,7 @@ fn idle_tls_connections_are_closed() {
         tokio_rustls::TlsConnector::from(Arc::new(c))
     };
     let (grpc_tls, http_tls) = (client(b"h2"), client(b"http/1.1"));
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = common::rt();
     rt.block_on(async {
         let mut set = tokio::task::JoinSet::new();
         for (name, addr, tls, alpn) in [

@@ -87,11 +87,7 @@ fn stale_stream_frames_are_skipped_in_order() {
     let mut cfg = common::config();
     cfg.server.max_frame_age_ms = 500;
     let server = common::TestServer::start(cfg);
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = common::rt();
     rt.block_on(async {
         // How the age is measured: by the capture time when given (one hour old: skipped at
         // once; one hour ahead, a fast sender clock: counts as captured on arrival), else from
