@@ -138,6 +138,7 @@ impl Config {
         }
         self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.server.validate().map_err(ConfigError::Invalid)?;
+        self.learner.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
 }

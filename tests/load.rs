@@ -138,6 +138,7 @@ fn stale_stream_frames_are_skipped_in_order() {
             frame_timeout: Duration::from_secs(60),
             backoff: Duration::from_millis(20),
             pid: None,
+            tls: Default::default(),
         };
         let r = load::run(&opts).await.unwrap();
         eprintln!("{}", r.table());

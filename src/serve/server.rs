@@ -9,7 +9,7 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 
 use crate::config::Config;
-use crate::learner::store::Store;
+use crate::learner::store::{Retention, Store};
 use crate::learner::Learners;
 use crate::pipeline::PipelineSettings;
 use crate::proto::v1::perception_server::PerceptionServer;
@@ -113,6 +113,9 @@ pub async fn run(
     let db = learner_db_path(&cfg);
     let store = Store::open(&db, opts.reset_learner)
         .await
+        .map_err(|e| ServerError::Startup(e.to_string()))?
+        .with_retention(Retention::of(&cfg.learner))
+        .await
         .map_err(|e| ServerError::Startup(e.to_string()))?;
     let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
     tracing::info!(db = %db.display(), cameras = loaded.len(), "learner database open");
@@ -122,10 +125,17 @@ pub async fn run(
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Reflection v1 and v1alpha (most tools still speak v1alpha: grpcurl ≤ 1.8, grpcui,
+    // Postman, Python's grpcio-reflection), each listing both.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .include_reflection_service(false)
+            .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET)
+    };
+    let (reflection_v1, reflection_v1alpha) = (reflection().build_v1()?, reflection().build_v1alpha()?);
     let max = cfg.server.max_message_bytes;
     let perception = PerceptionServer::new(GrpcApi { service: service.clone() })
         .max_decoding_message_size(max)
@@ -156,7 +166,8 @@ pub async fn run(
     let grpc_router = conn::grpc_server(&limits)
         .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
         .add_service(health_service)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(perception);
     let grpc_task = match &tls {
         Some(t) => {
