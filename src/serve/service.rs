@@ -256,6 +256,8 @@ pub struct DetectOutput {
     pub depth_png: Option<Vec<u8>>,
     /// Set when the frame was answered without being processed (`result` is then empty).
     pub skipped: Option<Skip>,
+    /// Mode `adaptive`: the camera's learner activation ratio after this frame.
+    pub activation_ratio: Option<f64>,
 }
 
 /// How a request waits for a worker.
@@ -561,6 +563,7 @@ fn skip(metrics: &Metrics, camera: &str, frame_id: &str, mode: Mode, reason: Ski
         },
         depth_png: None,
         skipped: Some(Skip { reason, age_on_arrival }),
+        activation_ratio: None,
     }
 }
 
@@ -844,13 +847,16 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         }
     }
     let input = &job.input;
+    let mut activation_ratio = None;
     let mut result = if job.mode == Mode::Adaptive {
         let (r, flush) = shared.learners.run_adaptive(pipeline, &frame, &input.camera_id)?;
         if flush {
             shared.flush.notify_one();
         }
         if let Some(d) = &r.decision {
-            metrics.observe_decision(&input.camera_id, d, shared.learners.get(&input.camera_id).as_ref());
+            let learner = shared.learners.get(&input.camera_id);
+            activation_ratio = learner.as_ref().map(|l| l.activation_ratio());
+            metrics.observe_decision(&input.camera_id, d, learner.as_ref());
         }
         r
     } else {
@@ -878,6 +884,7 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         result,
         depth_png,
         skipped: None,
+        activation_ratio,
     })
 }
 
