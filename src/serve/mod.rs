@@ -7,9 +7,12 @@
 //! - [`metrics`] — every Prometheus metric, registered once.
 //! - [`tls`] — optional TLS / mutual TLS for both listeners.
 //! - [`client`] — the project's own clients' connections (`http://`, `https://`, mutual TLS).
+//! - [`conn`] — connection limits of both listeners (cap, handshake, header-read and keep-alive
+//!   timeouts, streams per connection).
 
 pub mod api;
 pub mod client;
+pub mod conn;
 pub mod metrics;
 pub mod server;
 pub mod service;
