@@ -137,8 +137,8 @@ impl Config {
             return Err(ConfigError::Invalid("log.format must be text or json".into()));
         }
         self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
-        self.learner.validate().map_err(ConfigError::Invalid)?;
         self.server.validate().map_err(ConfigError::Invalid)?;
+        self.learner.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
 }
