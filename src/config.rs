@@ -260,6 +260,16 @@ mod tests {
     }
 
     #[test]
+    fn vehicle_comes_from_the_environment_and_is_checked() {
+        let env = |v: &str| vec![("FARSIGHT__SERVER__VEHICLE".to_string(), v.to_string())];
+        assert_eq!(Config::load_with_env(None, env("car-7")).unwrap().server.vehicle, "car-7");
+        let e = Config::load_with_env(None, env("car 7")).unwrap_err().to_string();
+        assert!(e.contains("server.vehicle: ' ' is not allowed"), "{e}");
+        let e = Config::load_with_env(None, env(&"x".repeat(65))).unwrap_err().to_string();
+        assert!(e.contains("server.vehicle: 65 bytes"), "{e}");
+    }
+
+    #[test]
     fn file_overrides_merge() {
         let dir = std::env::temp_dir().join(format!("farsight-cfg-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -16,6 +16,7 @@
 //!   files; [`kitti_results`] — KITTI object result files.
 //! - [`plots`] — charts and overlays (plotters); [`gallery`] — who-found-what crops; [`draw`] —
 //!   boxes drawn on a frame.
+//! - [`merge`] — what a `--shard` run leaves for `farsight report merge`, and the merge.
 
 pub mod bootstrap;
 pub mod compare;
@@ -25,6 +26,7 @@ pub mod kitti;
 pub mod kitti_results;
 pub mod matched;
 pub mod matching;
+pub mod merge;
 pub mod objects;
 pub mod official;
 pub mod plots;

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 pub use crate::eval::bootstrap::percentile;
 use crate::eval::bootstrap::{self, Interval};
@@ -37,7 +37,7 @@ pub enum ReportError {
 }
 
 /// What was replayed.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetInfo {
     pub path: String,
     /// `object` or `raw`.

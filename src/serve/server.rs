@@ -9,7 +9,7 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 
 use crate::config::Config;
-use crate::learner::store::{Retention, Store};
+use crate::learner::store::{DbLock, Retention, Store};
 use crate::learner::Learners;
 use crate::pipeline::PipelineSettings;
 use crate::proto::v1::perception_server::PerceptionServer;
@@ -63,6 +63,8 @@ fn client_errors_are_client_codes<B>(mut resp: ::http::Response<B>) -> ::http::R
 pub struct RunOptions {
     /// Move an unusable learner database aside and start anew instead of failing.
     pub reset_learner: bool,
+    /// Accept `ImportLearner` (off by default: it overwrites what the sidecar learned).
+    pub allow_import: bool,
 }
 
 /// Writes pending learner state; a failure is logged and counted, and retried next time.
@@ -109,7 +111,11 @@ pub async fn run(
     if let Some(t) = &tls {
         tracing::info!(mutual = t.mutual(), "TLS on for gRPC and HTTP");
     }
-    let metrics = Arc::new(Metrics::new(cfg.server.activation_window, cfg.server.max_cameras)?);
+    let metrics = Arc::new(Metrics::for_vehicle(
+        cfg.server.activation_window,
+        cfg.server.max_cameras,
+        &cfg.server.vehicle,
+    )?);
     let db = learner_db_path(&cfg);
     let store = Store::open(&db, opts.reset_learner)
         .await
@@ -117,11 +123,14 @@ pub async fn run(
         .with_retention(Retention::of(&cfg.learner))
         .await
         .map_err(|e| ServerError::Startup(e.to_string()))?;
+    // Held until this function returns: `farsight learner import` refuses the file meanwhile.
+    let _db_lock = DbLock::acquire(&db).map_err(|e| ServerError::Startup(e.to_string()))?;
     let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
     tracing::info!(db = %db.display(), cameras = loaded.len(), "learner database open");
     let learners = Arc::new(Learners::new(&cfg.learner, cfg.tiling.max_tiles, loaded));
     let (service, loading) = Service::start(&cfg.server, &PipelineSettings::from(&cfg), metrics.clone(), learners.clone())
         .map_err(|e| ServerError::Startup(e.to_string()))?;
+    service.set_allow_import(opts.allow_import);
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;

@@ -54,6 +54,9 @@ pub struct ServerConfig {
     pub max_connections: usize,
     /// Concurrent HTTP/2 streams per connection (SETTINGS_MAX_CONCURRENT_STREAMS).
     pub max_streams_per_connection: u32,
+    /// This sidecar's vehicle: the `vehicle` label on every metric ("" = no label; the fleet
+    /// view, docs/FLEET.md). One value per process, so it adds no series.
+    pub vehicle: String,
 }
 
 impl Default for ServerConfig {
@@ -75,12 +78,17 @@ impl Default for ServerConfig {
             keepalive_timeout_s: 10.0,
             max_connections: 256,
             max_streams_per_connection: 100,
+            vehicle: String::new(),
         }
     }
 }
 
+/// Longest `server.vehicle`, bytes.
+pub const MAX_VEHICLE_LEN: usize = 64;
+
 impl ServerConfig {
-    /// The connection settings are usable (each error names its key).
+    /// The connection settings are usable, and `server.vehicle` is at most [`MAX_VEHICLE_LEN`]
+    /// bytes of `A-Z a-z 0-9 . _ -` (each error names its key).
     pub fn validate(&self) -> Result<(), String> {
         for (key, v) in [
             ("header_read_timeout_s", self.header_read_timeout_s),
@@ -106,6 +114,13 @@ impl ServerConfig {
                 "server.max_frame_age_ms: {} is more than an hour (0 = off)",
                 self.max_frame_age_ms
             ));
+        }
+        let v = &self.vehicle;
+        if v.len() > MAX_VEHICLE_LEN {
+            return Err(format!("server.vehicle: {} bytes, at most {MAX_VEHICLE_LEN}", v.len()));
+        }
+        if let Some(c) = v.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))) {
+            return Err(format!("server.vehicle: {c:?} is not allowed (only A-Z, a-z, 0-9, '.', '_', '-')"));
         }
         Ok(())
     }
@@ -134,6 +149,12 @@ pub enum ServeError {
     /// Nothing known under that name (`NOT_FOUND`, HTTP 404).
     #[error("{0}")]
     NotFound(String),
+    /// It exists already and the request did not ask to replace it (`ALREADY_EXISTS`, HTTP 409).
+    #[error("{0}")]
+    AlreadyExists(String),
+    /// Switched off on this server (`PERMISSION_DENIED`, HTTP 403).
+    #[error("{0}")]
+    PermissionDenied(String),
     /// A bug or an inference failure (`INTERNAL`, HTTP 500).
     #[error("internal error: {0}")]
     Internal(String),
@@ -306,6 +327,8 @@ pub struct Service {
     inflight: AtomicUsize,
     learners: Arc<Learners>,
     flush: Arc<Notify>,
+    /// `farsight serve --allow-import`: ImportLearner is allowed.
+    allow_import: AtomicBool,
 }
 
 /// What the workers share.
@@ -383,6 +406,7 @@ impl Service {
             inflight: AtomicUsize::new(0),
             learners,
             flush,
+            allow_import: AtomicBool::new(false),
         });
         Ok((svc, Loading { rx: load_rx, workers }))
     }
@@ -443,6 +467,52 @@ impl Service {
         let l = self.learners.reset(camera);
         self.flush.notify_one();
         Ok(l)
+    }
+
+    /// Allows (or forbids, the default) [`Service::import_learner`].
+    pub fn set_allow_import(&self, allow: bool) {
+        self.allow_import.store(allow, Ordering::SeqCst);
+    }
+
+    fn transfer_limits(&self) -> crate::learner::transfer::Limits {
+        crate::learner::transfer::Limits {
+            max_tiles: self.learners.tiles_cap(),
+            max_camera_id_len: self.cfg.max_camera_id_len,
+        }
+    }
+
+    /// Every camera's learned state (`camera` "" ) or one camera's, as a learner document.
+    pub fn export_learner(&self, camera: &str) -> Result<crate::learner::transfer::LearnerDocument, ServeError> {
+        let cameras = if camera.is_empty() {
+            self.learners.all()
+        } else {
+            vec![self.learner_state(camera)?]
+        };
+        Ok(crate::learner::transfer::export(&cameras, "ExportLearner"))
+    }
+
+    /// Imports a learner document (see [`Learners::import`]); persisted at the next write, which
+    /// is asked for at once.
+    pub fn import_learner(
+        &self,
+        json: &str,
+        opts: &crate::learner::transfer::ImportOptions,
+    ) -> Result<Vec<crate::learner::CameraLearner>, ServeError> {
+        use crate::learner::transfer::{self, TransferError};
+        if !self.allow_import.load(Ordering::SeqCst) {
+            return Err(ServeError::PermissionDenied(
+                "ImportLearner is off on this sidecar (start it with farsight serve --allow-import)".into(),
+            ));
+        }
+        let limits = self.transfer_limits();
+        let to_serve = |e: TransferError| match e {
+            TransferError::Exists { .. } => ServeError::AlreadyExists(e.to_string()),
+            other => ServeError::Invalid(other.to_string()),
+        };
+        let doc = transfer::parse("json", json, &limits).map_err(to_serve)?;
+        let states = self.learners.import("json", &doc, opts, &limits).map_err(to_serve)?;
+        self.flush.notify_one();
+        Ok(states)
     }
 
     /// Cheap checks before any decoding (see [`check_request`]).
