@@ -29,7 +29,7 @@ RUN apt-get update \
 WORKDIR /src
 # Models first, in their own layer: it is rebuilt only when the set-up scripts change.
 # (The Prometheus package and the Python client are for tests and examples: skipped here.)
-COPY deploy/setup.sh deploy/models.sh deploy/models.sha256 deploy/
+COPY deploy/setup.sh deploy/models.sh deploy/models.sha256 deploy/mcap-tools.sh deploy/mcap-tools.lock deploy/
 COPY deploy/convert/ deploy/convert/
 COPY tests/fixtures/centernet_reference.json tests/fixtures/
 RUN FARSIGHT_SETUP_SKIP_PROMETHEUS=1 FARSIGHT_SETUP_SKIP_CLIENT=1 bash deploy/setup.sh \
@@ -41,11 +41,13 @@ RUN cargo build --release --locked --bin farsight \
 FROM debian:12-slim AS runtime
 ENV DEBIAN_FRONTEND=noninteractive
 # OpenCV modules the binary links (core, imgproc, imgcodecs, calib3d; features2d and flann come
-# with calib3d); curl for the health check.
+# with calib3d); FFmpeg's libavcodec, libavutil and libswscale (video recordings); curl for the
+# health check.
 # hadolint ignore=DL3008
 RUN apt-get update \
  && apt-get install -y --no-install-recommends \
       libopencv-core406 libopencv-imgproc406 libopencv-imgcodecs406 libopencv-calib3d406 \
+      libavcodec59 libavutil57 libswscale6 \
       curl ca-certificates \
  && rm -rf /var/lib/apt/lists/*
 # A fixed uid/gid, so a host directory mounted at /var/lib/farsight can be chowned to it.

@@ -7,9 +7,11 @@
 #      ${FARSIGHT_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/farsight} (deploy/models.sh; SHA-256 checked);
 #   3. Debian's `prometheus` package (the `prometheus` and `promtool` binaries for
 #      tests/prometheus.rs; its system service is kept from running, see below);
-#   4. the Python client's venv and gRPC stubs into the same cache (deploy/python-client.sh).
-# FARSIGHT_SETUP_SKIP_PROMETHEUS=1 skips step 3 and FARSIGHT_SETUP_SKIP_CLIENT=1 step 4 (the
-# container build, deploy/Dockerfile, needs neither).
+#   4. the Python client's venv and gRPC stubs into the same cache (deploy/python-client.sh), and
+#      the recording tools' venv (deploy/mcap-tools.sh: the MCAP writers the recording tests use);
+#   5. Debian's `ffmpeg` (libx265/libx264 encoders; the H.265 recording test encodes with it).
+# FARSIGHT_SETUP_SKIP_PROMETHEUS=1 skips steps 3 and 5, FARSIGHT_SETUP_SKIP_CLIENT=1 step 4 (the
+# container build, deploy/Dockerfile, needs none of them).
 # Needs a Rust toolchain (cargo), python3 (CPython 3.11) with pip and venv, and node/npm.
 set -euo pipefail
 
@@ -17,9 +19,12 @@ HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 log() { printf '[setup] %s\n' "$*" >&2; }
 
 # fonts-dejavu-core: the TrueType font the report charts of `farsight replay`/`eval --out` draw text with.
-APT_PACKAGES=(libopencv-dev clang libclang-dev protobuf-compiler pkg-config libsqlite3-dev python3-venv fonts-dejavu-core)
-# Debian's prometheus (2.42) brings `prometheus` and `promtool`. Only the tests use it.
-[ "${FARSIGHT_SETUP_SKIP_PROMETHEUS:-0}" = 1 ] || APT_PACKAGES+=(prometheus)
+# libavcodec/libavutil/libswscale-dev: FFmpeg 5.1, which decodes H.264/H.265 recordings (ffmpeg-next).
+APT_PACKAGES=(libopencv-dev clang libclang-dev protobuf-compiler pkg-config libsqlite3-dev python3-venv fonts-dejavu-core
+  libavcodec-dev libavutil-dev libswscale-dev)
+# Debian's prometheus (2.42) brings `prometheus` and `promtool`; ffmpeg (with libx265) encodes the
+# video recording test's input. Only the tests use them.
+[ "${FARSIGHT_SETUP_SKIP_PROMETHEUS:-0}" = 1 ] || APT_PACKAGES+=(prometheus ffmpeg)
 
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
@@ -61,4 +66,5 @@ done
 
 bash "$HERE/models.sh"
 [ "${FARSIGHT_SETUP_SKIP_CLIENT:-0}" = 1 ] || bash "$HERE/python-client.sh"
+[ "${FARSIGHT_SETUP_SKIP_CLIENT:-0}" = 1 ] || bash "$HERE/mcap-tools.sh"
 log "done"

@@ -11,6 +11,8 @@
 //! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS.
 //! - [`eval`] — replays and evaluation: KITTI reader, matching, replay, report, plots, drawing.
 //! - [`commands`] — `farsight bench` and `farsight load`.
+//! - [`recordings`] — recorded drives in and out (MCAP: ROS 2 and Foxglove, H.264/H.265 video)
+//!   and the annotated channels of the MCAP output and the live Foxglove view; used by `eval` and `serve`.
 //! - [`learner`] — per-camera init / learn / optimize of the decision parameters, in SQLite.
 //! - [`pipeline`] — composes the stages for one frame per [`pipeline::Mode`], timing each;
 //!   [`output`] is its stable JSON.
@@ -34,5 +36,6 @@ pub mod logging;
 pub mod output;
 pub mod pipeline;
 pub mod proto;
+pub mod recordings;
 pub mod serve;
 pub mod stages;

@@ -1,20 +1,24 @@
 //! The `farsight` binary: a thin CLI over the library.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use farsight::config::Config;
-use farsight::eval::kitti::{KittiCalib, KittiDir, KittiSource};
+use farsight::eval::kitti::{KittiCalib, KittiDir, KittiLabel, KittiSource};
 use farsight::eval::matching::Protocol;
-use farsight::eval::replay::{self, Plan, RunOptions};
-use farsight::eval::report::{self, FrameRecord, ModeRun, Report};
+use farsight::eval::replay::{self, FrameInfo, FrameSource, KittiFrames, Plan, RecordingFrames, RunOptions};
+use farsight::eval::report::{self, DatasetInfo, FrameRecord, ModeRun, Report};
 use farsight::frame::{Calibration, Frame, FrameInput};
 use farsight::image_io;
 use farsight::output::{self, FrameJson};
 use farsight::pipeline::{Mode, Pipeline};
+use farsight::recordings::mcap_in::{McapOptions, Recording};
+use farsight::recordings::mcap_out::McapOutput;
 
 #[derive(Parser)]
 #[command(name = "farsight", version, about = "Stereo-guided selective super-resolution perception")]
@@ -74,6 +78,10 @@ struct ServeArgs {
     /// Move an unusable learner database aside and start anew.
     #[arg(long)]
     reset_learner: bool,
+    /// Publish every answered frame over the Foxglove WebSocket protocol here (a live view in
+    /// Foxglove); without a value 127.0.0.1:8765. Off by default.
+    #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    foxglove_addr: Option<std::net::SocketAddr>,
 }
 
 #[derive(Args)]
@@ -185,8 +193,10 @@ struct DetectArgs {
 struct RunArgs {
     /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne) or a raw
     /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels).
-    #[arg(long)]
-    kitti: PathBuf,
+    #[arg(long, required_unless_present = "mcap", conflicts_with = "mcap")]
+    kitti: Option<PathBuf>,
+    #[command(flatten)]
+    recording: McapArgs,
     /// Comma-separated modes, or `all`.
     #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic,adaptive", value_delimiter = ',')]
     modes: Vec<String>,
@@ -209,6 +219,39 @@ struct RunArgs {
     /// Camera id of the frames (the adaptive learner is per camera).
     #[arg(long, default_value = "kitti")]
     camera_id: String,
+}
+
+/// A recorded drive (docs/RECORDINGS.md).
+#[derive(Args)]
+struct McapArgs {
+    /// An MCAP recording: a ROS 2 bag or a Foxglove recording (stereo, or RGB-D with a depth topic).
+    #[arg(long)]
+    mcap: Option<PathBuf>,
+    /// Left image topic (default: the image topic whose name holds "left").
+    #[arg(long, requires = "mcap")]
+    left_topic: Option<String>,
+    /// Right image topic (default: the image topic whose name holds "right").
+    #[arg(long, requires = "mcap")]
+    right_topic: Option<String>,
+    /// Left calibration topic (default: the CameraInfo/CameraCalibration topic beside the left images).
+    #[arg(long, requires = "mcap")]
+    left_info_topic: Option<String>,
+    /// Right calibration topic (default: the one beside the right images).
+    #[arg(long, requires = "mcap")]
+    right_info_topic: Option<String>,
+    /// A depth image topic (32FC1 metres, 16UC1 millimetres): RGB-D input with the left camera.
+    #[arg(long, requires = "mcap", conflicts_with = "right_topic")]
+    depth_topic: Option<String>,
+    /// RGB-D: the depth sensor's baseline in metres (fusion's distance-error model needs f·b).
+    #[arg(long, requires = "mcap")]
+    depth_baseline_m: Option<f64>,
+    /// Left and right (or depth) header stamps at most this far apart make a pair, milliseconds.
+    #[arg(long, default_value_t = 5.0, requires = "mcap")]
+    sync_tolerance_ms: f64,
+    /// Write an annotated MCAP here: the left images, foxglove.ImageAnnotations, detections and
+    /// decisions per pair (one mode).
+    #[arg(long, requires = "mcap")]
+    out_mcap: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -320,7 +363,80 @@ fn detect(cfg: &Config, a: &DetectArgs) -> Result<()> {
 }
 
 /// How one mode runs over the frames (in process or over gRPC), reporting each record.
-type RunMode<'a> = dyn FnMut(Mode, &KittiSource, &[String], &RunOptions, &mut dyn FnMut(&FrameRecord)) -> Result<Vec<FrameRecord>> + 'a;
+type RunMode<'a> = dyn FnMut(Mode, Arc<dyn FrameSource>, &RunOptions, &mut dyn FnMut(&FrameInfo, &FrameRecord)) -> Result<Vec<FrameRecord>> + 'a;
+
+/// Where the frames come from.
+enum Input {
+    Kitti(Plan),
+    Recording(Arc<RecordingFrames>),
+}
+
+/// The recording of `a`, its topics chosen (printed to stderr).
+fn open_recording(cfg: &Config, path: &Path, a: &McapArgs) -> Result<Arc<RecordingFrames>> {
+    let options = McapOptions {
+        left_topic: a.left_topic.clone(),
+        right_topic: a.right_topic.clone(),
+        left_info_topic: a.left_info_topic.clone(),
+        right_info_topic: a.right_info_topic.clone(),
+        depth_topic: a.depth_topic.clone(),
+        sync_tolerance_ms: a.sync_tolerance_ms,
+        depth_baseline_m: a.depth_baseline_m,
+        max_dim: cfg.limits.max_dim as u32,
+    };
+    let rec = Recording::open(path, options)?;
+    let t = &rec.topics;
+    eprintln!(
+        "mcap {}: left {} ({}), {} {}, sync tolerance {} ms",
+        path.display(),
+        t.left,
+        t.left_info,
+        if t.right.is_some() { "right" } else { "depth" },
+        match (&t.right, &t.depth, &t.right_info) {
+            (Some(r), _, Some(ri)) => format!("{r} ({ri})"),
+            (_, Some(d), _) => d.clone(),
+            _ => String::new(),
+        },
+        rec.options.sync_tolerance_ms
+    );
+    Ok(Arc::new(RecordingFrames::new(rec)))
+}
+
+/// Says what a pass over a recording skipped, and whether it ended early.
+fn report_pass(source: &RecordingFrames) {
+    let Some(s) = source.summary() else { return };
+    if let Some(t) = &s.truncated {
+        eprintln!("warning: {t}");
+    }
+    if s.skips.total() > 0 {
+        eprintln!("mcap: {} pairs processed, {} messages skipped:", s.frames, s.skips.total());
+        for l in s.skips.lines() {
+            eprintln!("  skipped {l}");
+        }
+    } else {
+        eprintln!("mcap: {} pairs processed, none skipped", s.frames);
+    }
+}
+
+/// The annotated-MCAP messages of one answered frame.
+fn write_annotated(out: &mut McapOutput, camera_id: &str, mode: Mode, info: &FrameInfo, r: &FrameRecord) -> Result<()> {
+    use farsight::recordings::annotate::{learner_from_decision, Annotated, LeftImage};
+    let origin = info.origin.as_deref();
+    let learner = r.decision.as_ref().map(learner_from_decision);
+    out.write(&Annotated {
+        camera_id,
+        frame_id: &r.frame_id,
+        mode: mode.as_str(),
+        stamp_ns: origin.map_or(0, |o| o.stamp_ns.max(0) as u64),
+        log_time_ns: origin.map_or(0, |o| o.log_time_ns),
+        left: origin.and_then(|o| o.left.as_deref()).map_or(LeftImage::None, LeftImage::Original),
+        detections: &r.detections,
+        tiles: &r.tiles,
+        timings: &r.timings,
+        decision: r.decision.as_ref(),
+        learner: learner.as_ref(),
+    })?;
+    Ok(())
+}
 
 /// Runs every mode over the frames with `run`, prints the headline table and writes the report.
 fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<Report> {
@@ -328,38 +444,114 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
     let protocol: Protocol = a.protocol.parse().map_err(anyhow::Error::msg).context("--protocol")?;
     let max_dim = cfg.limits.max_dim as u32;
     let overlays = if a.out.is_some() { a.overlays } else { 0 };
-    let plan = Plan::open(&a.kitti, &a.frames, &modes, overlays).context("--kitti")?;
+    let input = match (&a.kitti, &a.recording.mcap) {
+        (Some(dir), _) => Input::Kitti(Plan::open(dir, &a.frames, &modes, overlays).context("--kitti")?),
+        (None, Some(path)) => {
+            if !a.frames.is_empty() {
+                bail!("--frames: frame ids select KITTI frames; a recording is replayed whole");
+            }
+            Input::Recording(open_recording(cfg, path, &a.recording)?)
+        }
+        (None, None) => bail!("give --kitti DIR or --mcap FILE"),
+    };
+    let mut out_mcap = match &a.recording.out_mcap {
+        Some(_) if modes.len() != 1 => bail!("--out-mcap: annotates one mode; give one with --modes (e.g. --modes adaptive)"),
+        Some(p) => Some(McapOutput::create(p)?),
+        None => None,
+    };
+    let (source, labels, known): (Arc<dyn FrameSource>, BTreeMap<String, Vec<KittiLabel>>, Option<usize>) = match &input {
+        Input::Kitti(plan) => (
+            Arc::new(KittiFrames {
+                source: plan.source.clone(),
+                ids: plan.ids.clone(),
+            }),
+            plan.labels.clone(),
+            Some(plan.ids.len()),
+        ),
+        Input::Recording(r) => (r.clone(), BTreeMap::new(), None),
+    };
     let style = indicatif::ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} frames  {msg}  {elapsed}")
         .context("progress template")?
         .progress_chars("=> ");
     let mut runs = Vec::new();
-    for &mode in &plan.modes {
-        let bar = indicatif::ProgressBar::new(plan.ids.len() as u64)
+    for &mode in &modes {
+        let len = known.or_else(|| match &input {
+            Input::Recording(r) => r.summary().map(|s| s.frames),
+            Input::Kitti(_) => None,
+        });
+        let bar = indicatif::ProgressBar::new(len.unwrap_or(0) as u64)
             .with_style(style.clone())
             .with_prefix(mode.as_str());
-        let opts = plan.options(mode, &a.camera_id, max_dim);
-        let frames = run(mode, &plan.source, &plan.ids, &opts, &mut |r| {
+        let opts = match &input {
+            Input::Kitti(plan) => plan.options(mode, &a.camera_id, max_dim),
+            Input::Recording(_) => RunOptions {
+                camera_id: a.camera_id.clone(),
+                max_dim,
+                keep_depth: Default::default(),
+            },
+        };
+        let mut write_failed = None;
+        let frames = run(mode, source.clone(), &opts, &mut |info, r| {
             bar.set_message(format!("{} {:.0} ms", r.frame_id, r.client_ms));
             bar.inc(1);
+            if let (Some(out), None) = (out_mcap.as_mut(), &write_failed) {
+                write_failed = write_annotated(out, &a.camera_id, mode, info, r).err();
+            }
         })?;
         bar.finish_and_clear();
+        if let Some(e) = write_failed {
+            return Err(e);
+        }
+        if let (Input::Recording(r), true) = (&input, runs.is_empty()) {
+            report_pass(r);
+        }
+        if frames.is_empty() {
+            bail!("mode {mode}: no frame could be processed (see the skipped messages above)");
+        }
         let ms = frames.iter().map(|f| f.client_ms).sum::<f64>() / frames.len().max(1) as f64;
         tracing::info!(mode = mode.as_str(), frames = frames.len(), ms_per_frame = ms, "mode done");
         runs.push(ModeRun { mode, frames });
     }
-    let report = report::build(how, plan.dataset(), &runs, &plan.labels, protocol, a.iou);
+    let dataset = match &input {
+        Input::Kitti(plan) => plan.dataset(),
+        Input::Recording(r) => {
+            let frames = runs.first().map_or(0, |m| m.frames.len());
+            DatasetInfo {
+                path: r.recording.path.display().to_string(),
+                layout: format!("mcap ({})", r.recording.family()),
+                frames,
+                labelled_frames: 0,
+                stereo_frames: if r.recording.is_stereo() { frames } else { 0 },
+            }
+        }
+    };
+    let report = report::build(how, dataset, &runs, &labels, protocol, a.iou);
     print!("{}", report.headline_table());
+    if let Some(out) = out_mcap {
+        let n = out.frames();
+        let path = out.close()?;
+        eprintln!("wrote {n} annotated frames into {}", path.display());
+    }
     if let Some(out) = &a.out {
-        let mut files = report::write(out, &report, &runs, &plan.labels)?;
-        files.extend(farsight::eval::plots::write(
-            out,
-            &report,
-            &runs,
-            &plan.overlay_ids,
-            &plan.labels,
-            cfg.stereo.far_m,
-            |id| plan.source.frame(id, max_dim),
-        )?);
+        let mut files = report::write(out, &report, &runs, &labels)?;
+        if let Input::Kitti(plan) = &input {
+            files.extend(farsight::eval::plots::write(
+                out,
+                &report,
+                &runs,
+                &plan.overlay_ids,
+                &plan.labels,
+                cfg.stereo.far_m,
+                |id| plan.source.frame(id, max_dim),
+            )?);
+        } else {
+            files.extend(farsight::eval::plots::write(out, &report, &runs, &[], &labels, cfg.stereo.far_m, |id| {
+                Err(farsight::eval::kitti::KittiError::Frame {
+                    id: id.into(),
+                    detail: "recordings have no overlays".into(),
+                })
+            })?);
+        }
         eprintln!("wrote {} files into {}", files.len(), out.display());
     }
     Ok(report)
@@ -367,8 +559,8 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
 
 fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
     let pipeline = Pipeline::new(cfg)?;
-    let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, ids, opts, on_frame| {
-        Ok(replay::run_in_process(&pipeline, &cfg.learner, source, ids, mode, opts, on_frame)?)
+    let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, opts, on_frame| {
+        Ok(replay::run_source(&pipeline, &cfg.learner, source.as_ref(), mode, opts, on_frame)?)
     })?;
     if let Some(p) = &a.json {
         std::fs::write(p, serde_json::to_string_pretty(&report)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
@@ -383,7 +575,7 @@ fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
         cfg,
         &a.run,
         &format!("replay over gRPC DetectStream ({})", a.server),
-        &mut |mode, source, ids, opts, on_frame| Ok(rt.block_on(replay::replay_mode(&mut client, source, ids, mode, opts, on_frame))?),
+        &mut |mode, source, opts, on_frame| Ok(rt.block_on(replay::replay_source(&mut client, source, mode, opts, on_frame))?),
     )?;
     Ok(())
 }
@@ -441,10 +633,18 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
     if let Some(db) = &a.db {
         cfg.learner.db = db.display().to_string();
     }
-    let opts = farsight::serve::server::RunOptions {
-        reset_learner: a.reset_learner,
-    };
+    let foxglove_addr = a.foxglove_addr;
+    let reset_learner = a.reset_learner;
     runtime()?.block_on(async move {
+        let live = match foxglove_addr {
+            Some(addr) => Some(farsight::serve::foxglove::LiveView::start(addr).await?),
+            None => None,
+        };
+        let opts = farsight::serve::server::RunOptions {
+            reset_learner,
+            observer: live.clone().map(|l| l as Arc<dyn farsight::serve::service::FrameObserver>),
+        };
+        let foxglove = live.as_ref().map(|l| format!(" foxglove={}", l.addr())).unwrap_or_default();
         let grpc = tokio::net::TcpListener::bind(&cfg.server.grpc_addr)
             .await
             .with_context(|| format!("server.grpc_addr: cannot bind {}", cfg.server.grpc_addr))?;
@@ -453,10 +653,13 @@ fn serve_cmd(mut cfg: Config, a: &ServeArgs) -> Result<()> {
             .with_context(|| format!("server.http_addr: cannot bind {}", cfg.server.http_addr))?;
         farsight::serve::server::run(cfg, grpc, http, opts, farsight::serve::server::shutdown_signal(), |g, h| {
             use std::io::Write;
-            println!("farsight serving grpc={g} http={h}");
+            println!("farsight serving grpc={g} http={h}{foxglove}");
             let _ = std::io::stdout().flush();
         })
         .await?;
+        if let Some(l) = live {
+            l.stop().await;
+        }
         Ok(())
     })
 }

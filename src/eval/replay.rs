@@ -10,6 +10,7 @@
 //!   sidecar's learner for its camera, the local run starts a fresh in-memory learner.
 
 use std::collections::{BTreeMap, HashSet};
+use std::sync::Arc;
 use std::time::Instant;
 
 use opencv::prelude::*;
@@ -17,11 +18,14 @@ use tokio_stream::wrappers::ReceiverStream;
 
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
 use crate::eval::report::{DatasetInfo, FrameRecord};
-use crate::frame::{BBox, Branch, Calibration, Detection, FrameInput, Tile};
+use crate::frame::{BBox, Branch, Calibration, Detection, Frame, FrameInput, Tile};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
 use crate::proto::v1 as pb;
+use crate::recordings::mcap_in::{PassSummary, Recording};
+use crate::recordings::{RecordedFrame, RecordingError, SourceMessage};
+use crate::stages::decision::Decision;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -46,6 +50,8 @@ pub enum ReplayError {
     Stream { mode: &'static str, detail: String },
     #[error("replay: opencv: {0}")]
     OpenCv(#[from] opencv::Error),
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
 }
 
 /// How frames are run.
@@ -142,7 +148,19 @@ pub struct FrameInfo {
     pub width: i32,
     pub height: i32,
     pub stereo: bool,
+    /// Where a recorded frame came from (stamps, the left message); `None` for KITTI folders.
+    pub origin: Option<Arc<Origin>>,
 }
+
+/// A recorded frame's stamps and left message, for the annotated output.
+#[derive(Debug, PartialEq)]
+pub struct Origin {
+    /// The left image's header stamp and MCAP log time, nanoseconds.
+    pub stamp_ns: i64,
+    pub log_time_ns: u64,
+    pub left: Option<Arc<SourceMessage>>,
+}
+
 
 fn read(path: &std::path::Path) -> Result<Vec<u8>, ReplayError> {
     std::fs::read(path).map_err(|source| ReplayError::Read {
@@ -221,6 +239,7 @@ pub fn request(
         width: width as i32,
         height: height as i32,
         stereo,
+        origin: None,
     };
     Ok((req, info))
 }
@@ -295,6 +314,19 @@ pub fn record_from_response(
         },
         client_ms,
         depth,
+        decision: r.decision.map(|d| Decision {
+            score: d.score,
+            curvature: d.curvature,
+            density: d.density,
+            visibility: d.visibility,
+            stability: d.stability,
+            threshold: d.threshold,
+            far_share: d.far_share,
+            sr_on: d.sr_on,
+            reason: d.reason,
+            phase: d.phase,
+            far_distance_m: d.far_distance_m,
+        }),
     })
 }
 
@@ -310,6 +342,7 @@ pub fn record_from_result(mut r: FrameResult, info: &FrameInfo, client_ms: f64, 
         timings: r.timings.clone(),
         client_ms,
         depth: if keep_depth { r.depth.take() } else { None },
+        decision: r.decision.take(),
     }
 }
 
@@ -324,9 +357,129 @@ pub async fn connect(server: &str) -> Result<pb::perception_client::PerceptionCl
     Ok(client.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20))
 }
 
-/// Streams `ids` through the sidecar's `DetectStream` in `mode`, one answer per frame in order.
-/// Requests are built on a blocking thread a frame or two ahead of the answers, so reading and
-/// projecting never stall the stream. `on_frame` sees each record as it arrives.
+/// A request and what the caller knows of its frame, or why it could not be built.
+pub type RequestItem = Result<(pb::DetectRequest, FrameInfo), ReplayError>;
+/// A decoded frame and what the caller knows of it.
+pub type FrameItem = Result<(Frame, FrameInfo), ReplayError>;
+
+/// Frames to run, in order: what KITTI folders ([`KittiFrames`]) and recordings ([`Recording`])
+/// both give. Each call is one pass; `each` returns false to stop early.
+pub trait FrameSource: Send + Sync {
+    /// The requests of one pass (replay), for `mode` with `opts`.
+    fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError>;
+    /// The decoded frames of one pass (in process).
+    fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError>;
+}
+
+fn options_for(mode: Mode, opts: &RunOptions, id: &str) -> pb::DetectOptions {
+    pb::DetectOptions {
+        mode: mode.as_str().into(),
+        return_depth: opts.keep_depth.contains(id),
+        ..Default::default()
+    }
+}
+
+/// Frames `ids` of a KITTI folder.
+#[derive(Debug, Clone)]
+pub struct KittiFrames {
+    pub source: KittiSource,
+    pub ids: Vec<String>,
+}
+
+impl FrameSource for KittiFrames {
+    fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
+        for id in &self.ids {
+            let item = request(&self.source, id, &opts.camera_id, options_for(mode, opts, id), opts.max_dim);
+            let failed = item.is_err();
+            if !each(item) || failed {
+                break;
+            }
+        }
+        Ok(())
+    }
+
+    fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError> {
+        for id in &self.ids {
+            let item = self.source.frame(id, opts.max_dim).map_err(ReplayError::from).map(|frame| {
+                let info = FrameInfo {
+                    frame_id: id.clone(),
+                    width: frame.left().cols(),
+                    height: frame.left().rows(),
+                    stereo: matches!(frame.input, FrameInput::Stereo { .. }),
+                    origin: None,
+                };
+                (frame, info)
+            });
+            let failed = item.is_err();
+            if !each(item) || failed {
+                break;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What the caller knows of a recorded frame.
+pub fn recorded_info(f: &RecordedFrame) -> FrameInfo {
+    let (w, h) = f.left.size();
+    FrameInfo {
+        frame_id: f.frame_id.clone(),
+        width: w as i32,
+        height: h as i32,
+        stereo: f.is_stereo(),
+        origin: Some(Arc::new(Origin {
+            stamp_ns: f.stamp_ns,
+            log_time_ns: f.log_time_ns,
+            left: f.left_message.clone(),
+        })),
+    }
+}
+
+/// A recording as a frame source; the summary of its latest pass (skips, truncation) is kept.
+#[derive(Debug)]
+pub struct RecordingFrames {
+    pub recording: Recording,
+    pub last_pass: std::sync::Mutex<Option<PassSummary>>,
+}
+
+impl RecordingFrames {
+    pub fn new(recording: Recording) -> Self {
+        Self {
+            recording,
+            last_pass: std::sync::Mutex::new(None),
+        }
+    }
+
+    /// What the latest pass read and skipped.
+    pub fn summary(&self) -> Option<PassSummary> {
+        self.last_pass.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    fn pass(&self, each: &mut dyn FnMut(RecordedFrame) -> bool) -> Result<(), ReplayError> {
+        let summary = self.recording.for_each(each)?;
+        *self.last_pass.lock().unwrap_or_else(|p| p.into_inner()) = Some(summary);
+        Ok(())
+    }
+}
+
+impl FrameSource for RecordingFrames {
+    fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
+        self.pass(&mut |f| {
+            let req = f.request(&opts.camera_id, options_for(mode, opts, &f.frame_id));
+            each(Ok((req, recorded_info(&f))))
+        })
+    }
+
+    fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError> {
+        self.pass(&mut |f| {
+            let item = f.frame(&opts.camera_id, opts.max_dim).map_err(ReplayError::from).map(|frame| (frame, recorded_info(&f)));
+            let failed = item.is_err();
+            each(item) && !failed
+        })
+    }
+}
+
+/// Streams `ids` through the sidecar's `DetectStream` in `mode` (see [`replay_source`]).
 pub async fn replay_mode(
     client: &mut pb::perception_client::PerceptionClient<tonic::transport::Channel>,
     source: &KittiSource,
@@ -334,6 +487,23 @@ pub async fn replay_mode(
     mode: Mode,
     opts: &RunOptions,
     mut on_frame: impl FnMut(&FrameRecord),
+) -> Result<Vec<FrameRecord>, ReplayError> {
+    let frames: Arc<dyn FrameSource> = Arc::new(KittiFrames {
+        source: source.clone(),
+        ids: ids.to_vec(),
+    });
+    replay_source(client, frames, mode, opts, |_, r| on_frame(r)).await
+}
+
+/// Streams a source's frames through the sidecar's `DetectStream` in `mode`, one answer per frame
+/// in order. Requests are built on a blocking thread a frame or two ahead of the answers, so
+/// reading and decoding never stall the stream. `on_frame` sees each record as it arrives.
+pub async fn replay_source(
+    client: &mut pb::perception_client::PerceptionClient<tonic::transport::Channel>,
+    source: Arc<dyn FrameSource>,
+    mode: Mode,
+    opts: &RunOptions,
+    mut on_frame: impl FnMut(&FrameInfo, &FrameRecord),
 ) -> Result<Vec<FrameRecord>, ReplayError> {
     let name = mode.as_str();
     let rpc_err = |rpc: &'static str| {
@@ -355,25 +525,17 @@ pub async fn replay_mode(
     let (req_tx, req_rx) = tokio::sync::mpsc::channel::<pb::DetectRequest>(2);
     let (info_tx, mut info_rx) = tokio::sync::mpsc::unbounded_channel::<Result<FrameInfo, ReplayError>>();
     let producer = {
-        let (source, ids, opts) = (source.clone(), ids.to_vec(), opts.clone());
+        let opts = opts.clone();
         tokio::task::spawn_blocking(move || {
-            for id in &ids {
-                let options = pb::DetectOptions {
-                    mode: mode.as_str().into(),
-                    return_depth: opts.keep_depth.contains(id),
-                    ..Default::default()
-                };
-                match request(&source, id, &opts.camera_id, options, opts.max_dim) {
-                    Ok((req, info)) => {
-                        if info_tx.send(Ok(info)).is_err() || req_tx.blocking_send(req).is_err() {
-                            return;
-                        }
-                    }
-                    Err(e) => {
-                        let _ = info_tx.send(Err(e));
-                        return;
-                    }
+            let r = source.for_each_request(mode, &opts, &mut |item| match item {
+                Ok((req, info)) => info_tx.send(Ok(info)).is_ok() && req_tx.blocking_send(req).is_ok(),
+                Err(e) => {
+                    let _ = info_tx.send(Err(e));
+                    false
                 }
+            });
+            if let Err(e) = r {
+                let _ = info_tx.send(Err(e));
             }
         })
     };
@@ -382,7 +544,7 @@ pub async fn replay_mode(
         .await
         .map_err(rpc_err("DetectStream"))?
         .into_inner();
-    let mut out = Vec::with_capacity(ids.len());
+    let mut out = Vec::new();
     let mut last = Instant::now();
     while let Some(info) = info_rx.recv().await {
         let info = info?;
@@ -392,7 +554,7 @@ pub async fn replay_mode(
             .map_err(rpc_err("DetectStream"))?
             .ok_or_else(|| ReplayError::Stream {
                 mode: name,
-                detail: format!("the stream ended after {} of {} frames", out.len(), ids.len()),
+                detail: format!("the stream ended after {} frames, before {}", out.len(), info.frame_id),
             })?;
         let now = Instant::now();
         let client_ms = (now - last).as_secs_f64() * 1000.0;
@@ -404,7 +566,7 @@ pub async fn replay_mode(
             });
         }
         let rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
-        on_frame(&rec);
+        on_frame(&info, &rec);
         out.push(rec);
     }
     drop(inbound);
@@ -415,8 +577,7 @@ pub async fn replay_mode(
     Ok(out)
 }
 
-/// Runs `ids` through `pipeline` in this process, as the sidecar would (adaptive: a fresh
-/// in-memory learner with `learner`'s settings for `opts.camera_id`).
+/// Runs `ids` through `pipeline` in this process (see [`run_source`]).
 pub fn run_in_process(
     pipeline: &Pipeline,
     learner: &LearnerConfig,
@@ -426,27 +587,53 @@ pub fn run_in_process(
     opts: &RunOptions,
     mut on_frame: impl FnMut(&FrameRecord),
 ) -> Result<Vec<FrameRecord>, ReplayError> {
+    let frames = KittiFrames {
+        source: source.clone(),
+        ids: ids.to_vec(),
+    };
+    run_source(pipeline, learner, &frames, mode, opts, |_, r| on_frame(r))
+}
+
+/// Runs a source's frames through `pipeline` in this process, as the sidecar would (adaptive: a
+/// fresh in-memory learner with `learner`'s settings for `opts.camera_id`).
+pub fn run_source(
+    pipeline: &Pipeline,
+    learner: &LearnerConfig,
+    source: &dyn FrameSource,
+    mode: Mode,
+    opts: &RunOptions,
+    mut on_frame: impl FnMut(&FrameInfo, &FrameRecord),
+) -> Result<Vec<FrameRecord>, ReplayError> {
     let max_tiles = pipeline.config().tiling.max_tiles;
     let learners = (mode == Mode::Adaptive).then(|| Learners::new(learner, max_tiles, Vec::new()));
-    let mut out = Vec::with_capacity(ids.len());
-    for id in ids {
-        let mut frame = source.frame(id, opts.max_dim)?;
-        frame.camera_id = opts.camera_id.clone();
-        let info = FrameInfo {
-            frame_id: id.clone(),
-            width: frame.left().cols(),
-            height: frame.left().rows(),
-            stereo: matches!(frame.input, FrameInput::Stereo { .. }),
+    let mut out = Vec::new();
+    let mut failure = None;
+    source.for_each_frame(opts, &mut |item| {
+        let step = || -> Result<(), ReplayError> {
+            let (mut frame, info) = item?;
+            frame.camera_id = opts.camera_id.clone();
+            let t = Instant::now();
+            let r = match &learners {
+                Some(l) => l.run_adaptive(pipeline, &frame, &opts.camera_id)?.0,
+                None => pipeline.run(&frame, mode)?,
+            };
+            let client_ms = t.elapsed().as_secs_f64() * 1000.0;
+            let keep = opts.keep_depth.contains(&info.frame_id);
+            let rec = record_from_result(r, &info, client_ms, keep);
+            on_frame(&info, &rec);
+            out.push(rec);
+            Ok(())
         };
-        let t = Instant::now();
-        let r = match &learners {
-            Some(l) => l.run_adaptive(pipeline, &frame, &opts.camera_id)?.0,
-            None => pipeline.run(&frame, mode)?,
-        };
-        let client_ms = t.elapsed().as_secs_f64() * 1000.0;
-        let rec = record_from_result(r, &info, client_ms, opts.keep_depth.contains(id));
-        on_frame(&rec);
-        out.push(rec);
+        match step() {
+            Ok(()) => true,
+            Err(e) => {
+                failure = Some(e);
+                false
+            }
+        }
+    })?;
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(out),
     }
-    Ok(out)
 }

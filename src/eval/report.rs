@@ -43,6 +43,8 @@ pub struct FrameRecord {
     pub client_ms: f64,
     /// The depth map, kept only for frames drawn as overlays.
     pub depth: Option<DepthMap>,
+    /// The adaptive decision (mode `adaptive`).
+    pub decision: Option<crate::stages::decision::Decision>,
 }
 
 impl FrameRecord {
@@ -602,6 +604,7 @@ mod tests {
             },
             client_ms: total + 1.0,
             depth: None,
+            decision: None,
         }
     }
 

@@ -6,8 +6,10 @@
 //! - [`server`] — listeners, readiness, learner persistence, graceful shutdown.
 //! - [`metrics`] — every Prometheus metric, registered once.
 //! - [`tls`] — optional TLS / mutual TLS for both listeners.
+//! - [`foxglove`] — the live Foxglove WebSocket view, a frame observer beside the transports.
 
 pub mod api;
+pub mod foxglove;
 pub mod metrics;
 pub mod server;
 pub mod service;

@@ -58,10 +58,21 @@ fn client_errors_are_client_codes<B>(mut resp: ::http::Response<B>) -> ::http::R
 }
 
 /// Start-up choices that are not configuration.
-#[derive(Debug, Clone, Default)]
+#[derive(Clone, Default)]
 pub struct RunOptions {
     /// Move an unusable learner database aside and start anew instead of failing.
     pub reset_learner: bool,
+    /// Sees every answered frame (the live Foxglove view of `--foxglove-addr`).
+    pub observer: Option<Arc<dyn crate::serve::service::FrameObserver>>,
+}
+
+impl std::fmt::Debug for RunOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunOptions")
+            .field("reset_learner", &self.reset_learner)
+            .field("observer", &self.observer.is_some())
+            .finish()
+    }
 }
 
 /// Writes pending learner state; a failure is logged and counted, and retried next time.
@@ -118,6 +129,9 @@ pub async fn run(
     let learners = Arc::new(Learners::new(&cfg.learner, cfg.tiling.max_tiles, loaded));
     let (service, loading) = Service::start(&cfg.server, &PipelineSettings::from(&cfg), metrics.clone(), learners.clone())
         .map_err(|e| ServerError::Startup(e.to_string()))?;
+    if let Some(o) = opts.observer {
+        service.set_observer(o);
+    }
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;

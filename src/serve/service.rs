@@ -138,6 +138,14 @@ pub struct DetectOutput {
     pub depth_png: Option<Vec<u8>>,
 }
 
+/// Sees every answered frame beside the transports (the live Foxglove view, `serve::foxglove`),
+/// on the worker's thread after the pipeline; the pipeline knows nothing of it.
+pub trait FrameObserver: Send + Sync {
+    fn observe(&self, input: &DetectInput, output: &DetectOutput, learner: Option<&crate::learner::CameraLearner>);
+}
+
+type ObserverSlot = Arc<std::sync::RwLock<Option<Arc<dyn FrameObserver>>>>;
+
 /// How a request waits for a worker.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Admission {
@@ -171,6 +179,7 @@ pub struct Service {
     inflight: AtomicUsize,
     learners: Arc<Learners>,
     flush: Arc<Notify>,
+    observer: ObserverSlot,
 }
 
 /// What the workers share.
@@ -180,6 +189,7 @@ struct Shared {
     learners: Arc<Learners>,
     /// Woken when enough learner frames accumulated for a database write.
     flush: Arc<Notify>,
+    observer: ObserverSlot,
 }
 
 impl std::fmt::Debug for Service {
@@ -224,11 +234,13 @@ impl Service {
         let (load_tx, load_rx) = std::sync::mpsc::channel();
         let class_names = Arc::new(Mutex::new(HashSet::new()));
         let flush = Arc::new(Notify::new());
+        let observer: ObserverSlot = Arc::default();
         let shared = Arc::new(Shared {
             metrics: metrics.clone(),
             names: class_names.clone(),
             learners: learners.clone(),
             flush: flush.clone(),
+            observer: observer.clone(),
         });
         for i in 0..workers {
             let (rx, load_tx, settings, shared) = (rx.clone(), load_tx.clone(), pipeline.clone(), shared.clone());
@@ -248,6 +260,7 @@ impl Service {
             inflight: AtomicUsize::new(0),
             learners,
             flush,
+            observer,
         });
         Ok((svc, Loading { rx: load_rx, workers }))
     }
@@ -281,6 +294,10 @@ impl Service {
     }
     pub fn inflight(&self) -> usize {
         self.inflight.load(Ordering::SeqCst)
+    }
+    /// Lets `observer` see every answered frame from now on.
+    pub fn set_observer(&self, observer: Arc<dyn FrameObserver>) {
+        *self.observer.write().unwrap_or_else(|p| p.into_inner()) = Some(observer);
     }
 
     fn check_camera(&self, camera: &str) -> Result<(), ServeError> {
@@ -508,7 +525,15 @@ fn worker(
             let _ = job.reply.send(Err(ServeError::Deadline));
             continue;
         }
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_job(&pipeline, &job, max_dim, &shared)));
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            let out = run_job(&pipeline, &job, max_dim, &shared)?;
+            let observer = shared.observer.read().unwrap_or_else(|p| p.into_inner()).clone();
+            if let Some(o) = observer {
+                let learner = (job.mode == Mode::Adaptive).then(|| shared.learners.get(&job.input.camera_id)).flatten();
+                o.observe(&job.input, &out, learner.as_ref());
+            }
+            Ok(out)
+        }));
         let outcome = outcome.unwrap_or_else(|p| {
             let msg = p
                 .downcast_ref::<String>()

@@ -1,0 +1,206 @@
+//! Recorded drives in and out, for replays and the live view: MCAP input (ROS 2 bags and
+//! Foxglove recordings, [`mcap_in`]; H.264/H.265 streams decoded by libavcodec, [`video`]) and the
+//! annotated output channels ([`annotate`]) that both the annotated MCAP file ([`mcap_out`]) and
+//! the sidecar's live Foxglove view (`serve::foxglove`) publish.
+//!
+//! Beside `eval`, below it and below `serve`: it knows frames, images, the pipeline's result types
+//! and the gRPC request message, nothing of reports or transports.
+
+pub mod annotate;
+pub mod mcap_in;
+pub mod mcap_out;
+pub mod ros2;
+pub mod video;
+
+use crate::frame::{Calibration, DepthMap, Frame, FrameInput};
+use crate::image_io::{self, ImageError, PixelFormat};
+use crate::proto::v1 as pb;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("--mcap {path}: {detail}")]
+    Open { path: String, detail: String },
+    #[error("--mcap {path}: {detail}")]
+    Topics { path: String, detail: String },
+    #[error("--out-mcap {path}: {detail}")]
+    Write { path: String, detail: String },
+}
+
+/// An image as it came: encoded (PNG/JPEG bytes, size from the header) or raw pixels.
+#[derive(Debug, Clone)]
+pub enum ImageData {
+    Encoded { data: Vec<u8>, width: u32, height: u32 },
+    Raw { width: u32, height: u32, stride: u32, format: PixelFormat, data: Vec<u8> },
+}
+
+impl ImageData {
+    pub fn size(&self) -> (u32, u32) {
+        match self {
+            ImageData::Encoded { width, height, .. } | ImageData::Raw { width, height, .. } => (*width, *height),
+        }
+    }
+
+    fn message(&self) -> pb::Image {
+        pb::Image {
+            data: Some(match self {
+                ImageData::Encoded { data, .. } => pb::image::Data::Encoded(data.clone()),
+                ImageData::Raw {
+                    width,
+                    height,
+                    stride,
+                    format,
+                    data,
+                } => pb::image::Data::Raw(pb::RawImage {
+                    width: *width,
+                    height: *height,
+                    stride: *stride,
+                    format: match format {
+                        PixelFormat::Bgr8 => pb::PixelFormat::Bgr8,
+                        PixelFormat::Rgb8 => pb::PixelFormat::Rgb8,
+                        PixelFormat::Gray8 => pb::PixelFormat::Gray8,
+                    } as i32,
+                    data: data.clone(),
+                }),
+            }),
+        }
+    }
+
+    /// Decoded by the same calls the sidecar makes.
+    fn decode(&self, field: &'static str, max_dim: u32) -> Result<opencv::core::Mat, ImageError> {
+        match self {
+            ImageData::Encoded { data, .. } => image_io::decode_image(field, data, max_dim),
+            ImageData::Raw {
+                width,
+                height,
+                stride,
+                format,
+                data,
+            } => image_io::raw_image(field, data, *width, *height, *stride, *format, max_dim),
+        }
+    }
+}
+
+/// A depth map in metres (0 = unknown), row-major.
+#[derive(Debug, Clone)]
+pub struct DepthData {
+    pub width: u32,
+    pub height: u32,
+    pub metres: Vec<f32>,
+}
+
+impl DepthData {
+    fn le_bytes(&self) -> Vec<u8> {
+        self.metres.iter().flat_map(|v| v.to_le_bytes()).collect()
+    }
+}
+
+/// What completes the left image: the right camera (stereo) or a depth map (RGB-D).
+#[derive(Debug, Clone)]
+pub enum Second {
+    Right(ImageData),
+    Depth(DepthData),
+}
+
+/// A message as it was recorded (kept for the left image of the annotated output).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SourceMessage {
+    pub topic: String,
+    pub schema_name: String,
+    pub schema_encoding: String,
+    pub schema_data: Vec<u8>,
+    pub message_encoding: String,
+    pub log_time_ns: u64,
+    pub data: Vec<u8>,
+}
+
+impl SourceMessage {
+    pub fn of(m: &mcap::Message<'_>) -> Self {
+        let schema = m.channel.schema.as_ref();
+        Self {
+            topic: m.channel.topic.clone(),
+            schema_name: schema.map_or(String::new(), |s| s.name.clone()),
+            schema_encoding: schema.map_or(String::new(), |s| s.encoding.clone()),
+            schema_data: schema.map_or(Vec::new(), |s| s.data.to_vec()),
+            message_encoding: m.channel.message_encoding.clone(),
+            log_time_ns: m.log_time,
+            data: m.data.to_vec(),
+        }
+    }
+}
+
+/// One left/right (or left/depth) pair of a recording.
+#[derive(Debug, Clone)]
+pub struct RecordedFrame {
+    /// Position among the pairs handed out (0, 1, …); `frame_id` is it as six digits.
+    pub index: usize,
+    pub frame_id: String,
+    /// The left image's header stamp, nanoseconds.
+    pub stamp_ns: i64,
+    /// The left message's MCAP log time, nanoseconds.
+    pub log_time_ns: u64,
+    pub left: ImageData,
+    pub second: Second,
+    pub calibration: Calibration,
+    pub left_message: Option<std::sync::Arc<SourceMessage>>,
+}
+
+impl RecordedFrame {
+    pub fn is_stereo(&self) -> bool {
+        matches!(self.second, Second::Right(_))
+    }
+
+    /// The `DetectRequest` of this pair: images as they came (encoded bytes untouched), depth as
+    /// raw float32 metres.
+    pub fn request(&self, camera_id: &str, options: pb::DetectOptions) -> pb::DetectRequest {
+        let c = &self.calibration;
+        let (right, depth) = match &self.second {
+            Second::Right(r) => (Some(r.message()), None),
+            Second::Depth(d) => (
+                None,
+                Some(pb::Depth {
+                    data: Some(pb::depth::Data::RawF32(pb::RawDepth {
+                        width: d.width,
+                        height: d.height,
+                        data: d.le_bytes(),
+                    })),
+                }),
+            ),
+        };
+        pb::DetectRequest {
+            camera_id: camera_id.into(),
+            frame_id: self.frame_id.clone(),
+            left: Some(self.left.message()),
+            right,
+            depth,
+            calibration: Some(pb::Calibration {
+                fx: c.fx,
+                fy: c.fy,
+                cx: c.cx,
+                cy: c.cy,
+                baseline_m: c.baseline_m,
+            }),
+            options: Some(options),
+        }
+    }
+
+    /// The decoded frame, as the sidecar would decode the request.
+    pub fn frame(&self, camera_id: &str, max_dim: u32) -> Result<Frame, ImageError> {
+        let left = self.left.decode("left", max_dim)?;
+        let input = match &self.second {
+            Second::Right(r) => FrameInput::Stereo {
+                left,
+                right: r.decode("right", max_dim)?,
+            },
+            Second::Depth(d) => {
+                let depth: DepthMap = image_io::raw_depth_f32("depth", &d.le_bytes(), d.width, d.height, max_dim)?;
+                FrameInput::Rgbd { left, depth }
+            }
+        };
+        Ok(Frame {
+            frame_id: self.frame_id.clone(),
+            camera_id: camera_id.into(),
+            input,
+            calibration: self.calibration,
+        })
+    }
+}
