@@ -41,13 +41,13 @@ RUN cargo build --release --locked --bin farsight \
 FROM debian:12-slim AS runtime
 ENV DEBIAN_FRONTEND=noninteractive
 # OpenCV modules the binary links (core, imgproc, imgcodecs, calib3d; features2d and flann come
-# with calib3d); FFmpeg's libavcodec, libavutil and libswscale (video recordings); curl for the
+# with calib3d); FFmpeg's libavcodec, libavformat, libavutil and libswscale (video recordings); curl for the
 # health check.
 # hadolint ignore=DL3008
 RUN apt-get update \
  && apt-get install -y --no-install-recommends \
       libopencv-core406 libopencv-imgproc406 libopencv-imgcodecs406 libopencv-calib3d406 \
-      libavcodec59 libavutil57 libswscale6 \
+      libavcodec59 libavformat59 libavutil57 libswscale6 \
       curl ca-certificates \
  && rm -rf /var/lib/apt/lists/*
 # A fixed uid/gid, so a host directory mounted at /var/lib/farsight can be chowned to it.

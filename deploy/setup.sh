@@ -19,9 +19,10 @@ HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 log() { printf '[setup] %s\n' "$*" >&2; }
 
 # fonts-dejavu-core: the TrueType font the report charts of `farsight replay`/`eval --out` draw text with.
-# libavcodec/libavutil/libswscale-dev: FFmpeg 5.1, which decodes H.264/H.265 recordings (ffmpeg-next).
+# libavcodec/libavformat/libavutil/libswscale-dev: FFmpeg 5.1, which decodes H.264/H.265 recordings
+# (ffmpeg-next; it needs libavformat even for decoding only).
 APT_PACKAGES=(libopencv-dev clang libclang-dev protobuf-compiler pkg-config libsqlite3-dev python3-venv fonts-dejavu-core
-  libavcodec-dev libavutil-dev libswscale-dev)
+  libavcodec-dev libavformat-dev libavutil-dev libswscale-dev)
 # Debian's prometheus (2.42) brings `prometheus` and `promtool`; ffmpeg (with libx265) encodes the
 # video recording test's input. Only the tests use them.
 [ "${FARSIGHT_SETUP_SKIP_PROMETHEUS:-0}" = 1 ] || APT_PACKAGES+=(prometheus ffmpeg)

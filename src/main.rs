@@ -363,7 +363,8 @@ fn detect(cfg: &Config, a: &DetectArgs) -> Result<()> {
 }
 
 /// How one mode runs over the frames (in process or over gRPC), reporting each record.
-type RunMode<'a> = dyn FnMut(Mode, Arc<dyn FrameSource>, &RunOptions, &mut dyn FnMut(&FrameInfo, &FrameRecord)) -> Result<Vec<FrameRecord>> + 'a;
+type RunMode<'a> =
+    dyn FnMut(Mode, Arc<dyn FrameSource>, &RunOptions, &mut dyn FnMut(&FrameInfo, &FrameRecord)) -> Result<Vec<FrameRecord>> + 'a;
 
 /// Where the frames come from.
 enum Input {
@@ -545,12 +546,20 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
                 |id| plan.source.frame(id, max_dim),
             )?);
         } else {
-            files.extend(farsight::eval::plots::write(out, &report, &runs, &[], &labels, cfg.stereo.far_m, |id| {
-                Err(farsight::eval::kitti::KittiError::Frame {
-                    id: id.into(),
-                    detail: "recordings have no overlays".into(),
-                })
-            })?);
+            files.extend(farsight::eval::plots::write(
+                out,
+                &report,
+                &runs,
+                &[],
+                &labels,
+                cfg.stereo.far_m,
+                |id| {
+                    Err(farsight::eval::kitti::KittiError::Frame {
+                        id: id.into(),
+                        detail: "recordings have no overlays".into(),
+                    })
+                },
+            )?);
         }
         eprintln!("wrote {} files into {}", files.len(), out.display());
     }

@@ -42,7 +42,11 @@ fn tmpdir(name: &str) -> PathBuf {
 /// Runs the Python tool; returns its stdout.
 fn run_tool(args: &[&str]) -> String {
     let out = Command::new(python()).arg(tool()).args(args).output().unwrap();
-    assert!(out.status.success(), "mcap_tool.py {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "mcap_tool.py {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8(out.stdout).unwrap()
 }
 
@@ -83,7 +87,11 @@ fn detections(v: &serde_json::Value) -> Vec<(String, Vec<(String, [f64; 4], Opti
                 .iter()
                 .map(|d| {
                     let b: Vec<f64> = d["box"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-                    (d["class"].as_str().unwrap().to_string(), [b[0], b[1], b[2], b[3]], d["distance_m"].as_f64())
+                    (
+                        d["class"].as_str().unwrap().to_string(),
+                        [b[0], b[1], b[2], b[3]],
+                        d["distance_m"].as_f64(),
+                    )
                 })
                 .collect();
             (f["frame"].as_str().unwrap().to_string(), dets)
@@ -100,7 +108,12 @@ fn check_annotated(v: &serde_json::Value, left_topic: &str, pairs: usize, stamps
     assert_eq!(ch["/farsight/detections"]["count"], pairs as u64);
     assert_eq!(ch["/farsight/decision"]["count"], pairs as u64);
     assert_eq!(ch[left_topic]["count"], pairs as u64, "{ch}");
-    let images: Vec<u64> = v["images"].as_array().unwrap().iter().map(|i| i["log_time"].as_u64().unwrap()).collect();
+    let images: Vec<u64> = v["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| i["log_time"].as_u64().unwrap())
+        .collect();
     let anns = v["annotations"].as_array().unwrap();
     let dets = v["detections"].as_array().unwrap();
     assert_eq!(anns.len(), pairs);
@@ -109,13 +122,21 @@ fn check_annotated(v: &serde_json::Value, left_topic: &str, pairs: usize, stamps
         let t = a["log_time"].as_u64().unwrap();
         assert_eq!(t, images[i], "pair {i}: annotation log time != left image log time");
         assert_eq!(t, stamps[i], "pair {i}: log time != the recording's");
-        assert_eq!(a["stamp_ns"].as_u64().unwrap(), stamps[i], "pair {i}: annotation stamp != left header stamp");
+        assert_eq!(
+            a["stamp_ns"].as_u64().unwrap(),
+            stamps[i],
+            "pair {i}: annotation stamp != left header stamp"
+        );
         assert_eq!(d["log_time"].as_u64().unwrap(), t);
         assert_eq!(a["meta"]["frame_id"], d["frame"]);
         let n = d["detections"].as_array().unwrap().len();
         let tiles = d["tiles"].as_array().unwrap().len();
         assert_eq!(a["texts"].as_array().unwrap().len(), n, "pair {i}: one label per detection");
-        assert_eq!(a["points"].as_u64().unwrap() as usize, n + tiles, "pair {i}: a box per detection and tile");
+        assert_eq!(
+            a["points"].as_u64().unwrap() as usize,
+            n + tiles,
+            "pair {i}: a box per detection and tile"
+        );
         if n > 0 {
             with_boxes += 1;
             let label = a["texts"][0].as_str().unwrap();
@@ -147,7 +168,16 @@ impl Served {
     fn start() -> Served {
         let db = common::temp_db();
         let mut child = Command::new(env!("CARGO_BIN_EXE_farsight"))
-            .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--foxglove-addr", "127.0.0.1:0", "--db"])
+            .args([
+                "serve",
+                "--grpc-addr",
+                "127.0.0.1:0",
+                "--http-addr",
+                "127.0.0.1:0",
+                "--foxglove-addr",
+                "127.0.0.1:0",
+                "--db",
+            ])
             .arg(&db)
             .stdout(Stdio::piped())
             .spawn()
@@ -178,17 +208,13 @@ impl Drop for Served {
 
 /// A Foxglove WebSocket client (protocol `foxglove.sdk.v1`) subscribed to the annotations and
 /// detections; collects `(topic, payload)` of the messages that arrive.
-async fn live_client(
-    addr: &str,
-) -> (
-    tokio::sync::mpsc::UnboundedReceiver<(String, Vec<u8>)>,
-    tokio::task::JoinHandle<()>,
-) {
+async fn live_client(addr: &str) -> (tokio::sync::mpsc::UnboundedReceiver<(String, Vec<u8>)>, tokio::task::JoinHandle<()>) {
     use futures_util::{SinkExt, StreamExt};
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     use tokio_tungstenite::tungstenite::Message;
     let mut req = format!("ws://{addr}").into_client_request().unwrap();
-    req.headers_mut().insert("sec-websocket-protocol", "foxglove.sdk.v1".parse().unwrap());
+    req.headers_mut()
+        .insert("sec-websocket-protocol", "foxglove.sdk.v1".parse().unwrap());
     let (mut ws, resp) = tokio_tungstenite::connect_async(req).await.unwrap();
     assert_eq!(resp.headers()["sec-websocket-protocol"], "foxglove.sdk.v1");
     // The advertisement of the channels, then subscriptions by id.
@@ -205,7 +231,11 @@ async fn live_client(
             }
         }
     }
-    let subs: Vec<(u32, String, u64)> = topics.iter().enumerate().map(|(i, (t, id))| (i as u32 + 1, t.clone(), *id)).collect();
+    let subs: Vec<(u32, String, u64)> = topics
+        .iter()
+        .enumerate()
+        .map(|(i, (t, id))| (i as u32 + 1, t.clone(), *id))
+        .collect();
     let msg = serde_json::json!({"op": "subscribe", "subscriptions": subs.iter().map(|(s, _, c)| serde_json::json!({"id": s, "channelId": c})).collect::<Vec<_>>()});
     ws.send(Message::Text(msg.to_string().into())).await.unwrap();
     let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
@@ -256,7 +286,11 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
     let bag = dir.join("drive.mcap");
     make("ros2", &seq, &bag, 20, &[]);
     let server = Served::start();
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
 
     // The live view: a frame sent over gRPC comes back as annotations on the WebSocket.
     let (mut rx, task) = rt.block_on(live_client(&server.foxglove));
@@ -268,7 +302,10 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
     let (mut ann, mut det) = (None, None);
     rt.block_on(async {
         while ann.is_none() || det.is_none() {
-            let (topic, payload) = tokio::time::timeout(std::time::Duration::from_secs(30), rx.recv()).await.unwrap().unwrap();
+            let (topic, payload) = tokio::time::timeout(std::time::Duration::from_secs(30), rx.recv())
+                .await
+                .unwrap()
+                .unwrap();
             if topic == "/farsight/annotations" {
                 ann = Some(<foxglove::messages::ImageAnnotations as prost::Message>::decode(payload.as_slice()).unwrap());
             } else {
@@ -302,15 +339,23 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
         annotated.to_str().unwrap(),
     ]);
     assert!(err.contains("mcap: 20 pairs processed, none skipped"), "{err}");
-    assert!(err.contains("left /stereo/left/image_raw/compressed (/stereo/left/camera_info)"), "{err}");
+    assert!(
+        err.contains("left /stereo/left/image_raw/compressed (/stereo/left/camera_info)"),
+        "{err}"
+    );
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["dataset"]["frames"], 20);
     assert_eq!(report["dataset"]["layout"], "mcap (ros2)");
     let v = read_back(&annotated);
     check_annotated(&v, "/stereo/left/image_raw/compressed", 20, &stamps(&seq, 20));
-    assert_eq!(v["channels"]["/stereo/left/image_raw/compressed"]["schema"], "sensor_msgs/msg/CompressedImage");
+    assert_eq!(
+        v["channels"]["/stereo/left/image_raw/compressed"]["schema"],
+        "sensor_msgs/msg/CompressedImage"
+    );
     let decisions = v["decisions"].as_array().unwrap();
-    assert!(decisions.iter().all(|d| d["decision"]["phase"].is_string() && d["learner"]["threshold"].is_number()));
+    assert!(decisions
+        .iter()
+        .all(|d| d["decision"]["phase"].is_string() && d["learner"]["threshold"].is_number()));
 
     // The live view saw the replayed frames too (20 more annotations).
     let live = rt.block_on(async {
@@ -346,7 +391,11 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
     ]);
     let l = read_back(&local);
     check_annotated(&l, "/stereo/left/image_raw/compressed", 20, &stamps(&seq, 20));
-    assert_eq!(detections(&l), detections(&v), "eval --mcap and replay --mcap give the same detections");
+    assert_eq!(
+        detections(&l),
+        detections(&v),
+        "eval --mcap and replay --mcap give the same detections"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -401,7 +450,15 @@ fn foxglove_and_h265_recordings_run_in_process() {
         .iter()
         .map(|(name, f)| {
             let out = dir.join(format!("{name}-out.mcap"));
-            ok(&["eval", "--mcap", f.to_str().unwrap(), "--modes", "adaptive", "--out-mcap", out.to_str().unwrap()]);
+            ok(&[
+                "eval",
+                "--mcap",
+                f.to_str().unwrap(),
+                "--modes",
+                "adaptive",
+                "--out-mcap",
+                out.to_str().unwrap(),
+            ]);
             read_back(&out)
         })
         .collect();
@@ -438,11 +495,26 @@ fn foxglove_and_h265_recordings_run_in_process() {
     let fox = dir.join("foxglove.mcap");
     make("foxglove", &seq, &fox, 4, &[]);
     let out = dir.join("foxglove-out.mcap");
-    let err = ok(&["eval", "--mcap", fox.to_str().unwrap(), "--modes", "adaptive", "--out-mcap", out.to_str().unwrap()]);
-    assert!(err.contains("left /cam_left/image (/cam_left/calibration), right /cam_right/image (/cam_right/calibration)"), "{err}");
+    let err = ok(&[
+        "eval",
+        "--mcap",
+        fox.to_str().unwrap(),
+        "--modes",
+        "adaptive",
+        "--out-mcap",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("left /cam_left/image (/cam_left/calibration), right /cam_right/image (/cam_right/calibration)"),
+        "{err}"
+    );
     let v = read_back(&out);
     check_annotated(&v, "/cam_left/image", 4, &stamps(&seq, 4));
-    assert_eq!(detections(&v), png[..4].to_vec(), "the Foxglove recording gives the ROS bag's detections");
+    assert_eq!(
+        detections(&v),
+        png[..4].to_vec(),
+        "the Foxglove recording gives the ROS bag's detections"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -467,11 +539,21 @@ fn bad_recordings_are_reported_and_the_good_pairs_still_run() {
     let seq = data.join(SEQ);
     let dir = tmpdir("bad");
     let file = |v: &str| dir.join(format!("{v}.mcap"));
-    for v in ["normal", "mismatched", "unknown-encoding", "missing-calibration", "truncated", "one-camera"] {
+    for v in [
+        "normal",
+        "mismatched",
+        "unknown-encoding",
+        "missing-calibration",
+        "truncated",
+        "one-camera",
+    ] {
         make("ros2", &seq, &file(v), 4, &["--variant", v]);
     }
     make("ros2", &seq, &file("raw"), 2, &["--raw", "--variant", "unknown-encoding"]);
     let o = McapOptions::default;
+    let line = |s: &farsight::recordings::mcap_in::PassSummary, reason: &str| {
+        s.skips.lines().into_iter().find(|l| l.contains(reason)).unwrap_or_default()
+    };
 
     // The stereo convention: fx, cx from P, baseline = -P_right[3] / P_right[0] ≈ 0.54 m.
     let (good, s) = pairs(&file("normal"), o());
@@ -488,31 +570,62 @@ fn bad_recordings_are_reported_and_the_good_pairs_still_run() {
     assert_eq!(p.len(), 2);
     assert_eq!(s.skips.counts["left image without a partner"], 2);
     assert_eq!(s.skips.counts["right image without a partner"], 2);
-    assert!(s.skips.lines()[0].contains("within 5 ms"), "{:?}", s.skips.lines());
+    assert!(line(&s, "left image without").contains("within 5 ms"), "{:?}", s.skips.lines());
     // A wider tolerance takes them.
-    let (p, _) = pairs(&file("mismatched"), McapOptions { sync_tolerance_ms: 50.0, ..o() });
+    let (p, _) = pairs(
+        &file("mismatched"),
+        McapOptions {
+            sync_tolerance_ms: 50.0,
+            ..o()
+        },
+    );
     assert_eq!(p.len(), 4);
 
+    // The right image of a skipped left has no partner left: counted too.
     let (p, s) = pairs(&file("unknown-encoding"), o());
     assert_eq!((p.len(), s.skips.counts["unknown image encoding"]), (3, 1));
-    assert!(s.skips.lines()[0].contains("format \"webp\""), "{:?}", s.skips.lines());
+    assert_eq!(s.skips.counts["right image without a partner"], 1);
+    assert!(
+        line(&s, "unknown image encoding").contains("format \"webp\""),
+        "{:?}",
+        s.skips.lines()
+    );
     // sensor_msgs/msg/Image: bgr8 pairs run, the yuv422 one is skipped.
     let (p, s) = pairs(&file("raw"), o());
     assert_eq!((p.len(), s.skips.counts["unknown image encoding"]), (1, 1));
-    assert!(s.skips.lines()[0].contains("encoding \"yuv422\""));
+    assert!(
+        line(&s, "unknown image encoding").contains("encoding \"yuv422\""),
+        "{:?}",
+        s.skips.lines()
+    );
     p[0].frame("t", 4096).unwrap().validate(4096).unwrap();
 
     let (p, s) = pairs(&file("missing-calibration"), o());
     assert_eq!((p.len(), s.skips.counts["missing calibration"]), (2, 2));
-    assert!(s.skips.lines()[0].contains("no calibration on /stereo/left/camera_info before this frame"));
+    assert!(
+        line(&s, "missing calibration").contains("no calibration on /stereo/left/camera_info before this frame"),
+        "{:?}",
+        s.skips.lines()
+    );
 
     let (p, s) = pairs(&file("truncated"), o());
     assert!(!p.is_empty() && p.len() < 4, "{} pairs before the cut", p.len());
     assert!(s.truncated.as_deref().unwrap_or("").contains("truncated"), "{:?}", s.truncated);
 
     let e = Recording::open(&file("one-camera"), o()).unwrap_err().to_string();
-    assert!(e.contains("only one camera: /stereo/left/image_raw/compressed has no right camera"), "{e}");
-    let e = Recording::open(&file("normal"), McapOptions { left_topic: Some("/nope".into()), ..o() }).unwrap_err().to_string();
+    assert!(
+        e.contains("only one camera: /stereo/left/image_raw/compressed has no right camera"),
+        "{e}"
+    );
+    let e = Recording::open(
+        &file("normal"),
+        McapOptions {
+            left_topic: Some("/nope".into()),
+            ..o()
+        },
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("--left-topic /nope: no such image or calibration topic"), "{e}");
     std::fs::write(file("garbage"), b"not an mcap file at all").unwrap();
     let e = Recording::open(&file("garbage"), o()).unwrap_err().to_string();
@@ -526,7 +639,10 @@ fn bad_recordings_are_reported_and_the_good_pairs_still_run() {
     assert!(err.contains("skipped 2 × left image without a partner"), "{err}");
     let out = farsight(&["eval", "--mcap", file("one-camera").to_str().unwrap(), "--modes", "near"]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.starts_with("error: --mcap ") && err.contains("only one camera"), "{err}");
+    assert!(
+        !out.status.success() && err.starts_with("error: --mcap ") && err.contains("only one camera"),
+        "{err}"
+    );
     let out = farsight(&["eval", "--mcap", file("normal").to_str().unwrap(), "--out-mcap", "/tmp/x.mcap"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--out-mcap: annotates one mode"));
     let _ = std::fs::remove_dir_all(&dir);

@@ -161,7 +161,6 @@ pub struct Origin {
     pub left: Option<Arc<SourceMessage>>,
 }
 
-
 fn read(path: &std::path::Path) -> Result<Vec<u8>, ReplayError> {
     std::fs::read(path).map_err(|source| ReplayError::Read {
         path: path.display().to_string(),
@@ -472,7 +471,10 @@ impl FrameSource for RecordingFrames {
 
     fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError> {
         self.pass(&mut |f| {
-            let item = f.frame(&opts.camera_id, opts.max_dim).map_err(ReplayError::from).map(|frame| (frame, recorded_info(&f)));
+            let item = f
+                .frame(&opts.camera_id, opts.max_dim)
+                .map_err(ReplayError::from)
+                .map(|frame| (frame, recorded_info(&f)));
             let failed = item.is_err();
             each(item) && !failed
         })

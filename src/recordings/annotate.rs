@@ -1,5 +1,5 @@
 //! The channels of an annotated drive, on a Foxglove SDK [`Context`] so that any sink — an MCAP
-//! file ([`crate::recordings::mcap_out`]) or the live WebSocket view (`serve::foxglove`) — gets
+//! file (`--out-mcap`) or the live WebSocket view (`serve::foxglove`) — gets
 //! the same messages:
 //!
 //! * the left image, as it came (its own topic and schema), or, for the live view, the request's
@@ -47,10 +47,30 @@ const DECISION_SCHEMA: &str = r#"{"title":"farsight.Decision","type":"object","p
 "sr_on":{"type":"boolean"},"decision":{"type":["object","null"]},"learner":{"type":["object","null"]}}}"#;
 
 /// Detection boxes (green), SR tiles (magenta), label text and its backdrop.
-const BOX: Color = Color { r: 0.1, g: 0.9, b: 0.2, a: 1.0 };
-const TILE: Color = Color { r: 0.9, g: 0.2, b: 0.9, a: 1.0 };
-const TEXT: Color = Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 };
-const TEXT_BG: Color = Color { r: 0.0, g: 0.0, b: 0.0, a: 0.6 };
+const BOX: Color = Color {
+    r: 0.1,
+    g: 0.9,
+    b: 0.2,
+    a: 1.0,
+};
+const TILE: Color = Color {
+    r: 0.9,
+    g: 0.2,
+    b: 0.9,
+    a: 1.0,
+};
+const TEXT: Color = Color {
+    r: 1.0,
+    g: 1.0,
+    b: 1.0,
+    a: 1.0,
+};
+const TEXT_BG: Color = Color {
+    r: 0.0,
+    g: 0.0,
+    b: 0.0,
+    a: 0.6,
+};
 
 /// The left image of a frame.
 #[derive(Debug, Clone, Copy)]
@@ -172,7 +192,10 @@ pub fn image_annotations(a: &Annotated<'_>) -> ImageAnnotations {
         points.push(p);
         texts.push(TextAnnotation {
             timestamp: Some(ts),
-            position: Some(Point2 { x: x1, y: (y1 - 2.0).max(0.0) }),
+            position: Some(Point2 {
+                x: x1,
+                y: (y1 - 2.0).max(0.0),
+            }),
             text: label(d),
             font_size: 12.0,
             text_color: Some(TEXT),
@@ -226,9 +249,16 @@ impl Channels {
         if let Some(c) = map.get(&m.topic) {
             return Ok(c.clone());
         }
-        let mut b = self.ctx.channel_builder(m.topic.as_str()).message_encoding(m.message_encoding.as_str());
+        let mut b = self
+            .ctx
+            .channel_builder(m.topic.as_str())
+            .message_encoding(m.message_encoding.as_str());
         if !m.schema_name.is_empty() {
-            b = b.schema(Schema::new(m.schema_name.as_str(), m.schema_encoding.as_str(), m.schema_data.clone()));
+            b = b.schema(Schema::new(
+                m.schema_name.as_str(),
+                m.schema_encoding.as_str(),
+                m.schema_data.clone(),
+            ));
         }
         let c = b.build_raw()?;
         map.insert(m.topic.clone(), c.clone());

@@ -173,7 +173,11 @@ fn channels(path: &Path, buf: &[u8]) -> Result<(BTreeMap<String, Kind>, Vec<Stri
         return Err(open_err(path, "not an MCAP file (no MCAP magic at the start)"));
     }
     let mut list: Vec<(String, String, String)> = Vec::new();
-    let summary = if ends_with_magic(buf) { mcap::read::Summary::read(buf).ok().flatten() } else { None };
+    let summary = if ends_with_magic(buf) {
+        mcap::read::Summary::read(buf).ok().flatten()
+    } else {
+        None
+    };
     match summary {
         Some(s) => {
             for c in s.channels.values() {
@@ -235,11 +239,21 @@ pub fn choose_topics(path: &Path, kinds: &BTreeMap<String, Kind>, others: &[Stri
     let check = |flag: &str, topic: &str, want_image: bool| -> Result<String, RecordingError> {
         match kinds.get(topic) {
             Some(k) if k.is_image() == want_image => Ok(topic.to_string()),
-            Some(k) => Err(err(format!("{flag} {topic}: is a {k:?} topic, not {}", if want_image { "an image" } else { "a calibration" }))),
-            None => Err(err(format!("{flag} {topic}: no such image or calibration topic; the file has {}", listing()))),
+            Some(k) => Err(err(format!(
+                "{flag} {topic}: is a {k:?} topic, not {}",
+                if want_image { "an image" } else { "a calibration" }
+            ))),
+            None => Err(err(format!(
+                "{flag} {topic}: no such image or calibration topic; the file has {}",
+                listing()
+            ))),
         }
     };
-    let images: Vec<&String> = kinds.iter().filter(|(t, k)| k.is_image() && !is_depth_topic(t)).map(|(t, _)| t).collect();
+    let images: Vec<&String> = kinds
+        .iter()
+        .filter(|(t, k)| k.is_image() && !is_depth_topic(t))
+        .map(|(t, _)| t)
+        .collect();
     let pick = |word: &str| -> Result<Option<String>, RecordingError> {
         let hits: Vec<&&String> = images.iter().filter(|t| t.to_ascii_lowercase().contains(word)).collect();
         match hits.as_slice() {
@@ -265,13 +279,22 @@ pub fn choose_topics(path: &Path, kinds: &BTreeMap<String, Kind>, others: &[Stri
         None => match pick("left")? {
             Some(t) => t,
             None if images.len() == 1 => images[0].clone(),
-            None => return Err(err(format!("no image topic holds \"left\"; choose one with --left-topic; the file has {}", listing()))),
+            None => {
+                return Err(err(format!(
+                    "no image topic holds \"left\"; choose one with --left-topic; the file has {}",
+                    listing()
+                )))
+            }
         },
     };
     // A lone camera: a depth topic beside it makes RGB-D input.
     let depth = match (&right, depth) {
         (None, None) => {
-            let found: Vec<&String> = kinds.iter().filter(|(t, k)| **k == Kind::RosImage && is_depth_topic(t)).map(|(t, _)| t).collect();
+            let found: Vec<&String> = kinds
+                .iter()
+                .filter(|(t, k)| **k == Kind::RosImage && is_depth_topic(t))
+                .map(|(t, _)| t)
+                .collect();
             match found.as_slice() {
                 [one] => Some((*one).clone()),
                 _ => {
@@ -388,7 +411,10 @@ fn fox_time(t: Option<foxglove::messages::Timestamp>, log_time: u64) -> i64 {
 fn encoded(format: &str, data: Vec<u8>) -> Result<ImageData, (&'static str, String)> {
     let f = format.to_ascii_lowercase();
     if f.contains("compresseddepth") {
-        return Err(("unknown image encoding", format!("format {format:?} (compressedDepth is not read; record depth as sensor_msgs/msg/Image)")));
+        return Err((
+            "unknown image encoding",
+            format!("format {format:?} (compressedDepth is not read; record depth as sensor_msgs/msg/Image)"),
+        ));
     }
     if !(f.contains("png") || f.contains("jpeg") || f.contains("jpg")) {
         return Err(("unknown image encoding", format!("format {format:?} (png or jpeg)")));
@@ -411,7 +437,11 @@ fn raw(encoding: &str, width: u32, height: u32, step: u32, data: Vec<u8>) -> Res
     if width == 0 || height == 0 || stride < row || data.len() < stride * height as usize {
         return Err((
             "undecodable image",
-            format!("{width}x{height} {encoding} with step {step} needs {} bytes, has {}", stride * height as usize, data.len()),
+            format!(
+                "{width}x{height} {encoding} with step {step} needs {} bytes, has {}",
+                stride * height as usize,
+                data.len()
+            ),
         ));
     }
     Ok(ImageData::Raw {
@@ -428,11 +458,19 @@ fn depth(img: ros2::Image) -> Result<DepthData, (&'static str, String)> {
     let size = match img.encoding.as_str() {
         "32FC1" => 4,
         "16UC1" | "mono16" => 2,
-        other => return Err(("unknown depth encoding", format!("encoding {other:?} (32FC1 metres or 16UC1 millimetres)"))),
+        other => {
+            return Err((
+                "unknown depth encoding",
+                format!("encoding {other:?} (32FC1 metres or 16UC1 millimetres)"),
+            ))
+        }
     };
     let stride = if img.step == 0 { w * size } else { img.step as usize };
     if w == 0 || h == 0 || stride < w * size || img.data.len() < stride * h {
-        return Err(("undecodable depth", format!("{w}x{h} {} with step {} has {} bytes", img.encoding, img.step, img.data.len())));
+        return Err((
+            "undecodable depth",
+            format!("{w}x{h} {} with step {} has {} bytes", img.encoding, img.step, img.data.len()),
+        ));
     }
     let big = img.is_bigendian != 0;
     let mut metres = Vec::with_capacity(w * h);
@@ -490,11 +528,17 @@ impl Pass<'_> {
             },
             Kind::RosImage => match ros2::decode::<ros2::Image>(&msg.data) {
                 Ok(m) if is_depth => one(ros_time(m.header.stamp), depth(m).map(Payload::Depth)),
-                Ok(m) => one(ros_time(m.header.stamp), raw(&m.encoding, m.width, m.height, m.step, m.data).map(Payload::Image)),
+                Ok(m) => one(
+                    ros_time(m.header.stamp),
+                    raw(&m.encoding, m.width, m.height, m.step, m.data).map(Payload::Image),
+                ),
                 Err(e) => one(0, Err(("malformed message", e))),
             },
             Kind::FoxgloveCompressedImage => match foxglove::messages::CompressedImage::decode(msg.data.as_ref()) {
-                Ok(m) => one(fox_time(m.timestamp, log_time_ns), encoded(&m.format, m.data.to_vec()).map(Payload::Image)),
+                Ok(m) => one(
+                    fox_time(m.timestamp, log_time_ns),
+                    encoded(&m.format, m.data.to_vec()).map(Payload::Image),
+                ),
                 Err(e) => one(0, Err(("malformed message", format!("malformed protobuf: {e}")))),
             },
             Kind::FoxgloveRawImage => match foxglove::messages::RawImage::decode(msg.data.as_ref()) {
@@ -526,7 +570,11 @@ impl Pass<'_> {
         let m = match foxglove::messages::CompressedVideo::decode(msg.data.as_ref()) {
             Ok(m) => m,
             Err(e) => {
-                self.skip("malformed message", topic, format!("log time {} ns: malformed protobuf: {e}", msg.log_time));
+                self.skip(
+                    "malformed message",
+                    topic,
+                    format!("log time {} ns: malformed protobuf: {e}", msg.log_time),
+                );
                 return Vec::new();
             }
         };
@@ -655,7 +703,11 @@ impl Pass<'_> {
                 self.other.pop_front();
                 let ms = self.rec.options.sync_tolerance_ms;
                 self.skip(
-                    if t.depth.is_some() { "depth image without a partner" } else { "right image without a partner" },
+                    if t.depth.is_some() {
+                        "depth image without a partner"
+                    } else {
+                        "right image without a partner"
+                    },
                     &other_topic,
                     format!("stamp {stamp} ns has no {} message within {ms} ms (next at {near} ns)", t.left),
                 );
@@ -689,7 +741,11 @@ impl Pass<'_> {
             self.skip(
                 "size mismatch",
                 &t.left,
-                format!("stamp {} ns: left {lw}x{lh}, {} {ow}x{oh}", a.stamp_ns, t.right.as_deref().or(t.depth.as_deref()).unwrap_or("")),
+                format!(
+                    "stamp {} ns: left {lw}x{lh}, {} {ow}x{oh}",
+                    a.stamp_ns,
+                    t.right.as_deref().or(t.depth.as_deref()).unwrap_or("")
+                ),
             );
             return true;
         }
@@ -697,7 +753,10 @@ impl Pass<'_> {
             self.skip(
                 "image too large",
                 &t.left,
-                format!("stamp {} ns: {lw}x{lh} exceeds limits.max_dim = {}", a.stamp_ns, self.rec.options.max_dim),
+                format!(
+                    "stamp {} ns: {lw}x{lh} exceeds limits.max_dim = {}",
+                    a.stamp_ns, self.rec.options.max_dim
+                ),
             );
             return true;
         }
@@ -720,7 +779,10 @@ impl Recording {
     /// Opens `path` and chooses its topics.
     pub fn open(path: &Path, options: McapOptions) -> Result<Self, RecordingError> {
         if !(options.sync_tolerance_ms.is_finite() && options.sync_tolerance_ms >= 0.0) {
-            return Err(open_err(path, format!("--sync-tolerance-ms: {} is not a duration", options.sync_tolerance_ms)));
+            return Err(open_err(
+                path,
+                format!("--sync-tolerance-ms: {} is not a duration", options.sync_tolerance_ms),
+            ));
         }
         if let Some(b) = options.depth_baseline_m {
             if !(b.is_finite() && b > 0.0) {
@@ -843,7 +905,11 @@ impl Recording {
         }
         while let Some(b) = pass.other.pop_front() {
             pass.skip(
-                if t.depth.is_some() { "depth image without a partner" } else { "right image without a partner" },
+                if t.depth.is_some() {
+                    "depth image without a partner"
+                } else {
+                    "right image without a partner"
+                },
                 &other_topic,
                 format!("stamp {} ns has no {} message within {ms} ms (end of file)", b.stamp_ns, t.left),
             );

@@ -22,7 +22,10 @@ pub struct McapOutput {
 
 impl std::fmt::Debug for McapOutput {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("McapOutput").field("path", &self.path).field("frames", &self.frames).finish()
+        f.debug_struct("McapOutput")
+            .field("path", &self.path)
+            .field("frames", &self.frames)
+            .finish()
     }
 }
 

@@ -29,8 +29,18 @@ pub enum RecordingError {
 /// An image as it came: encoded (PNG/JPEG bytes, size from the header) or raw pixels.
 #[derive(Debug, Clone)]
 pub enum ImageData {
-    Encoded { data: Vec<u8>, width: u32, height: u32 },
-    Raw { width: u32, height: u32, stride: u32, format: PixelFormat, data: Vec<u8> },
+    Encoded {
+        data: Vec<u8>,
+        width: u32,
+        height: u32,
+    },
+    Raw {
+        width: u32,
+        height: u32,
+        stride: u32,
+        format: PixelFormat,
+        data: Vec<u8>,
+    },
 }
 
 impl ImageData {

@@ -34,7 +34,10 @@ pub struct VideoDecoder {
 
 impl std::fmt::Debug for VideoDecoder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("VideoDecoder").field("topic", &self.topic).field("format", &self.format).finish()
+        f.debug_struct("VideoDecoder")
+            .field("topic", &self.topic)
+            .field("format", &self.format)
+            .finish()
     }
 }
 

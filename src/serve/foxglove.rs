@@ -103,7 +103,11 @@ impl FrameObserver for LiveView {
             }) => LeftImage::Raw {
                 width: *width,
                 height: *height,
-                stride: if *stride == 0 { *width * format.map_or(3, |f| f.channels() as u32) } else { *stride },
+                stride: if *stride == 0 {
+                    *width * format.map_or(3, |f| f.channels() as u32)
+                } else {
+                    *stride
+                },
                 format: format.unwrap_or(PixelFormat::Bgr8),
                 data,
             },

@@ -529,7 +529,9 @@ fn worker(
             let out = run_job(&pipeline, &job, max_dim, &shared)?;
             let observer = shared.observer.read().unwrap_or_else(|p| p.into_inner()).clone();
             if let Some(o) = observer {
-                let learner = (job.mode == Mode::Adaptive).then(|| shared.learners.get(&job.input.camera_id)).flatten();
+                let learner = (job.mode == Mode::Adaptive)
+                    .then(|| shared.learners.get(&job.input.camera_id))
+                    .flatten();
                 o.observe(&job.input, &out, learner.as_ref());
             }
             Ok(out)
