@@ -295,7 +295,9 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
     // The live view: a frame sent over gRPC comes back as annotations on the WebSocket.
     let (mut rx, task) = rt.block_on(live_client(&server.foxglove));
     let resp = rt.block_on(async {
-        let mut c = farsight::eval::replay::connect(&server.grpc).await.unwrap();
+        let mut c = farsight::serve::client::perception(&server.grpc, &Default::default())
+            .await
+            .unwrap();
         c.detect(probe_request(&seq)).await.unwrap().into_inner()
     });
     assert!(!resp.detections.is_empty(), "frame 000000 has cars");

@@ -6,9 +6,11 @@
 //! - [`server`] — listeners, readiness, learner persistence, graceful shutdown.
 //! - [`metrics`] — every Prometheus metric, registered once.
 //! - [`tls`] — optional TLS / mutual TLS for both listeners.
+//! - [`client`] — the project's own clients' connections (`http://`, `https://`, mutual TLS).
 //! - [`foxglove`] — the live Foxglove WebSocket view, a frame observer beside the transports.
 
 pub mod api;
+pub mod client;
 pub mod foxglove;
 pub mod metrics;
 pub mod server;
