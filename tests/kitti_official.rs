@@ -234,6 +234,7 @@ fn the_report_gains_the_official_section_only_under_kitti_official() {
                 timings: StageTimings::default(),
                 client_ms: 0.0,
                 depth: None,
+                decision: None,
             })
             .collect(),
     }];

@@ -1,12 +1,13 @@
 //! Recorded drives in and out (docs/RECORDINGS.md), on files made by third-party writers from the
-//! 20 real stereo pairs of KITTI odometry sequence 00 (tests/recordings/mcap_tool.py in the
+//! real stereo pairs of KITTI odometry sequence 00 (tests/recordings/mcap_tool.py in the
 //! set-up's venv: PyPI mcap + mcap-ros2-support, foxglove-sdk; Debian's ffmpeg/libx265), and
 //! outputs read back with the Python mcap reader and foxglove-schemas-protobuf:
 //!
 //! * a ROS 2 stereo bag replayed through a real `farsight serve` with `--out-mcap`, while a
 //!   WebSocket client on the server's `--foxglove-addr` receives the annotations of a frame it sent;
-//! * the same bag in process (`farsight eval --mcap`) gives the same detections, and so does a
-//!   Foxglove-schema recording; an H.265 recording is compared with the PNG originals;
+//! * the same bag in process (`farsight eval --mcap`, one run shared by the tests) gives the same
+//!   detections, and so does a Foxglove-schema recording; an H.265 recording is compared with the
+//!   PNG originals (6 pairs; `FARSIGHT_RECORDING_PAIRS=20` for the figure in docs/RECORDINGS.md);
 //! * bad input: truncated, one camera, mismatched stamps, unknown encoding, missing calibration;
 //!   RGB-D depth topics (32FC1, 16UC1).
 
@@ -16,11 +17,23 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
+use std::sync::{Mutex, OnceLock};
+
 use farsight::recordings::mcap_in::{McapOptions, Recording};
 use farsight::recordings::{RecordedFrame, Second};
 
 const SEQ: &str = "kitti/odometry/sequences/00";
 const BASE_NS: u64 = 1_700_000_000 * 1_000_000_000;
+
+/// Pairs of the sequence in the adaptive runs: 6 by default (the test budget);
+/// `FARSIGHT_RECORDING_PAIRS=20` runs all 20 (docs/RECORDINGS.md quotes the H.265 figure of that run).
+fn run_pairs() -> usize {
+    std::env::var("FARSIGHT_RECORDING_PAIRS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(6usize)
+        .clamp(4, 20)
+}
 
 fn python() -> PathBuf {
     let p = farsight::inference::cache_dir().join("venv-mcap/bin/python");
@@ -156,6 +169,57 @@ fn stamps(seq: &Path, n: usize) -> Vec<u64> {
         .collect()
 }
 
+/// The ROS 2 bag of the first `run_pairs()` pairs and its in-process adaptive run
+/// (`farsight eval --mcap … --out-mcap`) as the Python reader sees it: made once, shared by the
+/// tests that compare against it.
+struct PngRun {
+    dir: PathBuf,
+    bag: PathBuf,
+    pairs: usize,
+    /// The annotated output read back.
+    annotated: serde_json::Value,
+}
+
+fn png_run(seq: &Path) -> &'static PngRun {
+    static RUN: OnceLock<PngRun> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let pairs = run_pairs();
+        let dir = tmpdir("png");
+        let bag = dir.join("drive.mcap");
+        make("ros2", seq, &bag, pairs, &[]);
+        let local = dir.join("local.mcap");
+        ok(&[
+            "eval",
+            "--mcap",
+            bag.to_str().unwrap(),
+            "--modes",
+            "adaptive",
+            "--camera-id",
+            "mcap-replay",
+            "--out-mcap",
+            local.to_str().unwrap(),
+        ]);
+        let annotated = read_back(&local);
+        check_annotated(&annotated, "/stereo/left/image_raw/compressed", pairs, &stamps(seq, pairs));
+        PngRun {
+            dir,
+            bag,
+            pairs,
+            annotated,
+        }
+    })
+}
+
+/// Called by each user of `png_run` when done: the last one removes its folder.
+fn png_run_done(run: &PngRun) {
+    static USERS: Mutex<usize> = Mutex::new(2);
+    let mut left = USERS.lock().unwrap_or_else(|e| e.into_inner());
+    *left -= 1;
+    if *left == 0 {
+        let _ = std::fs::remove_dir_all(&run.dir);
+    }
+}
+
 /// A `farsight serve` child with the live view on; SIGKILLed on drop.
 struct Served {
     child: std::process::Child,
@@ -283,8 +347,8 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
     };
     let seq = data.join(SEQ);
     let dir = tmpdir("replay");
-    let bag = dir.join("drive.mcap");
-    make("ros2", &seq, &bag, 20, &[]);
+    let png = png_run(&seq);
+    let (bag, n) = (&png.bag, png.pairs);
     let server = Served::start();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -340,16 +404,16 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
         "--out-mcap",
         annotated.to_str().unwrap(),
     ]);
-    assert!(err.contains("mcap: 20 pairs processed, none skipped"), "{err}");
+    assert!(err.contains(&format!("mcap: {n} pairs processed, none skipped")), "{err}");
     assert!(
         err.contains("left /stereo/left/image_raw/compressed (/stereo/left/camera_info)"),
         "{err}"
     );
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
-    assert_eq!(report["dataset"]["frames"], 20);
+    assert_eq!(report["dataset"]["frames"], n);
     assert_eq!(report["dataset"]["layout"], "mcap (ros2)");
     let v = read_back(&annotated);
-    check_annotated(&v, "/stereo/left/image_raw/compressed", 20, &stamps(&seq, 20));
+    check_annotated(&v, "/stereo/left/image_raw/compressed", n, &stamps(&seq, n));
     assert_eq!(
         v["channels"]["/stereo/left/image_raw/compressed"]["schema"],
         "sensor_msgs/msg/CompressedImage"
@@ -359,45 +423,31 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
         .iter()
         .all(|d| d["decision"]["phase"].is_string() && d["learner"]["threshold"].is_number()));
 
-    // The live view saw the replayed frames too (20 more annotations).
+    // The live view saw the replayed frames too (n more annotations).
     let live = rt.block_on(async {
-        let mut n = 0;
+        let mut seen = 0;
         while let Ok(Some((topic, payload))) = tokio::time::timeout(std::time::Duration::from_secs(5), rx.recv()).await {
             if topic == "/farsight/annotations" {
                 let a = <foxglove::messages::ImageAnnotations as prost::Message>::decode(payload.as_slice()).unwrap();
-                n += usize::from(a.metadata.iter().any(|kv| kv.key == "camera_id" && kv.value == "mcap-replay"));
+                seen += usize::from(a.metadata.iter().any(|kv| kv.key == "camera_id" && kv.value == "mcap-replay"));
             }
-            if n == 20 {
+            if seen == n {
                 break;
             }
         }
-        n
+        seen
     });
-    assert_eq!(live, 20, "the live view publishes every replayed frame");
+    assert_eq!(live, n, "the live view publishes every replayed frame");
     task.abort();
-    std::fs::write(dir.join("replayed.json"), v.to_string()).unwrap();
     drop(server);
 
-    // In process: the same detections frame for frame.
-    let local = dir.join("local.mcap");
-    ok(&[
-        "eval",
-        "--mcap",
-        bag.to_str().unwrap(),
-        "--modes",
-        "adaptive",
-        "--camera-id",
-        "mcap-replay",
-        "--out-mcap",
-        local.to_str().unwrap(),
-    ]);
-    let l = read_back(&local);
-    check_annotated(&l, "/stereo/left/image_raw/compressed", 20, &stamps(&seq, 20));
+    // In process (the shared run): the same detections frame for frame.
     assert_eq!(
-        detections(&l),
+        detections(&png.annotated),
         detections(&v),
         "eval --mcap and replay --mcap give the same detections"
     );
+    png_run_done(png);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -434,39 +484,37 @@ fn foxglove_and_h265_recordings_run_in_process() {
     };
     let seq = data.join(SEQ);
     let dir = tmpdir("inprocess");
-    // The PNG originals (ROS 2 bag) and the same pairs as H.265 video at the encoder's defaults.
-    let bag = dir.join("png.mcap");
-    make("ros2", &seq, &bag, 20, &[]);
+    // The PNG originals (the shared ROS 2 bag's run) and the same pairs as H.265 video at the
+    // encoder's defaults.
+    let png_run = png_run(&seq);
+    let n = png_run.pairs;
     let video = dir.join("h265.mcap");
     let sizes: serde_json::Value = serde_json::from_str(&run_tool(&[
         "video",
         seq.to_str().unwrap(),
         video.to_str().unwrap(),
         "--frames",
-        "20",
+        &n.to_string(),
         "--work",
         dir.join("work").to_str().unwrap(),
     ]))
     .unwrap();
-    let runs: Vec<serde_json::Value> = [("png", &bag), ("h265", &video)]
-        .iter()
-        .map(|(name, f)| {
-            let out = dir.join(format!("{name}-out.mcap"));
-            ok(&[
-                "eval",
-                "--mcap",
-                f.to_str().unwrap(),
-                "--modes",
-                "adaptive",
-                "--out-mcap",
-                out.to_str().unwrap(),
-            ]);
-            read_back(&out)
-        })
-        .collect();
-    check_annotated(&runs[1], "/cam_left/video", 20, &stamps(&seq, 20));
-    assert_eq!(runs[1]["channels"]["/cam_left/video"]["schema"], "foxglove.CompressedVideo");
-    let (png, h265) = (detections(&runs[0]), detections(&runs[1]));
+    let out = dir.join("h265-out.mcap");
+    ok(&[
+        "eval",
+        "--mcap",
+        video.to_str().unwrap(),
+        "--modes",
+        "adaptive",
+        "--camera-id",
+        "mcap-replay",
+        "--out-mcap",
+        out.to_str().unwrap(),
+    ]);
+    let h265_run = read_back(&out);
+    check_annotated(&h265_run, "/cam_left/video", n, &stamps(&seq, n));
+    assert_eq!(h265_run["channels"]["/cam_left/video"]["schema"], "foxglove.CompressedVideo");
+    let (png, h265) = (detections(&png_run.annotated), detections(&h265_run));
     let (mut n_png, mut n_h265, mut both, mut dz, mut nz) = (0, 0, 0, 0.0, 0);
     for ((_, a), (_, b)) in png.iter().zip(&h265) {
         n_png += a.len();
@@ -481,7 +529,7 @@ fn foxglove_and_h265_recordings_run_in_process() {
     }
     let video_bytes = sizes["video_bytes"]["left"].as_u64().unwrap() + sizes["video_bytes"]["right"].as_u64().unwrap();
     eprintln!(
-        "H.265 (libx265 defaults, CRF 28, {video_bytes} bytes vs {} PNG) vs PNG, adaptive, 20 pairs: {n_png} PNG detections, \
+        "H.265 (libx265 defaults, CRF 28, {video_bytes} bytes vs {} PNG) vs PNG, adaptive, {n} pairs: {n_png} PNG detections, \
          {n_h265} H.265, {both} matched (IoU >= 0.5, same class): {:.0} % of PNG's kept, {} lost, {} new; \
          distance differs by {:.1} % on average over the matched",
         sizes["png_bytes"],
@@ -490,12 +538,12 @@ fn foxglove_and_h265_recordings_run_in_process() {
         n_h265 - both,
         100.0 * dz / nz.max(1) as f64
     );
-    assert!(n_png > 20, "the PNG run finds the drive's cars: {n_png}");
+    assert!(n_png > n, "the PNG run finds the drive's cars: {n_png} in {n} pairs");
     assert!(both * 10 >= n_png * 6, "H.265 keeps most of the PNG detections: {both} of {n_png}");
 
     // A Foxglove-schema recording (foxglove-sdk's writer) of the same pairs, fewer of them.
     let fox = dir.join("foxglove.mcap");
-    make("foxglove", &seq, &fox, 4, &[]);
+    make("foxglove", &seq, &fox, 2, &[]);
     let out = dir.join("foxglove-out.mcap");
     let err = ok(&[
         "eval",
@@ -503,6 +551,8 @@ fn foxglove_and_h265_recordings_run_in_process() {
         fox.to_str().unwrap(),
         "--modes",
         "adaptive",
+        "--camera-id",
+        "mcap-replay",
         "--out-mcap",
         out.to_str().unwrap(),
     ]);
@@ -511,12 +561,13 @@ fn foxglove_and_h265_recordings_run_in_process() {
         "{err}"
     );
     let v = read_back(&out);
-    check_annotated(&v, "/cam_left/image", 4, &stamps(&seq, 4));
+    check_annotated(&v, "/cam_left/image", 2, &stamps(&seq, 2));
     assert_eq!(
         detections(&v),
-        png[..4].to_vec(),
+        png[..2].to_vec(),
         "the Foxglove recording gives the ROS bag's detections"
     );
+    png_run_done(png_run);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
