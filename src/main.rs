@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use farsight::config::Config;
-use farsight::eval::kitti::{KittiCalib, KittiDir, KittiLabel, KittiSource};
+use farsight::eval::kitti::{KittiCalib, KittiDir, KittiSource};
 use farsight::eval::matching::Protocol;
 use farsight::eval::replay::{self, FrameInfo, FrameSource, KittiFrames, Plan, RecordingFrames, RunOptions};
 use farsight::eval::report::{self, DatasetInfo, FrameRecord, ModeRun, Report};
@@ -491,16 +491,16 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
         Some(p) => Some(McapOutput::create(p)?),
         None => None,
     };
-    let (source, labels, known): (Arc<dyn FrameSource>, BTreeMap<String, Vec<KittiLabel>>, Option<usize>) = match &input {
+    let (source, labels, known) = match &input {
         Input::Kitti(plan) => (
             Arc::new(KittiFrames {
                 source: plan.source.clone(),
                 ids: plan.ids.clone(),
-            }),
+            }) as Arc<dyn FrameSource>,
             plan.labels.clone(),
             Some(plan.ids.len()),
         ),
-        Input::Recording(r) => (r.clone(), BTreeMap::new(), None),
+        Input::Recording(r) => (r.clone() as Arc<dyn FrameSource>, BTreeMap::new(), None),
     };
     let style = indicatif::ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} frames  {msg}  {elapsed}")
         .context("progress template")?

@@ -87,8 +87,11 @@ fn ok(args: &[&str]) -> String {
     err
 }
 
+/// A detection as the tests compare them: class, box, distance.
+type Det = (String, [f64; 4], Option<f64>);
+
 /// Per frame of an output: the detections' (class, box) lists.
-fn detections(v: &serde_json::Value) -> Vec<(String, Vec<(String, [f64; 4], Option<f64>)>)> {
+fn detections(v: &serde_json::Value) -> Vec<(String, Vec<Det>)> {
     v["detections"]
         .as_array()
         .unwrap()
@@ -452,7 +455,7 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
 }
 
 /// Boxes of the same class overlapping by IoU ≥ 0.5, greedily.
-fn matched(a: &[(String, [f64; 4], Option<f64>)], b: &[(String, [f64; 4], Option<f64>)]) -> Vec<(usize, usize)> {
+fn matched(a: &[Det], b: &[Det]) -> Vec<(usize, usize)> {
     let iou = |p: &[f64; 4], q: &[f64; 4]| {
         let w = (p[2].min(q[2]) - p[0].max(q[0])).max(0.0);
         let h = (p[3].min(q[3]) - p[1].max(q[1])).max(0.0);

@@ -313,7 +313,7 @@ pub fn choose_topics(path: &Path, kinds: &BTreeMap<String, Kind>, others: &[Stri
     let calibrations: Vec<&String> = kinds.iter().filter(|(_, k)| k.is_calibration()).map(|(t, _)| t).collect();
     let beside = |image: &str, flag: &str| -> Result<String, RecordingError> {
         let mut best: Vec<(usize, &String)> = calibrations.iter().map(|c| (common_prefix(c, image), *c)).collect();
-        best.sort_by(|a, b| b.0.cmp(&a.0));
+        best.sort_by_key(|b| std::cmp::Reverse(b.0));
         match best.as_slice() {
             [] => Err(err(format!(
                 "no calibration topic (sensor_msgs/msg/CameraInfo or foxglove.CameraCalibration) for {image}; the file has {}",
@@ -395,6 +395,12 @@ enum Payload {
     Image(ImageData),
     Depth(DepthData),
 }
+
+/// A decoded payload, or why the message is skipped (the skip reason and its detail).
+type Decoded = Result<Payload, (&'static str, String)>;
+
+/// A video packet waiting for its frame: its log time and the message to copy into the output.
+type Pending = (u64, Option<Arc<SourceMessage>>);
 
 fn ros_time(t: ros2::Time) -> i64 {
     t.nanos()
@@ -507,7 +513,7 @@ struct Pass<'a> {
     right_cal: Option<Result<Intrinsics, String>>,
     decoders: BTreeMap<String, VideoDecoder>,
     /// Packets of a video topic by stamp, until their frame comes out of the decoder.
-    packets: BTreeMap<(String, i64), (u64, Option<Arc<SourceMessage>>)>,
+    packets: BTreeMap<(String, i64), Pending>,
     summary: PassSummary,
 }
 
@@ -520,8 +526,8 @@ impl Pass<'_> {
     fn items(&mut self, kind: Kind, topic: &str, msg: &mcap::Message<'_>, source: Option<Arc<SourceMessage>>) -> Vec<Item> {
         let log_time_ns = msg.log_time;
         let is_depth = self.rec.topics.depth.as_deref() == Some(topic);
-        let one = |stamp_ns: i64, r: Result<Payload, (&'static str, String)>| vec![(stamp_ns, r)];
-        let decoded: Vec<(i64, Result<Payload, (&'static str, String)>)> = match kind {
+        let one = |stamp_ns: i64, r: Decoded| vec![(stamp_ns, r)];
+        let decoded: Vec<(i64, Decoded)> = match kind {
             Kind::RosCompressedImage => match ros2::decode::<ros2::CompressedImage>(&msg.data) {
                 Ok(m) => one(ros_time(m.header.stamp), encoded(&m.format, m.data).map(Payload::Image)),
                 Err(e) => one(0, Err(("malformed message", e))),
@@ -834,8 +840,7 @@ impl Recording {
         let stream = mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
             .map_err(|e| open_err(&self.path, format!("not readable as MCAP: {e}")))?;
         let t = self.topics.clone();
-        let mut read = 0usize;
-        for m in stream {
+        for (read, m) in stream.enumerate() {
             let m = match m {
                 Ok(m) => m,
                 Err(e) => {
@@ -846,7 +851,6 @@ impl Recording {
                     break;
                 }
             };
-            read += 1;
             let topic = m.channel.topic.as_str();
             let Some(&kind) = self.kinds.get(topic) else { continue };
             if kind.is_calibration() {

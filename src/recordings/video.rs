@@ -102,12 +102,12 @@ impl VideoDecoder {
         let mut out = Vec::new();
         let mut frame = ffmpeg::frame::Video::empty();
         while self.decoder.receive_frame(&mut frame).is_ok() {
-            out.push(self.to_bgr(&frame)?);
+            out.push(self.convert(&frame)?);
         }
         Ok(out)
     }
 
-    fn to_bgr(&mut self, frame: &ffmpeg::frame::Video) -> Result<DecodedFrame, VideoError> {
+    fn convert(&mut self, frame: &ffmpeg::frame::Video) -> Result<DecodedFrame, VideoError> {
         let err = |detail: String| VideoError::Codec {
             topic: self.topic.clone(),
             detail,
