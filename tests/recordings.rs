@@ -172,29 +172,36 @@ fn stamps(seq: &Path, n: usize) -> Vec<u64> {
         .collect()
 }
 
-/// The ROS 2 bag of the first `run_pairs()` pairs and its in-process adaptive run
-/// (`farsight eval --mcap … --out-mcap`) as the Python reader sees it: made once, shared by the
-/// tests that compare against it.
-struct PngRun {
+/// The ROS 2 bag of the first `run_pairs()` pairs (PNG `CompressedImage`s): made once, shared by
+/// the replay and the H.265 test.
+struct PngBag {
     dir: PathBuf,
     bag: PathBuf,
     pairs: usize,
-    /// The annotated output read back.
-    annotated: serde_json::Value,
 }
 
-fn png_run(seq: &Path) -> &'static PngRun {
-    static RUN: OnceLock<PngRun> = OnceLock::new();
-    RUN.get_or_init(|| {
+fn png_bag(seq: &Path) -> &'static PngBag {
+    static BAG: OnceLock<PngBag> = OnceLock::new();
+    BAG.get_or_init(|| {
         let pairs = run_pairs();
         let dir = tmpdir("png");
         let bag = dir.join("drive.mcap");
         make("ros2", seq, &bag, pairs, &[]);
-        let local = dir.join("local.mcap");
+        PngBag { dir, bag, pairs }
+    })
+}
+
+/// The bag's in-process adaptive run (`farsight eval --mcap … --out-mcap`) as the Python reader
+/// sees it: run once, compared against by both tests.
+fn png_run(seq: &Path) -> &'static serde_json::Value {
+    static RUN: OnceLock<serde_json::Value> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let b = png_bag(seq);
+        let local = b.dir.join("local.mcap");
         ok(&[
             "eval",
             "--mcap",
-            bag.to_str().unwrap(),
+            b.bag.to_str().unwrap(),
             "--modes",
             "adaptive",
             "--camera-id",
@@ -203,18 +210,13 @@ fn png_run(seq: &Path) -> &'static PngRun {
             local.to_str().unwrap(),
         ]);
         let annotated = read_back(&local);
-        check_annotated(&annotated, "/stereo/left/image_raw/compressed", pairs, &stamps(seq, pairs));
-        PngRun {
-            dir,
-            bag,
-            pairs,
-            annotated,
-        }
+        check_annotated(&annotated, "/stereo/left/image_raw/compressed", b.pairs, &stamps(seq, b.pairs));
+        annotated
     })
 }
 
-/// Called by each user of `png_run` when done: the last one removes its folder.
-fn png_run_done(run: &PngRun) {
+/// Called by each user of `png_bag` when done: the last one removes its folder.
+fn png_bag_done(run: &PngBag) {
     static USERS: Mutex<usize> = Mutex::new(2);
     let mut left = USERS.lock().unwrap_or_else(|e| e.into_inner());
     *left -= 1;
@@ -350,7 +352,7 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
     };
     let seq = data.join(SEQ);
     let dir = tmpdir("replay");
-    let png = png_run(&seq);
+    let png = png_bag(&seq);
     let (bag, n) = (&png.bag, png.pairs);
     let server = Served::start();
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -446,11 +448,11 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
 
     // In process (the shared run): the same detections frame for frame.
     assert_eq!(
-        detections(&png.annotated),
+        detections(png_run(&seq)),
         detections(&v),
         "eval --mcap and replay --mcap give the same detections"
     );
-    png_run_done(png);
+    png_bag_done(png);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -487,10 +489,16 @@ fn foxglove_and_h265_recordings_run_in_process() {
     };
     let seq = data.join(SEQ);
     let dir = tmpdir("inprocess");
-    // The PNG originals (the shared ROS 2 bag's run) and the same pairs as H.265 video at the
-    // encoder's defaults.
-    let png_run = png_run(&seq);
-    let n = png_run.pairs;
+    // The PNG originals (the shared ROS 2 bag's run, started beside this test's own work) and the
+    // same pairs as H.265 video at the encoder's defaults.
+    let png_bag = png_bag(&seq);
+    let n = png_bag.pairs;
+    let png_eval = std::thread::spawn({
+        let seq = seq.clone();
+        move || {
+            png_run(&seq);
+        }
+    });
     let video = dir.join("h265.mcap");
     let sizes: serde_json::Value = serde_json::from_str(&run_tool(&[
         "video",
@@ -517,7 +525,30 @@ fn foxglove_and_h265_recordings_run_in_process() {
     let h265_run = read_back(&out);
     check_annotated(&h265_run, "/cam_left/video", n, &stamps(&seq, n));
     assert_eq!(h265_run["channels"]["/cam_left/video"]["schema"], "foxglove.CompressedVideo");
-    let (png, h265) = (detections(&png_run.annotated), detections(&h265_run));
+
+    // A Foxglove-schema recording (foxglove-sdk's writer) of the same pairs, fewer of them.
+    let fox = dir.join("foxglove.mcap");
+    make("foxglove", &seq, &fox, 2, &[]);
+    let fox_out = dir.join("foxglove-out.mcap");
+    let err = ok(&[
+        "eval",
+        "--mcap",
+        fox.to_str().unwrap(),
+        "--modes",
+        "adaptive",
+        "--camera-id",
+        "mcap-replay",
+        "--out-mcap",
+        fox_out.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("left /cam_left/image (/cam_left/calibration), right /cam_right/image (/cam_right/calibration)"),
+        "{err}"
+    );
+
+    // Against the PNG run.
+    png_eval.join().expect("the PNG run");
+    let (png, h265) = (detections(png_run(&seq)), detections(&h265_run));
     let (mut n_png, mut n_h265, mut both, mut dz, mut nz) = (0, 0, 0, 0.0, 0);
     for ((_, a), (_, b)) in png.iter().zip(&h265) {
         n_png += a.len();
@@ -544,33 +575,15 @@ fn foxglove_and_h265_recordings_run_in_process() {
     assert!(n_png > n, "the PNG run finds the drive's cars: {n_png} in {n} pairs");
     assert!(both * 10 >= n_png * 6, "H.265 keeps most of the PNG detections: {both} of {n_png}");
 
-    // A Foxglove-schema recording (foxglove-sdk's writer) of the same pairs, fewer of them.
-    let fox = dir.join("foxglove.mcap");
-    make("foxglove", &seq, &fox, 2, &[]);
-    let out = dir.join("foxglove-out.mcap");
-    let err = ok(&[
-        "eval",
-        "--mcap",
-        fox.to_str().unwrap(),
-        "--modes",
-        "adaptive",
-        "--camera-id",
-        "mcap-replay",
-        "--out-mcap",
-        out.to_str().unwrap(),
-    ]);
-    assert!(
-        err.contains("left /cam_left/image (/cam_left/calibration), right /cam_right/image (/cam_right/calibration)"),
-        "{err}"
-    );
-    let v = read_back(&out);
+    // The Foxglove recording's output.
+    let v = read_back(&fox_out);
     check_annotated(&v, "/cam_left/image", 2, &stamps(&seq, 2));
     assert_eq!(
         detections(&v),
         png[..2].to_vec(),
         "the Foxglove recording gives the ROS bag's detections"
     );
-    png_run_done(png_run);
+    png_bag_done(png_bag);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
