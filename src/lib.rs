@@ -10,7 +10,8 @@
 //! (transports → service → learner → pipeline → stages → frame):
 //! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS, and
 //!   the connections of the project's own clients.
-//! - [`eval`] — replays and evaluation: KITTI reader, matching, KITTI's official protocol, replay, report, plots, drawing.
+//! - [`eval`] — replays and evaluation: KITTI readers (object, raw, odometry), matching, KITTI's official
+//!   protocol, replay (optionally paced), paired comparisons, who found what, report, plots, galleries.
 //! - [`commands`] — `farsight bench` and `farsight load`.
 //! - [`recordings`] — recorded drives in and out (MCAP: ROS 2 and Foxglove, H.264/H.265 video)
 //!   and the annotated channels of the MCAP output and the live Foxglove view; used by `eval` and `serve`.

@@ -219,8 +219,9 @@ struct DetectArgs {
 /// What `eval` and `replay` share: the frames, the modes, the evaluation and the outputs.
 #[derive(Args)]
 struct RunArgs {
-    /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne) or a raw
-    /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels).
+    /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne), a raw
+    /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels) or an
+    /// odometry sequence (sequences/NN: image_2, image_3, calib.txt, times.txt; no labels).
     #[arg(long, required_unless_present = "mcap", conflicts_with = "mcap")]
     kitti: Option<PathBuf>,
     #[command(flatten)]
@@ -248,6 +249,13 @@ struct RunArgs {
     /// Camera id of the frames (the adaptive learner is per camera).
     #[arg(long, default_value = "kitti")]
     camera_id: String,
+    /// The mode every other mode is compared with (paired bootstrap, who found what; default:
+    /// sahi when it runs, else baseline).
+    #[arg(long)]
+    reference: Option<String>,
+    /// Also write every mode's detections as KITTI object result files, DIR/<mode>/<frame>.txt.
+    #[arg(long, value_name = "DIR")]
+    kitti_results: Option<PathBuf>,
 }
 
 /// A recorded drive (docs/RECORDINGS.md).
@@ -299,6 +307,10 @@ struct ReplayArgs {
     /// The sidecar's gRPC address (https:// for TLS, with --tls-ca).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
+    /// Send each frame when the sequence's times.txt says it is due (an odometry sequence), and
+    /// count the frames answered after the next one was due.
+    #[arg(long)]
+    realtime: bool,
     #[command(flatten)]
     tls: TlsArgs,
 }
@@ -471,13 +483,32 @@ fn write_annotated(out: &mut McapOutput, camera_id: &str, mode: Mode, info: &Fra
 }
 
 /// Runs every mode over the frames with `run`, prints the headline table and writes the report.
-fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<Report> {
+fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut RunMode) -> Result<Report> {
     let modes = parse_modes(&a.modes)?;
     let protocol: Protocol = a.protocol.parse().map_err(anyhow::Error::msg).context("--protocol")?;
+    let reference = match &a.reference {
+        Some(r) => {
+            let m: Mode = r.parse().map_err(anyhow::Error::msg).context("--reference")?;
+            if !modes.contains(&m) {
+                bail!("--reference: mode {r} is not among --modes");
+            }
+            Some(m)
+        }
+        None => None,
+    };
     let max_dim = cfg.limits.max_dim as u32;
     let overlays = if a.out.is_some() { a.overlays } else { 0 };
     let input = match (&a.kitti, &a.recording.mcap) {
-        (Some(dir), _) => Input::Kitti(Plan::open(dir, &a.frames, &modes, overlays).context("--kitti")?),
+        (Some(dir), _) => {
+            let plan = Plan::open(dir, &a.frames, &modes, overlays).context("--kitti")?;
+            if realtime && plan.ids.iter().any(|id| plan.source.time_s(id).is_none()) {
+                bail!(
+                    "--realtime: {} has no time stamps for its frames (a KITTI odometry sequence with times.txt has)",
+                    dir.display()
+                );
+            }
+            Input::Kitti(plan)
+        }
         (None, Some(path)) => {
             if !a.frames.is_empty() {
                 bail!("--frames: frame ids select KITTI frames; a recording is replayed whole");
@@ -514,14 +545,16 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
         let bar = indicatif::ProgressBar::new(len.unwrap_or(0) as u64)
             .with_style(style.clone())
             .with_prefix(mode.as_str());
-        let opts = match &input {
+        let mut opts = match &input {
             Input::Kitti(plan) => plan.options(mode, &a.camera_id, max_dim),
             Input::Recording(_) => RunOptions {
                 camera_id: a.camera_id.clone(),
                 max_dim,
                 keep_depth: Default::default(),
+                realtime: false,
             },
         };
+        opts.realtime = realtime;
         let mut write_failed = None;
         let frames = run(mode, source.clone(), &opts, &mut |info, r| {
             bar.set_message(format!("{} {:.0} ms", r.frame_id, r.client_ms));
@@ -557,8 +590,15 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
             }
         }
     };
-    let report = report::build(how, dataset, &runs, &labels, protocol, a.iou);
+    let report = report::build(how, dataset, &runs, &labels, protocol, a.iou, reference);
     print!("{}", report.headline_table());
+    if !report.comparisons.is_empty() {
+        print!("{}", report.comparison_table());
+    }
+    if let Some(dir) = &a.kitti_results {
+        let folders = farsight::eval::kitti_results::write(dir, &runs)?;
+        eprintln!("wrote KITTI result files into {} folders under {}", folders.len(), dir.display());
+    }
     if let Some(out) = out_mcap {
         let n = out.frames();
         let path = out.close()?;
@@ -576,6 +616,9 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
                 cfg.stereo.far_m,
                 |id| plan.source.frame(id, max_dim),
             )?);
+            files.extend(farsight::eval::gallery::write(out, &report, &plan.labels, |id| {
+                image_io::read_image("left", &plan.source.left_path(id), max_dim)
+            })?);
         } else {
             files.extend(farsight::eval::plots::write(
                 out,
@@ -599,7 +642,7 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, run: &mut RunMode) -> Result<R
 
 fn eval_cmd(cfg: &Config, a: &EvalArgs) -> Result<()> {
     let pipeline = Pipeline::new(cfg)?;
-    let report = evaluate(cfg, &a.run, "eval (in process)", &mut |mode, source, opts, on_frame| {
+    let report = evaluate(cfg, &a.run, "eval (in process)", false, &mut |mode, source, opts, on_frame| {
         Ok(replay::run_source(&pipeline, &cfg.learner, source.as_ref(), mode, opts, on_frame)?)
     })?;
     if let Some(p) = &a.json {
@@ -614,7 +657,12 @@ fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
     evaluate(
         cfg,
         &a.run,
-        &format!("replay over gRPC DetectStream ({})", a.server),
+        &format!(
+            "replay over gRPC DetectStream ({}{})",
+            a.server,
+            if a.realtime { ", paced by the time stamps" } else { "" }
+        ),
+        a.realtime,
         &mut |mode, source, opts, on_frame| Ok(rt.block_on(replay::replay_source(&mut client, source, mode, opts, on_frame))?),
     )?;
     Ok(())

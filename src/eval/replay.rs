@@ -8,6 +8,10 @@
 //!   no depth is quantised on the way;
 //! * mode `adaptive` runs through [`Learners::run_adaptive`] in both: replay first resets the
 //!   sidecar's learner for its camera, the local run starts a fresh in-memory learner.
+//!
+//! With [`RunOptions::realtime`] (`replay --realtime`, a sequence with time stamps) each frame is
+//! sent when it is due by `times.txt`, counted from the first frame's sending, whatever the
+//! answers do; each record keeps when it was due and when its answer came ([`Paced`]).
 
 use std::collections::{BTreeMap, HashSet};
 use std::sync::Arc;
@@ -17,7 +21,8 @@ use opencv::prelude::*;
 use tokio_stream::wrappers::ReceiverStream;
 
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
-use crate::eval::report::{DatasetInfo, FrameRecord};
+use crate::eval::record::{FrameRecord, LearnerSample, Paced};
+use crate::eval::report::DatasetInfo;
 use crate::frame::{BBox, Branch, Calibration, Detection, Frame, FrameInput, Tile};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
@@ -50,6 +55,10 @@ pub enum ReplayError {
     OpenCv(#[from] opencv::Error),
     #[error(transparent)]
     Recording(#[from] RecordingError),
+    #[error("{path}: {source}")]
+    ImageFile { path: String, source: ImageError },
+    #[error("--realtime: {0}")]
+    Realtime(String),
 }
 
 /// How frames are run.
@@ -61,6 +70,8 @@ pub struct RunOptions {
     pub max_dim: u32,
     /// Frames whose depth map is kept in their record (for overlays).
     pub keep_depth: HashSet<String>,
+    /// Send each frame when `times.txt` says it is due (replay over a sequence only).
+    pub realtime: bool,
 }
 
 impl Default for RunOptions {
@@ -69,6 +80,7 @@ impl Default for RunOptions {
             camera_id: "kitti".into(),
             max_dim: 4096,
             keep_depth: HashSet::new(),
+            realtime: false,
         }
     }
 }
@@ -125,6 +137,7 @@ impl Plan {
             } else {
                 HashSet::new()
             },
+            realtime: false,
         }
     }
 
@@ -146,6 +159,8 @@ pub struct FrameInfo {
     pub width: i32,
     pub height: i32,
     pub stereo: bool,
+    /// The frame's time stamp in its sequence, seconds.
+    pub t_s: Option<f64>,
     /// Where a recorded frame came from (stamps, the left message); `None` for KITTI folders.
     pub origin: Option<Arc<Origin>>,
 }
@@ -192,12 +207,20 @@ pub fn request(
     options: pb::DetectOptions,
     max_dim: u32,
 ) -> Result<(pb::DetectRequest, FrameInfo), ReplayError> {
-    let left = read(&source.left_path(id))?;
-    let (width, height) = image_io::sniff_size("left", &left)?;
+    // Headers are checked here, so a broken file is named before it is sent.
+    let sniffed = |field: &'static str, path: std::path::PathBuf| -> Result<(Vec<u8>, (u32, u32)), ReplayError> {
+        let bytes = read(&path)?;
+        let size = image_io::sniff_size(field, &bytes).map_err(|source| ReplayError::ImageFile {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Ok((bytes, size))
+    };
+    let (left, (width, height)) = sniffed("left", source.left_path(id))?;
     let stereo = source.has_stereo(id);
     let (right, depth, calibration) = if stereo {
         let calibration = source.frame_calibration(id)?;
-        (Some(encoded(read(&source.right_path(id))?)), None, calibration)
+        (Some(encoded(sniffed("right", source.right_path(id))?.0)), None, calibration)
     } else {
         let frame = source.frame(id, max_dim)?;
         let FrameInput::Rgbd { depth, .. } = &frame.input else {
@@ -236,6 +259,7 @@ pub fn request(
         width: width as i32,
         height: height as i32,
         stereo,
+        t_s: source.time_s(id),
         origin: None,
     };
     Ok((req, info))
@@ -288,6 +312,11 @@ pub fn record_from_response(
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
     let t = r.timings.unwrap_or_default();
+    let learner = r.decision.as_ref().map(|d| LearnerSample {
+        phase: d.phase.clone(),
+        threshold: d.threshold,
+        activation_ratio: d.activation_ratio,
+    });
     let depth = if r.depth_png.is_empty() {
         None
     } else {
@@ -324,11 +353,25 @@ pub fn record_from_response(
             phase: d.phase,
             far_distance_m: d.far_distance_m,
         }),
+        t_s: info.t_s,
+        learner,
+        paced: None,
     })
 }
 
-/// A pipeline result as a record.
-pub fn record_from_result(mut r: FrameResult, info: &FrameInfo, client_ms: f64, keep_depth: bool) -> FrameRecord {
+/// A pipeline result as a record; `activation_ratio` is the learner's after an adaptive frame.
+pub fn record_from_result(
+    mut r: FrameResult,
+    info: &FrameInfo,
+    client_ms: f64,
+    keep_depth: bool,
+    activation_ratio: Option<f64>,
+) -> FrameRecord {
+    let learner = r.decision.as_ref().map(|d| LearnerSample {
+        phase: d.phase.clone(),
+        threshold: d.threshold,
+        activation_ratio: activation_ratio.unwrap_or(f64::NAN),
+    });
     FrameRecord {
         frame_id: info.frame_id.clone(),
         width: info.width,
@@ -340,6 +383,9 @@ pub fn record_from_result(mut r: FrameResult, info: &FrameInfo, client_ms: f64, 
         client_ms,
         depth: if keep_depth { r.depth.take() } else { None },
         decision: r.decision.take(),
+        t_s: info.t_s,
+        learner,
+        paced: None,
     }
 }
 
@@ -392,6 +438,7 @@ impl FrameSource for KittiFrames {
                     width: frame.left().cols(),
                     height: frame.left().rows(),
                     stereo: matches!(frame.input, FrameInput::Stereo { .. }),
+                    t_s: self.source.time_s(id),
                     origin: None,
                 };
                 (frame, info)
@@ -405,14 +452,17 @@ impl FrameSource for KittiFrames {
     }
 }
 
-/// What the caller knows of a recorded frame.
-pub fn recorded_info(f: &RecordedFrame) -> FrameInfo {
+/// What the caller knows of a recorded frame; its time counts from `first`, the pass's first
+/// left stamp (set by the first call).
+pub fn recorded_info(f: &RecordedFrame, first: &mut Option<i64>) -> FrameInfo {
+    let t0 = *first.get_or_insert(f.stamp_ns);
     let (w, h) = f.left.size();
     FrameInfo {
         frame_id: f.frame_id.clone(),
         width: w as i32,
         height: h as i32,
         stereo: f.is_stereo(),
+        t_s: Some((f.stamp_ns - t0) as f64 / 1e9),
         origin: Some(Arc::new(Origin {
             stamp_ns: f.stamp_ns,
             log_time_ns: f.log_time_ns,
@@ -450,18 +500,20 @@ impl RecordingFrames {
 
 impl FrameSource for RecordingFrames {
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
+        let mut first = None;
         self.pass(&mut |f| {
             let req = f.request(&opts.camera_id, options_for(mode, opts, &f.frame_id));
-            each(Ok((req, recorded_info(&f))))
+            each(Ok((req, recorded_info(&f, &mut first))))
         })
     }
 
     fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError> {
+        let mut first = None;
         self.pass(&mut |f| {
             let item = f
                 .frame(&opts.camera_id, opts.max_dim)
                 .map_err(ReplayError::from)
-                .map(|frame| (frame, recorded_info(&f)));
+                .map(|frame| (frame, recorded_info(&f, &mut first)));
             let failed = item.is_err();
             each(item) && !failed
         })
@@ -512,12 +564,36 @@ pub async fn replay_source(
             .map_err(rpc_err("ResetLearner"))?;
     }
     let (req_tx, req_rx) = tokio::sync::mpsc::channel::<pb::DetectRequest>(2);
-    let (info_tx, mut info_rx) = tokio::sync::mpsc::unbounded_channel::<Result<FrameInfo, ReplayError>>();
+    // Each frame's facts, and (paced) the stream's start and the frame's due time.
+    type Sent = (FrameInfo, Option<(Instant, Instant)>);
+    let (info_tx, mut info_rx) = tokio::sync::mpsc::unbounded_channel::<Result<Sent, ReplayError>>();
     let producer = {
         let opts = opts.clone();
         tokio::task::spawn_blocking(move || {
+            let (mut start, mut t0) = (None, None);
             let r = source.for_each_request(mode, &opts, &mut |item| match item {
-                Ok((req, info)) => info_tx.send(Ok(info)).is_ok() && req_tx.blocking_send(req).is_ok(),
+                Ok((req, info)) => {
+                    // Paced: each request waits until its time stamp is due, counted from the
+                    // first frame's sending.
+                    let paced = match (opts.realtime, info.t_s) {
+                        (false, _) => None,
+                        (true, None) => {
+                            let e = ReplayError::Realtime(format!("frame {} has no time stamp", info.frame_id));
+                            let _ = info_tx.send(Err(e));
+                            return false;
+                        }
+                        (true, Some(t)) => {
+                            let s = *start.get_or_insert_with(Instant::now);
+                            let first = *t0.get_or_insert(t);
+                            let due = s + std::time::Duration::try_from_secs_f64((t - first).max(0.0)).unwrap_or_default();
+                            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                                std::thread::sleep(wait);
+                            }
+                            Some((s, due))
+                        }
+                    };
+                    info_tx.send(Ok((info, paced))).is_ok() && req_tx.blocking_send(req).is_ok()
+                }
                 Err(e) => {
                     let _ = info_tx.send(Err(e));
                     false
@@ -535,12 +611,17 @@ pub async fn replay_source(
         .into_inner();
     let mut out = Vec::new();
     let mut last = Instant::now();
-    while let Some(info) = info_rx.recv().await {
-        let info = info?;
+    while let Some(sent) = info_rx.recv().await {
+        let (info, paced) = sent?;
         let resp = inbound
             .message()
             .await
-            .map_err(rpc_err("DetectStream"))?
+            .map_err(|s| ReplayError::Rpc {
+                mode: name,
+                rpc: "DetectStream",
+                code: s.code(),
+                message: format!("frame {}: {}", info.frame_id, s.message()),
+            })?
             .ok_or_else(|| ReplayError::Stream {
                 mode: name,
                 detail: format!("the stream ended after {} frames, before {}", out.len(), info.frame_id),
@@ -554,7 +635,11 @@ pub async fn replay_source(
                 detail: format!("answer for frame {:?} where {:?} was expected", resp.frame_id, info.frame_id),
             });
         }
-        let rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
+        let mut rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
+        rec.paced = paced.map(|(start, due)| Paced {
+            due_s: (due - start).as_secs_f64(),
+            answered_s: (now - start).as_secs_f64(),
+        });
         on_frame(&info, &rec);
         out.push(rec);
     }
@@ -608,7 +693,8 @@ pub fn run_source(
             };
             let client_ms = t.elapsed().as_secs_f64() * 1000.0;
             let keep = opts.keep_depth.contains(&info.frame_id);
-            let rec = record_from_result(r, &info, client_ms, keep);
+            let activation = learners.as_ref().and_then(|l| l.get(&opts.camera_id)).map(|c| c.activation_ratio());
+            let rec = record_from_result(r, &info, client_ms, keep, activation);
             on_frame(&info, &rec);
             out.push(rec);
             Ok(())

@@ -136,6 +136,8 @@ pub struct DetectOutput {
     pub camera_id: String,
     pub result: FrameResult,
     pub depth_png: Option<Vec<u8>>,
+    /// Mode `adaptive`: the camera's learner activation ratio after this frame.
+    pub activation_ratio: Option<f64>,
 }
 
 /// Sees every answered frame beside the transports (the live Foxglove view, `serve::foxglove`),
@@ -641,21 +643,24 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         let min = pipeline.stereo().min_width();
         if left.cols() < min {
             return Err(ServeError::Invalid(format!(
-                "left: a stereo pair must be at least {min} px wide for stereo.num_disparities = {}; got {}x{} (send a wider pair, or depth instead of right)",
-                pipeline.stereo().config().num_disparities,
+                "left: a stereo pair must be at least {min} px wide for {}; got {}x{} (send a wider pair, or depth instead of right)",
+                pipeline.stereo().range_setting(),
                 left.cols(),
                 left.rows()
             )));
         }
     }
     let input = &job.input;
+    let mut activation_ratio = None;
     let mut result = if job.mode == Mode::Adaptive {
         let (r, flush) = shared.learners.run_adaptive(pipeline, &frame, &input.camera_id)?;
         if flush {
             shared.flush.notify_one();
         }
         if let Some(d) = &r.decision {
-            metrics.observe_decision(&input.camera_id, d, shared.learners.get(&input.camera_id).as_ref());
+            let learner = shared.learners.get(&input.camera_id);
+            activation_ratio = learner.as_ref().map(|l| l.activation_ratio());
+            metrics.observe_decision(&input.camera_id, d, learner.as_ref());
         }
         r
     } else {
@@ -682,6 +687,7 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         camera_id: input.camera_id.clone(),
         result,
         depth_png,
+        activation_ratio,
     })
 }
 
