@@ -13,6 +13,8 @@
 //! - [`eval`] — replays and evaluation: KITTI readers (object, raw, odometry), matching, KITTI's official
 //!   protocol, replay (optionally paced), paired comparisons, who found what, report, plots, galleries.
 //! - [`commands`] — `farsight bench` and `farsight load`.
+//! - [`recordings`] — recorded drives in and out (MCAP: ROS 2 and Foxglove, H.264/H.265 video)
+//!   and the annotated channels of the MCAP output and the live Foxglove view; used by `eval` and `serve`.
 //! - [`learner`] — per-camera init / learn / optimize of the decision parameters, in SQLite.
 //! - [`pipeline`] — composes the stages for one frame per [`pipeline::Mode`], timing each;
 //!   [`output`] is its stable JSON.
@@ -36,5 +38,6 @@ pub mod logging;
 pub mod output;
 pub mod pipeline;
 pub mod proto;
+pub mod recordings;
 pub mod serve;
 pub mod stages;

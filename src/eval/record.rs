@@ -52,6 +52,8 @@ pub struct FrameRecord {
     pub learner: Option<LearnerSample>,
     /// `replay --realtime` only.
     pub paced: Option<Paced>,
+    /// The adaptive decision (mode `adaptive`), for the annotated MCAP output.
+    pub decision: Option<crate::stages::decision::Decision>,
 }
 
 impl FrameRecord {

@@ -822,6 +822,7 @@ mod tests {
             },
             client_ms: total + 1.0,
             depth: None,
+            decision: None,
             t_s: None,
             learner: None,
             paced: None,

@@ -108,6 +108,7 @@ mod tests {
                 activation_ratio: 0.25,
             }),
             paced,
+            decision: None,
         }
     }
 

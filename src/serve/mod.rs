@@ -9,10 +9,12 @@
 //! - [`client`] — the project's own clients' connections (`http://`, `https://`, mutual TLS).
 //! - [`conn`] — connection limits of both listeners (cap, handshake, header-read and keep-alive
 //!   timeouts, streams per connection).
+//! - [`foxglove`] — the live Foxglove WebSocket view, a frame observer beside the transports.
 
 pub mod api;
 pub mod client;
 pub mod conn;
+pub mod foxglove;
 pub mod metrics;
 pub mod server;
 pub mod service;

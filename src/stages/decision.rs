@@ -3,7 +3,7 @@
 //! the depth map holds enough far field (> far distance) where road users can be.
 
 use opencv::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::frame::DepthMap;
 use crate::stages::scene::SceneScores;
@@ -36,7 +36,7 @@ pub struct DecisionParams {
 }
 
 /// The decision record of one frame (returned to clients).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Decision {
     pub score: f64,
     pub curvature: f64,
