@@ -265,7 +265,7 @@ mod tests {
         std::fs::write(&p, "[tiling]\nmax_tiles = 3\n[pipeline]\nmode = \"static\"\n").unwrap();
         let cfg = Config::load_with_env(Some(&p), Vec::new()).unwrap();
         assert_eq!(cfg.tiling.max_tiles, 3);
-        assert_eq!(cfg.tiling.margin_px, TilingConfig::default().margin_px);
+        assert_eq!(cfg.tiling.min_region_px, TilingConfig::default().min_region_px);
         std::fs::write(&p, "[pipeline]\nmode = \"magic\"\n").unwrap();
         assert!(Config::load_with_env(Some(&p), Vec::new())
             .unwrap_err()

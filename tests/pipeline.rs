@@ -29,13 +29,19 @@ fn dynamic_finds_more_far_objects_than_baseline_on_000107() {
     );
     assert!(cd.tp_from(30.0) > cb.tp_from(30.0), "dynamic {:?} vs baseline {:?}", cd.tp, cb.tp);
 
-    // Dynamic tiles are far-field crops within the configured size bounds, SR'd x4.
-    assert!(!dynamic.tiles.is_empty() && dynamic.tiles.len() <= 6);
+    // Dynamic crops are far-field crops from where the near branch stops being reliable, each
+    // magnified by its depth (farther: more), fitting the far detector's canvas once magnified.
+    let far_from = p.far_start_m(&frame.calibration, 1242, 375);
+    let (cw, ch) = p.far_canvas();
+    assert!(!dynamic.tiles.is_empty() && dynamic.tiles.len() <= p.config().tiling.max_tiles);
     for t in &dynamic.tiles {
-        assert_eq!(t.scale, 4);
-        assert!(t.width >= 64 && t.width <= 160 && t.height >= 64 && t.height <= 160, "{t:?}");
-        assert!(t.depth_m.is_some_and(|d| d > 40.0), "{t:?}");
+        assert!([1, 2, 4].contains(&t.scale), "{t:?}");
+        assert!(t.width * t.scale as i32 <= cw && t.height * t.scale as i32 <= ch, "{t:?}");
+        assert!(t.depth_m.is_some_and(|d| d >= far_from), "{t:?} (far field from {far_from} m)");
     }
+    let mut by_depth: Vec<(f32, u32)> = dynamic.tiles.iter().map(|t| (t.depth_m.unwrap_or(0.0), t.scale)).collect();
+    by_depth.sort_by(|a, b| a.0.total_cmp(&b.0));
+    assert!(by_depth.windows(2).all(|w| w[0].1 <= w[1].1), "magnification must grow with depth: {by_depth:?}");
     // Every detection has a distance here (stereo depth everywhere but the left border), the far
     // branch contributed, and boxes lie inside the image.
     assert!(dynamic.detections.iter().any(|d| d.branch == Branch::Far));

@@ -1,17 +1,24 @@
-//! Stage 2 — selective tiling: which regions of the left image go through super-resolution.
+//! Stage 2 — selective tiling: which regions of the left image the far branch looks at, and how
+//! much each is magnified.
 //!
 //! * `static`: a uniform grid (the paper splits 640×360 into four 320×180 tiles).
-//! * `dynamic`: connected far-field regions of the depth mask inside the band of image rows where
-//!   road users beyond `far_m` can stand (the sky and the near road are excluded by geometry),
-//!   cropped with a margin to tiles of `min_tile_px..=max_tile_px`, overlapping crops merged,
-//!   capped at `max_tiles`, farther and larger first.
+//! * depth-scaled far crops ([`Tiling::far_crops`]): an object of height `H` at depth `Z` is
+//!   `fy·H/Z` pixels tall. The far field starts where the near branch stops being reliable and is
+//!   cut into depth bands, each given the smallest magnification `m` that brings the object to
+//!   the far detector's reliable height ([`Tiling::far_bands`]). In each band, the pixels whose
+//!   depth lies in the band *and* whose height above the road (from the camera height and their
+//!   row) fits a road user form a mask; its connected regions are grown by the expected object
+//!   height at their depth (context, and the parts of an object its depth pixels missed), split
+//!   with an overlap of the largest object extent so that every object is whole in one piece,
+//!   bounded so that the magnified crop fits the far detector's canvas, merged where they
+//!   overlap, and ranked by how many objects they can hold.
 
-use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Size, CV_32S};
+use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Size, CV_32S, CV_8U};
 use opencv::imgproc;
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::frame::region::{far_mask, median, RoadBand};
+use crate::frame::region::{median, RoadBand};
 use crate::frame::{Calibration, DepthMap, Tile};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -20,21 +27,26 @@ pub struct TilingConfig {
     /// Static grid: columns × rows.
     pub static_cols: i32,
     pub static_rows: i32,
-    /// Margin added around each far-field region, pixels.
-    pub margin_px: i32,
-    /// Smallest and largest tile side, pixels (regions are grown or split to fit).
-    pub min_tile_px: i32,
-    pub max_tile_px: i32,
-    /// At most this many dynamic tiles per frame (highest priority kept).
+    /// Height of the object the far-field geometry is built for, metres. KITTI's mean car height
+    /// is 1.53 m; cars are the shortest common road user (pedestrians 1.76 m, cyclists 1.74 m,
+    /// vans and trucks taller), so a magnification that makes a car reliable makes them so too.
+    pub object_height_m: f32,
+    /// Magnifications the far branch may use (1 = the crop as it is), any order.
+    pub magnifications: Vec<u32>,
+    /// Where the far field starts, metres; 0 = where a car falls below the near detector's
+    /// reliable height at the size the near branch feeds the frame (geometry).
+    pub far_from_m: f32,
+    /// At most this many far crops per frame (most object room kept); the learner may lower it.
     pub max_tiles: usize,
-    /// Far-field regions with fewer far pixels than this are ignored.
+    /// Far-field regions with fewer pixels than this are ignored (depth noise).
     pub min_region_px: i32,
     /// Morphological closing (square kernel side, pixels) joining far pixels of one object —
     /// needed for sparse depth such as projected lidar.
     pub close_px: i32,
     /// Camera height above the road, metres (KITTI: 1.65).
     pub camera_height_m: f32,
-    /// Tallest road user considered (a truck), metres.
+    /// Tallest road user considered (a truck), metres; also the largest extent an object is
+    /// given when crops are split (about a car's length, 3.9 m in KITTI).
     pub max_object_height_m: f32,
     /// Extra rows above and below the road-user band (pitch, slopes), pixels.
     pub band_margin_px: i32,
@@ -45,10 +57,10 @@ impl Default for TilingConfig {
         Self {
             static_cols: 2,
             static_rows: 2,
-            margin_px: 24,
-            min_tile_px: 64,
-            max_tile_px: 160,
-            max_tiles: 6,
+            object_height_m: 1.5,
+            magnifications: vec![1, 2, 4],
+            far_from_m: 0.0,
+            max_tiles: 8,
             min_region_px: 40,
             close_px: 7,
             camera_height_m: 1.65,
@@ -66,36 +78,84 @@ pub enum TilingError {
     OpenCv(#[from] opencv::Error),
 }
 
+/// One depth band of the far field and the magnification its crops get.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FarBand {
+    /// Depths `[from_m, to_m)`, metres (`to_m` may be infinite).
+    pub from_m: f32,
+    pub to_m: f32,
+    pub magnification: u32,
+}
+
+/// What [`Tiling::far_crops`] needs to know about one frame's far field.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FarField {
+    /// Nearest band first (from [`Tiling::far_bands`]).
+    pub bands: Vec<FarBand>,
+    /// The far detector's canvas, pixels: a magnified crop never exceeds it.
+    pub canvas_width: i32,
+    pub canvas_height: i32,
+    /// At most this many crops.
+    pub max_crops: usize,
+}
+
+/// How tall an object of `height_m` at depth `z_m` appears, pixels: `fy·H/Z`.
+pub fn apparent_height_px(fy: f32, height_m: f32, z_m: f32) -> f32 {
+    fy * height_m / z_m
+}
+
+/// The depth up to which an object of `height_m`, fed to a detector at `scale` input pixels per
+/// frame pixel, is at least `reliable_px` tall there: `Z = scale·fy·H / h`.
+pub fn reach_m(fy: f32, scale: f32, height_m: f32, reliable_px: f32) -> f32 {
+    scale * fy * height_m / reliable_px.max(1e-3)
+}
+
 #[derive(Debug, Clone)]
 pub struct Tiling {
     cfg: TilingConfig,
+    magnifications: Vec<u32>,
 }
 
 impl Tiling {
     pub fn new(cfg: &TilingConfig) -> Result<Self, TilingError> {
+        let err = |field: &'static str, detail: &str| TilingError::Config {
+            field,
+            detail: detail.into(),
+        };
         if cfg.static_cols < 1 || cfg.static_rows < 1 || cfg.static_cols > 16 || cfg.static_rows > 16 {
-            return Err(TilingError::Config {
-                field: "static_cols",
-                detail: "grid must be 1..=16 per side".into(),
-            });
-        }
-        if cfg.min_tile_px < 8 || cfg.max_tile_px < cfg.min_tile_px {
-            return Err(TilingError::Config {
-                field: "max_tile_px",
-                detail: "need 8 <= min_tile_px <= max_tile_px".into(),
-            });
+            return Err(err("static_cols", "grid must be 1..=16 per side"));
         }
         if cfg.max_tiles == 0 {
-            return Err(TilingError::Config {
-                field: "max_tiles",
-                detail: "must be >= 1".into(),
-            });
+            return Err(err("max_tiles", "must be >= 1"));
         }
-        Ok(Self { cfg: cfg.clone() })
+        if !(cfg.object_height_m.is_finite() && cfg.object_height_m > 0.0) {
+            return Err(err("object_height_m", "must be > 0"));
+        }
+        if !(cfg.far_from_m.is_finite() && cfg.far_from_m >= 0.0) {
+            return Err(err("far_from_m", "must be >= 0 (0 = from the near detector's reliable height)"));
+        }
+        let mut mags = cfg.magnifications.clone();
+        mags.sort_unstable();
+        mags.dedup();
+        if mags.is_empty() || mags.iter().any(|&m| !(1..=8).contains(&m)) {
+            return Err(err("magnifications", "need at least one, each within 1..=8"));
+        }
+        if !(cfg.camera_height_m > 0.0 && cfg.max_object_height_m > 0.0) {
+            return Err(err("camera_height_m", "camera and object heights must be > 0"));
+        }
+        Ok(Self {
+            cfg: cfg.clone(),
+            magnifications: mags,
+        })
     }
 
     pub fn config(&self) -> &TilingConfig {
         &self.cfg
+    }
+
+    /// The magnifications offered, ascending.
+    pub fn magnifications(&self) -> &[u32] {
+        &self.magnifications
     }
 
     /// A uniform `static_cols`×`static_rows` grid covering the image.
@@ -112,87 +172,139 @@ impl Tiling {
         }
     }
 
-    /// Depth-guided tiles around connected far-field regions, at most `max_tiles` (0 = the
-    /// configured `max_tiles`).
-    pub fn dynamic_tiles(&self, depth: &DepthMap, calib: &Calibration, far_m: f32, max_tiles: usize) -> Result<Vec<Tile>, TilingError> {
-        let (w, h) = (depth.width(), depth.height());
-        let (top, bottom) = self.road_band().rows(calib, far_m, h);
-        if bottom - top < 2 {
-            return Ok(Vec::new());
-        }
-        let mut mask = far_mask(depth, far_m)?;
-        // Blank everything outside the band.
-        {
-            let data = mask.data_typed_mut::<u8>()?;
-            for y in (0..top).chain(bottom..h) {
-                data[(y * w) as usize..((y + 1) * w) as usize].fill(0);
+    /// The far field's depth bands from `from_m` outward: each depth gets the smallest offered
+    /// magnification `m` with `m·feed_scale·fy·H/Z ≥ reliable_px` (the far detector's reliable
+    /// height, fed at `feed_scale` input pixels per magnified pixel); depths beyond the reach of
+    /// every magnification get the largest.
+    pub fn far_bands(&self, fy: f32, from_m: f32, feed_scale: f32, reliable_px: f32) -> Vec<FarBand> {
+        let h = self.cfg.object_height_m;
+        let mut out = Vec::new();
+        let mut lo = from_m.max(0.0);
+        let last = self.magnifications.len() - 1;
+        for (i, &m) in self.magnifications.iter().enumerate() {
+            let hi = if i == last {
+                f32::INFINITY
+            } else {
+                reach_m(fy, m as f32 * feed_scale, h, reliable_px)
+            };
+            if hi > lo {
+                out.push(FarBand {
+                    from_m: lo,
+                    to_m: hi,
+                    magnification: m,
+                });
+                lo = hi;
             }
         }
-        if self.cfg.close_px > 1 {
-            let k = imgproc::get_structuring_element(
-                imgproc::MORPH_RECT,
-                Size::new(self.cfg.close_px, self.cfg.close_px),
-                Point::new(-1, -1),
-            )?;
-            let mut closed = Mat::default();
-            imgproc::morphology_ex(
-                &mask,
-                &mut closed,
-                imgproc::MORPH_CLOSE,
-                &k,
-                Point::new(-1, -1),
-                1,
-                core::BORDER_CONSTANT,
-                imgproc::morphology_default_border_value()?,
-            )?;
-            mask = closed;
-        }
-        let (mut labels, mut stats, mut centroids) = (Mat::default(), Mat::default(), Mat::default());
-        let n = imgproc::connected_components_with_stats(&mask, &mut labels, &mut stats, &mut centroids, 8, CV_32S)?;
-        let mut regions = Vec::new();
-        for i in 1..n {
-            let area = *stats.at_2d::<i32>(i, imgproc::CC_STAT_AREA)?;
-            if area < self.cfg.min_region_px {
+        out
+    }
+
+    /// Depth-scaled crops of the far field (see the module docs), most object room first, at
+    /// most `field.max_crops`; each tile's `scale` is its magnification and `depth_m` the median
+    /// depth of its far pixels.
+    pub fn far_crops(&self, depth: &DepthMap, calib: &Calibration, field: &FarField) -> Result<Vec<Tile>, TilingError> {
+        let (w, h) = (depth.width(), depth.height());
+        let data = depth.metres.data_typed::<f32>()?;
+        let (fy, cy) = (calib.fy as f32, calib.cy as f32);
+        let band = self.road_band();
+        let obj_h = self.cfg.object_height_m;
+        let mut ranked: Vec<(f64, Tile)> = Vec::new();
+        for b in &field.bands {
+            let m = b.magnification.max(1) as i32;
+            let (max_w, max_h) = (field.canvas_width / m, field.canvas_height / m);
+            if max_w < 8 || max_h < 8 {
                 continue;
             }
-            let r = Rect::new(
-                *stats.at_2d::<i32>(i, imgproc::CC_STAT_LEFT)?,
-                *stats.at_2d::<i32>(i, imgproc::CC_STAT_TOP)?,
-                *stats.at_2d::<i32>(i, imgproc::CC_STAT_WIDTH)?,
-                *stats.at_2d::<i32>(i, imgproc::CC_STAT_HEIGHT)?,
-            );
-            regions.push(r);
-        }
-        let mut rects = Vec::new();
-        for r in regions {
-            let m = self.cfg.margin_px;
-            let grown = Rect::new(r.x - m, r.y - m, r.width + 2 * m, r.height + 2 * m);
-            rects.extend(split_to_fit(grown, self.cfg.min_tile_px, self.cfg.max_tile_px, w, h));
-        }
-        let rects = merge_overlapping(rects, self.cfg.max_tile_px, w, h);
-        let mut tiles: Vec<(f64, Tile)> = rects
-            .into_iter()
-            .map(|r| {
-                let (far_px, median) = far_stats(depth, r, far_m);
-                let tile = Tile {
-                    x: r.x,
-                    y: r.y,
-                    width: r.width,
-                    height: r.height,
-                    scale: 1,
-                    depth_m: median,
+            let (top, bottom) = band.rows(calib, b.from_m.max(1e-3), h);
+            if bottom - top < 2 {
+                continue;
+            }
+            // Pixels of this band where a road user can be: depth in [from, to) and a height above
+            // the road between 0 and the tallest object (± the band margin) at that depth.
+            let mut mask = Mat::zeros(h, w, CV_8U)?.to_mat()?;
+            {
+                let out = mask.data_typed_mut::<u8>()?;
+                let (above_m, below_m) = ((band.max_object_height_m - band.camera_height_m).max(0.0), band.camera_height_m);
+                let margin = band.margin_px as f32;
+                for y in top..bottom {
+                    let row = (y * w) as usize;
+                    let yf = y as f32;
+                    for x in 0..w as usize {
+                        let d = data[row + x];
+                        if !(d >= b.from_m && d < b.to_m && d.is_finite()) {
+                            continue;
+                        }
+                        let (y_top, y_bottom) = (cy - fy * above_m / d - margin, cy + fy * below_m / d + margin);
+                        if yf >= y_top && yf <= y_bottom {
+                            out[row + x] = 255;
+                        }
+                    }
+                }
+            }
+            if self.cfg.close_px > 1 {
+                let k = imgproc::get_structuring_element(
+                    imgproc::MORPH_RECT,
+                    Size::new(self.cfg.close_px, self.cfg.close_px),
+                    Point::new(-1, -1),
+                )?;
+                let mut closed = Mat::default();
+                imgproc::morphology_ex(
+                    &mask,
+                    &mut closed,
+                    imgproc::MORPH_CLOSE,
+                    &k,
+                    Point::new(-1, -1),
+                    1,
+                    core::BORDER_CONSTANT,
+                    imgproc::morphology_default_border_value()?,
+                )?;
+                mask = closed;
+            }
+            let (mut labels, mut stats, mut centroids) = (Mat::default(), Mat::default(), Mat::default());
+            let n = imgproc::connected_components_with_stats(&mask, &mut labels, &mut stats, &mut centroids, 8, CV_32S)?;
+            let in_band = |d: f32| d >= b.from_m && d < b.to_m;
+            let mut rects = Vec::new();
+            for i in 1..n {
+                if *stats.at_2d::<i32>(i, imgproc::CC_STAT_AREA)? < self.cfg.min_region_px {
+                    continue;
+                }
+                let r = Rect::new(
+                    *stats.at_2d::<i32>(i, imgproc::CC_STAT_LEFT)?,
+                    *stats.at_2d::<i32>(i, imgproc::CC_STAT_TOP)?,
+                    *stats.at_2d::<i32>(i, imgproc::CC_STAT_WIDTH)?,
+                    *stats.at_2d::<i32>(i, imgproc::CC_STAT_HEIGHT)?,
+                );
+                let Some(z) = depth_stats(data, w, r, in_band).1 else {
+                    continue;
                 };
-                (far_px as f64 * f64::from(median.unwrap_or(far_m)), tile)
-            })
-            .filter(|(p, _)| *p > 0.0)
-            .collect();
-        tiles.sort_by(|a, b| b.0.total_cmp(&a.0));
-        tiles.truncate(if max_tiles == 0 {
-            self.cfg.max_tiles
-        } else {
-            max_tiles.min(self.cfg.max_tiles)
-        });
-        Ok(tiles.into_iter().map(|(_, t)| t).collect())
+                // Context: one expected object height on every side; pieces overlap by the
+                // largest object extent, so an object cut by one piece is whole in its neighbour.
+                let margin = apparent_height_px(fy, obj_h, z).ceil() as i32;
+                let overlap = apparent_height_px(fy, self.cfg.max_object_height_m, z).ceil() as i32;
+                let grown = Rect::new(r.x - margin, r.y - margin, r.width + 2 * margin, r.height + 2 * margin) & Rect::new(0, 0, w, h);
+                rects.extend(split_with_overlap(grown, max_w, max_h, overlap));
+            }
+            for r in merge_overlapping(rects, max_w, max_h, w, h) {
+                let (room, median) = depth_stats(data, w, r, in_band);
+                let room = room * f64::from(fy * obj_h).powi(-2);
+                if room > 0.0 {
+                    ranked.push((
+                        room,
+                        Tile {
+                            x: r.x,
+                            y: r.y,
+                            width: r.width,
+                            height: r.height,
+                            scale: b.magnification,
+                            depth_m: median,
+                        },
+                    ));
+                }
+            }
+        }
+        ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+        ranked.truncate(field.max_crops.max(1));
+        Ok(ranked.into_iter().map(|(_, t)| t).collect())
     }
 }
 
@@ -218,19 +330,27 @@ pub fn grid(width: i32, height: i32, cols: i32, rows: i32) -> Vec<Tile> {
     out
 }
 
-/// Grows a rect to at least `min` per side (around its centre) or splits it into pieces of at most
-/// `max`, then clamps each inside the image by shifting.
-fn split_to_fit(r: Rect, min: i32, max: i32, w: i32, h: i32) -> Vec<Rect> {
-    let nx = (r.width + max - 1) / max;
-    let ny = (r.height + max - 1) / max;
+/// Cuts `r` into pieces of at most `max_w`×`max_h` that overlap by `overlap` pixels (at most half
+/// a piece).
+fn split_with_overlap(r: Rect, max_w: i32, max_h: i32, overlap: i32) -> Vec<Rect> {
+    let starts = |pos: i32, len: i32, max: i32| -> Vec<(i32, i32)> {
+        if len <= max {
+            return vec![(pos, len)];
+        }
+        let ov = overlap.clamp(0, max / 2);
+        let n = ((len - ov) + (max - ov) - 1) / (max - ov);
+        // Spread the pieces evenly: the first starts at `pos`, the last ends at `pos + len`.
+        (0..n)
+            .map(|i| {
+                let s = if n == 1 { pos } else { pos + (len - max) * i / (n - 1) };
+                (s, max)
+            })
+            .collect()
+    };
     let mut out = Vec::new();
-    for j in 0..ny {
-        for i in 0..nx {
-            let x0 = r.x + r.width * i / nx;
-            let x1 = r.x + r.width * (i + 1) / nx;
-            let y0 = r.y + r.height * j / ny;
-            let y1 = r.y + r.height * (j + 1) / ny;
-            out.push(fit(Rect::new(x0, y0, x1 - x0, y1 - y0), min, w, h));
+    for (y, hh) in starts(r.y, r.height, max_h) {
+        for (x, ww) in starts(r.x, r.width, max_w) {
+            out.push(Rect::new(x, y, ww, hh));
         }
     }
     out
@@ -254,8 +374,9 @@ fn fit(r: Rect, min: i32, w: i32, h: i32) -> Rect {
     Rect::new(x, y, rw, rh)
 }
 
-/// Merges overlapping rects while the union still fits within `max` per side.
-fn merge_overlapping(mut rects: Vec<Rect>, max: i32, w: i32, h: i32) -> Vec<Rect> {
+/// Merges overlapping rects while the union still fits within `max_w`×`max_h`; of two that
+/// cannot merge, one mostly (≥ 80 %) inside the other is dropped.
+fn merge_overlapping(mut rects: Vec<Rect>, max_w: i32, max_h: i32, w: i32, h: i32) -> Vec<Rect> {
     loop {
         let mut merged = false;
         'outer: for i in 0..rects.len() {
@@ -263,13 +384,12 @@ fn merge_overlapping(mut rects: Vec<Rect>, max: i32, w: i32, h: i32) -> Vec<Rect
                 let (a, b) = (rects[i], rects[j]);
                 if (a & b).area() > 0 {
                     let u = a | b;
-                    if u.width <= max && u.height <= max {
+                    if u.width <= max_w && u.height <= max_h {
                         rects[i] = fit(u, 0, w, h);
                         rects.swap_remove(j);
                         merged = true;
                         break 'outer;
                     }
-                    // Too big to merge: drop one that is mostly inside the other.
                     let inter = (a & b).area() as f64;
                     if inter >= 0.8 * f64::from(a.area().min(b.area())) {
                         if a.area() >= b.area() {
@@ -289,20 +409,22 @@ fn merge_overlapping(mut rects: Vec<Rect>, max: i32, w: i32, h: i32) -> Vec<Rect
     }
 }
 
-/// Count and median depth of far pixels inside a rect.
-fn far_stats(depth: &DepthMap, r: Rect, far_m: f32) -> (usize, Option<f32>) {
+/// Over the pixels of `r` whose depth passes `keep`: the sum of squared depths (each pixel's share
+/// of a car's apparent area is `(Z/(fy·H))²`, up to the car's aspect) and the median depth.
+fn depth_stats(data: &[f32], w: i32, r: Rect, keep: impl Fn(f32) -> bool) -> (f64, Option<f32>) {
     let mut v = Vec::new();
-    for y in r.y..r.y + r.height {
-        for x in r.x..r.x + r.width {
-            if let Some(d) = depth.at(x, y) {
-                if d > far_m {
-                    v.push(d);
-                }
+    let mut room = 0.0f64;
+    for y in r.y.max(0)..r.y + r.height {
+        let row = (y * w) as usize;
+        for x in r.x.max(0)..(r.x + r.width).min(w) {
+            let Some(&d) = data.get(row + x as usize) else { continue };
+            if d > 0.0 && d.is_finite() && keep(d) {
+                v.push(d);
+                room += f64::from(d) * f64::from(d);
             }
         }
     }
-    let n = v.len();
-    (n, median(&mut v))
+    (room, median(&mut v))
 }
 
 #[cfg(test)]
@@ -320,6 +442,28 @@ mod tests {
         }
     }
 
+    fn field(t: &Tiling, from_m: f32) -> FarField {
+        FarField {
+            bands: t.far_bands(721.5, from_m, 1.0, 24.0),
+            canvas_width: 512,
+            canvas_height: 512,
+            max_crops: 8,
+        }
+    }
+
+    /// A depth map of zeros with `blobs` (x0, y0, x1, y1, metres) painted in.
+    fn depth(blobs: &[(i32, i32, i32, i32, f32)]) -> DepthMap {
+        let mut m = Mat::zeros(375, 1242, CV_32F).unwrap().to_mat().unwrap();
+        for &(x0, y0, x1, y1, z) in blobs {
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    *m.at_2d_mut::<f32>(y, x).unwrap() = z;
+                }
+            }
+        }
+        DepthMap { metres: m }
+    }
+
     #[test]
     fn static_grid_covers_the_frame() {
         let t = Tiling::new(&TilingConfig::default()).unwrap().static_tiles(640, 360);
@@ -330,46 +474,105 @@ mod tests {
     }
 
     #[test]
-    fn far_blob_in_the_band_gets_a_tile_sky_does_not() {
-        let (w, h) = (1242, 375);
-        let mut m = Mat::zeros(h, w, CV_32F).unwrap().to_mat().unwrap();
-        // A car-sized far blob at 60 m near the horizon, and a far "sky" patch at the top.
-        for y in 165..185 {
-            for x in 800..830 {
-                *m.at_2d_mut::<f32>(y, x).unwrap() = 60.0;
-            }
-        }
-        for y in 0..40 {
-            for x in 100..300 {
-                *m.at_2d_mut::<f32>(y, x).unwrap() = 200.0;
-            }
-        }
-        let depth = DepthMap { metres: m };
-        let tiling = Tiling::new(&TilingConfig::default()).unwrap();
-        let tiles = tiling.dynamic_tiles(&depth, &calib(), 40.0, 0).unwrap();
-        assert_eq!(tiles.len(), 1, "{tiles:?}");
-        let t = &tiles[0];
-        assert!(t.x <= 800 && t.x + t.width >= 830 && t.y <= 165 && t.y + t.height >= 185, "{t:?}");
-        assert!(t.width >= 64 && t.width <= 160 && t.height >= 64 && t.height <= 160, "{t:?}");
-        assert_eq!(t.depth_m, Some(60.0));
+    fn magnification_follows_depth() {
+        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        // A 1.5 m car at Z is 721.5·1.5/Z px: 24 px (the far detector's reliable height here) at
+        // 45.1 m, so ×1 reaches 45.1 m, ×2 90.2 m, ×4 everything beyond.
+        let bands = t.far_bands(721.5, 20.0, 1.0, 24.0);
+        assert_eq!(bands.len(), 3, "{bands:?}");
+        assert_eq!((bands[0].magnification, bands[1].magnification, bands[2].magnification), (1, 2, 4));
+        assert_eq!(bands[0].from_m, 20.0);
+        assert!((bands[0].to_m - 45.09).abs() < 0.05 && (bands[1].to_m - 90.19).abs() < 0.05, "{bands:?}");
+        assert!(bands[2].to_m.is_infinite());
+        // The far field starting beyond ×1's reach: no ×1 band, ×2 from the start.
+        let bands = t.far_bands(721.5, 60.0, 1.0, 24.0);
+        assert_eq!(bands.iter().map(|b| b.magnification).collect::<Vec<_>>(), vec![2, 4]);
+        assert_eq!(bands[0].from_m, 60.0);
+        // A detector fed at half size reaches half as far.
+        let half = t.far_bands(721.5, 10.0, 0.5, 24.0);
+        assert!((half[0].to_m - 22.55).abs() < 0.05, "{half:?}");
+        // Only ×4 offered: one band from the start outward.
+        let only4 = Tiling::new(&TilingConfig {
+            magnifications: vec![4],
+            ..Default::default()
+        })
+        .unwrap()
+        .far_bands(721.5, 40.0, 1.0, 24.0);
+        assert_eq!(only4.len(), 1);
+        assert_eq!((only4[0].from_m, only4[0].magnification), (40.0, 4));
     }
 
     #[test]
-    fn wide_regions_are_split_and_capped() {
-        let (w, h) = (1242, 375);
-        let mut m = Mat::zeros(h, w, CV_32F).unwrap().to_mat().unwrap();
-        for y in 160..190 {
-            for x in 100..1100 {
-                *m.at_2d_mut::<f32>(y, x).unwrap() = 80.0;
-            }
-        }
-        let depth = DepthMap { metres: m };
-        let cfg = TilingConfig {
-            max_tiles: 4,
-            ..Default::default()
+    fn crops_are_magnified_by_depth_and_cover_the_band_from_its_start() {
+        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        // Cars standing on the road: bottom row at cy + fy·1.65/Z, top 1.5 m higher.
+        let car = |x: i32, z: f32| {
+            let bottom = (172.9 + 721.5 * 1.65 / z) as i32;
+            let hpx = (721.5 * 1.5 / z) as i32;
+            (x, bottom - hpx, x + (hpx as f32 * 1.6) as i32, bottom, z)
         };
-        let tiles = Tiling::new(&cfg).unwrap().dynamic_tiles(&depth, &calib(), 40.0, 0).unwrap();
-        assert_eq!(tiles.len(), 4);
-        assert!(tiles.iter().all(|t| t.width <= 160 && t.height <= 160));
+        let d = depth(&[car(100, 25.0), car(500, 60.0), car(900, 120.0)]);
+        let crops = t.far_crops(&d, &calib(), &field(&t, 20.0)).unwrap();
+        assert_eq!(crops.len(), 3, "{crops:?}");
+        let at = |x: i32| crops.iter().find(|c| c.x <= x && c.x + c.width > x).unwrap();
+        assert_eq!(at(110).scale, 1);
+        assert_eq!(at(510).scale, 2);
+        assert_eq!(at(905).scale, 4);
+        for c in &crops {
+            // Magnified crops fit the canvas; the car plus one car height of context is inside.
+            assert!(c.width * c.scale as i32 <= 512 && c.height * c.scale as i32 <= 512, "{c:?}");
+            let z = c.depth_m.unwrap();
+            let (x0, y0, x1, y1, _) = car([100, 500, 900].into_iter().find(|&x| c.x <= x + 5 && c.x + c.width > x).unwrap(), z);
+            let m = (721.5 * 1.5 / z) as i32;
+            assert!(c.x <= x0 - m + 1 && c.y <= y0 - m + 1 && c.x + c.width >= x1 + m - 1 && c.y + c.height >= y1 + m - 1, "{c:?}");
+        }
+        // The far field starting at 40 m: the 25 m car is left to the near branch.
+        let crops = t.far_crops(&d, &calib(), &field(&t, 40.0)).unwrap();
+        assert_eq!(crops.len(), 2, "{crops:?}");
+        assert!(crops.iter().all(|c| c.depth_m.unwrap() > 40.0));
+    }
+
+    #[test]
+    fn far_pixels_outside_the_road_user_band_get_no_crop() {
+        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        // Far depth in the sky (rows 0..40: 10+ m above the road at 60 m) and on a facade 8 m up.
+        let facade_row = (172.9 - 721.5 * (8.0 - 1.65) / 60.0) as i32;
+        let d = depth(&[(100, 0, 300, 40, 200.0), (600, facade_row - 10, 700, facade_row, 60.0)]);
+        assert!(t.far_crops(&d, &calib(), &field(&t, 20.0)).unwrap().is_empty());
+    }
+
+    #[test]
+    fn wide_regions_are_split_with_overlap_and_capped() {
+        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        // A wall of far depth across the road at 80 m (×2): 1000 px wide, crops at most 256 px.
+        let d = depth(&[(100, 160, 1100, 190, 80.0)]);
+        let mut f = field(&t, 20.0);
+        let all = t.far_crops(&d, &calib(), &f).unwrap();
+        assert!(all.len() >= 4 && all.len() <= 8, "{all:?}");
+        assert!(all.iter().all(|c| c.scale == 2 && c.width <= 256 && c.height <= 256));
+        // Neighbours overlap by at least the largest object extent at 80 m (4 m: 36 px).
+        let mut xs: Vec<(i32, i32)> = all.iter().map(|c| (c.x, c.x + c.width)).collect();
+        xs.sort();
+        for p in xs.windows(2) {
+            assert!(p[0].1 - p[1].0 >= 36, "{xs:?}");
+        }
+        f.max_crops = 2;
+        assert_eq!(t.far_crops(&d, &calib(), &f).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn bad_settings_name_the_field() {
+        let e = Tiling::new(&TilingConfig {
+            magnifications: vec![],
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("tiling.magnifications"), "{e}");
+        let e = Tiling::new(&TilingConfig {
+            far_from_m: -1.0,
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("tiling.far_from_m"), "{e}");
     }
 }

@@ -1,0 +1,831 @@
+//! The pipeline: composes the stages for one frame in a chosen [`Mode`].
+//!
+//! ```text
+//!            ┌──────────── near branch: the near detector on the full frame ─────────────┐
+//! frame ──┬──┤                                                                            ├── fusion ── detections
+//!         │  └─ stereo (SGBM → depth) ─ far crops by depth ─ ×m ─ canvases ─ far detector ┘     (+ distances)
+//!         └─ validation first; every stage timed
+//! ```
+//! Every mode is a [`plan::Plan`] — which detector sees the whole frame, which crops at which
+//! magnification, how they reach the far detector, which fusion — and one executor runs any
+//! plan: the whole-frame pass on its own thread while depth and the far branch run on the
+//! caller's, then fusion. `adaptive` is `dynamic`'s plan with the decision as a gate: after the
+//! near branch and depth, the scene scores may turn the far crops off.
+//!
+//! The far field's geometry ([`Pipeline::far_field`]): a car of height `H` at depth `Z` is
+//! `fy·H/Z` px tall; the near branch, fed the frame at scale `s`, is reliable down to its
+//! detector's reliable height `h_near`, so the far branch covers every depth beyond
+//! `Z_near = s·fy·H/h_near`, each depth magnified by the smallest `m` with `m·fy·H/Z ≥ h_far`.
+
+use std::str::FromStr;
+use std::time::Instant;
+
+use opencv::core::{Mat, MatTraitConst};
+use serde::{Deserialize, Serialize};
+
+pub mod plan;
+
+use crate::frame::region::crop;
+use crate::frame::{Branch, Calibration, DepthMap, Detection, Frame, FrameInput, LimitsConfig, Scored, Tile, ValidationError};
+use crate::inference::RuntimeConfig;
+use crate::stages::decision::{self, Decision, DecisionParams};
+use crate::stages::detect::{DetectConfig, DetectError, Detector, Placement};
+use crate::stages::fusion::{BranchBox, Fusion, FusionConfig, FusionError};
+use crate::stages::scene::{self, SceneScores};
+use crate::stages::sr::{SrConfig, SrError, SuperResolution};
+use crate::stages::stereo::{Stereo, StereoConfig, StereoError};
+use crate::stages::tiling::{self, FarField, Tiling, TilingConfig, TilingError};
+use plan::{CropBox, Crops, Feed, FramePass, FusionKind, Gate, Plan};
+
+/// What the pipeline does with a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Mode {
+    /// The large detector on the full frame, no SR (the paper's "YOLO11x alone").
+    #[serde(rename = "baseline")]
+    Baseline,
+    /// The small detector on the full frame only.
+    #[serde(rename = "near")]
+    Near,
+    /// SAHI-style: the large detector on the full frame plus uniform overlapping slices.
+    #[serde(rename = "sahi")]
+    Sahi,
+    /// SR on the whole frame, then the large detector on the 2×2 grid of the SR frame; plus the near branch.
+    #[serde(rename = "full-sr")]
+    FullSr,
+    /// SR on the static 2×2 tiles, the large detector on each; plus the near branch.
+    #[serde(rename = "static")]
+    Static,
+    /// Depth-scaled crops of the far field (magnified by depth, packed into canvases for the
+    /// large detector); plus the near branch.
+    #[serde(rename = "dynamic")]
+    Dynamic,
+    /// `dynamic`, gated per frame by the adaptive decision (scene scores vs the learned threshold).
+    #[serde(rename = "adaptive")]
+    Adaptive,
+}
+
+impl Mode {
+    pub const ALL: [Mode; 7] = [
+        Mode::Baseline,
+        Mode::Near,
+        Mode::Sahi,
+        Mode::FullSr,
+        Mode::Static,
+        Mode::Dynamic,
+        Mode::Adaptive,
+    ];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Mode::Baseline => "baseline",
+            Mode::Near => "near",
+            Mode::Sahi => "sahi",
+            Mode::FullSr => "full-sr",
+            Mode::Static => "static",
+            Mode::Dynamic => "dynamic",
+            Mode::Adaptive => "adaptive",
+        }
+    }
+}
+
+impl FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Mode::ALL
+            .iter()
+            .copied()
+            .find(|m| m.as_str() == s)
+            .ok_or_else(|| format!("unknown mode {s:?} (baseline, near, sahi, full-sr, static, dynamic, adaptive)"))
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The `[pipeline]` section.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Default mode: baseline, near, sahi, full-sr, static, dynamic or adaptive.
+    pub mode: String,
+    /// Far-detector calls per frame for the far crops: magnified crops are packed into at most
+    /// this many canvases of the far detector's input size (most object room first).
+    pub max_canvases: usize,
+    /// Padding between crops on a canvas, pixels.
+    pub mosaic_gap_px: i32,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            mode: "adaptive".into(),
+            max_canvases: 2,
+            mosaic_gap_px: 16,
+        }
+    }
+}
+
+/// Everything a pipeline is built from: the sections of the configuration its stages own, plus
+/// the decision parameters an `adaptive` frame uses when no learner supplies them (those of a
+/// camera's first frame). `config::Config` assembles it (`impl From<&Config>`).
+#[derive(Debug, Clone)]
+pub struct PipelineSettings {
+    /// Directory of relative model paths (`[models] dir`).
+    pub models_dir: String,
+    pub runtime: RuntimeConfig,
+    pub limits: LimitsConfig,
+    pub pipeline: PipelineConfig,
+    pub stereo: StereoConfig,
+    pub tiling: TilingConfig,
+    pub sr: SrConfig,
+    pub detect: DetectConfig,
+    pub fusion: FusionConfig,
+    pub sahi: SahiConfig,
+    /// Parameters of [`Pipeline::run`] in `adaptive` mode.
+    pub initial_decision: DecisionParams,
+}
+
+/// SAHI-style slicing for the `sahi` mode.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SahiConfig {
+    /// Slice width and height, pixels of the original frame.
+    pub slice_width: i32,
+    pub slice_height: i32,
+    /// Overlap between neighbouring slices, as a share of the slice side.
+    pub overlap: f32,
+    /// Also run the detector on the whole frame (SAHI's `perform_standard_pred`).
+    pub full_frame: bool,
+    /// `greedy_nmm` (SAHI's default) or `nms`.
+    pub merge: String,
+    /// `ios` (SAHI's default) or `iou`.
+    pub match_metric: String,
+    pub match_threshold: f32,
+}
+
+impl Default for SahiConfig {
+    fn default() -> Self {
+        Self {
+            slice_width: 512,
+            slice_height: 512,
+            overlap: 0.2,
+            full_frame: true,
+            merge: "greedy_nmm".into(),
+            match_metric: "ios".into(),
+            match_threshold: 0.5,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Validation(#[from] ValidationError),
+    #[error(transparent)]
+    Stereo(#[from] StereoError),
+    #[error(transparent)]
+    Tiling(#[from] TilingError),
+    #[error(transparent)]
+    Sr(#[from] SrError),
+    #[error(transparent)]
+    Detect(#[from] DetectError),
+    #[error(transparent)]
+    Fusion(#[from] FusionError),
+    #[error("sahi.{field}: {detail}")]
+    Sahi { field: &'static str, detail: String },
+    #[error("pipeline.{field}: {detail}")]
+    Config { field: &'static str, detail: String },
+    #[error("pipeline: opencv: {0}")]
+    OpenCv(#[from] opencv::Error),
+    #[error(transparent)]
+    Scene(#[from] crate::stages::scene::SceneError),
+    #[error("pipeline: the near branch stopped unexpectedly")]
+    BranchPanicked,
+}
+
+/// Milliseconds spent per stage on one frame. `near` (the whole-frame pass of the near detector)
+/// and `far` (the far branch after depth: tiling, SR and the far detector; in `baseline` and
+/// `sahi` the large detector's whole work) overlap in time.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct StageTimings {
+    pub stereo: f64,
+    pub tiling: f64,
+    pub sr: f64,
+    pub near: f64,
+    pub far: f64,
+    pub fusion: f64,
+    pub total: f64,
+}
+
+/// Everything the pipeline learned about one frame.
+#[derive(Debug)]
+pub struct FrameResult {
+    pub frame_id: String,
+    pub mode: Mode,
+    pub detections: Vec<Detection>,
+    pub tiles: Vec<Tile>,
+    pub timings: StageTimings,
+    /// Pixels of the original frame that went through SR.
+    pub sr_pixels: i64,
+    pub depth: Option<DepthMap>,
+    /// The adaptive decision (mode `adaptive` only).
+    pub decision: Option<Decision>,
+    pub scene: Option<SceneScores>,
+}
+
+/// The loaded stages.
+pub struct Pipeline {
+    cfg: PipelineSettings,
+    stereo: Stereo,
+    tiling: Tiling,
+    sr: SuperResolution,
+    near: Detector,
+    far: Detector,
+    fusion: Fusion,
+    sahi_fusion: Fusion,
+}
+
+impl std::fmt::Debug for Pipeline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pipeline")
+            .field("near", &self.near)
+            .field("far", &self.far)
+            .field("sr", &self.sr)
+            .finish()
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1000.0
+}
+
+/// What the far branch produced for one frame.
+struct FarOutcome {
+    depth: DepthMap,
+    tiles: Vec<Tile>,
+    boxes: Vec<CropBox>,
+    decision: Option<Decision>,
+    scene: Option<SceneScores>,
+}
+
+impl Pipeline {
+    /// Validates the configuration and loads every model (with a warm-up run each).
+    pub fn new(settings: impl Into<PipelineSettings>) -> Result<Self, PipelineError> {
+        let cfg = &settings.into();
+        let dir = cfg.models_dir.as_str();
+        let stereo = Stereo::new(&cfg.stereo)?;
+        let tiling = Tiling::new(&cfg.tiling)?;
+        let sr = SuperResolution::new(&cfg.sr, &cfg.runtime, dir)?;
+        let near = Detector::new("detect.near", &cfg.detect.near, &cfg.runtime, dir)?;
+        // The far detector runs after the near branch has finished in most frames: let it use
+        // more threads.
+        let mut far_cfg = cfg.detect.far.clone();
+        if far_cfg.intra_threads == 0 {
+            far_cfg.intra_threads = cfg.runtime.far_intra_threads.max(1);
+        }
+        let far = Detector::new("detect.far", &far_cfg, &cfg.runtime, dir)?;
+        let fusion = Fusion::new(&cfg.fusion)?;
+        if cfg.pipeline.max_canvases == 0 {
+            return Err(PipelineError::Config {
+                field: "max_canvases",
+                detail: "must be >= 1".into(),
+            });
+        }
+        if cfg.pipeline.mosaic_gap_px < 0 {
+            return Err(PipelineError::Config {
+                field: "mosaic_gap_px",
+                detail: "must be >= 0".into(),
+            });
+        }
+        let s = &cfg.sahi;
+        if s.slice_width < 32 || s.slice_height < 32 {
+            return Err(PipelineError::Sahi {
+                field: "slice_width",
+                detail: "slices must be at least 32 px".into(),
+            });
+        }
+        if !(0.0..0.9).contains(&s.overlap) {
+            return Err(PipelineError::Sahi {
+                field: "overlap",
+                detail: "must be within 0..0.9".into(),
+            });
+        }
+        let sahi_fusion = Fusion::new(&FusionConfig::sahi(&cfg.fusion, &s.merge, &s.match_metric, s.match_threshold))?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            stereo,
+            tiling,
+            sr,
+            near,
+            far,
+            fusion,
+            sahi_fusion,
+        })
+    }
+
+    pub fn config(&self) -> &PipelineSettings {
+        &self.cfg
+    }
+    pub fn stereo(&self) -> &Stereo {
+        &self.stereo
+    }
+    pub fn sr(&self) -> &SuperResolution {
+        &self.sr
+    }
+    pub fn far_detector(&self) -> &Detector {
+        &self.far
+    }
+    pub fn near_detector(&self) -> &Detector {
+        &self.near
+    }
+
+    /// Runs one frame in `mode`; `adaptive` uses [`PipelineSettings::initial_decision`] and no history.
+    pub fn run(&self, frame: &Frame, mode: Mode) -> Result<FrameResult, PipelineError> {
+        if mode == Mode::Adaptive {
+            return self.run_adaptive(frame, &self.cfg.initial_decision, &[]);
+        }
+        let left = frame.left();
+        self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()))
+    }
+
+    /// Adaptive mode: `dynamic`'s plan with the decision as its gate — near branch and depth at
+    /// once, then the scene scores and the decision; the far crops (at most `params.max_tiles`)
+    /// only when it says so. `recent` are the camera's last decisions (for `Sh`).
+    pub fn run_adaptive(&self, frame: &Frame, params: &DecisionParams, recent: &[bool]) -> Result<FrameResult, PipelineError> {
+        let left = frame.left();
+        let mut plan = self.plan(Mode::Dynamic, left.cols(), left.rows());
+        plan.crops = Crops::DepthScaled {
+            max_crops: params.max_tiles.clamp(1, self.cfg.tiling.max_tiles),
+        };
+        plan.gate = Some(Gate { params, recent });
+        self.execute(frame, Mode::Adaptive, plan)
+    }
+
+    /// The plan of `mode` for a `width`×`height` frame (`adaptive`: `dynamic`'s, without its gate).
+    pub fn plan(&self, mode: Mode, width: i32, height: i32) -> Plan<'static> {
+        let canvases = Feed::Canvases {
+            max_canvases: self.cfg.pipeline.max_canvases,
+        };
+        let sr_scale = self.sr.scale();
+        let magnified = |tiles: Vec<Tile>| {
+            tiles
+                .into_iter()
+                .map(|t| Tile { scale: sr_scale, ..t })
+                .collect::<Vec<_>>()
+        };
+        match mode {
+            Mode::Baseline => Plan::frame_only(FramePass::Large),
+            Mode::Near => Plan::frame_only(FramePass::Near),
+            Mode::Sahi => {
+                let s = &self.cfg.sahi;
+                let slices = slice_rects(width, height, s.slice_width, s.slice_height, s.overlap)
+                    .into_iter()
+                    .map(|r| Tile {
+                        x: r.x,
+                        y: r.y,
+                        width: r.width,
+                        height: r.height,
+                        scale: 1,
+                        depth_m: None,
+                    })
+                    .collect();
+                Plan {
+                    frame_pass: if s.full_frame { FramePass::Large } else { FramePass::None },
+                    crops: Crops::Fixed(slices),
+                    feed: Feed::EachResized,
+                    sr_whole_frame: false,
+                    fusion: FusionKind::Sahi,
+                    gate: None,
+                }
+            }
+            Mode::FullSr | Mode::Static => Plan {
+                frame_pass: FramePass::Near,
+                crops: Crops::Fixed(magnified(self.tiling.static_tiles(width, height))),
+                // Every quarter of the frame is larger than a canvas: each is resized on its own.
+                feed: Feed::EachResized,
+                sr_whole_frame: mode == Mode::FullSr,
+                fusion: FusionKind::Default,
+                gate: None,
+            },
+            Mode::Dynamic | Mode::Adaptive => Plan {
+                frame_pass: FramePass::Near,
+                crops: Crops::DepthScaled {
+                    max_crops: self.cfg.tiling.max_tiles,
+                },
+                feed: canvases,
+                sr_whole_frame: false,
+                fusion: FusionKind::Default,
+                gate: None,
+            },
+        }
+    }
+
+    /// The far detector's canvas (its input size: a canvas of it is fed without resizing).
+    pub fn far_canvas(&self) -> (i32, i32) {
+        let p = self.far.preprocess();
+        (p.width, p.height)
+    }
+
+    /// Where the far field starts for this calibration and frame size, metres: where a car
+    /// (`tiling.object_height_m`) falls below the near detector's reliable height at the scale
+    /// the near branch feeds the frame, `Z_near = s·fy·H/h_near` — or `tiling.far_from_m` when set.
+    pub fn far_start_m(&self, calib: &Calibration, width: i32, height: i32) -> f32 {
+        if self.cfg.tiling.far_from_m > 0.0 {
+            return self.cfg.tiling.far_from_m;
+        }
+        let s = fed_scale(&self.near, width, height);
+        tiling::reach_m(calib.fy as f32, s, self.cfg.tiling.object_height_m, reliable_height_px(&self.cfg.detect.near))
+    }
+
+    /// The far field of a frame: its depth bands with their magnifications, the canvas, and the
+    /// crop budget.
+    pub fn far_field(&self, calib: &Calibration, width: i32, height: i32, max_crops: usize) -> FarField {
+        let (cw, ch) = self.far_canvas();
+        let from = self.far_start_m(calib, width, height);
+        // A canvas of the far detector's input size goes in at scale 1.
+        let bands = self
+            .tiling
+            .far_bands(calib.fy as f32, from, 1.0, reliable_height_px(&self.cfg.detect.far));
+        FarField {
+            bands,
+            canvas_width: cw,
+            canvas_height: ch,
+            max_crops,
+        }
+    }
+
+    /// Runs `plan` on one frame: validation; the whole-frame pass on its own thread while depth
+    /// and the far branch run on this one (with a gate, the near boxes are awaited first: the
+    /// decision needs them); fusion; timings.
+    fn execute(&self, frame: &Frame, mode: Mode, plan: Plan<'_>) -> Result<FrameResult, PipelineError> {
+        let t0 = Instant::now();
+        frame.validate(self.cfg.limits.max_dim)?;
+        let left = frame.left();
+        let mut timings = StageTimings::default();
+        let (whole_det, whole_branch) = match plan.frame_pass {
+            FramePass::Large => (Some(&self.far), Branch::Far),
+            FramePass::Near => (Some(&self.near), Branch::Near),
+            FramePass::None => (None, Branch::Near),
+        };
+        let (whole, far) = std::thread::scope(|s| {
+            let mut handle = whole_det.map(|det| {
+                s.spawn(move || {
+                    let t = Instant::now();
+                    (det.detect(left), ms(t))
+                })
+            });
+            let mut whole = None;
+            let far = self.far_branch(frame, &plan, &mut timings, || {
+                let r = join_pass(handle.take());
+                let boxes = r.as_ref().map(|(b, _)| b.clone()).unwrap_or_default();
+                whole = Some(r);
+                boxes
+            });
+            let whole = whole.unwrap_or_else(|| join_pass(handle.take()));
+            (whole, far)
+        });
+        let (whole_boxes, whole_ms) = whole?;
+        let far = far?;
+        match plan.frame_pass {
+            FramePass::Large => timings.far += whole_ms,
+            _ => timings.near = whole_ms,
+        }
+
+        let t = Instant::now();
+        let mut boxes: Vec<BranchBox> = whole_boxes
+            .into_iter()
+            .map(|b| BranchBox {
+                class_name: whole_det.map_or_else(String::new, |d| d.class_name(b.class_id)),
+                scored: b,
+                branch: whole_branch,
+                magnification: 0,
+                cut: false,
+            })
+            .collect();
+        boxes.extend(far.boxes.into_iter().map(|b| BranchBox {
+            class_name: self.far.class_name(b.scored.class_id),
+            scored: b.scored,
+            branch: Branch::Far,
+            magnification: b.magnification,
+            cut: b.cut,
+        }));
+        let fusion = match plan.fusion {
+            FusionKind::Default => &self.fusion,
+            FusionKind::Sahi => &self.sahi_fusion,
+        };
+        let detections = fusion.fuse(boxes, Some(&far.depth), &frame.calibration);
+        timings.fusion = ms(t);
+        timings.total = ms(t0);
+        let sr_pixels = if plan.sr_whole_frame && !far.tiles.is_empty() {
+            i64::from(left.cols()) * i64::from(left.rows())
+        } else {
+            far.tiles.iter().filter(|t| t.scale > 1).map(Tile::area).sum()
+        };
+        Ok(FrameResult {
+            frame_id: frame.frame_id.clone(),
+            mode,
+            detections,
+            tiles: far.tiles,
+            timings,
+            sr_pixels,
+            depth: Some(far.depth),
+            decision: far.decision,
+            scene: far.scene,
+        })
+    }
+
+    /// Depth, then (with a gate) the near boxes through `await_near` and the decision, then the
+    /// crops: cut, magnified, fed to the far detector, boxes mapped back to the frame.
+    fn far_branch(
+        &self,
+        frame: &Frame,
+        plan: &Plan<'_>,
+        timings: &mut StageTimings,
+        await_near: impl FnOnce() -> Vec<Scored>,
+    ) -> Result<FarOutcome, PipelineError> {
+        let left = frame.left();
+        let (w, h) = (left.cols(), left.rows());
+        let t = Instant::now();
+        let depth = self.depth(frame)?;
+        timings.stereo = ms(t);
+        let mut t_far = Instant::now();
+        let (mut decision, mut scene) = (None, None);
+        let mut crops = plan.crops.clone();
+        if let Some(gate) = &plan.gate {
+            // The decision needs the near boxes (a failed near branch is reported by the caller).
+            let near_dets: Vec<Detection> = await_near()
+                .iter()
+                .map(|b| Detection {
+                    bbox: b.bbox,
+                    score: b.score,
+                    class_id: b.class_id,
+                    class_name: self.near.class_name(b.class_id),
+                    distance_m: None,
+                    branch: Branch::Near,
+                })
+                .collect();
+            t_far = Instant::now();
+            let stereo_input = matches!(frame.input, FrameInput::Stereo { .. });
+            let scores = scene::characterise(left, &frame.calibration, &depth, stereo_input, &near_dets, gate.recent)?;
+            let from = self.far_start_m(&frame.calibration, w, h);
+            let (top, bottom) = self.tiling.road_band().rows(&frame.calibration, from, h);
+            let far_share = decision::far_share(&depth, from, top, bottom);
+            let mut dec = decision::decide(&scores, far_share, gate.params);
+            dec.far_distance_m = f64::from(from);
+            if !dec.sr_on {
+                crops = Crops::None;
+            }
+            decision = Some(dec);
+            scene = Some(scores);
+            timings.tiling = ms(t_far);
+        }
+        let has_crops = crops != Crops::None;
+        let mut tiles = match crops {
+            Crops::None => Vec::new(),
+            Crops::Fixed(t) => t,
+            Crops::DepthScaled { max_crops } => {
+                let t = Instant::now();
+                let field = self.far_field(&frame.calibration, w, h, max_crops);
+                let tiles = self.tiling.far_crops(&depth, &frame.calibration, &field)?;
+                timings.tiling += ms(t);
+                tiles
+            }
+        };
+        let boxes = if tiles.is_empty() {
+            Vec::new()
+        } else {
+            self.detect_crops(left, plan, &mut tiles, timings)?
+        };
+        if has_crops {
+            timings.far = ms(t_far);
+        }
+        Ok(FarOutcome {
+            depth,
+            tiles,
+            boxes,
+            decision,
+            scene,
+        })
+    }
+
+    /// Cuts the crops out of the frame (or out of the super-resolved frame), magnifies them,
+    /// feeds them to the far detector as the plan says, and maps the boxes back. Crops left out
+    /// by the canvas budget are removed from `tiles`.
+    fn detect_crops(&self, left: &Mat, plan: &Plan<'_>, tiles: &mut Vec<Tile>, timings: &mut StageTimings) -> Result<Vec<CropBox>, PipelineError> {
+        let (w, h) = (left.cols(), left.rows());
+        // Which crops go in: for canvases, those that fit the budget (in the tiles' order).
+        if let Feed::Canvases { max_canvases } = plan.feed {
+            let (cw, ch) = self.far_canvas();
+            let sizes: Vec<(i32, i32)> = tiles.iter().map(|t| magnified_size(t)).collect();
+            let packing = plan::pack(&sizes, cw, ch, self.cfg.pipeline.mosaic_gap_px, max_canvases);
+            let mut kept = Vec::new();
+            let mut placements = Vec::new();
+            for (t, p) in tiles.iter().zip(&packing.placed) {
+                if let Some(p) = p {
+                    kept.push(t.clone());
+                    placements.push(*p);
+                }
+            }
+            *tiles = kept;
+            let t = Instant::now();
+            let magnified = self.magnify_crops(left, tiles, plan.sr_whole_frame)?;
+            timings.sr = ms(t);
+            let mut mats = Vec::with_capacity(packing.canvases.len());
+            for (c, &(cw, ch)) in packing.canvases.iter().enumerate() {
+                let own: Vec<usize> = (0..tiles.len()).filter(|&i| placements[i].canvas == c).collect();
+                if let [only] = own[..] {
+                    if (cw, ch) == (magnified[only].cols(), magnified[only].rows()) {
+                        mats.push(magnified[only].clone());
+                        continue;
+                    }
+                }
+                let pad = opencv::core::Scalar::all(self.far.preprocess().pad_value);
+                let mut canvas = Mat::new_rows_cols_with_default(ch, cw, opencv::core::CV_8UC3, pad)?;
+                for &i in &own {
+                    let p = placements[i];
+                    let mut roi = Mat::roi_mut(&mut canvas, opencv::core::Rect::new(p.x, p.y, p.width, p.height))?;
+                    magnified[i].copy_to(&mut roi)?;
+                }
+                mats.push(canvas);
+            }
+            let found = self.far.detect_many(&mats)?;
+            let mut out = Vec::new();
+            for (c, boxes) in found.iter().enumerate() {
+                let on: Vec<(Placement, &Tile)> = (0..tiles.len())
+                    .filter(|&i| placements[i].canvas == c)
+                    .map(|i| (placements[i], &tiles[i]))
+                    .collect();
+                out.extend(plan::canvas_boxes_to_frame(boxes, &on, w, h));
+            }
+            return Ok(out);
+        }
+        let t = Instant::now();
+        let magnified = self.magnify_crops(left, tiles, plan.sr_whole_frame)?;
+        timings.sr = ms(t);
+        let found = self.far.detect_many(&magnified)?;
+        Ok(tiles
+            .iter()
+            .zip(found)
+            .flat_map(|(t, boxes)| {
+                boxes
+                    .into_iter()
+                    .filter_map(|b| plan::crop_box_to_frame(&b, (0, 0), t, w, h))
+                    .collect::<Vec<_>>()
+            })
+            .collect())
+    }
+
+    /// The crops of `tiles`, each magnified by its scale: ×1 as cut, the SR engine's own scale
+    /// through it, any other scale bicubic. With `whole_frame`, the frame is super-resolved once
+    /// and the crops cut out of it.
+    fn magnify_crops(&self, left: &Mat, tiles: &[Tile], whole_frame: bool) -> Result<Vec<Mat>, PipelineError> {
+        if whole_frame {
+            let m = self.sr.scale() as i32;
+            let big = self.sr.upscale(std::slice::from_ref(left))?.pop().unwrap_or_default();
+            return tiles
+                .iter()
+                .map(|t| {
+                    let r = opencv::core::Rect::new(t.x * m, t.y * m, t.width * m, t.height * m) & opencv::core::Rect::new(0, 0, big.cols(), big.rows());
+                    crop(&big, r).map_err(PipelineError::from)
+                })
+                .collect();
+        }
+        let crops = tiles.iter().map(|t| crop(left, t.rect())).collect::<Result<Vec<Mat>, _>>()?;
+        let mut out: Vec<Option<Mat>> = (0..crops.len()).map(|_| None).collect();
+        let mut scales: Vec<u32> = tiles.iter().map(|t| t.scale.max(1)).collect();
+        scales.sort_unstable();
+        scales.dedup();
+        for m in scales {
+            let idx: Vec<usize> = (0..tiles.len()).filter(|&i| tiles[i].scale.max(1) == m).collect();
+            let group: Vec<Mat> = idx.iter().map(|&i| crops[i].clone()).collect();
+            let done = if m == 1 {
+                group
+            } else if m == self.sr.scale() {
+                self.sr.upscale(&group)?
+            } else {
+                group.iter().map(|c| bicubic(c, m)).collect::<Result<Vec<_>, _>>()?
+            };
+            for (i, mat) in idx.into_iter().zip(done) {
+                out[i] = Some(mat);
+            }
+        }
+        Ok(out.into_iter().flatten().collect())
+    }
+
+    /// Depth for the frame: SGBM for stereo input, as given for RGB-D.
+    pub fn depth(&self, frame: &Frame) -> Result<DepthMap, PipelineError> {
+        Ok(match &frame.input {
+            FrameInput::Stereo { left, right } => self.stereo.run(left, right, &frame.calibration)?.depth,
+            FrameInput::Rgbd { depth, .. } => DepthMap {
+                metres: depth.metres.clone(),
+            },
+        })
+    }
+}
+
+/// Waits for the whole-frame pass (none: no boxes).
+type PassHandle<'s> = std::thread::ScopedJoinHandle<'s, (Result<Vec<Scored>, DetectError>, f64)>;
+fn join_pass(h: Option<PassHandle<'_>>) -> Result<(Vec<Scored>, f64), PipelineError> {
+    match h {
+        None => Ok((Vec::new(), 0.0)),
+        Some(h) => match h.join() {
+            Ok((r, t)) => r.map(|b| (b, t)).map_err(PipelineError::from),
+            Err(_) => Err(PipelineError::BranchPanicked),
+        },
+    }
+}
+
+/// A tile's size once magnified.
+fn magnified_size(t: &Tile) -> (i32, i32) {
+    let m = t.scale.max(1) as i32;
+    (t.width * m, t.height * m)
+}
+
+/// Bicubic magnification by `m` (the SR engine offers one scale; other scales are interpolated).
+fn bicubic(img: &Mat, m: u32) -> Result<Mat, opencv::Error> {
+    let mut o = Mat::default();
+    let m = m as i32;
+    opencv::imgproc::resize(
+        img,
+        &mut o,
+        opencv::core::Size::new(img.cols() * m, img.rows() * m),
+        0.0,
+        0.0,
+        opencv::imgproc::INTER_CUBIC,
+    )?;
+    Ok(o)
+}
+
+/// Input pixels per frame pixel (vertically: heights are what the reliable height measures) at
+/// which `det` is fed a `width`×`height` image.
+fn fed_scale(det: &Detector, width: i32, height: i32) -> f32 {
+    let p = det.preprocess();
+    let sy = p.height as f32 / height.max(1) as f32;
+    if p.letterbox {
+        sy.min(p.width as f32 / width.max(1) as f32)
+    } else {
+        sy
+    }
+}
+
+/// The detector's reliable object height, input pixels: the smallest object height from which
+/// its recall on real KITTI objects stays ≥ 0.8.
+fn reliable_height_px(_det: &crate::stages::detect::DetectorConfig) -> f32 {
+    // Provisional until the detector measurements land ([detect.*] reliable_height_px).
+    24.0
+}
+
+/// SAHI's slice grid: slices of `sw`×`sh` stepping by `(1−overlap)·side`, the last slice of a row
+/// or column shifted back to end at the border.
+pub fn slice_rects(w: i32, h: i32, sw: i32, sh: i32, overlap: f32) -> Vec<opencv::core::Rect> {
+    let (sw, sh) = (sw.min(w), sh.min(h));
+    let step = |side: i32| ((side as f32 * (1.0 - overlap)).round() as i32).max(1);
+    let starts = |len: i32, side: i32| {
+        let mut v = Vec::new();
+        let mut p = 0;
+        loop {
+            if p + side >= len {
+                v.push((len - side).max(0));
+                break;
+            }
+            v.push(p);
+            p += step(side);
+        }
+        v.dedup();
+        v
+    };
+    let mut out = Vec::new();
+    for y in starts(h, sh) {
+        for x in starts(w, sw) {
+            out.push(opencv::core::Rect::new(x, y, sw, sh));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn modes_parse() {
+        for m in Mode::ALL {
+            assert_eq!(m.as_str().parse::<Mode>().unwrap(), m);
+        }
+        assert!("magic".parse::<Mode>().unwrap_err().contains("unknown mode"));
+    }
+
+    #[test]
+    fn slices_cover_the_frame() {
+        let r = slice_rects(1242, 375, 512, 512, 0.2);
+        // Height 375 < 512: one row of 375-tall slices; width: 0, 410, 730 (last shifted back).
+        assert_eq!(r.len(), 3);
+        assert_eq!(r.last().unwrap().x + r.last().unwrap().width, 1242);
+        let r = slice_rects(1242, 375, 256, 256, 0.2);
+        assert!(r.iter().all(|r| r.x + r.width <= 1242 && r.y + r.height <= 375));
+        assert_eq!(r.iter().map(|r| r.y).max().unwrap() + 256, 375);
+    }
+}

@@ -1,0 +1,288 @@
+//! A plan: what the pipeline does with one frame, as data. Every mode is a plan, and one function
+//! ([`super::Pipeline`]'s executor) runs any plan:
+//!
+//! - which detector sees the whole frame ([`FramePass`]: the near branch, or the large detector
+//!   at its standard input size for `baseline` and SAHI's standard prediction);
+//! - which crops the far branch looks at ([`Crops`]: none, fixed rectangles, or depth-scaled
+//!   crops of the far field that the tiling stage cuts once depth is known), each with its
+//!   magnification (a [`Tile`]'s `scale`: 1 = the crop as it is, 2, 4);
+//! - how the crops reach the far detector ([`Feed`]: packed into canvases sized for it, or each
+//!   resized to its input as SAHI does);
+//! - which fusion merges the boxes, and (adaptive) the gate that may turn the crops off.
+//!
+//! Below the plan types: packing magnified crops into canvases and mapping a box found on a
+//! canvas back to the frame through [`Transform`]s.
+
+use crate::frame::{BBox, Scored, Tile, Transform};
+use crate::stages::decision::DecisionParams;
+use crate::stages::detect::{pack_mosaic, Placement};
+
+/// Which detector sees the whole frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FramePass {
+    /// Nothing on the whole frame.
+    None,
+    /// The near (small) detector: the near branch.
+    Near,
+    /// The large detector at its standard input size (`baseline`, SAHI's standard prediction).
+    Large,
+}
+
+/// Where the far branch's crops come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Crops {
+    /// No far branch.
+    None,
+    /// Known before depth (the static grid, SAHI's slices, full-frame SR's grid), in frame pixels,
+    /// each tile's `scale` its magnification.
+    Fixed(Vec<Tile>),
+    /// Depth-scaled crops of the far field, at most this many (the tile budget).
+    DepthScaled { max_crops: usize },
+}
+
+/// How crops reach the far detector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Feed {
+    /// Magnified crops packed into canvases sized for the far detector, fed as they are; crops
+    /// are kept in order while they fit `max_canvases` canvases. A crop larger than a canvas gets
+    /// one of its own, which the detector resizes to its input.
+    Canvases { max_canvases: usize },
+    /// Each crop on its own, resized to the detector's input (SAHI's slices).
+    EachResized,
+}
+
+/// Which fusion merges the boxes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FusionKind {
+    /// `[fusion]`.
+    Default,
+    /// SAHI's postprocess (`[sahi]` merge, metric and threshold; nothing else).
+    Sahi,
+}
+
+/// The adaptive gate: after the near branch and depth, the decision over the scene scores may
+/// turn the far crops off.
+#[derive(Debug, Clone, Copy)]
+pub struct Gate<'a> {
+    pub params: &'a DecisionParams,
+    /// The camera's last decisions (for `Sh`).
+    pub recent: &'a [bool],
+}
+
+/// What the pipeline does with one frame.
+#[derive(Debug, Clone)]
+pub struct Plan<'a> {
+    pub frame_pass: FramePass,
+    pub crops: Crops,
+    pub feed: Feed,
+    /// Super-resolve the whole frame once and cut the crops out of it (`full-sr`), instead of
+    /// magnifying each crop.
+    pub sr_whole_frame: bool,
+    pub fusion: FusionKind,
+    pub gate: Option<Gate<'a>>,
+}
+
+impl Plan<'_> {
+    /// The plan with only a whole-frame pass.
+    pub fn frame_only(frame_pass: FramePass) -> Plan<'static> {
+        Plan {
+            frame_pass,
+            crops: Crops::None,
+            feed: Feed::EachResized,
+            sr_whole_frame: false,
+            fusion: FusionKind::Default,
+            gate: None,
+        }
+    }
+}
+
+/// Magnified crops laid out on canvases.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Packing {
+    /// Canvas sizes (width, height).
+    pub canvases: Vec<(i32, i32)>,
+    /// Per crop, where it sits (`None`: left out, over the canvas budget).
+    pub placed: Vec<Option<Placement>>,
+}
+
+/// Packs magnified crops of `sizes` (in priority order) into canvases of `cw`×`ch`, `gap` pixels
+/// apart, keeping each crop whose addition still fits in `max_canvases` canvases.
+pub fn pack(sizes: &[(i32, i32)], cw: i32, ch: i32, gap: i32, max_canvases: usize) -> Packing {
+    let mut kept: Vec<usize> = Vec::new();
+    for i in 0..sizes.len() {
+        kept.push(i);
+        let trial: Vec<(i32, i32)> = kept.iter().map(|&k| sizes[k]).collect();
+        if pack_mosaic(&trial, cw, ch, gap).0.len() > max_canvases.max(1) {
+            kept.pop();
+        }
+    }
+    let trial: Vec<(i32, i32)> = kept.iter().map(|&k| sizes[k]).collect();
+    let (canvases, placements) = pack_mosaic(&trial, cw, ch, gap);
+    let mut placed = vec![None; sizes.len()];
+    for (&k, p) in kept.iter().zip(placements) {
+        placed[k] = Some(p);
+    }
+    Packing { canvases, placed }
+}
+
+/// A far-branch box in frame pixels and what the fusion needs to know about where it came from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CropBox {
+    pub scored: Scored,
+    /// The crop's magnification.
+    pub magnification: u32,
+    /// The box touches an edge of its crop that is not an edge of the frame: the object may go on
+    /// beyond it.
+    pub cut: bool,
+}
+
+/// Maps a box found at (`x`, `y`) of a magnified crop — a canvas region at `offset` holding `tile`
+/// magnified by its scale — back to the frame (`frame_w`×`frame_h`). The box is clipped to the
+/// crop; a box mostly outside it (straddling a gap between crops) is dropped.
+pub fn crop_box_to_frame(b: &Scored, offset: (i32, i32), tile: &Tile, frame_w: i32, frame_h: i32) -> Option<CropBox> {
+    let m = tile.scale.max(1);
+    let (ox, oy) = (offset.0 as f32, offset.1 as f32);
+    let (cw, ch) = ((tile.width * m as i32) as f32, (tile.height * m as i32) as f32);
+    let region = BBox::new(ox, oy, ox + cw, oy + ch);
+    let clipped = BBox::new(
+        b.bbox.x1.max(region.x1),
+        b.bbox.y1.max(region.y1),
+        b.bbox.x2.min(region.x2),
+        b.bbox.y2.min(region.y2),
+    );
+    if clipped.width() < 1.0 || clipped.height() < 1.0 || clipped.area() < 0.5 * b.bbox.area() {
+        return None;
+    }
+    let t = Transform {
+        scale_x: m as f32,
+        scale_y: m as f32,
+        pad_x: ox,
+        pad_y: oy,
+        offset_x: tile.x as f32,
+        offset_y: tile.y as f32,
+    };
+    // Within one frame pixel of a crop edge that the frame goes on beyond.
+    let tol = m as f32;
+    let cut = (clipped.x1 - region.x1 <= tol && tile.x > 0)
+        || (clipped.y1 - region.y1 <= tol && tile.y > 0)
+        || (region.x2 - clipped.x2 <= tol && tile.x + tile.width < frame_w)
+        || (region.y2 - clipped.y2 <= tol && tile.y + tile.height < frame_h);
+    Some(CropBox {
+        scored: Scored {
+            bbox: t.to_source(&clipped),
+            ..*b
+        },
+        magnification: m,
+        cut,
+    })
+}
+
+/// Maps the boxes found on one canvas back to the frame: each belongs to the crop holding its
+/// centre. `on_canvas` pairs each crop placed on this canvas with its tile.
+pub fn canvas_boxes_to_frame(boxes: &[Scored], on_canvas: &[(Placement, &Tile)], frame_w: i32, frame_h: i32) -> Vec<CropBox> {
+    boxes
+        .iter()
+        .filter_map(|b| {
+            let (cx, cy) = ((b.bbox.x1 + b.bbox.x2) / 2.0, (b.bbox.y1 + b.bbox.y2) / 2.0);
+            let (p, tile) = on_canvas.iter().find(|(p, _)| {
+                cx >= p.x as f32 && cx < (p.x + p.width) as f32 && cy >= p.y as f32 && cy < (p.y + p.height) as f32
+            })?;
+            crop_box_to_frame(b, (p.x, p.y), tile, frame_w, frame_h)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tile(x: i32, y: i32, w: i32, h: i32, m: u32) -> Tile {
+        Tile {
+            x,
+            y,
+            width: w,
+            height: h,
+            scale: m,
+            depth_m: None,
+        }
+    }
+
+    fn scored(x1: f32, y1: f32, x2: f32, y2: f32) -> Scored {
+        Scored {
+            bbox: BBox::new(x1, y1, x2, y2),
+            score: 0.5,
+            class_id: 2,
+        }
+    }
+
+    #[test]
+    fn packing_keeps_priority_order_within_the_canvas_budget() {
+        // Three 300x300 crops: one per 512 canvas; with a budget of 2 the third is left out.
+        let p = pack(&[(300, 300), (300, 300), (300, 300)], 512, 512, 16, 2);
+        assert_eq!(p.canvases.len(), 2);
+        assert!(p.placed[0].is_some() && p.placed[1].is_some() && p.placed[2].is_none());
+        // Smaller later crops still fill the room left.
+        let p = pack(&[(300, 300), (300, 300), (300, 300), (150, 100)], 512, 512, 16, 2);
+        assert!(p.placed[2].is_none() && p.placed[3].is_some());
+        // Placements never overlap and stay inside their canvas.
+        let p = pack(&[(200, 100), (240, 120), (100, 80), (256, 256), (60, 60)], 512, 512, 16, 2);
+        let placed: Vec<Placement> = p.placed.iter().flatten().copied().collect();
+        assert_eq!(placed.len(), 5);
+        for (i, a) in placed.iter().enumerate() {
+            let (cw, ch) = p.canvases[a.canvas];
+            assert!(a.x >= 0 && a.y >= 0 && a.x + a.width <= cw && a.y + a.height <= ch, "{a:?}");
+            for b in placed.iter().skip(i + 1) {
+                let apart = a.canvas != b.canvas
+                    || a.x + a.width <= b.x
+                    || b.x + b.width <= a.x
+                    || a.y + a.height <= b.y
+                    || b.y + b.height <= a.y;
+                assert!(apart, "{a:?} {b:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn canvas_boxes_map_back_exactly() {
+        // A 100x60 crop at (400, 150) magnified x2 sits at (216, 32) of a canvas; a 50x40 crop
+        // at (10, 200) x4 at (0, 300).
+        let a = tile(400, 150, 100, 60, 2);
+        let b = tile(10, 200, 50, 40, 4);
+        let pa = Placement {
+            canvas: 0,
+            x: 216,
+            y: 32,
+            width: 200,
+            height: 120,
+        };
+        let pb = Placement {
+            canvas: 0,
+            x: 0,
+            y: 300,
+            width: 200,
+            height: 160,
+        };
+        let found = [scored(236.0, 52.0, 276.0, 92.0), scored(40.0, 340.0, 120.0, 400.0)];
+        let out = canvas_boxes_to_frame(&found, &[(pa, &a), (pb, &b)], 1242, 375);
+        assert_eq!(out.len(), 2);
+        // (236 - 216)/2 + 400 = 410 ... (92 - 32)/2 + 150 = 180.
+        assert_eq!(out[0].scored.bbox, BBox::new(410.0, 160.0, 430.0, 180.0));
+        assert_eq!(out[0].magnification, 2);
+        assert!(!out[0].cut);
+        assert_eq!(out[1].scored.bbox, BBox::new(20.0, 210.0, 40.0, 225.0));
+        assert_eq!(out[1].magnification, 4);
+    }
+
+    #[test]
+    fn boxes_at_inner_crop_edges_are_cut_frame_edges_are_not() {
+        // A crop at the frame's left edge: a box touching its left edge is whole (the frame ends
+        // there), one touching its right edge is cut; a box straddling into the gap is dropped.
+        let t = tile(0, 100, 100, 50, 2);
+        let left = crop_box_to_frame(&scored(0.0, 10.0, 40.0, 60.0), (0, 0), &t, 1242, 375).unwrap();
+        assert!(!left.cut, "{left:?}");
+        let right = crop_box_to_frame(&scored(150.0, 10.0, 205.0, 60.0), (0, 0), &t, 1242, 375).unwrap();
+        assert!(right.cut, "{right:?}");
+        assert_eq!(right.scored.bbox.x2, 100.0);
+        assert!(crop_box_to_frame(&scored(190.0, 10.0, 260.0, 60.0), (0, 0), &t, 1242, 375).is_none());
+    }
+}
