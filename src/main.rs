@@ -36,6 +36,9 @@ enum Cmd {
     Replay(ReplayArgs),
     /// Per-stage timings of each mode on the same frames, and the tracked ratios.
     Bench(BenchArgs),
+    /// Fit the far branch's score tables ([fusion] score_calibration) from near/far
+    /// co-detections on unlabelled drives; prints the config section.
+    Calibrate(CalibrateArgs),
     /// Run the sidecar: gRPC + HTTP (health, readiness, metrics, detect).
     Serve(ServeArgs),
     /// Call a running sidecar's Detect over gRPC and print the same JSON as `detect`.
@@ -252,6 +255,17 @@ struct BenchArgs {
     json: Option<PathBuf>,
 }
 
+#[derive(Args)]
+struct CalibrateArgs {
+    /// KITTI folders (object, raw or odometry layout) of drives from the camera to calibrate —
+    /// never the frames you evaluate on.
+    #[arg(long, required = true, value_delimiter = ',')]
+    kitti: Vec<PathBuf>,
+    /// Also write the section into this file.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
 fn parse_modes(v: &[String]) -> Result<Vec<Mode>> {
     if v.len() == 1 && v[0] == "all" {
         return Ok(Mode::ALL.to_vec());
@@ -419,6 +433,30 @@ fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
     if let Some(p) = &a.json {
         let v = serde_json::json!({"pipeline": report, "sidecar": sidecar});
         std::fs::write(p, serde_json::to_string_pretty(&v)?).with_context(|| format!("--json: cannot write {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn calibrate_cmd(cfg: &Config, a: &CalibrateArgs) -> Result<()> {
+    use farsight::commands::calibrate;
+    let pipeline = Pipeline::new(cfg)?;
+    let mut frames = Vec::new();
+    for dir in &a.kitti {
+        let source = KittiSource::open(dir).with_context(|| format!("--kitti {}", dir.display()))?;
+        for id in source.frame_ids()? {
+            frames.push(source.frame(&id, cfg.limits.max_dim as u32)?);
+        }
+    }
+    if frames.is_empty() {
+        bail!("--kitti: no frames");
+    }
+    let pairs = calibrate::collect(&pipeline, &frames, |id, n| tracing::info!(frame = id, pairs = n, "calibrate"))?;
+    let fits = calibrate::fit(&pairs);
+    let names: Vec<String> = a.kitti.iter().map(|d| d.display().to_string()).collect();
+    let section = calibrate::toml_section(&fits, &format!("{} ({} frames)", names.join(", "), frames.len()));
+    print!("{section}");
+    if let Some(p) = &a.out {
+        std::fs::write(p, &section).with_context(|| format!("--out: cannot write {}", p.display()))?;
     }
     Ok(())
 }
@@ -756,6 +794,7 @@ fn main() -> ExitCode {
             Cmd::Eval(a) => eval_cmd(&cfg, a),
             Cmd::Replay(a) => replay_cmd(&cfg, a),
             Cmd::Bench(a) => bench_cmd(&cfg, a),
+            Cmd::Calibrate(a) => calibrate_cmd(&cfg, a),
             Cmd::Serve(a) => serve_cmd(cfg, a),
             Cmd::Client(a) => client_cmd(&cfg, a),
             Cmd::Load(a) => load_cmd(cli.config.as_deref(), &cfg, a),

@@ -462,56 +462,8 @@ impl Pipeline {
     /// decision needs them); fusion; timings.
     fn execute(&self, frame: &Frame, mode: Mode, plan: Plan<'_>) -> Result<FrameResult, PipelineError> {
         let t0 = Instant::now();
-        frame.validate(self.cfg.limits.max_dim)?;
-        let left = frame.left();
-        let mut timings = StageTimings::default();
-        let (whole_det, whole_branch) = match plan.frame_pass {
-            FramePass::Large => (Some(&self.far), Branch::Far),
-            FramePass::Near => (Some(&self.near), Branch::Near),
-            FramePass::None => (None, Branch::Near),
-        };
-        let (whole, far) = std::thread::scope(|s| {
-            let mut handle = whole_det.map(|det| {
-                s.spawn(move || {
-                    let t = Instant::now();
-                    (det.detect(left), ms(t))
-                })
-            });
-            let mut whole = None;
-            let far = self.far_branch(frame, &plan, &mut timings, || {
-                let r = join_pass(handle.take());
-                let boxes = r.as_ref().map(|(b, _)| b.clone()).unwrap_or_default();
-                whole = Some(r);
-                boxes
-            });
-            let whole = whole.unwrap_or_else(|| join_pass(handle.take()));
-            (whole, far)
-        });
-        let (whole_boxes, whole_ms) = whole?;
-        let far = far?;
-        match plan.frame_pass {
-            FramePass::Large => timings.far += whole_ms,
-            _ => timings.near = whole_ms,
-        }
-
+        let (boxes, far, mut timings) = self.gather(frame, &plan)?;
         let t = Instant::now();
-        let mut boxes: Vec<BranchBox> = whole_boxes
-            .into_iter()
-            .map(|b| BranchBox {
-                class_name: whole_det.map_or_else(String::new, |d| d.class_name(b.class_id)),
-                scored: b,
-                branch: whole_branch,
-                magnification: 0,
-                cut: false,
-            })
-            .collect();
-        boxes.extend(far.boxes.into_iter().map(|b| BranchBox {
-            class_name: self.far.class_name(b.scored.class_id),
-            scored: b.scored,
-            branch: Branch::Far,
-            magnification: b.magnification,
-            cut: b.cut,
-        }));
         let fusion = match plan.fusion {
             FusionKind::Default => &self.fusion,
             FusionKind::Sahi => &self.sahi_fusion,
@@ -519,6 +471,7 @@ impl Pipeline {
         let detections = fusion.fuse(boxes, Some(&far.depth), &frame.calibration);
         timings.fusion = ms(t);
         timings.total = ms(t0);
+        let left = frame.left();
         let sr_pixels = if plan.sr_whole_frame && !far.tiles.is_empty() {
             i64::from(left.cols()) * i64::from(left.rows())
         } else {
@@ -535,6 +488,78 @@ impl Pipeline {
             decision: far.decision,
             scene: far.scene,
         })
+    }
+
+    /// Every branch's boxes of `mode` (not `adaptive`) before fusion — scores as the detectors
+    /// gave them — and the depth map: what `farsight calibrate` pairs.
+    pub fn branch_boxes(&self, frame: &Frame, mode: Mode) -> Result<(Vec<BranchBox>, DepthMap), PipelineError> {
+        let left = frame.left();
+        let (boxes, far, _) = self.gather(frame, &self.plan(mode, left.cols(), left.rows()))?;
+        Ok((boxes, far.depth))
+    }
+
+    /// The far detector on `tiles` of the left image, each magnified by its scale, packed into as
+    /// many canvases as they need; boxes in frame pixels.
+    pub fn far_boxes(&self, left: &Mat, tiles: &mut Vec<Tile>) -> Result<Vec<CropBox>, PipelineError> {
+        let feed = Feed::Canvases {
+            max_canvases: tiles.len().max(1),
+        };
+        self.detect_crops(left, feed, false, tiles, &mut StageTimings::default())
+    }
+
+    /// The whole-frame pass on its own thread beside depth and the far branch; both branches'
+    /// boxes, the far outcome, and the timings of everything but fusion.
+    fn gather(&self, frame: &Frame, plan: &Plan<'_>) -> Result<(Vec<BranchBox>, FarOutcome, StageTimings), PipelineError> {
+        frame.validate(self.cfg.limits.max_dim)?;
+        let left = frame.left();
+        let mut timings = StageTimings::default();
+        let (whole_det, whole_branch) = match plan.frame_pass {
+            FramePass::Large => (Some(&self.far), Branch::Far),
+            FramePass::Near => (Some(&self.near), Branch::Near),
+            FramePass::None => (None, Branch::Near),
+        };
+        let (whole, far) = std::thread::scope(|s| {
+            let mut handle = whole_det.map(|det| {
+                s.spawn(move || {
+                    let t = Instant::now();
+                    (det.detect(left), ms(t))
+                })
+            });
+            let mut whole = None;
+            let far = self.far_branch(frame, plan, &mut timings, || {
+                let r = join_pass(handle.take());
+                let boxes = r.as_ref().map(|(b, _)| b.clone()).unwrap_or_default();
+                whole = Some(r);
+                boxes
+            });
+            let whole = whole.unwrap_or_else(|| join_pass(handle.take()));
+            (whole, far)
+        });
+        let (whole_boxes, whole_ms) = whole?;
+        let far = far?;
+        match plan.frame_pass {
+            FramePass::Large => timings.far += whole_ms,
+            _ => timings.near = whole_ms,
+        }
+        let mut far = far;
+        let mut boxes: Vec<BranchBox> = whole_boxes
+            .into_iter()
+            .map(|b| BranchBox {
+                class_name: whole_det.map_or_else(String::new, |d| d.class_name(b.class_id)),
+                scored: b,
+                branch: whole_branch,
+                magnification: 0,
+                cut: false,
+            })
+            .collect();
+        boxes.extend(std::mem::take(&mut far.boxes).into_iter().map(|b| BranchBox {
+            class_name: self.far.class_name(b.scored.class_id),
+            scored: b.scored,
+            branch: Branch::Far,
+            magnification: b.magnification,
+            cut: b.cut,
+        }));
+        Ok((boxes, far, timings))
     }
 
     /// Depth, then (with a gate) the near boxes through `await_near` and the decision, then the
@@ -597,7 +622,7 @@ impl Pipeline {
         let boxes = if tiles.is_empty() {
             Vec::new()
         } else {
-            self.detect_crops(left, plan, &mut tiles, timings)?
+            self.detect_crops(left, plan.feed, plan.sr_whole_frame, &mut tiles, timings)?
         };
         if has_crops {
             timings.far = ms(t_far);
@@ -614,10 +639,17 @@ impl Pipeline {
     /// Cuts the crops out of the frame (or out of the super-resolved frame), magnifies them,
     /// feeds them to the far detector as the plan says, and maps the boxes back. Crops left out
     /// by the canvas budget are removed from `tiles`.
-    fn detect_crops(&self, left: &Mat, plan: &Plan<'_>, tiles: &mut Vec<Tile>, timings: &mut StageTimings) -> Result<Vec<CropBox>, PipelineError> {
+    fn detect_crops(
+        &self,
+        left: &Mat,
+        feed: Feed,
+        sr_whole_frame: bool,
+        tiles: &mut Vec<Tile>,
+        timings: &mut StageTimings,
+    ) -> Result<Vec<CropBox>, PipelineError> {
         let (w, h) = (left.cols(), left.rows());
         // Which crops go in: for canvases, those that fit the budget (in the tiles' order).
-        if let Feed::Canvases { max_canvases } = plan.feed {
+        if let Feed::Canvases { max_canvases } = feed {
             let (cw, ch) = self.far_canvas();
             let sizes: Vec<(i32, i32)> = tiles.iter().map(|t| magnified_size(t)).collect();
             let packing = plan::pack(&sizes, cw, ch, self.cfg.pipeline.mosaic_gap_px, max_canvases);
@@ -631,7 +663,7 @@ impl Pipeline {
             }
             *tiles = kept;
             let t = Instant::now();
-            let magnified = self.magnify_crops(left, tiles, plan.sr_whole_frame)?;
+            let magnified = self.magnify_crops(left, tiles, sr_whole_frame)?;
             timings.sr = ms(t);
             let mut mats = Vec::with_capacity(packing.canvases.len());
             for (c, &(cw, ch)) in packing.canvases.iter().enumerate() {
@@ -663,7 +695,7 @@ impl Pipeline {
             return Ok(out);
         }
         let t = Instant::now();
-        let magnified = self.magnify_crops(left, tiles, plan.sr_whole_frame)?;
+        let magnified = self.magnify_crops(left, tiles, sr_whole_frame)?;
         timings.sr = ms(t);
         let found = self.far.detect_many(&magnified)?;
         Ok(tiles

@@ -1,0 +1,237 @@
+//! `farsight calibrate`: fits the far branch's score tables (`[fusion] score_calibration`) from
+//! co-detections on unlabelled drives, so a magnified crop's score ranks against the near
+//! branch's.
+//!
+//! The near branch's score is the reference scale. For every frame, the near branch runs on the
+//! whole frame; then each near box is cut out with the context the far path gives a crop (one
+//! box height on every side) and fed to the far detector at every magnification the far branch
+//! uses (where the magnified crop fits its canvas), exactly as far crops are fed. The far box of
+//! the same object (IoU ≥ 0.5 with the near box, same class group) pairs its score with the near
+//! score; the real far crops of the frame's own plan add their co-detections too. Per
+//! magnification, the isotonic (monotone, pool-adjacent-violators) regression of near score on
+//! far score is the table: no labels, no tuned constant, refit on any camera by running this
+//! command on its own drives.
+
+use std::collections::BTreeMap;
+
+use opencv::core::MatTraitConst;
+use serde::Serialize;
+
+use crate::frame::{Branch, Frame, Tile};
+use crate::pipeline::{Mode, Pipeline, PipelineError};
+use crate::stages::fusion::{calibration_key, BranchBox};
+
+/// Least pairs for a magnification's table; with fewer, its scores stay as they are.
+pub const MIN_PAIRS: usize = 10;
+/// Most points of a fitted table (adjacent pools merged beyond it).
+pub const MAX_POINTS: usize = 8;
+/// IoU at which a near and a far box are one object (the detection criterion of the evaluation).
+pub const PAIR_IOU: f32 = 0.5;
+
+/// One magnification's fit.
+#[derive(Debug, Clone, Serialize)]
+pub struct Fit {
+    pub magnification: u32,
+    pub pairs: usize,
+    /// Median far score ÷ near score over the pairs.
+    pub median_ratio: f64,
+    /// `[far, near]` points; empty when there were fewer than [`MIN_PAIRS`] pairs.
+    pub points: Vec<[f32; 2]>,
+}
+
+/// Score pairs `(far, near)` per magnification.
+pub type Pairs = BTreeMap<u32, Vec<(f32, f32)>>;
+
+/// Collects the co-detections of `frames` (see the module docs).
+pub fn collect(pipeline: &Pipeline, frames: &[Frame], mut on_frame: impl FnMut(&str, usize)) -> Result<Pairs, PipelineError> {
+    let mut pairs: Pairs = BTreeMap::new();
+    let mags = pipeline.config().tiling.magnifications.clone();
+    let (cw, ch) = pipeline.far_canvas();
+    let groups = &pipeline.config().fusion.merge_classes;
+    let same_kind = |a: &str, b: &str| a == b || groups.iter().any(|g| g.iter().any(|c| c == a) && g.iter().any(|c| c == b));
+    for frame in frames {
+        let left = frame.left();
+        let (w, h) = (left.cols(), left.rows());
+        let (boxes, _) = pipeline.branch_boxes(frame, Mode::Dynamic)?;
+        let near: Vec<&BranchBox> = boxes.iter().filter(|b| b.branch == Branch::Near).collect();
+        let mut far: Vec<(u32, BranchBox)> = boxes
+            .iter()
+            .filter(|b| b.branch == Branch::Far && !b.cut)
+            .map(|b| (b.magnification, b.clone()))
+            .collect();
+        // Probe crops around every near box at every magnification that fits the canvas.
+        for &m in &mags {
+            let mut tiles: Vec<Tile> = near
+                .iter()
+                .filter_map(|b| {
+                    let bb = b.scored.bbox;
+                    let ctx = bb.height().ceil() as i32;
+                    let x0 = (bb.x1.floor() as i32 - ctx).max(0);
+                    let y0 = (bb.y1.floor() as i32 - ctx).max(0);
+                    let x1 = (bb.x2.ceil() as i32 + ctx).min(w);
+                    let y1 = (bb.y2.ceil() as i32 + ctx).min(h);
+                    let tile = Tile {
+                        x: x0,
+                        y: y0,
+                        width: x1 - x0,
+                        height: y1 - y0,
+                        scale: m,
+                        depth_m: None,
+                    };
+                    let fits = tile.width * m as i32 <= cw && tile.height * m as i32 <= ch;
+                    (fits && tile.width > 0 && tile.height > 0).then_some(tile)
+                })
+                .collect();
+            if tiles.is_empty() {
+                continue;
+            }
+            for b in pipeline.far_boxes(left, &mut tiles)? {
+                if b.cut {
+                    continue;
+                }
+                far.push((
+                    m,
+                    BranchBox {
+                        class_name: pipeline.far_detector().class_name(b.scored.class_id),
+                        scored: b.scored,
+                        branch: Branch::Far,
+                        magnification: m,
+                        cut: false,
+                    },
+                ));
+            }
+        }
+        let mut n = 0;
+        for (m, f) in &far {
+            let best = near
+                .iter()
+                .filter(|nb| same_kind(&nb.class_name, &f.class_name))
+                .map(|nb| (nb.scored.bbox.iou(&f.scored.bbox), nb.scored.score))
+                .filter(|(iou, _)| *iou >= PAIR_IOU)
+                .max_by(|a, b| a.0.total_cmp(&b.0));
+            if let Some((_, near_score)) = best {
+                pairs.entry(*m).or_default().push((f.scored.score, near_score));
+                n += 1;
+            }
+        }
+        on_frame(&frame.frame_id, n);
+    }
+    Ok(pairs)
+}
+
+/// Fits one table per magnification.
+pub fn fit(pairs: &Pairs) -> Vec<Fit> {
+    pairs
+        .iter()
+        .map(|(&m, p)| {
+            let mut ratios: Vec<f64> = p.iter().map(|&(f, n)| f64::from(f) / f64::from(n.max(1e-6))).collect();
+            ratios.sort_by(f64::total_cmp);
+            Fit {
+                magnification: m,
+                pairs: p.len(),
+                median_ratio: ratios.get(ratios.len() / 2).copied().unwrap_or(f64::NAN),
+                points: if p.len() >= MIN_PAIRS { isotonic(p, MAX_POINTS) } else { Vec::new() },
+            }
+        })
+        .collect()
+}
+
+/// Isotonic regression of `y` on `x` (pool adjacent violators, equal weights), as at most
+/// `max_points` `[x, y]` points (pool means; adjacent pools merged, weighted, beyond that).
+pub fn isotonic(pairs: &[(f32, f32)], max_points: usize) -> Vec<[f32; 2]> {
+    let mut p: Vec<(f64, f64)> = pairs.iter().map(|&(x, y)| (f64::from(x), f64::from(y))).collect();
+    p.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // Pools: (sum x, sum y, count).
+    let mut pools: Vec<(f64, f64, f64)> = Vec::new();
+    for (x, y) in p {
+        pools.push((x, y, 1.0));
+        while pools.len() > 1 {
+            let (b, a) = (pools[pools.len() - 1], pools[pools.len() - 2]);
+            // Merge while the mean falls, or equal x would give two points at one x.
+            if b.1 / b.2 <= a.1 / a.2 || (b.0 / b.2 - a.0 / a.2).abs() < 1e-9 {
+                pools.pop();
+                let last = pools.len() - 1;
+                pools[last] = (a.0 + b.0, a.1 + b.1, a.2 + b.2);
+            } else {
+                break;
+            }
+        }
+    }
+    while pools.len() > max_points.max(2) {
+        // Merge the adjacent pair with the smallest combined count (keeps detail where data is).
+        let i = (0..pools.len() - 1)
+            .min_by(|&i, &j| (pools[i].2 + pools[i + 1].2).total_cmp(&(pools[j].2 + pools[j + 1].2)))
+            .unwrap_or(0);
+        let b = pools.remove(i + 1);
+        let a = pools[i];
+        pools[i] = (a.0 + b.0, a.1 + b.1, a.2 + b.2);
+    }
+    let round = |v: f64| ((v * 1000.0).round() / 1000.0) as f32;
+    let mut out: Vec<[f32; 2]> = Vec::new();
+    for (sx, sy, n) in pools {
+        let pt = [round(sx / n), round(sy / n)];
+        match out.last() {
+            Some(l) if pt[0] <= l[0] => {}
+            Some(l) if pt[1] < l[1] => out.push([pt[0], l[1]]),
+            _ => out.push(pt),
+        }
+    }
+    out
+}
+
+/// The fitted tables as the `[fusion.score_calibration]` section of a config file.
+pub fn toml_section(fits: &[Fit], source: &str) -> String {
+    let mut s = format!("# Fitted by `farsight calibrate` on {source}.\n[fusion.score_calibration]\n");
+    for f in fits {
+        if f.points.is_empty() {
+            s.push_str(&format!(
+                "# {}: {} pairs (< {MIN_PAIRS}): left as it is\n",
+                calibration_key(f.magnification),
+                f.pairs
+            ));
+            continue;
+        }
+        let pts: Vec<String> = f.points.iter().map(|p| format!("[{}, {}]", p[0], p[1])).collect();
+        s.push_str(&format!(
+            "# {} pairs, median far/near score {:.2}\n{} = [{}]\n",
+            f.pairs,
+            f.median_ratio,
+            calibration_key(f.magnification),
+            pts.join(", ")
+        ));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn isotonic_is_monotone_and_pools_violators() {
+        let pts = isotonic(&[(0.3, 0.2), (0.4, 0.35), (0.5, 0.3), (0.6, 0.5), (0.9, 0.6)], 8);
+        // 0.4→0.35 and 0.5→0.3 violate: pooled into one point at x 0.45, y 0.325.
+        assert_eq!(pts, vec![[0.3, 0.2], [0.45, 0.325], [0.6, 0.5], [0.9, 0.6]]);
+        assert!(pts.windows(2).all(|w| w[1][0] > w[0][0] && w[1][1] >= w[0][1]));
+        // Capped to the most points asked for, still monotone.
+        let many: Vec<(f32, f32)> = (0..100).map(|i| (0.3 + i as f32 * 0.007, 0.2 + i as f32 * 0.004)).collect();
+        let pts = isotonic(&many, 8);
+        assert!(pts.len() <= 8 && pts.len() >= 2, "{pts:?}");
+        assert!(pts.windows(2).all(|w| w[1][0] > w[0][0] && w[1][1] >= w[0][1]));
+        // The fitted table is accepted by the fusion.
+        crate::stages::fusion::ScoreMap::new(&pts).unwrap();
+    }
+
+    #[test]
+    fn too_few_pairs_leave_a_magnification_alone() {
+        let mut p: Pairs = BTreeMap::new();
+        p.insert(2, vec![(0.5, 0.4); 3]);
+        p.insert(4, (0..20).map(|i| (0.3 + i as f32 * 0.03, 0.2 + i as f32 * 0.02)).collect());
+        let fits = fit(&p);
+        assert!(fits[0].points.is_empty() && !fits[1].points.is_empty());
+        let t = toml_section(&fits, "test");
+        assert!(t.contains("far_x2: 3 pairs") && t.contains("far_x4 = [["), "{t}");
+        let parsed: toml::Table = t.parse().unwrap();
+        assert!(parsed["fusion"]["score_calibration"].get("far_x4").is_some());
+    }
+}
