@@ -234,10 +234,10 @@ struct ReplayArgs {
 
 #[derive(Args)]
 struct BenchArgs {
-    /// A KITTI object folder.
+    /// A KITTI folder: object layout, raw drive or odometry sequence.
     #[arg(long)]
     kitti: PathBuf,
-    /// Frame ids (default: 000107; "all" = every frame of image_2).
+    /// Frame ids (default: 000107; "all" = every frame of the folder).
     #[arg(long, value_delimiter = ',', default_value = "000107")]
     frames: Vec<String>,
     /// Comma-separated modes.
@@ -404,7 +404,7 @@ fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
 
 fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
     let modes = parse_modes(&a.modes)?;
-    let dir = KittiDir::new(&a.kitti);
+    let dir = KittiSource::open(&a.kitti).context("--kitti")?;
     let ids = if a.frames.len() == 1 && a.frames[0] == "all" {
         dir.frame_ids()?
     } else {

@@ -109,3 +109,36 @@ fn rgbd_frames_from_velodyne_and_every_mode_run() {
         }
     }
 }
+
+#[test]
+fn every_mode_is_a_plan() {
+    use farsight::pipeline::plan::{Crops, Feed, FramePass, FusionKind};
+    let p = common::pipeline();
+    let (w, h) = (1242, 375);
+    let base = p.plan(Mode::Baseline, w, h);
+    assert_eq!((base.frame_pass, base.crops.clone()), (FramePass::Large, Crops::None));
+    assert_eq!(p.plan(Mode::Near, w, h).frame_pass, FramePass::Near);
+    // SAHI: the large detector on the frame and on 512-px slices, each resized to its input,
+    // merged by SAHI's own postprocess.
+    let sahi = p.plan(Mode::Sahi, w, h);
+    assert_eq!((sahi.frame_pass, sahi.feed, sahi.fusion), (FramePass::Large, Feed::EachResized, FusionKind::Sahi));
+    let Crops::Fixed(slices) = &sahi.crops else { panic!("{:?}", sahi.crops) };
+    assert_eq!(slices.len(), 3);
+    assert!(slices.iter().all(|s| s.scale == 1 && s.width == 512));
+    // Static and full-frame SR: the near branch plus the 2x2 grid at the SR scale.
+    for mode in [Mode::Static, Mode::FullSr] {
+        let plan = p.plan(mode, w, h);
+        let Crops::Fixed(grid) = &plan.crops else { panic!("{:?}", plan.crops) };
+        assert_eq!(grid.len(), 4);
+        assert!(grid.iter().all(|t| t.scale == p.sr().scale()));
+        assert_eq!(plan.sr_whole_frame, mode == Mode::FullSr);
+    }
+    // Dynamic and adaptive: depth-scaled crops into canvases, the near branch beside them.
+    for mode in [Mode::Dynamic, Mode::Adaptive] {
+        let plan = p.plan(mode, w, h);
+        assert_eq!(plan.frame_pass, FramePass::Near);
+        assert!(matches!(plan.crops, Crops::DepthScaled { .. }));
+        assert!(matches!(plan.feed, Feed::Canvases { .. }));
+        assert!(plan.gate.is_none());
+    }
+}

@@ -32,8 +32,10 @@ pub struct BenchReport {
     pub sr_ratio_dynamic_vs_full: Option<f64>,
     /// Median total time of `dynamic` ÷ `sahi`.
     pub total_ratio_dynamic_vs_sahi: Option<f64>,
-    /// Mean total time of `adaptive` ÷ `sahi` (means: adaptive mixes SR and non-SR frames).
+    /// Median total time of `adaptive` ÷ `sahi`.
     pub total_ratio_adaptive_vs_sahi: Option<f64>,
+    /// Mean total time of `adaptive` ÷ `sahi` (throughput: adaptive mixes SR and non-SR frames).
+    pub mean_ratio_adaptive_vs_sahi: Option<f64>,
     /// Median stereo stage ÷ a bare SGBM `compute` on the same pair (stereo frames only).
     pub stereo_ratio_vs_bare_sgbm: Option<f64>,
     pub bare_sgbm_ms: Option<f64>,
@@ -65,8 +67,10 @@ fn median_timings(all: &[StageTimings]) -> StageTimings {
     }
 }
 
-/// Runs every mode `repeat` times over `frames` (after one warm-up frame per mode).
-/// `adaptive` runs with a fresh learner (`learner`) fed by its own decisions, as in the sidecar.
+/// Runs every mode `repeat` times over `frames`, interleaved (frame by frame, every mode in
+/// turn, so load on the machine falls on all modes alike), after one warm-up pass of every mode
+/// over every frame (ONNX Runtime plans each new input shape once). `adaptive` runs with a fresh
+/// learner (`learner`) fed by its own decisions, as in the sidecar.
 pub fn run(
     pipeline: &Pipeline,
     learner: &LearnerConfig,
@@ -74,56 +78,80 @@ pub fn run(
     modes: &[Mode],
     repeat: usize,
 ) -> Result<BenchReport, PipelineError> {
-    let mut out = Vec::new();
-    let mut mean_total = std::collections::HashMap::new();
-    for &mode in modes {
-        if let Some(f) = frames.first() {
-            pipeline.run(f, mode)?;
+    struct Acc {
+        timings: Vec<StageTimings>,
+        px: i64,
+        tiles: usize,
+        dets: usize,
+        sr_on: usize,
+        overlap: Vec<f64>,
+    }
+    let lcfg = learner;
+    let cap = pipeline.config().tiling.max_tiles;
+    let mut learner = crate::learner::CameraLearner::new("bench", lcfg, cap);
+    let mut run_one = |mode: Mode, f: &Frame| -> Result<crate::pipeline::FrameResult, PipelineError> {
+        if mode == Mode::Adaptive {
+            let r = pipeline.run_adaptive(f, &learner.params(lcfg), &learner.recent_decisions(lcfg.stability_window))?;
+            if let Some(d) = &r.decision {
+                let sr_ms = if d.sr_on { r.timings.far } else { 0.0 };
+                learner.observe(crate::learner::Observation::from_decision(d, sr_ms), lcfg, cap);
+            }
+            Ok(r)
+        } else {
+            pipeline.run(f, mode)
         }
-        let mut timings = Vec::new();
-        let (mut px, mut tiles, mut dets, mut sr_on) = (0, 0, 0, 0usize);
-        let mut overlap = Vec::new();
-        // Adaptive runs with a learner fed by its own decisions, as in the sidecar.
-        let lcfg = learner;
-        let cap = pipeline.config().tiling.max_tiles;
-        let mut learner = crate::learner::CameraLearner::new("bench", lcfg, cap);
-        for _ in 0..repeat.max(1) {
-            for f in frames {
-                let r = if mode == Mode::Adaptive {
-                    let r = pipeline.run_adaptive(f, &learner.params(lcfg), &learner.recent_decisions(lcfg.stability_window))?;
-                    if let Some(d) = &r.decision {
-                        learner.observe(crate::learner::Observation::from_decision(d, r.timings.far), lcfg, cap);
-                    }
-                    r
-                } else {
-                    pipeline.run(f, mode)?
-                };
-                px += r.sr_pixels;
-                tiles += r.tiles.len();
-                dets += r.detections.len();
-                sr_on += usize::from(!r.tiles.is_empty());
+    };
+    for f in frames {
+        for &mode in modes {
+            run_one(mode, f)?;
+        }
+    }
+    let mut acc: Vec<Acc> = modes
+        .iter()
+        .map(|_| Acc {
+            timings: Vec::new(),
+            px: 0,
+            tiles: 0,
+            dets: 0,
+            sr_on: 0,
+            overlap: Vec::new(),
+        })
+        .collect();
+    for _ in 0..repeat.max(1) {
+        for f in frames {
+            for (k, &mode) in modes.iter().enumerate() {
+                let r = run_one(mode, f)?;
+                let a = &mut acc[k];
+                a.px += r.sr_pixels;
+                a.tiles += r.tiles.len();
+                a.dets += r.detections.len();
+                a.sr_on += usize::from(!r.tiles.is_empty());
                 let t = &r.timings;
                 if matches!(mode, Mode::Dynamic | Mode::Static | Mode::FullSr) {
                     let expected = t.near.max(t.stereo + t.far) + t.fusion;
                     if expected > 0.0 {
-                        overlap.push(t.total / expected);
+                        a.overlap.push(t.total / expected);
                     }
                 }
-                timings.push(r.timings);
+                a.timings.push(r.timings);
             }
         }
-        let runs = timings.len().max(1);
-        mean_total.insert(mode.as_str(), timings.iter().map(|t| t.total).sum::<f64>() / runs as f64);
+    }
+    let mut out = Vec::new();
+    let mut mean_total = std::collections::HashMap::new();
+    for (&mode, a) in modes.iter().zip(acc.iter_mut()) {
+        let runs = a.timings.len().max(1);
+        mean_total.insert(mode.as_str(), a.timings.iter().map(|t| t.total).sum::<f64>() / runs as f64);
         tracing::info!(mode = mode.as_str(), runs, "bench mode done");
         out.push(ModeBench {
             mode: mode.as_str().into(),
-            runs: timings.len(),
-            median_ms: median_timings(&timings),
-            sr_pixels: px / runs as i64,
-            tiles: tiles / runs,
-            detections: dets / runs,
-            sr_share: sr_on as f64 / runs as f64,
-            overlap_ratio: (!overlap.is_empty()).then(|| median(&mut overlap)),
+            runs: a.timings.len(),
+            median_ms: median_timings(&a.timings),
+            sr_pixels: a.px / runs as i64,
+            tiles: a.tiles / runs,
+            detections: a.dets / runs,
+            sr_share: a.sr_on as f64 / runs as f64,
+            overlap_ratio: (!a.overlap.is_empty()).then(|| median(&mut a.overlap)),
         });
     }
     let find = |m: &str| out.iter().find(|b| b.mode == m).map(|b| b.median_ms.clone());
@@ -135,8 +163,12 @@ pub fn run(
         (Some(d), Some(s)) if s.total > 0.0 => Some(d.total / s.total),
         _ => None,
     };
-    let adaptive_ratio = match (mean_total.get("adaptive"), mean_total.get("sahi")) {
+    let adaptive_mean_ratio = match (mean_total.get("adaptive"), mean_total.get("sahi")) {
         (Some(a), Some(s)) if *s > 0.0 => Some(a / s),
+        _ => None,
+    };
+    let adaptive_ratio = match (find("adaptive"), find("sahi")) {
+        (Some(a), Some(s)) if s.total > 0.0 => Some(a.total / s.total),
         _ => None,
     };
     // Bare SGBM on the first stereo frame, against the stage's own time on the same pair.
@@ -163,6 +195,7 @@ pub fn run(
         sr_ratio_dynamic_vs_full: sr_ratio,
         total_ratio_dynamic_vs_sahi: total_ratio,
         total_ratio_adaptive_vs_sahi: adaptive_ratio,
+        mean_ratio_adaptive_vs_sahi: adaptive_mean_ratio,
         stereo_ratio_vs_bare_sgbm: match (stage, bare) {
             (Some(s), Some(b)) if b > 0.0 => Some(s / b),
             _ => None,
@@ -204,8 +237,9 @@ pub fn table(r: &BenchReport) -> String {
         f(r.total_ratio_dynamic_vs_sahi)
     ));
     s.push_str(&format!(
-        "frame time ratio adaptive / sahi (means): {}\n",
-        f(r.total_ratio_adaptive_vs_sahi)
+        "frame time ratio adaptive / sahi: {} (medians), {} (means)\n",
+        f(r.total_ratio_adaptive_vs_sahi),
+        f(r.mean_ratio_adaptive_vs_sahi)
     ));
     s.push_str(&format!(
         "stereo stage / bare SGBM ({} ms): {}\n",
@@ -305,41 +339,41 @@ pub fn sidecar(
         })
         .collect();
     let n = calls.max(2);
-    // In process: decode + pipeline, the same work the sidecar does per request.
-    // Both sides first see every request once (ONNX Runtime plans each new tile shape once).
-    let warm = reqs.len();
-    let mut local = Vec::new();
-    for i in 0..warm + n {
-        let input = crate::serve::api::grpc::input_from_proto(reqs[i % reqs.len()].clone()).map_err(|e| err(&e))?;
-        let t = Instant::now();
-        let frame = crate::serve::service::build_frame(&input, pipeline.config().limits.max_dim as u32).map_err(|e| err(&e))?;
-        pipeline.run(&frame, mode)?;
-        if i >= warm {
-            local.push(t.elapsed().as_secs_f64() * 1000.0);
-        }
-    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .map_err(|e| err(&e))?;
-    let (rtts, one, two) = rt.block_on(async {
-        use crate::proto::v1::perception_client::PerceptionClient;
-        let connect = || async {
-            PerceptionClient::connect(format!("http://{addr}"))
-                .await
-                .map(|c| c.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20))
-                .map_err(|e| err(&e))
-        };
-        let mut c = connect().await?;
-        let mut rtts = Vec::new();
-        for i in 0..warm + n {
-            let t = Instant::now();
-            c.detect(reqs[i % reqs.len()].clone()).await.map_err(|e| err(&e))?;
-            if i >= warm {
-                rtts.push(t.elapsed().as_secs_f64() * 1000.0);
-            }
+    use crate::proto::v1::perception_client::PerceptionClient;
+    let connect = || async {
+        PerceptionClient::connect(format!("http://{addr}"))
+            .await
+            .map(|c| c.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20))
+            .map_err(|e| err(&e))
+    };
+    let mut c = rt.block_on(connect())?;
+    // In process: decode + pipeline, the same work the sidecar does per request. Both sides
+    // first see every request once (ONNX Runtime plans each new tile shape once), then each
+    // request goes to both, one right after the other, so load on the machine falls on both
+    // alike; the ratio is of the two medians.
+    let warm = reqs.len();
+    let (mut local, mut rtts) = (Vec::new(), Vec::new());
+    for i in 0..warm + n {
+        let req = &reqs[i % reqs.len()];
+        let input = crate::serve::api::grpc::input_from_proto(req.clone()).map_err(|e| err(&e))?;
+        let t = Instant::now();
+        let frame = crate::serve::service::build_frame(&input, pipeline.config().limits.max_dim as u32).map_err(|e| err(&e))?;
+        pipeline.run(&frame, mode)?;
+        let l = t.elapsed().as_secs_f64() * 1000.0;
+        let t = Instant::now();
+        rt.block_on(c.detect(req.clone())).map_err(|e| err(&e))?;
+        let g = t.elapsed().as_secs_f64() * 1000.0;
+        if i >= warm {
+            local.push(l);
+            rtts.push(g);
         }
+    }
+    let (one, two) = rt.block_on(async {
         let stream = |c: PerceptionClient<tonic::transport::Channel>, items: Vec<crate::proto::v1::DetectRequest>| async move {
             let mut c = c;
             let mut s = c.detect_stream(tokio_stream::iter(items)).await.map_err(|e| err(&e))?.into_inner();
@@ -357,7 +391,7 @@ pub fn sidecar(
         let t = Instant::now();
         let (a, b) = tokio::join!(stream(c.clone(), items.clone()), stream(c2, items));
         let two = (a? + b?) as f64 / t.elapsed().as_secs_f64();
-        Ok::<_, BenchError>((rtts, one, two))
+        Ok::<_, BenchError>((one, two))
     })?;
     let rss = peak_rss_mib(pid);
     drop(child);

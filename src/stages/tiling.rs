@@ -11,7 +11,7 @@
 //!   height at their depth (context, and the parts of an object its depth pixels missed), split
 //!   with an overlap of the largest object extent so that every object is whole in one piece,
 //!   bounded so that the magnified crop fits the far detector's canvas, merged where they
-//!   overlap, and ranked by how many objects they can hold.
+//!   overlap, and ordered nearest first.
 
 use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Size, CV_32S, CV_8U};
 use opencv::imgproc;
@@ -174,19 +174,14 @@ impl Tiling {
 
     /// The far field's depth bands from `from_m` outward: each depth gets the smallest offered
     /// magnification `m` with `m·feed_scale·fy·H/Z ≥ reliable_px` (the far detector's reliable
-    /// height, fed at `feed_scale` input pixels per magnified pixel); depths beyond the reach of
-    /// every magnification get the largest.
+    /// height, fed at `feed_scale` input pixels per magnified pixel). The field ends at the reach
+    /// of the largest magnification: beyond it no magnification makes a car reliable.
     pub fn far_bands(&self, fy: f32, from_m: f32, feed_scale: f32, reliable_px: f32) -> Vec<FarBand> {
         let h = self.cfg.object_height_m;
         let mut out = Vec::new();
         let mut lo = from_m.max(0.0);
-        let last = self.magnifications.len() - 1;
-        for (i, &m) in self.magnifications.iter().enumerate() {
-            let hi = if i == last {
-                f32::INFINITY
-            } else {
-                reach_m(fy, m as f32 * feed_scale, h, reliable_px)
-            };
+        for &m in &self.magnifications {
+            let hi = reach_m(fy, m as f32 * feed_scale, h, reliable_px);
             if hi > lo {
                 out.push(FarBand {
                     from_m: lo,
@@ -199,16 +194,17 @@ impl Tiling {
         out
     }
 
-    /// Depth-scaled crops of the far field (see the module docs), most object room first, at
-    /// most `field.max_crops`; each tile's `scale` is its magnification and `depth_m` the median
-    /// depth of its far pixels.
+    /// Depth-scaled crops of the far field (see the module docs), nearest first (a budget that
+    /// cannot take them all shortens the field's far end, never its start), at most
+    /// `field.max_crops`; each tile's `scale` is its magnification and `depth_m` the median depth
+    /// of its far pixels.
     pub fn far_crops(&self, depth: &DepthMap, calib: &Calibration, field: &FarField) -> Result<Vec<Tile>, TilingError> {
         let (w, h) = (depth.width(), depth.height());
         let data = depth.metres.data_typed::<f32>()?;
         let (fy, cy) = (calib.fy as f32, calib.cy as f32);
         let band = self.road_band();
         let obj_h = self.cfg.object_height_m;
-        let mut ranked: Vec<(f64, Tile)> = Vec::new();
+        let mut ranked: Vec<((f32, usize), Tile)> = Vec::new();
         for b in &field.bands {
             let m = b.magnification.max(1) as i32;
             let (max_w, max_h) = (field.canvas_width / m, field.canvas_height / m);
@@ -285,24 +281,23 @@ impl Tiling {
                 rects.extend(split_with_overlap(grown, max_w, max_h, overlap));
             }
             for r in merge_overlapping(rects, max_w, max_h, w, h) {
-                let (room, median) = depth_stats(data, w, r, in_band);
-                let room = room * f64::from(fy * obj_h).powi(-2);
-                if room > 0.0 {
+                if let (n, Some(median)) = depth_stats(data, w, r, in_band) {
                     ranked.push((
-                        room,
+                        (median, n),
                         Tile {
                             x: r.x,
                             y: r.y,
                             width: r.width,
                             height: r.height,
                             scale: b.magnification,
-                            depth_m: median,
+                            depth_m: Some(median),
                         },
                     ));
                 }
             }
         }
-        ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+        // Nearest first; of equal depth, the one with more far pixels.
+        ranked.sort_by(|a, b| a.0 .0.total_cmp(&b.0 .0).then(b.0 .1.cmp(&a.0 .1)));
         ranked.truncate(field.max_crops.max(1));
         Ok(ranked.into_iter().map(|(_, t)| t).collect())
     }
@@ -409,22 +404,19 @@ fn merge_overlapping(mut rects: Vec<Rect>, max_w: i32, max_h: i32, w: i32, h: i3
     }
 }
 
-/// Over the pixels of `r` whose depth passes `keep`: the sum of squared depths (each pixel's share
-/// of a car's apparent area is `(Z/(fy·H))²`, up to the car's aspect) and the median depth.
-fn depth_stats(data: &[f32], w: i32, r: Rect, keep: impl Fn(f32) -> bool) -> (f64, Option<f32>) {
+/// Over the pixels of `r` whose depth passes `keep`: their count and median depth.
+fn depth_stats(data: &[f32], w: i32, r: Rect, keep: impl Fn(f32) -> bool) -> (usize, Option<f32>) {
     let mut v = Vec::new();
-    let mut room = 0.0f64;
     for y in r.y.max(0)..r.y + r.height {
         let row = (y * w) as usize;
         for x in r.x.max(0)..(r.x + r.width).min(w) {
             let Some(&d) = data.get(row + x as usize) else { continue };
             if d > 0.0 && d.is_finite() && keep(d) {
                 v.push(d);
-                room += f64::from(d) * f64::from(d);
             }
         }
     }
-    (room, median(&mut v))
+    (v.len(), median(&mut v))
 }
 
 #[cfg(test)]
@@ -483,7 +475,8 @@ mod tests {
         assert_eq!((bands[0].magnification, bands[1].magnification, bands[2].magnification), (1, 2, 4));
         assert_eq!(bands[0].from_m, 20.0);
         assert!((bands[0].to_m - 45.09).abs() < 0.05 && (bands[1].to_m - 90.19).abs() < 0.05, "{bands:?}");
-        assert!(bands[2].to_m.is_infinite());
+        // The field ends where even x4 leaves a car below the reliable height (6 px: 180 m).
+        assert!((bands[2].to_m - 180.38).abs() < 0.1, "{bands:?}");
         // The far field starting beyond ×1's reach: no ×1 band, ×2 from the start.
         let bands = t.far_bands(721.5, 60.0, 1.0, 24.0);
         assert_eq!(bands.iter().map(|b| b.magnification).collect::<Vec<_>>(), vec![2, 4]);
