@@ -750,7 +750,12 @@ impl Pipeline {
     /// Depth for the frame: SGBM for stereo input, as given for RGB-D.
     pub fn depth(&self, frame: &Frame) -> Result<DepthMap, PipelineError> {
         Ok(match &frame.input {
-            FrameInput::Stereo { left, right } => self.stereo.run(left, right, &frame.calibration)?.depth,
+            FrameInput::Stereo { left, right } => {
+                // Full-resolution SGBM only in the rows where a road user of the far field can appear.
+                let from = self.far_start_m(&frame.calibration, left.cols(), left.rows());
+                let band = self.tiling.road_band().rows(&frame.calibration, from, left.rows());
+                self.stereo.run(left, right, &frame.calibration, Some(band))?.depth
+            }
             FrameInput::Rgbd { depth, .. } => DepthMap {
                 metres: depth.metres.clone(),
             },
