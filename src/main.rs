@@ -450,7 +450,9 @@ fn calibrate_cmd(cfg: &Config, a: &CalibrateArgs) -> Result<()> {
     if frames.is_empty() {
         bail!("--kitti: no frames");
     }
-    let pairs = calibrate::collect(&pipeline, &frames, |id, n| tracing::info!(frame = id, pairs = n, "calibrate"))?;
+    let pairs = calibrate::collect(&pipeline, &frames, |id, paired, alone| {
+        tracing::info!(frame = id, paired, alone, "calibrate")
+    })?;
     let fits = calibrate::fit(&pairs);
     let names: Vec<String> = a.kitti.iter().map(|d| d.display().to_string()).collect();
     let section = calibrate::toml_section(&fits, &format!("{} ({} frames)", names.join(", "), frames.len()));

@@ -2,22 +2,23 @@
 //! co-detections on unlabelled drives, so a magnified crop's score ranks against the near
 //! branch's.
 //!
-//! The near branch's score is the reference scale. For every frame, the near branch runs on the
-//! whole frame; then each near box is cut out with the context the far path gives a crop (one
-//! box height on every side) and fed to the far detector at every magnification the far branch
-//! uses (where the magnified crop fits its canvas), exactly as far crops are fed. The far box of
-//! the same object (IoU ≥ 0.5 with the near box, same class group) pairs its score with the near
-//! score; the real far crops of the frame's own plan add their co-detections too. Per
-//! magnification, the isotonic (monotone, pool-adjacent-violators) regression of near score on
-//! far score is the table: no labels, no tuned constant, refit on any camera by running this
-//! command on its own drives.
+//! The near branch's score is the reference scale. For every frame of the drives, the near
+//! branch runs on the whole frame and the far branch on every depth-scaled crop of the frame's
+//! far field (no canvas budget). Each far box (not cut by its crop) is paired with the score the
+//! near branch gave the same object — its box of the same class group with IoU ≥ 0.5 — or 0 when
+//! the near branch has no box there. Per magnification, the isotonic (monotone,
+//! pool-adjacent-violators) regression of that near score on the far score is the table: a far
+//! box's calibrated score is the near branch's expected score for it, counting its silence as 0.
+//! A far box the near branch would also give a high score ranks with near boxes of that score;
+//! one only the far branch sees ranks below them, still in the list. No labels, no tuned
+//! constant; refit on any camera by running this command on its own drives.
 
 use std::collections::BTreeMap;
 
 use opencv::core::MatTraitConst;
 use serde::Serialize;
 
-use crate::frame::{Branch, Frame, Tile};
+use crate::frame::{Branch, Frame};
 use crate::pipeline::{Mode, Pipeline, PipelineError};
 use crate::stages::fusion::{calibration_key, BranchBox};
 
@@ -33,7 +34,9 @@ pub const PAIR_IOU: f32 = 0.5;
 pub struct Fit {
     pub magnification: u32,
     pub pairs: usize,
-    /// Median far score ÷ near score over the pairs.
+    /// Far boxes the near branch also found.
+    pub paired: usize,
+    /// Median far score ÷ near score over those.
     pub median_ratio: f64,
     /// `[far, near]` points; empty when there were fewer than [`MIN_PAIRS`] pairs.
     pub points: Vec<[f32; 2]>,
@@ -42,79 +45,34 @@ pub struct Fit {
 /// Score pairs `(far, near)` per magnification.
 pub type Pairs = BTreeMap<u32, Vec<(f32, f32)>>;
 
-/// Collects the co-detections of `frames` (see the module docs).
-pub fn collect(pipeline: &Pipeline, frames: &[Frame], mut on_frame: impl FnMut(&str, usize)) -> Result<Pairs, PipelineError> {
+/// Collects `(far score, near score or 0)` per magnification over `frames` (see the module docs).
+pub fn collect(pipeline: &Pipeline, frames: &[Frame], mut on_frame: impl FnMut(&str, usize, usize)) -> Result<Pairs, PipelineError> {
     let mut pairs: Pairs = BTreeMap::new();
-    let mags = pipeline.config().tiling.magnifications.clone();
-    let (cw, ch) = pipeline.far_canvas();
     let groups = &pipeline.config().fusion.merge_classes;
     let same_kind = |a: &str, b: &str| a == b || groups.iter().any(|g| g.iter().any(|c| c == a) && g.iter().any(|c| c == b));
     for frame in frames {
         let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
-        let (boxes, _) = pipeline.branch_boxes(frame, Mode::Dynamic)?;
+        let (boxes, depth) = pipeline.branch_boxes(frame, Mode::Near)?;
         let near: Vec<&BranchBox> = boxes.iter().filter(|b| b.branch == Branch::Near).collect();
-        let mut far: Vec<(u32, BranchBox)> = boxes
-            .iter()
-            .filter(|b| b.branch == Branch::Far && !b.cut)
-            .map(|b| (b.magnification, b.clone()))
-            .collect();
-        // Probe crops around every near box at every magnification that fits the canvas.
-        for &m in &mags {
-            let mut tiles: Vec<Tile> = near
+        // Every far crop of the frame, whatever the canvas budget.
+        let mut tiles = pipeline.far_crops(&depth, &frame.calibration, w, h, usize::MAX)?;
+        let far = pipeline.far_boxes(left, &mut tiles)?;
+        let (mut paired, mut alone) = (0, 0);
+        for f in far.iter().filter(|f| !f.cut) {
+            let class = pipeline.far_detector().class_name(f.scored.class_id);
+            let near_score = near
                 .iter()
-                .filter_map(|b| {
-                    let bb = b.scored.bbox;
-                    let ctx = bb.height().ceil() as i32;
-                    let x0 = (bb.x1.floor() as i32 - ctx).max(0);
-                    let y0 = (bb.y1.floor() as i32 - ctx).max(0);
-                    let x1 = (bb.x2.ceil() as i32 + ctx).min(w);
-                    let y1 = (bb.y2.ceil() as i32 + ctx).min(h);
-                    let tile = Tile {
-                        x: x0,
-                        y: y0,
-                        width: x1 - x0,
-                        height: y1 - y0,
-                        scale: m,
-                        depth_m: None,
-                    };
-                    let fits = tile.width * m as i32 <= cw && tile.height * m as i32 <= ch;
-                    (fits && tile.width > 0 && tile.height > 0).then_some(tile)
-                })
-                .collect();
-            if tiles.is_empty() {
-                continue;
+                .filter(|nb| same_kind(&nb.class_name, &class) && nb.scored.bbox.iou(&f.scored.bbox) >= PAIR_IOU)
+                .map(|nb| nb.scored.score)
+                .fold(None, |m: Option<f32>, s| Some(m.map_or(s, |m| m.max(s))));
+            match near_score {
+                Some(_) => paired += 1,
+                None => alone += 1,
             }
-            for b in pipeline.far_boxes(left, &mut tiles)? {
-                if b.cut {
-                    continue;
-                }
-                far.push((
-                    m,
-                    BranchBox {
-                        class_name: pipeline.far_detector().class_name(b.scored.class_id),
-                        scored: b.scored,
-                        branch: Branch::Far,
-                        magnification: m,
-                        cut: false,
-                    },
-                ));
-            }
+            pairs.entry(f.magnification).or_default().push((f.scored.score, near_score.unwrap_or(0.0)));
         }
-        let mut n = 0;
-        for (m, f) in &far {
-            let best = near
-                .iter()
-                .filter(|nb| same_kind(&nb.class_name, &f.class_name))
-                .map(|nb| (nb.scored.bbox.iou(&f.scored.bbox), nb.scored.score))
-                .filter(|(iou, _)| *iou >= PAIR_IOU)
-                .max_by(|a, b| a.0.total_cmp(&b.0));
-            if let Some((_, near_score)) = best {
-                pairs.entry(*m).or_default().push((f.scored.score, near_score));
-                n += 1;
-            }
-        }
-        on_frame(&frame.frame_id, n);
+        on_frame(&frame.frame_id, paired, alone);
     }
     Ok(pairs)
 }
@@ -124,11 +82,12 @@ pub fn fit(pairs: &Pairs) -> Vec<Fit> {
     pairs
         .iter()
         .map(|(&m, p)| {
-            let mut ratios: Vec<f64> = p.iter().map(|&(f, n)| f64::from(f) / f64::from(n.max(1e-6))).collect();
+            let mut ratios: Vec<f64> = p.iter().filter(|&&(_, n)| n > 0.0).map(|&(f, n)| f64::from(f) / f64::from(n)).collect();
             ratios.sort_by(f64::total_cmp);
             Fit {
                 magnification: m,
                 pairs: p.len(),
+                paired: ratios.len(),
                 median_ratio: ratios.get(ratios.len() / 2).copied().unwrap_or(f64::NAN),
                 points: if p.len() >= MIN_PAIRS { isotonic(p, MAX_POINTS) } else { Vec::new() },
             }
@@ -185,7 +144,7 @@ pub fn toml_section(fits: &[Fit], source: &str) -> String {
     for f in fits {
         if f.points.is_empty() {
             s.push_str(&format!(
-                "# {}: {} pairs (< {MIN_PAIRS}): left as it is\n",
+                "# {}: {} far boxes (< {MIN_PAIRS}): left as it is\n",
                 calibration_key(f.magnification),
                 f.pairs
             ));
@@ -193,8 +152,9 @@ pub fn toml_section(fits: &[Fit], source: &str) -> String {
         }
         let pts: Vec<String> = f.points.iter().map(|p| format!("[{}, {}]", p[0], p[1])).collect();
         s.push_str(&format!(
-            "# {} pairs, median far/near score {:.2}\n{} = [{}]\n",
+            "# {} far boxes, {} also found by the near branch (median far/near score {:.2})\n{} = [{}]\n",
             f.pairs,
+            f.paired,
             f.median_ratio,
             calibration_key(f.magnification),
             pts.join(", ")
@@ -230,7 +190,7 @@ mod tests {
         let fits = fit(&p);
         assert!(fits[0].points.is_empty() && !fits[1].points.is_empty());
         let t = toml_section(&fits, "test");
-        assert!(t.contains("far_x2: 3 pairs") && t.contains("far_x4 = [["), "{t}");
+        assert!(t.contains("far_x2: 3 far boxes") && t.contains("far_x4 = [["), "{t}");
         let parsed: toml::Table = t.parse().unwrap();
         assert!(parsed["fusion"]["score_calibration"].get("far_x4").is_some());
     }

@@ -29,7 +29,7 @@ use crate::frame::region::crop;
 use crate::frame::{Branch, Calibration, DepthMap, Detection, Frame, FrameInput, LimitsConfig, Scored, Tile, ValidationError};
 use crate::inference::RuntimeConfig;
 use crate::stages::decision::{self, Decision, DecisionParams};
-use crate::stages::detect::{DetectConfig, DetectError, Detector, Placement};
+use crate::stages::detect::{DetectConfig, DetectError, Detector, Placement, Resize};
 use crate::stages::fusion::{BranchBox, Fusion, FusionConfig, FusionError};
 use crate::stages::scene::{self, SceneScores};
 use crate::stages::sr::{SrConfig, SrError, SuperResolution};
@@ -287,7 +287,7 @@ impl Pipeline {
             far_cfg.intra_threads = cfg.runtime.far_intra_threads.max(1);
         }
         let far = Detector::new("detect.far", &far_cfg, &cfg.runtime, dir)?;
-        let fusion = Fusion::new(&cfg.fusion)?;
+        let fusion = Fusion::new(&cfg.fusion)?.with_road(tiling.road_band());
         if cfg.pipeline.max_canvases == 0 {
             return Err(PipelineError::Config {
                 field: "max_canvases",
@@ -423,10 +423,12 @@ impl Pipeline {
         }
     }
 
-    /// The far detector's canvas (its input size: a canvas of it is fed without resizing).
-    pub fn far_canvas(&self) -> (i32, i32) {
-        let p = self.far.preprocess();
-        (p.width, p.height)
+    /// The far detector's canvas for a `width`×`height` frame: the input size the far detector
+    /// feeds a whole frame at (its fixed or letterbox size; the frame's own size, stride-aligned,
+    /// when it runs natively). A canvas of that size goes in without resampling, so crops
+    /// magnified onto it reach the detector at their magnification.
+    pub fn far_canvas(&self, width: i32, height: i32) -> (i32, i32) {
+        self.far.input_size_for(width, height)
     }
 
     /// Where the far field starts for this calibration and frame size, metres: where a car
@@ -437,18 +439,18 @@ impl Pipeline {
             return self.cfg.tiling.far_from_m;
         }
         let s = fed_scale(&self.near, width, height);
-        tiling::reach_m(calib.fy as f32, s, self.cfg.tiling.object_height_m, reliable_height_px(&self.cfg.detect.near))
+        tiling::reach_m(calib.fy as f32, s, self.cfg.tiling.object_height_m, self.near.reliable_height_px())
     }
 
     /// The far field of a frame: its depth bands with their magnifications, the canvas, and the
     /// crop budget.
     pub fn far_field(&self, calib: &Calibration, width: i32, height: i32, max_crops: usize) -> FarField {
-        let (cw, ch) = self.far_canvas();
+        let (cw, ch) = self.far_canvas(width, height);
         let from = self.far_start_m(calib, width, height);
         // A canvas of the far detector's input size goes in at scale 1.
         let bands = self
             .tiling
-            .far_bands(calib.fy as f32, from, 1.0, reliable_height_px(&self.cfg.detect.far));
+            .far_bands(calib.fy as f32, from, 1.0, self.far.reliable_height_px(), &self.sr.scales());
         FarField {
             bands,
             canvas_width: cw,
@@ -496,6 +498,12 @@ impl Pipeline {
         let left = frame.left();
         let (boxes, far, _) = self.gather(frame, &self.plan(mode, left.cols(), left.rows()))?;
         Ok((boxes, far.depth))
+    }
+
+    /// The depth-scaled crops of a frame's far field, at most `max_crops` (before any canvas budget).
+    pub fn far_crops(&self, depth: &DepthMap, calib: &Calibration, width: i32, height: i32, max_crops: usize) -> Result<Vec<Tile>, PipelineError> {
+        let field = self.far_field(calib, width, height, max_crops);
+        Ok(self.tiling.far_crops(depth, calib, &field)?)
     }
 
     /// The far detector on `tiles` of the left image, each magnified by its scale, packed into as
@@ -650,7 +658,7 @@ impl Pipeline {
         let (w, h) = (left.cols(), left.rows());
         // Which crops go in: for canvases, those that fit the budget (in the tiles' order).
         if let Feed::Canvases { max_canvases } = feed {
-            let (cw, ch) = self.far_canvas();
+            let (cw, ch) = self.far_canvas(w, h);
             let sizes: Vec<(i32, i32)> = tiles.iter().map(|t| magnified_size(t)).collect();
             let packing = plan::pack(&sizes, cw, ch, self.cfg.pipeline.mosaic_gap_px, max_canvases);
             let mut kept = Vec::new();
@@ -674,6 +682,16 @@ impl Pipeline {
                         continue;
                     }
                 }
+                // A detector that takes any size gets the canvas trimmed to its content (rounded
+                // up to the stride): a half-full canvas costs half.
+                let (cw, ch) = if self.far.preprocess().resize == Resize::Native {
+                    let st = self.far.stride().max(1);
+                    let used = |f: fn(&Placement) -> i32| own.iter().map(|&i| f(&placements[i])).max().unwrap_or(st);
+                    let up = |v: i32| (v + st - 1) / st * st;
+                    (up(used(|p| p.x + p.width)).min(cw.max(st)), up(used(|p| p.y + p.height)).min(ch.max(st)))
+                } else {
+                    (cw, ch)
+                };
                 let pad = opencv::core::Scalar::all(self.far.preprocess().pad_value);
                 let mut canvas = Mat::new_rows_cols_with_default(ch, cw, opencv::core::CV_8UC3, pad)?;
                 for &i in &own {
@@ -710,13 +728,13 @@ impl Pipeline {
             .collect())
     }
 
-    /// The crops of `tiles`, each magnified by its scale: ×1 as cut, the SR engine's own scale
-    /// through it, any other scale bicubic. With `whole_frame`, the frame is super-resolved once
-    /// and the crops cut out of it.
+    /// The crops of `tiles`, each magnified by its scale through that scale's SR engine (×1: as
+    /// cut). With `whole_frame`, the frame is super-resolved once and the crops cut out of it.
     fn magnify_crops(&self, left: &Mat, tiles: &[Tile], whole_frame: bool) -> Result<Vec<Mat>, PipelineError> {
         if whole_frame {
-            let m = self.sr.scale() as i32;
-            let big = self.sr.upscale(std::slice::from_ref(left))?.pop().unwrap_or_default();
+            let m = tiles.first().map_or(self.sr.scale(), |t| t.scale.max(1));
+            let big = self.sr.upscale_by(std::slice::from_ref(left), m)?.pop().unwrap_or_default();
+            let m = m as i32;
             return tiles
                 .iter()
                 .map(|t| {
@@ -733,13 +751,7 @@ impl Pipeline {
         for m in scales {
             let idx: Vec<usize> = (0..tiles.len()).filter(|&i| tiles[i].scale.max(1) == m).collect();
             let group: Vec<Mat> = idx.iter().map(|&i| crops[i].clone()).collect();
-            let done = if m == 1 {
-                group
-            } else if m == self.sr.scale() {
-                self.sr.upscale(&group)?
-            } else {
-                group.iter().map(|c| bicubic(c, m)).collect::<Result<Vec<_>, _>>()?
-            };
+            let done = self.sr.upscale_by(&group, m)?;
             for (i, mat) in idx.into_iter().zip(done) {
                 out[i] = Some(mat);
             }
@@ -781,38 +793,10 @@ fn magnified_size(t: &Tile) -> (i32, i32) {
     (t.width * m, t.height * m)
 }
 
-/// Bicubic magnification by `m` (the SR engine offers one scale; other scales are interpolated).
-fn bicubic(img: &Mat, m: u32) -> Result<Mat, opencv::Error> {
-    let mut o = Mat::default();
-    let m = m as i32;
-    opencv::imgproc::resize(
-        img,
-        &mut o,
-        opencv::core::Size::new(img.cols() * m, img.rows() * m),
-        0.0,
-        0.0,
-        opencv::imgproc::INTER_CUBIC,
-    )?;
-    Ok(o)
-}
-
 /// Input pixels per frame pixel (vertically: heights are what the reliable height measures) at
 /// which `det` is fed a `width`×`height` image.
 fn fed_scale(det: &Detector, width: i32, height: i32) -> f32 {
-    let p = det.preprocess();
-    let sy = p.height as f32 / height.max(1) as f32;
-    if p.letterbox {
-        sy.min(p.width as f32 / width.max(1) as f32)
-    } else {
-        sy
-    }
-}
-
-/// The detector's reliable object height, input pixels: the smallest object height from which
-/// its recall on real KITTI objects stays ≥ 0.8.
-fn reliable_height_px(_det: &crate::stages::detect::DetectorConfig) -> f32 {
-    // Provisional until the detector measurements land ([detect.*] reliable_height_px).
-    24.0
+    det.feed(width, height).transform.scale_y
 }
 
 /// SAHI's slice grid: slices of `sw`×`sh` stepping by `(1−overlap)·side`, the last slice of a row

@@ -11,7 +11,8 @@
 //! 2. **Distances.** Every box gets `distance_m`, a robust median of the depth inside its core.
 //!    Far boxes whose pixel height cannot match their class's height at that distance
 //!    (`h_px ≈ fy·H/Z`, a tolerance growing with Z because stereo depth error grows with Z²) are
-//!    dropped.
+//!    dropped, and so are far boxes that cannot stand on the road (`ground_contact`: a box `h` px
+//!    tall of class height `H` ends `hc·h/H` px below the horizon, `hc` the camera height).
 //! 3. **One object, one box.** Two boxes are the same object when their classes are in one
 //!    `merge_classes` group (car, truck and bus: one vehicle) or equal, and their distances agree
 //!    within the depth tolerance (when both are known). A far box mostly inside a near box of the
@@ -24,7 +25,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::frame::region::median;
+use crate::frame::region::{median, RoadBand};
 use crate::frame::Scored;
 use crate::frame::{BBox, Branch, Calibration, DepthMap, Detection};
 
@@ -42,6 +43,10 @@ pub struct FusionConfig {
     pub depth_core: f32,
     /// Drop far-branch boxes whose height disagrees with their distance.
     pub depth_consistency: bool,
+    /// Drop far-branch boxes that cannot stand on the road: a road user of class height `H`
+    /// whose box is `h` px tall has its bottom `hc·h/H` px below the horizon (camera height
+    /// `hc`), within the road band's margin for pitch and slopes — no depth needed.
+    pub ground_contact: bool,
     /// Base relative tolerance of the height check (and of "distances agree").
     pub height_tolerance: f32,
     /// Disparity noise assumed for the tolerance's growth with distance, pixels
@@ -82,6 +87,7 @@ impl Default for FusionConfig {
             match_threshold: 0.5,
             depth_core: 0.5,
             depth_consistency: true,
+            ground_contact: true,
             height_tolerance: 0.4,
             disparity_sigma_px: 0.5,
             class_heights,
@@ -102,6 +108,7 @@ impl FusionConfig {
             match_metric: metric.into(),
             match_threshold: threshold,
             depth_consistency: false,
+            ground_contact: false,
             merge_classes: Vec::new(),
             far_inside_near: false,
             demote_cut: false,
@@ -205,6 +212,7 @@ pub struct Fusion {
     metric: Metric,
     maps: BTreeMap<u32, ScoreMap>,
     groups: BTreeMap<String, usize>,
+    road: Option<RoadBand>,
 }
 
 /// A detection during fusion, with what the rules need.
@@ -270,7 +278,14 @@ impl Fusion {
             metric,
             maps,
             groups,
+            road: None,
         })
+    }
+
+    /// The road's geometry for `ground_contact` (without it the check is skipped).
+    pub fn with_road(mut self, road: RoadBand) -> Self {
+        self.road = Some(road);
+        self
     }
 
     pub fn config(&self) -> &FusionConfig {
@@ -304,6 +319,9 @@ impl Fusion {
             .collect();
         if self.cfg.depth_consistency {
             cands.retain(|c| c.det.branch != Branch::Far || self.height_consistent(&c.det, calib));
+        }
+        if self.cfg.ground_contact {
+            cands.retain(|c| c.det.branch != Branch::Far || self.on_the_road(&c.det, calib));
         }
         // Parts: far boxes mostly inside a near box of the same object, cut boxes mostly inside a
         // whole box of the same object.
@@ -355,6 +373,17 @@ impl Fusion {
     /// depth error `Z·σ_d/(f·b)`.
     fn depth_tolerance(&self, z: f32, calib: &Calibration) -> f32 {
         self.cfg.height_tolerance + 2.0 * z * self.cfg.disparity_sigma_px / calib.focal_baseline() as f32
+    }
+
+    /// True when the box can be a road user of its class standing on the road (or when its class
+    /// height or the road is unknown).
+    pub fn on_the_road(&self, d: &Detection, calib: &Calibration) -> bool {
+        let (Some(road), Some([lo, hi])) = (self.road, self.cfg.class_heights.get(&d.class_name)) else {
+            return true;
+        };
+        let (h, below) = (d.bbox.height(), d.bbox.y2 - calib.cy as f32);
+        let m = road.margin_px as f32;
+        below >= road.camera_height_m * h / hi - m && below <= road.camera_height_m * h / lo + m
     }
 
     /// True when the box's pixel height can match its class's height at its distance (or when
@@ -607,6 +636,38 @@ mod tests {
             &calib(),
         );
         assert_eq!(out.len(), 2, "{out:?}");
+    }
+
+    #[test]
+    fn far_boxes_must_stand_on_the_road() {
+        let road = RoadBand {
+            camera_height_m: 1.65,
+            max_object_height_m: 4.0,
+            margin_px: 24,
+        };
+        let f = Fusion::new(&FusionConfig::default()).unwrap().with_road(road);
+        let c = calib();
+        // A 20 px car (1.2–2.1 m): its bottom 15.7–27.5 px below the horizon (cy 172.9), ± 24 px.
+        let car = |y2: f32, branch| Detection {
+            bbox: BBox::new(600.0, y2 - 20.0, 630.0, y2),
+            branch,
+            ..det(20.0, 60.0, Branch::Far)
+        };
+        assert!(f.on_the_road(&car(172.9 + 20.0, Branch::Far), &c));
+        // On the road surface 60 px below the horizon (a marking), or on a facade above it.
+        assert!(!f.on_the_road(&car(172.9 + 60.0, Branch::Far), &c));
+        assert!(!f.on_the_road(&car(172.9 - 15.0, Branch::Far), &c));
+        let out = f.fuse(
+            vec![
+                bb(s(600., 212.9, 630., 232.9, 0.5, 2), "car", Branch::Far, 4, false),
+                bb(s(600., 212.9, 630., 232.9, 0.5, 2), "car", Branch::Near, 0, false),
+            ],
+            None,
+            &c,
+        );
+        // Only the far box is checked.
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].branch, Branch::Near);
     }
 
     #[test]

@@ -11,7 +11,7 @@
 //!   height at their depth (context, and the parts of an object its depth pixels missed), split
 //!   with an overlap of the largest object extent so that every object is whole in one piece,
 //!   bounded so that the magnified crop fits the far detector's canvas, merged where they
-//!   overlap, and ordered nearest first.
+//!   overlap, and ordered farthest first (where the near branch misses most).
 
 use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Size, CV_32S, CV_8U};
 use opencv::imgproc;
@@ -176,11 +176,13 @@ impl Tiling {
     /// magnification `m` with `m·feed_scale·fy·H/Z ≥ reliable_px` (the far detector's reliable
     /// height, fed at `feed_scale` input pixels per magnified pixel). The field ends at the reach
     /// of the largest magnification: beyond it no magnification makes a car reliable.
-    pub fn far_bands(&self, fy: f32, from_m: f32, feed_scale: f32, reliable_px: f32) -> Vec<FarBand> {
+    /// Only magnifications in both `magnifications` and `available` (what the SR stage offers)
+    /// are used.
+    pub fn far_bands(&self, fy: f32, from_m: f32, feed_scale: f32, reliable_px: f32, available: &[u32]) -> Vec<FarBand> {
         let h = self.cfg.object_height_m;
         let mut out = Vec::new();
         let mut lo = from_m.max(0.0);
-        for &m in &self.magnifications {
+        for &m in self.magnifications.iter().filter(|m| available.contains(m)) {
             let hi = reach_m(fy, m as f32 * feed_scale, h, reliable_px);
             if hi > lo {
                 out.push(FarBand {
@@ -194,10 +196,13 @@ impl Tiling {
         out
     }
 
-    /// Depth-scaled crops of the far field (see the module docs), nearest first (a budget that
-    /// cannot take them all shortens the field's far end, never its start), at most
+    /// Depth-scaled crops of the far field (see the module docs), farthest first, at most
     /// `field.max_crops`; each tile's `scale` is its magnification and `depth_m` the median depth
-    /// of its far pixels.
+    /// of its far pixels. Farthest first because that is where a crop gains most per canvas
+    /// pixel: every band brings its objects to between one and two reliable heights of the far
+    /// detector (so a found object costs about the same canvas area in every band), while the
+    /// near branch's recall falls with distance. A budget that cannot take every crop gives up
+    /// the field's near start, where the near branch still finds most objects.
     pub fn far_crops(&self, depth: &DepthMap, calib: &Calibration, field: &FarField) -> Result<Vec<Tile>, TilingError> {
         let (w, h) = (depth.width(), depth.height());
         let data = depth.metres.data_typed::<f32>()?;
@@ -296,8 +301,8 @@ impl Tiling {
                 }
             }
         }
-        // Nearest first; of equal depth, the one with more far pixels.
-        ranked.sort_by(|a, b| a.0 .0.total_cmp(&b.0 .0).then(b.0 .1.cmp(&a.0 .1)));
+        // Farthest first; of equal depth, the one with more far pixels.
+        ranked.sort_by(|a, b| b.0 .0.total_cmp(&a.0 .0).then(b.0 .1.cmp(&a.0 .1)));
         ranked.truncate(field.max_crops.max(1));
         Ok(ranked.into_iter().map(|(_, t)| t).collect())
     }
@@ -436,7 +441,7 @@ mod tests {
 
     fn field(t: &Tiling, from_m: f32) -> FarField {
         FarField {
-            bands: t.far_bands(721.5, from_m, 1.0, 24.0),
+            bands: t.far_bands(721.5, from_m, 1.0, 24.0, &[1, 2, 4]),
             canvas_width: 512,
             canvas_height: 512,
             max_crops: 8,
@@ -470,7 +475,7 @@ mod tests {
         let t = Tiling::new(&TilingConfig::default()).unwrap();
         // A 1.5 m car at Z is 721.5·1.5/Z px: 24 px (the far detector's reliable height here) at
         // 45.1 m, so ×1 reaches 45.1 m, ×2 90.2 m, ×4 everything beyond.
-        let bands = t.far_bands(721.5, 20.0, 1.0, 24.0);
+        let bands = t.far_bands(721.5, 20.0, 1.0, 24.0, &[1, 2, 4]);
         assert_eq!(bands.len(), 3, "{bands:?}");
         assert_eq!((bands[0].magnification, bands[1].magnification, bands[2].magnification), (1, 2, 4));
         assert_eq!(bands[0].from_m, 20.0);
@@ -478,11 +483,15 @@ mod tests {
         // The field ends where even x4 leaves a car below the reliable height (6 px: 180 m).
         assert!((bands[2].to_m - 180.38).abs() < 0.1, "{bands:?}");
         // The far field starting beyond ×1's reach: no ×1 band, ×2 from the start.
-        let bands = t.far_bands(721.5, 60.0, 1.0, 24.0);
+        let bands = t.far_bands(721.5, 60.0, 1.0, 24.0, &[1, 2, 4]);
         assert_eq!(bands.iter().map(|b| b.magnification).collect::<Vec<_>>(), vec![2, 4]);
         assert_eq!(bands[0].from_m, 60.0);
         // A detector fed at half size reaches half as far.
-        let half = t.far_bands(721.5, 10.0, 0.5, 24.0);
+        let half = t.far_bands(721.5, 10.0, 0.5, 24.0, &[1, 2, 4]);
+        // A magnification the SR stage does not offer is skipped.
+        let no2 = t.far_bands(721.5, 20.0, 1.0, 24.0, &[1, 4]);
+        assert_eq!(no2.iter().map(|b| b.magnification).collect::<Vec<_>>(), vec![1, 4]);
+        assert!((no2[1].from_m - 45.09).abs() < 0.05);
         assert!((half[0].to_m - 22.55).abs() < 0.05, "{half:?}");
         // Only ×4 offered: one band from the start outward.
         let only4 = Tiling::new(&TilingConfig {
@@ -490,7 +499,7 @@ mod tests {
             ..Default::default()
         })
         .unwrap()
-        .far_bands(721.5, 40.0, 1.0, 24.0);
+        .far_bands(721.5, 40.0, 1.0, 24.0, &[1, 2, 4]);
         assert_eq!(only4.len(), 1);
         assert_eq!((only4[0].from_m, only4[0].magnification), (40.0, 4));
     }
