@@ -526,6 +526,7 @@ impl Pipeline {
             FramePass::Near => (Some(&self.near), Branch::Near),
             FramePass::None => (None, Branch::Near),
         };
+        let t_wall = Instant::now();
         let (whole, far) = std::thread::scope(|s| {
             let mut handle = whole_det.map(|det| {
                 s.spawn(move || {
@@ -546,7 +547,10 @@ impl Pipeline {
         let (whole_boxes, whole_ms) = whole?;
         let far = far?;
         match plan.frame_pass {
-            FramePass::Large => timings.far += whole_ms,
+            // The large detector's whole work: its frame pass and its crops share one session, so
+            // they overlap in time; the far branch is the wall time after depth.
+            FramePass::Large if timings.far > 0.0 => timings.far = ms(t_wall) - timings.stereo,
+            FramePass::Large => timings.far = whole_ms,
             _ => timings.near = whole_ms,
         }
         let mut far = far;

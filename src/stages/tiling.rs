@@ -221,8 +221,9 @@ impl Tiling {
                 continue;
             }
             // Pixels of this band where a road user can be: depth in [from, to) and a height above
-            // the road between 0 and the tallest object (± the band margin) at that depth.
-            let mut mask = Mat::zeros(h, w, CV_8U)?.to_mat()?;
+            // the road between 0 and the tallest object (± the band margin) at that depth. The
+            // mask covers the band's rows only (row `top` is its row 0).
+            let mut mask = Mat::zeros(bottom - top, w, CV_8U)?.to_mat()?;
             {
                 let out = mask.data_typed_mut::<u8>()?;
                 let (above_m, below_m) = ((band.max_object_height_m - band.camera_height_m).max(0.0), band.camera_height_m);
@@ -237,7 +238,7 @@ impl Tiling {
                         }
                         let (y_top, y_bottom) = (cy - fy * above_m / d - margin, cy + fy * below_m / d + margin);
                         if yf >= y_top && yf <= y_bottom {
-                            out[row + x] = 255;
+                            out[((y - top) * w) as usize + x] = 255;
                         }
                     }
                 }
@@ -271,7 +272,7 @@ impl Tiling {
                 }
                 let r = Rect::new(
                     *stats.at_2d::<i32>(i, imgproc::CC_STAT_LEFT)?,
-                    *stats.at_2d::<i32>(i, imgproc::CC_STAT_TOP)?,
+                    *stats.at_2d::<i32>(i, imgproc::CC_STAT_TOP)? + top,
                     *stats.at_2d::<i32>(i, imgproc::CC_STAT_WIDTH)?,
                     *stats.at_2d::<i32>(i, imgproc::CC_STAT_HEIGHT)?,
                 );
