@@ -50,12 +50,11 @@ fn centernet(resize: &str, w: i32, h: i32) -> DetectorConfig {
 
 fn nanodet(resize: &str, w: i32, h: i32) -> DetectorConfig {
     DetectorConfig {
-        model: "nanodet.onnx".into(),
-        preprocess: "custom".into(),
-        channel_order: "bgr".into(),
-        mean: vec![103.53, 116.28, 123.675],
-        std: vec![57.375, 57.12, 58.395],
-        ..centernet(resize, w, h)
+        resize: resize.into(),
+        input_width: w,
+        input_height: h,
+        intra_threads: 1,
+        ..DetectorConfig::nanodet()
     }
 }
 
@@ -204,6 +203,13 @@ fn heights(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::Runtim
     let models: Vec<(&str, DetectorConfig)> = vec![
         ("CenterNet", centernet("native", 1248, 384)),
         ("NanoDet", nanodet("native", 1248, 384)),
+        (
+            "NanoDet",
+            DetectorConfig {
+                conf_threshold: 0.4,
+                ..nanodet("native", 1248, 384)
+            },
+        ),
     ];
     let groups = [("vehicles", Some(Group::Vehicle)), ("people", Some(Group::Person)), ("all", None)];
     println!(
@@ -277,7 +283,7 @@ fn heights(dir: &KittiDir, ids: &[String], runtime: &farsight::inference::Runtim
             println!();
             let show = |b: Option<(f32, f32)>| b.map_or("none".to_string(), |(lo, hi)| format!("{lo}–{hi} px"));
             bands.push(format!(
-                "| {name} | {gname} | {} | {} | {} |",
+                "| {name} (score >= {conf}) | {gname} | {} | {} | {} |",
                 show(reliable_band(&cells, 0.8, 0)),
                 show(reliable_band(&cells, 0.8, 1)),
                 show(reliable_band(&cells, 0.5, 0)),

@@ -347,9 +347,8 @@ pub fn sidecar(
         .map_err(|e| err(&e))?;
     use crate::proto::v1::perception_client::PerceptionClient;
     let connect = || async {
-        PerceptionClient::connect(format!("http://{addr}"))
+        crate::serve::client::perception(&format!("http://{addr}"), &Default::default())
             .await
-            .map(|c| c.max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20))
             .map_err(|e| err(&e))
     };
     let mut c = rt.block_on(connect())?;
