@@ -212,11 +212,11 @@ mod tests {
         );
         assert_eq!(
             toml::Value::try_from(&cfg.detect.far).unwrap(),
-            toml::Value::try_from(crate::stages::detect::DetectorConfig::default()).unwrap()
+            toml::Value::try_from(DetectConfig::default().far).unwrap()
         );
         assert_eq!(
             toml::Value::try_from(&cfg.detect.near).unwrap(),
-            toml::Value::try_from(crate::stages::detect::DetectorConfig::default()).unwrap()
+            toml::Value::try_from(DetectConfig::default().near).unwrap()
         );
         assert_eq!(cfg.tls, TlsConfig::default());
         assert_eq!(

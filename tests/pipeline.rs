@@ -44,7 +44,11 @@ fn the_far_path_finds_the_far_cars_of_000107() {
             .filter(|b| b.branch == Branch::Far && b.class_name == "car")
             .map(|b| b.scored.bbox.iou(&l.bbox))
             .fold(0.0f32, f32::max);
-        assert!(far >= 0.5, "the far path misses the car at {:.1} m (best IoU {far:.2})", l.distance_m());
+        assert!(
+            far >= 0.5,
+            "the far path misses the car at {:.1} m (best IoU {far:.2})",
+            l.distance_m()
+        );
     }
 
     // Dynamic crops are far-field crops from where the near branch stops being reliable, each
@@ -59,7 +63,10 @@ fn the_far_path_finds_the_far_cars_of_000107() {
     }
     let mut by_depth: Vec<(f32, u32)> = dynamic.tiles.iter().map(|t| (t.depth_m.unwrap_or(0.0), t.scale)).collect();
     by_depth.sort_by(|a, b| a.0.total_cmp(&b.0));
-    assert!(by_depth.windows(2).all(|w| w[0].1 <= w[1].1), "magnification must grow with depth: {by_depth:?}");
+    assert!(
+        by_depth.windows(2).all(|w| w[0].1 <= w[1].1),
+        "magnification must grow with depth: {by_depth:?}"
+    );
     // Every detection has a distance here (stereo depth everywhere but the left border), the far
     // branch contributed, and boxes lie inside the image.
     assert!(dynamic.detections.iter().any(|d| d.branch == Branch::Far));
@@ -139,14 +146,21 @@ fn every_mode_is_a_plan() {
     // SAHI: the large detector on the frame and on 512-px slices, each resized to its input,
     // merged by SAHI's own postprocess.
     let sahi = p.plan(Mode::Sahi, w, h);
-    assert_eq!((sahi.frame_pass, sahi.feed, sahi.fusion), (FramePass::Large, Feed::EachResized, FusionKind::Sahi));
-    let Crops::Fixed(slices) = &sahi.crops else { panic!("{:?}", sahi.crops) };
+    assert_eq!(
+        (sahi.frame_pass, sahi.feed, sahi.fusion),
+        (FramePass::Large, Feed::EachResized, FusionKind::Sahi)
+    );
+    let Crops::Fixed(slices) = &sahi.crops else {
+        panic!("{:?}", sahi.crops)
+    };
     assert_eq!(slices.len(), 3);
     assert!(slices.iter().all(|s| s.scale == 1 && s.width == 512));
     // Static and full-frame SR: the near branch plus the 2x2 grid at the SR scale.
     for mode in [Mode::Static, Mode::FullSr] {
         let plan = p.plan(mode, w, h);
-        let Crops::Fixed(grid) = &plan.crops else { panic!("{:?}", plan.crops) };
+        let Crops::Fixed(grid) = &plan.crops else {
+            panic!("{:?}", plan.crops)
+        };
         assert_eq!(grid.len(), 4);
         assert!(grid.iter().all(|t| t.scale == p.sr().scale()));
         assert_eq!(plan.sr_whole_frame, mode == Mode::FullSr);

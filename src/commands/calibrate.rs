@@ -70,7 +70,10 @@ pub fn collect(pipeline: &Pipeline, frames: &[Frame], mut on_frame: impl FnMut(&
                 Some(_) => paired += 1,
                 None => alone += 1,
             }
-            pairs.entry(f.magnification).or_default().push((f.scored.score, near_score.unwrap_or(0.0)));
+            pairs
+                .entry(f.magnification)
+                .or_default()
+                .push((f.scored.score, near_score.unwrap_or(0.0)));
         }
         on_frame(&frame.frame_id, paired, alone);
     }
@@ -82,14 +85,22 @@ pub fn fit(pairs: &Pairs) -> Vec<Fit> {
     pairs
         .iter()
         .map(|(&m, p)| {
-            let mut ratios: Vec<f64> = p.iter().filter(|&&(_, n)| n > 0.0).map(|&(f, n)| f64::from(f) / f64::from(n)).collect();
+            let mut ratios: Vec<f64> = p
+                .iter()
+                .filter(|&&(_, n)| n > 0.0)
+                .map(|&(f, n)| f64::from(f) / f64::from(n))
+                .collect();
             ratios.sort_by(f64::total_cmp);
             Fit {
                 magnification: m,
                 pairs: p.len(),
                 paired: ratios.len(),
                 median_ratio: ratios.get(ratios.len() / 2).copied().unwrap_or(f64::NAN),
-                points: if p.len() >= MIN_PAIRS { isotonic(p, MAX_POINTS) } else { Vec::new() },
+                points: if p.len() >= MIN_PAIRS {
+                    isotonic(p, MAX_POINTS)
+                } else {
+                    Vec::new()
+                },
             }
         })
         .collect()

@@ -370,12 +370,7 @@ impl Pipeline {
             max_canvases: self.cfg.pipeline.max_canvases,
         };
         let sr_scale = self.sr.scale();
-        let magnified = |tiles: Vec<Tile>| {
-            tiles
-                .into_iter()
-                .map(|t| Tile { scale: sr_scale, ..t })
-                .collect::<Vec<_>>()
-        };
+        let magnified = |tiles: Vec<Tile>| tiles.into_iter().map(|t| Tile { scale: sr_scale, ..t }).collect::<Vec<_>>();
         match mode {
             Mode::Baseline => Plan::frame_only(FramePass::Large),
             Mode::Near => Plan::frame_only(FramePass::Near),
@@ -501,7 +496,14 @@ impl Pipeline {
     }
 
     /// The depth-scaled crops of a frame's far field, at most `max_crops` (before any canvas budget).
-    pub fn far_crops(&self, depth: &DepthMap, calib: &Calibration, width: i32, height: i32, max_crops: usize) -> Result<Vec<Tile>, PipelineError> {
+    pub fn far_crops(
+        &self,
+        depth: &DepthMap,
+        calib: &Calibration,
+        width: i32,
+        height: i32,
+        max_crops: usize,
+    ) -> Result<Vec<Tile>, PipelineError> {
         let field = self.far_field(calib, width, height, max_crops);
         Ok(self.tiling.far_crops(depth, calib, &field)?)
     }
@@ -663,7 +665,7 @@ impl Pipeline {
         // Which crops go in: for canvases, those that fit the budget (in the tiles' order).
         if let Feed::Canvases { max_canvases } = feed {
             let (cw, ch) = self.far_canvas(w, h);
-            let sizes: Vec<(i32, i32)> = tiles.iter().map(|t| magnified_size(t)).collect();
+            let sizes: Vec<(i32, i32)> = tiles.iter().map(magnified_size).collect();
             let packing = plan::pack(&sizes, cw, ch, self.cfg.pipeline.mosaic_gap_px, max_canvases);
             let mut kept = Vec::new();
             let mut placements = Vec::new();
@@ -692,7 +694,10 @@ impl Pipeline {
                     let st = self.far.stride().max(1);
                     let used = |f: fn(&Placement) -> i32| own.iter().map(|&i| f(&placements[i])).max().unwrap_or(st);
                     let up = |v: i32| (v + st - 1) / st * st;
-                    (up(used(|p| p.x + p.width)).min(cw.max(st)), up(used(|p| p.y + p.height)).min(ch.max(st)))
+                    (
+                        up(used(|p| p.x + p.width)).min(cw.max(st)),
+                        up(used(|p| p.y + p.height)).min(ch.max(st)),
+                    )
                 } else {
                     (cw, ch)
                 };
@@ -742,7 +747,8 @@ impl Pipeline {
             return tiles
                 .iter()
                 .map(|t| {
-                    let r = opencv::core::Rect::new(t.x * m, t.y * m, t.width * m, t.height * m) & opencv::core::Rect::new(0, 0, big.cols(), big.rows());
+                    let r = opencv::core::Rect::new(t.x * m, t.y * m, t.width * m, t.height * m)
+                        & opencv::core::Rect::new(0, 0, big.cols(), big.rows());
                     crop(&big, r).map_err(PipelineError::from)
                 })
                 .collect();

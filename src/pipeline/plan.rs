@@ -184,9 +184,9 @@ pub fn canvas_boxes_to_frame(boxes: &[Scored], on_canvas: &[(Placement, &Tile)],
         .iter()
         .filter_map(|b| {
             let (cx, cy) = ((b.bbox.x1 + b.bbox.x2) / 2.0, (b.bbox.y1 + b.bbox.y2) / 2.0);
-            let (p, tile) = on_canvas.iter().find(|(p, _)| {
-                cx >= p.x as f32 && cx < (p.x + p.width) as f32 && cy >= p.y as f32 && cy < (p.y + p.height) as f32
-            })?;
+            let (p, tile) = on_canvas
+                .iter()
+                .find(|(p, _)| cx >= p.x as f32 && cx < (p.x + p.width) as f32 && cy >= p.y as f32 && cy < (p.y + p.height) as f32)?;
             crop_box_to_frame(b, (p.x, p.y), tile, frame_w, frame_h)
         })
         .collect()
@@ -232,11 +232,8 @@ mod tests {
             let (cw, ch) = p.canvases[a.canvas];
             assert!(a.x >= 0 && a.y >= 0 && a.x + a.width <= cw && a.y + a.height <= ch, "{a:?}");
             for b in placed.iter().skip(i + 1) {
-                let apart = a.canvas != b.canvas
-                    || a.x + a.width <= b.x
-                    || b.x + b.width <= a.x
-                    || a.y + a.height <= b.y
-                    || b.y + b.height <= a.y;
+                let apart =
+                    a.canvas != b.canvas || a.x + a.width <= b.x || b.x + b.width <= a.x || a.y + a.height <= b.y || b.y + b.height <= a.y;
                 assert!(apart, "{a:?} {b:?}");
             }
         }

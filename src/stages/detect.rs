@@ -254,13 +254,32 @@ const DEFAULT_RELIABLE_HEIGHT_PX: f32 = 48.0;
 const DEFAULT_MAX_HEIGHT_PX: f32 = 128.0;
 
 /// The `[detect]` section: both branches' detectors.
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DetectConfig {
     /// The small detector, full frame (near/mid range).
     pub near: DetectorConfig,
     /// The large detector, on SR tiles (far range), and alone in `baseline`/`sahi`.
     pub far: DetectorConfig,
+}
+
+impl Default for DetectConfig {
+    /// docs/DETECTORS.md's recommendation: NanoDet at 832×256 on the full frame (the most true
+    /// detections below 100 m per time), NanoDet fed natively on the far crops (reliable from
+    /// 32 px where CenterNet needs 48).
+    fn default() -> Self {
+        Self {
+            near: DetectorConfig {
+                input_width: 832,
+                input_height: 256,
+                ..DetectorConfig::nanodet()
+            },
+            far: DetectorConfig {
+                resize: "native".into(),
+                ..DetectorConfig::nanodet()
+            },
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

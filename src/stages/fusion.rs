@@ -178,7 +178,10 @@ impl ScoreMap {
         }
         for w in points.windows(2) {
             if w[1][0] <= w[0][0] || w[1][1] < w[0][1] {
-                return Err(format!("points {:?} → {:?} are not monotone (x increasing, y not decreasing)", w[0], w[1]));
+                return Err(format!(
+                    "points {:?} → {:?} are not monotone (x increasing, y not decreasing)",
+                    w[0], w[1]
+                ));
             }
         }
         Ok(Self { points: points.to_vec() })
@@ -260,7 +263,12 @@ impl Fusion {
                 .strip_prefix("far_x")
                 .and_then(|m| m.parse::<u32>().ok())
                 .filter(|m| *m >= 1)
-                .ok_or_else(|| err("score_calibration", format!("key {k:?}: expected far_x<magnification>, e.g. far_x2")))?;
+                .ok_or_else(|| {
+                    err(
+                        "score_calibration",
+                        format!("key {k:?}: expected far_x<magnification>, e.g. far_x2"),
+                    )
+                })?;
             let map = ScoreMap::new(points).map_err(|e| err("score_calibration", format!("{k}: {e}")))?;
             maps.insert(m, map);
         }
@@ -744,7 +752,8 @@ mod tests {
     #[test]
     fn far_scores_are_mapped_by_their_magnification() {
         let mut cfg = FusionConfig::default();
-        cfg.score_calibration.insert("far_x2".into(), vec![[0.3, 0.2], [0.6, 0.3], [0.9, 0.6]]);
+        cfg.score_calibration
+            .insert("far_x2".into(), vec![[0.3, 0.2], [0.6, 0.3], [0.9, 0.6]]);
         let f = Fusion::new(&cfg).unwrap();
         assert!((f.calibrated(Branch::Far, 2, 0.45) - 0.25).abs() < 1e-6);
         assert_eq!(f.calibrated(Branch::Far, 2, 0.1), 0.2);

@@ -480,7 +480,10 @@ mod tests {
         assert_eq!(bands.len(), 3, "{bands:?}");
         assert_eq!((bands[0].magnification, bands[1].magnification, bands[2].magnification), (1, 2, 4));
         assert_eq!(bands[0].from_m, 20.0);
-        assert!((bands[0].to_m - 45.09).abs() < 0.05 && (bands[1].to_m - 90.19).abs() < 0.05, "{bands:?}");
+        assert!(
+            (bands[0].to_m - 45.09).abs() < 0.05 && (bands[1].to_m - 90.19).abs() < 0.05,
+            "{bands:?}"
+        );
         // The field ends where even x4 leaves a car below the reliable height (6 px: 180 m).
         assert!((bands[2].to_m - 180.38).abs() < 0.1, "{bands:?}");
         // The far field starting beyond ×1's reach: no ×1 band, ×2 from the start.
@@ -527,7 +530,10 @@ mod tests {
             let z = c.depth_m.unwrap();
             let (x0, y0, x1, y1, _) = car([100, 500, 900].into_iter().find(|&x| c.x <= x + 5 && c.x + c.width > x).unwrap(), z);
             let m = (721.5 * 1.5 / z) as i32;
-            assert!(c.x <= x0 - m + 1 && c.y <= y0 - m + 1 && c.x + c.width >= x1 + m - 1 && c.y + c.height >= y1 + m - 1, "{c:?}");
+            assert!(
+                c.x <= x0 - m + 1 && c.y <= y0 - m + 1 && c.x + c.width >= x1 + m - 1 && c.y + c.height >= y1 + m - 1,
+                "{c:?}"
+            );
         }
         // The far field starting at 40 m: the 25 m car is left to the near branch.
         let crops = t.far_crops(&d, &calib(), &field(&t, 40.0)).unwrap();
