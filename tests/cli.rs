@@ -191,7 +191,8 @@ fn detect_json_is_the_documented_shape() {
         assert!(d["branch"] == "near" || d["branch"] == "far");
     }
     for t in v["tiles"].as_array().unwrap() {
-        assert_eq!(t["scale"], 4);
+        // Depth-scaled crops: each magnified by its depth band (1 = native, 2, 4).
+        assert!([1, 2, 4].contains(&t["scale"].as_u64().unwrap()), "{t}");
         assert_eq!(t["box"].as_array().unwrap().len(), 4);
     }
     for k in ["stereo", "tiling", "sr", "near", "far", "fusion", "total"] {

@@ -465,7 +465,11 @@ fn a_panic_in_one_request_is_internal_for_that_request_only() {
     cfg.server.workers = 1;
     cfg.sr.x2.engine = "bicubic".into();
     cfg.sr.x4.engine = "bicubic".into();
-    cfg.detect.far.model = model.display().to_string();
+    // The generic detector settings (letterbox at the model's fixed input), not NanoDet's.
+    cfg.detect.far = farsight::stages::detect::DetectorConfig {
+        model: model.display().to_string(),
+        ..Default::default()
+    };
     let server = common::TestServer::start(cfg);
     rt().block_on(async {
         let mut c = PerceptionClient::connect(server.url()).await.unwrap();
