@@ -125,9 +125,10 @@ fn replay_and_eval_give_identical_detections() {
             ma.latency_ms.iter().find(|l| l.stage == "client").unwrap().mean
         );
     }
-    // The dynamic mode finds more beyond 30 m than the baseline on these frames (000107's cars).
+    // Beyond 30 m the dynamic mode finds at least what the baseline finds on these frames (000107's
+    // two far cars; the default large detector, fed natively, finds them too).
     let far = |m: &report::ModeReport| m.eval.as_ref().unwrap().iou.bins[1..].iter().map(|s| s.tp).sum::<usize>();
-    assert!(far(&a.modes[1]) > far(&a.modes[0]));
+    assert!(far(&a.modes[1]) >= far(&a.modes[0]) && far(&a.modes[1]) >= 2);
 }
 
 #[test]
@@ -245,10 +246,10 @@ fn reference_protocol_reproduces_the_models_md_counts() {
     let col = |e: &farsight::eval::matching::EvalSummary, f: fn(&farsight::eval::matching::SliceStats) -> usize| {
         e.bins.iter().map(f).collect::<Vec<_>>()
     };
-    // MODELS.md: ground truth 36 / 14 / 9 / 0 over the 17 frames; the letterboxed CenterNet finds
-    // 28 / 8 / 3 / 0 (docs/EVALUATION.md's measured baseline).
+    // MODELS.md: ground truth 36 / 14 / 9 / 0 over the 17 frames; the default large detector
+    // (NanoDet fed natively) finds 31 / 11 / 9 / 0 (docs/PERFORMANCE.md's baseline row).
     assert_eq!(col(&reference, |s| s.gt), [36, 14, 9, 0]);
-    assert_eq!(col(&reference, |s| s.tp), [28, 8, 3, 0]);
+    assert_eq!(col(&reference, |s| s.tp), [31, 11, 9, 0]);
     // The default protocol drops Misc from the ground truth and ignores detections on DontCare.
     let (gk, gr) = (col(&kitti, |s| s.gt), col(&reference, |s| s.gt));
     assert!(
