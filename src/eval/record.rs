@@ -3,11 +3,13 @@
 //! of the report is computed from these records (and the labels) alone, so reports of separate
 //! runs over parts of a sequence can be built again from their records.
 
+use serde::{Deserialize, Serialize};
+
 use crate::frame::{DepthMap, Detection, Tile};
 use crate::pipeline::{Mode, StageTimings};
 
 /// Mode `adaptive`: the learner's side of one frame.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LearnerSample {
     /// `init`, `learn` or `optimize`: the phase the decision was taken in.
     pub phase: String,
@@ -19,14 +21,16 @@ pub struct LearnerSample {
 
 /// `replay --realtime`: when a frame was due and when its answer came, in seconds after the
 /// first frame of the stream was sent.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Paced {
     pub due_s: f64,
     pub answered_s: f64,
 }
 
-/// One frame's answer, from the pipeline or from a `DetectResponse`.
-#[derive(Debug, Default)]
+/// One frame's answer, from the pipeline or from a `DetectResponse`. A sharded run keeps its
+/// records in `shard.json` (without depth maps) and `report merge` builds the report again from
+/// them (`eval/merge.rs`): every field here travels through a sharded run.
+#[derive(Debug, Default, Serialize, Deserialize)]
 pub struct FrameRecord {
     pub frame_id: String,
     pub width: i32,
@@ -38,7 +42,9 @@ pub struct FrameRecord {
     /// Time per frame as the caller saw it, milliseconds: the pipeline call (eval), or the time
     /// between consecutive answers on the stream, transport and decoding included (replay).
     pub client_ms: f64,
-    /// The depth map, kept only for frames drawn as overlays.
+    /// The depth map, kept only for frames drawn as overlays (a shard writes it beside
+    /// `shard.json` as a float TIFF).
+    #[serde(skip)]
     pub depth: Option<DepthMap>,
     /// The frame's time stamp in its sequence (`times.txt`), seconds; `None` outside a sequence.
     pub t_s: Option<f64>,
@@ -60,7 +66,7 @@ impl FrameRecord {
 }
 
 /// One mode's records over the frames, in order.
-#[derive(Debug)]
+#[derive(Debug, Serialize, Deserialize)]
 pub struct ModeRun {
     pub mode: Mode,
     pub frames: Vec<FrameRecord>,

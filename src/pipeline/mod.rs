@@ -209,7 +209,7 @@ pub enum PipelineError {
 /// Milliseconds spent per stage on one frame. `near` (the whole-frame pass of the near detector)
 /// and `far` (the far branch after depth: tiling, SR and the far detector; in `baseline` and
 /// `sahi` the large detector's whole work) overlap in time.
-#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct StageTimings {
     pub stereo: f64,
     pub tiling: f64,

@@ -7,16 +7,17 @@ use std::time::Duration;
 
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::config::Config;
-use crate::learner::store::{Retention, Store};
+use crate::learner::store::{DbLock, Retention, Store};
 use crate::learner::Learners;
 use crate::pipeline::PipelineSettings;
 use crate::proto::v1::perception_server::PerceptionServer;
 use crate::serve::api::{grpc::GrpcApi, http};
+use crate::serve::conn::{self, Limits};
 use crate::serve::metrics::Metrics;
 use crate::serve::service::Service;
+use crate::serve::tls::TlsListener;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -62,6 +63,8 @@ fn client_errors_are_client_codes<B>(mut resp: ::http::Response<B>) -> ::http::R
 pub struct RunOptions {
     /// Move an unusable learner database aside and start anew instead of failing.
     pub reset_learner: bool,
+    /// Accept `ImportLearner` (off by default: it overwrites what the sidecar learned).
+    pub allow_import: bool,
 }
 
 /// Writes pending learner state; a failure is logged and counted, and retried next time.
@@ -108,7 +111,11 @@ pub async fn run(
     if let Some(t) = &tls {
         tracing::info!(mutual = t.mutual(), "TLS on for gRPC and HTTP");
     }
-    let metrics = Arc::new(Metrics::new(cfg.server.activation_window, cfg.server.max_cameras)?);
+    let metrics = Arc::new(Metrics::for_vehicle(
+        cfg.server.activation_window,
+        cfg.server.max_cameras,
+        &cfg.server.vehicle,
+    )?);
     let db = learner_db_path(&cfg);
     let store = Store::open(&db, opts.reset_learner)
         .await
@@ -116,11 +123,14 @@ pub async fn run(
         .with_retention(Retention::of(&cfg.learner))
         .await
         .map_err(|e| ServerError::Startup(e.to_string()))?;
+    // Held until this function returns: `farsight learner import` refuses the file meanwhile.
+    let _db_lock = DbLock::acquire(&db).map_err(|e| ServerError::Startup(e.to_string()))?;
     let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
     tracing::info!(db = %db.display(), cameras = loaded.len(), "learner database open");
     let learners = Arc::new(Learners::new(&cfg.learner, cfg.tiling.max_tiles, loaded));
     let (service, loading) = Service::start(&cfg.server, &PipelineSettings::from(&cfg), metrics.clone(), learners.clone())
         .map_err(|e| ServerError::Startup(e.to_string()))?;
+    service.set_allow_import(opts.allow_import);
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;
@@ -160,31 +170,33 @@ pub async fn run(
     let wait_stop = |mut rx: watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
     };
-    let mut builder = tonic::transport::Server::builder();
-    if let Some(t) = &tls {
-        builder = builder.tls_config(t.grpc())?;
-    }
-    let grpc_task = tokio::spawn(
-        builder
-            .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
-            .layer(tower::util::MapRequestLayer::new(crate::serve::api::grpc::stamp_arrival))
-            .add_service(health_service)
-            .add_service(reflection_v1)
-            .add_service(reflection_v1alpha)
-            .add_service(perception)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(grpc), wait_stop(stop_rx.clone())),
-    );
+    // Connection limits (crate::serve::conn); TLS is done by the listeners.
+    let limits = Limits::from(&cfg.server);
+    let grpc_router = conn::grpc_server(&limits)
+        .layer(tower::util::MapResponseLayer::new(client_errors_are_client_codes))
+        .layer(tower::util::MapRequestLayer::new(crate::serve::api::grpc::stamp_arrival))
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(perception);
+    let grpc_task = match &tls {
+        Some(t) => {
+            let listener = TlsListener::new(grpc, t.grpc(), limits.handshake, "gRPC").map_err(ServerError::Http)?;
+            let incoming = conn::grpc_incoming(listener, &limits);
+            tokio::spawn(grpc_router.serve_with_incoming_shutdown(incoming, wait_stop(stop_rx.clone())))
+        }
+        None => {
+            let incoming = conn::grpc_incoming(grpc, &limits);
+            tokio::spawn(grpc_router.serve_with_incoming_shutdown(incoming, wait_stop(stop_rx.clone())))
+        }
+    };
     let app = http::router(service.clone());
     let http_task = match &tls {
         Some(t) => {
-            let listener = crate::serve::tls::TlsListener::new(http_listener, t.http()).map_err(ServerError::Http)?;
-            let http_server = axum::serve(listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
-            tokio::spawn(async move { http_server.await })
+            let listener = TlsListener::new(http_listener, t.http(), limits.handshake, "HTTP").map_err(ServerError::Http)?;
+            tokio::spawn(conn::serve_http(listener, app, limits, wait_stop(stop_rx.clone())))
         }
-        None => {
-            let http_server = axum::serve(http_listener, app).with_graceful_shutdown(wait_stop(stop_rx.clone()));
-            tokio::spawn(async move { http_server.await })
-        }
+        None => tokio::spawn(conn::serve_http(http_listener, app, limits, wait_stop(stop_rx.clone()))),
     };
 
     // Load the models off the reactor; a failure is a start-up error.
