@@ -1079,7 +1079,7 @@ fn file_request(a: &InputArgs, camera_id: &str, options: farsight::proto::v1::De
         .left
         .as_deref()
         .context("give --left with --right or --depth, or --kitti DIR --frame ID")?;
-    let calibration = replay::calibration_message(&read_calib(a.calib.as_deref().context("--calib is required with --left")?)?);
+    let calibration = farsight::proto::v1::Calibration::from(&read_calib(a.calib.as_deref().context("--calib is required with --left")?)?);
     Ok(pb::DetectRequest {
         camera_id: camera_id.into(),
         frame_id: left_path.file_stem().and_then(|s| s.to_str()).unwrap_or("frame").to_string(),

@@ -337,7 +337,7 @@ fn probe_request(seq: &Path) -> farsight::proto::v1::DetectRequest {
         left: Some(img("image_2")),
         right: Some(img("image_3")),
         depth: None,
-        calibration: Some(farsight::eval::replay::calibration_message(&calib.calibration())),
+        calibration: Some(pb::Calibration::from(&calib.calibration())),
         options: Some(pb::DetectOptions {
             mode: "dynamic".into(),
             ..Default::default()

@@ -23,7 +23,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
 use crate::eval::record::{FrameRecord, LearnerSample, Paced};
 use crate::eval::report::DatasetInfo;
-use crate::frame::{BBox, Branch, Calibration, Detection, Frame, FrameInput, Tile};
+use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
@@ -257,17 +257,6 @@ fn encoded(bytes: Vec<u8>) -> pb::Image {
     }
 }
 
-/// A calibration as its request message.
-pub fn calibration_message(c: &Calibration) -> pb::Calibration {
-    pb::Calibration {
-        fx: c.fx,
-        fy: c.fy,
-        cx: c.cx,
-        cy: c.cy,
-        baseline_m: c.baseline_m,
-    }
-}
-
 /// The `DetectRequest` for one frame: the image files as they are; a frame without a right view
 /// as RGB-D with its Velodyne depth as raw float32 metres.
 pub fn request(
@@ -321,7 +310,7 @@ pub fn request(
         left: Some(encoded(left)),
         right,
         depth,
-        calibration: Some(calibration_message(&calibration)),
+        calibration: Some(pb::Calibration::from(&calibration)),
         options: Some(options),
         capture_time_unix_ns: 0,
     };

@@ -182,13 +182,7 @@ impl RecordedFrame {
             left: Some(self.left.message()),
             right,
             depth,
-            calibration: Some(pb::Calibration {
-                fx: c.fx,
-                fy: c.fy,
-                cx: c.cx,
-                cy: c.cy,
-                baseline_m: c.baseline_m,
-            }),
+            calibration: Some(pb::Calibration::from(c)),
             options: Some(options),
             // A recorded stamp is not a capture time on the sidecar's clock: a replay is aged from arrival.
             capture_time_unix_ns: 0,

@@ -158,13 +158,7 @@ pub fn kitti_request(dir: &std::path::Path, id: &str, camera: &str, mode: &str) 
         }),
         right,
         depth,
-        calibration: Some(pb::Calibration {
-            fx: c.fx,
-            fy: c.fy,
-            cx: c.cx,
-            cy: c.cy,
-            baseline_m: c.baseline_m,
-        }),
+        calibration: Some(pb::Calibration::from(&c)),
         options: Some(pb::DetectOptions {
             mode: mode.into(),
             ..Default::default()
