@@ -755,7 +755,7 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut RunM
     if let (Some(info), Some(out), Input::Kitti(plan)) = (&shard, &a.out, &input) {
         let meta = farsight::eval::merge::RunMeta {
             source: how.to_string(),
-            dataset: plan.dataset(),
+            dataset: report.dataset.clone(),
             protocol,
             iou: a.iou,
             camera_id: a.camera_id.clone(),
