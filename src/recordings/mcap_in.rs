@@ -680,6 +680,12 @@ impl Pass<'_> {
         })
     }
 
+    /// Queues decoded items on the left queue or on the other camera's (right or depth).
+    fn queue(&mut self, is_left: bool, items: impl IntoIterator<Item = Item>) {
+        let q = if is_left { &mut self.left } else { &mut self.other };
+        q.extend(items);
+    }
+
     /// Pairs the queue fronts while it can; stamps on each topic are taken to rise.
     fn pair(&mut self, emit: &mut dyn FnMut(RecordedFrame) -> bool) -> bool {
         let t = self.rec.topics.clone();
@@ -864,13 +870,7 @@ impl Recording {
             }
             let source = is_left.then(|| Arc::new(SourceMessage::of(&m)));
             let items = pass.items(kind, topic, &m, source);
-            for it in items {
-                if is_left {
-                    pass.left.push_back(it);
-                } else {
-                    pass.other.push_back(it);
-                }
-            }
+            pass.queue(is_left, items);
             if !pass.pair(emit) {
                 return Ok(pass.summary);
             }
@@ -887,13 +887,8 @@ impl Recording {
                 None => Vec::new(),
             };
             let is_left = topic == t.left;
-            for it in pass.video_items(&topic, frames) {
-                if is_left {
-                    pass.left.push_back(it);
-                } else {
-                    pass.other.push_back(it);
-                }
-            }
+            let items = pass.video_items(&topic, frames);
+            pass.queue(is_left, items);
         }
         if !pass.pair(emit) {
             return Ok(pass.summary);
