@@ -60,6 +60,9 @@ pub enum InferenceError {
     RuntimeLoad { path: String, detail: String },
     #[error("model {path}: not found (run deploy/setup.sh or fix the model path in the config)")]
     ModelMissing { path: String },
+    /// The set-up could not install this optional model on this machine (`crate::install`).
+    #[error("model {path}: unavailable on this machine: {reason} (recorded by deploy/setup.sh; set-up log: {log})")]
+    ModelUnavailable { path: String, reason: String, log: String },
     #[error("model {path}: cannot be loaded: {detail}")]
     ModelLoad { path: String, detail: String },
     #[error("runtime.provider: unknown execution provider {0:?} (cpu, cuda, tensorrt)")]
@@ -131,6 +134,15 @@ pub fn session(cfg: &RuntimeConfig, model: &Path, threads: usize) -> Result<Sess
     init(cfg)?;
     let path = model.display().to_string();
     if !model.is_file() {
+        if let Ok(Some(r)) = crate::install::read(model) {
+            if !r.available() {
+                return Err(InferenceError::ModelUnavailable {
+                    path,
+                    reason: r.reason.unwrap_or_else(|| "no reason recorded".into()),
+                    log: r.log.unwrap_or_else(|| "none".into()),
+                });
+            }
+        }
         return Err(InferenceError::ModelMissing { path });
     }
     let load = |e: ort::Error| InferenceError::ModelLoad {

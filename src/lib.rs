@@ -24,7 +24,7 @@
 //!   road-user band ([`frame::region`]).
 //!
 //! At the bottom, beside [`frame`]: [`image_io`] (decoding with size checks before allocation),
-//! [`inference`] (ONNX Runtime and image ↔ tensor), [`proto`] (the generated gRPC types),
+//! [`inference`] (ONNX Runtime and image ↔ tensor), [`install`] (what the set-up recorded about each model), [`proto`] (the generated gRPC types),
 //! [`logging`]. [`config`] composes every subsystem's own config section.
 
 pub mod commands;
@@ -33,6 +33,7 @@ pub mod eval;
 pub mod frame;
 pub mod image_io;
 pub mod inference;
+pub mod install;
 pub mod learner;
 pub mod logging;
 pub mod output;

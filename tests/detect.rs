@@ -52,6 +52,9 @@ fn assert_matches(got: &[Scored], want: &[(BBox, f32, u32)], what: &str) {
 
 #[test]
 fn ultralytics_yolov8_export_finds_the_people_in_real_photos() {
+    if !common::require_models("ultralytics_yolov8_export_finds_the_people_in_real_photos", &["yolov8-fall.onnx"]) {
+        return;
+    }
     let cfg = DetectorConfig {
         model: common::cached("models/yolov8-fall.onnx").display().to_string(),
         conf_threshold: 0.25,
@@ -81,6 +84,9 @@ fn ultralytics_yolov8_export_finds_the_people_in_real_photos() {
 
 #[test]
 fn yolo_class_filter_must_name_model_classes() {
+    if !common::require_models("yolo_class_filter_must_name_model_classes", &["yolov8-fall.onnx"]) {
+        return;
+    }
     let cfg = DetectorConfig {
         model: common::cached("models/yolov8-fall.onnx").display().to_string(),
         ..Default::default()
@@ -94,6 +100,9 @@ fn yolo_class_filter_must_name_model_classes() {
 
 #[test]
 fn centernet_end_to_end_layout_matches_reference() {
+    if !common::require_models("centernet_end_to_end_layout_matches_reference", &["centernet.onnx"]) {
+        return;
+    }
     let cfg = DetectorConfig {
         resize: "stretch".into(),
         classes: Vec::new(),
@@ -187,6 +196,12 @@ fn assert_same(got: &[Scored], want: &[(BBox, f32, u32)], px: f32, ds: f32, what
 
 #[test]
 fn centernet_heads_decoder_equals_the_models_own_top_100() {
+    if !common::require_models(
+        "centernet_heads_decoder_equals_the_models_own_top_100",
+        &["centernet.onnx", "centernet-heads.onnx"],
+    ) {
+        return;
+    }
     // The full model's [1,100,6] output and the heads decoded in Rust, both at letterbox 512²,
     // every class, no NMS (IoU threshold 1): the same detections above 0.3.
     let base = DetectorConfig {
@@ -272,6 +287,12 @@ fn nanodet_decoder_matches_the_numpy_reference() {
 
 #[test]
 fn native_wide_and_stretched_inputs_map_boxes_onto_the_labels() {
+    if !common::require_models(
+        "native_wide_and_stretched_inputs_map_boxes_onto_the_labels",
+        &["centernet-heads.onnx"],
+    ) {
+        return;
+    }
     let Some(d) = common::require_shared("native_wide_and_stretched_inputs_map_boxes_onto_the_labels") else {
         return;
     };
@@ -360,6 +381,12 @@ fn native_mosaic_maps_boxes_back_into_each_crop() {
 
 #[test]
 fn input_settings_a_model_cannot_take_are_refused_by_name() {
+    if !common::require_models(
+        "input_settings_a_model_cannot_take_are_refused_by_name",
+        &["centernet.onnx", "centernet-heads.onnx", "yolov8-fall.onnx"],
+    ) {
+        return;
+    }
     let heads = |w: i32, h: i32| DetectorConfig {
         model: "centernet-heads.onnx".into(),
         input_width: w,

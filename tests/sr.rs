@@ -11,8 +11,9 @@ use farsight::config::Config;
 use farsight::inference::RuntimeConfig;
 use farsight::stages::sr::{SrConfig, SrEngineConfig, SuperResolution};
 
-/// The bound of deploy/models.sh's check (`ESRGAN_INT8_MIN_PSNR`); measured 48.1 dB (×4) and
-/// 46.6 dB (×2) on these crops (docs/SR.md).
+/// The bound of deploy/models.sh's check (`ESRGAN_INT8_MIN_PSNR`), the same on every CPU; measured
+/// 48.1 dB (×4) and 46.6 dB (×2) on these crops with U8S8 on an Intel Xeon with VNNI, 48.0 and
+/// 46.3 dB with U8S8-reduce-range on an AVX2-only AMD EPYC (docs/SR.md).
 const INT8_MIN_PSNR: f64 = 44.0;
 
 fn onnx(model: &str) -> SrEngineConfig {
@@ -86,6 +87,19 @@ fn bicubic(imgs: &[Mat], s: i32) -> Vec<Mat> {
 
 #[test]
 fn every_variant_matches_the_fp32_model_on_kitti_crops() {
+    if !common::require_models(
+        "every_variant_matches_the_fp32_model_on_kitti_crops",
+        &[
+            "esrgan-slim-x2.onnx",
+            "esrgan-slim-x4.onnx",
+            "esrgan-slim-x2-d2s.onnx",
+            "esrgan-slim-x4-d2s.onnx",
+            "esrgan-slim-x2-d2s-int8.onnx",
+            "esrgan-slim-x4-d2s-int8.onnx",
+        ],
+    ) {
+        return;
+    }
     let Some(data) = common::require_shared("every_variant_matches_the_fp32_model_on_kitti_crops") else {
         return;
     };
@@ -93,6 +107,14 @@ fn every_variant_matches_the_fp32_model_on_kitti_crops() {
     let original = load("esrgan-slim-x2.onnx", "esrgan-slim-x4.onnx");
     let d2s = load("esrgan-slim-x2-d2s.onnx", "esrgan-slim-x4-d2s.onnx");
     let int8 = load("esrgan-slim-x2-d2s-int8.onnx", "esrgan-slim-x4-d2s-int8.onnx");
+    // The int8 format the set-up chose for this CPU (deploy/convert/cpu_int8.py), from its record.
+    let format = |s: u32| {
+        let model = farsight::inference::model_path("", &format!("esrgan-slim-x{s}-d2s-int8.onnx"));
+        let r = farsight::install::read(&model)
+            .unwrap()
+            .expect("the set-up's record of the int8 model");
+        r.int8_format.expect("int8_format in the record")
+    };
     for s in [2u32, 4] {
         let want = original.upscale_by(&crops, s).unwrap();
         assert_eq!(want.len(), crops.len());
@@ -105,8 +127,9 @@ fn every_variant_matches_the_fp32_model_on_kitti_crops() {
         // int8 against fp32.
         let q = int8.upscale_by(&crops, s).unwrap();
         let p = psnr(&want, &q);
-        eprintln!("×{s}: d2s max |diff| {max}; int8 PSNR vs fp32 {p:.2} dB");
-        assert!(p >= INT8_MIN_PSNR, "×{s} int8 PSNR {p:.2} dB < {INT8_MIN_PSNR}");
+        let f = format(s);
+        eprintln!("×{s}: d2s max |diff| {max}; int8 ({f}) PSNR vs fp32 {p:.2} dB");
+        assert!(p >= INT8_MIN_PSNR, "×{s} int8 ({f}) PSNR {p:.2} dB < {INT8_MIN_PSNR}");
         // Sanity: the model magnifies the same picture as bicubic (a channel swap, a shifted
         // phase or a wrong scale drops this far below), but it is not bicubic.
         let b = psnr(&want, &bicubic(&crops, s as i32));
@@ -154,6 +177,12 @@ fn bicubic_engine_is_opencv_inter_cubic_and_x1_is_the_crop() {
 
 #[test]
 fn bad_sr_configs_name_the_field() {
+    if !common::require_models(
+        "bad_sr_configs_name_the_field",
+        &["esrgan-slim-x2-d2s-int8.onnx", "esrgan-slim-x4-d2s.onnx", "yolov8-fall.onnx"],
+    ) {
+        return;
+    }
     let rt = RuntimeConfig::default();
     let err = |cfg: SrConfig| SuperResolution::new(&cfg, &rt, "").expect_err("must fail").to_string();
     let bic = SrEngineConfig {

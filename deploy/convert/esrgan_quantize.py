@@ -3,10 +3,12 @@
 and its functional check against the fp32 model.
 
     esrgan_quantize.py FP32.onnx OUT.onnx --crops sr_calibration.txt --cache CACHE
-                       [--kitti DIR] [--min-psnr DB]
+                       --format U8S8|U8S8-reduce-range|U8U8|S8S8 [--kitti DIR] [--min-psnr DB]
 
-onnxruntime.quantization.quantize_static: QDQ format, per-channel weights, activations QUInt8 and
-weights QInt8 (U8S8), MinMax calibration. The calibration crops are the `calib` lines of the crop
+onnxruntime.quantization.quantize_static: QDQ format, per-channel weights, MinMax calibration, and
+the activation x weight types of --format (deploy/convert/cpu_int8.py picks it from the CPU: U8S8
+needs VNNI, U8S8-reduce-range quantises the weights to 7 bits so that the pairwise int16 sums of
+x86 without VNNI cannot saturate, U8U8 has unsigned weights). The calibration crops are the `calib` lines of the crop
 list: its `kitti` crops when --kitti names an existing KITTI object folder, else its `fallback`
 crops (the ESRGAN package's own image and the cached photos, relative to --cache). The check runs
 both models on the `heldout` crops of the same source and requires the PSNR of the int8 output
@@ -43,7 +45,15 @@ def read_crops(list_path, source, root):
     return calib, heldout
 
 
-def quantize(fp32, out, calib):
+FORMATS = {  # --format: (activation type, weight type, reduce_range)
+    "U8S8": ("QUInt8", "QInt8", False),
+    "U8S8-reduce-range": ("QUInt8", "QInt8", True),
+    "U8U8": ("QUInt8", "QUInt8", False),
+    "S8S8": ("QInt8", "QInt8", False),
+}
+
+
+def quantize(fp32, out, calib, fmt):
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat,
                                           QuantType, quantize_static)
 
@@ -55,8 +65,10 @@ def quantize(fp32, out, calib):
             x = next(self.it, None)
             return None if x is None else {"input": x}
 
+    act, weight, reduce_range = FORMATS[fmt]
     quantize_static(fp32, out, Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                    reduce_range=reduce_range,
+                    activation_type=getattr(QuantType, act), weight_type=getattr(QuantType, weight),
                     calibrate_method=CalibrationMethod.MinMax)
 
 
@@ -83,26 +95,28 @@ def main():
     ap.add_argument("--cache", required=True, help="the set-up cache (root of the fallback images)")
     ap.add_argument("--kitti", help="KITTI object folder (../shared/data/kitti/object), if present")
     ap.add_argument("--min-psnr", type=float, default=40.0)
+    ap.add_argument("--format", required=True, choices=sorted(FORMATS),
+                    help="activation x weight types (deploy/convert/cpu_int8.py chooses it)")
     a = ap.parse_args()
     if a.kitti and os.path.isdir(a.kitti):
         source, root = "kitti", a.kitti
     else:
         source, root = "fallback", a.cache
     calib, heldout = read_crops(a.crops, source, root)
-    print(f"quantise: {len(calib)} {source} calibration crops, {len(heldout)} held out", file=sys.stderr)
+    print(f"quantise: {a.format}, {len(calib)} {source} calibration crops, {len(heldout)} held out", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
         # quantize_static writes its augmented model beside the working directory's files.
         cwd = os.getcwd()
         os.chdir(tmp)
         try:
-            quantize(os.path.abspath(os.path.join(cwd, a.fp32)), os.path.join(tmp, "int8.onnx"), calib)
+            quantize(os.path.abspath(os.path.join(cwd, a.fp32)), os.path.join(tmp, "int8.onnx"), calib, a.format)
         finally:
             os.chdir(cwd)
         overall, worst = psnr(a.fp32, os.path.join(tmp, "int8.onnx"), heldout)
-        print(f"quantise: PSNR int8 vs fp32 on held-out {source} crops {overall:.2f} dB "
+        print(f"quantise: PSNR int8 ({a.format}) vs fp32 on held-out {source} crops {overall:.2f} dB "
               f"(worst crop {worst:.2f} dB), bound {a.min_psnr} dB", file=sys.stderr)
         if overall < a.min_psnr:
-            raise SystemExit(f"int8 model too far from fp32: {overall:.2f} dB < {a.min_psnr} dB")
+            raise SystemExit(f"int8 ({a.format}) too far from fp32: PSNR {overall:.2f} dB < {a.min_psnr} dB")
         os.replace(os.path.join(tmp, "int8.onnx"), a.output)
 
 

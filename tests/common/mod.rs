@@ -48,6 +48,44 @@ pub fn pipeline() -> &'static Pipeline {
     P.get_or_init(|| Pipeline::new(&config()).unwrap_or_else(|e| panic!("default models missing or broken — run deploy/setup.sh: {e}")))
 }
 
+/// Whether the optional `models` (files of the set-up cache's `models/`) a test needs are
+/// installed: `false` after printing `SKIPPED <test>: <model> unavailable on this machine:
+/// <reason>` where the set-up recorded one as unavailable (`farsight::install`). A model that is
+/// missing without such a record means the set-up has not run: that fails the test.
+pub fn require_models(test: &str, models: &[&str]) -> bool {
+    require_models_in(&farsight::inference::cache_dir().join("models"), test, models)
+}
+
+/// [`require_models`] for the models folder of another set-up cache.
+pub fn require_models_in(dir: &std::path::Path, test: &str, models: &[&str]) -> bool {
+    match skip_line(dir, test, models) {
+        Some(line) => {
+            eprintln!("{line}");
+            false
+        }
+        None => true,
+    }
+}
+
+/// The `SKIPPED …` line of [`require_models_in`], or `None` when every model is installed.
+pub fn skip_line(dir: &std::path::Path, test: &str, models: &[&str]) -> Option<String> {
+    for m in models {
+        let path = dir.join(m);
+        match farsight::install::read(&path) {
+            Ok(Some(r)) if !r.available() => {
+                return Some(format!(
+                    "SKIPPED {test}: {m} unavailable on this machine: {} (set-up log: {})",
+                    r.reason.as_deref().unwrap_or("no reason recorded"),
+                    r.log.as_deref().unwrap_or("none")
+                ));
+            }
+            Err(e) => panic!("{test}: {e}"),
+            _ => assert!(path.is_file(), "{test}: {} missing — run deploy/setup.sh", path.display()),
+        }
+    }
+    None
+}
+
 /// A file in the set-up cache (`assets/bus.jpg`, `models/yolov8-fall.onnx`).
 pub fn cached(rel: &str) -> PathBuf {
     let p = farsight::inference::cache_dir().join(rel);

@@ -1,0 +1,135 @@
+//! What the set-up recorded about each model it installs (`deploy/models.sh`): one file per model,
+//! `<cache>/status/<model file>`, of `key=value` lines:
+//!
+//! ```text
+//! status=ok                      status=unavailable
+//! sha256=<hex>                   reason=<the failed check, one line>
+//! check=pinned|functional        log=<the set-up's log of that model>
+//! int8_format=U8S8-reduce-range  (int8 models: the format chosen for this CPU, its PSNR, the CPU)
+//! int8_psnr=47.96 dB (worst crop 46.87 dB)
+//! int8_cpu=AMD EPYC (avx2)
+//! ```
+//!
+//! A model the default configuration does not need may be unavailable on a machine (its check
+//! failed there): loading it then fails naming the reason and the log
+//! ([`crate::inference::InferenceError::ModelUnavailable`]), `farsight doctor` lists it, and its
+//! tests skip. The record sits beside the cache's `models/` folder, so it is found for every model
+//! path inside a set-up cache, wherever that cache lives.
+
+use std::path::{Path, PathBuf};
+
+/// A model's record.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct ModelRecord {
+    /// The record's path.
+    pub path: PathBuf,
+    /// `ok` or `unavailable`.
+    pub status: String,
+    /// SHA-256 of the file the set-up accepted.
+    pub sha256: Option<String>,
+    /// `pinned` (SHA-256 in deploy/models.sha256) or `functional` (checked by its outputs).
+    pub check: Option<String>,
+    pub int8_format: Option<String>,
+    pub int8_psnr: Option<String>,
+    pub int8_cpu: Option<String>,
+    /// Why the model is unavailable.
+    pub reason: Option<String>,
+    /// The set-up's log of the failed install.
+    pub log: Option<String>,
+}
+
+impl ModelRecord {
+    pub fn available(&self) -> bool {
+        self.status == "ok"
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("set-up record {path}: {detail}")]
+    Read { path: String, detail: String },
+}
+
+/// Where the set-up keeps the record of `model` (`<dir>/../status/<file>`), if the path has a
+/// parent folder and a file name.
+pub fn record_path(model: &Path) -> Option<PathBuf> {
+    let name = model.file_name()?;
+    let models = model.parent()?;
+    Some(models.parent().unwrap_or_else(|| Path::new("")).join("status").join(name))
+}
+
+/// The record of `model`; `None` where the set-up wrote none (a model outside its cache, or a
+/// cache from before records).
+pub fn read(model: &Path) -> Result<Option<ModelRecord>, RecordError> {
+    let Some(path) = record_path(model) else { return Ok(None) };
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => {
+            return Err(RecordError::Read {
+                path: path.display().to_string(),
+                detail: e.to_string(),
+            })
+        }
+    };
+    parse(&text, path).map(Some)
+}
+
+fn parse(text: &str, path: PathBuf) -> Result<ModelRecord, RecordError> {
+    let mut r = ModelRecord {
+        path,
+        ..ModelRecord::default()
+    };
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let Some((key, value)) = line.split_once('=') else {
+            return Err(RecordError::Read {
+                path: r.path.display().to_string(),
+                detail: format!("line {line:?} is not key=value"),
+            });
+        };
+        let value = value.trim().to_string();
+        match key.trim() {
+            "status" => r.status = value,
+            "sha256" => r.sha256 = Some(value),
+            "check" => r.check = Some(value),
+            "int8_format" => r.int8_format = Some(value),
+            "int8_psnr" => r.int8_psnr = Some(value),
+            "int8_cpu" => r.int8_cpu = Some(value),
+            "reason" => r.reason = Some(value),
+            "log" => r.log = Some(value),
+            _ => {}
+        }
+    }
+    if r.status != "ok" && r.status != "unavailable" {
+        return Err(RecordError::Read {
+            path: r.path.display().to_string(),
+            detail: format!("status {:?} is neither ok nor unavailable", r.status),
+        });
+    }
+    Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_sit_beside_the_models_folder() {
+        assert_eq!(
+            record_path(Path::new("/c/models/a.onnx")).unwrap(),
+            PathBuf::from("/c/status/a.onnx")
+        );
+    }
+
+    #[test]
+    fn parses_both_kinds_and_refuses_garbage() {
+        let ok = parse("status=ok\nsha256=ab\ncheck=functional\nint8_format=U8U8\n", "p".into()).unwrap();
+        assert!(ok.available());
+        assert_eq!(ok.int8_format.as_deref(), Some("U8U8"));
+        let no = parse("status=unavailable\nreason=PSNR 26.78 dB < 44\nlog=/l\n", "p".into()).unwrap();
+        assert!(!no.available());
+        assert_eq!(no.reason.as_deref(), Some("PSNR 26.78 dB < 44"));
+        assert!(parse("status=maybe\n", "p".into()).is_err());
+        assert!(parse("nonsense\n", "p".into()).unwrap_err().to_string().contains("not key=value"));
+    }
+}
