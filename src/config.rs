@@ -1,7 +1,9 @@
 //! Configuration: the embedded `config/default.toml`, then an optional file, then environment
 //! overrides `FARSIGHT__<SECTION>__<KEY>=value` (nested tables by more `__`; values parsed as TOML,
 //! else taken as strings). Each subsystem owns its config struct next to its code; this module
-//! only composes them, and hands each consumer its sections ([`PipelineSettings`] for the pipeline).
+//! only composes them, and hands each consumer its sections ([`PipelineSettings`] for the pipeline,
+//! [`ServeSettings`] for the sidecar), so that no subsystem imports this module: only the
+//! commands do.
 
 use std::path::Path;
 
@@ -12,6 +14,7 @@ use crate::inference::{ModelsConfig, RuntimeConfig};
 use crate::learner::LearnerConfig;
 use crate::logging::LogConfig;
 use crate::pipeline::{PipelineConfig, PipelineSettings, SahiConfig};
+use crate::serve::server::ServeSettings;
 use crate::serve::service::ServerConfig;
 use crate::serve::tls::TlsConfig;
 use crate::stages::detect::DetectConfig;
@@ -57,6 +60,23 @@ impl From<&Config> for PipelineSettings {
             sahi: c.sahi.clone(),
             initial_decision: c.learner.initial_params(c.tiling.max_tiles),
         }
+    }
+}
+
+impl From<&Config> for ServeSettings {
+    fn from(c: &Config) -> Self {
+        ServeSettings {
+            server: c.server.clone(),
+            tls: c.tls.clone(),
+            learner: c.learner.clone(),
+            pipeline: PipelineSettings::from(c),
+        }
+    }
+}
+
+impl From<Config> for ServeSettings {
+    fn from(c: Config) -> Self {
+        ServeSettings::from(&c)
     }
 }
 

@@ -12,9 +12,9 @@
 //!
 //! A model the default configuration does not need may be unavailable on a machine (its check
 //! failed there): loading it then fails naming the reason and the log
-//! ([`crate::inference::InferenceError::ModelUnavailable`]), `farsight doctor` lists it, and its
-//! tests skip. The record sits beside the cache's `models/` folder, so it is found for every model
-//! path inside a set-up cache, wherever that cache lives.
+//! (`InferenceError::ModelUnavailable` of the `inference` module, which reads these records),
+//! `farsight doctor` lists it, and its tests skip. The record sits beside the cache's `models/`
+//! folder, so it is found for every model path inside a set-up cache, wherever that cache lives.
 
 use std::path::{Path, PathBuf};
 

@@ -7,12 +7,16 @@
 //!
 //! # Layout
 //! Folders by layer; dependencies point one way, down this list
-//! (transports → service → learner → pipeline → stages → frame):
+//! (commands → config → transports → service → learner → pipeline → stages → frame):
+//! - [`commands`] — the binary's commands, one module each (options and body): detect,
+//!   eval/replay/report merge, bench, calibrate, serve, client, load, learner; `src/main.rs`
+//!   parses and dispatches.
+//! - [`config`] — composes every subsystem's own config section and hands each consumer its
+//!   settings (the pipeline's, the sidecar's); only the commands import it.
 //! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS, and
 //!   the connections of the project's own clients.
 //! - [`eval`] — replays and evaluation: KITTI readers (object, raw, odometry), matching, KITTI's official
 //!   protocol, replay (optionally paced), paired comparisons, who found what, report, plots, galleries.
-//! - [`commands`] — `farsight bench` and `farsight load`.
 //! - [`recordings`] — recorded drives in and out (MCAP: ROS 2 and Foxglove, H.264/H.265 video)
 //!   and the annotated channels of the MCAP output and the live Foxglove view; used by `eval` and `serve`.
 //! - [`learner`] — per-camera init / learn / optimize of the decision parameters, in SQLite.
@@ -24,8 +28,8 @@
 //!   road-user band ([`frame::region`]).
 //!
 //! At the bottom, beside [`frame`]: [`image_io`] (decoding with size checks before allocation),
-//! [`inference`] (ONNX Runtime and image ↔ tensor), [`install`] (what the set-up recorded about each model), [`proto`] (the generated gRPC types),
-//! [`logging`]. [`config`] composes every subsystem's own config section.
+//! [`inference`] (ONNX Runtime and image ↔ tensor), [`install`] (what the set-up recorded about
+//! each model), [`proto`] (the generated gRPC types), [`logging`].
 
 pub mod commands;
 pub mod config;

@@ -1,10 +1,15 @@
 //! `farsight bench`: per-stage medians for each mode on the same frames, in one run, and the
 //! ratios the project tracks (SR time dynamic ÷ full-frame, stereo stage ÷ bare SGBM call).
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use serde::Serialize;
 
+use crate::commands::args::{self, ArgsError};
+use crate::config::Config;
+use crate::eval::kitti::{KittiError, KittiSource};
+use crate::eval::replay::{self, ReplayError};
 use crate::frame::{Frame, FrameInput};
 use crate::learner::LearnerConfig;
 use crate::pipeline::{Mode, Pipeline, PipelineError, StageTimings};
@@ -275,6 +280,16 @@ pub enum BenchError {
     Sidecar(String),
     #[error(transparent)]
     Pipeline(#[from] PipelineError),
+    #[error(transparent)]
+    Args(#[from] ArgsError),
+    #[error("--kitti: {0}")]
+    KittiDir(#[source] KittiError),
+    #[error(transparent)]
+    Kitti(#[from] KittiError),
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    #[error("current executable: {0}")]
+    Exe(#[source] std::io::Error),
 }
 
 fn peak_rss_mib(pid: u32) -> f64 {
@@ -426,4 +441,66 @@ pub fn sidecar_table(s: &SidecarBench) -> String {
         s.throughput_ratio,
         s.peak_rss_mib
     )
+}
+
+// ---- the `farsight bench` command --------------------------------------------------------------
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// A KITTI folder: object layout, raw drive or odometry sequence.
+    #[arg(long)]
+    pub kitti: PathBuf,
+    /// Frame ids (default: 000107; "all" = every frame of the folder).
+    #[arg(long, value_delimiter = ',', default_value = "000107")]
+    pub frames: Vec<String>,
+    /// Comma-separated modes.
+    #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic,adaptive", value_delimiter = ',')]
+    pub modes: Vec<String>,
+    /// Also start a real `farsight serve` child and measure gRPC round trip ÷ in-process time,
+    /// 1 vs 2 stream throughput and the sidecar's peak RSS (this many calls, dynamic mode).
+    #[arg(long, default_value_t = 0)]
+    pub sidecar_calls: usize,
+    /// Runs per frame and mode.
+    #[arg(long, default_value_t = 3)]
+    pub repeat: usize,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `farsight bench`: the frames of `--kitti`, every mode over them ([`run`]), the table, and with
+/// `--sidecar-calls` the sidecar's figures ([`sidecar`]).
+pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
+    let modes = args::parse_modes(&a.modes)?;
+    let dir = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?;
+    let ids = if a.frames.len() == 1 && a.frames[0] == "all" {
+        dir.frame_ids()?
+    } else {
+        a.frames.clone()
+    };
+    let frames = ids
+        .iter()
+        .map(|id| dir.frame(id, cfg.limits.max_dim as u32))
+        .collect::<Result<Vec<_>, _>>()?;
+    let pipeline = Pipeline::new(cfg)?;
+    let report = run(&pipeline, &cfg.learner, &frames, &modes, a.repeat)?;
+    print!("{}", table(&report));
+    let sidecar = if a.sidecar_calls > 0 {
+        let source = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?;
+        let mut reqs = Vec::new();
+        for id in &ids {
+            reqs.push(replay::request(&source, id, "bench", Default::default(), cfg.limits.max_dim as u32)?.0);
+        }
+        let exe = std::env::current_exe().map_err(BenchError::Exe)?;
+        let s = self::sidecar(&exe, &pipeline, &reqs, Mode::Dynamic, a.sidecar_calls)?;
+        print!("{}", sidecar_table(&s));
+        Some(s)
+    } else {
+        None
+    };
+    if let Some(p) = &a.json {
+        let v = serde_json::json!({"pipeline": report, "sidecar": sidecar});
+        args::write_json(p, &v)?;
+    }
+    Ok(())
 }

@@ -14,10 +14,14 @@
 //! constant; refit on any camera by running this command on its own drives.
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 
 use opencv::core::MatTraitConst;
 use serde::Serialize;
 
+use crate::commands::args::ArgsError;
+use crate::config::Config;
+use crate::eval::kitti::{KittiError, KittiSource};
 use crate::frame::{Branch, Frame};
 use crate::pipeline::{Mode, Pipeline, PipelineError};
 use crate::stages::fusion::{calibration_key, BranchBox};
@@ -172,6 +176,66 @@ pub fn toml_section(fits: &[Fit], source: &str) -> String {
         ));
     }
     s
+}
+
+// ---- the `farsight calibrate` command ----------------------------------------------------------
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrateArgs {
+    /// KITTI folders (object, raw or odometry layout) of drives from the camera to calibrate —
+    /// never the frames you evaluate on.
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub kitti: Vec<PathBuf>,
+    /// Also write the section into this file.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrateError {
+    #[error("{0}")]
+    Usage(String),
+    #[error(transparent)]
+    Args(#[from] ArgsError),
+    #[error("--kitti {dir}: {source}")]
+    KittiDir { dir: String, source: KittiError },
+    #[error(transparent)]
+    Kitti(#[from] KittiError),
+    #[error(transparent)]
+    Pipeline(#[from] PipelineError),
+}
+
+/// `farsight calibrate`: every frame of the drives, [`collect`], [`fit`], the section printed
+/// (and written into `--out`).
+pub fn command(cfg: &Config, a: &CalibrateArgs) -> Result<(), CalibrateError> {
+    let pipeline = Pipeline::new(cfg)?;
+    let mut frames = Vec::new();
+    for dir in &a.kitti {
+        let source = KittiSource::open(dir).map_err(|source| CalibrateError::KittiDir {
+            dir: dir.display().to_string(),
+            source,
+        })?;
+        for id in source.frame_ids()? {
+            frames.push(source.frame(&id, cfg.limits.max_dim as u32)?);
+        }
+    }
+    if frames.is_empty() {
+        return Err(CalibrateError::Usage("--kitti: no frames".into()));
+    }
+    let pairs = collect(&pipeline, &frames, |id, paired, alone| {
+        tracing::info!(frame = id, paired, alone, "calibrate")
+    })?;
+    let fits = fit(&pairs);
+    let names: Vec<String> = a.kitti.iter().map(|d| d.display().to_string()).collect();
+    let section = toml_section(&fits, &format!("{} ({} frames)", names.join(", "), frames.len()));
+    print!("{section}");
+    if let Some(p) = &a.out {
+        std::fs::write(p, &section).map_err(|source| ArgsError::Write {
+            what: format!("--out: cannot write {}", p.display()),
+            source,
+        })?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

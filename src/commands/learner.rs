@@ -6,6 +6,10 @@ use std::collections::HashSet;
 use std::io::Read as _;
 use std::path::{Path, PathBuf};
 
+use clap::{Args, Subcommand, ValueEnum};
+
+use crate::commands::args::{self, ArgsError, TlsArgs};
+use crate::config::Config;
 use crate::learner::store::{DbLock, Retention, Store, StoreError};
 use crate::learner::transfer::{self, ImportOptions, LearnerDocument, Limits, TransferError};
 use crate::learner::{CameraLearner, LearnerConfig};
@@ -28,6 +32,8 @@ pub enum LearnerCmdError {
     },
     #[error("{what}: {detail}")]
     Input { what: String, detail: String },
+    #[error(transparent)]
+    Args(#[from] ArgsError),
 }
 
 /// Where learned state is: a database file or a running sidecar.
@@ -240,4 +246,134 @@ pub fn merge(files: &[PathBuf], camera: Option<&str>, name: &str, limits: &Limit
         docs.push((origin, doc));
     }
     Ok(transfer::merge(&docs, camera, name)?)
+}
+
+// ---- the `farsight learner` commands -----------------------------------------------------------
+
+#[derive(Debug, Clone, Subcommand)]
+pub enum LearnerCmd {
+    /// Print the learned state of every camera (or of --camera) as a versioned JSON document.
+    Export(LearnerExportArgs),
+    /// Write a document's cameras into a database (used by nothing else) or a running sidecar
+    /// (started with --allow-import), all in one transaction.
+    Import(LearnerImportArgs),
+    /// Combine cameras of several documents into one seed camera: the median of each parameter.
+    Merge(LearnerMergeArgs),
+}
+
+/// A learner database, or a running sidecar.
+#[derive(Debug, Clone, Args)]
+pub struct LearnerTargetArgs {
+    /// Learner SQLite database (default: learner.db, else ~/.local/state/farsight/learner.db).
+    #[arg(long, conflicts_with = "server")]
+    pub db: Option<PathBuf>,
+    /// A running sidecar's gRPC address instead of a database (https:// for TLS, with --tls-ca).
+    #[arg(long)]
+    pub server: Option<String>,
+    #[command(flatten)]
+    pub tls: TlsArgs,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LearnerExportArgs {
+    #[command(flatten)]
+    pub target: LearnerTargetArgs,
+    /// Only this camera.
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Write the document here instead of standard output.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum ImportPhase {
+    Learn,
+    Optimize,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LearnerImportArgs {
+    #[command(flatten)]
+    pub target: LearnerTargetArgs,
+    /// The document (`-` = standard input).
+    pub file: PathBuf,
+    /// Import the document's only camera under this camera id.
+    #[arg(long = "as", value_name = "CAMERA")]
+    pub as_camera: Option<String>,
+    /// Start the imported cameras in this phase (default: the document's).
+    #[arg(long, value_enum)]
+    pub phase: Option<ImportPhase>,
+    /// Overwrite cameras that already have learned state.
+    #[arg(long)]
+    pub replace: bool,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LearnerMergeArgs {
+    /// Learner documents (`-` = standard input).
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Only cameras with this id.
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Camera id of the seed.
+    #[arg(long = "as", value_name = "CAMERA", default_value = "fleet-seed")]
+    pub as_camera: String,
+    /// Write the seed here instead of standard output.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+impl LearnerTargetArgs {
+    pub fn target(&self, cfg: &Config) -> Target {
+        match (&self.server, &self.db) {
+            (Some(url), _) => Target::Server {
+                url: url.clone(),
+                tls: self.tls.client(),
+            },
+            (None, Some(db)) => Target::Db(db.clone()),
+            (None, None) => Target::Db(cfg.learner.db_path()),
+        }
+    }
+}
+
+/// `farsight learner export | import | merge`.
+pub fn command(cfg: &Config, cmd: &LearnerCmd) -> Result<(), LearnerCmdError> {
+    let limits = Limits {
+        max_tiles: cfg.tiling.max_tiles,
+        max_camera_id_len: cfg.server.max_camera_id_len,
+    };
+    match cmd {
+        LearnerCmd::Export(a) => {
+            let target = a.target.target(cfg);
+            let doc = args::runtime()?.block_on(export(&target, a.camera.as_deref()))?;
+            Ok(args::write_or_print(a.out.as_deref(), &doc.to_json())?)
+        }
+        LearnerCmd::Import(a) => {
+            let target = a.target.target(cfg);
+            let text = read_document(&a.file)?;
+            let opts = ImportOptions {
+                rename: a.as_camera.clone(),
+                phase: a.phase.map(|p| match p {
+                    ImportPhase::Learn => crate::learner::Phase::Learn,
+                    ImportPhase::Optimize => crate::learner::Phase::Optimize,
+                }),
+                replace: a.replace,
+            };
+            let origin = a.file.display().to_string();
+            let done = args::runtime()?.block_on(import(&target, &origin, &text, &opts, &cfg.learner, &limits))?;
+            for c in &done.cameras {
+                println!(
+                    "imported {} into {}: phase {}, threshold {:.4}, {} frames seen",
+                    c.camera_id, done.target, c.phase, c.threshold, c.frames_seen
+                );
+            }
+            Ok(())
+        }
+        LearnerCmd::Merge(a) => {
+            let doc = merge(&a.files, a.camera.as_deref(), &a.as_camera, &limits)?;
+            Ok(args::write_or_print(a.out.as_deref(), &doc.to_json())?)
+        }
+    }
 }

@@ -8,12 +8,17 @@
 //! server's memory from `/proc/<pid>/status` when it knows the server's pid.
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
+use crate::commands::args::{self, ArgsError, InputArgs, TlsArgs};
+use crate::config::Config;
+use crate::eval::kitti::{KittiDir, KittiError, KittiSource};
+use crate::eval::replay::{self, ReplayError};
 use crate::proto::v1 as pb;
 use pb::perception_client::PerceptionClient;
 
@@ -83,6 +88,22 @@ pub enum LoadError {
     Connect(#[from] crate::serve::client::ClientError),
     #[error("synthetic frame: {0}")]
     Synthetic(String),
+    #[error(transparent)]
+    Args(#[from] ArgsError),
+    #[error("--kitti: {0}")]
+    KittiDir(#[source] KittiError),
+    #[error(transparent)]
+    Kitti(#[from] KittiError),
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    /// Starting or stopping the `--spawn` server (`what` says which step).
+    #[error("{what}: {source}")]
+    Spawn { what: &'static str, source: std::io::Error },
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    /// The `--spawn` server misbehaved, or the run got answers it must not get.
+    #[error("{0}")]
+    Failed(String),
 }
 
 /// Latency percentiles, milliseconds.
@@ -521,6 +542,223 @@ pub fn synthetic_request(width: u32, height: u32, camera_id: &str, mode: &str) -
         }),
         capture_time_unix_ns: 0,
     })
+}
+
+// ---- the `farsight load` command ---------------------------------------------------------------
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct LoadArgs {
+    /// The sidecar's gRPC address (not with --spawn; https:// for TLS, with --tls-ca).
+    #[arg(long, default_value = "http://127.0.0.1:50051", conflicts_with = "spawn")]
+    pub server: String,
+    #[command(flatten)]
+    pub tls: TlsArgs,
+    /// Start `farsight serve` on ephemeral loopback ports as a child, load it, then stop it with SIGTERM.
+    #[arg(long)]
+    pub spawn: bool,
+    /// Learner database of the spawned server (default: a fresh file in the temporary directory).
+    #[arg(long, requires = "spawn")]
+    pub db: Option<PathBuf>,
+    /// Process id of the server, for its memory (/proc/PID/status); the child with --spawn.
+    #[arg(long, conflicts_with = "spawn")]
+    pub pid: Option<u32>,
+    /// Concurrent loops, each on its own connection with one frame in flight.
+    #[arg(long, default_value_t = 8)]
+    pub streams: usize,
+    /// How long to send, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    pub seconds: f64,
+    /// stream (DetectStream: waits for a worker slot), unary (Detect: refused when the queue is full), mixed (half each).
+    #[arg(long, default_value = "mixed")]
+    pub rpc: String,
+    /// Without --kitti/--left: a synthetic random-texture stereo pair of this size (--kitti DIR without --frame sends every frame of DIR in turn).
+    #[arg(long, default_value = "640x192")]
+    pub synthetic: String,
+    #[command(flatten)]
+    pub input: InputArgs,
+    /// Mode ("" = the server's default).
+    #[arg(long, default_value = "")]
+    pub mode: String,
+    /// Camera id prefix (each loop appends its index).
+    #[arg(long, default_value = "load")]
+    pub camera_id: String,
+    /// A frame unanswered for this long counts as HUNG, milliseconds.
+    #[arg(long, default_value_t = 60_000)]
+    pub frame_timeout_ms: u64,
+    /// Pause after a RESOURCE_EXHAUSTED answer, milliseconds.
+    #[arg(long, default_value_t = 20)]
+    pub backoff_ms: u64,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+/// A `farsight serve` child on ephemeral loopback ports; SIGKILLed if dropped before [`Spawned::stop`].
+struct Spawned {
+    child: std::process::Child,
+    grpc: String,
+    /// Kept open: the server must never write into a closed pipe.
+    _stdout: std::io::BufReader<std::process::ChildStdout>,
+}
+
+impl Spawned {
+    fn start(config: Option<&std::path::Path>, db: &std::path::Path) -> Result<Spawned, LoadError> {
+        use std::io::BufRead;
+        let exe = std::env::current_exe().map_err(|source| LoadError::Spawn {
+            what: "--spawn: cannot find this executable",
+            source,
+        })?;
+        let mut cmd = std::process::Command::new(exe);
+        if let Some(c) = config {
+            cmd.arg("--config").arg(c);
+        }
+        cmd.args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--db"])
+            .arg(db)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::piped());
+        let mut child = cmd.spawn().map_err(|source| LoadError::Spawn {
+            what: "--spawn: cannot start farsight serve",
+            source,
+        })?;
+        let mut line = String::new();
+        let out = child.stdout.take().ok_or_else(|| LoadError::Failed("--spawn: no stdout".into()))?;
+        let mut reader = std::io::BufReader::new(out);
+        let read = reader.read_line(&mut line);
+        let grpc = line.split_whitespace().find_map(|w| w.strip_prefix("grpc=")).map(str::to_string);
+        match (read, grpc) {
+            (Ok(_), Some(grpc)) => Ok(Spawned {
+                child,
+                grpc,
+                _stdout: reader,
+            }),
+            _ => {
+                let _ = child.kill();
+                let status = child.wait().ok();
+                Err(LoadError::Failed(format!(
+                    "--spawn: farsight serve did not start ({status:?}; see its log above)"
+                )))
+            }
+        }
+    }
+
+    /// SIGTERM, then up to 30 s for a clean exit.
+    fn stop(mut self) -> Result<std::process::ExitStatus, LoadError> {
+        let pid = libc::pid_t::try_from(self.child.id()).map_err(|e| LoadError::Failed(format!("pid: {e}")))?;
+        // SAFETY: kill(2) on our own child's pid; no memory is involved.
+        unsafe {
+            libc::kill(pid, libc::SIGTERM);
+        }
+        let start = std::time::Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait()? {
+                return Ok(s);
+            }
+            if start.elapsed() > std::time::Duration::from_secs(30) {
+                return Err(LoadError::Failed("--spawn: the server did not exit within 30 s of SIGTERM".into()));
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// `farsight load`: the frames of `a` (or a synthetic pair), the server (or a spawned one with
+/// `cli_config`, the `--config` file), the run, its report, and an error for answers other than
+/// OK/SKIPPED/RESOURCE_EXHAUSTED.
+pub fn command(cli_config: Option<&std::path::Path>, cfg: &Config, a: &LoadArgs) -> Result<(), LoadError> {
+    let rpc: Rpc = a.rpc.parse().map_err(LoadError::Invalid)?;
+    let request = |input: &InputArgs| -> Result<pb::DetectRequest, LoadError> {
+        let options = pb::DetectOptions {
+            mode: a.mode.clone(),
+            ..Default::default()
+        };
+        match (&input.kitti, &input.frame) {
+            (Some(dir), Some(id)) => Ok(replay::request(
+                &KittiSource::open(dir).map_err(LoadError::KittiDir)?,
+                id,
+                &a.camera_id,
+                options,
+                cfg.limits.max_dim as u32,
+            )?
+            .0),
+            _ => Ok(args::file_request(input, &a.camera_id, options)?),
+        }
+    };
+    let requests = match (&a.input.kitti, &a.input.frame) {
+        // --kitti without --frame: every frame of the folder, in turn.
+        (Some(dir), None) => KittiDir::new(dir)
+            .frame_ids()?
+            .into_iter()
+            .map(|id| {
+                request(&InputArgs {
+                    kitti: Some(dir.clone()),
+                    frame: Some(id),
+                    ..InputArgs::default()
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?,
+        _ if a.input.kitti.is_some() || a.input.left.is_some() => vec![request(&a.input)?],
+        _ => {
+            let (w, h) = a
+                .synthetic
+                .split_once('x')
+                .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+                .ok_or_else(|| LoadError::Invalid(format!("--synthetic: {:?} is not WIDTHxHEIGHT", a.synthetic)))?;
+            vec![synthetic_request(w, h, &a.camera_id, &a.mode)?]
+        }
+    };
+    if a.spawn && a.tls.client() != Default::default() {
+        return Err(LoadError::Invalid(
+            "--tls-ca/--tls-cert/--tls-key: not with --spawn (the spawned server is plaintext on loopback)".into(),
+        ));
+    }
+    let spawned = if a.spawn {
+        let db =
+            a.db.clone()
+                .unwrap_or_else(|| std::env::temp_dir().join(format!("farsight-load-{}.db", std::process::id())));
+        Some(Spawned::start(cli_config, &db)?)
+    } else {
+        None
+    };
+    let opts = LoadOptions {
+        server: spawned.as_ref().map_or(a.server.clone(), |s| format!("http://{}", s.grpc)),
+        tls: a.tls.client(),
+        streams: a.streams,
+        duration: Duration::try_from_secs_f64(a.seconds)
+            .map_err(|_| LoadError::Invalid(format!("--seconds: {} is not a duration", a.seconds)))?,
+        rpc,
+        requests,
+        frame_timeout: Duration::from_millis(a.frame_timeout_ms.max(1)),
+        backoff: Duration::from_millis(a.backoff_ms),
+        pid: spawned.as_ref().map(|s| s.child.id()).or(a.pid),
+    };
+    let report = args::runtime()?.block_on(run(&opts))?;
+    let exit = spawned.map(Spawned::stop).transpose()?;
+    print!("{}", report.table());
+    if let Some(s) = exit {
+        println!("  spawned server exited: {s}");
+    }
+    if let Some(p) = &a.json {
+        args::write_json(p, &report)?;
+    }
+    let bad = report.unexpected_codes();
+    if !bad.is_empty() {
+        return Err(LoadError::Failed(format!(
+            "answers other than OK/SKIPPED/RESOURCE_EXHAUSTED: {bad:?}; first messages: {:?}",
+            report.unexpected
+        )));
+    }
+    if exit.is_some_and(|s| !s.success()) {
+        return Err(LoadError::Failed(format!("the spawned server exited with {exit:?}")));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -87,6 +87,15 @@ pub struct LearnerConfig {
 }
 
 impl LearnerConfig {
+    /// The database path: `learner.db`, else the default state path ([`store::default_path`]).
+    pub fn db_path(&self) -> std::path::PathBuf {
+        if self.db.is_empty() {
+            store::default_path()
+        } else {
+            std::path::PathBuf::from(&self.db)
+        }
+    }
+
     /// Checks that need nothing else; the message names the key.
     pub fn validate(&self) -> Result<(), String> {
         if !(self.history_max_age_days.is_finite() && self.history_max_age_days >= 0.0) {

@@ -8,16 +8,15 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 
-use crate::config::Config;
 use crate::learner::store::{DbLock, Retention, Store};
-use crate::learner::Learners;
+use crate::learner::{LearnerConfig, Learners};
 use crate::pipeline::PipelineSettings;
 use crate::proto::v1::perception_server::PerceptionServer;
 use crate::serve::api::{grpc::GrpcApi, http};
 use crate::serve::conn::{self, Limits};
 use crate::serve::metrics::Metrics;
-use crate::serve::service::Service;
-use crate::serve::tls::TlsListener;
+use crate::serve::service::{ServerConfig, Service};
+use crate::serve::tls::{TlsConfig, TlsListener};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -92,25 +91,27 @@ async fn flush_learners(store: &Store, learners: &Learners, metrics: &Metrics) {
     }
 }
 
-/// The learner database path: `learner.db`, else the default state path.
-pub fn learner_db_path(cfg: &Config) -> std::path::PathBuf {
-    if cfg.learner.db.is_empty() {
-        crate::learner::store::default_path()
-    } else {
-        std::path::PathBuf::from(&cfg.learner.db)
-    }
+/// What the sidecar is built from: its own sections and the pipeline's settings (composed from
+/// `Config` in config.rs, which this module never imports).
+#[derive(Debug, Clone)]
+pub struct ServeSettings {
+    pub server: ServerConfig,
+    pub tls: TlsConfig,
+    pub learner: LearnerConfig,
+    pub pipeline: PipelineSettings,
 }
 
 /// Runs until `shutdown` resolves (or start-up fails). `on_ready` is called with the bound
 /// addresses once the database is open, the models are loaded and the service answers.
 pub async fn run(
-    cfg: Config,
+    cfg: impl Into<ServeSettings>,
     grpc: TcpListener,
     http_listener: TcpListener,
     opts: RunOptions,
     shutdown: impl Future<Output = ()> + Send,
     on_ready: impl FnOnce(std::net::SocketAddr, std::net::SocketAddr) + Send,
 ) -> Result<(), ServerError> {
+    let cfg: ServeSettings = cfg.into();
     let grpc_addr = grpc.local_addr().map_err(|e| ServerError::Startup(e.to_string()))?;
     let http_addr = http_listener.local_addr().map_err(|e| ServerError::Startup(e.to_string()))?;
     // Certificates first: a bad file is a start-up error naming its key, before anything loads.
@@ -128,7 +129,7 @@ pub async fn run(
         cfg.server.max_cameras,
         &cfg.server.vehicle,
     )?);
-    let db = learner_db_path(&cfg);
+    let db = cfg.learner.db_path();
     let store = Store::open(&db, opts.reset_learner)
         .await
         .map_err(|e| ServerError::Startup(e.to_string()))?
@@ -139,9 +140,9 @@ pub async fn run(
     let _db_lock = DbLock::acquire(&db).map_err(|e| ServerError::Startup(e.to_string()))?;
     let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
     tracing::info!(db = %db.display(), cameras = loaded.len(), "learner database open");
-    let learners = Arc::new(Learners::new(&cfg.learner, cfg.tiling.max_tiles, loaded));
-    let (service, loading) = Service::start(&cfg.server, &PipelineSettings::from(&cfg), metrics.clone(), learners.clone())
-        .map_err(|e| ServerError::Startup(e.to_string()))?;
+    let learners = Arc::new(Learners::new(&cfg.learner, cfg.pipeline.tiling.max_tiles, loaded));
+    let (service, loading) =
+        Service::start(&cfg.server, &cfg.pipeline, metrics.clone(), learners.clone()).map_err(|e| ServerError::Startup(e.to_string()))?;
     service.set_allow_import(opts.allow_import);
     if let Some(o) = opts.observer {
         service.set_observer(o);
