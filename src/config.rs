@@ -43,6 +43,31 @@ pub struct Config {
     pub server: ServerConfig,
     pub learner: LearnerConfig,
     pub tls: TlsConfig,
+    /// Where the values came from, in the order they apply (not a key: set by [`Config::load`]).
+    #[serde(skip)]
+    pub sources: Vec<ConfigSource>,
+}
+
+/// One layer of the configuration.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum ConfigSource {
+    /// `config/default.toml`, embedded in the binary.
+    Embedded,
+    /// `--config FILE` (or `FARSIGHT_CONFIG`).
+    File { path: String },
+    /// A `FARSIGHT__<SECTION>__<KEY>` variable and the key it sets.
+    Env { var: String, key: String },
+}
+
+impl std::fmt::Display for ConfigSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ConfigSource::Embedded => write!(f, "config/default.toml (embedded)"),
+            ConfigSource::File { path } => write!(f, "file {path}"),
+            ConfigSource::Env { var, key } => write!(f, "{var} ({key})"),
+        }
+    }
 }
 
 impl From<&Config> for PipelineSettings {
@@ -107,7 +132,11 @@ impl Config {
                 source_name: "config/default.toml (embedded)".into(),
                 detail: e.to_string(),
             })?;
+        let mut sources = vec![ConfigSource::Embedded];
         if let Some(path) = file {
+            sources.push(ConfigSource::File {
+                path: path.display().to_string(),
+            });
             let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
                 path: path.display().to_string(),
                 detail: e.to_string(),
@@ -135,12 +164,17 @@ impl Config {
                 .and_then(|mut t| t.remove("v"))
                 .unwrap_or(toml::Value::String(v.clone()));
             set_path(&mut value, &keys, parsed).map_err(|detail| ConfigError::Env { var: k.clone(), detail })?;
+            sources.push(ConfigSource::Env {
+                key: keys.join("."),
+                var: k,
+            });
         }
-        let cfg: Config = value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
+        let mut cfg: Config = value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
             source_name: "merged configuration".into(),
             detail: e.to_string(),
         })?;
         cfg.validate()?;
+        cfg.sources = sources;
         Ok(cfg)
     }
 
@@ -272,6 +306,24 @@ mod tests {
             ("OTHER".to_string(), "1".to_string()),
         ];
         let cfg = Config::load_with_env(None, env).unwrap();
+        assert_eq!(
+            cfg.sources,
+            vec![
+                ConfigSource::Embedded,
+                ConfigSource::Env {
+                    var: "FARSIGHT__STEREO__NUM_DISPARITIES".into(),
+                    key: "stereo.num_disparities".into()
+                },
+                ConfigSource::Env {
+                    var: "FARSIGHT__DETECT__FAR__MODEL".into(),
+                    key: "detect.far.model".into()
+                },
+                ConfigSource::Env {
+                    var: "FARSIGHT__MODELS__DIR".into(),
+                    key: "models.dir".into()
+                },
+            ]
+        );
         assert_eq!(cfg.stereo.num_disparities, 64);
         assert_eq!(cfg.detect.far.model, "/x/yolo11x.onnx");
         assert_eq!(cfg.models.dir, "123");

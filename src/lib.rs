@@ -10,7 +10,7 @@
 //! (commands → config → transports → service → learner → pipeline → stages → frame):
 //! - [`commands`] — the binary's commands, one module each (options and body): detect,
 //!   eval/replay/report merge, bench, calibrate, serve, client, load, learner; `src/main.rs`
-//!   parses and dispatches.
+//!   parses and dispatches; `farsight doctor` says what the installation is.
 //! - [`config`] — composes every subsystem's own config section and hands each consumer its
 //!   settings (the pipeline's, the sidecar's); only the commands import it.
 //! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS, and
@@ -27,12 +27,14 @@
 //! - [`frame`] — typed inputs and outputs, boxes and NMS ([`frame::boxes`]), crops, far mask and
 //!   road-user band ([`frame::region`]).
 //!
-//! At the bottom, beside [`frame`]: [`image_io`] (decoding with size checks before allocation),
+//! At the bottom, beside [`frame`]: [`cpu`] (the CPU's model, flags and int8 format),
+//! [`image_io`] (decoding with size checks before allocation),
 //! [`inference`] (ONNX Runtime and image ↔ tensor), [`install`] (what the set-up recorded about
 //! each model), [`proto`] (the generated gRPC types), [`logging`].
 
 pub mod commands;
 pub mod config;
+pub mod cpu;
 pub mod eval;
 pub mod frame;
 pub mod image_io;
@@ -46,3 +48,6 @@ pub mod proto;
 pub mod recordings;
 pub mod serve;
 pub mod stages;
+
+/// The git commit this binary was built from (`unknown` outside a git checkout; build.rs).
+pub const GIT_COMMIT: &str = env!("FARSIGHT_GIT_COMMIT");
