@@ -1,7 +1,8 @@
 //! `farsight doctor` on real files, through the real binary: a good installation, a missing
 //! model, a corrupt model (a models folder with a bad file and a set-up record), an unwritable
-//! learner database and a busy port, each with its named line and exit code; and the CPU rule
-//! of the library against the set-up's (deploy/convert/cpu_int8.py) on recorded /proc/cpuinfo heads.
+//! learner database and a busy port, each with its named line and exit code; the summary `serve`
+//! logs at start and `/healthz?verbose`; and the CPU rule of the library against the set-up's
+//! (deploy/convert/cpu_int8.py) on recorded /proc/cpuinfo heads.
 
 mod common;
 
@@ -222,3 +223,38 @@ fn the_library_and_the_setup_choose_the_same_int8_format() {
     }
 }
 
+#[test]
+fn serve_logs_the_summary_once_and_healthz_carries_the_model_checks() {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_farsight"));
+    cmd.args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--db"])
+        .arg(common::temp_db())
+        .env("RUST_LOG", "info")
+        .env("FARSIGHT__LOG__FORMAT", "json");
+    let served = common::Served::start(cmd, common::temp_db().with_extension("log"));
+    let (code, body) = common::http_get(served.http, "/healthz").expect("/healthz");
+    assert_eq!((code, body.trim()), (200, "ok"));
+    let (code, body) = common::http_get(served.http, "/healthz?verbose").expect("/healthz?verbose");
+    assert_eq!(code, 200, "{body}");
+    let v: serde_json::Value = serde_json::from_str(&body).expect("JSON");
+    assert_eq!(v["status"], "ok");
+    assert_eq!(v["ready"], true);
+    assert_eq!(v["version"], env!("CARGO_PKG_VERSION"));
+    let models = v["models"].as_array().unwrap();
+    let near = models
+        .iter()
+        .find(|m| m["named_by"].as_array().unwrap().iter().any(|k| k == "detect.near.model"))
+        .expect("the near detector's check");
+    assert_eq!(
+        (near["required"].as_bool(), near["state"].as_str()),
+        (Some(true), Some("ok")),
+        "{near}"
+    );
+    let (status, log) = served.stop();
+    assert!(status.success(), "{log}");
+    let installation: Vec<&str> = log.lines().filter(|l| l.contains("\"installation\"")).collect();
+    assert_eq!(installation.len(), 1, "{log}");
+    for field in ["\"commit\"", "\"cpu\"", "\"int8_format\"", "\"onnx_runtime\"", "\"config\""] {
+        assert!(installation[0].contains(field), "{field} missing: {}", installation[0]);
+    }
+    assert!(log.lines().any(|l| l.contains("\"model\"") && l.contains("nanodet.onnx")), "{log}");
+}

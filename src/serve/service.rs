@@ -338,6 +338,8 @@ pub struct Service {
     /// `farsight serve --allow-import`: ImportLearner is allowed.
     allow_import: AtomicBool,
     observer: ObserverSlot,
+    /// What `farsight serve` found of its models at start (`/healthz?verbose`).
+    model_checks: std::sync::RwLock<Vec<crate::install::ModelCheck>>,
 }
 
 /// What the workers share.
@@ -420,6 +422,7 @@ impl Service {
             flush,
             allow_import: AtomicBool::new(false),
             observer,
+            model_checks: std::sync::RwLock::default(),
         });
         Ok((svc, Loading { rx: load_rx, workers }))
     }
@@ -457,6 +460,15 @@ impl Service {
     /// Lets `observer` see every answered frame from now on.
     pub fn set_observer(&self, observer: Arc<dyn FrameObserver>) {
         *self.observer.write().unwrap_or_else(|p| p.into_inner()) = Some(observer);
+    }
+
+    /// Keeps the model checks made at start, for the health detail.
+    pub fn set_model_checks(&self, checks: Vec<crate::install::ModelCheck>) {
+        *self.model_checks.write().unwrap_or_else(|p| p.into_inner()) = checks;
+    }
+
+    pub fn model_checks(&self) -> Vec<crate::install::ModelCheck> {
+        self.model_checks.read().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
     fn check_camera(&self, camera: &str) -> Result<(), ServeError> {

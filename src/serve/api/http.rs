@@ -1,4 +1,5 @@
-//! HTTP (axum): `GET /healthz`, `GET /readyz`, `GET /metrics`, `POST /v1/detect` (multipart).
+//! HTTP (axum): `GET /healthz` (`?verbose`: the build and the model checks as JSON), `GET /readyz`,
+//! `GET /metrics`, `POST /v1/detect` (multipart).
 
 use std::sync::Arc;
 
@@ -41,13 +42,31 @@ impl IntoResponse for ApiError {
 pub fn router(service: Arc<Service>) -> Router {
     let limit = service.config().max_message_bytes;
     Router::new()
-        .route("/healthz", get(|| async { "ok\n" }))
+        .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/v1/detect", post(detect))
         .route("/v1/learner/{camera_id}", get(learner))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(service)
+}
+
+/// `ok`, or with `?verbose` the build and the model checks made at start.
+async fn healthz(State(s): State<Arc<Service>>, uri: axum::http::Uri) -> Response {
+    let verbose = uri
+        .query()
+        .is_some_and(|q| q.split('&').any(|p| p == "verbose" || p.starts_with("verbose=")));
+    if !verbose {
+        return "ok\n".into_response();
+    }
+    Json(serde_json::json!({
+        "status": "ok",
+        "ready": s.is_ready(),
+        "version": env!("CARGO_PKG_VERSION"),
+        "commit": crate::GIT_COMMIT,
+        "models": s.model_checks(),
+    }))
+    .into_response()
 }
 
 async fn readyz(State(s): State<Arc<Service>>) -> Response {
