@@ -31,6 +31,9 @@ pub struct ModeBench {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
+    /// The CPU, its flags and the load when the run began: timings are only comparable on one
+    /// machine and within one run.
+    pub cpu: Option<crate::cpu::CpuSummary>,
     pub frames: Vec<String>,
     pub modes: Vec<ModeBench>,
     /// Median SR time of `dynamic` ÷ that of `full-sr` (when both ran).
@@ -92,6 +95,7 @@ pub fn run(
         sr_on: usize,
         overlap: Vec<f64>,
     }
+    let cpu = crate::cpu::CpuSummary::now();
     let lcfg = learner;
     let cap = pipeline.config().tiling.max_tiles;
     let mut learner = crate::learner::CameraLearner::new("bench", lcfg, cap);
@@ -196,6 +200,7 @@ pub fn run(
         }
     }
     Ok(BenchReport {
+        cpu,
         frames: frames.iter().map(|f| f.frame_id.clone()).collect(),
         modes: out,
         sr_ratio_dynamic_vs_full: sr_ratio,
@@ -212,7 +217,11 @@ pub fn run(
 
 /// The report as a text table.
 pub fn table(r: &BenchReport) -> String {
-    let mut s = format!("frames: {}\n", r.frames.join(", "));
+    let mut s = match &r.cpu {
+        Some(c) => format!("cpu: {c}\n"),
+        None => "cpu: unknown (/proc/cpuinfo unreadable)\n".to_string(),
+    };
+    s.push_str(&format!("frames: {}\n", r.frames.join(", ")));
     s.push_str(&format!(
         "{:<9} {:>5} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8} {:>9} {:>10} {:>5} {:>6} {:>7}\n",
         "mode", "runs", "stereo", "tiling", "sr", "near", "far", "fusion", "total", "sr_px", "tiles", "sr_on", "overlap"
