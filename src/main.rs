@@ -13,6 +13,7 @@ use farsight::eval::kitti::{KittiCalib, KittiDir, KittiSource};
 use farsight::eval::matching::Protocol;
 use farsight::eval::replay::{self, FrameInfo, FrameSource, KittiFrames, Plan, RecordingFrames, RunOptions};
 use farsight::eval::report::{self, DatasetInfo, FrameRecord, ModeRun, Report};
+use farsight::eval::resample::Resample;
 use farsight::frame::{Calibration, Frame, FrameInput};
 use farsight::image_io;
 use farsight::output::{self, FrameJson};
@@ -384,6 +385,10 @@ struct RunArgs {
     /// Also write every mode's detections as KITTI object result files, DIR/<mode>/<frame>.txt.
     #[arg(long, value_name = "DIR")]
     kitti_results: Option<PathBuf>,
+    /// A lower-resolution camera: images shrunk by S (area filter), calibration and label boxes
+    /// scaled, distances kept; 0 < S <= 1, 1 = as recorded (KITTI folders; docs/EVALUATION.md).
+    #[arg(long, value_name = "S", default_value = "1")]
+    resample: Resample,
 }
 
 /// A recorded drive (docs/RECORDINGS.md).
@@ -464,6 +469,9 @@ struct BenchArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// A lower-resolution camera: images shrunk by S (area filter), calibration scaled; 0 < S <= 1.
+    #[arg(long, value_name = "S", default_value = "1")]
+    resample: Resample,
 }
 
 #[derive(Args)]
@@ -640,7 +648,7 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut RunM
     let mut shard = None;
     let input = match (&a.kitti, &a.recording.mcap) {
         (Some(dir), _) => {
-            let mut plan = Plan::open(dir, &a.frames, &modes, overlays).context("--kitti")?;
+            let mut plan = Plan::open_resampled(dir, &a.frames, &modes, overlays, a.resample).context("--kitti")?;
             if realtime && plan.ids.iter().any(|id| plan.source.time_s(id).is_none()) {
                 bail!(
                     "--realtime: {} has no time stamps for its frames (a KITTI odometry sequence with times.txt has)",
@@ -659,6 +667,9 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut RunM
             }
             if a.shard.is_some() {
                 bail!("--shard: shards select KITTI frames; a recording is replayed whole");
+            }
+            if !a.resample.is_identity() {
+                bail!("--resample: resamples KITTI folders (images, calibration, labels); a recording is replayed at its own resolution");
             }
             Input::Recording(open_recording(cfg, path, &a.recording)?)
         }
@@ -734,6 +745,7 @@ fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut RunM
                 frames,
                 labelled_frames: 0,
                 stereo_frames: if r.recording.is_stereo() { frames } else { 0 },
+                resample: 1.0,
             }
         }
     };
@@ -809,7 +821,7 @@ fn publish(
         )?);
         if let Some(src) = source {
             files.extend(farsight::eval::gallery::write(out, report, labels, |id| {
-                image_io::read_image("left", &src.left_path(id), max_dim)
+                src.left_image(id, max_dim)
             })?);
         }
         eprintln!("wrote {} files into {}", files.len(), out.display());
@@ -847,7 +859,10 @@ fn report_cmd(cfg: &Config, cmd: &ReportCmd) -> Result<()> {
         }
     }
     let m = farsight::eval::merge::merge(&a.dirs)?;
-    let source = KittiSource::open(std::path::Path::new(&m.run.dataset.path)).ok();
+    let source = KittiSource::open(std::path::Path::new(&m.run.dataset.path))
+        .ok()
+        .zip(Resample::new(m.run.dataset.resample).ok())
+        .map(|(s, r)| s.with_resample(r));
     if source.is_none() && !m.overlay_ids.is_empty() {
         eprintln!(
             "note: {} is not readable here: the merged report has no overlays (the charts and figures are complete)",
@@ -899,7 +914,7 @@ fn replay_cmd(cfg: &Config, a: &ReplayArgs) -> Result<()> {
 
 fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
     let modes = parse_modes(&a.modes)?;
-    let dir = KittiSource::open(&a.kitti).context("--kitti")?;
+    let dir = KittiSource::open(&a.kitti).context("--kitti")?.with_resample(a.resample);
     let ids = if a.frames.len() == 1 && a.frames[0] == "all" {
         dir.frame_ids()?
     } else {
@@ -909,11 +924,14 @@ fn bench_cmd(cfg: &Config, a: &BenchArgs) -> Result<()> {
         .iter()
         .map(|id| dir.frame(id, cfg.limits.max_dim as u32))
         .collect::<Result<Vec<_>, _>>()?;
+    if !a.resample.is_identity() {
+        eprintln!("bench: frames resampled x{} (--resample)", a.resample);
+    }
     let pipeline = Pipeline::new(cfg)?;
     let report = farsight::commands::bench::run(&pipeline, &cfg.learner, &frames, &modes, a.repeat)?;
     print!("{}", farsight::commands::bench::table(&report));
     let sidecar = if a.sidecar_calls > 0 {
-        let source = KittiSource::open(&a.kitti).context("--kitti")?;
+        let source = KittiSource::open(&a.kitti).context("--kitti")?.with_resample(a.resample);
         let mut reqs = Vec::new();
         for id in &ids {
             reqs.push(replay::request(&source, id, "bench", Default::default(), cfg.limits.max_dim as u32)?.0);

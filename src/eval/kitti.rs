@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use opencv::core::{Mat, MatTraitConst, CV_32F};
 use opencv::prelude::*;
 
+use crate::eval::resample::{Resample, ResampleImageError};
 use crate::frame::{BBox, Calibration, DepthMap, Frame, FrameInput};
 use crate::image_io::{self, ImageError};
 
@@ -35,6 +36,8 @@ pub enum KittiError {
     Image(#[from] ImageError),
     #[error("opencv: {0}")]
     OpenCv(#[from] opencv::Error),
+    #[error("--resample: {0}")]
+    Resample(#[from] ResampleImageError),
 }
 
 /// The matrices of a KITTI object calibration file.
@@ -216,11 +219,21 @@ pub fn parse_labels(path: &str, text: &str) -> Result<Vec<KittiLabel>, KittiErro
 #[derive(Debug, Clone)]
 pub struct KittiDir {
     pub root: PathBuf,
+    /// The camera the frames, calibrations and label boxes are read as (module `resample`).
+    pub resample: Resample,
 }
 
 impl KittiDir {
     pub fn new(root: impl Into<PathBuf>) -> Self {
-        Self { root: root.into() }
+        Self {
+            root: root.into(),
+            resample: Resample::NONE,
+        }
+    }
+
+    /// The same folder read as a camera of `resample`'s resolution.
+    pub fn with_resample(self, resample: Resample) -> Self {
+        Self { resample, ..self }
     }
 
     /// Frame ids present in `image_2/`, sorted.
@@ -228,13 +241,14 @@ impl KittiDir {
         png_stems(&self.root.join("image_2"))
     }
 
+    /// The frame's calibration (scaled to the resampled camera).
     pub fn calib(&self, id: &str) -> Result<KittiCalib, KittiError> {
         let path = self.root.join("calib").join(format!("{id}.txt"));
         let text = std::fs::read_to_string(&path).map_err(|e| KittiError::Calib {
             path: path.display().to_string(),
             detail: e.to_string(),
         })?;
-        KittiCalib::parse(&path.display().to_string(), &text)
+        Ok(self.resample.calib(&KittiCalib::parse(&path.display().to_string(), &text)?))
     }
 
     pub fn labels(&self, id: &str) -> Result<Vec<KittiLabel>, KittiError> {
@@ -244,7 +258,12 @@ impl KittiDir {
             line: 0,
             detail: e.to_string(),
         })?;
-        parse_labels(&path.display().to_string(), &text)
+        let labels = parse_labels(&path.display().to_string(), &text)?;
+        Ok(if self.resample.is_identity() {
+            labels
+        } else {
+            labels.iter().map(|l| self.resample.label(l)).collect()
+        })
     }
 
     /// True when the frame has a right view.
@@ -264,15 +283,31 @@ impl KittiDir {
     pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
         let calib = self.calib(id)?;
         let velo = self.root.join("velodyne").join(format!("{id}.bin"));
-        load_frame(id, &calib, &self.left_path(id), &self.right_path(id), &velo, max_dim)
+        load_frame(id, &calib, &self.left_path(id), &self.right_path(id), &velo, max_dim, self.resample)
     }
 }
 
+/// An image file read and resampled.
+fn read_resampled(field: &'static str, path: &Path, max_dim: u32, resample: Resample) -> Result<Mat, KittiError> {
+    let img = image_io::read_image(field, path, max_dim)?;
+    Ok(resample.image(&img)?)
+}
+
 /// A frame from its files: stereo when `right` exists, else RGB-D from the `velodyne` scan.
-fn load_frame(id: &str, calib: &KittiCalib, left: &Path, right: &Path, velodyne: &Path, max_dim: u32) -> Result<Frame, KittiError> {
-    let left = image_io::read_image("left", left, max_dim)?;
+/// `calib` is already the resampled camera's: the images are resampled to match, and the scan is
+/// projected with it at the resampled size.
+fn load_frame(
+    id: &str,
+    calib: &KittiCalib,
+    left: &Path,
+    right: &Path,
+    velodyne: &Path,
+    max_dim: u32,
+    resample: Resample,
+) -> Result<Frame, KittiError> {
+    let left = read_resampled("left", left, max_dim, resample)?;
     let input = if right.is_file() {
-        let right = image_io::read_image("right", right, max_dim)?;
+        let right = read_resampled("right", right, max_dim, resample)?;
         FrameInput::Stereo { left, right }
     } else {
         if !velodyne.is_file() {
@@ -388,7 +423,9 @@ impl KittiCalib {
 #[derive(Debug, Clone)]
 pub struct KittiRawDir {
     pub root: PathBuf,
+    /// As recorded; [`KittiRawDir::scaled_calib`] is the resampled camera's.
     pub calib: KittiCalib,
+    pub resample: Resample,
 }
 
 impl KittiRawDir {
@@ -419,7 +456,16 @@ impl KittiRawDir {
             &cam_text,
             velo.as_ref().zip(velo_path.as_deref()).map(|((_, t), p)| (p, t.as_str())),
         )?;
-        Ok(Self { root, calib })
+        Ok(Self {
+            root,
+            calib,
+            resample: Resample::NONE,
+        })
+    }
+
+    /// The calibration of the resampled camera.
+    pub fn scaled_calib(&self) -> KittiCalib {
+        self.resample.calib(&self.calib)
     }
 
     /// Frame ids present in `image_02/data/`, sorted.
@@ -444,7 +490,15 @@ impl KittiRawDir {
                 detail: "has no right view, and calib_velo_to_cam.txt is missing for its Velodyne scan".into(),
             });
         }
-        load_frame(id, &self.calib, &self.left_path(id), &self.right_path(id), &velo, max_dim)
+        load_frame(
+            id,
+            &self.scaled_calib(),
+            &self.left_path(id),
+            &self.right_path(id),
+            &velo,
+            max_dim,
+            self.resample,
+        )
     }
 }
 
@@ -455,7 +509,9 @@ impl KittiRawDir {
 #[derive(Debug, Clone)]
 pub struct KittiOdometryDir {
     pub root: PathBuf,
+    /// As recorded; [`KittiOdometryDir::scaled_calib`] is the resampled camera's.
     pub calib: KittiCalib,
+    pub resample: Resample,
     ids: Vec<String>,
     times: HashMap<String, f64>,
 }
@@ -526,7 +582,18 @@ impl KittiOdometryDir {
             )));
         }
         let times = ids.iter().cloned().zip(times).collect();
-        Ok(Self { root, calib, ids, times })
+        Ok(Self {
+            root,
+            calib,
+            resample: Resample::NONE,
+            ids,
+            times,
+        })
+    }
+
+    /// The calibration of the resampled camera.
+    pub fn scaled_calib(&self) -> KittiCalib {
+        self.resample.calib(&self.calib)
     }
 
     /// Frame ids (the images' stems), sorted.
@@ -550,10 +617,11 @@ impl KittiOdometryDir {
     /// Reads a frame as a stereo pair; an unreadable image is named in the error.
     pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
         let read = |field: &'static str, path: PathBuf| {
-            image_io::read_image(field, &path, max_dim).map_err(|source| KittiError::ImageFile {
+            let img = image_io::read_image(field, &path, max_dim).map_err(|source| KittiError::ImageFile {
                 path: path.display().to_string(),
                 source,
-            })
+            })?;
+            Ok::<_, KittiError>(self.resample.image(&img)?)
         };
         let left = read("left", self.left_path(id))?;
         let right = read("right", self.right_path(id))?;
@@ -561,7 +629,7 @@ impl KittiOdometryDir {
             frame_id: id.to_string(),
             camera_id: "kitti".into(),
             input: FrameInput::Stereo { left, right },
-            calibration: self.calib.calibration(),
+            calibration: self.scaled_calib().calibration(),
         })
     }
 }
@@ -598,6 +666,36 @@ impl KittiSource {
                 ),
             })
         }
+    }
+
+    /// The same folder read as a camera of `resample`'s resolution: frames, calibrations and
+    /// label boxes all scaled (module `resample`).
+    pub fn with_resample(self, resample: Resample) -> Self {
+        match self {
+            Self::Object(d) => Self::Object(d.with_resample(resample)),
+            Self::Raw(mut d) => {
+                d.resample = resample;
+                Self::Raw(d)
+            }
+            Self::Odometry(mut d) => {
+                d.resample = resample;
+                Self::Odometry(d)
+            }
+        }
+    }
+
+    /// The resolution the folder is read at.
+    pub fn resample(&self) -> Resample {
+        match self {
+            Self::Object(d) => d.resample,
+            Self::Raw(d) => d.resample,
+            Self::Odometry(d) => d.resample,
+        }
+    }
+
+    /// The left image as the frames have it (resampled).
+    pub fn left_image(&self, id: &str, max_dim: u32) -> Result<Mat, KittiError> {
+        read_resampled("left", &self.left_path(id), max_dim, self.resample())
     }
 
     /// `object`, `raw` or `odometry`.
@@ -637,8 +735,8 @@ impl KittiSource {
     pub fn frame_calibration(&self, id: &str) -> Result<Calibration, KittiError> {
         match self {
             Self::Object(d) => Ok(d.calib(id)?.calibration()),
-            Self::Raw(d) => Ok(d.calib.calibration()),
-            Self::Odometry(d) => Ok(d.calib.calibration()),
+            Self::Raw(d) => Ok(d.scaled_calib().calibration()),
+            Self::Odometry(d) => Ok(d.scaled_calib().calibration()),
         }
     }
 

@@ -4,7 +4,8 @@
 //!
 //! Charts carry no imagery; overlays do, so they are written only to the output folder. The
 //! charts: true detections by range, time per stage, detections per frame, precision–recall
-//! per range ([`pr_curves`]) and the sequence timeline ([`timeline`]).
+//! per range ([`pr_curves`]), recall by box height ([`recall_by_height`]) and the sequence
+//! timeline ([`timeline`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -15,6 +16,7 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use plotters::prelude::*;
 
+use crate::eval::heights::{HeightBin, HEIGHT_IOU};
 use crate::eval::kitti::KittiLabel;
 use crate::eval::matching;
 use crate::eval::report::{FrameRecord, ModeRun, Report};
@@ -206,6 +208,66 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
                 .map_err(draw_err)?;
         }
         legend(&mut chart, SeriesLabelPosition::UpperRight, 14)
+    })?;
+    Ok(true)
+}
+
+/// Recall per box-height bin, one line per mode, the objects per bin under the axis. `false`
+/// without labels.
+pub fn recall_by_height(report: &Report, path: &Path) -> Result<bool, PlotError> {
+    let rows: Vec<(&str, &[HeightBin])> = report
+        .modes
+        .iter()
+        .filter_map(|m| Some((m.mode.as_str(), m.eval.as_ref()?.heights.all.as_slice())))
+        .collect();
+    let Some(first) = rows.first().map(|r| r.1) else {
+        return Ok(false);
+    };
+    let names: Vec<String> = first.iter().map(|b| format!("{} px ({})", b.bin.replace('-', "–"), b.gt)).collect();
+    let n = names.len();
+    let scale = if report.dataset.resample == 1.0 {
+        String::new()
+    } else {
+        format!(", frames resampled ×{}", report.dataset.resample)
+    };
+    chart_png(path, (1000, 520), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!("Recall by box height (IoU ≥ {HEIGHT_IOU}{scale}; objects per bin in brackets)"),
+                (FONT, 20),
+            )
+            .margin(14)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(-0.3f64..(n as f64 - 0.7), 0f64..1.05f64)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(2 * n + 1)
+            .x_label_formatter(&|x| category_label(*x, &names, 0.0))
+            .y_desc("recall")
+            .y_label_formatter(&|y| format!("{y:.1}"))
+            .label_style((FONT, 14))
+            .draw()
+            .map_err(draw_err)?;
+        for (mode, bins) in &rows {
+            let c = mode_colour(mode);
+            let pts: Vec<(f64, f64)> = bins
+                .iter()
+                .enumerate()
+                .filter_map(|(i, b)| b.recall.map(|r| (i as f64, r)))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
+                .map_err(draw_err)?
+                .label(*mode)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
+                .map_err(draw_err)?;
+        }
+        legend(&mut chart, SeriesLabelPosition::LowerRight, 14)
     })?;
     Ok(true)
 }
@@ -539,6 +601,10 @@ pub fn write(
     files.push(p);
     let p = out.join("pr_curves.png");
     if pr_curves(report, &p)? {
+        files.push(p);
+    }
+    let p = out.join("recall_by_height.png");
+    if recall_by_height(report, &p)? {
         files.push(p);
     }
     let p = out.join("timeline.png");

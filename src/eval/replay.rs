@@ -23,6 +23,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
 use crate::eval::record::{FrameRecord, LearnerSample, Paced};
 use crate::eval::report::DatasetInfo;
+use crate::eval::resample::Resample;
 use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
@@ -101,7 +102,19 @@ pub struct Plan {
 impl Plan {
     /// Opens `root` (either layout); `frames` empty = every frame; `overlays` frames to draw.
     pub fn open(root: &std::path::Path, frames: &[String], modes: &[Mode], overlays: usize) -> Result<Self, ReplayError> {
-        let source = KittiSource::open(root)?;
+        Self::open_resampled(root, frames, modes, overlays, Resample::NONE)
+    }
+
+    /// [`Plan::open`] for a camera of `resample`'s resolution: frames, calibrations and label
+    /// boxes scaled (module `resample`).
+    pub fn open_resampled(
+        root: &std::path::Path,
+        frames: &[String],
+        modes: &[Mode],
+        overlays: usize,
+        resample: Resample,
+    ) -> Result<Self, ReplayError> {
+        let source = KittiSource::open(root)?.with_resample(resample);
         let ids = if frames.is_empty() { source.frame_ids()? } else { frames.to_vec() };
         if ids.is_empty() {
             return Err(KittiError::Frame {
@@ -148,6 +161,7 @@ impl Plan {
             frames: self.ids.len(),
             labelled_frames: self.labels.len(),
             stereo_frames: self.ids.iter().filter(|id| self.source.has_stereo(id)).count(),
+            resample: self.source.resample().scale(),
         }
     }
 }
@@ -257,8 +271,21 @@ fn encoded(bytes: Vec<u8>) -> pb::Image {
     }
 }
 
+/// A decoded image as lossless PNG bytes (a resampled frame has no file of its own).
+fn png(field: &'static str, img: &opencv::core::Mat) -> Result<pb::Image, ReplayError> {
+    let mut buf = opencv::core::Vector::<u8>::new();
+    if !opencv::imgcodecs::imencode(".png", img, &mut buf, &opencv::core::Vector::new())? {
+        return Err(ReplayError::Stream {
+            mode: "-",
+            detail: format!("{field}: PNG encoding failed"),
+        });
+    }
+    Ok(encoded(buf.to_vec()))
+}
+
 /// The `DetectRequest` for one frame: the image files as they are; a frame without a right view
-/// as RGB-D with its Velodyne depth as raw float32 metres.
+/// as RGB-D with its Velodyne depth as raw float32 metres. A resampled source sends its
+/// resampled images as PNG (lossless, so the sidecar decodes the pixels `eval` runs on).
 pub fn request(
     source: &KittiSource,
     id: &str,
@@ -275,9 +302,26 @@ pub fn request(
         })?;
         Ok((bytes, size))
     };
-    let (left, (width, height)) = sniffed("left", source.left_path(id))?;
     let stereo = source.has_stereo(id);
-    let (right, depth, calibration) = if stereo {
+    let resampled = !source.resample().is_identity();
+    let (left, (width, height)) = if resampled {
+        let img = source.left_image(id, max_dim)?;
+        (png("left", &img)?, (img.cols() as u32, img.rows() as u32))
+    } else {
+        let (bytes, size) = sniffed("left", source.left_path(id))?;
+        (encoded(bytes), size)
+    };
+    let (right, depth, calibration) = if stereo && resampled {
+        let frame = source.frame(id, max_dim)?;
+        let FrameInput::Stereo { right, .. } = &frame.input else {
+            return Err(KittiError::Frame {
+                id: id.into(),
+                detail: "has a right view but was read as RGB-D".into(),
+            }
+            .into());
+        };
+        (Some(png("right", right)?), None, frame.calibration)
+    } else if stereo {
         let calibration = source.frame_calibration(id)?;
         (Some(encoded(sniffed("right", source.right_path(id))?.0)), None, calibration)
     } else {
@@ -307,7 +351,7 @@ pub fn request(
     let req = pb::DetectRequest {
         camera_id: camera_id.into(),
         frame_id: id.into(),
-        left: Some(encoded(left)),
+        left: Some(left),
         right,
         depth,
         calibration: Some(pb::Calibration::from(&calibration)),
