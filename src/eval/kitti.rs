@@ -84,6 +84,24 @@ impl KittiCalib {
         })
     }
 
+    /// The calibration of the camera resampled by `r` (module `resample`): rows 0 and 1 of P2
+    /// and P3 scaled; the rectifying rotation and the lidar transform unchanged.
+    pub fn resampled(&self, r: Resample) -> Self {
+        let s = r.scale();
+        let rows = |p: &[f64; 12]| {
+            let mut q = *p;
+            for v in &mut q[..8] {
+                *v *= s;
+            }
+            q
+        };
+        Self {
+            p2: rows(&self.p2),
+            p3: rows(&self.p3),
+            ..self.clone()
+        }
+    }
+
     /// `fx = P2[0,0]`, `fy = P2[1,1]`, `cx = P2[0,2]`, `cy = P2[1,2]`, `baseline = (P2[0,3] − P3[0,3]) / fx`.
     pub fn calibration(&self) -> Calibration {
         let fx = self.p2[0];
@@ -175,6 +193,15 @@ pub struct KittiLabel {
 }
 
 impl KittiLabel {
+    /// The label as the camera resampled by `r` sees it: its 2-D box scaled; class, truncation,
+    /// occlusion and the 3-D location (so the distance) unchanged.
+    pub fn resampled(&self, r: Resample) -> Self {
+        Self {
+            bbox: r.bbox(&self.bbox),
+            ..self.clone()
+        }
+    }
+
     /// Distance = the Euclidean norm of the 3D location.
     pub fn distance_m(&self) -> f32 {
         let [x, y, z] = self.location;
@@ -248,7 +275,7 @@ impl KittiDir {
             path: path.display().to_string(),
             detail: e.to_string(),
         })?;
-        Ok(self.resample.calib(&KittiCalib::parse(&path.display().to_string(), &text)?))
+        Ok(KittiCalib::parse(&path.display().to_string(), &text)?.resampled(self.resample))
     }
 
     pub fn labels(&self, id: &str) -> Result<Vec<KittiLabel>, KittiError> {
@@ -262,7 +289,7 @@ impl KittiDir {
         Ok(if self.resample.is_identity() {
             labels
         } else {
-            labels.iter().map(|l| self.resample.label(l)).collect()
+            labels.iter().map(|l| l.resampled(self.resample)).collect()
         })
     }
 
@@ -465,7 +492,7 @@ impl KittiRawDir {
 
     /// The calibration of the resampled camera.
     pub fn scaled_calib(&self) -> KittiCalib {
-        self.resample.calib(&self.calib)
+        self.calib.resampled(self.resample)
     }
 
     /// Frame ids present in `image_02/data/`, sorted.
@@ -593,7 +620,7 @@ impl KittiOdometryDir {
 
     /// The calibration of the resampled camera.
     pub fn scaled_calib(&self) -> KittiCalib {
-        self.resample.calib(&self.calib)
+        self.calib.resampled(self.resample)
     }
 
     /// Frame ids (the images' stems), sorted.
@@ -806,6 +833,58 @@ Tr_imu_to_velo: 9.999976e-01 7.553071e-04 -2.035826e-03 -8.086759e-01 -7.854027e
         assert!((c.cy - 172.854).abs() < 1e-9);
         assert!((c.baseline_m - (44.85728 + 339.5242) / 721.5377).abs() < 1e-9);
         assert!((c.baseline_m - 0.5327).abs() < 1e-3);
+    }
+
+    #[test]
+    fn calibration_and_boxes_scale_and_the_baseline_stays() {
+        // KITTI 000107's P2 and P3 (fx 721.5377, cx 609.5593, cy 172.854, baseline 0.532 m).
+        let p = |t: f64, ty: f64| [721.5377, 0.0, 609.5593, t, 0.0, 721.5377, 172.854, ty, 0.0, 0.0, 1.0, 2.7e-3];
+        let c = KittiCalib {
+            p2: p(44.85728, 0.2163791),
+            p3: p(-339.5242, 2.199936),
+            r0_rect: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            tr_velo_to_cam: [0.5; 12],
+        };
+        let r = Resample::new(0.5).unwrap();
+        let s = c.resampled(r);
+        assert_eq!(
+            (s.p2[0], s.p2[2], s.p2[3], s.p2[5], s.p2[6], s.p2[7]),
+            (360.76885, 304.77965, 22.42864, 360.76885, 86.427, 0.10818955)
+        );
+        assert_eq!(&s.p2[8..], &c.p2[8..]);
+        assert_eq!((s.r0_rect, s.tr_velo_to_cam), (c.r0_rect, c.tr_velo_to_cam));
+        let (full, half) = (c.calibration(), s.calibration());
+        assert!((half.baseline_m - full.baseline_m).abs() < 1e-12);
+        assert_eq!(
+            (half.fx, half.fy, half.cx, half.cy),
+            (full.fx / 2.0, full.fy / 2.0, full.cx / 2.0, full.cy / 2.0)
+        );
+        assert_eq!(r.calibration(&full), half);
+        // A 3-D point projects to the resampled pixel of its full-resolution projection.
+        let proj = |p: &[f64; 12], x: [f64; 3]| {
+            let w = p[8] * x[0] + p[9] * x[1] + p[10] * x[2] + p[11];
+            (
+                (p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3]) / w,
+                (p[4] * x[0] + p[5] * x[1] + p[6] * x[2] + p[7]) / w,
+            )
+        };
+        let (u, v) = proj(&c.p2, [2.0, 1.0, 40.0]);
+        let (u2, v2) = proj(&s.p2, [2.0, 1.0, 40.0]);
+        assert!((u2 - u / 2.0).abs() < 1e-9 && (v2 - v / 2.0).abs() < 1e-9);
+        // Labels: the 2-D box scaled, the 3-D location (the distance) as it was.
+        let l = KittiLabel {
+            class: "Car".into(),
+            truncated: 0.1,
+            occluded: 1,
+            bbox: BBox::new(599.4, 156.4, 629.8, 189.2),
+            location: [0.47, 1.49, 69.44],
+        };
+        let q = l.resampled(Resample::new(0.35).unwrap());
+        assert!((q.bbox.x1 - 209.79).abs() < 1e-3 && (q.bbox.height() - 0.35 * 32.8).abs() < 1e-3);
+        assert_eq!(
+            (q.location, q.distance_m(), &q.class, q.occluded),
+            (l.location, l.distance_m(), &l.class, 1)
+        );
     }
 
     #[test]

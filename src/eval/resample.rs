@@ -9,7 +9,8 @@
 //! row 2 as it was, so `P·X` gives the resampled pixel of every 3-D point, and the stereo baseline
 //! `(P2[0,3] − P3[0,3]) / fx` is unchanged (both terms scale with fx). Depth of RGB-D frames is
 //! projected from the lidar scan with the scaled matrices at the resampled size (a sparse depth map
-//! must not be averaged by area). KITTI difficulty (box height ≥ 40 / 25 px) is then computed from
+//! must not be averaged by area; `KittiCalib::resampled`, `KittiLabel::resampled` and the KITTI
+//! readers do this). KITTI difficulty (box height ≥ 40 / 25 px) is then computed from
 //! the scaled boxes, as KITTI's own evaluator would on labels of such a camera.
 
 use std::fmt;
@@ -19,7 +20,6 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::kitti::{KittiCalib, KittiLabel};
 use crate::frame::{BBox, Calibration};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -102,24 +102,6 @@ impl Resample {
         Ok(out)
     }
 
-    /// The calibration matrices of the resampled camera: rows 0 and 1 of P2 and P3 scaled;
-    /// the rectifying rotation and the lidar transform unchanged.
-    pub fn calib(&self, c: &KittiCalib) -> KittiCalib {
-        let s = self.0;
-        let rows = |p: &[f64; 12]| {
-            let mut q = *p;
-            for v in &mut q[..8] {
-                *v *= s;
-            }
-            q
-        };
-        KittiCalib {
-            p2: rows(&c.p2),
-            p3: rows(&c.p3),
-            ..c.clone()
-        }
-    }
-
     /// The pinhole calibration of the resampled camera: fx, fy, cx, cy scaled, the baseline kept.
     pub fn calibration(&self, c: &Calibration) -> Calibration {
         let s = self.0;
@@ -135,15 +117,6 @@ impl Resample {
     pub fn bbox(&self, b: &BBox) -> BBox {
         let s = self.0 as f32;
         BBox::new(b.x1 * s, b.y1 * s, b.x2 * s, b.y2 * s)
-    }
-
-    /// A label of the resampled camera: its 2-D box scaled; class, truncation, occlusion and the
-    /// 3-D location unchanged.
-    pub fn label(&self, l: &KittiLabel) -> KittiLabel {
-        KittiLabel {
-            bbox: self.bbox(&l.bbox),
-            ..l.clone()
-        }
     }
 }
 
@@ -171,58 +144,6 @@ mod tests {
         assert_eq!(
             Resample::new(0.0).unwrap_err().to_string(),
             "0 is not a scale in (0, 1] (1 = the recorded resolution, 0.5 = half its width and height)"
-        );
-    }
-
-    #[test]
-    fn calibration_and_boxes_scale_and_the_baseline_stays() {
-        // KITTI 000107's P2 and P3 (fx 721.5377, cx 609.5593, cy 172.854, baseline 0.532 m).
-        let p = |t: f64, ty: f64| [721.5377, 0.0, 609.5593, t, 0.0, 721.5377, 172.854, ty, 0.0, 0.0, 1.0, 2.7e-3];
-        let c = KittiCalib {
-            p2: p(44.85728, 0.2163791),
-            p3: p(-339.5242, 2.199936),
-            r0_rect: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            tr_velo_to_cam: [0.5; 12],
-        };
-        let r = Resample::new(0.5).unwrap();
-        let s = r.calib(&c);
-        assert_eq!(
-            (s.p2[0], s.p2[2], s.p2[3], s.p2[5], s.p2[6], s.p2[7]),
-            (360.76885, 304.77965, 22.42864, 360.76885, 86.427, 0.10818955)
-        );
-        assert_eq!(&s.p2[8..], &c.p2[8..]);
-        assert_eq!((s.r0_rect, s.tr_velo_to_cam), (c.r0_rect, c.tr_velo_to_cam));
-        let (full, half) = (c.calibration(), s.calibration());
-        assert!((half.baseline_m - full.baseline_m).abs() < 1e-12);
-        assert_eq!(
-            (half.fx, half.fy, half.cx, half.cy),
-            (full.fx / 2.0, full.fy / 2.0, full.cx / 2.0, full.cy / 2.0)
-        );
-        assert_eq!(r.calibration(&full), half);
-        // A 3-D point projects to the resampled pixel of its full-resolution projection.
-        let proj = |p: &[f64; 12], x: [f64; 3]| {
-            let w = p[8] * x[0] + p[9] * x[1] + p[10] * x[2] + p[11];
-            (
-                (p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3]) / w,
-                (p[4] * x[0] + p[5] * x[1] + p[6] * x[2] + p[7]) / w,
-            )
-        };
-        let (u, v) = proj(&c.p2, [2.0, 1.0, 40.0]);
-        let (u2, v2) = proj(&s.p2, [2.0, 1.0, 40.0]);
-        assert!((u2 - u / 2.0).abs() < 1e-9 && (v2 - v / 2.0).abs() < 1e-9);
-        // Labels: the 2-D box scaled, the 3-D location (the distance) as it was.
-        let l = KittiLabel {
-            class: "Car".into(),
-            truncated: 0.1,
-            occluded: 1,
-            bbox: BBox::new(599.4, 156.4, 629.8, 189.2),
-            location: [0.47, 1.49, 69.44],
-        };
-        let q = Resample::new(0.35).unwrap().label(&l);
-        assert!((q.bbox.x1 - 209.79).abs() < 1e-3 && (q.bbox.height() - 0.35 * 32.8).abs() < 1e-3);
-        assert_eq!(
-            (q.location, q.distance_m(), &q.class, q.occluded),
-            (l.location, l.distance_m(), &l.class, 1)
         );
     }
 
