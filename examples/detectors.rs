@@ -20,15 +20,16 @@
 //!   every ground-truth object binned by its height in the detector's input pixels (its height in
 //!   the resampled frame × that scale) and found when the report's matcher (protocol `kitti` or
 //!   `--protocol`, IoU 0.5) matched it; (2) the far path's case: every object (occlusion ≤ 2,
-//!   truncation ≤ 0.5) cut from the resampled frame with half its height of context on every
-//!   side, magnified ×1, ×2 and ×4 bicubic (×2, ×4: objects up to 192 px tall after it), packed
-//!   into native 1248×384 canvases, and binned by its height after magnification; found when a detection of its group has IoU ≥ 0.5 with the
-//!   magnified label. Cells: recall (found/objects).
+//!   truncation ≤ 0.5) cut from the resampled frame with its height of context on every side
+//!   (the least a far-path crop has), magnified ×1, ×2 and ×4 bicubic (×2, ×4: objects up to
+//!   192 px tall after it), packed into native 1248×384 canvases, and binned by its height after
+//!   magnification; found when a detection of its group has IoU ≥ 0.5 with the magnified label.
+//!   Cells: recall (found/objects).
 //!
 //! ```text
 //! cargo run --release --example detectors -- calls [--kitti DIR] [--rounds 2]
 //! cargo run --release --example detectors -- heights [--kitti DIR]
-//! cargo run --release --example detectors -- curves [--kitti DIR] [--scales 1,0.75,0.5,0.35] [--protocol kitti]
+//! cargo run --release --example detectors -- curves [--kitti DIR] [--scales 1,0.75,0.5,0.35] [--protocol kitti] [--chart PNG]
 //! ```
 
 use std::path::PathBuf;
@@ -39,6 +40,7 @@ use farsight::config::Config;
 use farsight::eval::heights::{HeightCounts, HEIGHT_BINS, HEIGHT_IOU};
 use farsight::eval::kitti::{KittiDir, KittiLabel};
 use farsight::eval::matching::{self, detection_group, kitti_group, Group, MatchConfig, Protocol, DIFFICULTIES};
+use farsight::eval::plots;
 use farsight::eval::resample::Resample;
 use farsight::frame::{BBox, Branch, Detection};
 use farsight::image_io;
@@ -145,7 +147,7 @@ fn main() -> Result<()> {
                 .parse()
                 .map_err(anyhow::Error::msg)
                 .context("--protocol")?;
-            curves(&dir, &ids, &runtime, &scales, protocol)
+            curves(&dir, &ids, &runtime, &scales, protocol, flag("--chart").map(PathBuf::from))
         }
         _ => bail!("usage: detectors calls|heights|curves [--kitti DIR] [--rounds N] [--scales S,…] [--protocol P]"),
     }
@@ -359,6 +361,10 @@ const MAGNIFICATIONS: [f32; 3] = [1.0, 2.0, 4.0];
 /// The tallest object magnified (×2, ×4), pixels after magnification: beyond the far detector's
 /// largest height (128 px) nothing is magnified, and every such object is in the top bin.
 const MAX_MAGNIFIED_PX: f32 = 192.0;
+/// Context around each cut object, in object heights on every side: the far path grows its
+/// far-field regions by one expected object height on every side (`Tiling::far_crops`), so its
+/// crops hold at least this much.
+const CROP_CONTEXT: f32 = 1.0;
 
 /// One object of a resampled frame, cut out for the magnified-crop measurement.
 struct Cut {
@@ -437,6 +443,7 @@ fn curves(
     runtime: &farsight::inference::RuntimeConfig,
     scales: &[Resample],
     protocol: Protocol,
+    chart: Option<PathBuf>,
 ) -> Result<()> {
     let whole: Vec<(&str, DetectorConfig)> = vec![
         ("NanoDet, native", nanodet("native", 0, 0)),
@@ -468,8 +475,15 @@ fn curves(
     // [detector][magnification] pooled; [magnification] found by either.
     let mut magnified = vec![vec![ByGroup::default(); MAGNIFICATIONS.len()]; far.len()];
     let mut either = vec![ByGroup::default(); MAGNIFICATIONS.len()];
+    // The same, binned by the object's height in the resampled frame (before magnification).
+    let mut before = vec![vec![ByGroup::default(); MAGNIFICATIONS.len()]; far.len()];
     let mut per_scale = Vec::new();
+    // [scale][candidate]: (found, objects, feed scale of the last frame); [scale][detector][magnification]: (found, objects).
+    let mut whole_by_scale: Vec<Vec<(usize, usize, f32)>> = Vec::new();
+    let mut far_by_scale: Vec<Vec<Vec<(usize, usize)>>> = Vec::new();
     for &r in scales {
+        let mut here = vec![(0usize, 0usize, 0f32); whole.len()];
+        let mut far_here = vec![vec![(0usize, 0usize); MAGNIFICATIONS.len()]; far.len()];
         let d = dir.clone().with_resample(r);
         let mut cuts = Vec::new();
         let (mut objects, mut size) = (0usize, (0, 0));
@@ -478,13 +492,16 @@ fn curves(
             size = (img.cols(), img.rows());
             let labels = d.labels(id)?;
             // (1) the whole frame through each candidate, matched as the report matches.
-            for (det, counts) in whole_dets.iter().zip(pooled.iter_mut()) {
+            for ((det, counts), tally) in whole_dets.iter().zip(pooled.iter_mut()).zip(here.iter_mut()) {
                 let feed = det.feed(img.cols(), img.rows()).transform.scale_y;
                 let m = matching::match_detections(&detections(det, det.detect(&img)?), &labels, &cfg);
                 let mapped = labels.iter().filter(|l| kitti_group(&l.class, protocol).is_some());
                 for (g, l) in m.gt.iter().zip(mapped) {
                     counts.add(g.group, l.bbox.height() * feed, g.matched_by.is_some());
+                    tally.0 += usize::from(g.matched_by.is_some());
+                    tally.1 += 1;
                 }
+                tally.2 = feed;
             }
             // (2) the objects cut out for the far path's magnifications.
             let (iw, ih) = (img.cols() as f32, img.rows() as f32);
@@ -495,7 +512,7 @@ fn curves(
                 if b.height() < 1.0 || l.occluded > hard.max_occlusion || l.truncated > hard.max_truncation {
                     continue;
                 }
-                let m = 0.5 * b.height();
+                let m = CROP_CONTEXT * b.height();
                 let (x0, y0) = ((b.x1 - m).max(0.0).floor() as i32, (b.y1 - m).max(0.0).floor() as i32);
                 let (x1, y1) = ((b.x2 + m).min(iw).ceil() as i32, (b.y2 + m).min(ih).ceil() as i32);
                 if x1 - x0 < 2 || y1 - y0 < 2 {
@@ -539,6 +556,9 @@ fn curves(
                         .iter()
                         .any(|b| detection_group(&det.class_name(b.class_id)) == Some(c.group) && b.bbox.iou(&want) >= HEIGHT_IOU);
                     magnified[j][k].add(c.group, want.height(), hit);
+                    before[j][k].add(c.group, c.bbox.height(), hit);
+                    far_here[j][k].0 += usize::from(hit);
+                    far_here[j][k].1 += 1;
                     hit_any[i] |= hit;
                 }
             }
@@ -547,6 +567,8 @@ fn curves(
             }
         }
         per_scale.push((r, size, objects, n_cuts));
+        whole_by_scale.push(here);
+        far_by_scale.push(far_here);
     }
 
     println!("Scales (frames of the last id's size): ");
@@ -578,6 +600,15 @@ fn curves(
             println!("| either, x{mag} | {g} |{}", cells(counts));
         }
     }
+    println!(
+        "\n### Magnified crops by the object's height before magnification (resampled-frame pixels), all groups\n\n{}",
+        header()
+    );
+    for (k, &mag) in MAGNIFICATIONS.iter().enumerate() {
+        for ((name, _), per) in far.iter().zip(&before) {
+            println!("| {name}, x{mag} | all |{}", cells(&per[k].all));
+        }
+    }
     println!("\n### Reliable from (recall >= 0.8 in that bin and every taller one; bins of >= 10 objects)\n");
     println!("| detector, input | group | >= 0.8 | >= 0.8 but for one object | >= 0.5 |\n|---|---|---|---|---|");
     let show = |b: Option<&str>| b.map_or("never".to_string(), |b| format!("{} px", b.replace('-', "–")));
@@ -600,6 +631,26 @@ fn curves(
         }
         band(format!("either, x{mag}"), &either[k]);
     }
+    println!("\n### Per camera scale: found/objects (all heights; whole frame: the detector's feed scale)\n");
+    let names: Vec<String> = whole
+        .iter()
+        .map(|(n, _)| n.to_string())
+        .chain(
+            MAGNIFICATIONS
+                .iter()
+                .flat_map(|m| far.iter().map(move |(n, _)| format!("{n}, crops x{m}"))),
+        )
+        .collect();
+    println!("| camera | {} |\n|---|{}", names.join(" | "), "---|".repeat(names.len()));
+    for (((r, (w, h), _, _), wh), fh) in per_scale.iter().zip(&whole_by_scale).zip(&far_by_scale) {
+        let mut row: Vec<String> = wh.iter().map(|(f, n, s)| format!("{f}/{n} (x{s:.2})")).collect();
+        for k in 0..MAGNIFICATIONS.len() {
+            for per in fh {
+                row.push(format!("{}/{}", per[k].0, per[k].1));
+            }
+        }
+        println!("| x{r} ({w}x{h}) | {} |", row.join(" | "));
+    }
     println!("\n### Found per magnification (all groups, all heights)\n");
     println!("| magnification | NanoDet | CenterNet | either |\n|---|---|---|---|");
     for (k, &mag) in MAGNIFICATIONS.iter().enumerate() {
@@ -610,6 +661,45 @@ fn curves(
             f(&magnified[1][k].all),
             f(&either[k].all)
         );
+    }
+    if let Some(path) = chart {
+        let bins: Vec<String> = HEIGHT_BINS.iter().map(|b| format!("{} px", b.replace('-', "–"))).collect();
+        let recall = |c: &HeightCounts| c.bins().iter().map(|b| b.recall).collect::<Vec<_>>();
+        let mags = |table: &[Vec<ByGroup>]| {
+            MAGNIFICATIONS
+                .iter()
+                .enumerate()
+                .flat_map(|(k, m)| {
+                    far.iter()
+                        .zip(table)
+                        .map(move |((n, _), per)| (format!("{n} x{m}"), recall(&per[k].all)))
+                })
+                .collect::<Vec<_>>()
+        };
+        let scales: Vec<String> = scales.iter().map(|r| r.to_string()).collect();
+        let panels = [
+            plots::RecallPanel {
+                title: format!("Whole frame, height in detector-input px (cameras x{})", scales.join(", x")),
+                bins: bins.clone(),
+                series: whole
+                    .iter()
+                    .zip(&pooled)
+                    .map(|((n, _), c)| (n.to_string(), recall(&c.all)))
+                    .collect(),
+            },
+            plots::RecallPanel {
+                title: "Crops magnified (bicubic), height after magnification".into(),
+                bins: bins.clone(),
+                series: mags(&magnified),
+            },
+            plots::RecallPanel {
+                title: "Crops magnified, height before magnification".into(),
+                bins,
+                series: mags(&before),
+            },
+        ];
+        plots::recall_panels(&path, (1950, 600), &panels)?;
+        println!("\nwrote {}", path.display());
     }
     Ok(())
 }
