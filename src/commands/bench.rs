@@ -475,13 +475,16 @@ pub struct BenchArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// A lower-resolution camera: images shrunk by S (area filter), calibration scaled; 0 < S <= 1.
+    #[arg(long, value_name = "S", default_value = "1")]
+    pub resample: crate::eval::resample::Resample,
 }
 
 /// `farsight bench`: the frames of `--kitti`, every mode over them ([`run`]), the table, and with
 /// `--sidecar-calls` the sidecar's figures ([`sidecar`]).
 pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
     let modes = args::parse_modes(&a.modes)?;
-    let dir = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?;
+    let dir = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?.with_resample(a.resample);
     let ids = if a.frames.len() == 1 && a.frames[0] == "all" {
         dir.frame_ids()?
     } else {
@@ -491,11 +494,14 @@ pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
         .iter()
         .map(|id| dir.frame(id, cfg.limits.max_dim as u32))
         .collect::<Result<Vec<_>, _>>()?;
+    if !a.resample.is_identity() {
+        eprintln!("bench: frames resampled x{} (--resample)", a.resample);
+    }
     let pipeline = Pipeline::new(cfg)?;
     let report = run(&pipeline, &cfg.learner, &frames, &modes, a.repeat)?;
     print!("{}", table(&report));
     let sidecar = if a.sidecar_calls > 0 {
-        let source = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?;
+        let source = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?.with_resample(a.resample);
         let mut reqs = Vec::new();
         for id in &ids {
             reqs.push(replay::request(&source, id, "bench", Default::default(), cfg.limits.max_dim as u32)?.0);
@@ -508,7 +514,7 @@ pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
         None
     };
     if let Some(p) = &a.json {
-        let v = serde_json::json!({"pipeline": report, "sidecar": sidecar});
+        let v = serde_json::json!({"pipeline": report, "sidecar": sidecar, "resample": a.resample});
         args::write_json(p, &v)?;
     }
     Ok(())
