@@ -19,6 +19,7 @@ use crate::stages::fusion::FusionConfig;
 use crate::stages::sr::SrConfig;
 use crate::stages::stereo::StereoConfig;
 use crate::stages::tiling::TilingConfig;
+use crate::stages::track::TrackConfig;
 
 /// The embedded default configuration (`config/default.toml`).
 pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
@@ -36,6 +37,7 @@ pub struct Config {
     pub detect: DetectConfig,
     pub fusion: FusionConfig,
     pub sahi: SahiConfig,
+    pub track: TrackConfig,
     pub log: LogConfig,
     pub server: ServerConfig,
     pub learner: LearnerConfig,
@@ -55,6 +57,7 @@ impl From<&Config> for PipelineSettings {
             detect: c.detect.clone(),
             fusion: c.fusion.clone(),
             sahi: c.sahi.clone(),
+            track: c.track.clone(),
             initial_decision: c.learner.initial_params(c.tiling.max_tiles),
         }
     }
@@ -138,6 +141,7 @@ impl Config {
         }
         self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.server.validate().map_err(ConfigError::Invalid)?;
+        self.track.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.learner.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }

@@ -54,6 +54,7 @@ fn detections(all: &Value, mode: &str) -> BTreeMap<String, Vec<Detection>> {
                         class_name: d["class"].as_str().unwrap().to_string(),
                         distance_m: None,
                         branch: Branch::Near,
+                        track: None,
                     }
                 })
                 .collect();

@@ -23,7 +23,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
 use crate::eval::record::{FrameRecord, LearnerSample, Paced};
 use crate::eval::report::DatasetInfo;
-use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile};
+use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile, TrackState};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
@@ -31,6 +31,7 @@ use crate::proto::v1 as pb;
 use crate::recordings::mcap_in::{PassSummary, Recording};
 use crate::recordings::{RecordedFrame, RecordingError, SourceMessage};
 use crate::stages::decision::Decision;
+use crate::stages::track::{FrameGeometry, TrackError, Tracker};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -59,6 +60,8 @@ pub enum ReplayError {
     ImageFile { path: String, source: ImageError },
     #[error("--realtime: {0}")]
     Realtime(String),
+    #[error(transparent)]
+    Track(#[from] TrackError),
 }
 
 /// How frames are run.
@@ -313,6 +316,8 @@ pub fn request(
         calibration: Some(pb::Calibration::from(&calibration)),
         options: Some(options),
         capture_time_unix_ns: 0,
+        stream_id: String::new(),
+        sensor_time_ns: source.time_s(id).map_or(0, sensor_time_ns),
     };
     let info = FrameInfo {
         frame_id: id.into(),
@@ -323,6 +328,12 @@ pub fn request(
         origin: None,
     };
     Ok((req, info))
+}
+
+/// A sequence's time stamp (seconds from its start) as a request's `sensor_time_ns`; the first
+/// frame's 0 s becomes 1 ns, since 0 means "not given".
+pub fn sensor_time_ns(t_s: f64) -> u64 {
+    (t_s * 1e9).round().max(1.0) as u64
 }
 
 /// A `DetectResponse` as a record: detections converted back to the pipeline's own type.
@@ -353,6 +364,7 @@ pub fn record_from_response(
                 } else {
                     Branch::Near
                 },
+                track: d.track.map(TrackState::from),
             })
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
@@ -461,6 +473,9 @@ pub trait FrameSource: Send + Sync {
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError>;
     /// The decoded frames of one pass (in process).
     fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError>;
+    /// Whether its frames follow each other in time (a drive: tracks are kept over them), rather
+    /// than being separate scenes (the KITTI object layout).
+    fn is_sequence(&self) -> bool;
 }
 
 fn options_for(mode: Mode, opts: &RunOptions, id: &str) -> pb::DetectOptions {
@@ -479,6 +494,10 @@ pub struct KittiFrames {
 }
 
 impl FrameSource for KittiFrames {
+    fn is_sequence(&self) -> bool {
+        !matches!(self.source, KittiSource::Object(_))
+    }
+
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
         for id in &self.ids {
             let item = request(&self.source, id, &opts.camera_id, options_for(mode, opts, id), opts.max_dim);
@@ -559,6 +578,10 @@ impl RecordingFrames {
 }
 
 impl FrameSource for RecordingFrames {
+    fn is_sequence(&self) -> bool {
+        true
+    }
+
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
         let mut first = None;
         self.pass(&mut |f| {
@@ -729,7 +752,8 @@ pub fn run_in_process(
 }
 
 /// Runs a source's frames through `pipeline` in this process, as the sidecar would (adaptive: a
-/// fresh in-memory learner with `learner`'s settings for `opts.camera_id`).
+/// fresh in-memory learner with `learner`'s settings for `opts.camera_id`; a sequence: a fresh
+/// tracker with the pipeline's `[track]` settings, timed by the frames' time stamps).
 pub fn run_source(
     pipeline: &Pipeline,
     learner: &LearnerConfig,
@@ -740,6 +764,8 @@ pub fn run_source(
 ) -> Result<Vec<FrameRecord>, ReplayError> {
     let max_tiles = pipeline.config().tiling.max_tiles;
     let learners = (mode == Mode::Adaptive).then(|| Learners::new(learner, max_tiles, Vec::new()));
+    let track_cfg = &pipeline.config().track;
+    let mut tracker = (track_cfg.enabled && source.is_sequence()).then(|| Tracker::new(track_cfg));
     let mut out = Vec::new();
     let mut failure = None;
     source.for_each_frame(opts, &mut |item| {
@@ -747,10 +773,21 @@ pub fn run_source(
             let (mut frame, info) = item?;
             frame.camera_id = opts.camera_id.clone();
             let t = Instant::now();
-            let r = match &learners {
+            let mut r = match &learners {
                 Some(l) => l.run_adaptive(pipeline, &frame, &opts.camera_id)?.0,
                 None => pipeline.run(&frame, mode)?,
             };
+            if let Some(t) = &mut tracker {
+                let geometry = FrameGeometry {
+                    width: info.width,
+                    height: info.height,
+                    focal_baseline: frame.calibration.focal_baseline(),
+                };
+                let u = t.update(&mut r.detections, info.t_s, geometry)?;
+                if let Some(reset) = u.reset {
+                    tracing::warn!(frame = %info.frame_id, reason = reset.as_str(), "tracks reset before this frame");
+                }
+            }
             let client_ms = t.elapsed().as_secs_f64() * 1000.0;
             let keep = opts.keep_depth.contains(&info.frame_id);
             let activation = learners.as_ref().and_then(|l| l.get(&opts.camera_id)).map(|c| c.activation_ratio());

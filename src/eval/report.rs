@@ -838,6 +838,7 @@ mod tests {
             class_name: "car".into(),
             distance_m: Some(20.0),
             branch: Branch::Far,
+            track: None,
         };
         let label = |class: &str, b: [f32; 4]| KittiLabel {
             class: class.into(),
@@ -919,6 +920,7 @@ mod tests {
             class_name: class.into(),
             distance_m: Some(z),
             branch: Branch::Far,
+            track: None,
         };
         let label = |b: [f32; 4], z: f32| KittiLabel {
             class: "Car".into(),

@@ -10,6 +10,7 @@
 //! - [`conn`] — connection limits of both listeners (cap, handshake, header-read and keep-alive
 //!   timeouts, streams per connection).
 //! - [`foxglove`] — the live Foxglove WebSocket view, a frame observer beside the transports.
+//! - [`tracks`] — the tracks of each stream (per camera) and of the unary calls' `stream_id`s.
 
 pub mod api;
 pub mod client;
@@ -19,3 +20,4 @@ pub mod metrics;
 pub mod server;
 pub mod service;
 pub mod tls;
+pub mod tracks;

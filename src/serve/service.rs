@@ -16,6 +16,8 @@ use crate::image_io::{self, ImageError, PixelFormat};
 use crate::learner::Learners;
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, PipelineSettings};
 use crate::serve::metrics::Metrics;
+use crate::serve::tracks::{Sessions, StreamTracks, TracksError};
+use crate::stages::track::{FrameGeometry, Reset, TrackConfig};
 
 /// The `[server]` section.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -57,6 +59,14 @@ pub struct ServerConfig {
     /// This sidecar's vehicle: the `vehicle` label on every metric ("" = no label; the fleet
     /// view, docs/FLEET.md). One value per process, so it adds no series.
     pub vehicle: String,
+    /// Cameras one stream (a DetectStream, or a unary stream_id) keeps tracks for; a frame of one
+    /// more camera gets RESOURCE_EXHAUSTED.
+    pub max_cameras_per_stream: usize,
+    /// Unary streams (`DetectRequest.stream_id`) with tracks at once; a new one beyond ends the
+    /// least recently used.
+    pub max_track_sessions: usize,
+    /// A unary stream's tracks end after this long without a frame, seconds.
+    pub track_session_idle_s: f64,
 }
 
 impl Default for ServerConfig {
@@ -79,6 +89,9 @@ impl Default for ServerConfig {
             max_connections: 256,
             max_streams_per_connection: 100,
             vehicle: String::new(),
+            max_cameras_per_stream: 16,
+            max_track_sessions: 64,
+            track_session_idle_s: 60.0,
         }
     }
 }
@@ -108,6 +121,22 @@ impl ServerConfig {
         }
         if self.max_streams_per_connection == 0 {
             return Err("server.max_streams_per_connection: must be at least 1".into());
+        }
+        if !(1..=1024).contains(&self.max_cameras_per_stream) {
+            return Err(format!(
+                "server.max_cameras_per_stream: {} is not within 1..=1024",
+                self.max_cameras_per_stream
+            ));
+        }
+        if !(1..=65_536).contains(&self.max_track_sessions) {
+            return Err(format!(
+                "server.max_track_sessions: {} is not within 1..=65536",
+                self.max_track_sessions
+            ));
+        }
+        let idle = self.track_session_idle_s;
+        if !(idle.is_finite() && idle > 0.0 && idle <= 86_400.0) {
+            return Err(format!("server.track_session_idle_s: {idle} is not within (0, 86400] seconds"));
         }
         if self.max_frame_age_ms > 3_600_000 {
             return Err(format!(
@@ -140,6 +169,9 @@ pub enum ServeError {
     /// The worker queue is full (`RESOURCE_EXHAUSTED`, HTTP 429).
     #[error("server busy: {0} frames already queued; retry later")]
     Overloaded(usize),
+    /// A per-stream limit was reached (`RESOURCE_EXHAUSTED`, HTTP 429). The message names it.
+    #[error("{0}")]
+    Limit(String),
     /// The deadline passed before the work finished (`DEADLINE_EXCEEDED`, HTTP 504).
     #[error("deadline exceeded before the frame was processed")]
     Deadline,
@@ -212,6 +244,24 @@ pub struct DetectInput {
     pub capture_time_unix_ns: u64,
     /// When the server had read the request (`None`: when [`Service::detect`] is called).
     pub received: Option<Received>,
+    /// Unary calls: the stream whose tracks this frame joins ("" = none).
+    pub stream_id: String,
+    /// When the frame was taken on the sensor's clock, nanoseconds in any epoch; 0 = not given.
+    pub sensor_time_ns: u64,
+    /// The tracks the frame joins: its DetectStream's, or (set by [`Service::detect`]) its
+    /// `stream_id`'s; `None` = no tracks.
+    pub tracks: Option<Arc<StreamTracks>>,
+}
+
+impl DetectInput {
+    /// The frame's time for its tracks, seconds: the sensor time, else the capture time, else
+    /// `None` (one frame interval after the previous frame).
+    pub fn track_time_s(&self) -> Option<f64> {
+        [self.sensor_time_ns, self.capture_time_unix_ns]
+            .into_iter()
+            .find(|&ns| ns > 0)
+            .map(|ns| ns as f64 / 1e9)
+    }
 }
 
 /// When a request had been read, on both clocks: the monotonic one measures waiting, the wall
@@ -279,6 +329,8 @@ pub struct DetectOutput {
     pub skipped: Option<Skip>,
     /// Mode `adaptive`: the camera's learner activation ratio after this frame.
     pub activation_ratio: Option<f64>,
+    /// Set when the camera's tracks were reset before this frame.
+    pub tracks_reset: Option<Reset>,
 }
 
 /// Sees every answered frame beside the transports (the live Foxglove view, `serve::foxglove`),
@@ -338,6 +390,9 @@ pub struct Service {
     /// `farsight serve --allow-import`: ImportLearner is allowed.
     allow_import: AtomicBool,
     observer: ObserverSlot,
+    /// `[track]`, or `None` when `track.enabled` is off.
+    tracks: Option<TrackConfig>,
+    sessions: Sessions,
 }
 
 /// What the workers share.
@@ -420,6 +475,13 @@ impl Service {
             flush,
             allow_import: AtomicBool::new(false),
             observer,
+            tracks: pipeline.track.enabled.then(|| pipeline.track.clone()),
+            sessions: Sessions::new(
+                &pipeline.track,
+                cfg.max_cameras_per_stream,
+                cfg.max_track_sessions,
+                Duration::from_secs_f64(cfg.track_session_idle_s),
+            ),
         });
         Ok((svc, Loading { rx: load_rx, workers }))
     }
@@ -454,6 +516,19 @@ impl Service {
     pub fn inflight(&self) -> usize {
         self.inflight.load(Ordering::SeqCst)
     }
+    /// The tracks of a new stream (a `DetectStream` holds them while it lasts); `None` when
+    /// `track.enabled` is off.
+    pub fn stream_tracks(&self) -> Option<Arc<StreamTracks>> {
+        self.tracks
+            .as_ref()
+            .map(|cfg| Arc::new(StreamTracks::new(cfg, self.cfg.max_cameras_per_stream)))
+    }
+
+    /// Unary streams (`stream_id`) with tracks now.
+    pub fn track_sessions(&self) -> usize {
+        self.sessions.len()
+    }
+
     /// Lets `observer` see every answered frame from now on.
     pub fn set_observer(&self, observer: Arc<dyn FrameObserver>) {
         *self.observer.write().unwrap_or_else(|p| p.into_inner()) = Some(observer);
@@ -556,6 +631,9 @@ impl Service {
         if deadline.is_some_and(|d| d <= Instant::now()) {
             return Err(ServeError::Deadline);
         }
+        if input.tracks.is_none() && !input.stream_id.is_empty() && self.tracks.is_some() {
+            input.tracks = Some(self.sessions.get(&input.stream_id, Instant::now()));
+        }
         // Streams only: the instant the frame becomes too old to be worth processing.
         let received = input.received.unwrap_or_else(Received::now);
         let arrival_age = age_on_arrival(input.capture_time_unix_ns, received.wall);
@@ -651,6 +729,7 @@ fn skip(metrics: &Metrics, camera: &str, frame_id: &str, mode: Mode, reason: Ski
         depth_png: None,
         skipped: Some(Skip { reason, age_on_arrival }),
         activation_ratio: None,
+        tracks_reset: None,
     }
 }
 
@@ -694,6 +773,15 @@ pub fn check_request(
     }
     if input.frame_id.len() > 256 {
         return Err(ServeError::Invalid("frame_id: at most 256 bytes".into()));
+    }
+    if input.stream_id.len() > MAX_STREAM_ID_LEN {
+        return Err(ServeError::Invalid(format!(
+            "stream_id: {} bytes, at most {MAX_STREAM_ID_LEN}",
+            input.stream_id.len()
+        )));
+    }
+    if input.stream_id.chars().any(char::is_control) {
+        return Err(ServeError::Invalid("stream_id: control characters are not allowed".into()));
     }
     let mode = if input.mode.is_empty() {
         default_mode
@@ -741,6 +829,9 @@ pub fn check_request(
     }
     Ok(mode)
 }
+
+/// Longest accepted `stream_id`, bytes.
+pub const MAX_STREAM_ID_LEN: usize = 128;
 
 const MODES: &str = "baseline, near, sahi, full-sr, static, dynamic, adaptive";
 /// Class names in one request's filter (more than any detector has).
@@ -959,6 +1050,28 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
     } else {
         pipeline.run(&frame, job.mode)?
     };
+    // Every detection joins the tracks, then the request's filters choose what it sees.
+    let tracks_reset = match &input.tracks {
+        Some(tracks) => {
+            let left = frame.left();
+            let geometry = FrameGeometry {
+                width: left.cols(),
+                height: left.rows(),
+                focal_baseline: frame.calibration.focal_baseline(),
+            };
+            let update = tracks
+                .update(&input.camera_id, &mut result.detections, input.track_time_s(), geometry)
+                .map_err(|e| match e {
+                    TracksError::Cameras(_) => ServeError::Limit(e.to_string()),
+                    TracksError::Track(t) => ServeError::Invalid(t.to_string()),
+                })?;
+            if let Some(r) = update.reset {
+                tracing::warn!(reason = r.as_str(), "the camera's tracks were reset before this frame");
+            }
+            update.reset
+        }
+        None => None,
+    };
     if !input.classes.is_empty() || input.min_score > 0.0 {
         result
             .detections
@@ -982,6 +1095,7 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         depth_png,
         skipped: None,
         activation_ratio,
+        tracks_reset,
     })
 }
 

@@ -22,6 +22,7 @@ pub fn status(e: ServeError) -> Status {
     match e {
         ServeError::Invalid(m) => Status::invalid_argument(m),
         ServeError::Overloaded(_) => Status::resource_exhausted(e.to_string()),
+        ServeError::Limit(m) => Status::resource_exhausted(m),
         ServeError::Deadline => Status::deadline_exceeded(e.to_string()),
         ServeError::Unavailable(m) => Status::unavailable(m),
         ServeError::NotFound(m) => Status::not_found(m),
@@ -100,6 +101,9 @@ pub fn input_from_proto(req: pb::DetectRequest) -> Result<DetectInput, ServeErro
         return_depth: options.return_depth,
         capture_time_unix_ns: req.capture_time_unix_ns,
         received: None,
+        stream_id: req.stream_id,
+        sensor_time_ns: req.sensor_time_ns,
+        tracks: None,
     })
 }
 
@@ -127,6 +131,7 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
                     Branch::Near => pb::Branch::Near as i32,
                     Branch::Far => pb::Branch::Far as i32,
                 },
+                track: d.track.as_ref().map(pb::Track::from),
             })
             .collect(),
         tiles: r
@@ -169,6 +174,7 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
             activation_ratio: out.activation_ratio.unwrap_or_default(),
         }),
         skipped: out.skipped.map(|s| s.reason.as_str().to_string()).unwrap_or_default(),
+        tracks_reset: out.tracks_reset.map(|r| r.as_str().to_string()).unwrap_or_default(),
     }
 }
 
@@ -265,6 +271,8 @@ impl pb::perception_server::Perception for GrpcApi {
         // Capacity 1: the next request is read only once the previous response was taken.
         let (tx, rx) = mpsc::channel::<Result<pb::DetectResponse, Status>>(1);
         let api = self.clone();
+        // The stream's tracks (per camera) live as long as this task: they end with the stream.
+        let tracks = api.service.stream_tracks();
         tokio::spawn(async move {
             let mut warned_stale = false;
             loop {
@@ -288,6 +296,8 @@ impl pb::perception_server::Perception for GrpcApi {
                 let r = match input_from_proto(msg) {
                     Ok(mut input) => {
                         input.received = Some(received);
+                        input.tracks = tracks.clone();
+                        input.stream_id.clear(); // the stream's own tracks, whatever it names
                         let out = api.service.detect(input, Admission::Wait, None).await;
                         if let Ok(DetectOutput {
                             skipped: Some(s),

@@ -19,7 +19,7 @@ impl From<ServeError> for ApiError {
     fn from(e: ServeError) -> Self {
         let code = match e {
             ServeError::Invalid(_) => StatusCode::BAD_REQUEST,
-            ServeError::Overloaded(_) => StatusCode::TOO_MANY_REQUESTS,
+            ServeError::Overloaded(_) | ServeError::Limit(_) => StatusCode::TOO_MANY_REQUESTS,
             ServeError::Deadline => StatusCode::GATEWAY_TIMEOUT,
             ServeError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::NotFound(_) => StatusCode::NOT_FOUND,
@@ -143,6 +143,7 @@ async fn detect_inner(
             "camera_id" => input.camera_id = text(),
             "frame_id" => input.frame_id = text(),
             "mode" => input.mode = text(),
+            "stream_id" => input.stream_id = text(),
             "return_depth" => input.return_depth = matches!(text().trim(), "1" | "true"),
             "min_score" => input.min_score = text().trim().parse().map_err(|_| bad(format!("options.min_score: {:?} is not a number", text())))?,
             "classes" => input.classes = text().split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
@@ -150,7 +151,7 @@ async fn detect_inner(
                 let i = CAL.iter().position(|c| *c == n).unwrap_or(0);
                 cal[i] = Some(number(n, &text())?);
             }
-            other => return Err(bad(format!("{other}: unknown form field (left, right, depth, fx, fy, cx, cy, baseline_m, camera_id, frame_id, mode, classes, min_score, return_depth)"))),
+            other => return Err(bad(format!("{other}: unknown form field (left, right, depth, fx, fy, cx, cy, baseline_m, camera_id, frame_id, stream_id, mode, classes, min_score, return_depth)"))),
         }
     }
     if cal.iter().any(Option::is_some) {
@@ -166,5 +167,6 @@ async fn detect_inner(
     let out = s.detect(input, Admission::TryNow, None).await?;
     let mut j = FrameJson::from(&out.result);
     j.frame = out.result.frame_id.clone();
+    j.tracks_reset = out.tracks_reset.map(|r| r.as_str().to_string());
     Ok(j)
 }
