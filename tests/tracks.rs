@@ -2,7 +2,7 @@
 //!
 //! * closing speed on odometry 00 (20 real stereo frames, 10 Hz, ego motion from poses/00.txt):
 //!   the lead car in the ego lane drives with us, the oncoming car closes faster than we drive and
-//!   its time to contact falls frame by frame (in process, mode `baseline`, as `farsight eval` runs
+//!   its time to contact falls frame by frame (in process, mode `adaptive`, as `farsight eval` runs
 //!   a sequence);
 //! * track identity through a real sidecar's `DetectStream`: crops of a real frame that slide a
 //!   known number of pixels per frame, one car hidden for two frames (it keeps its id) and one for
@@ -12,7 +12,7 @@
 
 mod common;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashSet};
 use std::path::Path;
 
 use farsight::eval::kitti::KittiSource;
@@ -148,8 +148,12 @@ fn closing_speeds_on_odometry_00() {
         source,
     };
     assert_eq!(frames.ids.len(), 20);
-    // baseline: the large detector on the full frame finds both cars on every frame they are in.
-    let mode: Mode = std::env::var("FARSIGHT_TRACK_MODE").unwrap_or("baseline".into()).parse().unwrap();
+    // The default mode, adaptive: its near detector finds both cars on every frame they are in
+    // (baseline does too: FARSIGHT_TRACK_MODE=baseline).
+    let mode: Mode = std::env::var("FARSIGHT_TRACK_MODE")
+        .unwrap_or_else(|_| "adaptive".into())
+        .parse()
+        .unwrap();
     let records = replay::run_source(
         pipeline,
         &farsight::config::Config::load_with_env(None, Vec::new()).unwrap().learner,
@@ -213,4 +217,321 @@ fn closing_speeds_on_odometry_00() {
         ttc.windows(2).all(|w| w[1] < w[0]),
         "oncoming car: time to contact does not fall: {ttc:?}"
     );
+}
+
+/// Cameras one stream may track on the shared server (the default is 16).
+const CAMERAS_PER_STREAM: usize = 3;
+
+/// One real sidecar for the gRPC tests of this binary.
+fn server() -> &'static common::TestServer {
+    static S: std::sync::OnceLock<common::TestServer> = std::sync::OnceLock::new();
+    S.get_or_init(|| {
+        let mut cfg = common::config();
+        cfg.server.max_cameras_per_stream = CAMERAS_PER_STREAM;
+        common::TestServer::start(cfg)
+    })
+}
+
+mod sliding {
+    //! A synthetic sequence from a real frame: crops of odometry 00's frame 000000 that slide a
+    //! known number of pixels per frame, cars hidden for a while.
+    use farsight::proto::v1 as pb;
+    use opencv::core::{Mat, Rect, Vector};
+    use opencv::prelude::*;
+    use std::path::Path;
+
+    /// Crop width; the crop of frame `i` starts at `START + STEP·i` (objects move STEP px left per
+    /// frame). Rows `TOP..TOP + HEIGHT`: a wide crop, so the near detector sees the cars larger.
+    pub const WIDTH: i32 = 700;
+    pub const TOP: i32 = 110;
+    pub const HEIGHT: i32 = 190;
+    pub const START: i32 = 300;
+    pub const STEP: i32 = 8;
+    pub const FRAMES: usize = 16;
+
+    pub fn offset(i: usize) -> i32 {
+        START + STEP * i as i32
+    }
+
+    pub struct Frame0 {
+        left: Mat,
+        right: Mat,
+        calib: farsight::frame::Calibration,
+    }
+
+    pub fn load(seq: &Path) -> Frame0 {
+        let read = |dir: &str| farsight::image_io::read_image("left", &seq.join(dir).join("000000.png"), 4096).unwrap();
+        let text = std::fs::read_to_string(seq.join("calib.txt")).unwrap();
+        let calib = farsight::eval::kitti::KittiCalib::parse("calib.txt", &text).unwrap().calibration();
+        Frame0 {
+            left: read("image_2"),
+            right: read("image_3"),
+            calib,
+        }
+    }
+
+    /// Paints `b` (full-frame pixels; in the right view also `shift` px further left) with the
+    /// mean colour of the road just below it.
+    fn hide(img: &mut Mat, b: [i32; 4], shift: i32) {
+        let below = Mat::roi(img, Rect::new(b[0], b[3] + 4, b[2] - b[0], 10))
+            .unwrap()
+            .try_clone()
+            .unwrap();
+        let colour = opencv::core::mean(&below, &opencv::core::no_array()).unwrap();
+        let r = Rect::new(b[0] - shift, b[1], b[2] - b[0] + shift, b[3] - b[1]);
+        opencv::imgproc::rectangle(img, r, colour, -1, opencv::imgproc::LINE_8, 0).unwrap();
+    }
+
+    fn png(m: &Mat) -> Vec<u8> {
+        let mut buf = Vector::<u8>::new();
+        opencv::imgcodecs::imencode(".png", m, &mut buf, &Vector::new()).unwrap();
+        buf.to_vec()
+    }
+
+    /// Frame `i`: the crop at `offset(i)` of width `width`, the boxes `hidden` painted over (with
+    /// their disparity `shift` in the right view), stamped `(i + 1) · 100 ms`.
+    pub fn request(f: &Frame0, i: usize, width: i32, hidden: &[([i32; 4], i32)], camera: &str) -> pb::DetectRequest {
+        let (mut left, mut right) = (f.left.try_clone().unwrap(), f.right.try_clone().unwrap());
+        for &(b, shift) in hidden {
+            hide(&mut left, b, 0);
+            hide(&mut right, b, shift);
+        }
+        let crop = |m: &Mat| Mat::roi(m, Rect::new(offset(i), TOP, width, HEIGHT)).unwrap().try_clone().unwrap();
+        let image = |m: &Mat| pb::Image {
+            data: Some(pb::image::Data::Encoded(png(&crop(m)))),
+        };
+        let mut calib = f.calib;
+        calib.cx -= f64::from(offset(i));
+        calib.cy -= f64::from(TOP);
+        pb::DetectRequest {
+            camera_id: camera.into(),
+            frame_id: format!("slide-{i:02}"),
+            left: Some(image(&left)),
+            right: Some(image(&right)),
+            calibration: Some(pb::Calibration::from(&calib)),
+            options: Some(pb::DetectOptions {
+                mode: "near".into(),
+                ..Default::default()
+            }),
+            sensor_time_ns: (i as u64 + 1) * 100_000_000,
+            ..Default::default()
+        }
+    }
+}
+
+/// The lead car and the oncoming car in full-frame pixels, padded; their disparities (px).
+const LEAD_HIDE: ([i32; 4], i32) = ([574, 172, 606, 200], 8);
+const ONCOMING_HIDE: ([i32; 4], i32) = ([475, 176, 517, 209], 11);
+/// Frames in which each is hidden: the lead car for 2 (it keeps its id), the oncoming one for 6,
+/// longer than track.max_missed_frames = 5 (it comes back under a new id).
+const LEAD_HIDDEN: [usize; 2] = [4, 5];
+const ONCOMING_HIDDEN: std::ops::RangeInclusive<usize> = 7..=12;
+
+#[test]
+fn ids_follow_sliding_crops_of_a_real_frame_through_detect_stream() {
+    use farsight::proto::v1 as pb;
+    let Some(data) = common::require_shared("ids_follow_sliding_crops_of_a_real_frame_through_detect_stream") else {
+        return;
+    };
+    let seq = data.join(SEQ);
+    let f0 = sliding::load(&seq);
+    let requests: Vec<pb::DetectRequest> = (0..sliding::FRAMES)
+        .map(|i| {
+            let mut hidden = Vec::new();
+            if LEAD_HIDDEN.contains(&i) {
+                hidden.push(LEAD_HIDE);
+            }
+            if ONCOMING_HIDDEN.contains(&i) {
+                hidden.push(ONCOMING_HIDE);
+            }
+            sliding::request(&f0, i, sliding::WIDTH, &hidden, "slide")
+        })
+        .collect();
+    let server = server();
+    let rt = common::rt();
+    let responses: Vec<pb::DetectResponse> = rt.block_on(async {
+        let mut c = farsight::serve::client::perception(&server.url(), &Default::default())
+            .await
+            .unwrap();
+        let mut s = c.detect_stream(tokio_stream::iter(requests)).await.unwrap().into_inner();
+        let mut out = Vec::new();
+        while let Some(r) = s.message().await.unwrap() {
+            out.push(r);
+        }
+        out
+    });
+    assert_eq!(responses.len(), sliding::FRAMES);
+
+    // Every tracked box, moved back by its crop's offset, in full-frame pixels.
+    let mut by_id: BTreeMap<u64, Vec<(usize, BBox)>> = BTreeMap::new();
+    for (i, r) in responses.iter().enumerate() {
+        assert_eq!(r.tracks_reset, "", "frame {i}");
+        for d in &r.detections {
+            let t = d.track.unwrap_or_else(|| panic!("frame {i}: a detection without a track: {d:?}"));
+            let b = d.r#box.unwrap();
+            let dx = sliding::offset(i) as f32;
+            let dy = sliding::TOP as f32;
+            by_id
+                .entry(t.id)
+                .or_default()
+                .push((i, BBox::new(b.x1 + dx, b.y1 + dy, b.x2 + dx, b.y2 + dy)));
+            assert!(t.age as usize <= i + 1 && t.hits <= t.age, "frame {i}: {t:?}");
+        }
+    }
+    let summary: Vec<String> = by_id
+        .iter()
+        .map(|(id, v)| format!("{id}: frames {:?} first {:?}", v.iter().map(|x| x.0).collect::<Vec<_>>(), v[0].1))
+        .collect();
+    eprintln!("tracks:\n{}", summary.join("\n"));
+    // One object per id: every box of an id lies where its first one was (the scene is still):
+    // its centre within one box size of the first box's.
+    for (id, v) in &by_id {
+        let c = |b: &BBox| ((b.x1 + b.x2) / 2.0, (b.y1 + b.y2) / 2.0);
+        let (c0, size) = (c(&v[0].1), v[0].1.width().max(v[0].1.height()));
+        for (i, b) in v {
+            let ci = c(b);
+            let off = ((ci.0 - c0.0).powi(2) + (ci.1 - c0.1).powi(2)).sqrt();
+            assert!(
+                off <= size,
+                "track {id} jumps to another object in frame {i}: {b:?} vs {:?}",
+                v[0].1
+            );
+        }
+    }
+    // Ids are handed out in order and never again: a larger id never began before a smaller one.
+    let starts: Vec<usize> = by_id.values().map(|v| v[0].0).collect();
+    assert!(starts.windows(2).all(|w| w[0] <= w[1]), "ids by first frame: {starts:?}");
+    let ids_at = |b: [f32; 4]| -> Vec<(u64, Vec<usize>)> {
+        by_id
+            .iter()
+            .filter(|(_, v)| v[0].1.iou(&bbox(b)) > 0.3)
+            .map(|(id, v)| (*id, v.iter().map(|x| x.0).collect()))
+            .collect()
+    };
+    // The lead car: one id over all frames, the two hidden ones bridged.
+    let lead = ids_at(LEAD);
+    assert_eq!(lead.len(), 1, "lead car tracks: {lead:?}");
+    let seen: Vec<usize> = lead[0].1.clone();
+    assert!(
+        seen.iter().all(|i| !LEAD_HIDDEN.contains(i)),
+        "the hidden lead car was detected: {seen:?}"
+    );
+    assert!(
+        seen.contains(&3) && seen.iter().any(|&i| i > 5) && seen.len() >= 12,
+        "lead car frames {seen:?}"
+    );
+    // The oncoming car: one id before it was hidden, a new one after, never one used before.
+    let oncoming = ids_at(ONCOMING);
+    assert_eq!(oncoming.len(), 2, "oncoming car tracks: {oncoming:?}");
+    let (before, after) = (&oncoming[0], &oncoming[1]);
+    assert!(before.1.iter().all(|&i| i < 7) && before.1.len() >= 6, "{before:?}");
+    assert!(after.1.iter().all(|&i| i > 12) && after.1.len() >= 2, "{after:?}");
+    let first_frame = |id: u64| by_id[&id][0].0;
+    for (id, v) in &by_id {
+        if *id != after.0 && v[0].0 < 13 {
+            assert!(*id < after.0, "id {} was given before frame 13 (to track {id})", after.0);
+        }
+    }
+    assert_eq!(first_frame(after.0), 13);
+}
+
+#[test]
+fn unary_stream_ids_size_changes_time_going_back_and_too_many_cameras() {
+    use farsight::proto::v1 as pb;
+    let Some(data) = common::require_shared("unary_stream_ids_size_changes_time_going_back_and_too_many_cameras") else {
+        return;
+    };
+    let f0 = sliding::load(&data.join(SEQ));
+    let frame = |i: usize, width: i32, camera: &str| sliding::request(&f0, i, width, &[], camera);
+    let rt = common::rt();
+    let url = server().url();
+    rt.block_on(async {
+        let mut c = farsight::serve::client::perception(&url, &Default::default()).await.unwrap();
+        // Unary without a stream_id: no tracks.
+        let r = c.detect(frame(0, sliding::WIDTH, "unary")).await.unwrap().into_inner();
+        assert!(
+            !r.detections.is_empty() && r.detections.iter().all(|d| d.track.is_none()),
+            "{:?}",
+            r.detections
+        );
+        // Unary calls naming one stream share its tracks.
+        let named = |i: usize| pb::DetectRequest {
+            stream_id: "session-1".into(),
+            ..frame(i, sliding::WIDTH, "unary")
+        };
+        let a = c.detect(named(0)).await.unwrap().into_inner();
+        let b = c.detect(named(1)).await.unwrap().into_inner();
+        let ids = |r: &pb::DetectResponse| r.detections.iter().filter_map(|d| d.track.map(|t| t.id)).collect::<HashSet<u64>>();
+        assert!(
+            a.detections.iter().all(|d| d.track.is_some_and(|t| t.age == 1)),
+            "{:?}",
+            a.detections
+        );
+        let kept: Vec<pb::Track> = b.detections.iter().filter_map(|d| d.track).filter(|t| t.age == 2).collect();
+        assert!(
+            kept.len() >= 2 && kept.iter().all(|t| ids(&a).contains(&t.id)),
+            "{kept:?} vs {:?}",
+            ids(&a)
+        );
+        let e = c
+            .detect(pb::DetectRequest {
+                stream_id: "x".repeat(200),
+                ..frame(0, sliding::WIDTH, "unary")
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().starts_with("stream_id: 200 bytes, at most 128"), "{}", e.message());
+
+        // One stream: a new image size, then a time stamp before the previous one: each resets
+        // the camera's tracks (new ids, age 1), named in the answer; the stream goes on.
+        let mut back = frame(4, 640, "cam");
+        back.sensor_time_ns = 1;
+        let reqs = vec![
+            frame(0, sliding::WIDTH, "cam"),
+            frame(1, sliding::WIDTH, "cam"),
+            frame(2, 640, "cam"),
+            frame(3, 640, "cam"),
+            back,
+        ];
+        let mut s = c.detect_stream(tokio_stream::iter(reqs)).await.unwrap().into_inner();
+        let mut out = Vec::new();
+        while let Some(r) = s.message().await.unwrap() {
+            out.push(r);
+        }
+        let resets: Vec<&str> = out.iter().map(|r| r.tracks_reset.as_str()).collect();
+        assert_eq!(resets, ["", "", "image_size", "", "time_backwards"]);
+        let mut before: HashSet<u64> = HashSet::new();
+        for (i, r) in out.iter().enumerate() {
+            let now = ids(r);
+            if !r.tracks_reset.is_empty() {
+                assert!(
+                    now.iter().all(|id| !before.contains(id)),
+                    "frame {i}: an id came back after a reset"
+                );
+                assert!(r.detections.iter().all(|d| d.track.is_some_and(|t| t.age == 1)), "frame {i}");
+            }
+            before.extend(now);
+        }
+        assert!(
+            out[3].detections.iter().any(|d| d.track.is_some_and(|t| t.age == 2)),
+            "tracks go on after the reset"
+        );
+
+        // More cameras on one stream than server.max_cameras_per_stream: RESOURCE_EXHAUSTED for
+        // the first one too many, before any work on it.
+        let reqs: Vec<pb::DetectRequest> = (0..=CAMERAS_PER_STREAM).map(|k| frame(0, 640, &format!("cam-{k}"))).collect();
+        let mut s = c.detect_stream(tokio_stream::iter(reqs)).await.unwrap().into_inner();
+        for k in 0..CAMERAS_PER_STREAM {
+            assert!(s.message().await.unwrap().is_some(), "camera {k}");
+        }
+        let e = s.message().await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+        assert!(
+            e.message()
+                .starts_with("camera_id: this stream already tracks 3 cameras (server.max_cameras_per_stream)"),
+            "{}",
+            e.message()
+        );
+    });
 }

@@ -10,9 +10,10 @@ use crate::commands::args::{self, ArgsError};
 use crate::config::Config;
 use crate::eval::kitti::{KittiError, KittiSource};
 use crate::eval::replay::{self, ReplayError};
-use crate::frame::{Frame, FrameInput};
+use crate::frame::{BBox, Branch, Detection, Frame, FrameInput};
 use crate::learner::LearnerConfig;
 use crate::pipeline::{Mode, Pipeline, PipelineError, StageTimings};
+use crate::stages::track::{FrameGeometry, TrackConfig, Tracker};
 
 /// Medians of one mode's stage timings over the runs.
 #[derive(Debug, Clone, Serialize)]
@@ -45,6 +46,115 @@ pub struct BenchReport {
     /// pair (stereo frames only).
     pub stereo_ratio_vs_bare_sgbm: Option<f64>,
     pub bare_sgbm_ms: Option<f64>,
+    /// The tracker's cost per frame at [`TRACK_BENCH_OBJECTS`] objects ([`track_bench`]).
+    pub tracks: TrackBench,
+}
+
+/// Objects in the tracker bench's synthetic scene.
+pub const TRACK_BENCH_OBJECTS: usize = 50;
+
+/// The tracker's cost per frame (`Tracker::update`, association and filters) on a synthetic
+/// scene: `objects` boxes moving and closing at their own speeds across a 1241×376 frame, each
+/// detected with a pixel of jitter on 90 % of the frames, plus 3 one-frame clutter boxes.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackBench {
+    pub objects: usize,
+    pub frames: usize,
+    pub median_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+    /// Open tracks after the last frame.
+    pub open_tracks: usize,
+}
+
+/// Times `frames` tracker updates on the synthetic scene of [`TrackBench`] (after 20 untimed ones).
+pub fn track_bench(cfg: &TrackConfig, objects: usize, frames: usize) -> TrackBench {
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng >> 11) as f64 / (1u64 << 53) as f64
+    };
+    // Per object: position, size, velocity (px/frame), distance and closing (m/frame).
+    let objs: Vec<[f64; 6]> = (0..objects)
+        .map(|_| {
+            let z = 10.0 + 90.0 * next();
+            [
+                40.0 + 1160.0 * next(),
+                150.0 + 120.0 * next(),
+                386.0 * 1.6 / z,
+                4.0 * next() - 2.0,
+                z,
+                0.5 * next(),
+            ]
+        })
+        .collect();
+    let geometry = FrameGeometry {
+        width: 1241,
+        height: 376,
+        focal_baseline: 386.0,
+    };
+    let mut tracker = Tracker::new(cfg);
+    let mut times = Vec::with_capacity(frames);
+    for f in 0..frames + 20 {
+        let k = f as f64;
+        let mut dets: Vec<Detection> = Vec::with_capacity(objects + 3);
+        for (i, o) in objs.iter().enumerate() {
+            if next() < 0.1 {
+                continue;
+            }
+            let z = (o[4] - o[5] * k).max(3.0);
+            let h = (o[2] * o[4] / z).min(200.0);
+            let x = (o[0] + o[3] * k).rem_euclid(1200.0) + next() - 0.5;
+            let y = o[1] + next() - 0.5;
+            dets.push(det(
+                BBox::new(x as f32, y as f32, (x + 1.3 * h) as f32, (y + h) as f32),
+                i,
+                Some(z as f32),
+            ));
+        }
+        for i in 0..3 {
+            let (x, y) = (1200.0 * next(), 150.0 + 150.0 * next());
+            dets.push(det(
+                BBox::new(x as f32, y as f32, x as f32 + 12.0, y as f32 + 9.0),
+                objects + i,
+                None,
+            ));
+        }
+        let t = Instant::now();
+        let r = tracker.update(&mut dets, Some(k * 0.1), geometry);
+        let ms = t.elapsed().as_secs_f64() * 1000.0;
+        if r.is_ok() && f >= 20 {
+            times.push(ms);
+        }
+    }
+    let mut sorted = times.clone();
+    sorted.sort_by(f64::total_cmp);
+    let p99 = sorted
+        .get(((sorted.len() as f64 * 0.99) as usize).min(sorted.len().saturating_sub(1)))
+        .copied()
+        .unwrap_or(f64::NAN);
+    TrackBench {
+        objects,
+        frames: times.len(),
+        median_ms: median(&mut times),
+        p99_ms: p99,
+        max_ms: sorted.last().copied().unwrap_or(f64::NAN),
+        open_tracks: tracker.len(),
+    }
+}
+
+fn det(bbox: BBox, i: usize, distance_m: Option<f32>) -> Detection {
+    Detection {
+        bbox,
+        score: 0.3 + (i % 7) as f32 * 0.1,
+        class_id: 2,
+        class_name: "car".into(),
+        distance_m,
+        branch: Branch::Near,
+        track: None,
+    }
 }
 
 pub fn median(v: &mut [f64]) -> f64 {
@@ -207,6 +317,7 @@ pub fn run(
             _ => None,
         },
         bare_sgbm_ms: bare,
+        tracks: track_bench(&pipeline.config().track, TRACK_BENCH_OBJECTS, 200),
     })
 }
 
@@ -251,6 +362,11 @@ pub fn table(r: &BenchReport) -> String {
         "stereo stage (band-limited) / bare full-frame SGBM ({} ms): {}\n",
         f(r.bare_sgbm_ms),
         f(r.stereo_ratio_vs_bare_sgbm)
+    ));
+    let t = &r.tracks;
+    s.push_str(&format!(
+        "tracks ({} objects, {} frames): median {:.3} ms/frame, p99 {:.3}, max {:.3} ({} open tracks)\n",
+        t.objects, t.frames, t.median_ms, t.p99_ms, t.max_ms, t.open_tracks
     ));
     s
 }
@@ -503,4 +619,18 @@ pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
         args::write_json(p, &v)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_track_bench_tracks_its_objects() {
+        let b = track_bench(&TrackConfig::default(), TRACK_BENCH_OBJECTS, 30);
+        assert_eq!((b.objects, b.frames), (50, 30));
+        assert!(b.median_ms.is_finite() && b.max_ms >= b.median_ms, "{b:?}");
+        // Every object has its track; clutter ends within max_missed_frames.
+        assert!((45..=50 + 3 * 6).contains(&b.open_tracks), "{b:?}");
+    }
 }

@@ -634,6 +634,9 @@ impl Service {
         if input.tracks.is_none() && !input.stream_id.is_empty() && self.tracks.is_some() {
             input.tracks = Some(self.sessions.get(&input.stream_id, Instant::now()));
         }
+        if let Some(t) = &input.tracks {
+            t.admit(&input.camera_id).map_err(|e| ServeError::Limit(e.to_string()))?;
+        }
         // Streams only: the instant the frame becomes too old to be worth processing.
         let received = input.received.unwrap_or_else(Received::now);
         let arrival_age = age_on_arrival(input.capture_time_unix_ns, received.wall);

@@ -36,6 +36,16 @@ impl StreamTracks {
         }
     }
 
+    /// Whether a frame of `camera` may join (checked before its work starts; [`Self::update`]
+    /// checks again).
+    pub fn admit(&self, camera: &str) -> Result<(), TracksError> {
+        let cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
+        if !cameras.contains_key(camera) && cameras.len() >= self.max_cameras {
+            return Err(TracksError::Cameras(self.max_cameras));
+        }
+        Ok(())
+    }
+
     /// Tracks one frame of `camera` (see [`Tracker::update`]).
     pub fn update(
         &self,

@@ -349,11 +349,26 @@ impl Track {
             id: self.id,
             age: self.age,
             hits: self.hits,
-            distance_m: distance.map(|z| z as f32),
-            closing_speed_mps: closing.map(|c| c as f32),
-            time_to_contact_s: ttc.map(|t| t as f32),
+            distance_m: finite(distance),
+            closing_speed_mps: finite(closing),
+            time_to_contact_s: finite(ttc),
         }
     }
+}
+
+/// `v` as an `f32`, or `None` where it is not a finite one.
+fn finite(v: Option<f64>) -> Option<f32> {
+    v.map(|x| x as f32).filter(|x| x.is_finite())
+}
+
+/// Distances beyond this (metres) are taken as unknown: no stereo pair measures them.
+pub const MAX_DISTANCE_M: f32 = 10_000.0;
+
+/// A detection's distance when it is one: finite, positive, at most [`MAX_DISTANCE_M`].
+fn distance_of(d: &Detection) -> Option<f64> {
+    d.distance_m
+        .filter(|z| z.is_finite() && *z > 0.0 && *z <= MAX_DISTANCE_M)
+        .map(f64::from)
 }
 
 /// The tracks of one camera.
@@ -450,10 +465,7 @@ impl Tracker {
         // Unknown velocity: a few box sizes per second either way.
         let vw = (2.0 * w).powi(2);
         let vh = (2.0 * h).powi(2);
-        let dist = d
-            .distance_m
-            .filter(|z| z.is_finite() && *z > 0.0)
-            .map(|z| Cv::new(f64::from(z), dist_var(cfg, f64::from(z), &d.bbox, g), 30.0f64.powi(2)));
+        let dist = distance_of(d).map(|z| Cv::new(z, dist_var(cfg, z, &d.bbox, g), 30.0f64.powi(2)));
         let id = self.next_id;
         self.next_id += 1;
         Track {
@@ -491,7 +503,7 @@ impl Tracker {
         t.cy.update(cy, box_var(cfg, h));
         t.w.update(w, box_var(cfg, w));
         t.h.update(h, box_var(cfg, h));
-        if let Some(z) = d.distance_m.filter(|z| z.is_finite() && *z > 0.0).map(f64::from) {
+        if let Some(z) = distance_of(d) {
             match &mut t.dist {
                 Some(f) => {
                     f.update(z, dist_var(cfg, z, &d.bbox, g));
@@ -526,8 +538,7 @@ impl Tracker {
         if !(iou >= self.cfg.min_iou) {
             return None;
         }
-        if let (Some(f), Some(z)) = (&t.dist, d.distance_m.filter(|z| z.is_finite() && *z > 0.0)) {
-            let z = f64::from(z);
+        if let (Some(f), Some(z)) = (&t.dist, distance_of(d)) {
             let s = (f.var_x() + dist_var(&self.cfg, z, &d.bbox, g)).sqrt();
             let off = (z - f.x).abs();
             if off > self.cfg.distance_gate_sigma * s && off > 0.3 * f.x.abs() {
@@ -834,7 +845,9 @@ mod tests {
         assert_eq!(u.reset, None);
         let s = d[0].track.unwrap();
         assert_eq!(s.id, second.id);
-        assert!(s.closing_speed_mps.is_some_and(f32::is_finite));
+        // Two distances at one time say nothing of the speed: none is given (and never NaN).
+        assert_eq!(s.closing_speed_mps, None);
+        assert!(s.distance_m.is_some_and(f32::is_finite));
         let u = tr.update(&mut d, Some(10.0), GEOM).unwrap();
         assert_eq!(u.reset, Some(Reset::TimeGap));
         let small = FrameGeometry { width: 640, ..GEOM };
