@@ -252,6 +252,7 @@ mod tests {
             toml::Value::try_from(&cfg.learner).unwrap(),
             toml::Value::try_from(LearnerConfig::default()).unwrap()
         );
+        assert_eq!(cfg.track, TrackConfig::default());
     }
 
     #[test]
@@ -281,6 +282,16 @@ mod tests {
         assert_eq!(cfg.models.dir, "123");
         let bad = Config::load_with_env(None, vec![("FARSIGHT__STEREO__NO_SUCH".to_string(), "1".to_string())]);
         assert!(bad.unwrap_err().to_string().contains("no_such"));
+    }
+
+    #[test]
+    fn track_settings_are_checked_by_name() {
+        let env = vec![("FARSIGHT__TRACK__MAX_TRACKS".to_string(), "0".to_string())];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert!(e.contains("track.max_tracks: 0 is not within 1..=4096"), "{e}");
+        let env = vec![("FARSIGHT__SERVER__MAX_TRACK_SESSIONS".to_string(), "0".to_string())];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert!(e.contains("server.max_track_sessions: 0"), "{e}");
     }
 
     #[test]

@@ -14,7 +14,7 @@
 //! - [`config`] — composes every subsystem's own config section and hands each consumer its
 //!   settings (the pipeline's, the sidecar's); only the commands import it.
 //! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS, and
-//!   the connections of the project's own clients.
+//!   the connections of the project's own clients, each stream's tracks.
 //! - [`eval`] — replays and evaluation: KITTI readers (object, raw, odometry), matching, KITTI's official
 //!   protocol, replay (optionally paced), paired comparisons, who found what, report, plots, galleries.
 //! - [`recordings`] — recorded drives in and out (MCAP: ROS 2 and Foxglove, H.264/H.265 video)
@@ -23,7 +23,8 @@
 //! - [`pipeline`] — composes the stages for one frame per [`pipeline::Mode`], timing each;
 //!   [`output`] is its stable JSON.
 //! - [`stages`] — the paper's stages, one file each: stereo, scene, decision, tiling, sr, detect,
-//!   fusion. They never use each other.
+//!   fusion; and across frames, track (per-camera tracks: ids, distance, closing speed). They never
+//!   use each other.
 //! - [`frame`] — typed inputs and outputs, boxes and NMS ([`frame::boxes`]), crops, far mask and
 //!   road-user band ([`frame::region`]).
 //!

@@ -60,9 +60,13 @@ pub const TRACK_BENCH_OBJECTS: usize = 50;
 pub struct TrackBench {
     pub objects: usize,
     pub frames: usize,
+    /// Wall time per frame.
     pub median_ms: f64,
     pub p99_ms: f64,
     pub max_ms: f64,
+    /// The thread's CPU time per frame (what a loaded machine's preemption does not add to).
+    pub cpu_median_ms: f64,
+    pub cpu_max_ms: f64,
     /// Open tracks after the last frame.
     pub open_tracks: usize,
 }
@@ -97,6 +101,7 @@ pub fn track_bench(cfg: &TrackConfig, objects: usize, frames: usize) -> TrackBen
     };
     let mut tracker = Tracker::new(cfg);
     let mut times = Vec::with_capacity(frames);
+    let mut cpu_times = Vec::with_capacity(frames);
     for f in 0..frames + 20 {
         let k = f as f64;
         let mut dets: Vec<Detection> = Vec::with_capacity(objects + 3);
@@ -122,11 +127,12 @@ pub fn track_bench(cfg: &TrackConfig, objects: usize, frames: usize) -> TrackBen
                 None,
             ));
         }
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), thread_cpu_ms());
         let r = tracker.update(&mut dets, Some(k * 0.1), geometry);
-        let ms = t.elapsed().as_secs_f64() * 1000.0;
+        let (ms, cpu) = (t.elapsed().as_secs_f64() * 1000.0, thread_cpu_ms() - c);
         if r.is_ok() && f >= 20 {
             times.push(ms);
+            cpu_times.push(cpu);
         }
     }
     let mut sorted = times.clone();
@@ -141,8 +147,21 @@ pub fn track_bench(cfg: &TrackConfig, objects: usize, frames: usize) -> TrackBen
         median_ms: median(&mut times),
         p99_ms: p99,
         max_ms: sorted.last().copied().unwrap_or(f64::NAN),
+        cpu_max_ms: cpu_times.iter().copied().fold(f64::NAN, f64::max),
+        cpu_median_ms: median(&mut cpu_times),
         open_tracks: tracker.len(),
     }
+}
+
+/// CPU time of the calling thread, milliseconds (`CLOCK_THREAD_CPUTIME_ID`; NaN where unavailable).
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into the valid, exclusively borrowed `ts`.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1000.0 + ts.tv_nsec as f64 / 1e6
 }
 
 fn det(bbox: BBox, i: usize, distance_m: Option<f32>) -> Detection {
@@ -365,8 +384,8 @@ pub fn table(r: &BenchReport) -> String {
     ));
     let t = &r.tracks;
     s.push_str(&format!(
-        "tracks ({} objects, {} frames): median {:.3} ms/frame, p99 {:.3}, max {:.3} ({} open tracks)\n",
-        t.objects, t.frames, t.median_ms, t.p99_ms, t.max_ms, t.open_tracks
+        "tracks ({} objects, {} frames): median {:.3} ms/frame, p99 {:.3}, max {:.3}; CPU median {:.3}, max {:.3} ({} open tracks; budget 2 ms)\n",
+        t.objects, t.frames, t.median_ms, t.p99_ms, t.max_ms, t.cpu_median_ms, t.cpu_max_ms, t.open_tracks
     ));
     s
 }

@@ -535,7 +535,7 @@ impl Tracker {
             return None;
         }
         let iou = t.bbox().iou(&d.bbox);
-        if !(iou >= self.cfg.min_iou) {
+        if iou.is_nan() || iou < self.cfg.min_iou {
             return None;
         }
         if let (Some(f), Some(z)) = (&t.dist, distance_of(d)) {
@@ -621,19 +621,17 @@ impl Tracker {
                 parent[a] = b;
             }
         }
-        let mut components: std::collections::HashMap<usize, (Vec<usize>, Vec<usize>, Vec<(usize, usize, f32)>)> =
-            std::collections::HashMap::new();
+        // The candidate pairs of each group, by the group's root.
+        let mut components: std::collections::BTreeMap<usize, Vec<(usize, usize, f32)>> = std::collections::BTreeMap::new();
         for &(ti, k, iou) in &pairs {
             let r = root(&mut parent, ti);
-            components.entry(r).or_default().2.push((ti, k, iou));
+            components.entry(r).or_default().push((ti, k, iou));
         }
         let mut matched_det: Vec<Option<usize>> = vec![None; order.len()];
         let mut matched_track = vec![false; nt];
-        for (_, (mut ts, mut ds, edges)) in components {
-            for &(ti, k, _) in &edges {
-                ts.push(ti);
-                ds.push(k);
-            }
+        for edges in components.into_values() {
+            let mut ts: Vec<usize> = edges.iter().map(|e| e.0).collect();
+            let mut ds: Vec<usize> = edges.iter().map(|e| e.1).collect();
             ts.sort_unstable();
             ts.dedup();
             ds.sort_unstable();
