@@ -336,6 +336,17 @@ pub fn sensor_time_ns(t_s: f64) -> u64 {
     (t_s * 1e9).round().max(1.0) as u64
 }
 
+/// The time a frame's tracks run on, seconds: what its request carries as `sensor_time_ns` (a
+/// recording's stamp, a sequence's time stamp), so that in process and through the sidecar the
+/// tracker sees the very same numbers.
+pub fn track_time_s(info: &FrameInfo) -> Option<f64> {
+    let ns = match &info.origin {
+        Some(o) => u64::try_from(o.stamp_ns).ok().filter(|&n| n > 0),
+        None => info.t_s.map(sensor_time_ns),
+    };
+    ns.map(|ns| ns as f64 / 1e9)
+}
+
 /// A `DetectResponse` as a record: detections converted back to the pipeline's own type.
 pub fn record_from_response(
     mode: Mode,
@@ -646,6 +657,7 @@ pub async fn replay_source(
             .await
             .map_err(rpc_err("ResetLearner"))?;
     }
+    let source_is_sequence = source.is_sequence();
     let (req_tx, req_rx) = tokio::sync::mpsc::channel::<pb::DetectRequest>(2);
     // Each frame's facts, and (paced) the stream's start and the frame's due time.
     type Sent = (FrameInfo, Option<(Instant, Instant)>);
@@ -694,6 +706,9 @@ pub async fn replay_source(
         .into_inner();
     let mut out = Vec::new();
     let mut last = Instant::now();
+    // Separate scenes (the object layout): the stream's tracks over them mean nothing and are
+    // not kept, as in process.
+    let sequence = source_is_sequence;
     while let Some(sent) = info_rx.recv().await {
         let (info, paced) = sent?;
         let resp = inbound
@@ -719,6 +734,9 @@ pub async fn replay_source(
             });
         }
         let mut rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
+        if !sequence {
+            rec.detections.iter_mut().for_each(|d| d.track = None);
+        }
         rec.paced = paced.map(|(start, due)| Paced {
             due_s: (due - start).as_secs_f64(),
             answered_s: (now - start).as_secs_f64(),
@@ -783,7 +801,7 @@ pub fn run_source(
                     height: info.height,
                     focal_baseline: frame.calibration.focal_baseline(),
                 };
-                let u = t.update(&mut r.detections, info.t_s, geometry)?;
+                let u = t.update(&mut r.detections, track_time_s(&info), geometry)?;
                 if let Some(reset) = u.reset {
                     tracing::warn!(frame = %info.frame_id, reason = reset.as_str(), "tracks reset before this frame");
                 }
