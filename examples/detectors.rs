@@ -405,6 +405,7 @@ fn detections(det: &Detector, boxes: Vec<farsight::frame::Scored>) -> Vec<Detect
             class_name: det.class_name(b.class_id),
             distance_m: None,
             branch: Branch::Near,
+            track: None,
         })
         .collect()
 }

@@ -155,6 +155,7 @@ mod tests {
             class_name: class.into(),
             distance_m: Some(30.0),
             branch: Branch::Near,
+            track: None,
         };
         let dets = vec![
             det("person", &labels[1], 1.0),

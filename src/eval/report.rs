@@ -901,6 +901,7 @@ mod tests {
             class_name: "car".into(),
             distance_m: Some(20.0),
             branch: Branch::Far,
+            track: None,
         };
         let label = |class: &str, b: [f32; 4]| KittiLabel {
             class: class.into(),
@@ -983,6 +984,7 @@ mod tests {
             class_name: class.into(),
             distance_m: Some(z),
             branch: Branch::Far,
+            track: None,
         };
         let label = |b: [f32; 4], z: f32| KittiLabel {
             class: "Car".into(),
