@@ -17,13 +17,16 @@
 //! detector's reliable height `h_near`, so the far branch covers every depth beyond
 //! `Z_near = s·fy·H/h_near`, each depth magnified by the smallest `m` with `m·fy·H/Z ≥ h_far`.
 
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::str::FromStr;
+use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 use opencv::core::{Mat, MatTraitConst};
 use serde::{Deserialize, Serialize};
 
 pub mod plan;
+pub mod work;
 
 use crate::frame::region::crop;
 use crate::frame::{Branch, Calibration, DepthMap, Detection, Frame, FrameInput, LimitsConfig, Scored, Tile, ValidationError};
@@ -36,6 +39,7 @@ use crate::stages::sr::{SrConfig, SrError, SuperResolution};
 use crate::stages::stereo::{Stereo, StereoConfig, StereoError};
 use crate::stages::tiling::{self, FarField, Tiling, TilingConfig, TilingError};
 use plan::{CropBox, Crops, Feed, FramePass, FusionKind, Gate, Plan};
+use work::{FarJobs, JobError, Published};
 
 /// What the pipeline does with a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -111,9 +115,14 @@ impl std::fmt::Display for Mode {
 pub struct PipelineConfig {
     /// Default mode: baseline, near, sahi, full-sr, static, dynamic or adaptive.
     pub mode: String,
-    /// Far-detector calls per frame for the far crops: magnified crops are packed into at most
-    /// this many canvases of the far detector's input size (most object room first).
-    pub max_canvases: usize,
+    /// The far pass's pixels per frame, in frames: magnified crops (farthest first) go to the
+    /// far detector while their pixels fit `far_budget` times the far detector's whole-frame
+    /// input (1 = the pixels of one native call on the frame), on canvases sized to them.
+    pub far_budget: f32,
+    /// `adaptive`: start the far pass before the gate has decided (it needs the near boxes), on
+    /// the core the near pass leaves free; a frame the gate turns off stops the far calls and
+    /// keeps no far box. Off: the far pass waits for the decision.
+    pub speculative_far: bool,
     /// Padding between crops on a canvas, pixels.
     pub mosaic_gap_px: i32,
 }
@@ -122,7 +131,8 @@ impl Default for PipelineConfig {
     fn default() -> Self {
         Self {
             mode: "adaptive".into(),
-            max_canvases: 2,
+            far_budget: 1.0,
+            speculative_far: true,
             mosaic_gap_px: 16,
         }
     }
@@ -262,6 +272,60 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1000.0
 }
 
+/// How many far-detector calls run at once: the caller's thread and the frame pass's (module
+/// [`work`]).
+const FAR_CALLS_AT_ONCE: usize = 2;
+
+/// What the two threads of one frame share (module [`work`]): the near boxes (the gate's input),
+/// depth, the adaptive decision once taken (with its time, ms), and the far calls.
+#[derive(Default)]
+struct Shared {
+    near: Published<Vec<Scored>>,
+    depth: OnceLock<DepthMap>,
+    decision: Mutex<Option<Result<(Decision, SceneScores, f64), scene::SceneError>>>,
+    jobs: FarJobs,
+}
+
+/// The far detector's calls for a frame's crops: the images, and (canvases) where each crop
+/// sits on them; without placements, call `i` is crop `i` alone.
+#[derive(Default)]
+struct FarCalls {
+    images: Vec<Mat>,
+    placements: Option<Vec<Placement>>,
+}
+
+impl FarCalls {
+    /// The boxes `found` on each call, mapped back to the frame (`w`×`h`) through `tiles`.
+    fn boxes(&self, found: &[Vec<Scored>], tiles: &[Tile], w: i32, h: i32) -> Vec<CropBox> {
+        match &self.placements {
+            Some(placements) => found
+                .iter()
+                .enumerate()
+                .flat_map(|(c, boxes)| {
+                    let on: Vec<(Placement, &Tile)> = (0..tiles.len())
+                        .filter(|&i| placements[i].canvas == c)
+                        .map(|i| (placements[i], &tiles[i]))
+                        .collect();
+                    plan::canvas_boxes_to_frame(boxes, &on, w, h)
+                })
+                .collect(),
+            None => tiles
+                .iter()
+                .zip(found)
+                .flat_map(|(t, boxes)| boxes.iter().filter_map(|b| plan::crop_box_to_frame(b, (0, 0), t, w, h)).collect::<Vec<_>>())
+                .collect(),
+        }
+    }
+}
+
+/// The far branch's part of a frame's outcome (depth is shared).
+struct FarPart {
+    tiles: Vec<Tile>,
+    boxes: Vec<CropBox>,
+    decision: Option<Decision>,
+    scene: Option<SceneScores>,
+}
+
 /// What the far branch produced for one frame.
 struct FarOutcome {
     depth: DepthMap,
@@ -286,12 +350,17 @@ impl Pipeline {
         if far_cfg.intra_threads == 0 {
             far_cfg.intra_threads = cfg.runtime.far_intra_threads.max(1);
         }
-        let far = Detector::new("detect.far", &far_cfg, &cfg.runtime, dir)?;
+        // Two far calls at once (module `work`), one thread each.
+        let far = Detector::new("detect.far", &far_cfg, &cfg.runtime, dir)?.with_workers(
+            FAR_CALLS_AT_ONCE,
+            cfg.runtime.intra_threads,
+            &cfg.runtime,
+        )?;
         let fusion = Fusion::new(&cfg.fusion)?.with_road(tiling.road_band());
-        if cfg.pipeline.max_canvases == 0 {
+        if !(cfg.pipeline.far_budget.is_finite() && cfg.pipeline.far_budget > 0.0 && cfg.pipeline.far_budget <= 16.0) {
             return Err(PipelineError::Config {
-                field: "max_canvases",
-                detail: "must be >= 1".into(),
+                field: "far_budget",
+                detail: format!("{}: must be within (0, 16] (frames of far-detector pixels)", cfg.pipeline.far_budget),
             });
         }
         if cfg.pipeline.mosaic_gap_px < 0 {
@@ -366,8 +435,9 @@ impl Pipeline {
 
     /// The plan of `mode` for a `width`×`height` frame (`adaptive`: `dynamic`'s, without its gate).
     pub fn plan(&self, mode: Mode, width: i32, height: i32) -> Plan<'static> {
+        let (cw, ch) = self.far_canvas(width, height);
         let canvases = Feed::Canvases {
-            max_canvases: self.cfg.pipeline.max_canvases,
+            budget_px: (f64::from(self.cfg.pipeline.far_budget) * f64::from(cw) * f64::from(ch)) as i64,
         };
         let sr_scale = self.sr.scale();
         let magnified = |tiles: Vec<Tile>| tiles.into_iter().map(|t| Tile { scale: sr_scale, ..t }).collect::<Vec<_>>();
@@ -446,11 +516,13 @@ impl Pipeline {
         let bands = self
             .tiling
             .far_bands(calib.fy as f32, from, 1.0, self.far.reliable_height_px(), &self.sr.scales());
+        let s = fed_scale(&self.near, width, height).max(1e-3);
         FarField {
             bands,
             canvas_width: cw,
             canvas_height: ch,
             max_crops,
+            max_apparent_px: self.near.reliable_height_px() / s,
         }
     }
 
@@ -508,54 +580,77 @@ impl Pipeline {
         Ok(self.tiling.far_crops(depth, calib, &field)?)
     }
 
-    /// The far detector on `tiles` of the left image, each magnified by its scale, packed into as
-    /// many canvases as they need; boxes in frame pixels.
+    /// The far detector on `tiles` of the left image, each magnified by its scale, packed into
+    /// canvases sized to them (no budget); boxes in frame pixels.
     pub fn far_boxes(&self, left: &Mat, tiles: &mut Vec<Tile>) -> Result<Vec<CropBox>, PipelineError> {
-        let feed = Feed::Canvases {
-            max_canvases: tiles.len().max(1),
-        };
-        self.detect_crops(left, feed, false, tiles, &mut StageTimings::default())
+        let feed = Feed::Canvases { budget_px: i64::MAX };
+        let calls = self.prepare_crops(left, feed, false, tiles, &mut StageTimings::default())?;
+        let found = calls.images.iter().map(|m| self.far.detect(m)).collect::<Result<Vec<_>, _>>()?;
+        Ok(calls.boxes(&found, tiles, left.cols(), left.rows()))
     }
 
-    /// The whole-frame pass on its own thread beside depth and the far branch; both branches'
-    /// boxes, the far outcome, and the timings of everything but fusion.
+    /// The whole-frame pass on its own thread beside depth and the far branch, both threads then
+    /// sharing the far detector's calls (module [`work`]); both branches' boxes, the far outcome,
+    /// and the timings of everything but fusion.
     fn gather(&self, frame: &Frame, plan: &Plan<'_>) -> Result<(Vec<BranchBox>, FarOutcome, StageTimings), PipelineError> {
         frame.validate(self.cfg.limits.max_dim)?;
         let left = frame.left();
         let mut timings = StageTimings::default();
-        let (whole_det, whole_branch) = match plan.frame_pass {
-            FramePass::Large => (Some(&self.far), Branch::Far),
-            FramePass::Near => (Some(&self.near), Branch::Near),
-            FramePass::None => (None, Branch::Near),
+        let has_crops = plan.crops != Crops::None;
+        // With crops to share, the large detector's frame pass runs on a worker session (one
+        // call each at once); alone (baseline) on its own, with all its threads.
+        let (whole_det, whole_branch, whole_worker) = match plan.frame_pass {
+            FramePass::Large => (Some(&self.far), Branch::Far, has_crops.then_some(1)),
+            FramePass::Near => (Some(&self.near), Branch::Near, None),
+            FramePass::None => (None, Branch::Near, None),
         };
+        let shared = Shared::default();
         let t_wall = Instant::now();
         let (whole, far) = std::thread::scope(|s| {
-            let mut handle = whole_det.map(|det| {
-                s.spawn(move || {
-                    let t = Instant::now();
-                    (det.detect(left), ms(t))
-                })
+            let shared = &shared;
+            let handle = s.spawn(move || {
+                let t = Instant::now();
+                let r = whole_det.map(|det| catch_unwind(AssertUnwindSafe(|| det.detect_on(whole_worker, left))));
+                let took = ms(t);
+                let r: Result<Vec<Scored>, PipelineError> = match r {
+                    None => Ok(Vec::new()),
+                    Some(Ok(r)) => r.map_err(PipelineError::from),
+                    Some(Err(_)) => Err(PipelineError::BranchPanicked),
+                };
+                // The gate's input (a failed pass is reported by the caller: no boxes here).
+                shared.near.publish(r.as_ref().map(Vec::clone).unwrap_or_default());
+                if has_crops {
+                    if let Some(gate) = &plan.gate {
+                        self.try_decide(frame, gate, shared);
+                    }
+                    shared.jobs.work(&self.far, Some(1), || {});
+                }
+                (r, took)
             });
-            let mut whole = None;
-            let far = self.far_branch(frame, plan, &mut timings, || {
-                let r = join_pass(handle.take());
-                let boxes = r.as_ref().map(|(b, _)| b.clone()).unwrap_or_default();
-                whole = Some(r);
-                boxes
-            });
-            let whole = whole.unwrap_or_else(|| join_pass(handle.take()));
+            let far = self.far_branch(frame, plan, &mut timings, shared);
+            let whole = match handle.join() {
+                Ok((r, t)) => r.map(|b| (b, t)),
+                Err(_) => Err(PipelineError::BranchPanicked),
+            };
             (whole, far)
         });
         let (whole_boxes, whole_ms) = whole?;
         let far = far?;
+        let depth = shared.depth.into_inner().ok_or(PipelineError::BranchPanicked)?;
         match plan.frame_pass {
-            // The large detector's whole work: its frame pass and its crops share one session, so
-            // they overlap in time; the far branch is the wall time after depth.
+            // The large detector's whole work: its frame pass and its crops overlap in time; the
+            // far branch is the wall time after depth.
             FramePass::Large if timings.far > 0.0 => timings.far = ms(t_wall) - timings.stereo,
             FramePass::Large => timings.far = whole_ms,
             _ => timings.near = whole_ms,
         }
-        let mut far = far;
+        let mut far = FarOutcome {
+            depth,
+            tiles: far.tiles,
+            boxes: far.boxes,
+            decision: far.decision,
+            scene: far.scene,
+        };
         let mut boxes: Vec<BranchBox> = whole_boxes
             .into_iter()
             .map(|b| BranchBox {
@@ -576,50 +671,74 @@ impl Pipeline {
         Ok((boxes, far, timings))
     }
 
-    /// Depth, then (with a gate) the near boxes through `await_near` and the decision, then the
-    /// crops: cut, magnified, fed to the far detector, boxes mapped back to the frame.
-    fn far_branch(
-        &self,
-        frame: &Frame,
-        plan: &Plan<'_>,
-        timings: &mut StageTimings,
-        await_near: impl FnOnce() -> Vec<Scored>,
-    ) -> Result<FarOutcome, PipelineError> {
+    /// The adaptive decision, once both its inputs are there (the near boxes and depth) and only
+    /// once per frame; a decision to skip the far pass cancels the far calls not yet started.
+    /// Either thread may call it: the first that has both inputs decides.
+    fn try_decide(&self, frame: &Frame, gate: &Gate<'_>, shared: &Shared) {
+        let mut slot = shared.decision.lock().unwrap_or_else(|p| p.into_inner());
+        if slot.is_some() {
+            return;
+        }
+        let (Some(near), Some(depth)) = (shared.near.get(), shared.depth.get()) else {
+            return;
+        };
+        let t = Instant::now();
+        let left = frame.left();
+        let (w, h) = (left.cols(), left.rows());
+        let near_dets: Vec<Detection> = near
+            .iter()
+            .map(|b| Detection {
+                bbox: b.bbox,
+                score: b.score,
+                class_id: b.class_id,
+                class_name: self.near.class_name(b.class_id),
+                distance_m: None,
+                branch: Branch::Near,
+            })
+            .collect();
+        let stereo_input = matches!(frame.input, FrameInput::Stereo { .. });
+        let decided = scene::characterise(left, &frame.calibration, depth, stereo_input, &near_dets, gate.recent).map(|scores| {
+            let from = self.far_start_m(&frame.calibration, w, h);
+            let (top, bottom) = self.tiling.road_band().rows(&frame.calibration, from, h);
+            let far_share = decision::far_share(depth, from, top, bottom);
+            let mut dec = decision::decide(&scores, far_share, gate.params);
+            dec.far_distance_m = f64::from(from);
+            (dec, scores, ms(t))
+        });
+        if !decided.as_ref().is_ok_and(|(d, _, _)| d.sr_on) {
+            shared.jobs.cancel();
+        }
+        *slot = Some(decided);
+    }
+
+    /// Depth, then the crops: cut, magnified, packed, fed to the far detector (this thread and,
+    /// once its frame pass is done, the other), boxes mapped back to the frame. With a gate the
+    /// decision is taken as soon as the near boxes are there: before the crops when they already
+    /// are (or `pipeline.speculative_far` is off), else while the far calls run, which it then
+    /// stops; a frame it turns off keeps no far box.
+    fn far_branch(&self, frame: &Frame, plan: &Plan<'_>, timings: &mut StageTimings, shared: &Shared) -> Result<FarPart, PipelineError> {
+        let _close = shared.jobs.closer();
         let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
         let t = Instant::now();
         let depth = self.depth(frame)?;
+        let depth = shared.depth.get_or_init(|| depth);
         timings.stereo = ms(t);
-        let mut t_far = Instant::now();
-        let (mut decision, mut scene) = (None, None);
+        let t_far = Instant::now();
         let mut crops = plan.crops.clone();
+        let decide = || {
+            if let Some(gate) = &plan.gate {
+                self.try_decide(frame, gate, shared);
+            }
+        };
         if let Some(gate) = &plan.gate {
-            // The decision needs the near boxes (a failed near branch is reported by the caller).
-            let near_dets: Vec<Detection> = await_near()
-                .iter()
-                .map(|b| Detection {
-                    bbox: b.bbox,
-                    score: b.score,
-                    class_id: b.class_id,
-                    class_name: self.near.class_name(b.class_id),
-                    distance_m: None,
-                    branch: Branch::Near,
-                })
-                .collect();
-            t_far = Instant::now();
-            let stereo_input = matches!(frame.input, FrameInput::Stereo { .. });
-            let scores = scene::characterise(left, &frame.calibration, &depth, stereo_input, &near_dets, gate.recent)?;
-            let from = self.far_start_m(&frame.calibration, w, h);
-            let (top, bottom) = self.tiling.road_band().rows(&frame.calibration, from, h);
-            let far_share = decision::far_share(&depth, from, top, bottom);
-            let mut dec = decision::decide(&scores, far_share, gate.params);
-            dec.far_distance_m = f64::from(from);
-            if !dec.sr_on {
+            if !self.cfg.pipeline.speculative_far {
+                shared.near.wait();
+            }
+            self.try_decide(frame, gate, shared);
+            if shared.jobs.cancelled() {
                 crops = Crops::None;
             }
-            decision = Some(dec);
-            scene = Some(scores);
-            timings.tiling = ms(t_far);
         }
         let has_crops = crops != Crops::None;
         let mut tiles = match crops {
@@ -628,21 +747,53 @@ impl Pipeline {
             Crops::DepthScaled { max_crops } => {
                 let t = Instant::now();
                 let field = self.far_field(&frame.calibration, w, h, max_crops);
-                let tiles = self.tiling.far_crops(&depth, &frame.calibration, &field)?;
+                let tiles = self.tiling.far_crops(depth, &frame.calibration, &field)?;
                 timings.tiling += ms(t);
                 tiles
             }
         };
-        let boxes = if tiles.is_empty() {
-            Vec::new()
+        let calls = if tiles.is_empty() {
+            FarCalls::default()
         } else {
-            self.detect_crops(left, plan.feed, plan.sr_whole_frame, &mut tiles, timings)?
+            self.prepare_crops(left, plan.feed, plan.sr_whole_frame, &mut tiles, timings)?
+        };
+        let images = calls.images.clone();
+        shared.jobs.push_all(images);
+        shared.jobs.work(&self.far, Some(0), decide);
+        let results = shared.jobs.finish();
+        if plan.gate.is_some() && shared.decision.lock().unwrap_or_else(|p| p.into_inner()).is_none() {
+            // The far calls ended before the near pass: decide now.
+            shared.near.wait();
+            decide();
+        }
+        let decision = shared.decision.lock().unwrap_or_else(|p| p.into_inner()).take();
+        let (decision, scene, far_on) = match decision {
+            None => (None, None, true),
+            Some(Err(e)) => return Err(e.into()),
+            Some(Ok((d, s, took))) => {
+                timings.tiling += took;
+                let on = d.sr_on;
+                (Some(d), Some(s), on)
+            }
+        };
+        let boxes = if far_on {
+            let found = results
+                .into_iter()
+                .map(|r| match r {
+                    Some(Ok(b)) => Ok(b),
+                    Some(Err(JobError::Detect(e))) => Err(PipelineError::from(e)),
+                    Some(Err(JobError::Panicked)) | None => Err(PipelineError::BranchPanicked),
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            calls.boxes(&found, &tiles, w, h)
+        } else {
+            tiles.clear();
+            Vec::new()
         };
         if has_crops {
             timings.far = ms(t_far);
         }
-        Ok(FarOutcome {
-            depth,
+        Ok(FarPart {
             tiles,
             boxes,
             decision,
@@ -650,91 +801,77 @@ impl Pipeline {
         })
     }
 
-    /// Cuts the crops out of the frame (or out of the super-resolved frame), magnifies them,
-    /// feeds them to the far detector as the plan says, and maps the boxes back. Crops left out
-    /// by the canvas budget are removed from `tiles`.
-    fn detect_crops(
+    /// Cuts the crops out of the frame (or out of the super-resolved frame), magnifies them and
+    /// lays them out as the far detector's calls: canvases sized to their content within the
+    /// plan's pixel budget (crops over it are removed from `tiles`), or each crop on its own.
+    fn prepare_crops(
         &self,
         left: &Mat,
         feed: Feed,
         sr_whole_frame: bool,
         tiles: &mut Vec<Tile>,
         timings: &mut StageTimings,
-    ) -> Result<Vec<CropBox>, PipelineError> {
+    ) -> Result<FarCalls, PipelineError> {
         let (w, h) = (left.cols(), left.rows());
-        // Which crops go in: for canvases, those that fit the budget (in the tiles' order).
-        if let Feed::Canvases { max_canvases } = feed {
-            let (cw, ch) = self.far_canvas(w, h);
-            let sizes: Vec<(i32, i32)> = tiles.iter().map(magnified_size).collect();
-            let packing = plan::pack(&sizes, cw, ch, self.cfg.pipeline.mosaic_gap_px, max_canvases);
-            let mut kept = Vec::new();
-            let mut placements = Vec::new();
-            for (t, p) in tiles.iter().zip(&packing.placed) {
-                if let Some(p) = p {
-                    kept.push(t.clone());
-                    placements.push(*p);
-                }
-            }
-            *tiles = kept;
+        let Feed::Canvases { budget_px } = feed else {
             let t = Instant::now();
-            let magnified = self.magnify_crops(left, tiles, sr_whole_frame)?;
+            let images = self.magnify_crops(left, tiles, sr_whole_frame)?;
             timings.sr = ms(t);
-            let mut mats = Vec::with_capacity(packing.canvases.len());
-            for (c, &(cw, ch)) in packing.canvases.iter().enumerate() {
-                let own: Vec<usize> = (0..tiles.len()).filter(|&i| placements[i].canvas == c).collect();
-                if let [only] = own[..] {
-                    if (cw, ch) == (magnified[only].cols(), magnified[only].rows()) {
-                        mats.push(magnified[only].clone());
-                        continue;
-                    }
-                }
-                // A detector that takes any size gets the canvas trimmed to its content (rounded
-                // up to the stride): a half-full canvas costs half.
-                let (cw, ch) = if self.far.preprocess().resize == Resize::Native {
-                    let st = self.far.stride().max(1);
-                    let used = |f: fn(&Placement) -> i32| own.iter().map(|&i| f(&placements[i])).max().unwrap_or(st);
-                    let up = |v: i32| (v + st - 1) / st * st;
-                    (
-                        up(used(|p| p.x + p.width)).min(cw.max(st)),
-                        up(used(|p| p.y + p.height)).min(ch.max(st)),
-                    )
-                } else {
-                    (cw, ch)
-                };
-                let pad = opencv::core::Scalar::all(self.far.preprocess().pad_value);
-                let mut canvas = Mat::new_rows_cols_with_default(ch, cw, opencv::core::CV_8UC3, pad)?;
-                for &i in &own {
-                    let p = placements[i];
-                    let mut roi = Mat::roi_mut(&mut canvas, opencv::core::Rect::new(p.x, p.y, p.width, p.height))?;
-                    magnified[i].copy_to(&mut roi)?;
-                }
-                mats.push(canvas);
+            return Ok(FarCalls {
+                images,
+                placements: None,
+            });
+        };
+        let (cw, ch) = self.far_canvas(w, h);
+        let sizes: Vec<(i32, i32)> = tiles.iter().map(magnified_size).collect();
+        // Two far calls can run at once (module `work`); a part below a quarter of the canvas is
+        // not worth a call of its own.
+        let min_part = i64::from(cw) * i64::from(ch) / 4;
+        let packing = plan::pack_to_content(
+            &sizes,
+            cw,
+            ch,
+            self.far.stride(),
+            self.cfg.pipeline.mosaic_gap_px,
+            budget_px,
+            FAR_CALLS_AT_ONCE,
+            min_part,
+            self.far.preprocess().resize == Resize::Native,
+        );
+        let mut kept = Vec::new();
+        let mut placements = Vec::new();
+        for (t, p) in tiles.iter().zip(&packing.placed) {
+            if let Some(p) = p {
+                kept.push(t.clone());
+                placements.push(*p);
             }
-            let found = self.far.detect_many(&mats)?;
-            let mut out = Vec::new();
-            for (c, boxes) in found.iter().enumerate() {
-                let on: Vec<(Placement, &Tile)> = (0..tiles.len())
-                    .filter(|&i| placements[i].canvas == c)
-                    .map(|i| (placements[i], &tiles[i]))
-                    .collect();
-                out.extend(plan::canvas_boxes_to_frame(boxes, &on, w, h));
-            }
-            return Ok(out);
         }
+        *tiles = kept;
         let t = Instant::now();
         let magnified = self.magnify_crops(left, tiles, sr_whole_frame)?;
         timings.sr = ms(t);
-        let found = self.far.detect_many(&magnified)?;
-        Ok(tiles
-            .iter()
-            .zip(found)
-            .flat_map(|(t, boxes)| {
-                boxes
-                    .into_iter()
-                    .filter_map(|b| plan::crop_box_to_frame(&b, (0, 0), t, w, h))
-                    .collect::<Vec<_>>()
-            })
-            .collect())
+        let pad = opencv::core::Scalar::all(self.far.preprocess().pad_value);
+        let mut images = Vec::with_capacity(packing.canvases.len());
+        for (c, &(cw, ch)) in packing.canvases.iter().enumerate() {
+            let own: Vec<usize> = (0..tiles.len()).filter(|&i| placements[i].canvas == c).collect();
+            if let [only] = own[..] {
+                if (cw, ch) == (magnified[only].cols(), magnified[only].rows()) {
+                    images.push(magnified[only].clone());
+                    continue;
+                }
+            }
+            let mut canvas = Mat::new_rows_cols_with_default(ch, cw, opencv::core::CV_8UC3, pad)?;
+            for &i in &own {
+                let p = placements[i];
+                let mut roi = Mat::roi_mut(&mut canvas, opencv::core::Rect::new(p.x, p.y, p.width, p.height))?;
+                magnified[i].copy_to(&mut roi)?;
+            }
+            images.push(canvas);
+        }
+        Ok(FarCalls {
+            images,
+            placements: Some(placements),
+        })
     }
 
     /// The crops of `tiles`, each magnified by its scale through that scale's SR engine (×1: as
@@ -782,18 +919,6 @@ impl Pipeline {
                 metres: depth.metres.clone(),
             },
         })
-    }
-}
-
-/// Waits for the whole-frame pass (none: no boxes).
-type PassHandle<'s> = std::thread::ScopedJoinHandle<'s, (Result<Vec<Scored>, DetectError>, f64)>;
-fn join_pass(h: Option<PassHandle<'_>>) -> Result<(Vec<Scored>, f64), PipelineError> {
-    match h {
-        None => Ok((Vec::new(), 0.0)),
-        Some(h) => match h.join() {
-            Ok((r, t)) => r.map(|b| (b, t)).map_err(PipelineError::from),
-            Err(_) => Err(PipelineError::BranchPanicked),
-        },
     }
 }
 

@@ -43,10 +43,10 @@ pub enum Crops {
 /// How crops reach the far detector.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Feed {
-    /// Magnified crops packed into canvases sized for the far detector, fed as they are; crops
-    /// are kept in order while they fit `max_canvases` canvases. A crop larger than a canvas gets
-    /// one of its own, which the detector resizes to its input.
-    Canvases { max_canvases: usize },
+    /// Magnified crops packed into canvases sized to them (stride-aligned, at most the far
+    /// detector's whole-frame input each), fed as they are; crops are kept in order while their
+    /// pixels fit `budget_px` ([`pack_to_content`]).
+    Canvases { budget_px: i64 },
     /// Each crop on its own, resized to the detector's input (SAHI's slices).
     EachResized,
 }
@@ -99,28 +99,113 @@ impl Plan<'_> {
 /// Magnified crops laid out on canvases.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Packing {
-    /// Canvas sizes (width, height).
+    /// Canvas sizes (width, height), largest first.
     pub canvases: Vec<(i32, i32)>,
-    /// Per crop, where it sits (`None`: left out, over the canvas budget).
+    /// Per crop, where it sits (`None`: left out, over the budget).
     pub placed: Vec<Option<Placement>>,
 }
 
-/// Packs magnified crops of `sizes` (in priority order) into canvases of `cw`×`ch`, `gap` pixels
-/// apart, keeping each crop whose addition still fits in `max_canvases` canvases.
-pub fn pack(sizes: &[(i32, i32)], cw: i32, ch: i32, gap: i32, max_canvases: usize) -> Packing {
-    let mut kept: Vec<usize> = Vec::new();
-    for i in 0..sizes.len() {
-        kept.push(i);
-        let trial: Vec<(i32, i32)> = kept.iter().map(|&k| sizes[k]).collect();
-        if pack_mosaic(&trial, cw, ch, gap).0.len() > max_canvases.max(1) {
-            kept.pop();
+impl Packing {
+    /// Pixels of all canvases.
+    pub fn pixels(&self) -> i64 {
+        self.canvases.iter().map(|&(w, h)| i64::from(w) * i64::from(h)).sum()
+    }
+}
+
+/// Packs magnified crops of `sizes` (in priority order) into canvases sized to their content.
+///
+/// - Crops are kept in order while their pixels fit `budget_px` (a later, smaller crop still
+///   takes the room left).
+/// - The kept crops are split into `parts` groups of about equal pixels (largest first into the
+///   lightest group), so that as many far-detector calls of about equal cost can run at once; a
+///   group of fewer than `min_part_px` pixels is not split off.
+/// - Each group is shelf-packed (tallest first, `gap` pixels apart) into canvases at most
+///   `max_w`×`max_h`, at the canvas width that gives the fewest pixels once every canvas is
+///   trimmed to its content and rounded up to `stride`. A crop larger than `max_w`×`max_h` gets a
+///   canvas of its own, of its own size rounded up to `stride`.
+/// - Without `trim` (a detector that resizes what it is given to a fixed input), every canvas is
+///   `max_w`×`max_h`, so that crops reach the detector at their magnification.
+#[allow(clippy::too_many_arguments)]
+pub fn pack_to_content(
+    sizes: &[(i32, i32)],
+    max_w: i32,
+    max_h: i32,
+    stride: i32,
+    gap: i32,
+    budget_px: i64,
+    parts: usize,
+    min_part_px: i64,
+    trim: bool,
+) -> Packing {
+    let st = stride.max(1);
+    let up = |v: i32| (v.max(1) + st - 1) / st * st;
+    let area = |&(w, h): &(i32, i32)| i64::from(w) * i64::from(h);
+    let mut kept = Vec::new();
+    let mut used = 0i64;
+    for (i, s) in sizes.iter().enumerate() {
+        if used + area(s) <= budget_px {
+            used += area(s);
+            kept.push(i);
         }
     }
-    let trial: Vec<(i32, i32)> = kept.iter().map(|&k| sizes[k]).collect();
-    let (canvases, placements) = pack_mosaic(&trial, cw, ch, gap);
-    let mut placed = vec![None; sizes.len()];
-    for (&k, p) in kept.iter().zip(placements) {
-        placed[k] = Some(p);
+    // Groups of about equal pixels (longest-processing-time first).
+    let parts = parts.max(1).min(kept.len().max(1)).min((used / min_part_px.max(1)).max(1) as usize);
+    let mut order = kept.clone();
+    order.sort_by_key(|&i| std::cmp::Reverse(area(&sizes[i])));
+    let mut groups: Vec<(i64, Vec<usize>)> = vec![(0, Vec::new()); parts];
+    for i in order {
+        if let Some(g) = groups.iter_mut().min_by_key(|g| g.0) {
+            g.0 += area(&sizes[i]);
+            g.1.push(i);
+        }
+    }
+    let mut canvases: Vec<(i32, i32)> = Vec::new();
+    let mut placed: Vec<Option<Placement>> = vec![None; sizes.len()];
+    for (_, group) in groups.iter().filter(|g| !g.1.is_empty()) {
+        let gs: Vec<(i32, i32)> = group.iter().map(|&i| sizes[i]).collect();
+        let widest = gs.iter().map(|s| s.0).filter(|&w| w <= max_w).max().unwrap_or(max_w);
+        let mut best: Option<(i64, Vec<(i32, i32)>, Vec<Placement>)> = None;
+        let mut cw = if trim { up(widest).min(max_w.max(st)) } else { max_w };
+        loop {
+            let (cs, ps) = pack_mosaic(&gs, cw, max_h, gap);
+            // Each canvas trimmed to what it holds, rounded up to the stride.
+            let trimmed: Vec<(i32, i32)> = (0..cs.len())
+                .map(|c| {
+                    if !trim && cs[c] == (max_w, max_h) {
+                        return cs[c];
+                    }
+                    let on = ps.iter().filter(|p| p.canvas == c);
+                    let (w, h) = on.fold((1, 1), |(w, h), p| (w.max(p.x + p.width), h.max(p.y + p.height)));
+                    (up(w), up(h))
+                })
+                .collect();
+            let px: i64 = trimmed.iter().map(area).sum();
+            if best.as_ref().is_none_or(|b| px < b.0) {
+                best = Some((px, trimmed, ps));
+            }
+            if cw >= max_w {
+                break;
+            }
+            cw = (cw + st).min(max_w);
+        }
+        if let Some((_, trimmed, ps)) = best {
+            let base = canvases.len();
+            canvases.extend(trimmed);
+            for (&i, p) in group.iter().zip(ps) {
+                placed[i] = Some(Placement { canvas: base + p.canvas, ..p });
+            }
+        }
+    }
+    // Largest canvas first: the first call is the longest.
+    let mut by_size: Vec<usize> = (0..canvases.len()).collect();
+    by_size.sort_by_key(|&c| std::cmp::Reverse(area(&canvases[c])));
+    let mut renumber = vec![0; canvases.len()];
+    for (new, &old) in by_size.iter().enumerate() {
+        renumber[old] = new;
+    }
+    let canvases = by_size.iter().map(|&c| canvases[c]).collect();
+    for p in placed.iter_mut().flatten() {
+        p.canvas = renumber[p.canvas];
     }
     Packing { canvases, placed }
 }
@@ -216,20 +301,31 @@ mod tests {
     }
 
     #[test]
-    fn packing_keeps_priority_order_within_the_canvas_budget() {
-        // Three 300x300 crops: one per 512 canvas; with a budget of 2 the third is left out.
-        let p = pack(&[(300, 300), (300, 300), (300, 300)], 512, 512, 16, 2);
-        assert_eq!(p.canvases.len(), 2);
+    fn packing_keeps_priority_order_within_the_budget_and_sizes_canvases_to_content() {
+        let pack = |sizes: &[(i32, i32)], budget: i64, parts: usize| pack_to_content(sizes, 1248, 384, 32, 16, budget, parts, 1, true);
+        // Three 300x300 crops with room for two: the third is left out; a smaller later one
+        // still takes the room left.
+        let p = pack(&[(300, 300), (300, 300), (300, 300)], 200_000, 1);
         assert!(p.placed[0].is_some() && p.placed[1].is_some() && p.placed[2].is_none());
-        // Smaller later crops still fill the room left.
-        let p = pack(&[(300, 300), (300, 300), (300, 300), (150, 100)], 512, 512, 16, 2);
+        let p = pack(&[(300, 300), (300, 300), (300, 300), (150, 100)], 200_000, 1);
         assert!(p.placed[2].is_none() && p.placed[3].is_some());
-        // Placements never overlap and stay inside their canvas.
-        let p = pack(&[(200, 100), (240, 120), (100, 80), (256, 256), (60, 60)], 512, 512, 16, 2);
+        // One small crop: a canvas of its size rounded up to the stride, not the frame's.
+        let p = pack(&[(100, 60)], i64::MAX, 2);
+        assert_eq!(p.canvases, vec![(128, 64)]);
+        // Two parts of about equal pixels; every canvas a multiple of the stride, no larger than
+        // the bound, placements inside their canvas and apart.
+        let sizes = [(200, 100), (240, 120), (100, 80), (256, 256), (60, 60), (600, 200), (500, 180)];
+        let p = pack(&sizes, i64::MAX, 2);
+        assert!(p.canvases.len() >= 2, "{p:?}");
+        let px: Vec<i64> = p.canvases.iter().map(|&(w, h)| i64::from(w) * i64::from(h)).collect();
+        assert!(px.windows(2).all(|w| w[0] >= w[1]), "largest first: {px:?}");
+        let content: i64 = sizes.iter().map(|&(w, h)| i64::from(w) * i64::from(h)).sum();
+        assert!(p.pixels() < content * 3 / 2, "{} px for {content} px of crops", p.pixels());
         let placed: Vec<Placement> = p.placed.iter().flatten().copied().collect();
-        assert_eq!(placed.len(), 5);
+        assert_eq!(placed.len(), sizes.len());
         for (i, a) in placed.iter().enumerate() {
             let (cw, ch) = p.canvases[a.canvas];
+            assert!(cw % 32 == 0 && ch % 32 == 0 && cw <= 1248 && ch <= 384, "{cw}x{ch}");
             assert!(a.x >= 0 && a.y >= 0 && a.x + a.width <= cw && a.y + a.height <= ch, "{a:?}");
             for b in placed.iter().skip(i + 1) {
                 let apart =
@@ -237,6 +333,9 @@ mod tests {
                 assert!(apart, "{a:?} {b:?}");
             }
         }
+        // Without trimming (a detector of fixed input), canvases are the bound.
+        let p = pack_to_content(&[(100, 60)], 512, 512, 32, 16, i64::MAX, 2, 1, false);
+        assert_eq!(p.canvases, vec![(512, 512)]);
     }
 
     #[test]

@@ -270,6 +270,7 @@ impl Default for DetectConfig {
     fn default() -> Self {
         Self {
             near: DetectorConfig {
+                resize: "fit".into(),
                 input_width: 832,
                 input_height: 256,
                 ..DetectorConfig::nanodet()
@@ -310,6 +311,11 @@ const MAX_BATCH: usize = 8;
 /// A loaded detector.
 pub struct Detector {
     session: Mutex<Session>,
+    /// Further sessions of the same model ([`Detector::with_workers`]), so that several threads
+    /// can each run a call at once ([`Detector::detect_on`]).
+    workers: Vec<Mutex<Session>>,
+    /// The model file, for [`Detector::with_workers`].
+    path: std::path::PathBuf,
     name: String,
     input: String,
     layout: OutputLayout,
@@ -349,7 +355,7 @@ impl Detector {
             return Err(err("iou_threshold", "must be within 0..=1".into()));
         }
         let resize = Resize::parse(&cfg.resize)
-            .ok_or_else(|| err("resize", format!("unknown value {:?} (letterbox, stretch, native)", cfg.resize)))?;
+            .ok_or_else(|| err("resize", format!("unknown value {:?} (letterbox, stretch, native, fit)", cfg.resize)))?;
         let bgr = match cfg.channel_order.as_str() {
             "rgb" => false,
             "bgr" => true,
@@ -501,6 +507,18 @@ impl Detector {
                 };
                 (w, h)
             }
+            Resize::Fit => {
+                if sw > 0 || sh > 0 {
+                    return Err(err(
+                        "resize",
+                        format!("\"fit\" needs a model whose input size is symbolic; {model} is fixed at {sw}x{sh} (width x height)"),
+                    ));
+                }
+                (
+                    side("input_width", cfg.input_width, sw, None)?,
+                    side("input_height", cfg.input_height, sh, None)?,
+                )
+            }
             Resize::Letterbox | Resize::Stretch => (
                 side("input_width", cfg.input_width, sw, meta_imgsz.map(|(_, w)| w))?,
                 side("input_height", cfg.input_height, sh, meta_imgsz.map(|(h, _)| h))?,
@@ -573,6 +591,8 @@ impl Detector {
         let input_name = input.name.clone();
         let det = Self {
             session: Mutex::new(session),
+            workers: Vec::new(),
+            path: path.clone(),
             name: cfg.model.clone(),
             input: input_name,
             layout,
@@ -590,6 +610,24 @@ impl Detector {
         let probe = Mat::new_rows_cols_with_default(64, 64, CV_8UC3, Scalar::all(114.0))?;
         det.detect(&probe)?;
         Ok(det)
+    }
+
+    /// The detector with `n` more sessions of its model, `threads` intra-op threads each, for
+    /// calls that run at once on different threads ([`Detector::detect_on`]); each is warmed up.
+    pub fn with_workers(mut self, n: usize, threads: usize, runtime: &RuntimeConfig) -> Result<Self, DetectError> {
+        for _ in 0..n {
+            self.workers.push(Mutex::new(inference::session(runtime, &self.path, threads.max(1))?));
+        }
+        let probe = Mat::new_rows_cols_with_default(64, 64, CV_8UC3, Scalar::all(114.0))?;
+        for w in 0..n {
+            self.detect_on(Some(w), &probe)?;
+        }
+        Ok(self)
+    }
+
+    /// How many worker sessions [`Detector::with_workers`] added.
+    pub fn workers(&self) -> usize {
+        self.workers.len()
     }
 
     pub fn layout(&self) -> &OutputLayout {
@@ -633,6 +671,14 @@ impl Detector {
         Ok(self.detect_many(std::slice::from_ref(img))?.pop().unwrap_or_default())
     }
 
+    /// [`Detector::detect`] on worker session `worker` (`None` or a worker this detector does not
+    /// have: its own session).
+    pub fn detect_on(&self, worker: Option<usize>, img: &Mat) -> Result<Vec<Scored>, DetectError> {
+        let session = worker.and_then(|w| self.workers.get(w)).unwrap_or(&self.session);
+        let size = self.input_size_for(img.cols(), img.rows());
+        Ok(self.run_batch_on(session, std::slice::from_ref(img), size)?.pop().unwrap_or_default())
+    }
+
     /// Detects objects in several images: consecutive images fed at the same size go in one
     /// batched call when the model's batch axis is symbolic.
     pub fn detect_many(&self, imgs: &[Mat]) -> Result<Vec<Vec<Scored>>, DetectError> {
@@ -652,7 +698,12 @@ impl Detector {
     }
 
     /// One inference over images that all go in at `(w, h)`.
-    fn run_batch(&self, part: &[Mat], (w, h): (i32, i32)) -> Result<Vec<Vec<Scored>>, DetectError> {
+    fn run_batch(&self, part: &[Mat], size: (i32, i32)) -> Result<Vec<Vec<Scored>>, DetectError> {
+        self.run_batch_on(&self.session, part, size)
+    }
+
+    /// [`Detector::run_batch`] on `session`.
+    fn run_batch_on(&self, session: &Mutex<Session>, part: &[Mat], (w, h): (i32, i32)) -> Result<Vec<Vec<Scored>>, DetectError> {
         let per = (3 * w * h) as usize;
         let mut data = vec![0f32; per * part.len()];
         let mut transforms = Vec::with_capacity(part.len());
@@ -674,7 +725,7 @@ impl Detector {
             })
         };
         let tensor = TensorRef::from_array_view((shape, &data[..])).map_err(run_err)?;
-        let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
+        let mut session = session.lock().unwrap_or_else(|p| p.into_inner());
         let outputs = session.run(ort::inputs![self.input.as_str() => tensor]).map_err(run_err)?;
         // Each output this layout reads, as (per-image shape, values).
         let mut tensors: Vec<(Vec<usize>, &[f32])> = Vec::new();

@@ -97,6 +97,12 @@ pub struct FarField {
     pub canvas_height: i32,
     /// At most this many crops.
     pub max_crops: usize,
+    /// The tallest an object of the far field appears, frame pixels: anything taller is already
+    /// reliable in the near branch (`h_near / s`, the near detector's reliable height through its
+    /// feed scale `s`), so at depth `Z` the far field holds road users up to
+    /// `min(max_object_height_m, Z·max_apparent_px/fy)` tall. `f32::INFINITY`: up to
+    /// `max_object_height_m` at every depth.
+    pub max_apparent_px: f32,
 }
 
 /// How tall an object of `height_m` at depth `z_m` appears, pixels: `fy·H/Z`.
@@ -226,7 +232,7 @@ impl Tiling {
             let mut mask = Mat::zeros(bottom - top, w, CV_8U)?.to_mat()?;
             {
                 let out = mask.data_typed_mut::<u8>()?;
-                let (above_m, below_m) = ((band.max_object_height_m - band.camera_height_m).max(0.0), band.camera_height_m);
+                let (tallest_m, below_m) = (band.max_object_height_m, band.camera_height_m);
                 let margin = band.margin_px as f32;
                 for y in top..bottom {
                     let row = (y * w) as usize;
@@ -236,7 +242,11 @@ impl Tiling {
                         if !(d >= b.from_m && d < b.to_m && d.is_finite()) {
                             continue;
                         }
-                        let (y_top, y_bottom) = (cy - fy * above_m / d - margin, cy + fy * below_m / d + margin);
+                        // The road contact row at this depth, and the top of the tallest road user
+                        // the far field holds there.
+                        let contact = cy + fy * below_m / d;
+                        let tall = (fy * tallest_m / d).min(field.max_apparent_px);
+                        let (y_top, y_bottom) = (contact - tall - margin, contact + margin);
                         if yf >= y_top && yf <= y_bottom {
                             out[((y - top) * w) as usize + x] = 255;
                         }
@@ -446,6 +456,7 @@ mod tests {
             canvas_width: 512,
             canvas_height: 512,
             max_crops: 8,
+            max_apparent_px: f32::INFINITY,
         }
     }
 

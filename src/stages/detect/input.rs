@@ -16,6 +16,11 @@ pub enum Resize {
     Stretch,
     /// Scale 1: the image as it is, padded right and bottom to multiples of the stride.
     Native,
+    /// The input follows the image: scaled down (aspect kept) when it is larger than
+    /// `width`×`height`, never magnified, then padded right and bottom to multiples of the
+    /// stride. A small frame goes in natively; a large one as the `width`×`height` letterbox
+    /// without its empty rows.
+    Fit,
 }
 
 impl Resize {
@@ -24,6 +29,7 @@ impl Resize {
             "letterbox" => Some(Resize::Letterbox),
             "stretch" => Some(Resize::Stretch),
             "native" => Some(Resize::Native),
+            "fit" => Some(Resize::Fit),
             _ => None,
         }
     }
@@ -77,6 +83,22 @@ impl Preprocess {
                     height: (h + s - 1) / s * s,
                     transform: Transform::IDENTITY,
                     content: Rect::new(0, 0, w, h),
+                }
+            }
+            Resize::Fit => {
+                let st = self.stride.max(1);
+                let r = (self.width as f32 / fw).min(self.height as f32 / fh).min(1.0);
+                let nw = ((fw * r).round() as i32).max(1);
+                let nh = ((fh * r).round() as i32).max(1);
+                Feed {
+                    width: (nw + st - 1) / st * st,
+                    height: (nh + st - 1) / st * st,
+                    transform: Transform {
+                        scale_x: r,
+                        scale_y: r,
+                        ..Transform::IDENTITY
+                    },
+                    content: Rect::new(0, 0, nw, nh),
                 }
             }
             Resize::Stretch => Feed {
