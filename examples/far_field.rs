@@ -21,7 +21,7 @@ use farsight::pipeline::{Mode, Pipeline};
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
     let mut dir = PathBuf::from("../shared/data/kitti/object");
-    let mut resample = 1.0f64;
+    let mut resample = farsight::eval::resample::Resample::NONE;
     let mut draw: Option<PathBuf> = None;
     while let Some(a) = args.next() {
         match a.as_str() {
@@ -33,10 +33,10 @@ fn main() -> Result<()> {
     }
     let cfg = Config::load(None)?;
     let p = Pipeline::new(&cfg)?;
-    let source = KittiSource::open(&dir)?;
-    let mags = [1u32, 2, 4, 8];
-    println!("| frame | size | far from m | crops ×1/×2/×4 | frame px ×1/×2/×4 | magnified px ×1/×2/×4 | magnified px | fed: crops | canvases | canvas px |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    let source = KittiSource::open(&dir)?.with_resample(resample);
+    let mags = [1u32, 2, 4];
+    println!("| frame | size | far from m | crops ×1/×2/×4 | frame px ×1/×2/×4 | magnified px ×1/×2/×4 | magnified px | fed: crops | fed px |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let (mut sum_mag, mut sum_fed, mut n) = (0i64, 0i64, 0usize);
     for id in source.frame_ids()? {
         let frame = source.frame(&id, 4096)?;
@@ -67,15 +67,13 @@ fn main() -> Result<()> {
             std::fs::create_dir_all(d)?;
             opencv::imgcodecs::imwrite(&d.join(format!("{id}.png")).display().to_string(), &img, &opencv::core::Vector::new())?;
         }
-        let fed: Vec<(i32, i32)> = Vec::new();
         let fed_px: i64 = r.tiles.iter().map(|t| t.area() * i64::from(t.scale * t.scale)).sum();
         println!(
-            "| {id} | {w}×{h} | {from:.1} | {} | {} | {} | {mag_px} | {} | {} | {fed_px} |",
+            "| {id} | {w}×{h} | {from:.1} | {} | {} | {} | {mag_px} | {} | {fed_px} |",
             per(&|_| 1),
             per(&|t| t.area()),
             per(&|t| t.area() * i64::from(t.scale * t.scale)),
             r.tiles.len(),
-            fed.iter().map(|(a, b)| format!("{a}×{b}")).collect::<Vec<_>>().join(" "),
         );
         sum_mag += mag_px;
         sum_fed += fed_px;

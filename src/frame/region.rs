@@ -44,19 +44,26 @@ pub struct RoadBand {
     pub camera_height_m: f32,
     /// Tallest road user considered, metres.
     pub max_object_height_m: f32,
-    /// Rows added above and below the band, pixels.
-    pub margin_px: i32,
+    /// Angle added above and below the band (pitch, slopes), degrees: `fy·tan(margin)` rows, so
+    /// that the band covers the same view at every camera resolution.
+    pub margin_deg: f32,
 }
 
 impl RoadBand {
+    /// The margin in rows of a camera of focal length `fy` px.
+    pub fn margin_px(&self, fy: f32) -> f32 {
+        fy * self.margin_deg.to_radians().tan()
+    }
+
     /// Rows `[top, bottom)` where a road user farther than `far_m` can appear: between the top of
     /// the tallest object and the road contact point at `far_m`, plus a margin.
     pub fn rows(&self, calib: &Calibration, far_m: f32, height: i32) -> (i32, i32) {
         let (fy, cy) = (calib.fy as f32, calib.cy as f32);
         let above = fy * (self.max_object_height_m - self.camera_height_m).max(0.0) / far_m;
         let below = fy * self.camera_height_m / far_m;
-        let top = (cy - above) as i32 - self.margin_px;
-        let bottom = (cy + below) as i32 + self.margin_px;
+        let margin = self.margin_px(fy);
+        let top = (cy - above - margin) as i32;
+        let bottom = (cy + below + margin) as i32;
         (top.clamp(0, height), bottom.clamp(0, height))
     }
 }

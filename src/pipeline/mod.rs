@@ -537,7 +537,12 @@ impl Pipeline {
             FusionKind::Default => &self.fusion,
             FusionKind::Sahi => &self.sahi_fusion,
         };
-        let detections = fusion.fuse(boxes, Some(&far.depth), &frame.calibration);
+        // Depth-scaled crops cover the far field only: their boxes stop at its start.
+        let far_from = matches!(plan.crops, Crops::DepthScaled { .. }).then(|| {
+            let left = frame.left();
+            self.far_start_m(&frame.calibration, left.cols(), left.rows())
+        });
+        let detections = fusion.fuse_far_from(boxes, Some(&far.depth), &frame.calibration, far_from);
         timings.fusion = ms(t);
         timings.total = ms(t0);
         let left = frame.left();

@@ -240,12 +240,18 @@ impl DetectorConfig {
             channel_order: "bgr".into(),
             mean: vec![103.53, 116.28, 123.675],
             std: vec![57.375, 57.12, 58.395],
-            reliable_height_px: 32.0,
-            max_height_px: 128.0,
+            reliable_height_px: NANODET_RELIABLE_HEIGHT_PX,
+            max_height_px: 0.0,
             ..Self::default()
         }
     }
 }
+
+/// NanoDet's reliable object height, model-input pixels: recall ≥ 0.8 (but for one object) from
+/// the 20–24 px bin up, on the real KITTI objects of the 17 shared frames at camera scales 1.0,
+/// 0.75, 0.5 and 0.35, fed natively, shrunk and magnified alike (the pooled curve of
+/// docs/DETECTORS.md, "Recall by input height"); no drop measured above it (0.98 at 128–192 px).
+pub const NANODET_RELIABLE_HEIGHT_PX: f32 = 20.0;
 
 /// CenterNet-MobileNetV3's measured reliable and largest object heights, fed natively: recall
 /// ≥ 0.8 (but for one object) over 48–128 px on 41 real KITTI objects (`cargo run --release

@@ -43,6 +43,9 @@ pub struct FusionConfig {
     pub depth_core: f32,
     /// Drop far-branch boxes whose height disagrees with their distance.
     pub depth_consistency: bool,
+    /// Apply `depth_consistency` and `ground_contact` to the near branch's boxes too, but for
+    /// boxes touching the frame's top or bottom (objects cut there are shorter than their class).
+    pub check_near_boxes: bool,
     /// Drop far-branch boxes that cannot stand on the road: a road user of class height `H`
     /// whose box is `h` px tall has its bottom `hc·h/H` px below the horizon (camera height
     /// `hc`), within the road band's margin for pitch and slopes — no depth needed.
@@ -87,6 +90,7 @@ impl Default for FusionConfig {
             match_threshold: 0.5,
             depth_core: 0.5,
             depth_consistency: true,
+            check_near_boxes: true,
             ground_contact: true,
             height_tolerance: 0.4,
             disparity_sigma_px: 0.5,
@@ -310,6 +314,14 @@ impl Fusion {
 
     /// Fuses branch boxes into the final list (sorted by score).
     pub fn fuse(&self, boxes: Vec<BranchBox>, depth: Option<&DepthMap>, calib: &Calibration) -> Vec<Detection> {
+        self.fuse_far_from(boxes, depth, calib, None)
+    }
+
+    /// [`Fusion::fuse`] for a frame whose far field starts at `far_from_m`: a far box measured
+    /// nearer than that (beyond twice the stereo depth error there) is in the near branch's
+    /// reliable range, where the near branch saw the object whole and did not find it — it is
+    /// dropped.
+    pub fn fuse_far_from(&self, boxes: Vec<BranchBox>, depth: Option<&DepthMap>, calib: &Calibration, far_from_m: Option<f32>) -> Vec<Detection> {
         let mut cands: Vec<Candidate> = boxes
             .into_iter()
             .map(|b| Candidate {
@@ -325,19 +337,41 @@ impl Fusion {
                 },
             })
             .collect();
+        // Which boxes the physical checks apply to: every far box; near boxes too with
+        // `check_near_boxes`, but for those touching the frame's top or bottom (an object cut
+        // there is shorter than its class; one cut at the left or right keeps its height).
+        let frame_h = depth.map(|d| d.height() as f32);
+        let checked = |c: &Candidate| {
+            c.det.branch == Branch::Far
+                || (self.cfg.check_near_boxes && frame_h.is_some_and(|h| c.det.bbox.y1 > 1.0 && c.det.bbox.y2 < h - 1.0))
+        };
         if self.cfg.depth_consistency {
-            cands.retain(|c| c.det.branch != Branch::Far || self.height_consistent(&c.det, calib));
+            cands.retain(|c| !checked(c) || self.height_consistent(&c.det, calib));
+            if let Some(from) = far_from_m {
+                let nearest = from * (1.0 - 2.0 * from * self.cfg.disparity_sigma_px / calib.focal_baseline() as f32).max(0.0);
+                cands.retain(|c| c.det.branch != Branch::Far || c.det.distance_m.is_none_or(|z| z >= nearest));
+            }
         }
         if self.cfg.ground_contact {
-            cands.retain(|c| c.det.branch != Branch::Far || self.on_the_road(&c.det, calib));
+            cands.retain(|c| !checked(c) || self.on_the_road(&c.det, calib));
         }
         // Parts: far boxes mostly inside a near box of the same object, cut boxes mostly inside a
         // whole box of the same object.
         let thr = self.cfg.match_threshold;
+        // A part is smaller than its whole: a box at least as large as the other is an object of
+        // its own, however much of it the other covers (a van behind a car).
         let part_of = |part: &Candidate, whole: &Candidate| {
             part.group == whole.group
+                && part.det.bbox.area() < whole.det.bbox.area()
                 && part.det.bbox.intersection(&whole.det.bbox) > thr * part.det.bbox.area()
                 && self.same_distance(&part.det, &whole.det, calib)
+        };
+        // A far box of an object the near branch has (overlapping its box by the match
+        // threshold) adds nothing either: the near box stays, with its score.
+        let duplicate = |far: &Candidate, near: &Candidate| {
+            far.group == near.group
+                && self.metric.of(&far.det.bbox, &near.det.bbox) > thr
+                && self.same_distance(&far.det, &near.det, calib)
         };
         let drop: Vec<bool> = cands
             .iter()
@@ -345,7 +379,10 @@ impl Fusion {
             .map(|(i, c)| {
                 cands.iter().enumerate().any(|(j, o)| {
                     i != j
-                        && ((self.cfg.far_inside_near && c.det.branch == Branch::Far && o.det.branch == Branch::Near && part_of(c, o))
+                        && ((self.cfg.far_inside_near
+                            && c.det.branch == Branch::Far
+                            && o.det.branch == Branch::Near
+                            && (part_of(c, o) || duplicate(c, o)))
                             || (c.cut && !o.cut && part_of(c, o)))
                 })
             })
@@ -390,7 +427,7 @@ impl Fusion {
             return true;
         };
         let (h, below) = (d.bbox.height(), d.bbox.y2 - calib.cy as f32);
-        let m = road.margin_px as f32;
+        let m = road.margin_px(calib.fy as f32);
         below >= road.camera_height_m * h / hi - m && below <= road.camera_height_m * h / lo + m
     }
 
@@ -651,7 +688,7 @@ mod tests {
         let road = RoadBand {
             camera_height_m: 1.65,
             max_object_height_m: 4.0,
-            margin_px: 24,
+            margin_deg: 1.9,
         };
         let f = Fusion::new(&FusionConfig::default()).unwrap().with_road(road);
         let c = calib();

@@ -1,6 +1,6 @@
 //! Stage 3 — super-resolution of the selected tiles, one engine per magnification.
 //!
-//! `[sr.x2]` and `[sr.x4]` each choose an engine: `onnx` — any model taking `[N,3,H,W]` RGB 0..255
+//! `[sr.x2]`, `[sr.x3]` and `[sr.x4]` each choose an engine: `onnx` — any model taking `[N,3,H,W]` RGB 0..255
 //! and returning `[N,3,sH,sW]` (the set-up installs ESRGAN-slim ×2 and ×4, as converted, with the
 //! DepthToSpace tail, and int8; see docs/SR.md); `bicubic` — OpenCV `INTER_CUBIC`; or `off` (that
 //! magnification is not offered). ×1 is always offered and returns the crops unchanged. ONNX output
@@ -31,6 +31,8 @@ pub struct SrConfig {
     pub max_batch: usize,
     /// Engine for ×2.
     pub x2: SrEngineConfig,
+    /// Engine for ×3 (no ONNX model ships for it: bicubic or off).
+    pub x3: SrEngineConfig,
     /// Engine for ×4.
     pub x4: SrEngineConfig,
 }
@@ -70,6 +72,7 @@ impl Default for SrConfig {
             // Bicubic at both scales: as many far objects found as ESRGAN at ×2, more at ×4, for
             // under 1 % of its cost (docs/SR.md); the int8 models are the ONNX choice.
             x2: SrEngineConfig::bicubic("esrgan-slim-x2-d2s-int8.onnx"),
+            x3: SrEngineConfig::bicubic(""),
             x4: SrEngineConfig::bicubic("esrgan-slim-x4-d2s-int8.onnx"),
         }
     }
@@ -77,8 +80,8 @@ impl Default for SrConfig {
 
 impl SrConfig {
     /// The configurable magnifications with their config key and engine.
-    fn engines(&self) -> [(u32, &'static Fields, &SrEngineConfig); 2] {
-        [(2, &X2, &self.x2), (4, &X4, &self.x4)]
+    fn engines(&self) -> [(u32, &'static Fields, &SrEngineConfig); 3] {
+        [(2, &X2, &self.x2), (3, &X3, &self.x3), (4, &X4, &self.x4)]
     }
 }
 
@@ -90,6 +93,10 @@ struct Fields {
 const X2: Fields = Fields {
     engine: "x2.engine",
     model: "x2.model",
+};
+const X3: Fields = Fields {
+    engine: "x3.engine",
+    model: "x3.model",
 };
 const X4: Fields = Fields {
     engine: "x4.engine",

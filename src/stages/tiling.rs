@@ -48,8 +48,9 @@ pub struct TilingConfig {
     /// Tallest road user considered (a truck), metres; also the largest extent an object is
     /// given when crops are split (about a car's length, 3.9 m in KITTI).
     pub max_object_height_m: f32,
-    /// Extra rows above and below the road-user band (pitch, slopes), pixels.
-    pub band_margin_px: i32,
+    /// Extra view above and below the road-user band (pitch, slopes), degrees: `fy·tan(margin)`
+    /// rows, so that the band follows the camera's resolution (1.9° = 24 px at KITTI's fy 721).
+    pub band_margin_deg: f32,
 }
 
 impl Default for TilingConfig {
@@ -58,14 +59,14 @@ impl Default for TilingConfig {
             static_cols: 2,
             static_rows: 2,
             object_height_m: 1.5,
-            magnifications: vec![1, 2, 4],
+            magnifications: vec![1, 2, 3, 4],
             far_from_m: 0.0,
             max_tiles: 8,
             min_region_px: 40,
             close_px: 7,
             camera_height_m: 1.65,
             max_object_height_m: 4.0,
-            band_margin_px: 24,
+            band_margin_deg: 1.9,
         }
     }
 }
@@ -149,6 +150,9 @@ impl Tiling {
         if !(cfg.camera_height_m > 0.0 && cfg.max_object_height_m > 0.0) {
             return Err(err("camera_height_m", "camera and object heights must be > 0"));
         }
+        if !(cfg.band_margin_deg.is_finite() && (0.0..30.0).contains(&cfg.band_margin_deg)) {
+            return Err(err("band_margin_deg", "must be within 0..30 degrees"));
+        }
         Ok(Self {
             cfg: cfg.clone(),
             magnifications: mags,
@@ -174,7 +178,7 @@ impl Tiling {
         RoadBand {
             camera_height_m: self.cfg.camera_height_m,
             max_object_height_m: self.cfg.max_object_height_m,
-            margin_px: self.cfg.band_margin_px,
+            margin_deg: self.cfg.band_margin_deg,
         }
     }
 
@@ -233,7 +237,7 @@ impl Tiling {
             {
                 let out = mask.data_typed_mut::<u8>()?;
                 let (tallest_m, below_m) = (band.max_object_height_m, band.camera_height_m);
-                let margin = band.margin_px as f32;
+                let margin = band.margin_px(fy);
                 for y in top..bottom {
                     let row = (y * w) as usize;
                     let yf = y as f32;
