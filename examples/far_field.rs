@@ -35,7 +35,9 @@ fn main() -> Result<()> {
     let p = Pipeline::new(&cfg)?;
     let source = KittiSource::open(&dir)?.with_resample(resample);
     let mags = [1u32, 2, 4];
-    println!("| frame | size | far from m | crops ×1/×2/×4 | frame px ×1/×2/×4 | magnified px ×1/×2/×4 | magnified px | fed: crops | fed px |");
+    println!(
+        "| frame | size | far from m | crops ×1/×2/×4 | frame px ×1/×2/×4 | magnified px ×1/×2/×4 | magnified px | fed: crops | fed px |"
+    );
     println!("|---|---|---|---|---|---|---|---|---|");
     let (mut sum_mag, mut sum_fed, mut n) = (0i64, 0i64, 0usize);
     for id in source.frame_ids()? {
@@ -65,7 +67,11 @@ fn main() -> Result<()> {
                 opencv::imgproc::rectangle(&mut img, t.rect(), c, 1 + (t.scale as i32) / 2, opencv::imgproc::LINE_8, 0)?;
             }
             std::fs::create_dir_all(d)?;
-            opencv::imgcodecs::imwrite(&d.join(format!("{id}.png")).display().to_string(), &img, &opencv::core::Vector::new())?;
+            opencv::imgcodecs::imwrite(
+                d.join(format!("{id}.png")).display().to_string(),
+                &img,
+                &opencv::core::Vector::new(),
+            )?;
         }
         let fed_px: i64 = r.tiles.iter().map(|t| t.area() * i64::from(t.scale * t.scale)).sum();
         println!(

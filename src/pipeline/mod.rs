@@ -276,13 +276,16 @@ fn ms(t: Instant) -> f64 {
 /// [`work`]).
 const FAR_CALLS_AT_ONCE: usize = 2;
 
+/// The adaptive decision, the scene scores it came from and its time, ms.
+type Decided = (Decision, SceneScores, f64);
+
 /// What the two threads of one frame share (module [`work`]): the near boxes (the gate's input),
 /// depth, the adaptive decision once taken (with its time, ms), and the far calls.
 #[derive(Default)]
 struct Shared {
     near: Published<Vec<Scored>>,
     depth: OnceLock<DepthMap>,
-    decision: Mutex<Option<Result<(Decision, SceneScores, f64), scene::SceneError>>>,
+    decision: Mutex<Option<Result<Decided, scene::SceneError>>>,
     jobs: FarJobs,
 }
 
@@ -312,7 +315,12 @@ impl FarCalls {
             None => tiles
                 .iter()
                 .zip(found)
-                .flat_map(|(t, boxes)| boxes.iter().filter_map(|b| plan::crop_box_to_frame(b, (0, 0), t, w, h)).collect::<Vec<_>>())
+                .flat_map(|(t, boxes)| {
+                    boxes
+                        .iter()
+                        .filter_map(|b| plan::crop_box_to_frame(b, (0, 0), t, w, h))
+                        .collect::<Vec<_>>()
+                })
                 .collect(),
         }
     }
@@ -360,7 +368,10 @@ impl Pipeline {
         if !(cfg.pipeline.far_budget.is_finite() && cfg.pipeline.far_budget > 0.0 && cfg.pipeline.far_budget <= 16.0) {
             return Err(PipelineError::Config {
                 field: "far_budget",
-                detail: format!("{}: must be within (0, 16] (frames of far-detector pixels)", cfg.pipeline.far_budget),
+                detail: format!(
+                    "{}: must be within (0, 16] (frames of far-detector pixels)",
+                    cfg.pipeline.far_budget
+                ),
             });
         }
         if cfg.pipeline.mosaic_gap_px < 0 {
@@ -822,10 +833,7 @@ impl Pipeline {
             let t = Instant::now();
             let images = self.magnify_crops(left, tiles, sr_whole_frame)?;
             timings.sr = ms(t);
-            return Ok(FarCalls {
-                images,
-                placements: None,
-            });
+            return Ok(FarCalls { images, placements: None });
         };
         let (cw, ch) = self.far_canvas(w, h);
         let sizes: Vec<(i32, i32)> = tiles.iter().map(magnified_size).collect();

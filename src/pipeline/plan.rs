@@ -112,6 +112,9 @@ impl Packing {
     }
 }
 
+/// A packing's cost (pixels), its canvases' sizes and where each crop sits.
+type Candidate = (i64, Vec<(i32, i32)>, Vec<Placement>);
+
 /// Packs magnified crops of `sizes` (in priority order) into canvases sized to their content.
 ///
 /// - Crops are kept in order while their pixels fit `budget_px` (a later, smaller crop still
@@ -164,7 +167,7 @@ pub fn pack_to_content(
     for (_, group) in groups.iter().filter(|g| !g.1.is_empty()) {
         let gs: Vec<(i32, i32)> = group.iter().map(|&i| sizes[i]).collect();
         let widest = gs.iter().map(|s| s.0).filter(|&w| w <= max_w).max().unwrap_or(max_w);
-        let mut best: Option<(i64, Vec<(i32, i32)>, Vec<Placement>)> = None;
+        let mut best: Option<Candidate> = None;
         let mut cw = if trim { up(widest).min(max_w.max(st)) } else { max_w };
         loop {
             let (cs, ps) = pack_mosaic(&gs, cw, max_h, gap);
@@ -192,7 +195,10 @@ pub fn pack_to_content(
             let base = canvases.len();
             canvases.extend(trimmed);
             for (&i, p) in group.iter().zip(ps) {
-                placed[i] = Some(Placement { canvas: base + p.canvas, ..p });
+                placed[i] = Some(Placement {
+                    canvas: base + p.canvas,
+                    ..p
+                });
             }
         }
     }

@@ -360,8 +360,12 @@ impl Detector {
         if !(0.0..=1.0).contains(&cfg.iou_threshold) {
             return Err(err("iou_threshold", "must be within 0..=1".into()));
         }
-        let resize = Resize::parse(&cfg.resize)
-            .ok_or_else(|| err("resize", format!("unknown value {:?} (letterbox, stretch, native, fit)", cfg.resize)))?;
+        let resize = Resize::parse(&cfg.resize).ok_or_else(|| {
+            err(
+                "resize",
+                format!("unknown value {:?} (letterbox, stretch, native, fit)", cfg.resize),
+            )
+        })?;
         let bgr = match cfg.channel_order.as_str() {
             "rgb" => false,
             "bgr" => true,
@@ -622,7 +626,8 @@ impl Detector {
     /// calls that run at once on different threads ([`Detector::detect_on`]); each is warmed up.
     pub fn with_workers(mut self, n: usize, threads: usize, runtime: &RuntimeConfig) -> Result<Self, DetectError> {
         for _ in 0..n {
-            self.workers.push(Mutex::new(inference::session(runtime, &self.path, threads.max(1))?));
+            self.workers
+                .push(Mutex::new(inference::session(runtime, &self.path, threads.max(1))?));
         }
         let probe = Mat::new_rows_cols_with_default(64, 64, CV_8UC3, Scalar::all(114.0))?;
         for w in 0..n {
@@ -682,7 +687,10 @@ impl Detector {
     pub fn detect_on(&self, worker: Option<usize>, img: &Mat) -> Result<Vec<Scored>, DetectError> {
         let session = worker.and_then(|w| self.workers.get(w)).unwrap_or(&self.session);
         let size = self.input_size_for(img.cols(), img.rows());
-        Ok(self.run_batch_on(session, std::slice::from_ref(img), size)?.pop().unwrap_or_default())
+        Ok(self
+            .run_batch_on(session, std::slice::from_ref(img), size)?
+            .pop()
+            .unwrap_or_default())
     }
 
     /// Detects objects in several images: consecutive images fed at the same size go in one

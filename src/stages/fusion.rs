@@ -321,7 +321,13 @@ impl Fusion {
     /// nearer than that (beyond twice the stereo depth error there) is in the near branch's
     /// reliable range, where the near branch saw the object whole and did not find it — it is
     /// dropped.
-    pub fn fuse_far_from(&self, boxes: Vec<BranchBox>, depth: Option<&DepthMap>, calib: &Calibration, far_from_m: Option<f32>) -> Vec<Detection> {
+    pub fn fuse_far_from(
+        &self,
+        boxes: Vec<BranchBox>,
+        depth: Option<&DepthMap>,
+        calib: &Calibration,
+        far_from_m: Option<f32>,
+    ) -> Vec<Detection> {
         let mut cands: Vec<Candidate> = boxes
             .into_iter()
             .map(|b| Candidate {
@@ -369,9 +375,7 @@ impl Fusion {
         // A far box of an object the near branch has (overlapping its box by the match
         // threshold) adds nothing either: the near box stays, with its score.
         let duplicate = |far: &Candidate, near: &Candidate| {
-            far.group == near.group
-                && self.metric.of(&far.det.bbox, &near.det.bbox) > thr
-                && self.same_distance(&far.det, &near.det, calib)
+            far.group == near.group && self.metric.of(&far.det.bbox, &near.det.bbox) > thr && self.same_distance(&far.det, &near.det, calib)
         };
         let drop: Vec<bool> = cands
             .iter()
