@@ -48,8 +48,9 @@ pub struct TilingConfig {
     /// Tallest road user considered (a truck), metres; also the largest extent an object is
     /// given when crops are split (about a car's length, 3.9 m in KITTI).
     pub max_object_height_m: f32,
-    /// Extra rows above and below the road-user band (pitch, slopes), pixels.
-    pub band_margin_px: i32,
+    /// Extra view above and below the road-user band (pitch, slopes), degrees: `fy·tan(margin)`
+    /// rows, so that the band follows the camera's resolution (1.9° = 24 px at KITTI's fy 721).
+    pub band_margin_deg: f32,
 }
 
 impl Default for TilingConfig {
@@ -58,14 +59,14 @@ impl Default for TilingConfig {
             static_cols: 2,
             static_rows: 2,
             object_height_m: 1.5,
-            magnifications: vec![1, 2, 4],
+            magnifications: vec![1, 2, 3, 4],
             far_from_m: 0.0,
             max_tiles: 8,
             min_region_px: 40,
             close_px: 7,
             camera_height_m: 1.65,
             max_object_height_m: 4.0,
-            band_margin_px: 24,
+            band_margin_deg: 1.9,
         }
     }
 }
@@ -97,6 +98,12 @@ pub struct FarField {
     pub canvas_height: i32,
     /// At most this many crops.
     pub max_crops: usize,
+    /// The tallest an object of the far field appears, frame pixels: anything taller is already
+    /// reliable in the near branch (`h_near / s`, the near detector's reliable height through its
+    /// feed scale `s`), so at depth `Z` the far field holds road users up to
+    /// `min(max_object_height_m, Z·max_apparent_px/fy)` tall. `f32::INFINITY`: up to
+    /// `max_object_height_m` at every depth.
+    pub max_apparent_px: f32,
 }
 
 /// How tall an object of `height_m` at depth `z_m` appears, pixels: `fy·H/Z`.
@@ -143,6 +150,9 @@ impl Tiling {
         if !(cfg.camera_height_m > 0.0 && cfg.max_object_height_m > 0.0) {
             return Err(err("camera_height_m", "camera and object heights must be > 0"));
         }
+        if !(cfg.band_margin_deg.is_finite() && (0.0..30.0).contains(&cfg.band_margin_deg)) {
+            return Err(err("band_margin_deg", "must be within 0..30 degrees"));
+        }
         Ok(Self {
             cfg: cfg.clone(),
             magnifications: mags,
@@ -168,7 +178,7 @@ impl Tiling {
         RoadBand {
             camera_height_m: self.cfg.camera_height_m,
             max_object_height_m: self.cfg.max_object_height_m,
-            margin_px: self.cfg.band_margin_px,
+            margin_deg: self.cfg.band_margin_deg,
         }
     }
 
@@ -226,8 +236,8 @@ impl Tiling {
             let mut mask = Mat::zeros(bottom - top, w, CV_8U)?.to_mat()?;
             {
                 let out = mask.data_typed_mut::<u8>()?;
-                let (above_m, below_m) = ((band.max_object_height_m - band.camera_height_m).max(0.0), band.camera_height_m);
-                let margin = band.margin_px as f32;
+                let (tallest_m, below_m) = (band.max_object_height_m, band.camera_height_m);
+                let margin = band.margin_px(fy);
                 for y in top..bottom {
                     let row = (y * w) as usize;
                     let yf = y as f32;
@@ -236,7 +246,11 @@ impl Tiling {
                         if !(d >= b.from_m && d < b.to_m && d.is_finite()) {
                             continue;
                         }
-                        let (y_top, y_bottom) = (cy - fy * above_m / d - margin, cy + fy * below_m / d + margin);
+                        // The road contact row at this depth, and the top of the tallest road user
+                        // the far field holds there.
+                        let contact = cy + fy * below_m / d;
+                        let tall = (fy * tallest_m / d).min(field.max_apparent_px);
+                        let (y_top, y_bottom) = (contact - tall - margin, contact + margin);
                         if yf >= y_top && yf <= y_bottom {
                             out[((y - top) * w) as usize + x] = 255;
                         }
@@ -446,6 +460,7 @@ mod tests {
             canvas_width: 512,
             canvas_height: 512,
             max_crops: 8,
+            max_apparent_px: f32::INFINITY,
         }
     }
 
