@@ -247,11 +247,11 @@ impl DetectorConfig {
     }
 }
 
-/// NanoDet's reliable object height, model-input pixels: recall ≥ 0.8 (but for one object) from
-/// the 20–24 px bin up, on the real KITTI objects of the 17 shared frames at camera scales 1.0,
-/// 0.75, 0.5 and 0.35, fed natively, shrunk and magnified alike (the pooled curve of
-/// docs/DETECTORS.md, "Recall by input height"); no drop measured above it (0.98 at 128–192 px).
-pub const NANODET_RELIABLE_HEIGHT_PX: f32 = 20.0;
+/// NanoDet's reliable object height, model-input pixels: recall ≥ 0.8 in the bin and every taller
+/// one from 24 px, fed the camera's own pixels (the "NanoDet, native" and "NanoDet, crops ×1" rows
+/// of docs/DETECTORS.md, "What the curves give": the 17 shared frames at camera scales 1.0, 0.75,
+/// 0.5 and 0.35 pooled); no largest height measured.
+pub const NANODET_RELIABLE_HEIGHT_PX: f32 = 24.0;
 
 /// CenterNet-MobileNetV3's measured reliable and largest object heights, fed natively: recall
 /// ≥ 0.8 (but for one object) over 48–128 px on 41 real KITTI objects (`cargo run --release

@@ -362,6 +362,10 @@ mod tests {
         SrConfig {
             scale,
             x2: b.clone(),
+            x3: SrEngineConfig {
+                engine: "off".into(),
+                model: String::new(),
+            },
             x4: b,
             ..Default::default()
         }

@@ -51,6 +51,12 @@ pub struct TilingConfig {
     /// Extra view above and below the road-user band (pitch, slopes), degrees: `fy·tan(margin)`
     /// rows, so that the band follows the camera's resolution (1.9° = 24 px at KITTI's fy 721).
     pub band_margin_deg: f32,
+    /// The smallest object the far path goes after, frame pixels before magnification: the
+    /// largest magnification's band reaches out to where a car (`object_height_m`) is this tall.
+    /// 0 = to where the largest magnification brings a car to the far detector's reliable height.
+    /// 6 px: NanoDet on ×2 bicubic crops finds 0.85 of the objects of the smallest height bin
+    /// measured (5.4–11.7 px before magnification, docs/DETECTORS.md).
+    pub min_object_px: f32,
 }
 
 impl Default for TilingConfig {
@@ -59,7 +65,7 @@ impl Default for TilingConfig {
             static_cols: 2,
             static_rows: 2,
             object_height_m: 1.5,
-            magnifications: vec![1, 2, 3, 4],
+            magnifications: vec![1, 2],
             far_from_m: 0.0,
             max_tiles: 8,
             min_region_px: 40,
@@ -67,6 +73,7 @@ impl Default for TilingConfig {
             camera_height_m: 1.65,
             max_object_height_m: 4.0,
             band_margin_deg: 1.9,
+            min_object_px: 6.0,
         }
     }
 }
@@ -153,6 +160,9 @@ impl Tiling {
         if !(cfg.band_margin_deg.is_finite() && (0.0..30.0).contains(&cfg.band_margin_deg)) {
             return Err(err("band_margin_deg", "must be within 0..30 degrees"));
         }
+        if !(cfg.min_object_px.is_finite() && cfg.min_object_px >= 0.0) {
+            return Err(err("min_object_px", "must be >= 0 (0 = the largest magnification's reach)"));
+        }
         Ok(Self {
             cfg: cfg.clone(),
             magnifications: mags,
@@ -184,8 +194,9 @@ impl Tiling {
 
     /// The far field's depth bands from `from_m` outward: each depth gets the smallest offered
     /// magnification `m` with `m·feed_scale·fy·H/Z ≥ reliable_px` (the far detector's reliable
-    /// height, fed at `feed_scale` input pixels per magnified pixel). The field ends at the reach
-    /// of the largest magnification: beyond it no magnification makes a car reliable.
+    /// height, fed at `feed_scale` input pixels per magnified pixel). The field ends where a car is
+    /// `min_object_px` tall in the frame (the largest magnification's band is extended to it), or
+    /// with `min_object_px = 0` at the reach of the largest magnification.
     /// Only magnifications in both `magnifications` and `available` (what the SR stage offers)
     /// are used.
     pub fn far_bands(&self, fy: f32, from_m: f32, feed_scale: f32, reliable_px: f32, available: &[u32]) -> Vec<FarBand> {
@@ -201,6 +212,22 @@ impl Tiling {
                     magnification: m,
                 });
                 lo = hi;
+            }
+        }
+        if self.cfg.min_object_px > 0.0 {
+            let end = reach_m(fy, 1.0, h, self.cfg.min_object_px);
+            match out.last_mut() {
+                Some(last) if end > last.to_m => last.to_m = end,
+                None if end > lo => {
+                    if let Some(&m) = self.magnifications.iter().rev().find(|m| available.contains(m)) {
+                        out.push(FarBand {
+                            from_m: lo,
+                            to_m: end,
+                            magnification: m,
+                        });
+                    }
+                }
+                _ => {}
             }
         }
         out
@@ -488,7 +515,12 @@ mod tests {
 
     #[test]
     fn magnification_follows_depth() {
-        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        let t = Tiling::new(&TilingConfig {
+            magnifications: vec![1, 2, 3, 4],
+            min_object_px: 0.0,
+            ..Default::default()
+        })
+        .unwrap();
         // A 1.5 m car at Z is 721.5·1.5/Z px: 24 px (the far detector's reliable height here) at
         // 45.1 m, so ×1 reaches 45.1 m, ×2 90.2 m, ×4 everything beyond.
         let bands = t.far_bands(721.5, 20.0, 1.0, 24.0, &[1, 2, 4]);
@@ -515,12 +547,40 @@ mod tests {
         // Only ×4 offered: one band from the start outward.
         let only4 = Tiling::new(&TilingConfig {
             magnifications: vec![4],
+            min_object_px: 0.0,
             ..Default::default()
         })
         .unwrap()
         .far_bands(721.5, 40.0, 1.0, 24.0, &[1, 2, 4]);
         assert_eq!(only4.len(), 1);
         assert_eq!((only4[0].from_m, only4[0].magnification), (40.0, 4));
+    }
+
+    #[test]
+    fn the_field_reaches_the_smallest_object_the_far_path_goes_after() {
+        // The defaults: x1 and x2, and the last band out to where a car is 6 px tall
+        // (721.5·1.5/6 = 180.4 m), not to x2's reach of the reliable height (90.2 m).
+        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        let bands = t.far_bands(721.5, 20.0, 1.0, 24.0, &[1, 2, 4]);
+        assert_eq!(bands.iter().map(|b| b.magnification).collect::<Vec<_>>(), vec![1, 2]);
+        assert!((bands[1].from_m - 45.09).abs() < 0.05, "{bands:?}");
+        assert!((bands[1].to_m - 180.38).abs() < 0.1, "{bands:?}");
+        // Half the resolution: half as far (a car is 6 px at 90.2 m).
+        let half = t.far_bands(360.75, 10.0, 1.0, 24.0, &[1, 2]);
+        assert!((half.last().unwrap().to_m - 90.19).abs() < 0.1, "{half:?}");
+        // A far field that starts beyond every magnification's reach still gets the largest.
+        let beyond = t.far_bands(721.5, 100.0, 1.0, 24.0, &[1, 2]);
+        assert_eq!(beyond.len(), 1, "{beyond:?}");
+        assert_eq!((beyond[0].from_m, beyond[0].magnification), (100.0, 2));
+        // Nothing beyond the smallest object's distance.
+        assert!(t.far_bands(721.5, 200.0, 1.0, 24.0, &[1, 2]).is_empty());
+        // A bad value is named.
+        let e = Tiling::new(&TilingConfig {
+            min_object_px: -1.0,
+            ..Default::default()
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("tiling.min_object_px"), "{e}");
     }
 
     #[test]
@@ -538,7 +598,8 @@ mod tests {
         let at = |x: i32| crops.iter().find(|c| c.x <= x && c.x + c.width > x).unwrap();
         assert_eq!(at(110).scale, 1);
         assert_eq!(at(510).scale, 2);
-        assert_eq!(at(905).scale, 4);
+        // 120 m is beyond x2's reach of the reliable height (90 m) but nearer than a 6-px car.
+        assert_eq!(at(905).scale, 2);
         for c in &crops {
             // Magnified crops fit the canvas; the car plus one car height of context is inside.
             assert!(c.width * c.scale as i32 <= 512 && c.height * c.scale as i32 <= 512, "{c:?}");
