@@ -12,6 +12,10 @@
 //!   with an overlap of the largest object extent so that every object is whole in one piece,
 //!   bounded so that the magnified crop fits the far detector's canvas, merged where they
 //!   overlap, and ordered farthest first (where the near branch misses most).
+//! * crops placed by tracks ([`Tiling::tracked_crops`], a stream with tracks): around each tracked
+//!   far object's predicted box, plus a rotating sweep — each frame one of `k` vertical slices of
+//!   the frame, and the depth-scaled crops whose centre lies in it ([`sweep_slice`]) — so that the
+//!   whole far field is looked at every `k` frames and new objects still become tracks.
 
 use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Size, CV_32S, CV_8U};
 use opencv::imgproc;
@@ -19,7 +23,7 @@ use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::region::{median, RoadBand};
-use crate::frame::{Calibration, DepthMap, Tile};
+use crate::frame::{BBox, Calibration, DepthMap, Tile};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -122,6 +126,69 @@ pub fn apparent_height_px(fy: f32, height_m: f32, z_m: f32) -> f32 {
 /// frame pixel, is at least `reliable_px` tall there: `Z = scale·fy·H / h`.
 pub fn reach_m(fy: f32, scale: f32, height_m: f32, reliable_px: f32) -> f32 {
     scale * fy * height_m / reliable_px.max(1e-3)
+}
+
+/// A tracked object of the far field, as the far pass of its next frame sees it: where its track
+/// predicts its box (frame pixels) and its filtered distance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FarTarget {
+    pub bbox: BBox,
+    pub distance_m: Option<f32>,
+}
+
+/// Which part of the far field a frame's sweep looks at: slice `frame_index mod frames` of the
+/// frame's width cut into `frames` slices ([`sweep_slice`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sweep {
+    pub frame_index: u64,
+    /// `k`: the sweep covers the whole far field every this many frames (at least 1).
+    pub frames: u32,
+}
+
+/// The columns `[x0, x1)` that frame `frame_index` of a sweep over `k` frames looks at: slice
+/// `frame_index mod k` of `width` cut into `k` slices of equal width. Any `k` consecutive frames'
+/// slices cover `[0, width)` once.
+pub fn sweep_slice(frame_index: u64, k: u32, width: i32) -> (i32, i32) {
+    let k = i64::from(k.max(1));
+    let j = (frame_index % k as u64) as i64;
+    let w = i64::from(width.max(0));
+    ((w * j / k) as i32, (w * (j + 1) / k) as i32)
+}
+
+/// The crops of `tiles` that the sweep looks at in its frame: those whose centre column lies in
+/// the frame's slice ([`sweep_slice`]). Over `k` consecutive frames of an unchanged far field every
+/// crop is looked at exactly once.
+pub fn sweep_crops(tiles: &[Tile], sweep: Sweep, width: i32) -> Vec<Tile> {
+    let (x0, x1) = sweep_slice(sweep.frame_index, sweep.frames, width);
+    tiles
+        .iter()
+        .filter(|t| {
+            let c = i64::from(t.x) + i64::from(t.width) / 2;
+            c >= i64::from(x0) && c < i64::from(x1)
+        })
+        .cloned()
+        .collect()
+}
+
+/// The least side of a tracked object's crop, pixels once magnified: the far detector sees a
+/// small far object with some road around it, as in a depth-scaled crop.
+pub const MIN_TARGET_CROP_PX: i32 = 64;
+
+impl FarField {
+    /// The band of depth `z_m` (metres): the one holding it; nearer than the field, its first;
+    /// beyond it, its last. `None` for an empty field or a depth that is not a positive number.
+    pub fn band_at(&self, z_m: f32) -> Option<&FarBand> {
+        if !(z_m.is_finite() && z_m > 0.0) {
+            return None;
+        }
+        self.bands
+            .iter()
+            .find(|b| z_m >= b.from_m && z_m < b.to_m)
+            .or_else(|| match self.bands.first() {
+                Some(first) if z_m < first.from_m => Some(first),
+                _ => self.bands.last(),
+            })
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -347,6 +414,133 @@ impl Tiling {
         ranked.sort_by(|a, b| b.0 .0.total_cmp(&a.0 .0).then(b.0 .1.cmp(&a.0 .1)));
         ranked.truncate(field.max_crops.max(1));
         Ok(ranked.into_iter().map(|(_, t)| t).collect())
+    }
+
+    /// Crops around tracked far objects: each target's predicted box grown by one object height
+    /// on every side (the larger of the box's own and a car's at its depth: context, and room for
+    /// the prediction's error), at least [`MIN_TARGET_CROP_PX`] once magnified, magnified by the
+    /// band rule of the depth-scaled crops (the band of the track's distance; without one, of the
+    /// depth at which a car is as tall as the box) and bounded so that the magnified crop fits
+    /// the canvas. Targets farthest first, at most `4·field.max_crops` of them; crops of one
+    /// magnification that overlap are merged while they fit. A box that is not a box or lies
+    /// outside the frame gets no crop; one larger than the canvas allows is cut around its centre.
+    pub fn target_crops(&self, targets: &[FarTarget], calib: &Calibration, field: &FarField, width: i32, height: i32) -> Vec<Tile> {
+        let fy = calib.fy as f32;
+        let obj_h = self.cfg.object_height_m;
+        let (wf, hf) = (width as f32, height as f32);
+        let mut placed: Vec<(f32, Tile)> = Vec::new();
+        for t in targets {
+            let b = t.bbox;
+            if !(b.to_array().iter().all(|v| v.is_finite()) && b.x2 > b.x1 && b.y2 > b.y1) {
+                continue;
+            }
+            // The part of the box inside the frame.
+            let seen = BBox::new(b.x1.max(0.0), b.y1.max(0.0), b.x2.min(wf), b.y2.min(hf));
+            if seen.width() < 1.0 || seen.height() < 1.0 {
+                continue;
+            }
+            let hb = b.height();
+            let z = t
+                .distance_m
+                .filter(|z| z.is_finite() && *z > 0.0)
+                .unwrap_or_else(|| fy * obj_h / hb.max(1.0));
+            let Some(band) = field.band_at(z) else { continue };
+            let m = band.magnification.max(1) as i32;
+            let (max_w, max_h) = (field.canvas_width / m, field.canvas_height / m);
+            if max_w < 8 || max_h < 8 {
+                continue;
+            }
+            let ctx = hb.max(apparent_height_px(fy, obj_h, z)).min(hf);
+            let grown = BBox::new(
+                (seen.x1 - ctx).max(0.0),
+                (seen.y1 - ctx).max(0.0),
+                (seen.x2 + ctx).min(wf),
+                (seen.y2 + ctx).min(hf),
+            );
+            // Bounded by the canvas: cut around the visible box's centre, inside the frame.
+            let side = |lo: f32, hi: f32, centre: f32, max: i32, len: i32| -> (i32, i32) {
+                let (lo, hi) = (lo.floor() as i32, hi.ceil() as i32);
+                let (lo, hi) = (lo.clamp(0, len), hi.clamp(0, len));
+                if hi - lo <= max {
+                    return (lo, hi - lo);
+                }
+                let start = (centre.round() as i32 - max / 2).clamp(0, (len - max).max(0));
+                (start, max.min(len))
+            };
+            let (cx, cy) = ((seen.x1 + seen.x2) / 2.0, (seen.y1 + seen.y2) / 2.0);
+            let (x, rw) = side(grown.x1, grown.x2, cx, max_w, width);
+            let (y, rh) = side(grown.y1, grown.y2, cy, max_h, height);
+            let min = (MIN_TARGET_CROP_PX / m).min(max_w).min(max_h);
+            let r = fit(Rect::new(x, y, rw, rh), min, width, height);
+            if r.width < 1 || r.height < 1 {
+                continue;
+            }
+            placed.push((
+                z,
+                Tile {
+                    x: r.x,
+                    y: r.y,
+                    width: r.width,
+                    height: r.height,
+                    scale: band.magnification,
+                    depth_m: Some(z),
+                },
+            ));
+        }
+        placed.sort_by(|a, b| b.0.total_cmp(&a.0));
+        placed.truncate(field.max_crops.max(1).saturating_mul(4));
+        self.merge_crops(placed.into_iter().map(|(_, t)| t).collect(), field, width, height)
+    }
+
+    /// The far pass of a frame of a stream with tracks: the crops around its tracked far objects
+    /// ([`Tiling::target_crops`]) first, then the sweep's share of the depth-scaled crops
+    /// ([`Tiling::far_crops`], those in this frame's slice: [`sweep_crops`]); crops of one
+    /// magnification that overlap are merged while they fit.
+    pub fn tracked_crops(
+        &self,
+        depth: &DepthMap,
+        calib: &Calibration,
+        field: &FarField,
+        targets: &[FarTarget],
+        sweep: Sweep,
+    ) -> Result<Vec<Tile>, TilingError> {
+        let (w, h) = (depth.width(), depth.height());
+        let mut tiles = self.target_crops(targets, calib, field, w, h);
+        tiles.extend(sweep_crops(&self.far_crops(depth, calib, field)?, sweep, w));
+        Ok(self.merge_crops(tiles, field, w, h))
+    }
+
+    /// `tiles` with the overlapping ones of each magnification merged while the magnified union
+    /// fits the canvas (of two that cannot merge, one mostly inside the other is dropped); each
+    /// merged crop takes the place of its first part, and the smallest depth of its parts.
+    fn merge_crops(&self, tiles: Vec<Tile>, field: &FarField, width: i32, height: i32) -> Vec<Tile> {
+        let mut mags: Vec<u32> = tiles.iter().map(|t| t.scale).collect();
+        mags.sort_unstable();
+        mags.dedup();
+        let mut out: Vec<(usize, Tile)> = Vec::new();
+        for m in mags {
+            let (max_w, max_h) = (field.canvas_width / m.max(1) as i32, field.canvas_height / m.max(1) as i32);
+            let own: Vec<(usize, &Tile)> = tiles.iter().enumerate().filter(|(_, t)| t.scale == m).collect();
+            let merged = merge_overlapping(own.iter().map(|(_, t)| t.rect()).collect(), max_w, max_h, width, height);
+            for r in merged {
+                let parts: Vec<&(usize, &Tile)> = own.iter().filter(|(_, t)| (t.rect() & r).area() > 0).collect();
+                let first = parts.iter().map(|p| p.0).min().unwrap_or(usize::MAX);
+                let depth = parts.iter().filter_map(|p| p.1.depth_m).reduce(f32::min);
+                out.push((
+                    first,
+                    Tile {
+                        x: r.x,
+                        y: r.y,
+                        width: r.width,
+                        height: r.height,
+                        scale: m,
+                        depth_m: depth,
+                    },
+                ));
+            }
+        }
+        out.sort_by_key(|(i, _)| *i);
+        out.into_iter().map(|(_, t)| t).collect()
     }
 }
 
@@ -643,6 +837,135 @@ mod tests {
         }
         f.max_crops = 2;
         assert_eq!(t.far_crops(&d, &calib(), &f).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn the_sweep_covers_the_whole_field_in_k_frames() {
+        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        // A far field across the frame: walls of depth at 60 m (x2) and 30 m (x1), plus two cars.
+        let d = depth(&[(0, 160, 1242, 185, 60.0), (0, 190, 1242, 200, 30.0), (300, 170, 340, 186, 120.0)]);
+        let mut f = field(&t, 20.0);
+        f.max_crops = 64;
+        let all = t.far_crops(&d, &calib(), &f).unwrap();
+        assert!(all.len() >= 6, "{all:?}");
+        for k in 1..=7u32 {
+            for start in [0u64, 3, 1_000_003] {
+                let mut seen = vec![0usize; all.len()];
+                let mut columns = vec![0u8; 1242];
+                for i in start..start + u64::from(k) {
+                    let sweep = Sweep { frame_index: i, frames: k };
+                    let (x0, x1) = sweep_slice(i, k, 1242);
+                    assert!(0 <= x0 && x0 <= x1 && x1 <= 1242);
+                    for c in &mut columns[x0 as usize..x1 as usize] {
+                        *c += 1;
+                    }
+                    for c in sweep_crops(&all, sweep, 1242) {
+                        seen[all.iter().position(|a| *a == c).unwrap()] += 1;
+                    }
+                }
+                // Every column in one slice, every crop looked at exactly once.
+                assert!(columns.iter().all(|&c| c == 1), "k {k} from {start}");
+                assert!(seen.iter().all(|&n| n == 1), "k {k} from {start}: {seen:?}");
+            }
+        }
+        // k = 1: every crop every frame.
+        assert_eq!(sweep_crops(&all, Sweep { frame_index: 9, frames: 1 }, 1242), all);
+        // k = 0 is taken as 1; a frame of no width has no columns.
+        assert_eq!(sweep_slice(5, 0, 1242), (0, 1242));
+        assert_eq!(sweep_slice(5, 4, 0), (0, 0));
+        // Through tracked_crops without targets: the slice's crops, merged.
+        let slice = t.tracked_crops(&d, &calib(), &f, &[], Sweep { frame_index: 2, frames: 4 }).unwrap();
+        let (x0, x1) = sweep_slice(2, 4, 1242);
+        assert!(!slice.is_empty());
+        assert!(slice.iter().all(|c| c.x + c.width > x0 && c.x < x1), "{slice:?}");
+    }
+
+    #[test]
+    fn target_crops_are_magnified_by_the_band_rule_and_hold_the_object_with_context() {
+        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        let f = field(&t, 20.0);
+        let target = |x: f32, y: f32, w: f32, h: f32, z: Option<f32>| FarTarget {
+            bbox: BBox::new(x, y, x + w, y + h),
+            distance_m: z,
+        };
+        // A car at 60 m (x2 band) and one at 30 m (x1), apart.
+        let crops = t.target_crops(
+            &[target(300.0, 170.0, 27.0, 18.0, Some(60.0)), target(900.0, 160.0, 55.0, 36.0, Some(30.0))],
+            &calib(),
+            &f,
+            1242,
+            375,
+        );
+        assert_eq!(crops.len(), 2, "{crops:?}");
+        // Farthest first.
+        assert_eq!((crops[0].scale, crops[1].scale), (2, 1));
+        let holds = |c: &Tile, x0: i32, y0: i32, x1: i32, y1: i32| c.x <= x0 && c.y <= y0 && c.x + c.width >= x1 && c.y + c.height >= y1;
+        // One box height of context on every side.
+        assert!(holds(&crops[0], 300 - 18, 170 - 18, 327 + 18, 188 + 18), "{:?}", crops[0]);
+        assert!(holds(&crops[1], 900 - 36, 160 - 36, 955 + 36, 196 + 36), "{:?}", crops[1]);
+        // Without a distance, the depth of a car as tall as the box: 8 px is 135 m (x2).
+        let c = t.target_crops(&[target(600.0, 175.0, 12.0, 8.0, None)], &calib(), &f, 1242, 375);
+        assert_eq!(c.len(), 1);
+        assert_eq!(c[0].scale, 2);
+        // Small objects still get MIN_TARGET_CROP_PX once magnified.
+        assert!(c[0].width * 2 >= MIN_TARGET_CROP_PX && c[0].height * 2 >= MIN_TARGET_CROP_PX, "{c:?}");
+        // Two overlapping targets of one band: one crop.
+        let c = t.target_crops(
+            &[target(600.0, 175.0, 12.0, 8.0, Some(130.0)), target(610.0, 176.0, 12.0, 8.0, Some(140.0))],
+            &calib(),
+            &f,
+            1242,
+            375,
+        );
+        assert_eq!(c.len(), 1, "{c:?}");
+    }
+
+    #[test]
+    fn targets_outside_the_frame_or_absurd_give_no_crop_or_clamped_crops() {
+        let t = Tiling::new(&TilingConfig::default()).unwrap();
+        let f = field(&t, 20.0);
+        let target = |b: BBox, z: Option<f32>| FarTarget { bbox: b, distance_m: z };
+        let none = [
+            // Outside the frame on every side.
+            target(BBox::new(-80.0, 170.0, -10.0, 190.0), Some(60.0)),
+            target(BBox::new(1300.0, 170.0, 1340.0, 190.0), Some(60.0)),
+            target(BBox::new(500.0, -90.0, 540.0, -2.0), Some(60.0)),
+            target(BBox::new(500.0, 400.0, 540.0, 420.0), Some(60.0)),
+            // Not boxes.
+            target(BBox::new(f32::NAN, 170.0, 540.0, 190.0), Some(60.0)),
+            target(BBox::new(500.0, 170.0, f32::INFINITY, 190.0), None),
+            target(BBox::new(540.0, 170.0, 500.0, 190.0), Some(60.0)),
+            target(BBox::new(500.0, 170.0, 500.0, 190.0), Some(60.0)),
+            // Less than a pixel of box.
+            target(BBox::new(500.0, 170.0, 500.001, 170.001), Some(0.0)),
+        ];
+        for n in &none {
+            assert!(t.target_crops(std::slice::from_ref(n), &calib(), &f, 1242, 375).is_empty(), "{n:?}");
+        }
+        // Absurd but finite boxes and distances: clamped crops inside the frame that fit the canvas.
+        let absurd = [
+            target(BBox::new(-1e30, -1e30, 1e30, 1e30), Some(60.0)),
+            target(BBox::new(-1e9, 170.0, 600.0, 1e9), None),
+            target(BBox::new(1200.0, 360.0, 1e12, 1e12), Some(f32::NAN)),
+            target(BBox::new(500.0, 170.0, 520.0, 180.0), Some(-5.0)),
+            target(BBox::new(500.0, 170.0, 520.0, 180.0), Some(1e30)),
+        ];
+        for a in &absurd {
+            let c = t.target_crops(std::slice::from_ref(a), &calib(), &f, 1242, 375);
+            assert_eq!(c.len(), 1, "{a:?}: {c:?}");
+            let c = &c[0];
+            let m = c.scale as i32;
+            assert!(c.x >= 0 && c.y >= 0 && c.x + c.width <= 1242 && c.y + c.height <= 375, "{a:?}: {c:?}");
+            assert!(c.width >= 1 && c.height >= 1 && c.width * m <= 512 && c.height * m <= 512, "{a:?}: {c:?}");
+        }
+        // Thousands of targets stay bounded (4 per allowed crop before merging).
+        let many: Vec<FarTarget> = (0..10_000)
+            .map(|i| target(BBox::new((i % 1200) as f32, 170.0, (i % 1200) as f32 + 10.0, 178.0), Some(100.0 + (i % 50) as f32)))
+            .collect();
+        assert!(t.target_crops(&many, &calib(), &f, 1242, 375).len() <= 4 * f.max_crops);
+        // An empty far field (nothing offered) gives no crop.
+        let empty = FarField { bands: Vec::new(), ..f.clone() };
+        assert!(t.target_crops(&absurd, &calib(), &empty, 1242, 375).is_empty());
     }
 
     #[test]
