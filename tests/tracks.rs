@@ -7,6 +7,8 @@
 //! * track identity through a real sidecar's `DetectStream`: crops of a real frame that slide a
 //!   known number of pixels per frame, one car hidden for two frames (it keeps its id) and one for
 //!   longer than `track.max_missed_frames` (it comes back under a new id, never one used before);
+//! * the far pass placed by tracks on odometry 00: it keeps dynamic's far detections at fewer far
+//!   pixels;
 //! * unary `Detect` with and without a `stream_id`, and bad input: a camera size change mid-stream,
 //!   time stamps going backwards, more cameras on one stream than allowed.
 
@@ -18,6 +20,7 @@ use std::path::Path;
 use farsight::eval::kitti::KittiSource;
 use farsight::eval::record::FrameRecord;
 use farsight::eval::replay::{self, KittiFrames, RunOptions};
+use farsight::eval::tracked;
 use farsight::frame::{BBox, Detection};
 use farsight::pipeline::Mode;
 
@@ -217,6 +220,30 @@ fn closing_speeds_on_odometry_00() {
         ttc.windows(2).all(|w| w[1] < w[0]),
         "oncoming car: time to contact does not fall: {ttc:?}"
     );
+}
+
+/// The far pass placed by tracks (`pipeline.track_crops`, docs/PERFORMANCE.md "Far crops placed
+/// by tracks") on odometry 00, against `dynamic`'s far pass on every frame: it keeps the share of
+/// dynamic's far detections the docs report (≥ 95 %, IoU ≥ 0.5, within one frame) and feeds the
+/// far detector fewer pixels. Its time is `farsight bench`'s to measure, not a test's.
+#[test]
+fn tracked_far_pass_keeps_dynamics_far_detections_on_odometry_00() {
+    let Some(data) = common::require_shared("tracked_far_pass_keeps_dynamics_far_detections_on_odometry_00") else {
+        return;
+    };
+    let source = KittiSource::open(&data.join(SEQ)).unwrap();
+    let ids = source.frame_ids().unwrap();
+    let frames: Vec<_> = ids.iter().map(|id| source.frame(id, 4096).unwrap()).collect();
+    let times: Vec<_> = ids.iter().map(|id| source.time_s(id)).collect();
+    let c = tracked::compare(common::pipeline(), &frames, &times, 1).unwrap();
+    eprint!("{}", tracked::table(&c));
+    assert_eq!((c.frames, c.passes), (20, 1));
+    // dynamic finds far objects on this drive (55 far detections when this was written).
+    assert!(c.reference >= 40, "{c:?}");
+    assert!(c.kept_same_frame <= c.kept_within_one_frame && c.kept_within_one_frame <= c.reference);
+    assert!(c.kept_share >= 0.95, "kept {:.3} of dynamic's far detections: {c:?}", c.kept_share);
+    assert!(c.tracked_far_px < c.dynamic_far_px, "{c:?}");
+    assert!(c.far_px_ratio <= 0.5, "{c:?}");
 }
 
 /// Cameras one stream may track on the shared server (the default is 16).

@@ -1,5 +1,6 @@
 //! `farsight bench`: per-stage medians for each mode on the same frames, in one run, and the
-//! ratios the project tracks (SR time dynamic ÷ full-frame, stereo stage ÷ bare SGBM call).
+//! ratios the project tracks (SR time dynamic ÷ full-frame, stereo stage ÷ bare SGBM call); on a
+//! sequence, also the far pass placed by tracks against `dynamic`'s ([`crate::eval::tracked`]).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -10,6 +11,7 @@ use crate::commands::args::{self, ArgsError};
 use crate::config::Config;
 use crate::eval::kitti::{KittiError, KittiSource};
 use crate::eval::replay::{self, ReplayError};
+use crate::eval::tracked::{self, TrackedError};
 use crate::frame::{BBox, Branch, Detection, Frame, FrameInput};
 use crate::learner::LearnerConfig;
 use crate::pipeline::{Mode, Pipeline, PipelineError, StageTimings};
@@ -432,6 +434,8 @@ pub enum BenchError {
     Kitti(#[from] KittiError),
     #[error(transparent)]
     Replay(#[from] ReplayError),
+    #[error(transparent)]
+    Tracked(#[from] TrackedError),
     #[error("current executable: {0}")]
     Exe(#[source] std::io::Error),
 }
@@ -635,6 +639,15 @@ pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
     let pipeline = Pipeline::new(cfg)?;
     let report = run(&pipeline, &cfg.learner, &frames, &modes, a.repeat)?;
     print!("{}", table(&report));
+    // A sequence: the far pass placed by tracks against dynamic's.
+    let tracked = if dir.layout() != "object" {
+        let times: Vec<Option<f64>> = ids.iter().map(|id| dir.time_s(id)).collect();
+        let c = tracked::compare(&pipeline, &frames, &times, a.repeat.max(1) + 1)?;
+        print!("{}", tracked::table(&c));
+        Some(c)
+    } else {
+        None
+    };
     let sidecar = if a.sidecar_calls > 0 {
         let source = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?.with_resample(a.resample);
         let mut reqs = Vec::new();
@@ -649,7 +662,7 @@ pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
         None
     };
     if let Some(p) = &a.json {
-        let v = serde_json::json!({"pipeline": report, "sidecar": sidecar, "resample": a.resample});
+        let v = serde_json::json!({"pipeline": report, "sidecar": sidecar, "tracked": tracked, "resample": a.resample});
         args::write_json(p, &v)?;
     }
     Ok(())

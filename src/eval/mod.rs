@@ -19,6 +19,8 @@
 //! - [`plots`] — charts and overlays (plotters); [`gallery`] — who-found-what crops; [`draw`] —
 //!   boxes drawn on a frame.
 //! - [`merge`] — what a `--shard` run leaves for `farsight report merge`, and the merge.
+//! - [`tracked`] — the far pass placed by tracks against `dynamic`'s on a sequence (kept share,
+//!   far-pass time and pixels; `farsight bench`).
 
 pub mod bootstrap;
 pub mod compare;
@@ -39,3 +41,4 @@ pub mod replay;
 pub mod report;
 pub mod resample;
 pub mod timeline;
+pub mod tracked;

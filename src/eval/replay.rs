@@ -27,7 +27,7 @@ use crate::eval::resample::Resample;
 use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile, TrackState};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
-use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
+use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings, StreamState};
 use crate::proto::v1 as pb;
 use crate::recordings::mcap_in::{PassSummary, Recording};
 use crate::recordings::{RecordedFrame, RecordingError, SourceMessage};
@@ -835,9 +835,18 @@ pub fn run_source(
             let (mut frame, info) = item?;
             frame.camera_id = opts.camera_id.clone();
             let t = Instant::now();
-            let mut r = match &learners {
-                Some(l) => l.run_adaptive(pipeline, &frame, &opts.camera_id)?.0,
-                None => pipeline.run(&frame, mode)?,
+            let mut r = match (&learners, &tracker) {
+                (Some(l), _) => l.run_adaptive(pipeline, &frame, &opts.camera_id)?.0,
+                // A sequence: the far pass may follow its tracks (`pipeline.track_crops`).
+                (None, Some(t)) => {
+                    let predicted = t.expect(track_time_s(&info), info.width, info.height);
+                    let stream = StreamState {
+                        predicted: &predicted,
+                        frame_index: t.frames(),
+                    };
+                    pipeline.run_on_stream(&frame, mode, stream)?
+                }
+                (None, None) => pipeline.run(&frame, mode)?,
             };
             if let Some(t) = &mut tracker {
                 let geometry = FrameGeometry {

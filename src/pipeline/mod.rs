@@ -37,8 +37,8 @@ use crate::stages::fusion::{BranchBox, Fusion, FusionConfig, FusionError};
 use crate::stages::scene::{self, SceneScores};
 use crate::stages::sr::{SrConfig, SrError, SuperResolution};
 use crate::stages::stereo::{Stereo, StereoConfig, StereoError};
-use crate::stages::tiling::{self, FarField, Tiling, TilingConfig, TilingError};
-use crate::stages::track::TrackConfig;
+use crate::stages::tiling::{self, FarField, FarTarget, Sweep, Tiling, TilingConfig, TilingError};
+use crate::stages::track::{TrackConfig, TrackView};
 use plan::{CropBox, Crops, Feed, FramePass, FusionKind, Gate, Plan};
 use work::{FarJobs, JobError, Published};
 
@@ -126,6 +126,15 @@ pub struct PipelineConfig {
     pub speculative_far: bool,
     /// Padding between crops on a canvas, pixels.
     pub mosaic_gap_px: i32,
+    /// `dynamic` on a stream with tracks (`track.enabled`; DetectStream, Detect with a
+    /// stream_id, eval/replay over a sequence): the far pass crops around the tracked far objects'
+    /// predicted boxes plus a rotating sweep of the far field ([`Pipeline::run_on_stream`]),
+    /// instead of every depth-scaled crop. Off: every frame's far pass is `dynamic`'s.
+    pub track_crops: bool,
+    /// The sweep of `track_crops`: each frame looks at the depth-scaled crops of one of this many
+    /// vertical slices of the frame, so the whole far field is looked at every `sweep_frames`
+    /// frames (docs/PERFORMANCE.md, "Far crops placed by tracks").
+    pub sweep_frames: u32,
 }
 
 impl Default for PipelineConfig {
@@ -135,6 +144,8 @@ impl Default for PipelineConfig {
             far_budget: 1.0,
             speculative_far: true,
             mosaic_gap_px: 16,
+            track_crops: false,
+            sweep_frames: 4,
         }
     }
 }
@@ -275,6 +286,17 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1000.0
 }
 
+/// Most frames a sweep may take to cover the far field (`pipeline.sweep_frames`).
+pub const MAX_SWEEP_FRAMES: u32 = 64;
+
+/// What a stream with tracks knows before one of its frames: its tracks predicted to the frame's
+/// time (`Tracker::expect`) and the frame's place in the stream (the sweep's phase).
+#[derive(Debug, Clone, Copy)]
+pub struct StreamState<'a> {
+    pub predicted: &'a [TrackView],
+    pub frame_index: u64,
+}
+
 /// How many far-detector calls run at once: the caller's thread and the frame pass's (module
 /// [`work`]).
 const FAR_CALLS_AT_ONCE: usize = 2;
@@ -377,6 +399,12 @@ impl Pipeline {
                 ),
             });
         }
+        if !(1..=MAX_SWEEP_FRAMES).contains(&cfg.pipeline.sweep_frames) {
+            return Err(PipelineError::Config {
+                field: "sweep_frames",
+                detail: format!("{}: must be within 1..={MAX_SWEEP_FRAMES}", cfg.pipeline.sweep_frames),
+            });
+        }
         if cfg.pipeline.mosaic_gap_px < 0 {
             return Err(PipelineError::Config {
                 field: "mosaic_gap_px",
@@ -432,6 +460,56 @@ impl Pipeline {
         }
         let left = frame.left();
         self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()))
+    }
+
+    /// Runs one frame of a stream with tracks in `mode`: with `pipeline.track_crops`, `dynamic`
+    /// is [`Pipeline::run_tracked`]; every other case is [`Pipeline::run`].
+    pub fn run_on_stream(&self, frame: &Frame, mode: Mode, stream: StreamState<'_>) -> Result<FrameResult, PipelineError> {
+        if self.cfg.pipeline.track_crops && mode == Mode::Dynamic {
+            self.run_tracked(frame, stream)
+        } else {
+            self.run(frame, mode)
+        }
+    }
+
+    /// `dynamic` with the far pass placed by the stream's tracks: crops around the tracked far
+    /// objects ([`Pipeline::far_targets`]) plus the sweep's slice of the depth-scaled crops
+    /// (`pipeline.sweep_frames`), within `dynamic`'s pixel budget.
+    pub fn run_tracked(&self, frame: &Frame, stream: StreamState<'_>) -> Result<FrameResult, PipelineError> {
+        let mode = Mode::Dynamic;
+        let left = frame.left();
+        let (w, h) = (left.cols(), left.rows());
+        let mut plan = self.plan(mode, w, h);
+        let max_crops = self.cfg.tiling.max_tiles;
+        let field = self.far_field(&frame.calibration, w, h, max_crops);
+        plan.crops = Crops::Tracked {
+            max_crops,
+            targets: self.far_targets(stream.predicted, &field),
+            sweep: Sweep {
+                frame_index: stream.frame_index,
+                frames: self.cfg.pipeline.sweep_frames,
+            },
+        };
+        self.execute(frame, mode, plan)
+    }
+
+    /// The tracks the far pass of `field` follows: those of the far field — last found by the far
+    /// branch, or at a distance within the field, or with a box below the near branch's reliable
+    /// height — as the tiling stage's targets.
+    pub fn far_targets(&self, predicted: &[TrackView], field: &FarField) -> Vec<FarTarget> {
+        let from = field.bands.first().map_or(f32::INFINITY, |b| b.from_m);
+        predicted
+            .iter()
+            .filter(|t| {
+                t.branch == Branch::Far
+                    || t.distance_m.is_some_and(|z| z >= from)
+                    || t.bbox.height() < field.max_apparent_px
+            })
+            .map(|t| FarTarget {
+                bbox: t.bbox,
+                distance_m: t.distance_m,
+            })
+            .collect()
     }
 
     /// Adaptive mode: `dynamic`'s plan with the decision as its gate — near branch and depth at
@@ -552,7 +630,7 @@ impl Pipeline {
             FusionKind::Sahi => &self.sahi_fusion,
         };
         // Depth-scaled crops cover the far field only: their boxes stop at its start.
-        let far_from = matches!(plan.crops, Crops::DepthScaled { .. }).then(|| {
+        let far_from = matches!(plan.crops, Crops::DepthScaled { .. } | Crops::Tracked { .. }).then(|| {
             let left = frame.left();
             self.far_start_m(&frame.calibration, left.cols(), left.rows())
         });
@@ -768,6 +846,13 @@ impl Pipeline {
                 let t = Instant::now();
                 let field = self.far_field(&frame.calibration, w, h, max_crops);
                 let tiles = self.tiling.far_crops(depth, &frame.calibration, &field)?;
+                timings.tiling += ms(t);
+                tiles
+            }
+            Crops::Tracked { max_crops, targets, sweep } => {
+                let t = Instant::now();
+                let field = self.far_field(&frame.calibration, w, h, max_crops);
+                let tiles = self.tiling.tracked_crops(depth, &frame.calibration, &field, &targets, sweep)?;
                 timings.tiling += ms(t);
                 tiles
             }

@@ -3,8 +3,9 @@
 //!
 //! - which detector sees the whole frame ([`FramePass`]: the near branch, or the large detector
 //!   at its standard input size for `baseline` and SAHI's standard prediction);
-//! - which crops the far branch looks at ([`Crops`]: none, fixed rectangles, or depth-scaled
-//!   crops of the far field that the tiling stage cuts once depth is known), each with its
+//! - which crops the far branch looks at ([`Crops`]: none, fixed rectangles, depth-scaled crops
+//!   of the far field that the tiling stage cuts once depth is known, or on a stream with tracks
+//!   crops around its tracked far objects plus a rotating sweep of the far field), each with its
 //!   magnification (a [`Tile`]'s `scale`: 1 = the crop as it is, 2, 4);
 //! - how the crops reach the far detector ([`Feed`]: packed into canvases sized for it, or each
 //!   resized to its input as SAHI does);
@@ -16,6 +17,7 @@
 use crate::frame::{BBox, Scored, Tile, Transform};
 use crate::stages::decision::DecisionParams;
 use crate::stages::detect::{pack_mosaic, Placement};
+use crate::stages::tiling::{FarTarget, Sweep};
 
 /// Which detector sees the whole frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -38,6 +40,14 @@ pub enum Crops {
     Fixed(Vec<Tile>),
     /// Depth-scaled crops of the far field, at most this many (the tile budget).
     DepthScaled { max_crops: usize },
+    /// A stream with tracks: crops around its tracked far objects plus the sweep's slice of the
+    /// depth-scaled crops (at most `max_crops` of them), cut once depth is known
+    /// ([`crate::stages::tiling::Tiling::tracked_crops`]).
+    Tracked {
+        max_crops: usize,
+        targets: Vec<FarTarget>,
+        sweep: Sweep,
+    },
 }
 
 /// How crops reach the far detector.

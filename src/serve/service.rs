@@ -14,7 +14,7 @@ use tokio::sync::{mpsc, oneshot, Notify};
 use crate::frame::{Calibration, Frame, FrameInput};
 use crate::image_io::{self, ImageError, PixelFormat};
 use crate::learner::Learners;
-use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, PipelineSettings};
+use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, PipelineSettings, StreamState};
 use crate::serve::metrics::Metrics;
 use crate::serve::tracks::{Sessions, StreamTracks, TracksError};
 use crate::stages::track::{FrameGeometry, Reset, TrackConfig};
@@ -1062,6 +1062,15 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
             metrics.observe_decision(&input.camera_id, d, learner.as_ref());
         }
         r
+    } else if let Some(tracks) = &input.tracks {
+        // A stream: the far pass may follow its tracks (`pipeline.track_crops`).
+        let left = frame.left();
+        let (predicted, frame_index) = tracks.expect(&input.camera_id, input.track_time_s(), left.cols(), left.rows());
+        let stream = StreamState {
+            predicted: &predicted,
+            frame_index,
+        };
+        pipeline.run_on_stream(&frame, job.mode, stream)?
     } else {
         pipeline.run(&frame, job.mode)?
     };

@@ -72,6 +72,15 @@ impl StreamTracks {
             .unwrap_or_default()
     }
 
+    /// What `camera`'s tracks expect in its next frame, of `width`×`height` at `time_s`
+    /// ([`Tracker::expect`]), and that frame's place in the stream ([`Tracker::frames`]).
+    pub fn expect(&self, camera: &str, time_s: Option<f64>, width: i32, height: i32) -> (Vec<TrackView>, u64) {
+        let cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
+        cameras
+            .get(camera)
+            .map_or((Vec::new(), 0), |t| (t.expect(time_s, width, height), t.frames()))
+    }
+
     /// `camera`'s open tracks at its latest frame.
     pub fn tracks(&self, camera: &str) -> Vec<TrackView> {
         let cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
@@ -188,6 +197,10 @@ mod tests {
         assert_eq!(s.tracks("a").len(), 1);
         assert_eq!(s.predict_next("a").len(), 1);
         assert!(s.predict_next("c").is_empty());
+        // The next frame of "a" (two seen) expects its track; another size or an unseen camera none.
+        assert_eq!(s.expect("a", None, 640, 480), (s.predict_next("a"), 2));
+        assert_eq!(s.expect("a", None, 320, 240).0.len(), 0);
+        assert_eq!(s.expect("c", None, 640, 480), (Vec::new(), 0));
     }
 
     #[test]

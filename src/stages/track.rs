@@ -379,6 +379,7 @@ pub struct Tracker {
     next_id: u64,
     last_t: Option<f64>,
     size: Option<(i32, i32)>,
+    frames: u64,
 }
 
 /// Measurement variance of a box coordinate of extent `size` px.
@@ -426,6 +427,7 @@ impl Tracker {
             next_id: 1,
             last_t: None,
             size: None,
+            frames: 0,
         }
     }
 
@@ -440,6 +442,12 @@ impl Tracker {
 
     pub fn is_empty(&self) -> bool {
         self.tracks.is_empty()
+    }
+
+    /// Frames tracked since the tracker began (resets do not restart the count): a frame's place
+    /// in its stream.
+    pub fn frames(&self) -> u64 {
+        self.frames
     }
 
     /// The time of the latest frame, seconds on the tracker's clock.
@@ -579,6 +587,7 @@ impl Tracker {
         }
         let dt = self.last_t.map_or(0.0, |last| t - last);
         self.last_t = Some(t);
+        self.frames = self.frames.saturating_add(1);
         self.size = Some((geometry.width, geometry.height));
         let g = &geometry;
         for tr in &mut self.tracks {
@@ -716,6 +725,23 @@ impl Tracker {
     pub fn tracks(&self) -> Vec<TrackView> {
         let t = self.last_t.unwrap_or(0.0);
         self.tracks.iter().map(|tr| self.view(tr, 0.0, t)).collect()
+    }
+
+    /// What the tracks expect in the next frame, of `width`×`height` at `time_s` as
+    /// [`Tracker::update`] will take it (`None`: one frame interval after the latest): every open
+    /// track predicted to that time. Empty before the first frame and where that frame would
+    /// reset the tracks (a time stamp that is not a number, goes back or leaves a gap over
+    /// `max_gap_s`, another image size).
+    pub fn expect(&self, time_s: Option<f64>, width: i32, height: i32) -> Vec<TrackView> {
+        let Some(last) = self.last_t else { return Vec::new() };
+        if self.size != Some((width, height)) {
+            return Vec::new();
+        }
+        let t = time_s.unwrap_or(last + 1.0 / self.cfg.frame_rate_hz);
+        if !t.is_finite() || t < last || t - last > self.cfg.max_gap_s {
+            return Vec::new();
+        }
+        self.predict(t)
     }
 
     /// Every open track predicted to `t_s` (seconds on the tracker's clock; e.g.
