@@ -253,6 +253,15 @@ impl DetectorConfig {
 /// 0.5 and 0.35 pooled); no largest height measured.
 pub const NANODET_RELIABLE_HEIGHT_PX: f32 = 24.0;
 
+/// The near branch's reliable height, input pixels, with `resize = "fit"`: its input is the frame
+/// shrunk (×0.67 at KITTI's full resolution) or, for a camera no larger than 832×256, the frame
+/// itself. The curves bound it: 12 px of input letterboxed into 832×256 (shrunk at full
+/// resolution), 24 px native (docs/DETECTORS.md, "What the curves give"). 20 px lies between;
+/// at 24 px the far field starts at 30 m instead of 36 m at full resolution, with 38 % more far
+/// pixels and 16 more far false positives for one more far true detection on the shared frames
+/// (docs/EVALUATION.md).
+pub const NEAR_RELIABLE_HEIGHT_PX: f32 = 20.0;
+
 /// CenterNet-MobileNetV3's measured reliable and largest object heights, fed natively: recall
 /// ≥ 0.8 (but for one object) over 48–128 px on 41 real KITTI objects (`cargo run --release
 /// --example detectors -- heights`; docs/DETECTORS.md). NanoDet: 32–128 px.
@@ -270,15 +279,16 @@ pub struct DetectConfig {
 }
 
 impl Default for DetectConfig {
-    /// docs/DETECTORS.md's recommendation: NanoDet at 832×256 on the full frame (the most true
-    /// detections below 100 m per time), NanoDet fed natively on the far crops (reliable from
-    /// 32 px where CenterNet needs 48).
+    /// docs/DETECTORS.md's recommendation: NanoDet on the full frame, shrunk to fit 832×256 and
+    /// never magnified (the most true detections below 100 m per time), NanoDet fed natively on
+    /// the far crops (reliable from 24 px where CenterNet needs 32–48).
     fn default() -> Self {
         Self {
             near: DetectorConfig {
                 resize: "fit".into(),
                 input_width: 832,
                 input_height: 256,
+                reliable_height_px: NEAR_RELIABLE_HEIGHT_PX,
                 ..DetectorConfig::nanodet()
             },
             far: DetectorConfig {
