@@ -1306,42 +1306,41 @@ fn learner_cmd(cfg: &Config, cmd: &LearnerCmd) -> Result<()> {
 
 fn soak_cmd(cfg: &Config, a: &SoakArgs) -> Result<()> {
     use farsight::learner::{
+        soak::SyntheticCamera,
         store::{Retention, Store},
-        Learners, Observation,
+        Learners,
     };
     use std::io::Write;
     let cfg = cfg.clone();
     runtime()?.block_on(async move {
         let store = Store::open(&a.db, false).await?.with_retention(Retention::of(&cfg.learner)).await?;
         let learners = Learners::new(&cfg.learner, cfg.tiling.max_tiles, store.load_all().await?);
-        let mut seed: u64 = 0x9E37_79B9_7F4A_7C15 ^ u64::from(std::process::id());
-        let mut rnd = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            (seed >> 11) as f64 / (1u64 << 53) as f64
-        };
+        // Synthetic frames whose far pass finds something by a known rule (learner::soak).
+        let mut camera = SyntheticCamera::new(0x9E37_79B9_7F4A_7C15 ^ u64::from(std::process::id()));
         let mut n = 0u64;
         while a.frames == 0 || n < a.frames {
-            let (params, _) = learners.params(&a.camera_id);
-            let score = 0.3 + 0.6 * rnd();
-            let obs = Observation {
-                score,
-                straightness: 0.5 + 0.5 * rnd(),
-                openness: 0.5 + 0.5 * rnd(),
-                visibility: 0.5 + 0.5 * rnd(),
-                far_share: rnd(),
-                sr_on: score > params.threshold,
-                sr_path_ms: 300.0 * rnd(),
-            };
-            learners.observe(&a.camera_id, obs);
+            let (params, recent) = learners.params(&a.camera_id);
+            let frame = camera.frame(&params, &recent);
+            learners.observe(&a.camera_id, frame.outcome());
             let (states, history) = learners.take_pending();
             store.save(&states, &history).await?;
             if let Some(s) = states.iter().find(|s| s.camera_id == a.camera_id) {
-                println!("committed {} {} {}", s.camera_id, s.frames_seen, s.threshold);
+                println!("committed {} {} {}", s.camera_id, s.frames_seen, s.threshold());
                 let _ = std::io::stdout().flush();
             }
             n += 1;
+        }
+        if let Some(s) = learners.get(&a.camera_id) {
+            let st = s.stats();
+            eprintln!(
+                "{}: {} frames, phase {}, activation {:.2}, {:.2e} yield/ms, capture {}",
+                s.camera_id,
+                s.frames_seen,
+                s.phase.as_str(),
+                st.activation_ratio,
+                st.yield_per_ms,
+                st.capture.map_or("unknown".into(), |c| format!("{:.2}", c))
+            );
         }
         store.close().await;
         anyhow::Ok(())

@@ -107,7 +107,7 @@ fn learned_state_moves_between_sidecars_as_another_camera() {
         .arg("--db")
         .arg(&db_a));
     let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&doc_path).unwrap()).unwrap();
-    assert_eq!(doc["version"], 1);
+    assert_eq!(doc["version"], 2);
     assert_eq!(doc["cameras"].as_array().unwrap().len(), 1);
     let phase = doc["cameras"][0]["phase"].as_str().unwrap().to_string();
     assert_ne!(phase, "init", "300 frames should leave init: {doc}");
@@ -163,7 +163,7 @@ fn learned_state_moves_between_sidecars_as_another_camera() {
         let again = import_rpc(&url, &exported.json, "rear", "").await.unwrap_err();
         assert_eq!(again.code(), tonic::Code::AlreadyExists, "{again:?}");
         assert!(again.message().contains("rear"), "{again:?}");
-        let bad = import_rpc(&url, &exported.json.replacen("\"version\": 1", "\"version\": 7", 1), "", "")
+        let bad = import_rpc(&url, &exported.json.replacen("\"version\": 2", "\"version\": 7", 1), "", "")
             .await
             .unwrap_err();
         assert_eq!(bad.code(), tonic::Code::InvalidArgument, "{bad:?}");
@@ -200,21 +200,39 @@ fn bad_learner_documents_are_refused_naming_the_field() {
     };
     let exported = || ok(farsight(&["learner", "export", "--db"]).arg(&target));
     refused(
-        &mut import("v2.json", &good.replacen("\"version\": 1", "\"version\": 2", 1), &[]),
-        "version: 2 is not supported",
+        &mut import("v3.json", &good.replacen("\"version\": 2", "\"version\": 3", 1), &[]),
+        "version: 3 is not supported",
+    );
+    // A document of the activation-ratio learner (version 1) is refused, saying why.
+    refused(
+        &mut import("v1.json", &good.replacen("\"version\": 2", "\"version\": 1", 1), &[]),
+        "version: 1 is a document of the activation-ratio learner",
     );
     refused(
         &mut import("trunc.json", &good[..good.len() / 2], &[]),
         "trunc.json: not a JSON document",
     );
-    let threshold = serde_json::from_str::<serde_json::Value>(&good).unwrap()["cameras"][0]["threshold"].to_string();
+    // Weights: out of range, unknown feature, not a number (JSON has no NaN: not a document).
+    let g: serde_json::Value = serde_json::from_str(&good).unwrap();
+    let bias = g["cameras"][0]["weights"]["bias"].to_string();
+    let with_bias = |v: &str| good.replacen(&format!("\"bias\": {bias}"), &format!("\"bias\": {v}"), 1);
+    refused(
+        &mut import("w-big.json", &with_bias("1e6"), &[]),
+        "cameras[0].weights.bias: 1000000 is not a weight within ±50",
+    );
+    refused(&mut import("w-nan.json", &with_bias("NaN"), &[]), "w-nan.json: not a JSON document");
+    refused(
+        &mut import("w-name.json", &good.replacen("\"bias\":", "\"tracks\":", 1), &[]),
+        "cameras[0].weights.tracks: unknown feature",
+    );
+    let cost = g["cameras"][0]["cost_ms"].to_string();
     refused(
         &mut import(
-            "theta.json",
-            &good.replacen(&format!("\"threshold\": {threshold}"), "\"threshold\": 1.5", 1),
+            "cost.json",
+            &good.replacen(&format!("\"cost_ms\": {cost}"), "\"cost_ms\": -5", 1),
             &[],
         ),
-        "cameras[0].threshold: 1.5 is outside 0..=1",
+        "cameras[0].cost_ms: -5 is not a time in ms",
     );
     let mut twice: serde_json::Value = serde_json::from_str(&good).unwrap();
     let cam = twice["cameras"][0].clone();
@@ -257,8 +275,13 @@ fn bad_learner_documents_are_refused_naming_the_field() {
     assert_eq!(s["cameras"][0]["phase"], "init");
     let a: serde_json::Value = serde_json::from_str(&good).unwrap();
     let b: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&other).unwrap()).unwrap();
-    let mid = (a["cameras"][0]["threshold"].as_f64().unwrap() + b["cameras"][0]["threshold"].as_f64().unwrap()) / 2.0;
-    assert!((s["cameras"][0]["threshold"].as_f64().unwrap() - mid).abs() < 1e-12, "{s}");
+    for k in ["bias", "near_small", "crop_area"] {
+        let w = |d: &serde_json::Value| d["cameras"][0]["weights"][k].as_f64().unwrap();
+        let mid = (w(&a) + w(&b)) / 2.0;
+        assert!((w(&s) - mid).abs() < 1e-12, "{k}: {s}");
+    }
+    let mid = (a["cameras"][0]["bar_per_ms"].as_f64().unwrap() + b["cameras"][0]["bar_per_ms"].as_f64().unwrap()) / 2.0;
+    assert!((s["cameras"][0]["bar_per_ms"].as_f64().unwrap() - mid).abs() < 1e-15, "{s}");
     ok(&mut import("seed.json", &seed, &[]));
     refused(
         farsight(&["learner", "merge", "--as", "seed"]).arg(dir.join("twice.json")),

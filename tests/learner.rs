@@ -209,7 +209,10 @@ fn restart_mid_stream_is_invisible_and_decisions_are_reported() {
                 // The default mode is adaptive: every response carries its decision record.
                 assert_eq!(r.mode, "adaptive");
                 let d = r.decision.expect("decision record");
-                assert!(d.score > 0.0 && !d.reason.is_empty() && d.threshold > 0.0);
+                assert!(d.score > 0.0 && !d.reason.is_empty() && d.threshold >= 0.0 && d.expected_yield > 0.0);
+                assert_eq!(d.features.len(), farsight::stages::decision::N_FEATURES - 1, "{:?}", d.features);
+                // A far pass reports its yield; a skipped one -1.
+                assert_eq!(d.far_yield >= 0, d.sr_on, "{d:?}");
                 assert_eq!(d.sr_on, !r.tiles.is_empty());
             }
             let unknown = c
@@ -448,4 +451,135 @@ fn history_retention_holds_across_restarts() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("learner.history_max_age_days"), "{err}");
+}
+
+/// A database of the activation-ratio learner (the migrations before the yield gate, a camera
+/// in optimize with its θ and gates) opens under this build: the camera starts over in init, its
+/// history says so with the old values, and nothing else of the file is lost.
+#[test]
+fn a_v1_database_migrates_to_the_yield_gate() {
+    use sqlx::Connection;
+    let db = common::temp_db();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        // The migrations as they were before the yield gate, run by sqlx as any database got them.
+        let old = db.with_extension("v1-migrations");
+        std::fs::create_dir_all(&old).unwrap();
+        let mut names: Vec<_> = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/migrations"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        names.sort();
+        for p in names.iter().filter(|p| !p.to_string_lossy().contains("yield_gate")) {
+            std::fs::copy(p, old.join(p.file_name().unwrap())).unwrap();
+        }
+        let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{}?mode=rwc", db.display()))
+            .await
+            .unwrap();
+        sqlx::migrate::Migrator::new(old.as_path()).await.unwrap().run(&mut c).await.unwrap();
+        sqlx::query(
+            "INSERT INTO learner_state VALUES ('front', 'optimize', 0.4123, 0.31, 0.29, 0.22, 40.0, 5, 5120, 84, 3,
+             '[{\"score\":0.52,\"straightness\":0.9,\"openness\":0.8,\"visibility\":0.7,\"far_share\":0.21,\"sr_on\":true,\"sr_path_ms\":310.5}]',
+             0.5, '2026-12-01T00:00:00Z')",
+        )
+        .execute(&mut c)
+        .await
+        .unwrap();
+        sqlx::query(
+            "INSERT INTO learner_history (camera_id, seq, at, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, activation_ratio, reason)
+             VALUES ('front', 1, '2026-12-01T00:00:00Z', 'optimize', 0.4123, 0.31, 0.29, 0.22, 40.0, 5, 5120, 0.5, 'v1 update')",
+        )
+        .execute(&mut c)
+        .await
+        .unwrap();
+        c.close().await.unwrap();
+
+        let store = Store::open(&db, false).await.unwrap();
+        let states = store.load_all().await.unwrap();
+        assert_eq!(states.len(), 1);
+        let s = &states[0];
+        assert_eq!((s.camera_id.as_str(), s.phase, s.frames_seen, s.window.len(), s.max_tiles), ("front", Phase::Init, 0, 0, 5));
+        assert!(s.weights.iter().all(|w| *w == 0.0));
+        assert_eq!(store.history_len("front").await.unwrap(), 2);
+        let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{}", db.display())).await.unwrap();
+        let reasons: Vec<String> = sqlx::query_scalar("SELECT reason FROM learner_history WHERE camera_id = 'front' ORDER BY seq")
+            .fetch_all(&mut c)
+            .await
+            .unwrap();
+        assert_eq!(reasons[0], "v1 update");
+        assert!(
+            reasons[1].contains("migrated to the yield gate")
+                && reasons[1].contains("threshold 0.4123")
+                && reasons[1].contains("0.310/0.290/0.220")
+                && reasons[1].contains("optimize, 5120 frames"),
+            "{reasons:?}"
+        );
+        c.close().await.unwrap();
+        // The migrated camera learns and is written as any other.
+        let cfg = LearnerConfig::default();
+        let learners = farsight::learner::Learners::new(&cfg, 6, states);
+        let mut cam = farsight::learner::soak::SyntheticCamera::new(3);
+        for _ in 0..30 {
+            let (p, recent) = learners.params("front");
+            let f = cam.frame(&p, &recent);
+            learners.observe("front", f.outcome());
+        }
+        let (states, history) = learners.take_pending();
+        store.save(&states, &history).await.unwrap();
+        let back = store.load_all().await.unwrap();
+        assert_eq!(back, learners.all());
+        assert_eq!(back[0].phase, Phase::Learn);
+        store.close().await;
+    });
+}
+
+/// A learner row this build cannot read is a start-up error naming the camera and the column;
+/// the file is left as it was (nothing is lost), and `--reset-learner` moves it aside.
+#[test]
+fn unreadable_learner_rows_name_the_camera_and_column() {
+    use sqlx::Connection;
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    for (column, value, want) in [
+        (
+            "weights_json",
+            "'{\"bias\": 0.5, \"tracks\": 1.0}'",
+            "weights_json: tracks: unknown feature",
+        ),
+        ("weights_json", "'{\"bias\": 99}'", "weights_json: bias: 99 is not a weight"),
+        ("weights_json", "'not json'", "weights_json: expected"),
+        ("window_json", "'[{\"score\": 0.5}]'", "window_json: missing field"),
+        ("cost_ms", "NULL", "cost_ms: "),
+        ("phase", "'sleep'", "phase: unknown phase \"sleep\""),
+        ("labels", "-3", "labels: -3 is negative"),
+    ] {
+        let db = common::temp_db();
+        rt.block_on(async {
+            let store = Store::open(&db, false).await.unwrap();
+            let mut l = CameraLearner::new("cam-7", &LearnerConfig::default(), 6);
+            l.frames_seen = 12;
+            store.save(&[l], &[]).await.unwrap();
+            store.close().await;
+            let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{}", db.display()))
+                .await
+                .unwrap();
+            // The phase column has a CHECK: drop it with writable_schema is overkill; write it as
+            // SQLite stores it for the other columns.
+            let sql = if column == "phase" {
+                "PRAGMA ignore_check_constraints = ON; UPDATE learner_state SET phase = 'sleep'".to_string()
+            } else {
+                format!("UPDATE learner_state SET {column} = {value}")
+            };
+            sqlx::raw_sql(&sql).execute(&mut c).await.unwrap();
+            c.close().await.unwrap();
+            let before = std::fs::read(&db).unwrap();
+            let store = Store::open(&db, false).await.unwrap();
+            let e = store.load_all().await.unwrap_err().to_string();
+            store.close().await;
+            assert!(
+                e.contains(db.to_str().unwrap()) && e.contains("camera \"cam-7\"") && e.contains(want) && e.contains("--reset-learner"),
+                "{column}: {e}"
+            );
+            assert_eq!(std::fs::read(&db).unwrap(), before, "{column}: the file changed");
+        });
+    }
 }

@@ -431,11 +431,12 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
         .filter_map(|r| r["name"].as_str())
         .collect();
     for want in [
-        "FarsightSrActivationOutOfBand",
+        "FarsightFarYieldCaptureLow",
         "FarsightFrameLatencyOverBudget",
         "FarsightErrorRateHigh",
         "farsight:frame_duration_seconds:p95_5m",
         "vehicle_camera:farsight_sr_activation:ratio_rate5m",
+        "vehicle_camera:farsight_far_yield_per_far_path_second:ratio_rate5m",
         "fleet_phase:farsight_learner_cameras:count",
     ] {
         assert!(names.contains(&want), "{want} not loaded: {names:?}");

@@ -81,6 +81,12 @@ fn replay_and_eval_give_identical_detections() {
             // response's decision as the in-process learner has it.
             assert_eq!(fr.learner, fl.learner, "{} {}", r.mode, fr.frame_id);
             assert_eq!(fr.learner.is_some(), r.mode == Mode::Adaptive);
+            // The far pass's yield too (DetectResponse.decision.far_yield).
+            if r.mode == Mode::Adaptive {
+                assert_eq!(fr.far_yield, fl.far_yield, "{} {}", r.mode, fr.frame_id);
+                let (dr, dl) = (fr.decision.as_ref().unwrap(), fl.decision.as_ref().unwrap());
+                assert_eq!((dr.expected_yield, dr.features), (dl.expected_yield, dl.features));
+            }
             assert_eq!(
                 fr.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
                 fl.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
@@ -416,9 +422,9 @@ fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
                 assert_eq!(late.contains(&frame), latency > gap_ms, "{mode} {frame}: {latency} ms vs {gap_ms}");
             }
             assert_eq!(t["sr_on"].as_bool().unwrap(), t["tiles"].as_u64().unwrap() > 0);
-            // The learner's side, from each response's decision.
+            // The learner's side, from each response's decision: init, no bar yet.
             assert_eq!(t["phase"], "init");
-            assert!(t["threshold"].as_f64().unwrap() > 0.0);
+            assert_eq!(t["threshold"].as_f64().unwrap(), 0.0);
             let a = t["activation_ratio"].as_f64().unwrap();
             assert!((0.0..=1.0).contains(&a), "{a}");
         }

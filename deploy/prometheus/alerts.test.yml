@@ -6,28 +6,28 @@ rule_files:
 evaluation_interval: 1m
 
 tests:
-  # SR activation: camera "front" at 30 % (below the band), "rear" at 50 % (inside), "side" at
-  # 20 % but no longer sending frames (its gauge is stale): only "front" alerts, after 10 minutes.
+  # Far-pass yield capture: camera "front" at 60 % (below 80 %), "rear" at 95 %, "side" at 50 %
+  # but no longer sending frames (its gauge is stale): only "front" alerts, after 15 minutes.
   - interval: 1m
     input_series:
-      - series: 'farsight_sr_activation_ratio{job="farsight",instance="car1:8080",camera="front"}'
-        values: '0.3x30'
+      - series: 'farsight_learner_capture_ratio{job="farsight",instance="car1:8080",camera="front"}'
+        values: '0.6x30'
       - series: 'farsight_frames_total{job="farsight",instance="car1:8080",camera="front",mode="adaptive"}'
         values: '0+600x30'
-      - series: 'farsight_sr_activation_ratio{job="farsight",instance="car1:8080",camera="rear"}'
-        values: '0.5x30'
+      - series: 'farsight_learner_capture_ratio{job="farsight",instance="car1:8080",camera="rear"}'
+        values: '0.95x30'
       - series: 'farsight_frames_total{job="farsight",instance="car1:8080",camera="rear",mode="adaptive"}'
         values: '0+600x30'
-      - series: 'farsight_sr_activation_ratio{job="farsight",instance="car1:8080",camera="side"}'
-        values: '0.2x30'
+      - series: 'farsight_learner_capture_ratio{job="farsight",instance="car1:8080",camera="side"}'
+        values: '0.5x30'
       - series: 'farsight_frames_total{job="farsight",instance="car1:8080",camera="side",mode="adaptive"}'
         values: '100x30'
     alert_rule_test:
-      - eval_time: 8m # pending, not firing yet
-        alertname: FarsightSrActivationOutOfBand
+      - eval_time: 12m # pending, not firing yet
+        alertname: FarsightFarYieldCaptureLow
         exp_alerts: []
-      - eval_time: 12m
-        alertname: FarsightSrActivationOutOfBand
+      - eval_time: 17m
+        alertname: FarsightFarYieldCaptureLow
         exp_alerts:
           - exp_labels:
               severity: warning
@@ -35,24 +35,8 @@ tests:
               instance: car1:8080
               camera: front
             exp_annotations:
-              summary: "SR activation 30% on camera front (car1:8080)"
-              description: "farsight_sr_activation_ratio has stayed outside 40–60 % for 10 minutes."
-
-  # Above the band counts too.
-  - interval: 1m
-    input_series:
-      - series: 'farsight_sr_activation_ratio{job="farsight",instance="car1:8080",camera="front"}'
-        values: '0.75x30'
-      - series: 'farsight_frames_total{job="farsight",instance="car1:8080",camera="front",mode="adaptive"}'
-        values: '0+600x30'
-    alert_rule_test:
-      - eval_time: 12m
-        alertname: FarsightSrActivationOutOfBand
-        exp_alerts:
-          - exp_labels: {severity: warning, job: farsight, instance: car1:8080, camera: front}
-            exp_annotations:
-              summary: "SR activation 75% on camera front (car1:8080)"
-              description: "farsight_sr_activation_ratio has stayed outside 40–60 % for 10 minutes."
+              summary: "The gate captures 60% of the far-pass yield on camera front (car1:8080)"
+              description: "farsight_learner_capture_ratio has stayed below 80 % for 15 minutes: the far pass finds detections on frames the gate skips."
 
   # Latency: per minute 10 frames, 1 of them <= 1 s and 9 in (1 s, 2 s]: p95 ~1.94 s > 1 s.
   - interval: 1m

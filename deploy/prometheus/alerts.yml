@@ -17,20 +17,22 @@ groups:
 
   - name: farsight-alerts
     rules:
-      # Selective SR is tuned to run on 40–60 % of frames: much less means far road users are
-      # missed, much more means the SR cost is spent on frames that do not need it. Only cameras
-      # that sent frames in the last 5 minutes (the gauge keeps its last value when a camera stops).
-      - alert: FarsightSrActivationOutOfBand
+      # The learned gate skips the far pass where it expects too little yield for its cost, and
+      # explores a share of those frames: their yield estimates what the skipped ones lost
+      # (farsight_learner_capture_ratio, docs/LEARNER.md). optimize holds it at
+      # learner.capture_target (0.9 by default); well below that for long means the gate skips
+      # frames where the far pass finds things. Only cameras that sent frames in the last 5 minutes.
+      - alert: FarsightFarYieldCaptureLow
         expr: |
-          (farsight_sr_activation_ratio < 0.4 or farsight_sr_activation_ratio > 0.6)
+          farsight_learner_capture_ratio < 0.8
             and on (job, instance, camera)
               sum by (job, instance, camera) (rate(farsight_frames_total[5m])) > 0
-        for: 10m
+        for: 15m
         labels:
           severity: warning
         annotations:
-          summary: "SR activation {{ $value | humanizePercentage }} on camera {{ $labels.camera }} ({{ $labels.instance }})"
-          description: "farsight_sr_activation_ratio has stayed outside 40–60 % for 10 minutes."
+          summary: "The gate captures {{ $value | humanizePercentage }} of the far-pass yield on camera {{ $labels.camera }} ({{ $labels.instance }})"
+          description: "farsight_learner_capture_ratio has stayed below 80 % for 15 minutes: the far pass finds detections on frames the gate skips."
 
       # Frame budget: 1 s per frame, the stock CPU models' dynamic mode on a 2-core machine being
       # ~0.7 s. A vehicle's budget is its camera period (0.1 s at 10 Hz): edit the number here.

@@ -54,6 +54,17 @@ tests:
       - series: 'farsight_frame_duration_seconds_bucket{job="farsight",instance="car2:8080",vehicle="car2",le="+Inf"}'
         values: '0+8x20'
 
+      # The gate's far passes. car1/rear: 12 far detections and 3 s of far path a minute; car2/front:
+      # 6 detections and 6 s a minute (its baseline frames have no far pass and do not count).
+      - series: 'farsight_far_yield_total{job="farsight",instance="car1:8080",vehicle="car1",camera="rear"}'
+        values: '0+12x20'
+      - series: 'farsight_far_path_seconds_total{job="farsight",instance="car1:8080",vehicle="car1",camera="rear"}'
+        values: '0+3x20'
+      - series: 'farsight_far_yield_total{job="farsight",instance="car2:8080",vehicle="car2",camera="front"}'
+        values: '0+6x20'
+      - series: 'farsight_far_path_seconds_total{job="farsight",instance="car2:8080",vehicle="car2",camera="front"}'
+        values: '0+6x20'
+
       # Learner phases (0 init, 1 learn, 2 optimize).
       - series: 'farsight_learner_phase{job="farsight",instance="car1:8080",vehicle="car1",camera="front"}'
         values: '2x20'
@@ -127,6 +138,30 @@ tests:
         exp_samples:
           - labels: '{}'
             value: 0.95
+
+      # Yield per far-path second: car1/rear 12/3 = 4, car2/front 6/6 = 1; far-path seconds per
+      # adaptive frame: 3/60 = 0.05 and 6/60 = 0.1.
+      - expr: vehicle_camera:farsight_far_yield_per_far_path_second:ratio_rate5m
+        eval_time: 8m
+        exp_samples:
+          - labels: 'vehicle_camera:farsight_far_yield_per_far_path_second:ratio_rate5m{vehicle="car1",camera="rear"}'
+            value: 4
+          - labels: 'vehicle_camera:farsight_far_yield_per_far_path_second:ratio_rate5m{vehicle="car2",camera="front"}'
+            value: 1
+      - expr: vehicle:farsight_far_yield_per_far_path_second:ratio_rate5m
+        eval_time: 8m
+        exp_samples:
+          - labels: 'vehicle:farsight_far_yield_per_far_path_second:ratio_rate5m{vehicle="car1"}'
+            value: 4
+          - labels: 'vehicle:farsight_far_yield_per_far_path_second:ratio_rate5m{vehicle="car2"}'
+            value: 1
+      - expr: round(vehicle_camera:farsight_far_path_seconds_per_frame:ratio_rate5m, 0.0001)
+        eval_time: 8m
+        exp_samples:
+          - labels: '{vehicle="car1",camera="rear"}'
+            value: 0.05
+          - labels: '{vehicle="car2",camera="front"}'
+            value: 0.1
 
       - expr: vehicle_phase:farsight_learner_cameras:count
         eval_time: 5m

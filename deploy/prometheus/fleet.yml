@@ -37,6 +37,22 @@ groups:
       - record: fleet:farsight_frame_duration_seconds:p95_5m
         expr: histogram_quantile(0.95, sum by (le) (rate(farsight_frame_duration_seconds_bucket[5m])))
 
+      # The learned gate's far pass (docs/LEARNER.md): far detections it added (kept by fusion,
+      # no near duplicates) per second of far-path time, and far-path seconds per adaptive frame
+      # (skipped frames count 0: what the gate costs), per vehicle and camera.
+      - record: vehicle_camera:farsight_far_yield_per_far_path_second:ratio_rate5m
+        expr: |
+          sum by (vehicle, camera) (rate(farsight_far_yield_total[5m]))
+            / sum by (vehicle, camera) (rate(farsight_far_path_seconds_total[5m]))
+      - record: vehicle_camera:farsight_far_path_seconds_per_frame:ratio_rate5m
+        expr: |
+          sum by (vehicle, camera) (rate(farsight_far_path_seconds_total[5m]))
+            / sum by (vehicle, camera) (rate(farsight_frames_total{mode="adaptive"}[5m]))
+      - record: vehicle:farsight_far_yield_per_far_path_second:ratio_rate5m
+        expr: |
+          sum by (vehicle) (rate(farsight_far_yield_total[5m]))
+            / sum by (vehicle) (rate(farsight_far_path_seconds_total[5m]))
+
       # Cameras in each learner phase (farsight_learner_phase: 0 init, 1 learn, 2 optimize), per
       # vehicle, as a `phase` label. A camera counts once its sidecar has made an adaptive
       # decision for it since it started.

@@ -42,7 +42,7 @@ remote_write:
     # latency and learner series (not per-stage histograms or request counters).
     write_relabel_configs:
       - source_labels: [__name__]
-        regex: "(vehicle|vehicle_camera|vehicle_phase|fleet|fleet_phase):farsight_.*|farsight_(frames_total|sr_activations_total|sr_activation_ratio|frame_duration_seconds_bucket|learner_phase|learner_threshold)|up"
+        regex: "(vehicle|vehicle_camera|vehicle_phase|fleet|fleet_phase):farsight_.*|farsight_(frames_total|sr_activations_total|sr_activation_ratio|frame_duration_seconds_bucket|learner_phase|learner_threshold|far_passes_total|far_yield_total|far_path_seconds_total|learner_capture_ratio|learner_yield_per_ms|learner_far_cost_ms)|up"
         action: keep
     queue_config:
       capacity: 10000

@@ -87,17 +87,10 @@ pub fn run(
         sr_on: usize,
         overlap: Vec<f64>,
     }
-    let lcfg = learner;
-    let cap = pipeline.config().tiling.max_tiles;
-    let mut learner = crate::learner::CameraLearner::new("bench", lcfg, cap);
-    let mut run_one = |mode: Mode, f: &Frame| -> Result<crate::pipeline::FrameResult, PipelineError> {
+    let learners = crate::learner::Learners::new(learner, pipeline.config().tiling.max_tiles, Vec::new());
+    let run_one = |mode: Mode, f: &Frame| -> Result<crate::pipeline::FrameResult, PipelineError> {
         if mode == Mode::Adaptive {
-            let r = pipeline.run_adaptive(f, &learner.params(lcfg), &learner.recent_decisions(lcfg.stability_window))?;
-            if let Some(d) = &r.decision {
-                let sr_ms = if d.sr_on { r.timings.far } else { 0.0 };
-                learner.observe(crate::learner::Observation::from_decision(d, sr_ms), lcfg, cap);
-            }
-            Ok(r)
+            Ok(learners.run_adaptive(pipeline, f, "bench")?.0)
         } else {
             pipeline.run(f, mode)
         }

@@ -147,7 +147,7 @@ impl From<&CameraLearner> for ImportedCamera {
         ImportedCamera {
             camera_id: l.camera_id.clone(),
             phase: l.phase.as_str().into(),
-            threshold: l.threshold,
+            threshold: l.threshold(),
             frames_seen: l.frames_seen,
         }
     }
@@ -184,7 +184,7 @@ pub async fn import(
             let store = Store::open(db, false).await?.with_retention(Retention::of(learner)).await?;
             let r = async {
                 let existing: HashSet<String> = store.camera_ids().await?.into_iter().collect();
-                let (states, history) = transfer::plan_import(origin, &doc, opts, limits, &existing, &db.display().to_string())?;
+                let (states, history) = transfer::plan_import(origin, &doc, opts, limits, &existing, &db.display().to_string(), learner)?;
                 store.save(&states, &history).await?;
                 Ok::<_, LearnerCmdError>(states)
             }

@@ -16,12 +16,15 @@
 //!   files; [`kitti_results`] — KITTI object result files.
 //! - [`plots`] — charts and overlays (plotters); [`gallery`] — who-found-what crops; [`draw`] —
 //!   boxes drawn on a frame.
+//! - [`gate`] — the learned gate over a long (looped) run against `dynamic` and `near`, per
+//!   learner phase.
 //! - [`merge`] — what a `--shard` run leaves for `farsight report merge`, and the merge.
 
 pub mod bootstrap;
 pub mod compare;
 pub mod draw;
 pub mod gallery;
+pub mod gate;
 pub mod kitti;
 pub mod kitti_results;
 pub mod matched;

@@ -54,6 +54,10 @@ pub struct FrameRecord {
     pub paced: Option<Paced>,
     /// The adaptive decision (mode `adaptive`), for the annotated MCAP output.
     pub decision: Option<crate::stages::decision::Decision>,
+    /// The far pass's yield (far detections that are no near duplicates), when a depth-scaled far
+    /// pass ran (`dynamic`, `adaptive`).
+    #[serde(default)]
+    pub far_yield: Option<u32>,
 }
 
 impl FrameRecord {

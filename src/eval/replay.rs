@@ -30,7 +30,7 @@ use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
 use crate::proto::v1 as pb;
 use crate::recordings::mcap_in::{PassSummary, Recording};
 use crate::recordings::{RecordedFrame, RecordingError, SourceMessage};
-use crate::stages::decision::Decision;
+use crate::stages::decision::{Decision, GateFeatures};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -372,6 +372,7 @@ pub fn record_from_response(
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
     let t = r.timings.unwrap_or_default();
+    let far_yield = r.decision.as_ref().and_then(|d| u32::try_from(d.far_yield).ok());
     let learner = r.decision.as_ref().map(|d| LearnerSample {
         phase: d.phase.clone(),
         threshold: d.threshold,
@@ -412,7 +413,17 @@ pub fn record_from_response(
             reason: d.reason,
             phase: d.phase,
             far_distance_m: d.far_distance_m,
+            p_yield: d.p_yield,
+            expected_yield: d.expected_yield,
+            cost_ms: d.cost_ms,
+            crop_mpx: d.crop_mpx,
+            value_per_ms: d.value_per_ms,
+            bar_per_ms: d.bar_per_ms,
+            under_bar: d.under_bar,
+            explore: d.explore,
+            features: GateFeatures::from_map(&d.features),
         }),
+        far_yield,
         t_s: info.t_s,
         learner,
         paced: None,
@@ -443,6 +454,7 @@ pub fn record_from_result(
         client_ms,
         depth: if keep_depth { r.depth.take() } else { None },
         decision: r.decision.take(),
+        far_yield: r.far_yield.as_ref().map(|y| u32::try_from(y.len()).unwrap_or(u32::MAX)),
         t_s: info.t_s,
         learner,
         paced: None,

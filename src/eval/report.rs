@@ -823,6 +823,7 @@ mod tests {
             client_ms: total + 1.0,
             depth: None,
             decision: None,
+            far_yield: None,
             t_s: None,
             learner: None,
             paced: None,

@@ -109,6 +109,7 @@ mod tests {
             }),
             paced,
             decision: None,
+            far_yield: None,
         }
     }
 

@@ -258,41 +258,68 @@ impl Store {
         }
     }
 
-    /// Every camera's last committed state.
+    /// Every camera's last committed state. A row this build cannot read (a value of the wrong
+    /// type, a weight that is not a number, an unknown feature or phase, a window of another
+    /// shape) is an error naming the camera and the column; nothing is changed.
     pub async fn load_all(&self) -> Result<Vec<CameraLearner>, StoreError> {
         let rows = sqlx::query(
-            "SELECT camera_id, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, updates, converged_streak, window_json FROM learner_state ORDER BY camera_id",
+            "SELECT camera_id, phase, threshold, far_distance_m, max_tiles, frames_seen, updates, converged_streak, window_json,
+                    weights_json, bar_per_ms, cost_ms, recent_yield, coherence, under_bar, labels, ms_per_mpx
+             FROM learner_state ORDER BY camera_id",
         )
         .fetch_all(&self.pool)
         .await
         .map_err(|e| self.err(e))?;
         let mut out = Vec::with_capacity(rows.len());
         for r in rows {
-            let camera_id: String = r.get(0);
-            let phase: String = r.get(1);
-            let window_json: String = r.get(11);
-            let bad = |d: String| StoreError::Corrupt {
-                path: self.path.display().to_string(),
-                detail: format!("camera {camera_id:?}: {d}"),
+            let camera_id: String = r.try_get(0).map_err(|e| self.corrupt("?", "camera_id", e.to_string()))?;
+            let bad = |column: &str, d: String| self.corrupt(&camera_id, column, d);
+            let real = |i: usize, column: &str| -> Result<f64, StoreError> {
+                let v: Option<f64> = r.try_get(i).map_err(|e| bad(column, e.to_string()))?;
+                match v {
+                    Some(v) if v.is_finite() => Ok(v),
+                    Some(v) => Err(bad(column, format!("{v} is not a finite number"))),
+                    None => Err(bad(column, "NULL".into())),
+                }
             };
-            let phase = Phase::parse(&phase).ok_or_else(|| bad(format!("unknown phase {phase:?}")))?;
-            let window = serde_json::from_str(&window_json).map_err(|e| bad(format!("window: {e}")))?;
+            let count = |i: usize, column: &str| -> Result<u64, StoreError> {
+                let v: i64 = r.try_get(i).map_err(|e| bad(column, e.to_string()))?;
+                u64::try_from(v).map_err(|_| bad(column, format!("{v} is negative")))
+            };
+            let phase: String = r.try_get(1).map_err(|e| bad("phase", e.to_string()))?;
+            let phase = Phase::parse(&phase).ok_or_else(|| bad("phase", format!("unknown phase {phase:?}")))?;
+            let window_json: String = r.try_get(8).map_err(|e| bad("window_json", e.to_string()))?;
+            let window = serde_json::from_str(&window_json).map_err(|e| bad("window_json", e.to_string()))?;
+            let weights_json: String = r.try_get(9).map_err(|e| bad("weights_json", e.to_string()))?;
+            let weights = super::transfer::weights_from_json(&weights_json).map_err(|d| bad("weights_json", d))?;
+            let _threshold = real(2, "threshold")?;
             out.push(CameraLearner {
                 camera_id: camera_id.clone(),
                 phase,
-                threshold: r.get(2),
-                curvature_threshold: r.get(3),
-                density_threshold: r.get(4),
-                visibility_threshold: r.get(5),
-                far_m: r.get::<f64, _>(6) as f32,
-                max_tiles: r.get::<i64, _>(7).max(1) as usize,
-                frames_seen: r.get::<i64, _>(8).max(0) as u64,
-                updates: r.get::<i64, _>(9).max(0) as u64,
-                converged_streak: r.get::<i64, _>(10).max(0) as u32,
+                weights,
+                bar_per_ms: real(10, "bar_per_ms")?,
+                cost_ms: real(11, "cost_ms")?,
+                recent_yield: real(12, "recent_yield")?,
+                coherence: real(13, "coherence")?,
+                under_bar: count(14, "under_bar")?,
+                labels: count(15, "labels")?,
+                ms_per_mpx: real(16, "ms_per_mpx")?,
+                far_m: real(3, "far_distance_m")? as f32,
+                max_tiles: (count(4, "max_tiles")? as usize).max(1),
+                frames_seen: count(5, "frames_seen")?,
+                updates: count(6, "updates")?,
+                converged_streak: u32::try_from(count(7, "converged_streak")?).unwrap_or(u32::MAX),
                 window,
             });
         }
         Ok(out)
+    }
+
+    fn corrupt(&self, camera: &str, column: &str, detail: String) -> StoreError {
+        StoreError::Corrupt {
+            path: self.path.display().to_string(),
+            detail: format!("learner_state row of camera {camera:?}: {column}: {detail}"),
+        }
     }
 
     /// The cameras that have a stored state.
@@ -322,54 +349,68 @@ impl Store {
 
     async fn write(&self, conn: &mut sqlx::SqliteConnection, states: &[CameraLearner], history: &[UpdateRecord]) -> Result<(), StoreError> {
         let mut tx = sqlx::Connection::begin(conn).await.map_err(|e| self.err(e))?;
+        let json_err = |e: serde_json::Error| StoreError::Query {
+            path: self.path.display().to_string(),
+            detail: e.to_string(),
+        };
         for s in states {
-            let window = serde_json::to_string(&s.window).map_err(|e| StoreError::Query {
-                path: self.path.display().to_string(),
-                detail: e.to_string(),
-            })?;
+            let window = serde_json::to_string(&s.window).map_err(json_err)?;
+            let weights = super::transfer::weights_to_json(&s.weights);
+            let stats = s.stats();
             sqlx::query(
-                "INSERT INTO learner_state (camera_id, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, updates, converged_streak, window_json, activation_ratio, updated_at)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))
+                "INSERT INTO learner_state (camera_id, phase, threshold, far_distance_m, max_tiles, frames_seen, updates, converged_streak, window_json, activation_ratio, updated_at,
+                                            weights_json, bar_per_ms, cost_ms, recent_yield, coherence, under_bar, labels, yield_per_ms, ms_per_mpx)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)
                  ON CONFLICT (camera_id) DO UPDATE SET phase = excluded.phase, threshold = excluded.threshold,
-                   curvature_threshold = excluded.curvature_threshold, density_threshold = excluded.density_threshold,
-                   visibility_threshold = excluded.visibility_threshold, far_distance_m = excluded.far_distance_m,
-                   max_tiles = excluded.max_tiles, frames_seen = excluded.frames_seen, updates = excluded.updates,
-                   converged_streak = excluded.converged_streak, window_json = excluded.window_json,
-                   activation_ratio = excluded.activation_ratio, updated_at = excluded.updated_at",
+                   far_distance_m = excluded.far_distance_m, max_tiles = excluded.max_tiles, frames_seen = excluded.frames_seen,
+                   updates = excluded.updates, converged_streak = excluded.converged_streak, window_json = excluded.window_json,
+                   activation_ratio = excluded.activation_ratio, updated_at = excluded.updated_at,
+                   weights_json = excluded.weights_json, bar_per_ms = excluded.bar_per_ms,
+                   cost_ms = excluded.cost_ms, recent_yield = excluded.recent_yield, coherence = excluded.coherence,
+                   under_bar = excluded.under_bar, labels = excluded.labels, yield_per_ms = excluded.yield_per_ms,
+                   ms_per_mpx = excluded.ms_per_mpx",
             )
             .bind(&s.camera_id)
             .bind(s.phase.as_str())
-            .bind(s.threshold)
-            .bind(s.curvature_threshold)
-            .bind(s.density_threshold)
-            .bind(s.visibility_threshold)
+            .bind(s.threshold())
             .bind(f64::from(s.far_m))
             .bind(s.max_tiles as i64)
             .bind(s.frames_seen as i64)
             .bind(s.updates as i64)
             .bind(i64::from(s.converged_streak))
             .bind(window)
-            .bind(s.activation_ratio())
+            .bind(stats.activation_ratio)
+            .bind(weights)
+            .bind(s.bar_per_ms)
+            .bind(s.cost_ms)
+            .bind(s.recent_yield)
+            .bind(s.coherence)
+            .bind(i64::try_from(s.under_bar).unwrap_or(i64::MAX))
+            .bind(i64::try_from(s.labels).unwrap_or(i64::MAX))
+            .bind(stats.yield_per_ms)
+            .bind(s.ms_per_mpx)
             .execute(&mut *tx)
             .await
             .map_err(|e| self.err(e))?;
         }
         for h in history {
             sqlx::query(
-                "INSERT INTO learner_history (camera_id, seq, at, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, activation_ratio, reason)
-                 VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM learner_history WHERE camera_id = ?1), strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11)",
+                "INSERT INTO learner_history (camera_id, seq, at, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, activation_ratio, reason,
+                                              bar_per_ms, yield_per_ms, cost_ms, capture)
+                 VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM learner_history WHERE camera_id = ?1), strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?2, ?3, 0, 0, 0, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
             )
             .bind(&h.camera_id)
             .bind(h.phase.as_str())
             .bind(h.threshold)
-            .bind(h.curvature_threshold)
-            .bind(h.density_threshold)
-            .bind(h.visibility_threshold)
             .bind(f64::from(h.far_m))
             .bind(h.max_tiles as i64)
             .bind(h.frames_seen as i64)
             .bind(h.activation_ratio)
             .bind(&h.reason)
+            .bind(h.bar_per_ms)
+            .bind(h.yield_per_ms)
+            .bind(h.cost_ms)
+            .bind(h.capture)
             .execute(&mut *tx)
             .await
             .map_err(|e| self.err(e))?;

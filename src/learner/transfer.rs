@@ -1,33 +1,45 @@
 //! Learned state that moves between vehicles: the versioned JSON document of `farsight learner
 //! export` / `import` / `merge` and of the `ExportLearner` / `ImportLearner` RPCs.
 //!
-//! A document is `{"version": 1, "origin": "…", "cameras": [{…}, …]}`; each camera carries its
-//! parameters, phase, counters and sliding window exactly as the learner holds them, so a camera
-//! exported and imported (under another name) continues where it was. Reading is strict: unknown
-//! fields, an unknown version, values out of range and repeated cameras are refused with a message
-//! naming the field (`cameras[2].threshold: …`). The SQL stays in [`super::store`].
+//! A document is `{"version": 2, "origin": "…", "cameras": [{…}, …]}`; each camera carries its
+//! model (weights by feature name), bar, running means, phase, counters and sliding window exactly
+//! as the learner holds them, so a camera exported and imported (under another name) continues
+//! where it was. Reading is strict: unknown fields, an unknown version, values out of range,
+//! weights that are not finite, unknown features and repeated cameras are refused with a message
+//! naming the field (`cameras[2].weights.score: …`). A weight this document does not name (a
+//! feature added after it was written) starts at 0. Version 1 (the activation-ratio learner's θ
+//! and gates) is refused: nothing in it carries over to the yield gate. The SQL stays in
+//! [`super::store`].
 //!
-//! [`merge`] combines cameras (of one vehicle or many) into one seed: each parameter is the
-//! **median** over the cameras, taken on its own (for an even count the mean of the two middle
-//! values; `max_tiles` that median rounded down), in phase `init` with no window and zero
-//! counters, so a new camera fills its window from its own frames, starting from the fleet's
-//! thresholds instead of the conservative `learner.init_*` values, and then learns on.
+//! [`merge`] combines cameras (of one vehicle or many) into one seed: each weight, the bar, the
+//! running mean of the far path's cost, the coherence and the tile budget are the **median** over the cameras, taken
+//! on their own (for an even count the mean of the two middle values; `max_tiles` that median
+//! rounded down), in phase `init` with no window and zero counters, so a new camera fills its
+//! window from its own frames, starting from the fleet's model instead of zero weights, and then
+//! learns on.
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 
 use serde::{Deserialize, Serialize};
 
-use super::{CameraLearner, Observation, Phase, UpdateRecord};
+use super::{CameraLearner, LearnerConfig, Observation, Phase, UpdateRecord};
+use crate::stages::decision::{FEATURES, N_FEATURES};
 
 /// The document version this build writes and reads.
-pub const VERSION: u64 = 1;
-/// Largest document accepted, bytes (a camera with a 60-frame window is about 10 KB).
+pub const VERSION: u64 = 2;
+/// Largest document accepted, bytes (a camera with a 100-frame window is about 20 KB).
 pub const MAX_DOCUMENT_BYTES: usize = 16 << 20;
-/// Longest window accepted per camera (the learner keeps `learner.window`, 60 by default, and
+/// Longest window accepted per camera (the learner keeps `learner.window`, 100 by default, and
 /// trims a longer one at its next frame).
 pub const MAX_WINDOW: usize = 100_000;
 /// Largest far distance accepted, metres.
 pub const MAX_FAR_M: f32 = 1000.0;
+/// Largest weight magnitude (features are within 0..=1: a weight of 50 already makes P 0 or 1).
+pub const MAX_WEIGHT: f64 = 50.0;
+/// Largest far-path time accepted, milliseconds.
+pub const MAX_COST_MS: f64 = 600_000.0;
+/// Largest yield accepted (detections of one far pass).
+pub const MAX_YIELD: f64 = 10_000.0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TransferError {
@@ -57,13 +69,24 @@ pub struct CameraDoc {
     pub camera_id: String,
     /// `init`, `learn` or `optimize`.
     pub phase: Phase,
-    /// The decision threshold θ, 0..=1.
-    pub threshold: f64,
-    /// Gates on `1−Sκ`, `1−Sρ` and `Sv`, each 0..=1.
-    pub curvature_threshold: f64,
-    pub density_threshold: f64,
-    pub visibility_threshold: f64,
-    /// Where the far field begins, metres (0 < d ≤ 1000).
+    /// The model's weights by feature name (`stages::decision::FEATURES`), each finite, at most
+    /// [`MAX_WEIGHT`] in magnitude; a feature left out weighs 0.
+    pub weights: BTreeMap<String, f64>,
+    /// The bar, expected far detections per millisecond of far path, ≥ 0.
+    pub bar_per_ms: f64,
+    /// Running mean far-path time, milliseconds (0..=[`MAX_COST_MS`]; 0 = not measured).
+    pub cost_ms: f64,
+    /// Running mean far-path time per megapixel of magnified crops (0..=[`MAX_COST_MS`]).
+    pub ms_per_mpx: f64,
+    /// Running share of far passes that found something, 0..=1.
+    pub recent_yield: f64,
+    /// Running share of a frame's detections found again in the next, 0..=1.
+    pub coherence: f64,
+    /// Frames under the bar so far (≤ `frames_seen`).
+    pub under_bar: u64,
+    /// Labelled far passes learned from (≤ `frames_seen`).
+    pub labels: u64,
+    /// Where the far field started on the last frame, metres (0 ≤ d ≤ 1000; 0 = no frame yet).
     pub far_distance_m: f32,
     /// Tile budget, 1..=`tiling.max_tiles` of the importing configuration.
     pub max_tiles: usize,
@@ -74,7 +97,7 @@ pub struct CameraDoc {
     pub window: Vec<ObservationDoc>,
 }
 
-/// A learner document, version 1.
+/// A learner document, version 2.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LearnerDocument {
@@ -85,15 +108,55 @@ pub struct LearnerDocument {
     pub cameras: Vec<CameraDoc>,
 }
 
+/// The weights by feature name.
+pub fn weights_map(w: &[f64]) -> BTreeMap<String, f64> {
+    FEATURES
+        .iter()
+        .zip(w.iter().chain(std::iter::repeat(&0.0)))
+        .map(|(k, v)| (k.to_string(), *v))
+        .collect()
+}
+
+/// The weights in feature order from a map by name: unknown names, values that are not finite
+/// or beyond [`MAX_WEIGHT`] are refused (the message names the feature); missing ones are 0.
+pub fn weights_from_map(m: &BTreeMap<String, f64>) -> Result<Vec<f64>, (String, String)> {
+    let mut w = vec![0.0; N_FEATURES];
+    for (k, v) in m {
+        let Some(i) = FEATURES.iter().position(|f| f == k) else {
+            return Err((k.clone(), format!("unknown feature (this farsight knows {})", FEATURES.join(", "))));
+        };
+        if !(v.is_finite() && v.abs() <= MAX_WEIGHT) {
+            return Err((k.clone(), format!("{v} is not a weight within ±{MAX_WEIGHT}")));
+        }
+        w[i] = *v;
+    }
+    Ok(w)
+}
+
+/// The weights as the database keeps them (a JSON object by feature name).
+pub fn weights_to_json(w: &[f64]) -> String {
+    serde_json::to_string(&weights_map(w)).unwrap_or_else(|_| "{}".into())
+}
+
+/// The weights from the database's JSON object (see [`weights_from_map`]).
+pub fn weights_from_json(text: &str) -> Result<Vec<f64>, String> {
+    let m: BTreeMap<String, f64> = serde_json::from_str(text).map_err(|e| e.to_string())?;
+    weights_from_map(&m).map_err(|(k, d)| format!("{k}: {d}"))
+}
+
 impl From<&CameraLearner> for CameraDoc {
     fn from(l: &CameraLearner) -> Self {
         CameraDoc {
             camera_id: l.camera_id.clone(),
             phase: l.phase,
-            threshold: l.threshold,
-            curvature_threshold: l.curvature_threshold,
-            density_threshold: l.density_threshold,
-            visibility_threshold: l.visibility_threshold,
+            weights: weights_map(&l.weights),
+            bar_per_ms: l.bar_per_ms,
+            cost_ms: l.cost_ms,
+            ms_per_mpx: l.ms_per_mpx,
+            recent_yield: l.recent_yield,
+            coherence: l.coherence,
+            under_bar: l.under_bar,
+            labels: l.labels,
             far_distance_m: l.far_m,
             max_tiles: l.max_tiles,
             frames_seen: l.frames_seen,
@@ -104,21 +167,26 @@ impl From<&CameraLearner> for CameraDoc {
     }
 }
 
-impl From<CameraDoc> for CameraLearner {
-    fn from(c: CameraDoc) -> Self {
+impl CameraDoc {
+    /// The learner of a validated camera (weights checked by [`validate`]).
+    fn learner(&self) -> CameraLearner {
         CameraLearner {
-            camera_id: c.camera_id,
-            phase: c.phase,
-            threshold: c.threshold,
-            curvature_threshold: c.curvature_threshold,
-            density_threshold: c.density_threshold,
-            visibility_threshold: c.visibility_threshold,
-            far_m: c.far_distance_m,
-            max_tiles: c.max_tiles,
-            frames_seen: c.frames_seen,
-            updates: c.updates,
-            converged_streak: c.converged_streak,
-            window: VecDeque::from(c.window),
+            camera_id: self.camera_id.clone(),
+            phase: self.phase,
+            weights: weights_from_map(&self.weights).unwrap_or_else(|_| vec![0.0; N_FEATURES]),
+            bar_per_ms: self.bar_per_ms,
+            cost_ms: self.cost_ms,
+            ms_per_mpx: self.ms_per_mpx,
+            recent_yield: self.recent_yield,
+            coherence: self.coherence,
+            under_bar: self.under_bar,
+            labels: self.labels,
+            far_m: self.far_distance_m,
+            max_tiles: self.max_tiles,
+            frames_seen: self.frames_seen,
+            updates: self.updates,
+            converged_streak: self.converged_streak,
+            window: VecDeque::from(self.window.clone()),
         }
     }
 }
@@ -190,6 +258,17 @@ pub fn parse(origin: &str, text: &str, limits: &Limits) -> Result<LearnerDocumen
     match obj.get("version") {
         None => return Err(field(origin, "version", format!("missing (this farsight reads version {VERSION})"))),
         Some(v) if v.as_u64() == Some(VERSION) => {}
+        Some(v) if v.as_u64() == Some(1) => {
+            return Err(field(
+                origin,
+                "version",
+                format!(
+                    "1 is a document of the activation-ratio learner (θ and gates on the scene scores), which this farsight \
+                     no longer has: none of it carries over to the yield gate (version {VERSION}). Export the camera again \
+                     from a farsight of this version, or let it learn anew from init"
+                ),
+            ))
+        }
         Some(v) => {
             return Err(field(
                 origin,
@@ -215,6 +294,14 @@ fn in_unit(origin: &str, name: String, v: f64) -> Result<(), TransferError> {
     }
 }
 
+fn in_range(origin: &str, name: String, v: f64, max: f64, what: &str) -> Result<(), TransferError> {
+    if v.is_finite() && (0.0..=max).contains(&v) {
+        Ok(())
+    } else {
+        Err(field(origin, name, format!("{v} is not {what} within 0..={max}")))
+    }
+}
+
 /// Range checks of every camera; the first failure names its field.
 pub fn validate(origin: &str, doc: &LearnerDocument, limits: &Limits) -> Result<(), TransferError> {
     let mut seen = HashSet::new();
@@ -228,19 +315,17 @@ pub fn validate(origin: &str, doc: &LearnerDocument, limits: &Limits) -> Result<
                 format!("camera {:?} appears more than once in the document", c.camera_id),
             ));
         }
-        for (name, v) in [
-            ("threshold", c.threshold),
-            ("curvature_threshold", c.curvature_threshold),
-            ("density_threshold", c.density_threshold),
-            ("visibility_threshold", c.visibility_threshold),
-        ] {
-            in_unit(origin, at(name), v)?;
-        }
-        if !(c.far_distance_m.is_finite() && c.far_distance_m > 0.0 && c.far_distance_m <= MAX_FAR_M) {
+        weights_from_map(&c.weights).map_err(|(k, d)| field(origin, at(&format!("weights.{k}")), d))?;
+        in_range(origin, at("bar_per_ms"), c.bar_per_ms, 1000.0, "detections per ms")?;
+        in_range(origin, at("cost_ms"), c.cost_ms, MAX_COST_MS, "a time in ms")?;
+        in_range(origin, at("ms_per_mpx"), c.ms_per_mpx, MAX_COST_MS, "a time in ms per megapixel")?;
+        in_unit(origin, at("recent_yield"), c.recent_yield)?;
+        in_unit(origin, at("coherence"), c.coherence)?;
+        if !(c.far_distance_m.is_finite() && c.far_distance_m >= 0.0 && c.far_distance_m <= MAX_FAR_M) {
             return Err(field(
                 origin,
                 at("far_distance_m"),
-                format!("{} is outside (0, {MAX_FAR_M}] metres", c.far_distance_m),
+                format!("{} is outside [0, {MAX_FAR_M}] metres", c.far_distance_m),
             ));
         }
         if c.max_tiles == 0 || c.max_tiles > limits.max_tiles {
@@ -258,15 +343,18 @@ pub fn validate(origin: &str, doc: &LearnerDocument, limits: &Limits) -> Result<
                 format!("{} is larger than {}", c.frames_seen, i64::MAX),
             ));
         }
-        if c.updates > c.frames_seen {
-            return Err(field(
-                origin,
-                at("updates"),
-                format!(
-                    "{} is more than frames_seen ({}): at most one update per frame",
-                    c.updates, c.frames_seen
-                ),
-            ));
+        for (name, v, what) in [
+            ("updates", c.updates, "at most one update per frame"),
+            ("under_bar", c.under_bar, "at most every frame"),
+            ("labels", c.labels, "at most one label per frame"),
+        ] {
+            if v > c.frames_seen {
+                return Err(field(
+                    origin,
+                    at(name),
+                    format!("{v} is more than frames_seen ({}): {what}", c.frames_seen),
+                ));
+            }
         }
         if c.window.len() > MAX_WINDOW {
             return Err(field(
@@ -277,17 +365,20 @@ pub fn validate(origin: &str, doc: &LearnerDocument, limits: &Limits) -> Result<
         }
         for (j, o) in c.window.iter().enumerate() {
             let at = |name: &str| format!("cameras[{i}].window[{j}].{name}");
-            for (name, v) in [
-                ("score", o.score),
-                ("straightness", o.straightness),
-                ("openness", o.openness),
-                ("visibility", o.visibility),
-                ("far_share", o.far_share),
-            ] {
+            for (name, v) in [("score", o.score), ("far_share", o.far_share)] {
                 in_unit(origin, at(name), v)?;
             }
-            if !(o.sr_path_ms.is_finite() && o.sr_path_ms >= 0.0) {
-                return Err(field(origin, at("sr_path_ms"), format!("{} is not a time ≥ 0", o.sr_path_ms)));
+            in_range(origin, at("expected_yield"), o.expected_yield, MAX_YIELD, "a yield")?;
+            in_range(origin, at("value_per_ms"), o.value_per_ms, MAX_YIELD, "a yield per ms")?;
+            in_range(origin, at("crop_mpx"), o.crop_mpx, 1e4, "megapixels")?;
+            in_range(origin, at("far_ms"), o.far_ms, MAX_COST_MS, "a time in ms")?;
+            in_range(origin, at("far_yield"), o.far_yield, MAX_YIELD, "a yield")?;
+            if o.frame > c.frames_seen {
+                return Err(field(
+                    origin,
+                    at("frame"),
+                    format!("{} is after frames_seen ({})", o.frame, c.frames_seen),
+                ));
             }
         }
     }
@@ -317,7 +408,8 @@ fn check_camera_id(origin: &str, name: &str, id: &str, limits: &Limits) -> Resul
 
 /// The cameras to write for an import of `doc` (renamed, phase set) and their history rows,
 /// refusing cameras that `existing` already holds unless `opts.replace`. `target` names the
-/// destination in errors.
+/// destination in errors; `cfg` is the importing side's learner configuration (the bar of an
+/// imported camera follows its phase there).
 pub fn plan_import(
     origin: &str,
     doc: &LearnerDocument,
@@ -325,6 +417,7 @@ pub fn plan_import(
     limits: &Limits,
     existing: &HashSet<String>,
     target: &str,
+    cfg: &LearnerConfig,
 ) -> Result<(Vec<CameraLearner>, Vec<UpdateRecord>), TransferError> {
     if doc.cameras.is_empty() {
         return Err(field(origin, "cameras", "empty: nothing to import"));
@@ -345,7 +438,7 @@ pub fn plan_import(
     let mut states = Vec::with_capacity(doc.cameras.len());
     let mut history = Vec::with_capacity(doc.cameras.len());
     for (i, c) in doc.cameras.iter().enumerate() {
-        let mut l = CameraLearner::from(c.clone());
+        let mut l = c.learner();
         if let Some(name) = &opts.rename {
             l.camera_id = name.clone();
         }
@@ -361,8 +454,12 @@ pub fn plan_import(
             if p == Phase::Learn && l.phase != Phase::Learn {
                 l.converged_streak = 0;
             }
+            if p == Phase::Optimize && l.phase != Phase::Optimize && l.bar_per_ms <= 0.0 {
+                l.bar_per_ms = l.bar_of_yield(cfg.learn_skip_below);
+            }
             l.phase = p;
         }
+        l.hold_bar(cfg);
         let from = if l.camera_id == c.camera_id {
             String::new()
         } else {
@@ -401,7 +498,7 @@ pub fn merge(docs: &[(String, LearnerDocument)], camera: Option<&str>, name: &st
         let what = camera.map_or("no cameras".to_string(), |c| format!("no camera {c:?}"));
         return Err(field("learner merge", "cameras", format!("{what} in {} document(s)", docs.len())));
     }
-    let med = |f: fn(&CameraDoc) -> f64| median(&mut picked.iter().map(|(_, c)| f(c)).collect::<Vec<_>>());
+    let med = |f: &dyn Fn(&CameraDoc) -> f64| median(&mut picked.iter().map(|(_, c)| f(c)).collect::<Vec<_>>());
     let mut by_origin: Vec<(String, Vec<String>)> = Vec::new();
     let mut index: HashMap<&str, usize> = HashMap::new();
     for (o, c) in &picked {
@@ -412,15 +509,23 @@ pub fn merge(docs: &[(String, LearnerDocument)], camera: Option<&str>, name: &st
         by_origin[k].1.push(c.camera_id.clone());
     }
     let sources: Vec<String> = by_origin.iter().map(|(o, cs)| format!("{o}: {}", cs.join(", "))).collect();
+    let weights: BTreeMap<String, f64> = FEATURES
+        .iter()
+        .map(|f| (f.to_string(), med(&|c: &CameraDoc| c.weights.get(*f).copied().unwrap_or(0.0))))
+        .collect();
     let seed = CameraDoc {
         camera_id: name.to_string(),
         phase: Phase::Init,
-        threshold: med(|c| c.threshold),
-        curvature_threshold: med(|c| c.curvature_threshold),
-        density_threshold: med(|c| c.density_threshold),
-        visibility_threshold: med(|c| c.visibility_threshold),
-        far_distance_m: med(|c| f64::from(c.far_distance_m)) as f32,
-        max_tiles: (med(|c| c.max_tiles as f64).floor() as usize).max(1),
+        weights,
+        bar_per_ms: med(&|c| c.bar_per_ms),
+        cost_ms: med(&|c| c.cost_ms),
+        ms_per_mpx: med(&|c| c.ms_per_mpx),
+        recent_yield: 0.0,
+        coherence: med(&|c| c.coherence),
+        under_bar: 0,
+        labels: 0,
+        far_distance_m: med(&|c| f64::from(c.far_distance_m)) as f32,
+        max_tiles: (med(&|c| c.max_tiles as f64).floor() as usize).max(1),
         frames_seen: 0,
         updates: 0,
         converged_streak: 0,
@@ -443,21 +548,34 @@ mod tests {
         max_camera_id_len: 128,
     };
 
-    fn camera(id: &str, threshold: f64, tiles: usize) -> CameraLearner {
+    fn camera(id: &str, score_weight: f64, tiles: usize) -> CameraLearner {
         let mut l = CameraLearner::new(id, &LearnerConfig::default(), tiles);
-        l.threshold = threshold;
+        l.weights[0] = -1.25;
+        l.weights[1] = score_weight;
+        l.bar_per_ms = 0.001_234_567_890_123;
+        l.cost_ms = 131.5;
+        l.ms_per_mpx = 512.25;
+        l.recent_yield = 0.3;
+        l.coherence = 0.8;
+        l.far_m = 33.5;
         l.phase = Phase::Optimize;
         l.frames_seen = 500;
         l.updates = 20;
+        l.under_bar = 120;
+        l.labels = 400;
         l.converged_streak = 3;
         l.window.push_back(Observation {
-            score: 0.1 + threshold / 3.0,
-            straightness: 0.8,
-            openness: 0.7,
-            visibility: 0.6,
+            frame: 500,
+            score: 0.1 + score_weight.abs() / 30.0,
             far_share: 0.25,
+            expected_yield: 0.4,
             sr_on: true,
-            sr_path_ms: 123.456,
+            value_per_ms: 0.003,
+            crop_mpx: 0.25,
+            under_bar: false,
+            explored: false,
+            far_ms: 123.456,
+            far_yield: 2.0,
         });
         l
     }
@@ -469,7 +587,7 @@ mod tests {
         assert_eq!(doc.cameras[0].camera_id, "a");
         let back = parse("t.json", &doc.to_json(), &LIMITS).unwrap();
         assert_eq!(back, doc);
-        let l = CameraLearner::from(back.cameras[1].clone());
+        let l = back.cameras[1].learner();
         assert_eq!(l, cams[0]);
     }
 
@@ -480,21 +598,38 @@ mod tests {
     #[test]
     fn bad_documents_name_the_field() {
         let good = export(&[camera("front", 0.5, 4)], "").to_json();
-        assert!(err("{\"version\": 1,").contains("doc.json: not a JSON document"), "{}", err("{"));
+        assert!(err("{\"version\": 2,").contains("doc.json: not a JSON document"), "{}", err("{"));
         assert!(err("[]").contains("(document): not a JSON object"));
         assert!(err("{\"cameras\": []}").contains("version: missing"));
-        assert!(err(&good.replace("\"version\": 1", "\"version\": 2")).contains("version: 2 is not supported"));
-        assert!(err(&good.replace("\"version\": 1", "\"version\": \"1\"")).contains("version: \"1\" is not supported"));
-        let e = err(&good.replace("\"threshold\": 0.5", "\"threshold\": 1.5"));
-        assert!(e.contains("cameras[0].threshold: 1.5 is outside 0..=1"), "{e}");
+        assert!(err(&good.replace("\"version\": 2", "\"version\": 3")).contains("version: 3 is not supported"));
+        let e = err(&good.replace("\"version\": 2", "\"version\": 1"));
+        assert!(e.contains("version: 1 is a document of the activation-ratio learner"), "{e}");
+        assert!(err(&good.replace("\"version\": 2", "\"version\": \"2\"")).contains("version: \"2\" is not supported"));
+        // JSON has no NaN or infinity: such a weight is no JSON document at all.
+        let e = err(&good.replace("\"score\": 0.5", "\"score\": NaN"));
+        assert!(e.contains("doc.json: not a JSON document"), "{e}");
+        let e = err(&good.replace("\"score\": 0.5", "\"score\": 1e400"));
+        assert!(e.contains("doc.json: not a JSON document: number out of range"), "{e}");
+        let e = err(&good.replace("\"score\": 0.5", "\"score\": 51.0"));
+        assert!(e.contains("cameras[0].weights.score: 51 is not a weight within ±50"), "{e}");
+        let e = err(&good.replace("\"score\": 0.5", "\"colour\": 0.5"));
+        assert!(e.contains("cameras[0].weights.colour: unknown feature"), "{e}");
+        let e = err(&good.replace("\"score\": 0.5", "\"score\": null"));
+        assert!(e.contains("cameras[0].weights.score"), "{e}");
+        let e = err(&good.replace("\"coherence\": 0.8", "\"coherence\": 1.5"));
+        assert!(e.contains("cameras[0].coherence: 1.5 is outside 0..=1"), "{e}");
+        let e = err(&good.replace("\"cost_ms\": 131.5", "\"cost_ms\": -3"));
+        assert!(e.contains("cameras[0].cost_ms: -3 is not a time in ms"), "{e}");
         let e = err(&good.replace("\"phase\": \"optimize\"", "\"phase\": \"sleep\""));
         assert!(e.contains("cameras[0].phase: unknown variant `sleep`"), "{e}");
         let e = err(&good.replace("\"max_tiles\": 4", "\"max_tiles\": 9"));
         assert!(e.contains("cameras[0].max_tiles: 9 is outside 1..=6"), "{e}");
         let e = err(&good.replace("\"max_tiles\": 4", "\"max_tiles\": -1"));
         assert!(e.contains("cameras[0].max_tiles: invalid value"), "{e}");
-        let e = err(&good.replace("\"sr_path_ms\": 123.456", "\"sr_path_ms\": -1"));
-        assert!(e.contains("cameras[0].window[0].sr_path_ms: -1 is not a time"), "{e}");
+        let e = err(&good.replace("\"far_ms\": 123.456", "\"far_ms\": -1"));
+        assert!(e.contains("cameras[0].window[0].far_ms: -1 is not a time"), "{e}");
+        let e = err(&good.replace("\"expected_yield\": 0.4", "\"expected_yield\": -2"));
+        assert!(e.contains("cameras[0].window[0].expected_yield: -2 is not a yield"), "{e}");
         let e = err(&good.replace("\"updates\": 20", "\"updates\": 20, \"colour\": 3"));
         assert!(
             e.contains("cameras[0].colour: unknown field `colour`") || e.contains("cameras[0]: unknown field `colour`"),
@@ -504,14 +639,22 @@ mod tests {
         assert!(e.contains("missing field `updates`"), "{e}");
         let e = err(&good.replace("\"updates\": 20", "\"updates\": 501"));
         assert!(e.contains("cameras[0].updates: 501 is more than frames_seen"), "{e}");
+        let e = err(&good.replace("\"labels\": 400", "\"labels\": 501"));
+        assert!(e.contains("cameras[0].labels: 501 is more than frames_seen"), "{e}");
         let e = err(&good.replace("\"camera_id\": \"front\"", "\"camera_id\": \"\""));
         assert!(e.contains("cameras[0].camera_id: empty"), "{e}");
         let two = export(&[camera("front", 0.5, 4), camera("front", 0.6, 4)], "").to_json();
         assert!(err(&two).contains("cameras[1].camera_id: camera \"front\" appears more than once"));
+        // A feature this document leaves out weighs 0 (a model from before it was added).
+        let fewer = good.replace("\"recent_yield\": 0.0,\n", "");
+        assert_ne!(fewer, good);
+        let doc = parse("d", &fewer, &LIMITS).unwrap();
+        assert_eq!(doc.cameras[0].learner().weights[N_FEATURES - 1], 0.0);
     }
 
     #[test]
     fn import_plan_renames_sets_phase_and_refuses_existing() {
+        let cfg = LearnerConfig::default();
         let doc = export(&[camera("front", 0.5, 4)], "car-7");
         let existing: HashSet<String> = ["seed".to_string()].into();
         let opts = ImportOptions {
@@ -519,12 +662,14 @@ mod tests {
             phase: Some(Phase::Learn),
             replace: false,
         };
-        let (s, h) = plan_import("f.json", &doc, &opts, &LIMITS, &existing, "x.db").unwrap();
+        let (s, h) = plan_import("f.json", &doc, &opts, &LIMITS, &existing, "x.db", &cfg).unwrap();
         assert_eq!(
             (s[0].camera_id.as_str(), s[0].phase, s[0].converged_streak),
             ("new", Phase::Learn, 0)
         );
-        assert_eq!(s[0].threshold, 0.5);
+        assert_eq!(s[0].weights[1], 0.5);
+        // In learn the bar is that of learn_skip_below at the camera's cost and yield.
+        assert!((s[0].threshold() - cfg.learn_skip_below).abs() < 1e-12, "{}", s[0].threshold());
         assert!(
             h[0].reason
                 .contains("imported from camera \"front\" (f.json); document origin: car-7"),
@@ -535,7 +680,7 @@ mod tests {
             rename: Some("seed".into()),
             ..Default::default()
         };
-        let e = plan_import("f.json", &doc, &opts, &LIMITS, &existing, "x.db")
+        let e = plan_import("f.json", &doc, &opts, &LIMITS, &existing, "x.db", &cfg)
             .unwrap_err()
             .to_string();
         assert!(
@@ -543,13 +688,13 @@ mod tests {
             "{e}"
         );
         let opts = ImportOptions { replace: true, ..opts };
-        assert!(plan_import("f.json", &doc, &opts, &LIMITS, &existing, "x.db").is_ok());
+        assert!(plan_import("f.json", &doc, &opts, &LIMITS, &existing, "x.db", &cfg).is_ok());
         let two = export(&[camera("a", 0.5, 4), camera("b", 0.5, 4)], "");
         let opts = ImportOptions {
             rename: Some("c".into()),
             ..Default::default()
         };
-        let e = plan_import("f.json", &two, &opts, &LIMITS, &existing, "x.db")
+        let e = plan_import("f.json", &two, &opts, &LIMITS, &existing, "x.db", &cfg)
             .unwrap_err()
             .to_string();
         assert!(e.contains("cameras: 2 cameras"), "{e}");
@@ -562,8 +707,9 @@ mod tests {
         let docs = vec![("a.json".to_string(), a), ("b.json".to_string(), b)];
         let m = merge(&docs, None, "seed").unwrap();
         let c = &m.cameras[0];
-        // θ: 0.2 0.4 0.5 0.9 → (0.4 + 0.5) / 2; tiles: 2 4 5 6 → 4.5 → 4.
-        assert!((c.threshold - 0.45).abs() < 1e-12);
+        // score weight: 0.2 0.4 0.5 0.9 → (0.4 + 0.5) / 2; tiles: 2 4 5 6 → 4.5 → 4.
+        assert!((c.weights["score"] - 0.45).abs() < 1e-12);
+        assert_eq!(c.weights["bias"], -1.25);
         assert_eq!((c.max_tiles, c.phase, c.frames_seen, c.window.len()), (4, Phase::Init, 0, 0));
         assert!(
             m.origin
@@ -572,7 +718,7 @@ mod tests {
             m.origin
         );
         let only_front = merge(&docs, Some("front"), "seed").unwrap();
-        assert!((only_front.cameras[0].threshold - 0.3).abs() < 1e-12);
+        assert!((only_front.cameras[0].weights["score"] - 0.3).abs() < 1e-12);
         assert!(merge(&docs, Some("side"), "seed")
             .unwrap_err()
             .to_string()

@@ -234,6 +234,10 @@ pub struct FrameResult {
     /// The adaptive decision (mode `adaptive` only).
     pub decision: Option<Decision>,
     pub scene: Option<SceneScores>,
+    /// The far pass's yield when it ran (depth-scaled crops, default fusion): the far-branch
+    /// detections of `detections` that are no near duplicates ([`Fusion::far_yield`]), before
+    /// any client filter. `None` when no far pass ran.
+    pub far_yield: Option<Vec<Detection>>,
 }
 
 /// The loaded stages.
@@ -269,6 +273,8 @@ struct FarOutcome {
     boxes: Vec<CropBox>,
     decision: Option<Decision>,
     scene: Option<SceneScores>,
+    /// The far branch looked at the frame's crops (not turned off by a gate).
+    ran: bool,
 }
 
 impl Pipeline {
@@ -465,7 +471,15 @@ impl Pipeline {
             FusionKind::Default => &self.fusion,
             FusionKind::Sahi => &self.sahi_fusion,
         };
+        // The far pass's yield needs the near boxes as they were before the merge.
+        let far_ran = matches!(plan.crops, Crops::DepthScaled { .. }) && plan.fusion == FusionKind::Default && far.ran;
+        let near_boxes: Vec<BranchBox> = if far_ran {
+            boxes.iter().filter(|b| b.branch == Branch::Near).cloned().collect()
+        } else {
+            Vec::new()
+        };
         let detections = fusion.fuse(boxes, Some(&far.depth), &frame.calibration);
+        let far_yield = far_ran.then(|| fusion.far_yield(&detections, &near_boxes));
         timings.fusion = ms(t);
         timings.total = ms(t0);
         let left = frame.left();
@@ -484,6 +498,7 @@ impl Pipeline {
             depth: Some(far.depth),
             decision: far.decision,
             scene: far.scene,
+            far_yield,
         })
     }
 
@@ -590,9 +605,25 @@ impl Pipeline {
         let t = Instant::now();
         let depth = self.depth(frame)?;
         timings.stereo = ms(t);
+        // The crops first (the gate weighs what they hold), while the near branch still runs.
+        let t = Instant::now();
+        let mut ran = plan.crops != Crops::None;
+        let mut tiles = match &plan.crops {
+            Crops::None => Vec::new(),
+            Crops::Fixed(t) => t.clone(),
+            Crops::DepthScaled { max_crops } => {
+                let field = self.far_field(&frame.calibration, w, h, *max_crops);
+                self.tiling.far_crops(&depth, &frame.calibration, &field)?
+            }
+        };
+        let tiling_ms = if matches!(plan.crops, Crops::DepthScaled { .. }) {
+            ms(t)
+        } else {
+            0.0
+        };
+        timings.tiling = tiling_ms;
         let mut t_far = Instant::now();
         let (mut decision, mut scene) = (None, None);
-        let mut crops = plan.crops.clone();
         if let Some(gate) = &plan.gate {
             // The decision needs the near boxes (a failed near branch is reported by the caller).
             let near_dets: Vec<Detection> = await_near()
@@ -612,34 +643,31 @@ impl Pipeline {
             let from = self.far_start_m(&frame.calibration, w, h);
             let (top, bottom) = self.tiling.road_band().rows(&frame.calibration, from, h);
             let far_share = decision::far_share(&depth, from, top, bottom);
-            let mut dec = decision::decide(&scores, far_share, gate.params);
+            // The near pass's own boxes where far road users stand, against its reliable height
+            // in frame pixels; the crops against what the far detector's canvases hold.
+            let reliable_px = self.near.reliable_height_px() / fed_scale(&self.near, w, h).max(1e-3);
+            let near_far = decision::near_in_far_band(&near_dets, top, bottom, reliable_px);
+            let (cw, ch) = self.far_canvas(w, h);
+            let room = f64::from(cw) * f64::from(ch) * self.cfg.pipeline.max_canvases.max(1) as f64;
+            let far_crops = decision::FarCrops::of(&tiles, room);
+            let features = decision::features(&scores, far_share, &near_far, &far_crops, gate.params.recent_yield);
+            let mut dec = decision::decide(&scores, &features, &far_crops, gate.params);
             dec.far_distance_m = f64::from(from);
             if !dec.sr_on {
-                crops = Crops::None;
+                tiles.clear();
+                ran = false;
             }
             decision = Some(dec);
             scene = Some(scores);
-            timings.tiling = ms(t_far);
+            timings.tiling += ms(t_far);
         }
-        let has_crops = crops != Crops::None;
-        let mut tiles = match crops {
-            Crops::None => Vec::new(),
-            Crops::Fixed(t) => t,
-            Crops::DepthScaled { max_crops } => {
-                let t = Instant::now();
-                let field = self.far_field(&frame.calibration, w, h, max_crops);
-                let tiles = self.tiling.far_crops(&depth, &frame.calibration, &field)?;
-                timings.tiling += ms(t);
-                tiles
-            }
-        };
         let boxes = if tiles.is_empty() {
             Vec::new()
         } else {
             self.detect_crops(left, plan.feed, plan.sr_whole_frame, &mut tiles, timings)?
         };
-        if has_crops {
-            timings.far = ms(t_far);
+        if ran {
+            timings.far = tiling_ms + ms(t_far);
         }
         Ok(FarOutcome {
             depth,
@@ -647,6 +675,7 @@ impl Pipeline {
             boxes,
             decision,
             scene,
+            ran,
         })
     }
 

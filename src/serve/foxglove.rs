@@ -35,11 +35,13 @@ impl std::fmt::Debug for LiveView {
 
 /// The learner state as the API's `LearnerState` has it.
 fn learner_json(l: &CameraLearner) -> serde_json::Value {
+    let st = l.stats();
     serde_json::json!({
-        "phase": l.phase.as_str(), "threshold": l.threshold, "frames_seen": l.frames_seen,
-        "activation_ratio": l.activation_ratio(), "far_distance_m": l.far_m,
-        "curvature_threshold": l.curvature_threshold, "density_threshold": l.density_threshold,
-        "visibility_threshold": l.visibility_threshold, "max_tiles": l.max_tiles, "updates": l.updates,
+        "phase": l.phase.as_str(), "threshold": l.threshold(), "frames_seen": l.frames_seen,
+        "activation_ratio": st.activation_ratio, "far_distance_m": l.far_m,
+        "max_tiles": l.max_tiles, "updates": l.updates, "bar_per_ms": l.bar(),
+        "yield_per_ms": st.yield_per_ms, "far_ms": st.far_ms, "cost_ms": l.cost_ms,
+        "capture": st.capture, "labels": l.labels,
     })
 }
 

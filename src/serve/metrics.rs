@@ -5,8 +5,8 @@
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Mutex;
 
+use prometheus::{CounterVec, GaugeVec, IntCounter};
 use prometheus::{Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry, TextEncoder};
-use prometheus::{GaugeVec, IntCounter};
 
 use crate::pipeline::FrameResult;
 
@@ -25,6 +25,12 @@ pub struct Metrics {
     pub queue_depth: IntGauge,
     pub learner_threshold: GaugeVec,
     pub learner_phase: GaugeVec,
+    pub far_passes_total: IntCounterVec,
+    pub far_yield_total: IntCounterVec,
+    pub far_path_seconds_total: CounterVec,
+    pub learner_yield_per_ms: GaugeVec,
+    pub learner_far_cost_ms: GaugeVec,
+    pub learner_capture_ratio: GaugeVec,
     pub decision_score: Histogram,
     pub learner_write_errors_total: IntCounter,
     pub frames_skipped_total: IntCounterVec,
@@ -106,6 +112,48 @@ impl Metrics {
                 .buckets((0..=20).map(|i| f64::from(i) / 20.0).collect()),
         )?;
         let learner_write_errors_total = IntCounter::new("farsight_learner_write_errors_total", "Failed learner database writes")?;
+        let far_passes_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_far_passes_total",
+                "Adaptive frames whose far pass ran, by camera and why: init (every frame), gate (its expected yield per ms reached the bar), explore (under the bar, run to keep learning)",
+            ),
+            &["camera", "why"],
+        )?;
+        let far_yield_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_far_yield_total",
+                "Adaptive far passes' yield: far detections kept by fusion that are no near duplicates, by camera",
+            ),
+            &["camera"],
+        )?;
+        let far_path_seconds_total = CounterVec::new(
+            Opts::new(
+                "farsight_far_path_seconds_total",
+                "Time of the adaptive far passes (tiling, SR, far detector), seconds, by camera",
+            ),
+            &["camera"],
+        )?;
+        let learner_yield_per_ms = GaugeVec::new(
+            Opts::new(
+                "farsight_learner_yield_per_ms",
+                "Far detections (yield) per millisecond of far path over the camera's learner window",
+            ),
+            &["camera"],
+        )?;
+        let learner_far_cost_ms = GaugeVec::new(
+            Opts::new(
+                "farsight_learner_far_cost_ms",
+                "The learner's running mean far-path time per far pass, milliseconds, by camera",
+            ),
+            &["camera"],
+        )?;
+        let learner_capture_ratio = GaugeVec::new(
+            Opts::new(
+                "farsight_learner_capture_ratio",
+                "Estimated share of the far pass's yield the gate captures (explored frames stand for the skipped ones), by camera",
+            ),
+            &["camera"],
+        )?;
         registry.register(Box::new(frames_total.clone()))?;
         registry.register(Box::new(frame_duration.clone()))?;
         registry.register(Box::new(stage_duration.clone()))?;
@@ -120,6 +168,12 @@ impl Metrics {
         registry.register(Box::new(learner_phase.clone()))?;
         registry.register(Box::new(decision_score.clone()))?;
         registry.register(Box::new(learner_write_errors_total.clone()))?;
+        registry.register(Box::new(far_passes_total.clone()))?;
+        registry.register(Box::new(far_yield_total.clone()))?;
+        registry.register(Box::new(far_path_seconds_total.clone()))?;
+        registry.register(Box::new(learner_yield_per_ms.clone()))?;
+        registry.register(Box::new(learner_far_cost_ms.clone()))?;
+        registry.register(Box::new(learner_capture_ratio.clone()))?;
         let frames_skipped_total = IntCounterVec::new(
             Opts::new(
                 "farsight_frames_skipped_total",
@@ -142,6 +196,12 @@ impl Metrics {
             queue_depth,
             learner_threshold,
             learner_phase,
+            far_passes_total,
+            far_yield_total,
+            far_path_seconds_total,
+            learner_yield_per_ms,
+            learner_far_cost_ms,
+            learner_capture_ratio,
             decision_score,
             learner_write_errors_total,
             frames_skipped_total,
@@ -206,13 +266,35 @@ impl Metrics {
         }
     }
 
-    /// Records an adaptive decision and the camera's learner state.
-    pub fn observe_decision(&self, camera: &str, d: &crate::stages::decision::Decision, learner: Option<&crate::learner::CameraLearner>) {
+    /// Records an adaptive frame: its decision, its far pass (why it ran, its yield and time)
+    /// and the camera's learner state.
+    pub fn observe_decision(&self, camera: &str, r: &FrameResult, learner: Option<&crate::learner::CameraLearner>) {
+        let Some(d) = &r.decision else { return };
         self.decision_score.observe(d.score);
         let cam = self.camera_label(camera);
+        if let (true, Some(y)) = (d.sr_on, &r.far_yield) {
+            let why = if d.phase == "init" {
+                "init"
+            } else if d.explore {
+                "explore"
+            } else {
+                "gate"
+            };
+            self.far_passes_total.with_label_values(&[&cam, why]).inc();
+            self.far_yield_total.with_label_values(&[&cam]).inc_by(y.len() as u64);
+            self.far_path_seconds_total
+                .with_label_values(&[&cam])
+                .inc_by(r.timings.far.max(0.0) / 1000.0);
+        }
         if let Some(l) = learner {
-            self.learner_threshold.with_label_values(&[&cam]).set(l.threshold);
+            let st = l.stats();
+            self.learner_threshold.with_label_values(&[&cam]).set(l.threshold());
             self.learner_phase.with_label_values(&[&cam]).set(l.phase.index() as f64);
+            self.learner_yield_per_ms.with_label_values(&[&cam]).set(st.yield_per_ms);
+            self.learner_far_cost_ms.with_label_values(&[&cam]).set(l.cost_ms);
+            if let Some(c) = st.capture {
+                self.learner_capture_ratio.with_label_values(&[&cam]).set(c);
+            }
         }
     }
 

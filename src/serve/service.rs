@@ -647,6 +647,7 @@ fn skip(metrics: &Metrics, camera: &str, frame_id: &str, mode: Mode, reason: Ski
             depth: None,
             decision: None,
             scene: None,
+            far_yield: None,
         },
         depth_png: None,
         skipped: Some(Skip { reason, age_on_arrival }),
@@ -950,10 +951,10 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         if flush {
             shared.flush.notify_one();
         }
-        if let Some(d) = &r.decision {
+        if r.decision.is_some() {
             let learner = shared.learners.get(&input.camera_id);
             activation_ratio = learner.as_ref().map(|l| l.activation_ratio());
-            metrics.observe_decision(&input.camera_id, d, learner.as_ref());
+            metrics.observe_decision(&input.camera_id, &r, learner.as_ref());
         }
         r
     } else {

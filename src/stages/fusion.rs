@@ -364,6 +364,29 @@ impl Fusion {
             .collect()
     }
 
+    /// The far pass's yield: the far-branch detections of a fused list `fused` that are no
+    /// near duplicates — no near box of `near` (the near branch's boxes before fusion) of the same
+    /// object overlaps one by more than the match threshold (`match_metric`) or holds it mostly
+    /// inside. Fusion already drops far parts of near boxes (`far_inside_near`) and cut boxes
+    /// (`demote_cut`); this also leaves out a far box that won the merge over a near box of the
+    /// same object (it finds nothing the near pass had not found).
+    pub fn far_yield(&self, fused: &[Detection], near: &[BranchBox]) -> Vec<Detection> {
+        let thr = self.cfg.match_threshold;
+        fused
+            .iter()
+            .filter(|d| d.branch == Branch::Far)
+            .filter(|d| {
+                let g = self.group_of(&d.class_name, d.class_id);
+                !near.iter().any(|n| {
+                    n.branch == Branch::Near
+                        && self.group_of(&n.class_name, n.scored.class_id) == g
+                        && (self.metric.of(&d.bbox, &n.scored.bbox) > thr || d.bbox.intersection(&n.scored.bbox) > thr * d.bbox.area())
+                })
+            })
+            .cloned()
+            .collect()
+    }
+
     fn group_of(&self, class_name: &str, class_id: u32) -> Group {
         self.groups.get(class_name).map_or(Group::Class(class_id), |&g| Group::Listed(g))
     }
@@ -549,6 +572,38 @@ mod tests {
             &calib(),
         );
         assert_eq!(out.len(), 1);
+    }
+
+    #[test]
+    fn far_yield_leaves_out_near_duplicates() {
+        // Without the part rule, a far box on a near one goes to the merge, and may win it.
+        let f = Fusion::new(&FusionConfig {
+            far_inside_near: false,
+            ..Default::default()
+        })
+        .unwrap();
+        let near = vec![
+            bb(s(0., 0., 120., 80., 0.4, 2), "car", Branch::Near, 0, false),
+            bb(s(400., 150., 430., 170., 0.5, 0), "person", Branch::Near, 0, false),
+        ];
+        let far = vec![
+            // The same car as the near box, scored higher: it wins the merge, yet adds nothing.
+            bb(s(2., 1., 121., 80., 0.9, 2), "car", Branch::Far, 2, false),
+            // A truck on the near car: the same object (car/truck/bus are one vehicle).
+            bb(s(1., 0., 119., 79., 0.95, 7), "truck", Branch::Far, 2, false),
+            // A far car nobody else found.
+            bb(s(600., 170., 624., 186., 0.6, 2), "car", Branch::Far, 2, false),
+            // A car where the near pass saw a person: another object.
+            bb(s(401., 150., 431., 171., 0.6, 2), "car", Branch::Far, 2, false),
+        ];
+        let mut all = near.clone();
+        all.extend(far);
+        let fused = f.fuse(all, None, &calib());
+        assert!(fused.iter().any(|d| d.branch == Branch::Far && d.bbox.x1 < 10.0), "{fused:?}");
+        let y = f.far_yield(&fused, &near);
+        let xs: Vec<f32> = y.iter().map(|d| d.bbox.x1).collect();
+        assert_eq!(xs.len(), 2, "{y:?}");
+        assert!(xs.contains(&600.0) && xs.contains(&401.0), "{y:?}");
     }
 
     #[test]

@@ -167,25 +167,44 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
             phase: d.phase.clone(),
             far_distance_m: d.far_distance_m,
             activation_ratio: out.activation_ratio.unwrap_or_default(),
+            p_yield: d.p_yield,
+            expected_yield: d.expected_yield,
+            cost_ms: d.cost_ms,
+            value_per_ms: d.value_per_ms,
+            bar_per_ms: d.bar_per_ms,
+            explore: d.explore,
+            under_bar: d.under_bar,
+            crop_mpx: d.crop_mpx,
+            far_yield: r.far_yield.as_ref().map_or(-1, |y| i32::try_from(y.len()).unwrap_or(i32::MAX)),
+            features: d.features.map(|f| crate::stages::decision::feature_map(&f)).unwrap_or_default(),
         }),
         skipped: out.skipped.map(|s| s.reason.as_str().to_string()).unwrap_or_default(),
     }
 }
 
 /// A learner's state as the response message.
+#[allow(deprecated)]
 pub fn learner_state(l: &CameraLearner) -> pb::LearnerState {
+    let st = l.stats();
     pb::LearnerState {
         camera_id: l.camera_id.clone(),
         phase: l.phase.as_str().to_string(),
-        threshold: l.threshold,
+        threshold: l.threshold(),
         frames_seen: l.frames_seen,
-        activation_ratio: l.activation_ratio(),
+        activation_ratio: st.activation_ratio,
         far_distance_m: f64::from(l.far_m),
-        curvature_threshold: l.curvature_threshold,
-        density_threshold: l.density_threshold,
-        visibility_threshold: l.visibility_threshold,
+        curvature_threshold: 0.0,
+        density_threshold: 0.0,
+        visibility_threshold: 0.0,
         max_tiles: l.max_tiles as u32,
         updates: l.updates,
+        bar_per_ms: l.bar(),
+        yield_per_ms: st.yield_per_ms,
+        far_ms: st.far_ms,
+        cost_ms: l.cost_ms,
+        capture: st.capture.unwrap_or(-1.0),
+        labels: l.labels,
+        weights: crate::learner::transfer::weights_map(&l.weights).into_iter().collect(),
     }
 }
 

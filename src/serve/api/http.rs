@@ -60,20 +60,27 @@ async fn readyz(State(s): State<Arc<Service>>) -> Response {
 
 async fn learner(State(s): State<Arc<Service>>, axum::extract::Path(camera): axum::extract::Path<String>) -> Response {
     match s.learner_state(&camera) {
-        Ok(l) => Json(serde_json::json!({
-            "camera_id": l.camera_id,
-            "phase": l.phase.as_str(),
-            "threshold": l.threshold,
-            "frames_seen": l.frames_seen,
-            "activation_ratio": l.activation_ratio(),
-            "far_distance_m": l.far_m,
-            "curvature_threshold": l.curvature_threshold,
-            "density_threshold": l.density_threshold,
-            "visibility_threshold": l.visibility_threshold,
-            "max_tiles": l.max_tiles,
-            "updates": l.updates,
-        }))
-        .into_response(),
+        Ok(l) => {
+            let st = l.stats();
+            Json(serde_json::json!({
+                "camera_id": l.camera_id,
+                "phase": l.phase.as_str(),
+                "threshold": l.threshold(),
+                "frames_seen": l.frames_seen,
+                "activation_ratio": st.activation_ratio,
+                "far_distance_m": l.far_m,
+                "max_tiles": l.max_tiles,
+                "updates": l.updates,
+                "bar_per_ms": l.bar(),
+                "yield_per_ms": st.yield_per_ms,
+                "far_ms": st.far_ms,
+                "cost_ms": l.cost_ms,
+                "capture": st.capture,
+                "labels": l.labels,
+                "weights": crate::learner::transfer::weights_map(&l.weights),
+            }))
+            .into_response()
+        }
         Err(e) => ApiError::from(e).into_response(),
     }
 }

@@ -1,0 +1,358 @@
+//! The learned gate over a long run: a KITTI folder looped `loops` times through one camera's
+//! learner (mode `adaptive`, as the sidecar runs it), against `dynamic` (the far pass on every
+//! frame) and `near` (never) on the same frames, per learner phase.
+//!
+//! Per phase: the activation (share of frames whose far pass ran), the far-path time adaptive
+//! spent against dynamic's, the yield per millisecond of far path, and what adaptive kept of
+//! dynamic's far results: of dynamic's far true detections (matched labels at ≥ 30 m, the
+//! `--protocol` matcher at IoU 0.5), and of those only the far pass found (dynamic found them,
+//! `near` did not), how many adaptive found too; on unlabelled frames, of dynamic's far-pass
+//! yield (its far detections that are no near duplicates), how many adaptive's detections match
+//! (IoU ≥ 0.5). `dynamic` and `near` are deterministic, so they run once per distinct frame.
+//! `examples/gate_long_run.rs` prints the table; tests/learner.rs asserts on it.
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+
+use crate::eval::kitti::KittiSource;
+use crate::eval::matching::{match_detections, MatchConfig};
+use crate::eval::replay::ReplayError;
+use crate::frame::{Detection, BIN_EDGES};
+use crate::learner::{CameraLearner, LearnerConfig, Learners};
+use crate::pipeline::{Mode, Pipeline};
+
+/// Far true detections start at this distance (the 30–50 m and 50–100 m bins and beyond).
+pub const FAR_M: f32 = 30.0;
+
+/// One phase's figures (or the whole run's).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct PhaseRow {
+    pub phase: String,
+    pub frames: usize,
+    /// Frames whose far pass ran, and of them those run only to explore.
+    pub far_passes: usize,
+    pub explored: usize,
+    /// Far-path time, milliseconds: adaptive's as measured over the phase's frames; dynamic's on
+    /// the same frames; and dynamic's on the frames adaptive ran (the far pass is the same
+    /// computation in both modes, so this is adaptive's cost without the machine's load drift).
+    pub far_ms: f64,
+    pub dynamic_far_ms: f64,
+    pub ran_dynamic_far_ms: f64,
+    /// Adaptive's far-pass yield (far detections that are no near duplicates).
+    pub far_yield: usize,
+    /// Dynamic's far true detections (labels ≥ 30 m it matched) and those adaptive matched too.
+    pub dynamic_far_td: usize,
+    pub kept_far_td: usize,
+    /// Of those, the ones `near` missed (only the far pass found them), and those adaptive kept.
+    pub far_only_td: usize,
+    pub kept_far_only_td: usize,
+    /// Dynamic's far-pass yield, and how much of it adaptive's detections hold (IoU ≥ 0.5).
+    pub dynamic_yield: usize,
+    /// Of dynamic's yield, the detections that match a label (at any distance).
+    pub dynamic_yield_true: usize,
+    pub kept_yield: usize,
+}
+
+impl PhaseRow {
+    pub fn activation(&self) -> f64 {
+        ratio(self.far_passes, self.frames)
+    }
+    /// Adaptive's far-path cost over dynamic's on the same frames (both timed by dynamic's own
+    /// far passes: see [`PhaseRow::ran_dynamic_far_ms`]).
+    pub fn cost_share(&self) -> f64 {
+        if self.dynamic_far_ms > 0.0 {
+            self.ran_dynamic_far_ms / self.dynamic_far_ms
+        } else {
+            0.0
+        }
+    }
+    pub fn yield_per_ms(&self) -> f64 {
+        if self.far_ms > 0.0 {
+            self.far_yield as f64 / self.far_ms
+        } else {
+            0.0
+        }
+    }
+    pub fn mean_far_ms(&self) -> f64 {
+        if self.far_passes > 0 {
+            self.far_ms / self.far_passes as f64
+        } else {
+            0.0
+        }
+    }
+    pub fn kept_far_td_share(&self) -> f64 {
+        share(self.kept_far_td, self.dynamic_far_td)
+    }
+    pub fn kept_far_only_share(&self) -> f64 {
+        share(self.kept_far_only_td, self.far_only_td)
+    }
+    pub fn kept_yield_share(&self) -> f64 {
+        share(self.kept_yield, self.dynamic_yield)
+    }
+
+    fn add(&mut self, o: &PhaseRow) {
+        self.frames += o.frames;
+        self.far_passes += o.far_passes;
+        self.explored += o.explored;
+        self.far_ms += o.far_ms;
+        self.dynamic_far_ms += o.dynamic_far_ms;
+        self.ran_dynamic_far_ms += o.ran_dynamic_far_ms;
+        self.far_yield += o.far_yield;
+        self.dynamic_far_td += o.dynamic_far_td;
+        self.kept_far_td += o.kept_far_td;
+        self.far_only_td += o.far_only_td;
+        self.kept_far_only_td += o.kept_far_only_td;
+        self.dynamic_yield += o.dynamic_yield;
+        self.dynamic_yield_true += o.dynamic_yield_true;
+        self.kept_yield += o.kept_yield;
+    }
+}
+
+fn ratio(a: usize, b: usize) -> f64 {
+    if b == 0 {
+        0.0
+    } else {
+        a as f64 / b as f64
+    }
+}
+
+/// A share that is 1 when there was nothing to keep.
+fn share(a: usize, b: usize) -> f64 {
+    if b == 0 {
+        1.0
+    } else {
+        a as f64 / b as f64
+    }
+}
+
+/// One adaptive frame of the run.
+#[derive(Debug, Clone, Serialize)]
+pub struct GateFrame {
+    pub loop_index: usize,
+    pub frame_id: String,
+    pub phase: String,
+    pub sr_on: bool,
+    pub explore: bool,
+    pub expected_yield: f64,
+    pub threshold: f64,
+    pub far_ms: f64,
+    pub far_yield: usize,
+    pub dynamic_yield: usize,
+    pub dynamic_yield_true: usize,
+    pub dynamic_yield_scores: Vec<(f32, String, f32, String)>,
+    pub kept_far_td: usize,
+    pub dynamic_far_td: usize,
+    /// The gate's features on this frame.
+    pub features: Option<crate::stages::decision::GateFeatures>,
+}
+
+/// A whole run: per phase, in the order the phases came, every frame, and the learner at the end.
+#[derive(Debug, Clone, Serialize)]
+pub struct GateRun {
+    pub phases: Vec<PhaseRow>,
+    pub total: PhaseRow,
+    /// The last loop alone (the learner has seen every frame `loops − 1` times before).
+    pub last_loop: PhaseRow,
+    pub frames: Vec<GateFrame>,
+    pub learner: Option<CameraLearner>,
+    pub labelled: bool,
+}
+
+/// What dynamic and near give on one frame.
+struct Reference {
+    far_ms: f64,
+    far_yield: Vec<Detection>,
+    /// Of dynamic's yield, the detections that match a label (at any distance).
+    yield_true: usize,
+    yield_scores: Vec<(f32, String, f32, String)>,
+    /// Indices (in the frame's labels' matching) of far labels dynamic found, and of those near missed.
+    far_td: Vec<usize>,
+    far_only: Vec<usize>,
+}
+
+/// Indices of far labels (≥ [`FAR_M`]) that `dets` matched.
+fn far_found(dets: &[Detection], labels: &[crate::eval::kitti::KittiLabel], cfg: &MatchConfig) -> Vec<usize> {
+    let m = match_detections(dets, labels, cfg);
+    m.gt.iter()
+        .enumerate()
+        .filter(|(_, g)| g.matched_by.is_some() && BIN_EDGES[g.bin] >= FAR_M)
+        .map(|(i, _)| i)
+        .collect()
+}
+
+/// How many of `yielded` (a subset of `dets`) are true detections of `labels`.
+fn true_yield(
+    dets: &[Detection],
+    yielded: &[Detection],
+    labels: &[crate::eval::kitti::KittiLabel],
+    cfg: &MatchConfig,
+) -> Vec<(f32, String, f32, String)> {
+    let m = match_detections(dets, labels, cfg);
+    m.dets
+        .iter()
+        .filter(|d| yielded.iter().any(|y| y.bbox == dets[d.index].bbox))
+        .map(|d| {
+            (
+                d.score,
+                format!("{:?}", d.outcome),
+                dets[d.index].bbox.height(),
+                dets[d.index].class_name.clone(),
+            )
+        })
+        .collect()
+}
+
+/// Runs `ids` of `source` `loops` times through a fresh learner with `learner`'s settings,
+/// against dynamic and near once per distinct frame. `on_frame` sees each adaptive frame.
+pub fn run(
+    pipeline: &Pipeline,
+    learner: &LearnerConfig,
+    source: &KittiSource,
+    ids: &[String],
+    loops: usize,
+    matcher: &MatchConfig,
+    mut on_frame: impl FnMut(&GateFrame),
+) -> Result<GateRun, ReplayError> {
+    let learners = Learners::new(learner, pipeline.config().tiling.max_tiles, Vec::new());
+    let camera = "gate-run";
+    let mut refs: BTreeMap<String, Reference> = BTreeMap::new();
+    let mut labels = BTreeMap::new();
+    let mut labelled = false;
+    for id in ids {
+        if refs.contains_key(id) {
+            continue;
+        }
+        let frame = source.frame(id, 4096)?;
+        // Once untimed: ONNX Runtime plans each new input shape on its first run.
+        pipeline.run(&frame, Mode::Dynamic)?;
+        let dynamic = pipeline.run(&frame, Mode::Dynamic)?;
+        let near = pipeline.run(&frame, Mode::Near)?;
+        let l = source.labels(id)?.unwrap_or_default();
+        labelled |= !l.is_empty();
+        let far_td = far_found(&dynamic.detections, &l, matcher);
+        let near_td = far_found(&near.detections, &l, matcher);
+        let far_only = far_td.iter().copied().filter(|i| !near_td.contains(i)).collect();
+        let yield_scores = true_yield(&dynamic.detections, dynamic.far_yield.as_deref().unwrap_or_default(), &l, matcher);
+        let yield_true = yield_scores.iter().filter(|y| y.1.starts_with("True")).count();
+        refs.insert(
+            id.clone(),
+            Reference {
+                far_ms: dynamic.timings.far,
+                far_yield: dynamic.far_yield.clone().unwrap_or_default(),
+                yield_true,
+                yield_scores,
+                far_td,
+                far_only,
+            },
+        );
+        labels.insert(id.clone(), l);
+    }
+    let mut phases: Vec<PhaseRow> = Vec::new();
+    let mut last_loop = PhaseRow {
+        phase: "last loop".into(),
+        ..Default::default()
+    };
+    let mut frames = Vec::new();
+    for k in 0..loops.max(1) {
+        for id in ids {
+            let frame = source.frame(id, 4096)?;
+            let (r, _) = learners.run_adaptive(pipeline, &frame, camera)?;
+            let Some(d) = &r.decision else { continue };
+            let reference = &refs[id];
+            let l = &labels[id];
+            let found = far_found(&r.detections, l, matcher);
+            let ran = d.sr_on;
+            let far_ms = if ran { r.timings.far } else { 0.0 };
+            let far_yield = r.far_yield.as_ref().map_or(0, Vec::len);
+            let kept_yield = reference
+                .far_yield
+                .iter()
+                .filter(|y| r.detections.iter().any(|a| a.bbox.iou(&y.bbox) >= 0.5))
+                .count();
+            let row = PhaseRow {
+                phase: d.phase.clone(),
+                frames: 1,
+                far_passes: usize::from(ran),
+                explored: usize::from(d.explore),
+                far_ms,
+                dynamic_far_ms: reference.far_ms,
+                ran_dynamic_far_ms: if ran { reference.far_ms } else { 0.0 },
+                far_yield,
+                dynamic_far_td: reference.far_td.len(),
+                kept_far_td: reference.far_td.iter().filter(|i| found.contains(i)).count(),
+                far_only_td: reference.far_only.len(),
+                kept_far_only_td: reference.far_only.iter().filter(|i| found.contains(i)).count(),
+                dynamic_yield: reference.far_yield.len(),
+                dynamic_yield_true: reference.yield_true,
+                kept_yield,
+            };
+            match phases.last_mut() {
+                Some(p) if p.phase == d.phase => p.add(&row),
+                _ => phases.push(row.clone()),
+            }
+            if k + 1 == loops.max(1) {
+                last_loop.add(&row);
+            }
+            let f = GateFrame {
+                loop_index: k,
+                frame_id: id.clone(),
+                phase: d.phase.clone(),
+                sr_on: ran,
+                explore: d.explore,
+                expected_yield: d.expected_yield,
+                threshold: d.threshold,
+                far_ms,
+                far_yield,
+                dynamic_yield: reference.far_yield.len(),
+                dynamic_yield_true: reference.yield_true,
+                dynamic_yield_scores: reference.yield_scores.clone(),
+                kept_far_td: row.kept_far_td,
+                dynamic_far_td: row.dynamic_far_td,
+                features: d.features,
+            };
+            on_frame(&f);
+            frames.push(f);
+        }
+    }
+    let mut total = PhaseRow {
+        phase: "all".into(),
+        ..Default::default()
+    };
+    for p in &phases {
+        total.add(p);
+    }
+    Ok(GateRun {
+        phases,
+        total,
+        last_loop,
+        frames,
+        learner: learners.get(camera),
+        labelled,
+    })
+}
+
+/// The run as a Markdown table (one row per phase, then the last loop and the whole run).
+pub fn table(run: &GateRun) -> String {
+    let mut s = String::from(
+        "| phase | frames | activation | explored | far ms/pass (measured) | far cost vs dynamic | yield/ms | far TD kept | far-pass-only TD kept | dynamic's yield kept (true) |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let frac = |a: usize, b: usize| format!("{a}/{b}");
+    for p in run.phases.iter().chain([&run.last_loop, &run.total]) {
+        s.push_str(&format!(
+            "| {} | {} | {:.0} % | {} | {:.0} | {:.0} % | {:.2e} | {} | {} | {} ({}) |\n",
+            p.phase,
+            p.frames,
+            p.activation() * 100.0,
+            p.explored,
+            p.mean_far_ms(),
+            p.cost_share() * 100.0,
+            p.yield_per_ms(),
+            frac(p.kept_far_td, p.dynamic_far_td),
+            frac(p.kept_far_only_td, p.far_only_td),
+            frac(p.kept_yield, p.dynamic_yield),
+            p.dynamic_yield_true,
+        ));
+    }
+    s
+}
