@@ -1,7 +1,9 @@
 //! Configuration: the embedded `config/default.toml`, then an optional file, then environment
 //! overrides `FARSIGHT__<SECTION>__<KEY>=value` (nested tables by more `__`; values parsed as TOML,
 //! else taken as strings). Each subsystem owns its config struct next to its code; this module
-//! only composes them, and hands each consumer its sections ([`PipelineSettings`] for the pipeline).
+//! only composes them, and hands each consumer its sections ([`PipelineSettings`] for the pipeline,
+//! [`ServeSettings`] for the sidecar), so that no subsystem imports this module: only the
+//! commands do.
 
 use std::path::Path;
 
@@ -12,6 +14,7 @@ use crate::inference::{ModelsConfig, RuntimeConfig};
 use crate::learner::LearnerConfig;
 use crate::logging::LogConfig;
 use crate::pipeline::{PipelineConfig, PipelineSettings, SahiConfig};
+use crate::serve::server::ServeSettings;
 use crate::serve::service::ServerConfig;
 use crate::serve::tls::TlsConfig;
 use crate::stages::detect::DetectConfig;
@@ -40,6 +43,31 @@ pub struct Config {
     pub server: ServerConfig,
     pub learner: LearnerConfig,
     pub tls: TlsConfig,
+    /// Where the values came from, in the order they apply (not a key: set by [`Config::load`]).
+    #[serde(skip)]
+    pub sources: Vec<ConfigSource>,
+}
+
+/// One layer of the configuration.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum ConfigSource {
+    /// `config/default.toml`, embedded in the binary.
+    Embedded,
+    /// `--config FILE` (or `FARSIGHT_CONFIG`).
+    File { path: String },
+    /// A `FARSIGHT__<SECTION>__<KEY>` variable and the key it sets.
+    Env { var: String, key: String },
+}
+
+impl std::fmt::Display for ConfigSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ConfigSource::Embedded => write!(f, "config/default.toml (embedded)"),
+            ConfigSource::File { path } => write!(f, "file {path}"),
+            ConfigSource::Env { var, key } => write!(f, "{var} ({key})"),
+        }
+    }
 }
 
 impl From<&Config> for PipelineSettings {
@@ -57,6 +85,23 @@ impl From<&Config> for PipelineSettings {
             sahi: c.sahi.clone(),
             initial_decision: c.learner.initial_params(c.tiling.max_tiles),
         }
+    }
+}
+
+impl From<&Config> for ServeSettings {
+    fn from(c: &Config) -> Self {
+        ServeSettings {
+            server: c.server.clone(),
+            tls: c.tls.clone(),
+            learner: c.learner.clone(),
+            pipeline: PipelineSettings::from(c),
+        }
+    }
+}
+
+impl From<Config> for ServeSettings {
+    fn from(c: Config) -> Self {
+        ServeSettings::from(&c)
     }
 }
 
@@ -87,7 +132,11 @@ impl Config {
                 source_name: "config/default.toml (embedded)".into(),
                 detail: e.to_string(),
             })?;
+        let mut sources = vec![ConfigSource::Embedded];
         if let Some(path) = file {
+            sources.push(ConfigSource::File {
+                path: path.display().to_string(),
+            });
             let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
                 path: path.display().to_string(),
                 detail: e.to_string(),
@@ -115,12 +164,17 @@ impl Config {
                 .and_then(|mut t| t.remove("v"))
                 .unwrap_or(toml::Value::String(v.clone()));
             set_path(&mut value, &keys, parsed).map_err(|detail| ConfigError::Env { var: k.clone(), detail })?;
+            sources.push(ConfigSource::Env {
+                key: keys.join("."),
+                var: k,
+            });
         }
-        let cfg: Config = value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
+        let mut cfg: Config = value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
             source_name: "merged configuration".into(),
             detail: e.to_string(),
         })?;
         cfg.validate()?;
+        cfg.sources = sources;
         Ok(cfg)
     }
 
@@ -252,6 +306,24 @@ mod tests {
             ("OTHER".to_string(), "1".to_string()),
         ];
         let cfg = Config::load_with_env(None, env).unwrap();
+        assert_eq!(
+            cfg.sources,
+            vec![
+                ConfigSource::Embedded,
+                ConfigSource::Env {
+                    var: "FARSIGHT__STEREO__NUM_DISPARITIES".into(),
+                    key: "stereo.num_disparities".into()
+                },
+                ConfigSource::Env {
+                    var: "FARSIGHT__DETECT__FAR__MODEL".into(),
+                    key: "detect.far.model".into()
+                },
+                ConfigSource::Env {
+                    var: "FARSIGHT__MODELS__DIR".into(),
+                    key: "models.dir".into()
+                },
+            ]
+        );
         assert_eq!(cfg.stereo.num_disparities, 64);
         assert_eq!(cfg.detect.far.model, "/x/yolo11x.onnx");
         assert_eq!(cfg.models.dir, "123");
