@@ -168,7 +168,7 @@ impl LearnerConfig {
 
 /// The default of `learner.history_max_rows`: at one update row per 20 frames (optimize, the
 /// steady phase) and 10 frames/s, 555 hours of driving per camera (about 2.3 months of 8-hour
-/// days) in about 240 MB of SQLite per camera (242 bytes a row, indexes included, measured; see
+/// days) in about 280 MB of SQLite per camera (282 bytes a row, indexes included, measured; see
 /// docs/CONFIG.md).
 pub const HISTORY_MAX_ROWS: u64 = 1_000_000;
 
@@ -359,6 +359,17 @@ fn ewma(cur: f64, new: f64, a: f64) -> f64 {
     cur + a * (new - cur)
 }
 
+/// A running mean of times: the first sample sets it; later ones enter within a factor 3 of it,
+/// so one stalled frame (another process took the CPU) moves it by at most `a`·2× instead of
+/// pushing every frame under the bar.
+fn robust_ewma(cur: f64, new: f64, a: f64) -> f64 {
+    if cur <= 0.0 {
+        new
+    } else {
+        ewma(cur, new.clamp(cur / 3.0, cur * 3.0), a)
+    }
+}
+
 impl CameraLearner {
     pub fn new(camera_id: &str, _cfg: &LearnerConfig, max_tiles: usize) -> Self {
         Self {
@@ -474,11 +485,23 @@ impl CameraLearner {
         s
     }
 
+    /// A window frame's value under today's cost model: its expected yield over the far path's
+    /// predicted time for its crops now (so a stall of the machine in the past does not reorder
+    /// the frames; see [`decision::predicted_cost_ms`]).
+    fn value_now(&self, o: &Observation) -> f64 {
+        let cost = if self.ms_per_mpx > 0.0 && o.crop_mpx > 0.0 {
+            self.ms_per_mpx * o.crop_mpx
+        } else {
+            self.cost_ms
+        };
+        o.expected_yield / cost.max(1.0)
+    }
+
     /// The share of the window's yield a bar of `bar_per_ms` would capture, estimated from the
     /// window's far passes, each weighted by the inverse of its chance to have run: 1 for a frame
     /// the gate (or init) ran, `under_bar / explored` for an explored one (it stands for the
-    /// frames under the bar that were skipped). A frame whose value was under `bar_per_ms` is
-    /// lost, but for the share of such frames that are explored; a bar that skips anything is
+    /// frames under the bar that were skipped). A frame whose value
+    /// ([`CameraLearner::value_now`]) is under `bar_per_ms` is lost, but for the share of such frames that are explored; a bar that skips anything is
     /// charged one more explored detection than was seen. `None` without a far pass in the
     /// window; 1 when the far passes found nothing and nothing is skipped.
     pub fn capture_at(&self, bar_per_ms: f64) -> Option<f64> {
@@ -490,7 +513,7 @@ impl CameraLearner {
             ran = true;
             let w = if o.explored && q > 0.0 { 1.0 / q } else { 1.0 };
             total += w * o.far_yield;
-            if o.value_per_ms < bar_per_ms {
+            if self.value_now(o) < bar_per_ms {
                 lost += w * o.far_yield * (1.0 - q);
             }
         }
@@ -499,7 +522,7 @@ impl CameraLearner {
         }
         // A bar that skips anything is charged one more detection on an explored frame than the
         // window saw: a few explored frames that found little do not claim that little is lost.
-        if q > 0.0 && self.window.iter().any(|o| o.value_per_ms < bar_per_ms) {
+        if q > 0.0 && self.window.iter().any(|o| self.value_now(o) < bar_per_ms) {
             total += 1.0 / q;
             lost += (1.0 - q) / q;
         }
@@ -558,14 +581,9 @@ impl CameraLearner {
         }
         if obs.sr_on {
             let a = cfg.ewma;
-            self.cost_ms = if self.cost_ms <= 0.0 {
-                obs.far_ms
-            } else {
-                ewma(self.cost_ms, obs.far_ms, a)
-            };
+            self.cost_ms = robust_ewma(self.cost_ms, obs.far_ms, a);
             if obs.crop_mpx > 0.0 && obs.far_ms > 0.0 {
-                let m = obs.far_ms / obs.crop_mpx;
-                self.ms_per_mpx = if self.ms_per_mpx <= 0.0 { m } else { ewma(self.ms_per_mpx, m, a) };
+                self.ms_per_mpx = robust_ewma(self.ms_per_mpx, obs.far_ms / obs.crop_mpx, a);
             }
             self.recent_yield = ewma(self.recent_yield, if obs.far_yield >= 1.0 { 1.0 } else { 0.0 }, a);
         }
@@ -639,7 +657,7 @@ impl CameraLearner {
             .window
             .iter()
             .filter(|o| o.sr_on)
-            .map(|o| o.value_per_ms * (1.0 + 1e-9))
+            .map(|o| self.value_now(o) * (1.0 + 1e-9))
             .chain([0.0])
             .collect();
         cands.sort_by(f64::total_cmp);
@@ -653,14 +671,13 @@ impl CameraLearner {
         }
         .min(cap);
         let st = self.stats();
+        // Short: a row per adjustment for as long as the camera streams (yield/ms and cost have
+        // their own columns).
         format!(
-            "bar {before:.3e} → {:.3e}/ms (highest holding {:.0} % capture: {best:.3e}); capture {}, activation {:.0} %, {:.2e} yield/ms, far path {:.0} ms",
+            "bar {before:.3e} → {:.3e}/ms, capture {}, activation {:.0} %",
             self.bar_per_ms,
-            cfg.capture_target * 100.0,
             st.capture.map_or("unknown".into(), |c| format!("{:.0} %", c * 100.0)),
             st.activation_ratio * 100.0,
-            st.yield_per_ms,
-            self.cost_ms
         )
     }
 }
