@@ -2,9 +2,10 @@
 //! camera's learner, against `dynamic` and `near`, per learner phase — activation, far-path time
 //! against dynamic's, yield per ms, and the share of dynamic's far true detections adaptive kept.
 //!
-//! `cargo run --release --example gate_long_run -- KITTI_DIR [LOOPS] [PROTOCOL] [JSON_OUT]`
-//! (defaults: 10 loops, protocol `reference`). The learner's settings are the configuration's
-//! (`FARSIGHT_CONFIG`, `FARSIGHT__LEARNER__*`).
+//! `cargo run --release --example gate_long_run -- KITTI_DIR [LOOPS] [PROTOCOL] [JSON_OUT] [REAL_LOOPS]`
+//! (defaults: 10 loops, protocol `reference`, every loop through the pipeline; with REAL_LOOPS
+//! the later loops are replayed from the recorded outcomes, see `eval::gate::Loops`). The
+//! learner's settings are the configuration's (`FARSIGHT_CONFIG`, `FARSIGHT__LEARNER__*`).
 
 use std::path::PathBuf;
 
@@ -32,12 +33,13 @@ fn main() -> Result<()> {
     let source = KittiSource::open(&dir)?;
     let ids = source.frame_ids()?;
     let trace = std::env::var_os("FARSIGHT_TRACE").is_some();
+    let real_loops: usize = args.get(5).map_or(Ok(loops), |s| s.parse()).context("REAL_LOOPS")?;
     let run = gate::run(
         &pipeline,
         &cfg.learner,
         &source,
         &ids,
-        loops,
+        gate::Loops { loops, real_loops },
         &MatchConfig::new(protocol, 0.5),
         |f| {
             if trace {
@@ -59,7 +61,13 @@ fn main() -> Result<()> {
             }
         },
     )?;
-    println!("{} frames × {loops} loops, {} ({})", ids.len(), dir.display(), protocol.as_str());
+    println!(
+        "{} frames × {loops} loops ({real_loops} through the pipeline), {} ({}); replay mismatches: {}",
+        ids.len(),
+        dir.display(),
+        protocol.as_str(),
+        run.mismatches
+    );
     print!("{}", gate::table(&run));
     if let Some(l) = &run.learner {
         println!(

@@ -9,8 +9,8 @@ use clap::Args;
 
 use crate::commands::args::{self, ArgsError};
 use crate::config::Config;
-use crate::learner::store::{Retention, Store, StoreError};
 use crate::learner::soak::SyntheticCamera;
+use crate::learner::store::{Retention, Store, StoreError};
 use crate::learner::Learners;
 
 #[derive(Debug, Clone, Args)]

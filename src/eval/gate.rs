@@ -8,7 +8,8 @@
 //! `--protocol` matcher at IoU 0.5), and of those only the far pass found (dynamic found them,
 //! `near` did not), how many adaptive found too; on unlabelled frames, of dynamic's far-pass
 //! yield (its far detections that are no near duplicates), how many adaptive's detections match
-//! (IoU ≥ 0.5). `dynamic` and `near` are deterministic, so they run once per distinct frame.
+//! (IoU ≥ 0.5). `dynamic` and `near` are deterministic, so they run once per distinct frame;
+//! loops after the first real ones may be replayed from them ([`Loops`]).
 //! `examples/gate_long_run.rs` prints the table; tests/learner.rs asserts on it.
 
 use std::collections::BTreeMap;
@@ -19,8 +20,10 @@ use crate::eval::kitti::KittiSource;
 use crate::eval::matching::{match_detections, MatchConfig};
 use crate::eval::replay::ReplayError;
 use crate::frame::{Detection, BIN_EDGES};
-use crate::learner::{CameraLearner, LearnerConfig, Learners};
+use crate::learner::{CameraLearner, FrameOutcome, LearnerConfig, Learners};
 use crate::pipeline::{Mode, Pipeline};
+use crate::stages::decision::{self, FarCrops, GateFeatures};
+use crate::stages::scene::{self, SceneScores};
 
 /// Far true detections start at this distance (the 30–50 m and 50–100 m bins and beyond).
 pub const FAR_M: f32 = 30.0;
@@ -130,9 +133,13 @@ fn share(a: usize, b: usize) -> f64 {
 #[derive(Debug, Clone, Serialize)]
 pub struct GateFrame {
     pub loop_index: usize,
+    /// Run through the pipeline (else replayed).
+    pub real: bool,
     pub frame_id: String,
     pub phase: String,
     pub sr_on: bool,
+    /// The frame's value was under the bar (skipped, or run only to explore).
+    pub under_bar: bool,
     pub explore: bool,
     pub expected_yield: f64,
     pub threshold: f64,
@@ -157,6 +164,9 @@ pub struct GateRun {
     pub frames: Vec<GateFrame>,
     pub learner: Option<CameraLearner>,
     pub labelled: bool,
+    /// Real adaptive frames with the far pass on whose detections differ from dynamic's (0 when
+    /// the replay is faithful).
+    pub mismatches: usize,
 }
 
 /// What dynamic and near give on one frame.
@@ -203,14 +213,42 @@ fn true_yield(
         .collect()
 }
 
-/// Runs `ids` of `source` `loops` times through a fresh learner with `learner`'s settings,
+/// What adaptive's first real pass over a frame recorded for the replayed loops: the scene
+/// scores, the gate's features and crops, and what the far pass gives there (dynamic's output:
+/// adaptive with the far pass on is dynamic's plan) or not (near's).
+struct Recorded {
+    scene: SceneScores,
+    features: GateFeatures,
+    crops: FarCrops,
+    far_distance_m: f64,
+    near: Vec<Detection>,
+    dynamic: Vec<Detection>,
+}
+
+/// How a run goes: `loops` passes over the frames, the first `real_loops` of them through the
+/// pipeline (mode adaptive, as the sidecar runs it), the rest replayed.
+///
+/// A replayed frame is decided by the same learner and `decision::decide` on the features its
+/// real pass recorded (the stability score and the recent-yield feature as they are now), and
+/// gets what the pipeline gives that frame: with the far pass on, dynamic's detections, yield
+/// and far-path time (the far pass is the same computation in adaptive and dynamic, so this is
+/// what the pipeline would answer); off, near's. The real passes check that: every frame adaptive
+/// ran the far pass on must have dynamic's detections ([`GateRun::mismatches`] counts those that
+/// do not).
+#[derive(Debug, Clone, Copy)]
+pub struct Loops {
+    pub loops: usize,
+    pub real_loops: usize,
+}
+
+/// Runs `ids` of `source` as `loops` says through a fresh learner with `learner`'s settings,
 /// against dynamic and near once per distinct frame. `on_frame` sees each adaptive frame.
 pub fn run(
     pipeline: &Pipeline,
     learner: &LearnerConfig,
     source: &KittiSource,
     ids: &[String],
-    loops: usize,
+    loops: Loops,
     matcher: &MatchConfig,
     mut on_frame: impl FnMut(&GateFrame),
 ) -> Result<GateRun, ReplayError> {
@@ -218,6 +256,7 @@ pub fn run(
     let camera = "gate-run";
     let mut refs: BTreeMap<String, Reference> = BTreeMap::new();
     let mut labels = BTreeMap::new();
+    let mut dynamic_dets: BTreeMap<String, (Vec<Detection>, Vec<Detection>)> = BTreeMap::new();
     let mut labelled = false;
     for id in ids {
         if refs.contains_key(id) {
@@ -246,6 +285,7 @@ pub fn run(
                 far_only,
             },
         );
+        dynamic_dets.insert(id.clone(), (dynamic.detections, near.detections));
         labels.insert(id.clone(), l);
     }
     let mut phases: Vec<PhaseRow> = Vec::new();
@@ -254,21 +294,74 @@ pub fn run(
         ..Default::default()
     };
     let mut frames = Vec::new();
-    for k in 0..loops.max(1) {
+    let mut recorded: BTreeMap<String, Recorded> = BTreeMap::new();
+    let mut mismatches = 0usize;
+    let n_loops = loops.loops.max(1);
+    for k in 0..n_loops {
         for id in ids {
-            let frame = source.frame(id, 4096)?;
-            let (r, _) = learners.run_adaptive(pipeline, &frame, camera)?;
-            let Some(d) = &r.decision else { continue };
             let reference = &refs[id];
+            let (d, detections, far_ms, far_yield) = if k < loops.real_loops || !recorded.contains_key(id) {
+                let frame = source.frame(id, 4096)?;
+                let (r, _) = learners.run_adaptive(pipeline, &frame, camera)?;
+                let Some(d) = r.decision.clone() else { continue };
+                let (dyn_dets, near_dets) = &dynamic_dets[id];
+                if d.sr_on && &r.detections != dyn_dets {
+                    mismatches += 1;
+                }
+                if let (Some(scene), Some(features)) = (r.scene.clone(), d.features) {
+                    recorded.entry(id.clone()).or_insert_with(|| Recorded {
+                        scene,
+                        features,
+                        crops: FarCrops {
+                            count: crop_count(features.crops),
+                            mpx: d.crop_mpx,
+                            room_px: 0.0,
+                        },
+                        far_distance_m: d.far_distance_m,
+                        near: near_dets.clone(),
+                        dynamic: dyn_dets.clone(),
+                    });
+                }
+                let far_ms = if d.sr_on { r.timings.far } else { 0.0 };
+                let far_yield = r.far_yield.as_ref().map_or(0, Vec::len);
+                (d, r.detections, far_ms, far_yield)
+            } else {
+                let rec = &recorded[id];
+                let (params, recent) = learners.params(camera);
+                let mut s = rec.scene.clone();
+                s.stability = scene::stability(&recent);
+                let f = GateFeatures {
+                    score: decision::score(&s),
+                    stability: s.stability,
+                    recent_yield: params.recent_yield.clamp(0.0, 1.0),
+                    ..rec.features
+                };
+                let mut d = decision::decide(&s, &f, &rec.crops, &params);
+                d.far_distance_m = rec.far_distance_m;
+                let (detections, far_yield, far_ms) = if d.sr_on {
+                    (rec.dynamic.clone(), Some(reference.far_yield.as_slice()), reference.far_ms)
+                } else {
+                    (rec.near.clone(), None, 0.0)
+                };
+                learners.observe(
+                    camera,
+                    FrameOutcome {
+                        decision: &d,
+                        far_ms,
+                        far_yield,
+                        detections: &detections,
+                    },
+                );
+                let n = far_yield.map_or(0, <[Detection]>::len);
+                (d, detections, far_ms, n)
+            };
             let l = &labels[id];
-            let found = far_found(&r.detections, l, matcher);
+            let found = far_found(&detections, l, matcher);
             let ran = d.sr_on;
-            let far_ms = if ran { r.timings.far } else { 0.0 };
-            let far_yield = r.far_yield.as_ref().map_or(0, Vec::len);
             let kept_yield = reference
                 .far_yield
                 .iter()
-                .filter(|y| r.detections.iter().any(|a| a.bbox.iou(&y.bbox) >= 0.5))
+                .filter(|y| detections.iter().any(|a| a.bbox.iou(&y.bbox) >= 0.5))
                 .count();
             let row = PhaseRow {
                 phase: d.phase.clone(),
@@ -291,14 +384,16 @@ pub fn run(
                 Some(p) if p.phase == d.phase => p.add(&row),
                 _ => phases.push(row.clone()),
             }
-            if k + 1 == loops.max(1) {
+            if k + 1 == n_loops {
                 last_loop.add(&row);
             }
             let f = GateFrame {
                 loop_index: k,
+                real: k < loops.real_loops,
                 frame_id: id.clone(),
                 phase: d.phase.clone(),
                 sr_on: ran,
+                under_bar: d.under_bar,
                 explore: d.explore,
                 expected_yield: d.expected_yield,
                 threshold: d.threshold,
@@ -329,7 +424,17 @@ pub fn run(
         frames,
         learner: learners.get(camera),
         labelled,
+        mismatches,
     })
+}
+
+/// The crop count behind the `crops` feature (`1 − e^{−n/3}`).
+fn crop_count(feature: f64) -> usize {
+    if feature <= 0.0 {
+        0
+    } else {
+        (-3.0 * (1.0 - feature.min(1.0 - 1e-12)).ln()).round() as usize
+    }
 }
 
 /// The run as a Markdown table (one row per phase, then the last loop and the whole run).
