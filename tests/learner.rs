@@ -1,5 +1,5 @@
-//! Scene scores on real frames and derived variants, the adaptive decision over a long replayed
-//! stream, and the learner's persistence: restart, SIGKILL, corrupt databases.
+//! Scene scores on real frames and derived variants, the learned gate over a long replayed
+//! stream of real frames, and the learner's persistence: restart, SIGKILL, corrupt databases.
 
 mod common;
 
@@ -7,12 +7,14 @@ use std::io::BufRead;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use farsight::eval::kitti::KittiDir;
+use farsight::eval::gate;
+use farsight::eval::kitti::{KittiDir, KittiSource};
+use farsight::eval::matching::{MatchConfig, Protocol};
 use farsight::frame::{Frame, FrameInput};
 use farsight::learner::store::Store;
-use farsight::learner::{CameraLearner, LearnerConfig, Observation, Phase};
+use farsight::learner::{CameraLearner, LearnerConfig, Phase};
 use farsight::proto::v1 as pb;
-use farsight::stages::decision::{self, DecisionParams};
+use farsight::stages::decision;
 use farsight::stages::scene::{self, variants, SceneScores};
 
 /// Scene scores of a frame with the real near detector and depth.
@@ -103,67 +105,85 @@ fn scene_scores_move_the_right_way_on_real_frames() {
     assert!((0.0..=1.0).contains(&c.curvature) && (0.0..=1.0).contains(&c.visibility));
 }
 
+/// The learned gate over a long stream of real frames, as `examples/gate_long_run` runs it: the
+/// shared KITTI frames looped ×10 through one camera's learner, the first loop through the
+/// pipeline (mode adaptive), the later ones replayed from what it recorded (`eval::gate::Loops`).
+/// The activation is an outcome, not a target: what is checked is the phases, the exploration,
+/// what the learner learned from, and that optimize holds the far pass's yield.
 #[test]
-fn activation_ratio_settles_in_band_over_a_long_replayed_stream() {
-    let Some(data) = common::require_shared("activation_ratio_settles_in_band_over_a_long_replayed_stream") else {
+fn the_gate_learns_from_outcomes_over_a_long_replayed_stream() {
+    let Some(data) = common::require_shared("the_gate_learns_from_outcomes_over_a_long_replayed_stream") else {
         return;
     };
-    let dir = KittiDir::new(data.join("kitti/object"));
-    // The real scores of every frame and three variants each: 68 distinct scenes.
-    let mut scenes = Vec::new();
-    for id in dir.frame_ids().unwrap() {
-        let f = dir.frame(&id, 4096).unwrap();
-        for v in 0..4 {
-            let g = match v {
-                0 => variant(&f, |m| m.clone()),
-                1 => variant(&f, |m| variants::mirror(m).unwrap()),
-                2 => variant(&f, |m| variants::darken(m, 0.5).unwrap()),
-                _ => variant(&f, |m| variants::haze(m, 0.35).unwrap()),
-            };
-            scenes.push(scores_of(&g, &[]));
-        }
-    }
+    let source = KittiSource::open(&data.join("kitti/object")).unwrap();
+    let ids = source.frame_ids().unwrap();
     let cfg = LearnerConfig::default();
-    let mut learner = CameraLearner::new("replay", &cfg, 6);
-    // Replayed as a stream: the 68 scenes in order, over and over (as a looping KITTI replay).
-    let mut in_band_checks = 0;
-    for i in 0..2000u64 {
-        let (mut s, far) = scenes[i as usize % scenes.len()].clone();
-        s.stability = scene::stability(&learner.recent_decisions(cfg.stability_window));
-        let params: DecisionParams = learner.params(&cfg);
-        let d = decision::decide(&s, far, &params);
-        learner.observe(Observation::from_decision(&d, if d.sr_on { 300.0 } else { 0.0 }), &cfg, 6);
-        if std::env::var("FARSIGHT_TRACE").is_ok() && i % 20 == 0 {
-            eprintln!(
-                "{i} {:?} θ {:.3} ratio {:.2} gates {:.2} {:.2} {:.2}",
-                learner.phase,
-                learner.threshold,
-                learner.activation_ratio(),
-                learner.curvature_threshold,
-                learner.density_threshold,
-                learner.visibility_threshold
-            );
-        }
-        if i >= 800 && i % 20 == 0 && std::env::var("FARSIGHT_TRACE").is_err() {
-            let r = learner.activation_ratio();
-            assert!(
-                (0.40..=0.60).contains(&r),
-                "frame {i}: activation {r:.3} outside 40–60 % ({:?}, θ {:.3})",
-                learner.phase,
-                learner.threshold
-            );
-            in_band_checks += 1;
-        }
+    let loops = 10;
+    let run = gate::run(
+        common::pipeline(),
+        &cfg,
+        &source,
+        &ids,
+        gate::Loops { loops, real_loops: 1 },
+        &MatchConfig::new(Protocol::Reference, 0.5),
+        |_| {},
+    )
+    .unwrap();
+    eprintln!("{}", gate::table(&run));
+    assert_eq!(run.frames.len(), ids.len() * loops);
+    // The replay is faithful: on every real frame whose far pass ran, adaptive answered exactly
+    // dynamic's detections (the far pass is the same computation).
+    assert_eq!(run.mismatches, 0, "adaptive with the far pass on differs from dynamic");
+    // init, learn, optimize, in that order; init runs the far pass on every frame with far crops.
+    let phases: Vec<&str> = run.phases.iter().map(|p| p.phase.as_str()).collect();
+    assert_eq!(phases, ["init", "learn", "optimize"], "{}", gate::table(&run));
+    let init = &run.frames[..cfg.init_frames as usize];
+    assert!(init.iter().all(|f| f.phase == "init"));
+    for f in init {
+        let crops = f.features.map_or(0.0, |x| x.crops);
+        assert_eq!(f.sr_on, crops > 0.0, "init, frame {}: {f:?}", f.frame_id);
     }
-    assert_eq!(learner.phase, Phase::Optimize, "{learner:?}");
-    assert!(in_band_checks >= 60);
-    eprintln!(
-        "final θ {:.3}, gates κ {:.2} ρ {:.2} v {:.2}, activation {:.2}",
-        learner.threshold,
-        learner.curvature_threshold,
-        learner.density_threshold,
-        learner.visibility_threshold,
-        learner.activation_ratio()
+    let l = run.learner.as_ref().unwrap();
+    assert_eq!((l.phase, l.frames_seen), (Phase::Optimize, run.frames.len() as u64));
+    // It learned from every far pass (unrelated frames: no confirmation to wait for, but for the
+    // last `confirm_frames` should the camera count as a sequence), and its cost is the far
+    // path's measured time.
+    let passes = run.total.far_passes as u64;
+    assert!(
+        l.labels <= passes && l.labels + cfg.confirm_frames >= passes,
+        "{} labels for {passes} far passes",
+        l.labels
+    );
+    assert!(l.weights.iter().any(|w| *w != 0.0) && l.cost_ms > 0.0, "{l:?}");
+    let ran_ms: Vec<f64> = run.frames.iter().filter(|f| f.sr_on).map(|f| f.far_ms).collect();
+    let (lo, hi) = ran_ms.iter().fold((f64::MAX, 0.0f64), |(a, b), &m| (a.min(m), b.max(m)));
+    assert!(
+        (lo..=hi).contains(&l.cost_ms),
+        "cost {} outside the measured {lo}..{hi} ms",
+        l.cost_ms
+    );
+    // Exploration: of the frames under the bar, exactly every explore_every-th ran.
+    let under = run.frames.iter().filter(|f| f.under_bar).count();
+    let explored = run.frames.iter().filter(|f| f.explore).count();
+    assert!(run.frames.iter().all(|f| !f.explore || (f.under_bar && f.sr_on)));
+    assert_eq!(
+        explored,
+        under / cfg.explore_every as usize,
+        "{explored} explored of {under} under the bar"
+    );
+    // optimize holds the yield: it estimates the captured share from the window and holds it at
+    // capture_target (0.9); of dynamic's far-pass yield on the same frames it keeps at least
+    // capture_target − 0.1 (the estimate's noise on a 200-frame window), and as much of
+    // dynamic's far true detections.
+    let opt = &run.phases[2];
+    let floor = cfg.capture_target - 0.1;
+    assert!(
+        opt.kept_yield_share() >= floor && opt.kept_far_td_share() >= floor,
+        "optimize kept {}/{} of dynamic's yield, {}/{} of its far true detections",
+        opt.kept_yield,
+        opt.dynamic_yield,
+        opt.kept_far_td,
+        opt.dynamic_far_td
     );
 }
 
@@ -533,8 +553,9 @@ fn a_v1_database_migrates_to_the_yield_gate() {
     });
 }
 
-/// A learner row this build cannot read is a start-up error naming the camera and the column;
-/// the file is left as it was (nothing is lost), and `--reset-learner` moves it aside.
+/// A learner row this build cannot read is a start-up error naming the camera and the column
+/// (one that breaks a constraint of the schema, SQLite's check at open names it); the file is
+/// left as it was (nothing is lost), and `--reset-learner` moves it aside.
 #[test]
 fn unreadable_learner_rows_name_the_camera_and_column() {
     use sqlx::Connection;
@@ -548,8 +569,11 @@ fn unreadable_learner_rows_name_the_camera_and_column() {
         ("weights_json", "'{\"bias\": 99}'", "weights_json: bias: 99 is not a weight"),
         ("weights_json", "'not json'", "weights_json: expected"),
         ("window_json", "'[{\"score\": 0.5}]'", "window_json: missing field"),
-        ("cost_ms", "NULL", "cost_ms: "),
-        ("phase", "'sleep'", "phase: unknown phase \"sleep\""),
+        // The column is NOT NULL: a text where a number belongs, and an overflow to infinity.
+        ("cost_ms", "'fast'", "cost_ms: "),
+        ("ms_per_mpx", "9e999", "ms_per_mpx: inf is not a finite number"),
+        // The phase column has a CHECK: SQLite's own check at open finds the row.
+        ("phase", "'sleep'", "integrity check: CHECK constraint failed in learner_state"),
         ("labels", "-3", "labels: -3 is negative"),
     ] {
         let db = common::temp_db();
@@ -562,8 +586,7 @@ fn unreadable_learner_rows_name_the_camera_and_column() {
             let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{}", db.display()))
                 .await
                 .unwrap();
-            // The phase column has a CHECK: drop it with writable_schema is overkill; write it as
-            // SQLite stores it for the other columns.
+            // Past the phase column's CHECK, as a foreign writer or a damaged page could.
             let sql = if column == "phase" {
                 "PRAGMA ignore_check_constraints = ON; UPDATE learner_state SET phase = 'sleep'".to_string()
             } else {
@@ -572,11 +595,19 @@ fn unreadable_learner_rows_name_the_camera_and_column() {
             sqlx::raw_sql(&sql).execute(&mut c).await.unwrap();
             c.close().await.unwrap();
             let before = std::fs::read(&db).unwrap();
-            let store = Store::open(&db, false).await.unwrap();
-            let e = store.load_all().await.unwrap_err().to_string();
-            store.close().await;
+            // A row that breaks a constraint fails the open; one SQLite accepts fails the load,
+            // naming the camera.
+            let e = match Store::open(&db, false).await {
+                Ok(store) => {
+                    let e = store.load_all().await.unwrap_err().to_string();
+                    store.close().await;
+                    assert!(e.contains("camera \"cam-7\""), "{column}: {e}");
+                    e
+                }
+                Err(e) => e.to_string(),
+            };
             assert!(
-                e.contains(db.to_str().unwrap()) && e.contains("camera \"cam-7\"") && e.contains(want) && e.contains("--reset-learner"),
+                e.contains(db.to_str().unwrap()) && e.contains(want) && e.contains("--reset-learner"),
                 "{column}: {e}"
             );
             assert_eq!(std::fs::read(&db).unwrap(), before, "{column}: the file changed");
