@@ -298,15 +298,17 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
         (r.len() == 1 && sample_value(&r[0]) == 1.0).then_some(())
     });
 
-    // Replay: 16 KITTI frames through one DetectStream, alternating baseline (never SR) and
-    // dynamic (SR of the far-field tiles), so the activation ratio is strictly between 0 and 1.
+    // Replay: 16 KITTI frames through one DetectStream, in turn baseline (never SR), dynamic (SR
+    // of the far-field tiles) and adaptive (the camera's learner: its init runs the far pass on
+    // every frame with far crops), so the activation ratio is strictly between 0 and 1 and every
+    // learner and far-pass series has data.
     let ids = farsight::eval::kitti::KittiDir::new(&kitti).frame_ids().unwrap();
     let reqs: Vec<pb::DetectRequest> = ids
         .iter()
         .take(16)
         .enumerate()
         .map(|(i, id)| {
-            let mode = if i % 2 == 0 { "baseline" } else { "dynamic" };
+            let mode = ["baseline", "dynamic", "adaptive"][i % 3];
             common::kitti_request(&kitti, id, "prom-cam", mode)
         })
         .collect();
@@ -344,6 +346,12 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
     assert!(
         sr_frames > 0 && sr_frames < n,
         "baseline frames never use SR and dynamic ones should: {sr_frames}/{n}"
+    );
+    assert!(
+        responses
+            .iter()
+            .any(|r| r.mode == "adaptive" && r.decision.as_ref().is_some_and(|d| d.sr_on && d.far_yield >= 0)),
+        "no adaptive frame ran its far pass"
     );
     // From here on, each answer should come within a few scrapes/evaluations.
     let deadline = Instant::now() + Duration::from_secs(30);
@@ -389,18 +397,15 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
     );
     assert_eq!(stages, ["far", "fusion", "near", "sr", "stereo", "tiling"]);
 
-    // Every dashboard query is valid PromQL for this Prometheus; the panels fed by this traffic
-    // have data (the learner panels need mode adaptive, so they may be empty).
-    let learner_only = ["Learner", "Adaptive", "write errors"];
+    // Every dashboard query is valid PromQL for this Prometheus, and every panel has data (the
+    // traffic holds every mode).
     for (title, q) in &queries {
-        let r = prom.query(q);
-        if !learner_only.iter().any(|w| title.contains(w)) {
-            assert!(!r.is_empty(), "dashboard panel {title:?}: no data for {q}");
-        }
+        let r = prom.poll(q, deadline, |r| (!r.is_empty()).then_some(r.len()));
+        eprintln!("panel {title:?}: {r} series");
     }
 
     // The fleet view: the recording rules of fleet.yml under the sidecar's vehicle label, and
-    // every query of the fleet dashboard (the learner panels need mode adaptive).
+    // every query of the fleet dashboard.
     let fleet_ratio = prom.poll(
         r#"vehicle_camera:farsight_sr_activation:ratio_rate5m{camera="prom-cam"}"#,
         deadline,
@@ -413,9 +418,7 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
     assert_eq!(fleet_ratio.1, "test-car");
     assert!(fleet_ratio.0 > 0.0 && fleet_ratio.0 <= 1.0, "{fleet_ratio:?}");
     for (title, q) in &fleet_queries {
-        let r = prom.poll(q, deadline, |r| {
-            (title.contains("Learner") || r.iter().any(|x| sample_value(x).is_finite())).then_some(r.len())
-        });
+        let r = prom.poll(q, deadline, |r| r.iter().any(|x| sample_value(x).is_finite()).then_some(r.len()));
         eprintln!("fleet panel {title:?}: {r} series");
     }
 
