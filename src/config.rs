@@ -22,6 +22,7 @@ use crate::stages::fusion::FusionConfig;
 use crate::stages::sr::SrConfig;
 use crate::stages::stereo::StereoConfig;
 use crate::stages::tiling::TilingConfig;
+use crate::stages::track::TrackConfig;
 
 /// The embedded default configuration (`config/default.toml`).
 pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
@@ -39,6 +40,7 @@ pub struct Config {
     pub detect: DetectConfig,
     pub fusion: FusionConfig,
     pub sahi: SahiConfig,
+    pub track: TrackConfig,
     pub log: LogConfig,
     pub server: ServerConfig,
     pub learner: LearnerConfig,
@@ -83,6 +85,7 @@ impl From<&Config> for PipelineSettings {
             detect: c.detect.clone(),
             fusion: c.fusion.clone(),
             sahi: c.sahi.clone(),
+            track: c.track.clone(),
             initial_decision: c.learner.initial_params(c.tiling.max_tiles),
         }
     }
@@ -192,6 +195,7 @@ impl Config {
         }
         self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.server.validate().map_err(ConfigError::Invalid)?;
+        self.track.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.learner.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
@@ -282,6 +286,7 @@ mod tests {
             toml::Value::try_from(&cfg.learner).unwrap(),
             toml::Value::try_from(LearnerConfig::default()).unwrap()
         );
+        assert_eq!(cfg.track, TrackConfig::default());
     }
 
     #[test]
@@ -329,6 +334,16 @@ mod tests {
         assert_eq!(cfg.models.dir, "123");
         let bad = Config::load_with_env(None, vec![("FARSIGHT__STEREO__NO_SUCH".to_string(), "1".to_string())]);
         assert!(bad.unwrap_err().to_string().contains("no_such"));
+    }
+
+    #[test]
+    fn track_settings_are_checked_by_name() {
+        let env = vec![("FARSIGHT__TRACK__MAX_TRACKS".to_string(), "0".to_string())];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert!(e.contains("track.max_tracks: 0 is not within 1..=4096"), "{e}");
+        let env = vec![("FARSIGHT__SERVER__MAX_TRACK_SESSIONS".to_string(), "0".to_string())];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert!(e.contains("server.max_track_sessions: 0"), "{e}");
     }
 
     #[test]

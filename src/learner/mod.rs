@@ -1036,6 +1036,7 @@ mod tests {
             class_name: "car".into(),
             distance_m: None,
             branch,
+            track: None,
         }
     }
 

@@ -104,6 +104,7 @@ impl SyntheticCamera {
             class_name: "car".into(),
             distance_m: Some(60.0),
             branch: Branch::Far,
+            track: None,
         };
         let far_yield = d.sr_on.then(|| if object { vec![far_box.clone()] } else { Vec::new() });
         let detections = far_yield.clone().unwrap_or_default();

@@ -182,7 +182,7 @@ pub struct FarCrops {
     pub count: usize,
     /// Their pixels once magnified, millions.
     pub mpx: f64,
-    /// What the far detector's canvases hold, pixels (`max_canvases` canvases).
+    /// What the far detector may be fed on the frame, pixels (`pipeline.far_budget` frames of its input).
     pub room_px: f64,
 }
 
@@ -574,6 +574,7 @@ mod tests {
             class_name: "car".into(),
             distance_m: None,
             branch: Branch::Near,
+            track: None,
         };
         // Band rows 150..200, reliable height 32 px.
         let n = near_in_far_band(&[b(180.0, 20.0, 0.9), b(190.0, 40.0, 0.3), b(300.0, 10.0, 0.2)], 150, 200, 32.0);
