@@ -178,3 +178,63 @@ fn every_mode_is_a_plan() {
         assert!(plan.gate.is_none());
     }
 }
+
+/// The adaptive gate weighs the crops the far pass would be fed (cut by depth, fitted to
+/// `pipeline.far_budget`) and stays authoritative when the far pass starts before it decides
+/// (`pipeline.speculative_far`, the default): a frame it turns on answers dynamic's detections
+/// and yield; one it turns off keeps no far box and answers near's. The same with the far pass
+/// waiting for the decision.
+#[test]
+fn the_gate_decides_on_the_fitted_crops_and_a_skipped_frame_keeps_no_far_box() {
+    use farsight::learner::LearnerConfig;
+    use farsight::stages::decision::{DecisionParams, FarCrops};
+    let Some(data) = common::require_shared("the_gate_decides_on_the_fitted_crops_and_a_skipped_frame_keeps_no_far_box") else {
+        return;
+    };
+    let frame = KittiDir::new(data.join("kitti/object")).frame("000107", 4096).unwrap();
+    let speculative = common::pipeline();
+    assert!(
+        speculative.config().pipeline.speculative_far,
+        "the default starts the far pass early"
+    );
+    let mut cfg = common::config();
+    cfg.pipeline.speculative_far = false;
+    let waiting = farsight::pipeline::Pipeline::new(&cfg).unwrap();
+    let on = LearnerConfig::default().initial_params(speculative.config().tiling.max_tiles);
+    assert!(on.always, "a camera's first frames run the far pass");
+    let off = DecisionParams {
+        always: false,
+        explore: false,
+        bar_per_ms: 1e9,
+        ..on.clone()
+    };
+    let mut answers = Vec::new();
+    for (name, p) in [("speculative", speculative), ("waiting", &waiting)] {
+        let dynamic = p.run(&frame, Mode::Dynamic).unwrap();
+        let near = p.run(&frame, Mode::Near).unwrap();
+        let r = p.run_adaptive(&frame, &on, &[]).unwrap();
+        let d = r.decision.as_ref().unwrap();
+        assert!(d.sr_on, "{name}: {d:?}");
+        assert_eq!(r.tiles, dynamic.tiles, "{name}");
+        assert_eq!(r.detections, dynamic.detections, "{name}");
+        assert!(r.far_yield.is_some() && r.far_yield == dynamic.far_yield, "{name}");
+        // What the gate weighed is what the far pass was fed.
+        let fed = FarCrops::of(&r.tiles, 0.0);
+        assert!(
+            !r.tiles.is_empty() && (d.crop_mpx - fed.mpx).abs() < 1e-12 && d.features.is_some_and(|f| f.crops > 0.0),
+            "{name}: {d:?} vs {fed:?}"
+        );
+        let r = p.run_adaptive(&frame, &off, &[]).unwrap();
+        let d = r.decision.as_ref().unwrap();
+        assert!(!d.sr_on && d.under_bar && !d.explore, "{name}: {d:?}");
+        assert!(r.tiles.is_empty() && r.far_yield.is_none() && r.sr_pixels == 0, "{name}");
+        assert!(r.detections.iter().all(|x| x.branch == Branch::Near), "{name}: {:?}", r.detections);
+        assert_eq!(r.detections, near.detections, "{name}");
+        eprintln!("{name}: far branch {:.1} ms on the skipped frame", r.timings.far);
+        if name == "waiting" {
+            assert_eq!(r.timings.far, 0.0, "the far pass waited for the decision: nothing to spend");
+        }
+        answers.push(dynamic.detections);
+    }
+    assert_eq!(answers[0], answers[1], "speculative or not, the same detections");
+}
