@@ -176,6 +176,7 @@ mod tests {
                 client_ms: 0.0,
                 depth: None,
                 decision: None,
+                far_yield: None,
                 t_s: None,
                 learner: None,
                 paced: None,

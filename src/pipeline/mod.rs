@@ -247,6 +247,10 @@ pub struct FrameResult {
     /// The adaptive decision (mode `adaptive` only).
     pub decision: Option<Decision>,
     pub scene: Option<SceneScores>,
+    /// The far pass's yield when it ran (depth-scaled crops, default fusion): the far-branch
+    /// detections of `detections` that are no near duplicates ([`Fusion::far_yield`]), before
+    /// any client filter. `None` when no far pass ran (or an adaptive frame's gate turned it off).
+    pub far_yield: Option<Vec<Detection>>,
 }
 
 /// The loaded stages.
@@ -282,12 +286,17 @@ const FAR_CALLS_AT_ONCE: usize = 2;
 /// The adaptive decision, the scene scores it came from and its time, ms.
 type Decided = (Decision, SceneScores, f64);
 
-/// What the two threads of one frame share (module [`work`]): the near boxes (the gate's input),
-/// depth, the adaptive decision once taken (with its time, ms), and the far calls.
+/// Canvas sizes and where each crop sits on them ([`Pipeline::pack_crops`]).
+type Packed = (Vec<(i32, i32)>, Vec<Placement>);
+
+/// What the two threads of one frame share (module [`work`]): the near boxes and the far crops
+/// (the gate's inputs, with depth), the adaptive decision once taken (with its time, ms), and
+/// the far calls.
 #[derive(Default)]
 struct Shared {
     near: Published<Vec<Scored>>,
     depth: OnceLock<DepthMap>,
+    crops: OnceLock<decision::FarCrops>,
     decision: Mutex<Option<Result<Decided, scene::SceneError>>>,
     jobs: FarJobs,
 }
@@ -335,6 +344,8 @@ struct FarPart {
     boxes: Vec<CropBox>,
     decision: Option<Decision>,
     scene: Option<SceneScores>,
+    /// The far branch looked at the frame's crops (the plan has crops and no gate turned them off).
+    ran: bool,
 }
 
 /// What the far branch produced for one frame.
@@ -344,6 +355,7 @@ struct FarOutcome {
     boxes: Vec<CropBox>,
     decision: Option<Decision>,
     scene: Option<SceneScores>,
+    ran: bool,
 }
 
 impl Pipeline {
@@ -556,7 +568,16 @@ impl Pipeline {
             let left = frame.left();
             self.far_start_m(&frame.calibration, left.cols(), left.rows())
         });
+        // The far pass's yield is measured after fusion, against the near boxes as they were
+        // before it.
+        let far_ran = matches!(plan.crops, Crops::DepthScaled { .. }) && plan.fusion == FusionKind::Default && far.ran;
+        let near_boxes: Vec<BranchBox> = if far_ran {
+            boxes.iter().filter(|b| b.branch == Branch::Near).cloned().collect()
+        } else {
+            Vec::new()
+        };
         let detections = fusion.fuse_far_from(boxes, Some(&far.depth), &frame.calibration, far_from);
+        let far_yield = far_ran.then(|| fusion.far_yield(&detections, &near_boxes));
         timings.fusion = ms(t);
         timings.total = ms(t0);
         let left = frame.left();
@@ -575,6 +596,7 @@ impl Pipeline {
             depth: Some(far.depth),
             decision: far.decision,
             scene: far.scene,
+            far_yield,
         })
     }
 
@@ -669,6 +691,7 @@ impl Pipeline {
             boxes: far.boxes,
             decision: far.decision,
             scene: far.scene,
+            ran: far.ran,
         };
         let mut boxes: Vec<BranchBox> = whole_boxes
             .into_iter()
@@ -690,15 +713,15 @@ impl Pipeline {
         Ok((boxes, far, timings))
     }
 
-    /// The adaptive decision, once both its inputs are there (the near boxes and depth) and only
-    /// once per frame; a decision to skip the far pass cancels the far calls not yet started.
-    /// Either thread may call it: the first that has both inputs decides.
+    /// The adaptive decision, once its inputs are there (the near boxes, depth and the far
+    /// crops) and only once per frame; a decision to skip the far pass cancels the far calls not
+    /// yet started. Either thread may call it: the first that has every input decides.
     fn try_decide(&self, frame: &Frame, gate: &Gate<'_>, shared: &Shared) {
         let mut slot = shared.decision.lock().unwrap_or_else(|p| p.into_inner());
         if slot.is_some() {
             return;
         }
-        let (Some(near), Some(depth)) = (shared.near.get(), shared.depth.get()) else {
+        let (Some(near), Some(depth), Some(crops)) = (shared.near.get(), shared.depth.get(), shared.crops.get()) else {
             return;
         };
         let t = Instant::now();
@@ -721,7 +744,12 @@ impl Pipeline {
             let from = self.far_start_m(&frame.calibration, w, h);
             let (top, bottom) = self.tiling.road_band().rows(&frame.calibration, from, h);
             let far_share = decision::far_share(depth, from, top, bottom);
-            let mut dec = decision::decide(&scores, far_share, gate.params);
+            // The near pass's own boxes where far road users stand, against its reliable height
+            // in frame pixels (what the far field is cut from: `max_apparent_px`).
+            let reliable_px = self.near.reliable_height_px() / fed_scale(&self.near, w, h).max(1e-3);
+            let near_far = decision::near_in_far_band(&near_dets, top, bottom, reliable_px);
+            let features = decision::features(&scores, far_share, &near_far, crops, gate.params.recent_yield);
+            let mut dec = decision::decide(&scores, &features, crops, gate.params);
             dec.far_distance_m = f64::from(from);
             (dec, scores, ms(t))
         });
@@ -731,11 +759,12 @@ impl Pipeline {
         *slot = Some(decided);
     }
 
-    /// Depth, then the crops: cut, magnified, packed, fed to the far detector (this thread and,
-    /// once its frame pass is done, the other), boxes mapped back to the frame. With a gate the
-    /// decision is taken as soon as the near boxes are there: before the crops when they already
-    /// are (or `pipeline.speculative_far` is off), else while the far calls run, which it then
-    /// stops; a frame it turns off keeps no far box.
+    /// Depth, then the crops: cut, fitted to the pixel budget, magnified, packed, fed to the far
+    /// detector (this thread and, once its frame pass is done, the other), boxes mapped back to
+    /// the frame. With a gate, the crops that fit the budget are its input: the decision is
+    /// taken as soon as they and the near boxes are there — before the magnification when the
+    /// near boxes already are (or `pipeline.speculative_far` is off), else while the far calls
+    /// run, which it then stops; a frame it turns off keeps no far box.
     fn far_branch(&self, frame: &Frame, plan: &Plan<'_>, timings: &mut StageTimings, shared: &Shared) -> Result<FarPart, PipelineError> {
         let _close = shared.jobs.closer();
         let left = frame.left();
@@ -745,37 +774,44 @@ impl Pipeline {
         let depth = shared.depth.get_or_init(|| depth);
         timings.stereo = ms(t);
         let t_far = Instant::now();
-        let mut crops = plan.crops.clone();
         let decide = || {
             if let Some(gate) = &plan.gate {
                 self.try_decide(frame, gate, shared);
             }
         };
-        if let Some(gate) = &plan.gate {
-            if !self.cfg.pipeline.speculative_far {
-                shared.near.wait();
-            }
-            self.try_decide(frame, gate, shared);
-            if shared.jobs.cancelled() {
-                crops = Crops::None;
-            }
-        }
-        let has_crops = crops != Crops::None;
-        let mut tiles = match crops {
+        // The crops first: the gate weighs what they hold.
+        let has_crops = plan.crops != Crops::None;
+        let mut tiles = match &plan.crops {
             Crops::None => Vec::new(),
-            Crops::Fixed(t) => t,
+            Crops::Fixed(t) => t.clone(),
             Crops::DepthScaled { max_crops } => {
                 let t = Instant::now();
-                let field = self.far_field(&frame.calibration, w, h, max_crops);
+                let field = self.far_field(&frame.calibration, w, h, *max_crops);
                 let tiles = self.tiling.far_crops(depth, &frame.calibration, &field)?;
                 timings.tiling += ms(t);
                 tiles
             }
         };
+        let packed = self.pack_crops(w, h, plan.feed, &mut tiles);
+        if let Some(gate) = &plan.gate {
+            let room = match plan.feed {
+                Feed::Canvases { budget_px } => budget_px as f64,
+                Feed::EachResized => 0.0,
+            };
+            // Set once per frame, here: a second set cannot happen.
+            let _ = shared.crops.set(decision::FarCrops::of(&tiles, room));
+            if !self.cfg.pipeline.speculative_far {
+                shared.near.wait();
+            }
+            self.try_decide(frame, gate, shared);
+            if shared.jobs.cancelled() {
+                tiles.clear();
+            }
+        }
         let calls = if tiles.is_empty() {
             FarCalls::default()
         } else {
-            self.prepare_crops(left, plan.feed, plan.sr_whole_frame, &mut tiles, timings)?
+            self.crop_calls(left, packed, plan.sr_whole_frame, &tiles, timings)?
         };
         let images = calls.images.clone();
         shared.jobs.push_all(images);
@@ -810,7 +846,9 @@ impl Pipeline {
             tiles.clear();
             Vec::new()
         };
-        if has_crops {
+        // The far branch's time after depth, also when a late decision stopped it (what the
+        // speculative start cost); the learner counts it only on frames whose far pass ran.
+        if has_crops && (far_on || !calls.images.is_empty()) {
             timings.far = ms(t_far);
         }
         Ok(FarPart {
@@ -818,6 +856,7 @@ impl Pipeline {
             boxes,
             decision,
             scene,
+            ran: has_crops && far_on,
         })
     }
 
@@ -832,12 +871,16 @@ impl Pipeline {
         tiles: &mut Vec<Tile>,
         timings: &mut StageTimings,
     ) -> Result<FarCalls, PipelineError> {
-        let (w, h) = (left.cols(), left.rows());
+        let packed = self.pack_crops(left.cols(), left.rows(), feed, tiles);
+        self.crop_calls(left, packed, sr_whole_frame, tiles, timings)
+    }
+
+    /// Where the crops of a `w`×`h` frame sit on canvases sized to their content within the
+    /// plan's pixel budget (crops over it are removed from `tiles`): the canvas sizes and one
+    /// placement per kept crop. `None` for a feed of each crop on its own.
+    fn pack_crops(&self, w: i32, h: i32, feed: Feed, tiles: &mut Vec<Tile>) -> Option<Packed> {
         let Feed::Canvases { budget_px } = feed else {
-            let t = Instant::now();
-            let images = self.magnify_crops(left, tiles, sr_whole_frame)?;
-            timings.sr = ms(t);
-            return Ok(FarCalls { images, placements: None });
+            return None;
         };
         let (cw, ch) = self.far_canvas(w, h);
         let sizes: Vec<(i32, i32)> = tiles.iter().map(magnified_size).collect();
@@ -864,12 +907,31 @@ impl Pipeline {
             }
         }
         *tiles = kept;
+        Some((packing.canvases, placements))
+    }
+
+    /// The far detector's calls of `tiles`: each magnified, on the canvases of `packed`
+    /// ([`Pipeline::pack_crops`]), or each on its own.
+    fn crop_calls(
+        &self,
+        left: &Mat,
+        packed: Option<Packed>,
+        sr_whole_frame: bool,
+        tiles: &[Tile],
+        timings: &mut StageTimings,
+    ) -> Result<FarCalls, PipelineError> {
         let t = Instant::now();
         let magnified = self.magnify_crops(left, tiles, sr_whole_frame)?;
         timings.sr = ms(t);
+        let Some((canvases, placements)) = packed else {
+            return Ok(FarCalls {
+                images: magnified,
+                placements: None,
+            });
+        };
         let pad = opencv::core::Scalar::all(self.far.preprocess().pad_value);
-        let mut images = Vec::with_capacity(packing.canvases.len());
-        for (c, &(cw, ch)) in packing.canvases.iter().enumerate() {
+        let mut images = Vec::with_capacity(canvases.len());
+        for (c, &(cw, ch)) in canvases.iter().enumerate() {
             let own: Vec<usize> = (0..tiles.len()).filter(|&i| placements[i].canvas == c).collect();
             if let [only] = own[..] {
                 if (cw, ch) == (magnified[only].cols(), magnified[only].rows()) {
