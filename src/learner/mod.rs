@@ -24,7 +24,7 @@ use std::sync::Mutex;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::Frame;
-use crate::pipeline::{FrameResult, Pipeline, PipelineError};
+use crate::pipeline::{Depth, FrameResult, Pipeline, PipelineError};
 use crate::stages::decision::{Decision, DecisionParams};
 
 /// The `[learner]` section.
@@ -536,8 +536,21 @@ impl Learners {
     /// Returns the result and whether a flush is due. The sidecar and `farsight eval` both run
     /// adaptive frames through here, so one camera's sequence gives the same decisions in both.
     pub fn run_adaptive(&self, pipeline: &Pipeline, frame: &Frame, camera: &str) -> Result<(FrameResult, bool), PipelineError> {
+        self.run_adaptive_given(pipeline, frame, camera, None)
+    }
+
+    /// [`Learners::run_adaptive`] with the frame's depth computed ahead when given (a pipelined
+    /// stream's second step, [`Pipeline::run_given`]); the learner is asked only now, so frames
+    /// of one camera still see each other's outcomes in order.
+    pub fn run_adaptive_given(
+        &self,
+        pipeline: &Pipeline,
+        frame: &Frame,
+        camera: &str,
+        depth: Option<Depth>,
+    ) -> Result<(FrameResult, bool), PipelineError> {
         let (params, recent) = self.params(camera);
-        let r = pipeline.run_adaptive(frame, &params, &recent)?;
+        let r = pipeline.run_adaptive_given(frame, &params, &recent, depth)?;
         let flush = match &r.decision {
             Some(d) => self.observe(camera, Observation::from_decision(d, if d.sr_on { r.timings.far } else { 0.0 })),
             None => false,

@@ -208,7 +208,9 @@ pub enum PipelineError {
 
 /// Milliseconds spent per stage on one frame. `near` (the whole-frame pass of the near detector)
 /// and `far` (the far branch after depth: tiling, SR and the far detector; in `baseline` and
-/// `sahi` the large detector's whole work) overlap in time.
+/// `sahi` the large detector's whole work) overlap in time. With depth computed ahead
+/// ([`Pipeline::depth_step`], a pipelined stream) `stereo` is that step's time and `total` that
+/// time plus the second step's ([`Pipeline::run_given`]), without the wait between them.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct StageTimings {
     pub stereo: f64,
@@ -234,6 +236,16 @@ pub struct FrameResult {
     /// The adaptive decision (mode `adaptive` only).
     pub decision: Option<Decision>,
     pub scene: Option<SceneScores>,
+}
+
+/// A frame's depth from the first of the frame path's two steps ([`Pipeline::depth_step`]): a
+/// pipelined stream computes it for frame t+1 while frame t is in detection, then hands it to
+/// [`Pipeline::run_given`].
+#[derive(Debug)]
+pub struct Depth {
+    pub map: DepthMap,
+    /// Time of the step, milliseconds (the frame's `stereo` timing).
+    pub ms: f64,
 }
 
 /// The loaded stages.
@@ -344,24 +356,51 @@ impl Pipeline {
 
     /// Runs one frame in `mode`; `adaptive` uses [`PipelineSettings::initial_decision`] and no history.
     pub fn run(&self, frame: &Frame, mode: Mode) -> Result<FrameResult, PipelineError> {
+        self.run_given(frame, mode, None)
+    }
+
+    /// [`Pipeline::run`] with the frame's depth from [`Pipeline::depth_step`] when given (the
+    /// second step of a pipelined stream: detection and fusion); the same result either way.
+    pub fn run_given(&self, frame: &Frame, mode: Mode, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
         if mode == Mode::Adaptive {
-            return self.run_adaptive(frame, &self.cfg.initial_decision, &[]);
+            return self.run_adaptive_given(frame, &self.cfg.initial_decision, &[], depth);
         }
         let left = frame.left();
-        self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()))
+        self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()), depth)
     }
 
     /// Adaptive mode: `dynamic`'s plan with the decision as its gate — near branch and depth at
     /// once, then the scene scores and the decision; the far crops (at most `params.max_tiles`)
     /// only when it says so. `recent` are the camera's last decisions (for `Sh`).
     pub fn run_adaptive(&self, frame: &Frame, params: &DecisionParams, recent: &[bool]) -> Result<FrameResult, PipelineError> {
+        self.run_adaptive_given(frame, params, recent, None)
+    }
+
+    /// [`Pipeline::run_adaptive`] with the frame's depth when given (see [`Pipeline::run_given`]).
+    pub fn run_adaptive_given(
+        &self,
+        frame: &Frame,
+        params: &DecisionParams,
+        recent: &[bool],
+        depth: Option<Depth>,
+    ) -> Result<FrameResult, PipelineError> {
         let left = frame.left();
         let mut plan = self.plan(Mode::Dynamic, left.cols(), left.rows());
         plan.crops = Crops::DepthScaled {
             max_crops: params.max_tiles.clamp(1, self.cfg.tiling.max_tiles),
         };
         plan.gate = Some(Gate { params, recent });
-        self.execute(frame, Mode::Adaptive, plan)
+        self.execute(frame, Mode::Adaptive, plan, depth)
+    }
+
+    /// The first of the frame path's two steps: validation, then depth (SGBM for stereo input,
+    /// as given for RGB-D). It needs no detector and no per-camera state, so a pipelined stream
+    /// runs it for the next frame while this one is in detection ([`Pipeline::run_given`]).
+    pub fn depth_step(&self, frame: &Frame) -> Result<Depth, PipelineError> {
+        frame.validate(self.cfg.limits.max_dim)?;
+        let t = Instant::now();
+        let map = self.depth(frame)?;
+        Ok(Depth { map, ms: ms(t) })
     }
 
     /// The plan of `mode` for a `width`×`height` frame (`adaptive`: `dynamic`'s, without its gate).
@@ -455,11 +494,12 @@ impl Pipeline {
     }
 
     /// Runs `plan` on one frame: validation; the whole-frame pass on its own thread while depth
-    /// and the far branch run on this one (with a gate, the near boxes are awaited first: the
-    /// decision needs them); fusion; timings.
-    fn execute(&self, frame: &Frame, mode: Mode, plan: Plan<'_>) -> Result<FrameResult, PipelineError> {
+    /// (unless `depth` is given) and the far branch run on this one (with a gate, the near boxes
+    /// are awaited first: the decision needs them); fusion; timings.
+    fn execute(&self, frame: &Frame, mode: Mode, plan: Plan<'_>, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
         let t0 = Instant::now();
-        let (boxes, far, mut timings) = self.gather(frame, &plan)?;
+        let ahead_ms = depth.as_ref().map_or(0.0, |d| d.ms);
+        let (boxes, far, mut timings) = self.gather(frame, &plan, depth)?;
         let t = Instant::now();
         let fusion = match plan.fusion {
             FusionKind::Default => &self.fusion,
@@ -467,7 +507,7 @@ impl Pipeline {
         };
         let detections = fusion.fuse(boxes, Some(&far.depth), &frame.calibration);
         timings.fusion = ms(t);
-        timings.total = ms(t0);
+        timings.total = ms(t0) + ahead_ms;
         let left = frame.left();
         let sr_pixels = if plan.sr_whole_frame && !far.tiles.is_empty() {
             i64::from(left.cols()) * i64::from(left.rows())
@@ -491,7 +531,7 @@ impl Pipeline {
     /// gave them — and the depth map: what `farsight calibrate` pairs.
     pub fn branch_boxes(&self, frame: &Frame, mode: Mode) -> Result<(Vec<BranchBox>, DepthMap), PipelineError> {
         let left = frame.left();
-        let (boxes, far, _) = self.gather(frame, &self.plan(mode, left.cols(), left.rows()))?;
+        let (boxes, far, _) = self.gather(frame, &self.plan(mode, left.cols(), left.rows()), None)?;
         Ok((boxes, far.depth))
     }
 
@@ -519,7 +559,12 @@ impl Pipeline {
 
     /// The whole-frame pass on its own thread beside depth and the far branch; both branches'
     /// boxes, the far outcome, and the timings of everything but fusion.
-    fn gather(&self, frame: &Frame, plan: &Plan<'_>) -> Result<(Vec<BranchBox>, FarOutcome, StageTimings), PipelineError> {
+    fn gather(
+        &self,
+        frame: &Frame,
+        plan: &Plan<'_>,
+        depth: Option<Depth>,
+    ) -> Result<(Vec<BranchBox>, FarOutcome, StageTimings), PipelineError> {
         frame.validate(self.cfg.limits.max_dim)?;
         let left = frame.left();
         let mut timings = StageTimings::default();
@@ -529,6 +574,7 @@ impl Pipeline {
             FramePass::None => (None, Branch::Near),
         };
         let t_wall = Instant::now();
+        let ahead = depth.is_some();
         let (whole, far) = std::thread::scope(|s| {
             let mut handle = whole_det.map(|det| {
                 s.spawn(move || {
@@ -537,7 +583,7 @@ impl Pipeline {
                 })
             });
             let mut whole = None;
-            let far = self.far_branch(frame, plan, &mut timings, || {
+            let far = self.far_branch(frame, plan, depth, &mut timings, || {
                 let r = join_pass(handle.take());
                 let boxes = r.as_ref().map(|(b, _)| b.clone()).unwrap_or_default();
                 whole = Some(r);
@@ -551,7 +597,7 @@ impl Pipeline {
         match plan.frame_pass {
             // The large detector's whole work: its frame pass and its crops share one session, so
             // they overlap in time; the far branch is the wall time after depth.
-            FramePass::Large if timings.far > 0.0 => timings.far = ms(t_wall) - timings.stereo,
+            FramePass::Large if timings.far > 0.0 => timings.far = ms(t_wall) - if ahead { 0.0 } else { timings.stereo },
             FramePass::Large => timings.far = whole_ms,
             _ => timings.near = whole_ms,
         }
@@ -576,20 +622,30 @@ impl Pipeline {
         Ok((boxes, far, timings))
     }
 
-    /// Depth, then (with a gate) the near boxes through `await_near` and the decision, then the
-    /// crops: cut, magnified, fed to the far detector, boxes mapped back to the frame.
+    /// Depth (unless given), then (with a gate) the near boxes through `await_near` and the
+    /// decision, then the crops: cut, magnified, fed to the far detector, boxes mapped back to the frame.
     fn far_branch(
         &self,
         frame: &Frame,
         plan: &Plan<'_>,
+        given: Option<Depth>,
         timings: &mut StageTimings,
         await_near: impl FnOnce() -> Vec<Scored>,
     ) -> Result<FarOutcome, PipelineError> {
         let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
-        let t = Instant::now();
-        let depth = self.depth(frame)?;
-        timings.stereo = ms(t);
+        let depth = match given {
+            Some(d) => {
+                timings.stereo = d.ms;
+                d.map
+            }
+            None => {
+                let t = Instant::now();
+                let d = self.depth(frame)?;
+                timings.stereo = ms(t);
+                d
+            }
+        };
         let mut t_far = Instant::now();
         let (mut decision, mut scene) = (None, None);
         let mut crops = plan.crops.clone();

@@ -28,6 +28,7 @@ pub struct Metrics {
     pub decision_score: Histogram,
     pub learner_write_errors_total: IntCounter,
     pub frames_skipped_total: IntCounterVec,
+    pub depth_ahead_total: IntCounter,
     cameras: Mutex<CameraLabels>,
     window: usize,
     recent: Mutex<HashMap<String, VecDeque<bool>>>,
@@ -128,6 +129,11 @@ impl Metrics {
             &["camera", "reason"],
         )?;
         registry.register(Box::new(frames_skipped_total.clone()))?;
+        let depth_ahead_total = IntCounter::new(
+            "farsight_depth_ahead_total",
+            "Stream frames whose depth ran while the stream's previous frame was in detection (server.pipeline_streams)",
+        )?;
+        registry.register(Box::new(depth_ahead_total.clone()))?;
         Ok(Self {
             registry,
             frames_total,
@@ -145,6 +151,7 @@ impl Metrics {
             decision_score,
             learner_write_errors_total,
             frames_skipped_total,
+            depth_ahead_total,
             cameras: Mutex::new(CameraLabels {
                 known: HashSet::new(),
                 max: max_cameras.max(1),

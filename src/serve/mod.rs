@@ -1,7 +1,10 @@
 //! The sidecar: everything between a socket and the pipeline.
 //!
 //! - [`service`] — transport-neutral core: the bounded worker pool, admission, deadlines,
-//!   panic isolation; each worker owns a [`crate::pipeline::Pipeline`].
+//!   panic isolation; each worker owns a [`crate::pipeline::Pipeline`] (shared with its depth
+//!   thread when streams are pipelined).
+//! - [`stream`] — one `DetectStream`: frames in order, the next frame's depth while this one is
+//!   in detection, the stream's state handed from frame to frame.
 //! - [`api`] — thin gRPC ([`api::grpc`]) and HTTP ([`api::http`]) layers over the service.
 //! - [`server`] — listeners, readiness, learner persistence, graceful shutdown.
 //! - [`metrics`] — every Prometheus metric, registered once.
@@ -18,4 +21,5 @@ pub mod foxglove;
 pub mod metrics;
 pub mod server;
 pub mod service;
+pub mod stream;
 pub mod tls;

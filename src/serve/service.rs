@@ -14,7 +14,7 @@ use tokio::sync::{mpsc, oneshot, Notify};
 use crate::frame::{Calibration, Frame, FrameInput};
 use crate::image_io::{self, ImageError, PixelFormat};
 use crate::learner::Learners;
-use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, PipelineSettings};
+use crate::pipeline::{Depth, FrameResult, Mode, Pipeline, PipelineError, PipelineSettings};
 use crate::serve::metrics::Metrics;
 
 /// The `[server]` section.
@@ -42,6 +42,10 @@ pub struct ServerConfig {
     /// A `DetectStream` frame older than this (milliseconds, from its capture time when given,
     /// else from its arrival) before a worker takes it is answered at once as skipped; 0 = off.
     pub max_frame_age_ms: u64,
+    /// `DetectStream`: while a frame is in detection, decode the stream's next frame and compute
+    /// its depth on a depth thread beside each worker (answers stay in order, at most two frames
+    /// of a stream in the server); false: one frame of a stream at a time, as unary calls.
+    pub pipeline_streams: bool,
     /// HTTP/1: a request's headers (and a new connection's first bytes) must arrive within this, seconds.
     pub header_read_timeout_s: f64,
     /// A new connection's handshake (TLS; on gRPC also the HTTP/2 client preface) must finish within this, seconds.
@@ -72,6 +76,7 @@ impl Default for ServerConfig {
             activation_window: 100,
             max_cameras: 64,
             max_frame_age_ms: 0,
+            pipeline_streams: true,
             header_read_timeout_s: 10.0,
             handshake_timeout_s: 10.0,
             keepalive_interval_s: 30.0,
@@ -306,6 +311,10 @@ const ABANDONED: u8 = 2;
 
 struct Job {
     input: DetectInput,
+    /// A pipelined stream's frame whose depth was computed ahead (decoded, validated).
+    prepared: Option<(Frame, Depth)>,
+    /// The stream's state, handed from each frame's detection to the next in order.
+    stream: Option<Arc<Mutex<StreamState>>>,
     mode: Mode,
     deadline: Option<Instant>,
     reply: oneshot::Sender<Result<DetectOutput, ServeError>>,
@@ -323,10 +332,60 @@ struct Checked {
     mode: Mode,
 }
 
+/// What one `DetectStream` carries from a frame's detection to the next, in order: the stream's
+/// runner (`serve::stream`) hands it to each frame's detection in turn, and frame t+1's starts
+/// only after frame t's has ended, so state that needs the frames in order (per-stream tracks,
+/// a rotating far-field sweep) lives here.
+#[derive(Debug, Default)]
+pub struct StreamState {
+    /// Frames of this stream that went through detection.
+    pub frames: u64,
+}
+
+/// A request that passed admission ([`Service::admit`]): its mode and age limit.
+#[derive(Debug)]
+pub(crate) struct Ticket {
+    pub(crate) mode: Mode,
+    admission: Admission,
+    /// Streams with `server.max_frame_age_ms`: the instant the frame becomes too old.
+    too_old_at: Option<Instant>,
+    arrival_age: Duration,
+}
+
+/// The outcome of admission: answered at once (skipped on arrival), or to be run.
+pub(crate) enum Admitted {
+    Answered(DetectOutput),
+    Go(Ticket),
+}
+
+/// A stream frame for a depth thread: decode, validate, depth ([`Pipeline::depth_step`]).
+struct DepthJob {
+    input: DetectInput,
+    ticket: Ticket,
+    reply: oneshot::Sender<DepthReply>,
+}
+
+/// What a depth thread made of a stream frame.
+pub(crate) enum DepthReply {
+    /// Decoded and validated, with its depth: ready for detection ([`Service::run_ticket`]).
+    Ready {
+        input: DetectInput,
+        ticket: Ticket,
+        frame: Frame,
+        depth: Depth,
+    },
+    /// Too old by the time a depth thread took it (`queue_wait`).
+    Skipped(DetectOutput),
+    /// Refused (a bad image) or failed.
+    Failed(ServeError),
+}
+
 /// The running core: workers, queue, readiness, metrics.
 pub struct Service {
     cfg: ServerConfig,
     jobs: mpsc::Sender<Job>,
+    /// Pipelined streams' next frames for the depth threads (`server.pipeline_streams`).
+    depth_jobs: Option<mpsc::Sender<DepthJob>>,
     metrics: Arc<Metrics>,
     ready: Arc<AtomicBool>,
     shutting_down: AtomicBool,
@@ -389,6 +448,13 @@ impl Service {
         let workers = cfg.workers.max(1);
         let (tx, rx) = mpsc::channel::<Job>(cfg.queue_depth.max(1));
         let rx = Arc::new(Mutex::new(rx));
+        // Pipelined streams: one depth thread beside each worker, sharing its pipeline.
+        let (depth_tx, depth_rx) = if cfg.pipeline_streams {
+            let (tx, rx) = mpsc::channel::<DepthJob>(cfg.queue_depth.max(1));
+            (Some(tx), Some(Arc::new(Mutex::new(rx))))
+        } else {
+            (None, None)
+        };
         let (load_tx, load_rx) = std::sync::mpsc::channel();
         let class_names = Arc::new(Mutex::new(HashSet::new()));
         let flush = Arc::new(Notify::new());
@@ -402,14 +468,16 @@ impl Service {
         });
         for i in 0..workers {
             let (rx, load_tx, settings, shared) = (rx.clone(), load_tx.clone(), pipeline.clone(), shared.clone());
+            let depth_rx = depth_rx.clone();
             std::thread::Builder::new()
                 .name(format!("farsight-worker-{i}"))
-                .spawn(move || worker(i, settings, rx, load_tx, shared))
+                .spawn(move || worker(i, settings, rx, depth_rx, load_tx, shared))
                 .map_err(|e| ServeError::Internal(format!("cannot start worker: {e}")))?;
         }
         let svc = Arc::new(Service {
             cfg: cfg.clone(),
             jobs: tx,
+            depth_jobs: depth_tx,
             metrics,
             ready: Arc::new(AtomicBool::new(false)),
             shutting_down: AtomicBool::new(false),
@@ -546,13 +614,46 @@ impl Service {
         admission: Admission,
         deadline: Option<Instant>,
     ) -> Result<DetectOutput, ServeError> {
+        let ticket = match self.admit(&mut input, admission, deadline)? {
+            Admitted::Answered(out) => return Ok(out),
+            Admitted::Go(t) => t,
+        };
+        let _guard = self.inflight_guard();
+        self.run_ticket(input, ticket, deadline, None, None).await
+    }
+
+    /// Whether stream frames may run ahead (`server.pipeline_streams`).
+    pub(crate) fn pipelines_streams(&self) -> bool {
+        self.depth_jobs.is_some()
+    }
+
+    /// Counts a request as in flight (`farsight_inflight_requests`; shutdown waits for these)
+    /// until the guard is dropped.
+    fn inflight_guard(&self) -> InflightGuard<'_> {
+        self.inflight.fetch_add(1, Ordering::SeqCst);
+        self.metrics.inflight_requests.inc();
+        InflightGuard(self)
+    }
+
+    /// [`Service::inflight_guard`] that owns its handle on the service (a stream's frame, from
+    /// its admission to its answer).
+    pub(crate) fn inflight_owned(self: &Arc<Self>) -> OwnedInflight {
+        self.inflight.fetch_add(1, Ordering::SeqCst);
+        self.metrics.inflight_requests.inc();
+        OwnedInflight(self.clone())
+    }
+
+    /// Admission, before any decoding: readiness, the cheap request checks, the deadline, and
+    /// (streams with `server.max_frame_age_ms`) the frame's age: one already too old on arrival
+    /// is answered at once as skipped.
+    pub(crate) fn admit(&self, input: &mut DetectInput, admission: Admission, deadline: Option<Instant>) -> Result<Admitted, ServeError> {
         if self.is_shutting_down() {
             return Err(ServeError::Unavailable("server is shutting down".into()));
         }
         if !self.ready.load(Ordering::SeqCst) {
             return Err(ServeError::Unavailable("models are still loading".into()));
         }
-        let checked = self.check(&mut input)?;
+        let checked = self.check(input)?;
         if deadline.is_some_and(|d| d <= Instant::now()) {
             return Err(ServeError::Deadline);
         }
@@ -563,44 +664,70 @@ impl Service {
         let too_old_at = match (admission, self.cfg.max_frame_age()) {
             (Admission::Wait, Some(max)) => {
                 if arrival_age >= max {
-                    return Ok(skip(
+                    return Ok(Admitted::Answered(skip(
                         &self.metrics,
                         &input.camera_id,
                         &input.frame_id,
                         mode,
                         SkipReason::ArrivedStale,
                         arrival_age,
-                    ));
+                    )));
                 }
-                Some((received.at + (max - arrival_age), input.camera_id.clone(), input.frame_id.clone()))
+                Some(received.at + (max - arrival_age))
             }
             _ => None,
         };
-        let queue_wait =
-            |(_, camera, frame): &(Instant, String, String)| skip(&self.metrics, camera, frame, mode, SkipReason::QueueWait, arrival_age);
+        Ok(Admitted::Go(Ticket {
+            mode,
+            admission,
+            too_old_at,
+            arrival_age,
+        }))
+    }
+
+    /// Queues an admitted request for a worker and waits for its answer. A stream frame whose age
+    /// limit passes before a worker takes it is answered as skipped (`queue_wait`); one whose
+    /// depth was computed ahead (`prepared`, [`Service::depth_ahead`]) has been started and is
+    /// always finished. `stream`: the stream's state, for its detection.
+    pub(crate) async fn run_ticket(
+        &self,
+        input: DetectInput,
+        ticket: Ticket,
+        deadline: Option<Instant>,
+        prepared: Option<(Frame, Depth)>,
+        stream: Option<Arc<Mutex<StreamState>>>,
+    ) -> Result<DetectOutput, ServeError> {
+        let Ticket {
+            mode,
+            admission,
+            too_old_at,
+            arrival_age,
+        } = ticket;
+        let too_old_at = too_old_at.filter(|_| prepared.is_none());
+        let ids = (input.camera_id.clone(), input.frame_id.clone());
+        let queue_wait = || skip(&self.metrics, &ids.0, &ids.1, mode, SkipReason::QueueWait, arrival_age);
         let (reply, rx) = oneshot::channel();
         let state = Arc::new(AtomicU8::new(QUEUED));
         let job = Job {
             input,
+            prepared,
+            stream,
             mode,
             deadline,
             reply,
             state: state.clone(),
-            too_old_at: too_old_at.as_ref().map(|t| t.0),
+            too_old_at,
             arrival_age,
         };
-        self.inflight.fetch_add(1, Ordering::SeqCst);
-        self.metrics.inflight_requests.inc();
-        let _guard = InflightGuard(self);
         let unavailable = || ServeError::Unavailable("workers stopped".into());
-        match (admission, &too_old_at) {
+        match (admission, too_old_at) {
             (Admission::TryNow, _) => self.jobs.try_send(job).map_err(|e| match e {
                 mpsc::error::TrySendError::Full(_) => ServeError::Overloaded(self.cfg.queue_depth),
                 mpsc::error::TrySendError::Closed(_) => unavailable(),
             })?,
             // Waiting for a queue slot counts towards the age too; a skipped frame never enters.
-            (Admission::Wait, Some(limit)) => match tokio::time::timeout_at(limit.0.into(), self.jobs.send(job)).await {
-                Err(_) => return Ok(queue_wait(limit)),
+            (Admission::Wait, Some(limit)) => match tokio::time::timeout_at(limit.into(), self.jobs.send(job)).await {
+                Err(_) => return Ok(queue_wait()),
                 Ok(sent) => sent.map_err(|_| unavailable())?,
             },
             (Admission::Wait, None) => self.jobs.send(job).await.map_err(|_| unavailable())?,
@@ -610,14 +737,14 @@ impl Service {
             rx.await
                 .map_err(|_| ServeError::Internal("the worker dropped the request".into()))?
         });
-        if let Some(limit) = &too_old_at {
+        if let Some(limit) = too_old_at {
             tokio::select! {
                 r = &mut rx => return r,
-                _ = tokio::time::sleep_until(limit.0.into()) => {
+                _ = tokio::time::sleep_until(limit.into()) => {
                     // Too old now, unless a worker has already started it (then it is answered)
                     // or found it too old itself (then the worker's answer is the skip).
                     if state.compare_exchange(QUEUED, ABANDONED, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
-                        return Ok(queue_wait(limit));
+                        return Ok(queue_wait());
                     }
                 }
             }
@@ -629,6 +756,34 @@ impl Service {
             }
             None => rx.await,
         }
+    }
+
+    /// The first step of an admitted stream frame on a depth thread: decoding, validation and
+    /// depth, while the stream's previous frame is in detection. Too old (by its ticket) before
+    /// a depth thread takes it: skipped (`queue_wait`). Without depth threads
+    /// (`server.pipeline_streams` off): refused as internal (the caller checks first).
+    pub(crate) async fn depth_ahead(&self, input: DetectInput, ticket: Ticket) -> DepthReply {
+        let Some(jobs) = &self.depth_jobs else {
+            return DepthReply::Failed(ServeError::Internal("no depth threads (server.pipeline_streams is off)".into()));
+        };
+        let (mode, arrival_age, too_old_at) = (ticket.mode, ticket.arrival_age, ticket.too_old_at);
+        let ids = (input.camera_id.clone(), input.frame_id.clone());
+        let (reply, rx) = oneshot::channel();
+        let job = DepthJob { input, ticket, reply };
+        let sent = match too_old_at {
+            Some(limit) => match tokio::time::timeout_at(limit.into(), jobs.send(job)).await {
+                Err(_) => {
+                    return DepthReply::Skipped(skip(&self.metrics, &ids.0, &ids.1, mode, SkipReason::QueueWait, arrival_age));
+                }
+                Ok(sent) => sent,
+            },
+            None => jobs.send(job).await,
+        };
+        if sent.is_err() {
+            return DepthReply::Failed(ServeError::Unavailable("depth threads stopped".into()));
+        }
+        rx.await
+            .unwrap_or_else(|_| DepthReply::Failed(ServeError::Internal("the depth thread dropped the request".into())))
     }
 }
 
@@ -755,16 +910,35 @@ impl Drop for InflightGuard<'_> {
     }
 }
 
+/// A request in flight until dropped ([`Service::inflight_owned`]).
+pub(crate) struct OwnedInflight(Arc<Service>);
+
+impl Drop for OwnedInflight {
+    fn drop(&mut self) {
+        self.0.inflight.fetch_sub(1, Ordering::SeqCst);
+        self.0.metrics.inflight_requests.dec();
+    }
+}
+
+/// A message for the log from a caught panic.
+fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<String>()
+        .cloned()
+        .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_default()
+}
+
 fn worker(
     index: usize,
     cfg: PipelineSettings,
     rx: Arc<Mutex<mpsc::Receiver<Job>>>,
+    depth_rx: Option<Arc<Mutex<mpsc::Receiver<DepthJob>>>>,
     load_tx: std::sync::mpsc::Sender<Result<(), String>>,
     shared: Arc<Shared>,
 ) {
     let metrics = &shared.metrics;
     let pipeline = match Pipeline::new(cfg.clone()) {
-        Ok(p) => p,
+        Ok(p) => Arc::new(p),
         Err(e) => {
             let _ = load_tx.send(Err(e.to_string()));
             return;
@@ -775,15 +949,26 @@ fn worker(
         n.extend(pipeline.near_detector().class_names().iter().cloned());
         n.extend(pipeline.far_detector().class_names().iter().cloned());
     }
+    let max_dim = cfg.limits.max_dim.max(1) as u32;
+    if let Some(depth_rx) = depth_rx {
+        // The depth step needs no ONNX session: the depth thread shares this worker's pipeline.
+        let (p, m) = (pipeline.clone(), shared.metrics.clone());
+        if let Err(e) = std::thread::Builder::new()
+            .name(format!("farsight-depth-{index}"))
+            .spawn(move || depth_thread(index, &p, &depth_rx, &m, max_dim))
+        {
+            let _ = load_tx.send(Err(format!("cannot start depth thread: {e}")));
+            return;
+        }
+    }
     tracing::info!(worker = index, "pipeline loaded");
     let _ = load_tx.send(Ok(()));
-    let max_dim = cfg.limits.max_dim.max(1) as u32;
     loop {
         let job = {
             let mut guard = rx.lock().unwrap_or_else(|p| p.into_inner());
             guard.blocking_recv()
         };
-        let Some(job) = job else { return };
+        let Some(mut job) = job else { return };
         metrics.queue_depth.dec();
         if job.reply.is_closed() {
             continue; // the caller left (deadline or disconnect): drop the work
@@ -822,8 +1007,9 @@ fn worker(
         }
         // Every line logged while this frame is worked on carries its ids (`log.format = "json"`: span fields).
         let _frame = frame_span(index, &job).entered();
+        let prepared = job.prepared.take();
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            let out = run_job(&pipeline, &job, max_dim, &shared)?;
+            let out = run_job(&pipeline, &job, prepared, max_dim, &shared)?;
             let observer = shared.observer.read().unwrap_or_else(|p| p.into_inner()).clone();
             if let Some(o) = observer {
                 let learner = (job.mode == Mode::Adaptive)
@@ -834,16 +1020,66 @@ fn worker(
             Ok(out)
         }));
         let outcome = outcome.unwrap_or_else(|p| {
-            let msg = p
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_default();
+            let msg = panic_message(p.as_ref());
             tracing::error!(worker = index, panic = %msg, "pipeline panicked on a request");
             Err(ServeError::Internal("the pipeline failed on this request".into()))
         });
         log_outcome(&outcome);
         let _ = job.reply.send(outcome);
+    }
+}
+
+/// A depth thread (`server.pipeline_streams`): the first step of pipelined stream frames
+/// (decoding, validation, depth) beside its worker, which meanwhile runs the detection of the
+/// streams' previous frames. A frame too old when taken is answered as skipped.
+fn depth_thread(index: usize, pipeline: &Pipeline, rx: &Mutex<mpsc::Receiver<DepthJob>>, metrics: &Metrics, max_dim: u32) {
+    loop {
+        let job = {
+            let mut guard = rx.lock().unwrap_or_else(|p| p.into_inner());
+            guard.blocking_recv()
+        };
+        let Some(job) = job else { return };
+        if job.reply.is_closed() {
+            continue; // the stream is gone
+        }
+        let DepthJob { input, ticket, reply } = job;
+        if ticket.too_old_at.is_some_and(|t| Instant::now() >= t) {
+            let out = skip(
+                metrics,
+                &input.camera_id,
+                &input.frame_id,
+                ticket.mode,
+                SkipReason::QueueWait,
+                ticket.arrival_age,
+            );
+            let _ = reply.send(DepthReply::Skipped(out));
+            continue;
+        }
+        let span = tracing::info_span!("depth", camera_id = %input.camera_id, frame_id = %input.frame_id, worker = index);
+        let _span = span.entered();
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            let frame = prepare_for(pipeline, &input, max_dim)?;
+            let depth = pipeline.depth_step(&frame)?;
+            Ok::<_, ServeError>((frame, depth))
+        }));
+        let answer = match outcome {
+            Ok(Ok((frame, depth))) => DepthReply::Ready {
+                input,
+                ticket,
+                frame,
+                depth,
+            },
+            Ok(Err(e)) => {
+                tracing::debug!(error = %e, "frame refused before detection");
+                DepthReply::Failed(e)
+            }
+            Err(p) => {
+                let msg = panic_message(p.as_ref());
+                tracing::error!(worker = index, panic = %msg, "depth step panicked on a request");
+                DepthReply::Failed(ServeError::Internal("the pipeline failed on this request".into()))
+            }
+        };
+        let _ = reply.send(answer);
     }
 }
 
@@ -928,9 +1164,10 @@ pub fn prepare_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeEr
     Ok(frame)
 }
 
-fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Result<DetectOutput, ServeError> {
-    let metrics = &shared.metrics;
-    let frame = prepare_frame(&job.input, max_dim)?;
+/// [`prepare_frame`], and the checks that need the pipeline's settings (a stereo pair wide
+/// enough for SGBM).
+fn prepare_for(pipeline: &Pipeline, input: &DetectInput, max_dim: u32) -> Result<Frame, ServeError> {
+    let frame = prepare_frame(input, max_dim)?;
     if let FrameInput::Stereo { left, .. } = &frame.input {
         // SGBM cannot match a pair narrower than its disparity range (OpenCV would abort).
         let min = pipeline.stereo().min_width();
@@ -943,10 +1180,30 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
             )));
         }
     }
+    Ok(frame)
+}
+
+/// A worker's part of a request: the frame (decoded here, or `prepared` with its depth by a
+/// depth thread), the pipeline, the class filter, metrics, the optional depth map.
+fn run_job(
+    pipeline: &Pipeline,
+    job: &Job,
+    prepared: Option<(Frame, Depth)>,
+    max_dim: u32,
+    shared: &Shared,
+) -> Result<DetectOutput, ServeError> {
+    let metrics = &shared.metrics;
+    let ahead = prepared.is_some();
+    let (frame, depth) = match prepared {
+        Some((frame, depth)) => (frame, Some(depth)),
+        None => (prepare_for(pipeline, &job.input, max_dim)?, None),
+    };
+    // The stream's state is held for the whole detection: the next frame's waits for it.
+    let mut stream = job.stream.as_ref().map(|s| s.lock().unwrap_or_else(|p| p.into_inner()));
     let input = &job.input;
     let mut activation_ratio = None;
     let mut result = if job.mode == Mode::Adaptive {
-        let (r, flush) = shared.learners.run_adaptive(pipeline, &frame, &input.camera_id)?;
+        let (r, flush) = shared.learners.run_adaptive_given(pipeline, &frame, &input.camera_id, depth)?;
         if flush {
             shared.flush.notify_one();
         }
@@ -957,8 +1214,15 @@ fn run_job(pipeline: &Pipeline, job: &Job, max_dim: u32, shared: &Shared) -> Res
         }
         r
     } else {
-        pipeline.run(&frame, job.mode)?
+        pipeline.run_given(&frame, job.mode, depth)?
     };
+    if let Some(s) = stream.as_deref_mut() {
+        s.frames += 1;
+    }
+    drop(stream);
+    if ahead {
+        metrics.depth_ahead_total.inc();
+    }
     if !input.classes.is_empty() || input.min_score > 0.0 {
         result
             .detections

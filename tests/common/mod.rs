@@ -310,3 +310,15 @@ impl Drop for Served {
         let _ = self.child.wait();
     }
 }
+
+/// This process's resident memory (`VmRSS`), KiB.
+pub fn rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
+        .unwrap_or(0)
+}

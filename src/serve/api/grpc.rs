@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tokio_stream::Stream;
+use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::frame::{Branch, Calibration};
@@ -14,8 +14,9 @@ use crate::image_io::PixelFormat;
 use crate::learner::CameraLearner;
 use crate::proto::v1 as pb;
 use crate::serve::service::{
-    parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, Received, ServeError, Service, SkipReason,
+    parse_grpc_timeout, Admission, DepthInput, DetectInput, DetectOutput, ImageInput, Received, ServeError, Service,
 };
+use crate::serve::stream::{self, StreamAnswer, StreamEnd};
 
 /// Maps a service error to a gRPC status.
 pub fn status(e: ServeError) -> Status {
@@ -261,59 +262,35 @@ impl pb::perception_server::Perception for GrpcApi {
     type DetectStreamStream = DetectStreamOut;
 
     async fn detect_stream(&self, request: Request<Streaming<pb::DetectRequest>>) -> Result<Response<Self::DetectStreamStream>, Status> {
-        let mut inbound = request.into_inner();
-        // Capacity 1: the next request is read only once the previous response was taken.
-        let (tx, rx) = mpsc::channel::<Result<pb::DetectResponse, Status>>(1);
-        let api = self.clone();
-        tokio::spawn(async move {
-            let mut warned_stale = false;
-            loop {
-                if api.service.is_shutting_down() {
-                    let s = Status::unavailable("server is shutting down; the stream ends after the frames already answered");
-                    api.record::<()>("DetectStream", &Err(s.clone()));
-                    let _ = tx.send(Err(s)).await;
-                    return;
-                }
-                let msg = match inbound.message().await {
-                    Ok(Some(m)) => m,
-                    Ok(None) => return, // each frame was counted as it was answered
-                    Err(s) => {
-                        let s = inbound_error(s);
-                        api.record::<()>("DetectStream", &Err(s.clone()));
-                        let _ = tx.send(Err(s)).await;
-                        return;
-                    }
-                };
+        // Each request converted as it is read, stamped with its receive time; the service's
+        // stream runner reads them (at most two frames ahead of the answers) and answers in order.
+        let inputs = request.into_inner().map(|m| match m {
+            Ok(m) => {
                 let received = Received::now();
-                let r = match input_from_proto(msg) {
-                    Ok(mut input) => {
+                input_from_proto(m)
+                    .map(|mut input| {
                         input.received = Some(received);
-                        let out = api.service.detect(input, Admission::Wait, None).await;
-                        if let Ok(DetectOutput {
-                            skipped: Some(s),
-                            camera_id,
-                            ..
-                        }) = &out
-                        {
-                            if s.reason == SkipReason::ArrivedStale && !warned_stale {
-                                warned_stale = true; // once per stream: a clock or the network, not load
-                                tracing::warn!(
-                                    camera = %camera_id,
-                                    age_on_arrival_ms = s.age_on_arrival.as_millis() as u64,
-                                    "stream frames arrive older than server.max_frame_age_ms by their capture time; \
-                                     check the sender's clock against the server's and the network"
-                                );
-                            }
-                        }
-                        out.map(response).map_err(status)
-                    }
-                    Err(e) => Err(status(e)),
-                };
-                let failed = r.is_err();
+                        input
+                    })
+                    .map_err(status)
+            }
+            Err(s) => Err(inbound_error(s)),
+        });
+        // Capacity 1: an answer waits for the client to take the one before it.
+        let (tx, rx) = mpsc::channel::<Result<pb::DetectResponse, Status>>(1);
+        let (answers_tx, mut answers) = mpsc::channel::<StreamAnswer<Status>>(1);
+        let api = self.clone();
+        tokio::spawn(stream::run(api.service.clone(), inputs, answers_tx));
+        tokio::spawn(async move {
+            while let Some(a) = answers.recv().await {
+                let r = a.map(response).map_err(|e| match e {
+                    StreamEnd::Serve(e) => status(e),
+                    StreamEnd::Read(s) => s,
+                });
                 // Counted per frame, so a long-lived stream's errors show in the error rate.
                 api.record("DetectStream", &r);
-                if tx.send(r).await.is_err() || failed {
-                    return; // client gone, or the stream ended with an error status
+                if tx.send(r).await.is_err() {
+                    return; // the client is gone: dropping `answers` stops the stream's runner
                 }
             }
         });
