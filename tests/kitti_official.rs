@@ -222,6 +222,7 @@ fn the_report_gains_the_official_section_only_under_kitti_official() {
     let labels: BTreeMap<String, Vec<KittiLabel>> = dets.keys().map(|f| (f.clone(), dir.labels(f).unwrap())).collect();
     let runs = [ModeRun {
         mode: Mode::Sahi,
+        streamed: None,
         frames: dets
             .iter()
             .map(|(frame, d)| FrameRecord {

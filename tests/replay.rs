@@ -40,15 +40,17 @@ fn both(source: &KittiSource, ids: &[String], modes: &[Mode], opts: &RunOptions)
         let mut runs = Vec::new();
         for &mode in modes {
             let frames = replay::replay_mode(&mut client, source, ids, mode, opts, |_| {}).await.unwrap();
-            runs.push(ModeRun { mode, frames });
+            runs.push(ModeRun::new(mode, frames));
         }
         runs
     });
     let local = modes
         .iter()
-        .map(|&mode| ModeRun {
-            mode,
-            frames: replay::run_in_process(common::pipeline(), &common::config().learner, source, ids, mode, opts, |_| {}).unwrap(),
+        .map(|&mode| {
+            ModeRun::new(
+                mode,
+                replay::run_in_process(common::pipeline(), &common::config().learner, source, ids, mode, opts, |_| {}).unwrap(),
+            )
         })
         .collect();
     (replayed, local)
@@ -217,6 +219,7 @@ fn reference_protocol_reproduces_the_models_md_counts() {
     }
     let runs = [ModeRun {
         mode: Mode::Baseline,
+        streamed: None,
         frames: replay::run_in_process(
             common::pipeline(),
             &common::config().learner,

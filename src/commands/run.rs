@@ -155,8 +155,10 @@ pub struct ReplayArgs {
     /// The sidecar's gRPC address (https:// for TLS, with --tls-ca).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     pub server: String,
-    /// Send each frame when the sequence's times.txt says it is due (an odometry sequence), and
-    /// count the frames answered after the next one was due.
+    /// Also stream every mode's frames when the time stamps say they are due (times.txt of an
+    /// odometry sequence, a recording's stamps), each stamped as captured then, and judge each
+    /// frame by the answer the client had when it was due (docs/EVALUATION.md): late frames,
+    /// latency, per-stage times, agreement with the offline run (recall with labels).
     #[arg(long)]
     pub realtime: bool,
     #[command(flatten)]
@@ -344,7 +346,9 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
                 realtime: false,
             },
         };
-        opts.realtime = realtime;
+        // Under --realtime the frames run twice: first as fast as they go (the offline run, which
+        // also warms the sidecar), then paced by their time stamps (the streaming run).
+        opts.realtime = false;
         let mut write_failed = None;
         let frames = run(mode, source.clone(), &opts, &mut |info, r| {
             bar.set_message(format!("{} {:.0} ms", r.frame_id, r.client_ms));
@@ -367,7 +371,23 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
         }
         let ms = frames.iter().map(|f| f.client_ms).sum::<f64>() / frames.len().max(1) as f64;
         tracing::info!(mode = mode.as_str(), frames = frames.len(), ms_per_frame = ms, "mode done");
-        runs.push(ModeRun { mode, frames });
+        let streamed = if realtime {
+            let bar = indicatif::ProgressBar::new(frames.len() as u64)
+                .with_style(style.clone())
+                .with_prefix(format!("{mode} rt"));
+            opts.realtime = true;
+            let paced = run(mode, source.clone(), &opts, &mut |_, r| {
+                bar.set_message(format!("{} {}", r.frame_id, r.skipped.as_deref().unwrap_or("")));
+                bar.inc(1);
+            })?;
+            bar.finish_and_clear();
+            let late = crate::eval::streaming::evaluate(&paced, Some(&frames), &labels, &Default::default()).map_or(0, |r| r.late_frames);
+            tracing::info!(mode = mode.as_str(), frames = paced.len(), late, "mode streamed");
+            Some(paced)
+        } else {
+            None
+        };
+        runs.push(ModeRun { mode, frames, streamed });
     }
     let dataset = match &input {
         Input::Kitti(plan) => plan.dataset(),

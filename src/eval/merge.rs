@@ -322,10 +322,7 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Merged, MergeError> {
     let runs = modes
         .iter()
         .zip(placed)
-        .map(|(&mode, frames)| ModeRun {
-            mode,
-            frames: frames.into_iter().flatten().collect(),
-        })
+        .map(|(&mode, frames)| ModeRun::new(mode, frames.into_iter().flatten().collect()))
         .collect();
     let dataset = DatasetInfo {
         frames: total,

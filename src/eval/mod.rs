@@ -33,5 +33,6 @@ pub mod plots;
 pub mod pr;
 pub mod record;
 pub mod replay;
+pub mod streaming;
 pub mod report;
 pub mod timeline;

@@ -19,8 +19,8 @@ pub struct LearnerSample {
     pub activation_ratio: f64,
 }
 
-/// `replay --realtime`: when a frame was due and when its answer came, in seconds after the
-/// first frame of the stream was sent.
+/// `replay --realtime`: when a frame was due (when it was sent, stamped as its capture time) and
+/// when its answer came, in seconds after the first frame of the stream was due.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Paced {
     pub due_s: f64,
@@ -52,6 +52,14 @@ pub struct FrameRecord {
     pub learner: Option<LearnerSample>,
     /// `replay --realtime` only.
     pub paced: Option<Paced>,
+    /// The sidecar answered without processing the frame (`server.max_frame_age_ms`):
+    /// `arrived_stale` or `queue_wait`; no detections then.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub skipped: Option<String>,
+    /// Tracks open on the stream after this frame, where the answers carry track ids; `None`
+    /// otherwise (the timeline draws them when present).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracks: Option<usize>,
     /// The adaptive decision (mode `adaptive`), for the annotated MCAP output.
     pub decision: Option<crate::stages::decision::Decision>,
 }
@@ -71,5 +79,21 @@ impl FrameRecord {
 #[derive(Debug, Serialize, Deserialize)]
 pub struct ModeRun {
     pub mode: Mode,
+    /// Every frame answered as fast as the sidecar or the pipeline goes (the offline run).
     pub frames: Vec<FrameRecord>,
+    /// `replay --realtime`: the same frames sent at the pace of their time stamps (the streaming
+    /// run, evaluated against `frames`: module `streaming`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub streamed: Option<Vec<FrameRecord>>,
+}
+
+impl ModeRun {
+    /// An offline run.
+    pub fn new(mode: Mode, frames: Vec<FrameRecord>) -> Self {
+        ModeRun {
+            mode,
+            frames,
+            streamed: None,
+        }
+    }
 }

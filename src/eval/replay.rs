@@ -416,6 +416,8 @@ pub fn record_from_response(
         t_s: info.t_s,
         learner,
         paced: None,
+        skipped: (!r.skipped.is_empty()).then_some(r.skipped),
+        tracks: None,
     })
 }
 
@@ -446,6 +448,8 @@ pub fn record_from_result(
         t_s: info.t_s,
         learner,
         paced: None,
+        skipped: None,
+        tracks: None,
     }
 }
 

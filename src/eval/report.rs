@@ -24,9 +24,11 @@ use crate::eval::objects::{self, FalsePositive, ObjectRow};
 use crate::eval::official::{OfficialEvaluator, OfficialSummary};
 use crate::eval::pr::{self, PrCurve};
 pub use crate::eval::record::{FrameRecord, LearnerSample, ModeRun, Paced};
-use crate::eval::timeline::{self, Realtime, TimelineEntry};
+use crate::eval::streaming::{self, Realtime};
+pub use crate::eval::timeline::{latency, Latency, StageTime, STAGES};
+use crate::eval::timeline::{self, TimelineEntry};
 use crate::frame::BIN_NAMES;
-use crate::pipeline::{Mode, StageTimings};
+use crate::pipeline::Mode;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -46,15 +48,6 @@ pub struct DatasetInfo {
     /// Frames with a `label_2` file (the evaluation covers these).
     pub labelled_frames: usize,
     pub stereo_frames: usize,
-}
-
-/// Mean, median and 95th percentile of one stage, milliseconds.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Latency {
-    pub stage: String,
-    pub mean: f64,
-    pub p50: f64,
-    pub p95: f64,
 }
 
 /// The evaluation of one mode, at the chosen IoU and at KITTI's (0.7 vehicles, 0.5 persons).
@@ -135,34 +128,6 @@ pub struct Report {
     pub objects: Vec<ObjectRow>,
 }
 
-fn latency(stage: &str, values: &[f64]) -> Latency {
-    let mean = if values.is_empty() {
-        f64::NAN
-    } else {
-        values.iter().sum::<f64>() / values.len() as f64
-    };
-    Latency {
-        stage: stage.into(),
-        mean,
-        p50: percentile(values, 0.5),
-        p95: percentile(values, 0.95),
-    }
-}
-
-/// Reads one stage's time from the pipeline's timings.
-pub type StageTime = fn(&StageTimings) -> f64;
-
-/// The stages reported, with how to read each.
-pub const STAGES: [(&str, StageTime); 7] = [
-    ("stereo", |t| t.stereo),
-    ("tiling", |t| t.tiling),
-    ("sr", |t| t.sr),
-    ("near", |t| t.near),
-    ("far", |t| t.far),
-    ("fusion", |t| t.fusion),
-    ("total", |t| t.total),
-];
-
 /// Builds the report from the records alone. `labels` holds the frames that have ground truth;
 /// `reference` is the mode the others are compared with (`None`, or a mode that did not run:
 /// [`compare::default_reference`]).
@@ -179,7 +144,7 @@ pub fn build(
     let modes = runs
         .iter()
         .zip(&matched)
-        .map(|(run, m)| mode_report(run, m, MatchConfig::new(protocol, iou), !labels.is_empty()))
+        .map(|(run, m)| mode_report(run, m, MatchConfig::new(protocol, iou), labels))
         .collect();
     let ran: Vec<Mode> = runs.iter().map(|r| r.mode).collect();
     let reference = reference
@@ -211,7 +176,8 @@ pub fn build(
 }
 
 /// One mode's figures; `matched` holds its labelled frames, matched at the chosen IoU.
-fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labelled: bool) -> ModeReport {
+fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labels: &BTreeMap<String, Vec<KittiLabel>>) -> ModeReport {
+    let labelled = !labels.is_empty();
     let n = run.frames.len().max(1) as f64;
     let mut at_iou = Evaluator::new(cfg);
     let mut at_kitti = Evaluator::new(MatchConfig::kitti_iou(cfg.protocol));
@@ -242,10 +208,12 @@ fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labelled: 
         });
     }
     let pixels: i64 = run.frames.iter().map(|f| i64::from(f.width) * i64::from(f.height)).sum();
-    let mut latency_ms: Vec<Latency> = STAGES
-        .iter()
-        .map(|(name, get)| latency(name, &run.frames.iter().map(|f| get(&f.timings)).collect::<Vec<_>>()))
-        .collect();
+    // The paced run: `replay --realtime`'s streamed frames (older records: the frames themselves).
+    let paced: Option<&[FrameRecord]> = run
+        .streamed
+        .as_deref()
+        .or_else(|| (!run.frames.is_empty() && run.frames.iter().all(|f| f.paced.is_some())).then_some(run.frames.as_slice()));
+    let mut latency_ms = timeline::stage_latencies(&run.frames.iter().collect::<Vec<_>>());
     latency_ms.push(latency("client", &run.frames.iter().map(|f| f.client_ms).collect::<Vec<_>>()));
     ModeReport {
         mode: run.mode.as_str().into(),
@@ -262,8 +230,8 @@ fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labelled: 
             official: official.as_ref().map(OfficialEvaluator::summary),
         }),
         per_frame,
-        timeline: timeline::timeline(&run.frames),
-        realtime: timeline::realtime(&run.frames),
+        timeline: timeline::timeline(paced.unwrap_or(&run.frames)),
+        realtime: paced.and_then(|p| streaming::evaluate(p, run.streamed.as_ref().map(|_| run.frames.as_slice()), labels, &cfg)),
         far_false_positives: if labelled {
             objects::far_false_positives(matched)
         } else {
@@ -599,24 +567,76 @@ impl Report {
         if !paced.is_empty() {
             let _ = writeln!(
                 s,
-                "\n## Real time (frames sent at the pace of times.txt)\n\n\
-                 Latency: from the frame being due to its answer. Late: answered after the next frame was due.\n\n\
-                 | mode | frames | frame interval | late frames | latency p50 | latency p95 | latency max |\n|---|---|---|---|---|---|---|"
+                "\n## Real time (frames sent at the pace of their time stamps)\n\n\
+                 Each frame was sent when due, stamped as captured then, after an offline run of the same frames. \
+                 Latency: from the frame being due to its answer (frames the sidecar processed). Late: no answer of its \
+                 own before the next frame was due (answered after it, or skipped). Agreement: the share of the offline \
+                 run's detections contained (same class group, IoU ≥ 0.5) in the answer the client had when each frame \
+                 was due (Li et al., ECCV 2020); beside it the offline answers one frame late, what a stream that is \
+                 never late gets.\n\n\
+                 | mode | frames | frame interval | late | skipped | latency p50 | latency p95 | latency max | agreement | one frame late |\n\
+                 |---|---|---|---|---|---|---|---|---|---|"
             );
-            for (m, r) in paced {
-                let l: Vec<f64> = m.timeline.iter().map(|t| t.latency_ms).collect();
-                let max = l.iter().copied().fold(f64::NAN, f64::max);
+            let pct = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{:.1} %", 100.0 * v));
+            for (m, r) in &paced {
+                let skipped: Vec<String> = r.skipped.iter().map(|(k, v)| format!("{v} {k}")).collect();
+                let (agree, floor) = r.agreement.as_ref().map_or(("–".into(), "–".into()), |a| {
+                    (
+                        format!("{} ({} of {})", pct(a.share), a.contained, a.offline_detections),
+                        pct(a.one_frame_late_share),
+                    )
+                });
                 let _ = writeln!(
                     s,
-                    "| {} | {} | {:.0} ms | {} | {:.0} ms | {:.0} ms | {:.0} ms |",
+                    "| {} | {} | {:.0} ms | {} ({:.0} %) | {} | {:.0} ms | {:.0} ms | {:.0} ms | {agree} | {floor} |",
                     m.mode,
                     r.frames,
                     r.interval_ms,
                     r.late_frames,
-                    percentile(&l, 0.5),
-                    percentile(&l, 0.95),
-                    max
+                    100.0 * r.late_share,
+                    if skipped.is_empty() { "0".to_string() } else { skipped.join(", ") },
+                    r.latency_ms.p50,
+                    r.latency_ms.p95,
+                    r.latency_ms.max
                 );
+            }
+            let stages: Vec<&str> = paced[0].1.stages_ms.iter().map(|l| l.stage.as_str()).collect();
+            let _ = writeln!(
+                s,
+                "\nThe sidecar's stage times on the streamed frames it processed, p50 / p95 ms (near and far overlap; with \
+                 depth computed ahead on a pipelined stream, total = stereo + the rest):\n\n| mode | {} |\n|---|{}",
+                stages.join(" | "),
+                "---|".repeat(stages.len())
+            );
+            for (m, r) in &paced {
+                let cells: Vec<String> = r.stages_ms.iter().map(|l| format!("{:.0} / {:.0}", l.p50, l.p95)).collect();
+                let _ = writeln!(s, "| {} | {} |", m.mode, cells.join(" | "));
+            }
+            if paced.iter().any(|(_, r)| !r.recall.is_empty()) {
+                let _ = writeln!(
+                    s,
+                    "\nRecall by range, offline / streaming (the answer at each frame's due time):\n\n| mode | {} |\n|---|{}",
+                    paced
+                        .iter()
+                        .find(|(_, r)| !r.recall.is_empty())
+                        .map(|(_, r)| {
+                            r.recall
+                                .iter()
+                                .map(|x| if x.range == "all" { "all".to_string() } else { bin_title(&x.range) })
+                                .collect::<Vec<_>>()
+                                .join(" | ")
+                        })
+                        .unwrap_or_default(),
+                    "---|".repeat(BIN_NAMES.len() + 1)
+                );
+                for (m, r) in paced.iter().filter(|(_, r)| !r.recall.is_empty()) {
+                    let cells: Vec<String> = r
+                        .recall
+                        .iter()
+                        .map(|x| format!("{} / {} of {}", x.offline_tp, x.streaming_tp, x.gt))
+                        .collect();
+                    let _ = writeln!(s, "| {} | {} |", m.mode, cells.join(" | "));
+                }
             }
         }
         for m in &self.modes {
@@ -807,6 +827,7 @@ pub fn write(
 mod tests {
     use super::*;
     use crate::frame::{BBox, Branch, Detection, Tile};
+    use crate::pipeline::StageTimings;
 
     fn record(id: &str, dets: Vec<Detection>, tiles: Vec<Tile>, total: f64) -> FrameRecord {
         FrameRecord {
@@ -826,6 +847,8 @@ mod tests {
             t_s: None,
             learner: None,
             paced: None,
+            skipped: None,
+            tracks: None,
         }
     }
 
@@ -856,6 +879,7 @@ mod tests {
         };
         let run = ModeRun {
             mode: Mode::Dynamic,
+            streamed: None,
             frames: vec![
                 record(
                     "a",
@@ -958,10 +982,12 @@ mod tests {
         let runs = [
             ModeRun {
                 mode: Mode::Dynamic,
+                streamed: None,
                 frames: frames(true),
             },
             ModeRun {
                 mode: Mode::Sahi,
+                streamed: None,
                 frames: frames(false),
             },
         ];

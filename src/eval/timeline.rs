@@ -1,15 +1,15 @@
-//! A run over a sequence, frame by frame: time stamp, latency, SR on or off, tiles and the
-//! adaptive learner's state; and, for `replay --realtime`, how many answers came after the next
-//! frame was due.
+//! A run over a sequence, frame by frame: time stamp, latency, SR on or off, tiles, the adaptive
+//! learner's state and (where the answers carry them) open tracks; and the per-stage latency
+//! figures of a run's frames.
 //!
-//! Latency is the time from a frame being due to its answer under `--realtime`; otherwise the
-//! time per frame the caller saw (`client_ms`). The last frame of a paced run is late when its
-//! answer came more than one frame interval (the median of the due times' spacing) after it was due.
+//! Latency is the time from a frame being due to its answer under `--realtime` (the streaming
+//! run, module `streaming`); otherwise the time per frame the caller saw (`client_ms`).
 
 use serde::Serialize;
 
 use crate::eval::bootstrap::percentile;
 use crate::eval::record::FrameRecord;
+use crate::pipeline::StageTimings;
 
 /// One frame of the timeline.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -25,17 +25,10 @@ pub struct TimelineEntry {
     pub phase: Option<String>,
     pub threshold: Option<f64>,
     pub activation_ratio: Option<f64>,
-}
-
-/// How a paced (`--realtime`) run kept up.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Realtime {
-    pub frames: usize,
-    /// Median spacing of the frames' due times, milliseconds.
-    pub interval_ms: f64,
-    /// Frames answered after the next frame was due.
-    pub late_frames: usize,
-    pub late: Vec<String>,
+    /// Answered without processing (`arrived_stale`, `queue_wait`).
+    pub skipped: Option<String>,
+    /// Tracks open after the frame, where the answers carry track ids.
+    pub tracks: Option<usize>,
 }
 
 fn latency_ms(f: &FrameRecord) -> f64 {
@@ -55,34 +48,56 @@ pub fn timeline(frames: &[FrameRecord]) -> Vec<TimelineEntry> {
             phase: f.learner.as_ref().map(|l| l.phase.clone()),
             threshold: f.learner.as_ref().map(|l| l.threshold),
             activation_ratio: f.learner.as_ref().map(|l| l.activation_ratio),
+            skipped: f.skipped.clone(),
+            tracks: f.tracks,
         })
         .collect()
 }
 
-/// The late frames of a paced run; `None` unless every record was paced.
-pub fn realtime(frames: &[FrameRecord]) -> Option<Realtime> {
-    let paced: Vec<_> = frames.iter().map(|f| f.paced).collect::<Option<Vec<_>>>()?;
-    if paced.is_empty() {
-        return None;
+/// Mean, median and 95th percentile of one stage, milliseconds.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Latency {
+    pub stage: String,
+    pub mean: f64,
+    pub p50: f64,
+    pub p95: f64,
+}
+
+/// [`Latency`] of `values` (NaN when empty).
+pub fn latency(stage: &str, values: &[f64]) -> Latency {
+    let mean = if values.is_empty() {
+        f64::NAN
+    } else {
+        values.iter().sum::<f64>() / values.len() as f64
+    };
+    Latency {
+        stage: stage.into(),
+        mean,
+        p50: percentile(values, 0.5),
+        p95: percentile(values, 0.95),
     }
-    let gaps: Vec<f64> = paced.windows(2).map(|w| w[1].due_s - w[0].due_s).collect();
-    let interval = if gaps.is_empty() { f64::INFINITY } else { percentile(&gaps, 0.5) };
-    let late: Vec<String> = frames
+}
+
+/// Reads one stage's time from the pipeline's timings.
+pub type StageTime = fn(&StageTimings) -> f64;
+
+/// The stages reported, with how to read each.
+pub const STAGES: [(&str, StageTime); 7] = [
+    ("stereo", |t| t.stereo),
+    ("tiling", |t| t.tiling),
+    ("sr", |t| t.sr),
+    ("near", |t| t.near),
+    ("far", |t| t.far),
+    ("fusion", |t| t.fusion),
+    ("total", |t| t.total),
+];
+
+/// Every stage's [`Latency`] over `frames`.
+pub fn stage_latencies(frames: &[&FrameRecord]) -> Vec<Latency> {
+    STAGES
         .iter()
-        .zip(&paced)
-        .enumerate()
-        .filter(|(i, (_, p))| {
-            let next_due = paced.get(i + 1).map_or(p.due_s + interval, |n| n.due_s);
-            p.answered_s > next_due
-        })
-        .map(|(_, (f, _))| f.frame_id.clone())
-        .collect();
-    Some(Realtime {
-        frames: frames.len(),
-        interval_ms: if gaps.is_empty() { 0.0 } else { interval * 1000.0 },
-        late_frames: late.len(),
-        late,
-    })
+        .map(|(name, get)| latency(name, &frames.iter().map(|f| get(&f.timings)).collect::<Vec<_>>()))
+        .collect()
 }
 
 #[cfg(test)]
@@ -96,11 +111,7 @@ mod tests {
             width: 10,
             height: 10,
             stereo: true,
-            detections: vec![],
-            tiles: vec![],
-            timings: Default::default(),
             client_ms: 123.0,
-            depth: None,
             t_s: Some(0.5),
             learner: learner.then(|| LearnerSample {
                 phase: "init".into(),
@@ -108,35 +119,28 @@ mod tests {
                 activation_ratio: 0.25,
             }),
             paced,
-            decision: None,
+            ..Default::default()
         }
     }
 
     #[test]
-    fn late_means_answered_after_the_next_frame_was_due() {
+    fn latency_runs_from_due_to_answer_when_paced() {
         let p = |due_s, answered_s| Some(Paced { due_s, answered_s });
-        let frames = [
-            rec("a", p(0.0, 0.05), true),
-            rec("b", p(0.1, 0.25), true),  // after c was due (0.2)
-            rec("c", p(0.2, 0.26), true),  // before d was due (0.3)
-            rec("d", p(0.3, 0.45), false), // last: after 0.3 + one interval
-        ];
-        let r = realtime(&frames).unwrap();
-        assert_eq!(
-            (r.frames, r.late_frames, r.late.clone()),
-            (4, 2, vec!["b".to_string(), "d".to_string()])
-        );
-        assert!((r.interval_ms - 100.0).abs() < 1e-9);
+        let mut skipped = rec("c", p(0.2, 0.26), true);
+        skipped.skipped = Some("queue_wait".into());
+        let frames = [rec("a", p(0.0, 0.05), true), rec("b", p(0.1, 0.25), true), skipped, rec("d", p(0.3, 0.45), false)];
         let t = timeline(&frames);
         assert!((t[1].latency_ms - 150.0).abs() < 1e-9);
         assert_eq!(
             (t[0].phase.as_deref(), t[0].threshold, t[0].activation_ratio),
             (Some("init"), Some(0.55), Some(0.25))
         );
+        assert_eq!((t[2].skipped.as_deref(), t[2].tracks), (Some("queue_wait"), None));
         assert_eq!((t[3].phase.as_deref(), t[3].t_s), (None, Some(0.5)));
-        // Not paced: no summary, and latency is the caller's time per frame.
-        let frames = [rec("a", None, false)];
-        assert!(realtime(&frames).is_none());
-        assert_eq!(timeline(&frames)[0].latency_ms, 123.0);
+        // Not paced: latency is the caller's time per frame.
+        assert_eq!(timeline(&[rec("a", None, false)])[0].latency_ms, 123.0);
+        let l = latency("x", &[1.0, 2.0, 3.0]);
+        assert_eq!((l.mean, l.p50), (2.0, 2.0));
+        assert!(latency("x", &[]).mean.is_nan());
     }
 }
