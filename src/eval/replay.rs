@@ -11,11 +11,14 @@
 //!
 //! With [`RunOptions::realtime`] (`replay --realtime`, a sequence with time stamps) each frame is
 //! sent when it is due by `times.txt`, counted from the first frame's sending, whatever the
-//! answers do; each record keeps when it was due and when its answer came ([`Paced`]).
+//! answers do, and carries its due time as its capture time (`capture_time_unix_ns`), so a
+//! sidecar that falls behind answers the frames that waited too long as skipped
+//! (`server.max_frame_age_ms`) and serves the newest; each record keeps when it was due and when
+//! its answer came ([`Paced`]).
 
 use std::collections::{BTreeMap, HashSet};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Instant, SystemTime};
 
 use opencv::prelude::*;
 use tokio_stream::wrappers::ReceiverStream;
@@ -636,7 +639,7 @@ pub async fn replay_source(
         tokio::task::spawn_blocking(move || {
             let (mut start, mut t0) = (None, None);
             let r = source.for_each_request(mode, &opts, &mut |item| match item {
-                Ok((req, info)) => {
+                Ok((mut req, info)) => {
                     // Paced: each request waits until its time stamp is due, counted from the
                     // first frame's sending.
                     let paced = match (opts.realtime, info.t_s) {
@@ -647,12 +650,17 @@ pub async fn replay_source(
                             return false;
                         }
                         (true, Some(t)) => {
-                            let s = *start.get_or_insert_with(Instant::now);
+                            let (s, wall) = *start.get_or_insert_with(|| (Instant::now(), SystemTime::now()));
                             let first = *t0.get_or_insert(t);
-                            let due = s + std::time::Duration::try_from_secs_f64((t - first).max(0.0)).unwrap_or_default();
+                            let offset = std::time::Duration::try_from_secs_f64((t - first).max(0.0)).unwrap_or_default();
+                            let due = s + offset;
                             if let Some(wait) = due.checked_duration_since(Instant::now()) {
                                 std::thread::sleep(wait);
                             }
+                            // Captured when due: a frame sent late (the stream is behind) says so.
+                            req.capture_time_unix_ns = (wall + offset)
+                                .duration_since(SystemTime::UNIX_EPOCH)
+                                .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(0));
                             Some((s, due))
                         }
                     };
