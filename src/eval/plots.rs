@@ -698,8 +698,9 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<bool, PlotError> {
 }
 
 /// Over the sequence (time stamps, else frame numbers): each mode's latency on a log scale with
-/// the frame interval dashed and late frames crossed; SR on or off per mode; the adaptive
-/// learner's threshold and activation ratio with its phase. `false` without frames.
+/// the frame interval dashed, late frames crossed and skipped ones boxed; SR on or off per mode;
+/// the adaptive learner's threshold and activation ratio with its phase; and, when the records
+/// carry them (an optional series), the tracks open per frame. `false` without frames.
 pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
     let Some(first) = report.modes.iter().find(|m| !m.timeline.is_empty()) else {
         return Ok(false);
@@ -743,13 +744,20 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
         .iter()
         .filter(|m| m.timeline.iter().any(|t| t.threshold.is_some()))
         .collect();
-    chart_png(path, (1300, 980), |root| {
+    let tracked: Vec<&crate::eval::report::ModeReport> = report
+        .modes
+        .iter()
+        .filter(|m| m.timeline.iter().any(|t| t.tracks.is_some()))
+        .collect();
+    let height = if tracked.is_empty() { 980 } else { 1180 };
+    chart_png(path, (1300, height), |root| {
         let (top, rest) = root.split_vertically(430);
-        let (mid, bottom) = rest.split_vertically(190);
+        let (mid, rest) = rest.split_vertically(190);
+        let (bottom, tracks_area) = rest.split_vertically(360);
         let caption = match interval_ms {
-            Some(i) => {
-                format!("Latency per frame (log scale; dashed: the frame interval, {i:.0} ms; ×: answered after the next frame was due)")
-            }
+            Some(i) => format!(
+                "Latency per frame (log scale; dashed: the frame interval, {i:.0} ms; ×: late, no answer of its own before the next frame was due; □: skipped)"
+            ),
             None => "Latency per frame (log scale)".to_string(),
         };
         let mut chart = ChartBuilder::on(&top)
@@ -796,6 +804,16 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
                         .zip(&pts)
                         .filter(|(t, _)| late.contains(&t.frame))
                         .map(|(_, p)| Cross::new(*p, 7, RGBColor(200, 0, 0).stroke_width(2))),
+                )
+                .map_err(draw_err)?;
+            let grey = RGBColor(110, 110, 110);
+            chart
+                .draw_series(
+                    m.timeline
+                        .iter()
+                        .zip(&pts)
+                        .filter(|(t, _)| t.skipped.is_some())
+                        .map(|(_, p)| EmptyElement::at(*p) + Rectangle::new([(-6, -6), (6, 6)], grey.stroke_width(2))),
                 )
                 .map_err(draw_err)?;
         }
@@ -904,6 +922,49 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
         }
         if !learners.is_empty() {
             legend(&mut chart, SeriesLabelPosition::LowerRight, 13)?;
+        }
+
+        // Tracks open per frame, where the answers carry them.
+        if !tracked.is_empty() {
+            let most = tracked
+                .iter()
+                .flat_map(|m| m.timeline.iter().filter_map(|t| t.tracks))
+                .max()
+                .unwrap_or(0)
+                .max(1) as f64;
+            let mut chart = ChartBuilder::on(&tracks_area)
+                .caption("Tracks open per frame", (FONT, 18))
+                .margin(12)
+                .x_label_area_size(36)
+                .y_label_area_size(64)
+                .build_cartesian_2d(xmin..xmax, 0f64..most * 1.2)
+                .map_err(draw_err)?;
+            chart
+                .configure_mesh()
+                .x_desc(x_desc)
+                .light_line_style(WHITE.mix(0.0))
+                .label_style((FONT, 13))
+                .y_label_formatter(&|y| format!("{y:.0}"))
+                .x_label_formatter(&|x| if timed { format!("{x:.1}") } else { format!("{x:.0}") })
+                .draw()
+                .map_err(draw_err)?;
+            for m in &tracked {
+                let c = mode_colour(&m.mode);
+                let pts: Vec<(f64, f64)> = xs(m)
+                    .into_iter()
+                    .zip(&m.timeline)
+                    .filter_map(|(x, t)| t.tracks.map(|n| (x, n as f64)))
+                    .collect();
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
+                    .map_err(draw_err)?
+                    .label(m.mode.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                chart
+                    .draw_series(pts.iter().map(|p| Circle::new(*p, 3, c.filled())))
+                    .map_err(draw_err)?;
+            }
+            legend(&mut chart, SeriesLabelPosition::UpperLeft, 13)?;
         }
         Ok(())
     })?;
