@@ -12,9 +12,24 @@
 //!   most ×4 like the far path's SR), packed into 1248×384 canvases fed natively, and counted
 //!   found when a detection of its group has IoU ≥ 0.5 with the rescaled label.
 //!
+//! * `curves`: each detector's reliability curve by camera scale. The frames are read as cameras
+//!   of 1, 0.75, 0.5 and 0.35 times the recorded resolution (`--resample`: area filter, scaled
+//!   calibration and label boxes), and pooled over the scales: (1) each detector fed the whole
+//!   frame as the modes feed it — NanoDet and CenterNet natively (baseline's and sahi's input,
+//!   scale 1) and letterboxed into 832×256 (the near branch's input, scale min(832/W, 256/H)) —
+//!   every ground-truth object binned by its height in the detector's input pixels (its height in
+//!   the resampled frame × that scale) and found when the report's matcher (protocol `kitti` or
+//!   `--protocol`, IoU 0.5) matched it; (2) the far path's case: every object (occlusion ≤ 2,
+//!   truncation ≤ 0.5) cut from the resampled frame with its height of context on every side
+//!   (the least a far-path crop has), magnified ×1, ×2 and ×4 bicubic (×2, ×4: objects up to
+//!   192 px tall after it), packed into native 1248×384 canvases, and binned by its height after
+//!   magnification; found when a detection of its group has IoU ≥ 0.5 with the magnified label.
+//!   Cells: recall (found/objects).
+//!
 //! ```text
 //! cargo run --release --example detectors -- calls [--kitti DIR] [--rounds 2]
 //! cargo run --release --example detectors -- heights [--kitti DIR]
+//! cargo run --release --example detectors -- curves [--kitti DIR] [--scales 1,0.75,0.5,0.35] [--protocol kitti] [--chart PNG]
 //! ```
 
 use std::path::PathBuf;
@@ -22,9 +37,12 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use farsight::config::Config;
+use farsight::eval::heights::{HeightCounts, HEIGHT_BINS, HEIGHT_IOU};
 use farsight::eval::kitti::{KittiDir, KittiLabel};
-use farsight::eval::matching::{detection_group, kitti_group, Group, Protocol, DIFFICULTIES};
-use farsight::frame::BBox;
+use farsight::eval::matching::{self, detection_group, kitti_group, Group, MatchConfig, Protocol, DIFFICULTIES};
+use farsight::eval::plots;
+use farsight::eval::resample::Resample;
+use farsight::frame::{BBox, Branch, Detection};
 use farsight::image_io;
 use farsight::stages::detect::{Detector, DetectorConfig};
 use opencv::core::{Mat, Rect, Size};
@@ -118,7 +136,20 @@ fn main() -> Result<()> {
             calls(&dir, &ids, &runtime, rounds)
         }
         Some("heights") => heights(&dir, &ids, &runtime),
-        _ => bail!("usage: detectors calls|heights [--kitti DIR] [--rounds N]"),
+        Some("curves") => {
+            let scales = flag("--scales").unwrap_or_else(|| "1,0.75,0.5,0.35".into());
+            let scales: Vec<Resample> = scales
+                .split(',')
+                .map(|s| s.parse::<Resample>().with_context(|| format!("--scales {s}")))
+                .collect::<Result<_>>()?;
+            let protocol: Protocol = flag("--protocol")
+                .unwrap_or_else(|| "kitti".into())
+                .parse()
+                .map_err(anyhow::Error::msg)
+                .context("--protocol")?;
+            curves(&dir, &ids, &runtime, &scales, protocol, flag("--chart").map(PathBuf::from))
+        }
+        _ => bail!("usage: detectors calls|heights|curves [--kitti DIR] [--rounds N] [--scales S,…] [--protocol P]"),
     }
 }
 
@@ -321,4 +352,355 @@ fn reliable_band(cells: &[(usize, usize)], level: f64, slack: usize) -> Option<(
         }
     }
     best.map(|(a, b)| (LADDER[a], LADDER[b]))
+}
+
+// ---- curves: reliability by camera scale ------------------------------------------------------
+
+/// Magnifications of the far path's crops (1 = the crop as it is).
+const MAGNIFICATIONS: [f32; 3] = [1.0, 2.0, 4.0];
+/// The tallest object magnified (×2, ×4), pixels after magnification: beyond the far detector's
+/// largest height (128 px) nothing is magnified, and every such object is in the top bin.
+const MAX_MAGNIFIED_PX: f32 = 192.0;
+/// Context around each cut object, in object heights on every side: the far path grows its
+/// far-field regions by one expected object height on every side (`Tiling::far_crops`), so its
+/// crops hold at least this much.
+const CROP_CONTEXT: f32 = 1.0;
+
+/// One object of a resampled frame, cut out for the magnified-crop measurement.
+struct Cut {
+    crop: Mat,
+    /// The label in crop pixels.
+    bbox: BBox,
+    group: Group,
+}
+
+/// Counts per group: vehicles, people, all.
+#[derive(Default, Clone, Copy)]
+struct ByGroup {
+    vehicle: HeightCounts,
+    person: HeightCounts,
+    all: HeightCounts,
+}
+
+impl ByGroup {
+    fn add(&mut self, g: Group, h: f32, found: bool) {
+        self.all.add(h, found);
+        match g {
+            Group::Vehicle => self.vehicle.add(h, found),
+            Group::Person => self.person.add(h, found),
+        }
+    }
+    fn rows(&self) -> [(&'static str, &HeightCounts); 3] {
+        [("vehicles", &self.vehicle), ("people", &self.person), ("all", &self.all)]
+    }
+}
+
+fn detections(det: &Detector, boxes: Vec<farsight::frame::Scored>) -> Vec<Detection> {
+    boxes
+        .into_iter()
+        .map(|b| Detection {
+            bbox: b.bbox,
+            score: b.score,
+            class_id: b.class_id,
+            class_name: det.class_name(b.class_id),
+            distance_m: None,
+            branch: Branch::Near,
+            track: None,
+        })
+        .collect()
+}
+
+fn cells(c: &HeightCounts) -> String {
+    c.bins()
+        .iter()
+        .map(|b| match b.recall {
+            Some(r) => format!(" {r:.2} ({}) |", b.gt),
+            None => " – (0) |".into(),
+        })
+        .collect()
+}
+
+/// The smallest height bin from which recall stays ≥ `level` in every later bin (bins of fewer
+/// than `min_n` objects are skipped; `slack` objects short of the level are allowed per bin).
+fn reliable_from(c: &HeightCounts, level: f64, slack: usize, min_n: usize) -> Option<&'static str> {
+    let ok = |b: usize| c.gt[b] < min_n || (c.tp[b] + slack) as f64 >= level * c.gt[b] as f64;
+    (0..HEIGHT_BINS.len())
+        .find(|&b| c.gt[b] >= min_n && (b..HEIGHT_BINS.len()).all(ok))
+        .map(|b| HEIGHT_BINS[b])
+}
+
+fn header() -> String {
+    let heads: Vec<String> = HEIGHT_BINS.iter().map(|b| format!("{} px", b.replace('-', "–"))).collect();
+    format!(
+        "| detector, input | group | {} |\n|---|---|{}",
+        heads.join(" | "),
+        "---|".repeat(heads.len())
+    )
+}
+
+fn curves(
+    dir: &KittiDir,
+    ids: &[String],
+    runtime: &farsight::inference::RuntimeConfig,
+    scales: &[Resample],
+    protocol: Protocol,
+    chart: Option<PathBuf>,
+) -> Result<()> {
+    let whole: Vec<(&str, DetectorConfig)> = vec![
+        ("NanoDet, native", nanodet("native", 0, 0)),
+        ("NanoDet, letterbox 832x256", nanodet("letterbox", 832, 256)),
+        ("CenterNet, native", centernet("native", 0, 0)),
+        ("CenterNet, letterbox 832x256", centernet("letterbox", 832, 256)),
+    ];
+    let far: Vec<(&str, DetectorConfig)> = vec![
+        ("NanoDet", nanodet("native", 1248, 384)),
+        ("CenterNet", centernet("native", 1248, 384)),
+    ];
+    let whole_dets: Vec<Detector> = whole.iter().map(|(_, c)| load(c, runtime)).collect::<Result<_>>()?;
+    let far_dets: Vec<Detector> = far
+        .iter()
+        .map(|(_, c)| {
+            load(
+                &DetectorConfig {
+                    max_detections: 1000,
+                    ..c.clone()
+                },
+                runtime,
+            )
+        })
+        .collect::<Result<_>>()?;
+    let cfg = MatchConfig::new(protocol, HEIGHT_IOU);
+    let hard = DIFFICULTIES[2];
+    // [candidate] pooled; per scale: the objects and frame size.
+    let mut pooled = vec![ByGroup::default(); whole.len()];
+    // [detector][magnification] pooled; [magnification] found by either.
+    let mut magnified = vec![vec![ByGroup::default(); MAGNIFICATIONS.len()]; far.len()];
+    let mut either = vec![ByGroup::default(); MAGNIFICATIONS.len()];
+    // The same, binned by the object's height in the resampled frame (before magnification).
+    let mut before = vec![vec![ByGroup::default(); MAGNIFICATIONS.len()]; far.len()];
+    let mut per_scale = Vec::new();
+    // [scale][candidate]: (found, objects, feed scale of the last frame); [scale][detector][magnification]: (found, objects).
+    let mut whole_by_scale: Vec<Vec<(usize, usize, f32)>> = Vec::new();
+    let mut far_by_scale: Vec<Vec<Vec<(usize, usize)>>> = Vec::new();
+    for &r in scales {
+        let mut here = vec![(0usize, 0usize, 0f32); whole.len()];
+        let mut far_here = vec![vec![(0usize, 0usize); MAGNIFICATIONS.len()]; far.len()];
+        let d = dir.clone().with_resample(r);
+        let mut cuts = Vec::new();
+        let (mut objects, mut size) = (0usize, (0, 0));
+        for id in ids {
+            let img = r.image(&image_io::read_image("left", &d.left_path(id), 4096)?)?;
+            size = (img.cols(), img.rows());
+            let labels = d.labels(id)?;
+            // (1) the whole frame through each candidate, matched as the report matches.
+            for ((det, counts), tally) in whole_dets.iter().zip(pooled.iter_mut()).zip(here.iter_mut()) {
+                let feed = det.feed(img.cols(), img.rows()).transform.scale_y;
+                let m = matching::match_detections(&detections(det, det.detect(&img)?), &labels, &cfg);
+                let mapped = labels.iter().filter(|l| kitti_group(&l.class, protocol).is_some());
+                for (g, l) in m.gt.iter().zip(mapped) {
+                    counts.add(g.group, l.bbox.height() * feed, g.matched_by.is_some());
+                    tally.0 += usize::from(g.matched_by.is_some());
+                    tally.1 += 1;
+                }
+                tally.2 = feed;
+            }
+            // (2) the objects cut out for the far path's magnifications.
+            let (iw, ih) = (img.cols() as f32, img.rows() as f32);
+            for l in &labels {
+                let Some(group) = kitti_group(&l.class, protocol) else { continue };
+                objects += 1;
+                let b = l.bbox;
+                if b.height() < 1.0 || l.occluded > hard.max_occlusion || l.truncated > hard.max_truncation {
+                    continue;
+                }
+                let m = CROP_CONTEXT * b.height();
+                let (x0, y0) = ((b.x1 - m).max(0.0).floor() as i32, (b.y1 - m).max(0.0).floor() as i32);
+                let (x1, y1) = ((b.x2 + m).min(iw).ceil() as i32, (b.y2 + m).min(ih).ceil() as i32);
+                if x1 - x0 < 2 || y1 - y0 < 2 {
+                    continue;
+                }
+                cuts.push(Cut {
+                    crop: Mat::roi(&img, Rect::new(x0, y0, x1 - x0, y1 - y0))?.try_clone()?,
+                    bbox: BBox::new(b.x1 - x0 as f32, b.y1 - y0 as f32, b.x2 - x0 as f32, b.y2 - y0 as f32),
+                    group,
+                });
+            }
+        }
+        let n_cuts = cuts.len();
+        for (k, &mag) in MAGNIFICATIONS.iter().enumerate() {
+            // Magnified crops only of objects the far path could magnify: at most MAX_MAGNIFIED_PX
+            // tall after magnification (they all land in the top bin anyway).
+            let cuts: Vec<&Cut> = cuts
+                .iter()
+                .filter(|c| mag == 1.0 || c.bbox.height() * mag <= MAX_MAGNIFIED_PX)
+                .collect();
+            let crops: Vec<Mat> = cuts
+                .iter()
+                .map(|c| {
+                    if mag == 1.0 {
+                        return Ok(c.crop.clone());
+                    }
+                    let mut m = Mat::default();
+                    let size = Size::new(
+                        (c.crop.cols() as f32 * mag).round() as i32,
+                        (c.crop.rows() as f32 * mag).round() as i32,
+                    );
+                    imgproc::resize(&c.crop, &mut m, size, 0.0, 0.0, imgproc::INTER_CUBIC)?;
+                    Ok(m)
+                })
+                .collect::<Result<_>>()?;
+            let mut hit_any = vec![false; cuts.len()];
+            for (j, det) in far_dets.iter().enumerate() {
+                for (i, (boxes, c)) in det.detect_mosaic(&crops, 16)?.iter().zip(&cuts).enumerate() {
+                    let want = BBox::new(c.bbox.x1 * mag, c.bbox.y1 * mag, c.bbox.x2 * mag, c.bbox.y2 * mag);
+                    let hit = boxes
+                        .iter()
+                        .any(|b| detection_group(&det.class_name(b.class_id)) == Some(c.group) && b.bbox.iou(&want) >= HEIGHT_IOU);
+                    magnified[j][k].add(c.group, want.height(), hit);
+                    before[j][k].add(c.group, c.bbox.height(), hit);
+                    far_here[j][k].0 += usize::from(hit);
+                    far_here[j][k].1 += 1;
+                    hit_any[i] |= hit;
+                }
+            }
+            for (c, hit) in cuts.iter().zip(hit_any) {
+                either[k].add(c.group, c.bbox.height() * mag, hit);
+            }
+        }
+        per_scale.push((r, size, objects, n_cuts));
+        whole_by_scale.push(here);
+        far_by_scale.push(far_here);
+    }
+
+    println!("Scales (frames of the last id's size): ");
+    for (r, (w, h), objects, cuts) in &per_scale {
+        println!("- x{r}: {w}x{h}, {objects} objects, {cuts} cut out (occlusion <= 2, truncation <= 0.5)");
+    }
+    println!(
+        "\nProtocol `{}`, IoU >= {HEIGHT_IOU}, {} frames; cells: recall (objects).\n",
+        protocol.as_str(),
+        ids.len()
+    );
+    println!("### Whole frame, height in the detector's input pixels\n\n{}", header());
+    for ((name, _), c) in whole.iter().zip(&pooled) {
+        for (g, counts) in c.rows() {
+            println!("| {name} | {g} |{}", cells(counts));
+        }
+    }
+    println!(
+        "\n### Magnified crops (bicubic), height after magnification, native 1248x384 canvases\n\n{}",
+        header()
+    );
+    for (k, &mag) in MAGNIFICATIONS.iter().enumerate() {
+        for ((name, _), per) in far.iter().zip(&magnified) {
+            for (g, counts) in per[k].rows() {
+                println!("| {name}, x{mag} | {g} |{}", cells(counts));
+            }
+        }
+        for (g, counts) in either[k].rows() {
+            println!("| either, x{mag} | {g} |{}", cells(counts));
+        }
+    }
+    println!(
+        "\n### Magnified crops by the object's height before magnification (resampled-frame pixels), all groups\n\n{}",
+        header()
+    );
+    for (k, &mag) in MAGNIFICATIONS.iter().enumerate() {
+        for ((name, _), per) in far.iter().zip(&before) {
+            println!("| {name}, x{mag} | all |{}", cells(&per[k].all));
+        }
+    }
+    println!("\n### Reliable from (recall >= 0.8 in that bin and every taller one; bins of >= 10 objects)\n");
+    println!("| detector, input | group | >= 0.8 | >= 0.8 but for one object | >= 0.5 |\n|---|---|---|---|---|");
+    let show = |b: Option<&str>| b.map_or("never".to_string(), |b| format!("{} px", b.replace('-', "–")));
+    let band = |name: String, c: &ByGroup| {
+        for (g, counts) in c.rows() {
+            println!(
+                "| {name} | {g} | {} | {} | {} |",
+                show(reliable_from(counts, 0.8, 0, 10)),
+                show(reliable_from(counts, 0.8, 1, 10)),
+                show(reliable_from(counts, 0.5, 0, 10))
+            );
+        }
+    };
+    for ((name, _), c) in whole.iter().zip(&pooled) {
+        band(name.to_string(), c);
+    }
+    for (k, &mag) in MAGNIFICATIONS.iter().enumerate() {
+        for ((name, _), per) in far.iter().zip(&magnified) {
+            band(format!("{name}, x{mag}"), &per[k]);
+        }
+        band(format!("either, x{mag}"), &either[k]);
+    }
+    println!("\n### Per camera scale: found/objects (all heights; whole frame: the detector's feed scale)\n");
+    let names: Vec<String> = whole
+        .iter()
+        .map(|(n, _)| n.to_string())
+        .chain(
+            MAGNIFICATIONS
+                .iter()
+                .flat_map(|m| far.iter().map(move |(n, _)| format!("{n}, crops x{m}"))),
+        )
+        .collect();
+    println!("| camera | {} |\n|---|{}", names.join(" | "), "---|".repeat(names.len()));
+    for (((r, (w, h), _, _), wh), fh) in per_scale.iter().zip(&whole_by_scale).zip(&far_by_scale) {
+        let mut row: Vec<String> = wh.iter().map(|(f, n, s)| format!("{f}/{n} (x{s:.2})")).collect();
+        for k in 0..MAGNIFICATIONS.len() {
+            for per in fh {
+                row.push(format!("{}/{}", per[k].0, per[k].1));
+            }
+        }
+        println!("| x{r} ({w}x{h}) | {} |", row.join(" | "));
+    }
+    println!("\n### Found per magnification (all groups, all heights)\n");
+    println!("| magnification | NanoDet | CenterNet | either |\n|---|---|---|---|");
+    for (k, &mag) in MAGNIFICATIONS.iter().enumerate() {
+        let f = |c: &HeightCounts| format!("{}/{}", c.tp.iter().sum::<usize>(), c.gt.iter().sum::<usize>());
+        println!(
+            "| x{mag} | {} | {} | {} |",
+            f(&magnified[0][k].all),
+            f(&magnified[1][k].all),
+            f(&either[k].all)
+        );
+    }
+    if let Some(path) = chart {
+        let bins: Vec<String> = HEIGHT_BINS.iter().map(|b| format!("{} px", b.replace('-', "–"))).collect();
+        let recall = |c: &HeightCounts| c.bins().iter().map(|b| b.recall).collect::<Vec<_>>();
+        let mags = |table: &[Vec<ByGroup>]| {
+            MAGNIFICATIONS
+                .iter()
+                .enumerate()
+                .flat_map(|(k, m)| {
+                    far.iter()
+                        .zip(table)
+                        .map(move |((n, _), per)| (format!("{n} x{m}"), recall(&per[k].all)))
+                })
+                .collect::<Vec<_>>()
+        };
+        let scales: Vec<String> = scales.iter().map(|r| r.to_string()).collect();
+        let panels = [
+            plots::RecallPanel {
+                title: format!("Whole frame, height in detector-input px (cameras x{})", scales.join(", x")),
+                bins: bins.clone(),
+                series: whole
+                    .iter()
+                    .zip(&pooled)
+                    .map(|((n, _), c)| (n.to_string(), recall(&c.all)))
+                    .collect(),
+            },
+            plots::RecallPanel {
+                title: "Crops magnified (bicubic), height after magnification".into(),
+                bins: bins.clone(),
+                series: mags(&magnified),
+            },
+            plots::RecallPanel {
+                title: "Crops magnified, height before magnification".into(),
+                bins,
+                series: mags(&before),
+            },
+        ];
+        plots::recall_panels(&path, (1950, 600), &panels)?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
 }

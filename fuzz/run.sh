@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Bounded fuzzing of farsight's input handling; not part of CI's default path.
 #
-#   bash fuzz/run.sh [SECONDS_PER_TARGET] [TARGET ...]     (default 60 s; all four targets)
+#   bash fuzz/run.sh [SECONDS_PER_TARGET] [TARGET ...]     (default 60 s; all five targets)
 #
 # Targets (bodies in fuzz/targets.rs): image_decode (PNG/JPEG header checks and OpenCV's
 # decoders, image and depth), raw_input (raw pixel and float32 depth buffers), kitti_parse
@@ -23,7 +23,7 @@ secs=${1:-60}
 shift || true
 targets=("$@")
 if [ ${#targets[@]} -eq 0 ]; then
-    targets=(image_decode raw_input kitti_parse request)
+    targets=(image_decode raw_input kitti_parse request tracks)
 fi
 summary=()
 failed=0

@@ -23,7 +23,7 @@ use prost::Message;
 pub const MAX_DIM: u32 = 1024;
 
 /// Names every fuzz target answers to, in order.
-pub const TARGETS: [&str; 4] = ["image_decode", "raw_input", "kitti_parse", "request"];
+pub const TARGETS: [&str; 5] = ["image_decode", "raw_input", "kitti_parse", "request", "tracks"];
 
 /// Runs the target called `name` on `data`.
 pub fn run(name: &str, data: &[u8]) {
@@ -32,7 +32,74 @@ pub fn run(name: &str, data: &[u8]) {
         "raw_input" => raw_input(data),
         "kitti_parse" => kitti_parse(data),
         "request" => request(data),
+        "tracks" => tracks(data),
         other => panic!("unknown fuzz target {other}"),
+    }
+}
+
+/// Frames of boxes, distances and time stamps (any bit patterns: NaN, infinities, huge, negative,
+/// time going backwards, image sizes changing) through one tracker: never a panic, never more than
+/// `max_tracks` tracks, never a non-finite speed, an id never back once its track ended.
+///
+/// Layout: per frame a header of 8 bytes (`f32` time, `u16` width, `u8` boxes, `u8` flags), then
+/// per box 20 bytes (`f32` x1, y1, x2, y2, distance).
+pub fn tracks(data: &[u8]) {
+    use farsight::frame::{BBox, Branch, Detection};
+    use farsight::stages::track::{FrameGeometry, TrackConfig, Tracker};
+    let cfg = TrackConfig {
+        max_tracks: 16,
+        ..TrackConfig::default()
+    };
+    let mut tracker = Tracker::new(&cfg);
+    let f32_at = |b: &[u8], i: usize| f32::from_le_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]);
+    let mut rest = data;
+    let mut last_seen: std::collections::HashMap<u64, usize> = std::collections::HashMap::new();
+    let mut frame = 0usize;
+    while rest.len() >= 8 {
+        let (t, width, n, flags) = (f32_at(rest, 0), u16::from_le_bytes([rest[4], rest[5]]), rest[6] as usize, rest[7]);
+        rest = &rest[8..];
+        let mut dets = Vec::new();
+        for _ in 0..n {
+            if rest.len() < 20 {
+                break;
+            }
+            dets.push(Detection {
+                bbox: BBox::new(f32_at(rest, 0), f32_at(rest, 4), f32_at(rest, 8), f32_at(rest, 12)),
+                score: 0.5,
+                class_id: u32::from(flags & 3),
+                class_name: ["car", "truck", "person", "bicycle"][usize::from(flags & 3)].into(),
+                distance_m: Some(f32_at(rest, 16)).filter(|_| flags & 4 == 0),
+                branch: Branch::Near,
+                track: None,
+            });
+            rest = &rest[20..];
+        }
+        let geometry = FrameGeometry {
+            width: i32::from(width.max(1)),
+            height: 376,
+            focal_baseline: 386.0,
+        };
+        let time = (flags & 8 == 0).then_some(f64::from(t));
+        match tracker.update(&mut dets, time, geometry) {
+            Ok(u) => {
+                assert!(u.tracks <= cfg.max_tracks && tracker.len() <= cfg.max_tracks);
+                for d in &dets {
+                    let Some(s) = d.track else { continue };
+                    assert!(s.closing_speed_mps.is_none_or(f32::is_finite), "{s:?}");
+                    assert!(s.time_to_contact_s.is_none_or(|t| t.is_finite() && t >= 0.0), "{s:?}");
+                    // A track lives at most max_missed_frames without its object: an id not seen
+                    // for longer never comes back.
+                    if let Some(&last) = last_seen.get(&s.id) {
+                        assert!(frame - last <= cfg.max_missed_frames as usize + 1, "id {} came back", s.id);
+                    }
+                    last_seen.insert(s.id, frame);
+                }
+                let _ = tracker.predict(tracker.next_time().unwrap_or(0.0));
+                let _ = tracker.tracks();
+            }
+            Err(e) => assert!(e.to_string().contains("time stamp"), "{e}"),
+        }
+        frame += 1;
     }
 }
 
@@ -237,6 +304,7 @@ fn request_bytes(left: pb::Image, right: Option<pb::Image>, depth: Option<pb::De
             return_depth: false,
         }),
         capture_time_unix_ns: 0,
+        ..Default::default()
     }
     .encode_to_vec()
 }
@@ -311,6 +379,38 @@ pub fn seeds(name: &str) -> Vec<Vec<u8>> {
                     "dynamic",
                 ),
             ]
+        }
+        "tracks" => {
+            // Two cars moving and closing over five frames, then time going back, a new width,
+            // a NaN box, an inverted one and an untimed frame.
+            let frame = |t: f32, width: u16, flags: u8, boxes: &[[f32; 5]]| {
+                let mut v = t.to_le_bytes().to_vec();
+                v.extend(width.to_le_bytes());
+                v.extend([boxes.len() as u8, flags]);
+                for b in boxes {
+                    for x in b {
+                        v.extend(x.to_le_bytes());
+                    }
+                }
+                v
+            };
+            let mut seq = Vec::new();
+            for i in 0..5 {
+                let x = i as f32 * 4.0;
+                seq.extend(frame(
+                    i as f32 * 0.1,
+                    1241,
+                    0,
+                    &[
+                        [100.0 + x, 180.0, 140.0 + x, 210.0, 30.0 - x],
+                        [500.0 - x, 170.0, 520.0 - x, 185.0, 60.0],
+                    ],
+                ));
+            }
+            seq.extend(frame(0.05, 1241, 0, &[[100.0, 180.0, 140.0, 210.0, 30.0]]));
+            seq.extend(frame(0.2, 640, 4, &[[f32::NAN, 0.0, 1.0, 1.0, 0.0], [10.0, 10.0, 5.0, 5.0, -1.0]]));
+            seq.extend(frame(0.0, 640, 8, &[[10.0, 10.0, 50.0, 40.0, 1e30]]));
+            vec![seq]
         }
         other => panic!("unknown fuzz target {other}"),
     }

@@ -22,6 +22,7 @@ use crate::stages::fusion::FusionConfig;
 use crate::stages::sr::SrConfig;
 use crate::stages::stereo::StereoConfig;
 use crate::stages::tiling::TilingConfig;
+use crate::stages::track::TrackConfig;
 
 /// The embedded default configuration (`config/default.toml`).
 pub const DEFAULT_TOML: &str = include_str!("../config/default.toml");
@@ -39,10 +40,36 @@ pub struct Config {
     pub detect: DetectConfig,
     pub fusion: FusionConfig,
     pub sahi: SahiConfig,
+    pub track: TrackConfig,
     pub log: LogConfig,
     pub server: ServerConfig,
     pub learner: LearnerConfig,
     pub tls: TlsConfig,
+    /// Where the values came from, in the order they apply (not a key: set by [`Config::load`]).
+    #[serde(skip)]
+    pub sources: Vec<ConfigSource>,
+}
+
+/// One layer of the configuration.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum ConfigSource {
+    /// `config/default.toml`, embedded in the binary.
+    Embedded,
+    /// `--config FILE` (or `FARSIGHT_CONFIG`).
+    File { path: String },
+    /// A `FARSIGHT__<SECTION>__<KEY>` variable and the key it sets.
+    Env { var: String, key: String },
+}
+
+impl std::fmt::Display for ConfigSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ConfigSource::Embedded => write!(f, "config/default.toml (embedded)"),
+            ConfigSource::File { path } => write!(f, "file {path}"),
+            ConfigSource::Env { var, key } => write!(f, "{var} ({key})"),
+        }
+    }
 }
 
 impl From<&Config> for PipelineSettings {
@@ -58,6 +85,7 @@ impl From<&Config> for PipelineSettings {
             detect: c.detect.clone(),
             fusion: c.fusion.clone(),
             sahi: c.sahi.clone(),
+            track: c.track.clone(),
             initial_decision: c.learner.initial_params(c.tiling.max_tiles),
         }
     }
@@ -107,7 +135,11 @@ impl Config {
                 source_name: "config/default.toml (embedded)".into(),
                 detail: e.to_string(),
             })?;
+        let mut sources = vec![ConfigSource::Embedded];
         if let Some(path) = file {
+            sources.push(ConfigSource::File {
+                path: path.display().to_string(),
+            });
             let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
                 path: path.display().to_string(),
                 detail: e.to_string(),
@@ -135,12 +167,17 @@ impl Config {
                 .and_then(|mut t| t.remove("v"))
                 .unwrap_or(toml::Value::String(v.clone()));
             set_path(&mut value, &keys, parsed).map_err(|detail| ConfigError::Env { var: k.clone(), detail })?;
+            sources.push(ConfigSource::Env {
+                key: keys.join("."),
+                var: k,
+            });
         }
-        let cfg: Config = value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
+        let mut cfg: Config = value.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
             source_name: "merged configuration".into(),
             detail: e.to_string(),
         })?;
         cfg.validate()?;
+        cfg.sources = sources;
         Ok(cfg)
     }
 
@@ -158,6 +195,7 @@ impl Config {
         }
         self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.server.validate().map_err(ConfigError::Invalid)?;
+        self.track.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.learner.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
@@ -248,6 +286,7 @@ mod tests {
             toml::Value::try_from(&cfg.learner).unwrap(),
             toml::Value::try_from(LearnerConfig::default()).unwrap()
         );
+        assert_eq!(cfg.track, TrackConfig::default());
     }
 
     #[test]
@@ -272,11 +311,39 @@ mod tests {
             ("OTHER".to_string(), "1".to_string()),
         ];
         let cfg = Config::load_with_env(None, env).unwrap();
+        assert_eq!(
+            cfg.sources,
+            vec![
+                ConfigSource::Embedded,
+                ConfigSource::Env {
+                    var: "FARSIGHT__STEREO__NUM_DISPARITIES".into(),
+                    key: "stereo.num_disparities".into()
+                },
+                ConfigSource::Env {
+                    var: "FARSIGHT__DETECT__FAR__MODEL".into(),
+                    key: "detect.far.model".into()
+                },
+                ConfigSource::Env {
+                    var: "FARSIGHT__MODELS__DIR".into(),
+                    key: "models.dir".into()
+                },
+            ]
+        );
         assert_eq!(cfg.stereo.num_disparities, 64);
         assert_eq!(cfg.detect.far.model, "/x/yolo11x.onnx");
         assert_eq!(cfg.models.dir, "123");
         let bad = Config::load_with_env(None, vec![("FARSIGHT__STEREO__NO_SUCH".to_string(), "1".to_string())]);
         assert!(bad.unwrap_err().to_string().contains("no_such"));
+    }
+
+    #[test]
+    fn track_settings_are_checked_by_name() {
+        let env = vec![("FARSIGHT__TRACK__MAX_TRACKS".to_string(), "0".to_string())];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert!(e.contains("track.max_tracks: 0 is not within 1..=4096"), "{e}");
+        let env = vec![("FARSIGHT__SERVER__MAX_TRACK_SESSIONS".to_string(), "0".to_string())];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert!(e.contains("server.max_track_sessions: 0"), "{e}");
     }
 
     #[test]

@@ -129,6 +129,60 @@ pub fn init(cfg: &RuntimeConfig) -> Result<(), InferenceError> {
         .map_err(|detail| InferenceError::RuntimeLoad { path: display, detail })
 }
 
+/// The ONNX Runtime library in use: `farsight doctor` prints it, `serve` logs it.
+#[derive(Debug, Clone, Serialize)]
+pub struct RuntimeInfo {
+    pub library: PathBuf,
+    /// `1.22.1` (from the build info, else the library's file name).
+    pub version: String,
+    /// ONNX Runtime's build info line (branch, commit, build type, flags).
+    pub build: String,
+    /// Execution providers the library was built with (available is not always usable: a GPU
+    /// provider also needs its driver when a session registers it).
+    pub providers: Vec<&'static str>,
+}
+
+/// Opens the library ([`init`]) and describes it.
+pub fn runtime_info(cfg: &RuntimeConfig) -> Result<RuntimeInfo, InferenceError> {
+    use ort::execution_providers::{self as ep, ExecutionProvider};
+    init(cfg)?;
+    let library = dylib_path(cfg);
+    // `ort::info` panics on a build string that is not UTF-8.
+    let build = std::panic::catch_unwind(|| ort::info().to_string()).unwrap_or_else(|_| "unknown".into());
+    let version = build
+        .split(',')
+        .find_map(|p| p.trim().strip_prefix("git-branch=rel-"))
+        .map(str::to_string)
+        .or_else(|| {
+            let name = library.file_name()?.to_string_lossy().to_string();
+            name.split_once(".so.").map(|(_, v)| v.to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    fn available(e: &dyn ExecutionProvider) -> Option<&'static str> {
+        e.is_available().ok().filter(|a| *a).map(|_| e.name())
+    }
+    let all: [&dyn ExecutionProvider; 12] = [
+        &ep::CPUExecutionProvider::default(),
+        &ep::CUDAExecutionProvider::default(),
+        &ep::TensorRTExecutionProvider::default(),
+        &ep::OpenVINOExecutionProvider::default(),
+        &ep::OneDNNExecutionProvider::default(),
+        &ep::ROCmExecutionProvider::default(),
+        &ep::MIGraphXExecutionProvider::default(),
+        &ep::XNNPACKExecutionProvider::default(),
+        &ep::ACLExecutionProvider::default(),
+        &ep::ArmNNExecutionProvider::default(),
+        &ep::QNNExecutionProvider::default(),
+        &ep::CoreMLExecutionProvider::default(),
+    ];
+    Ok(RuntimeInfo {
+        library,
+        version,
+        build,
+        providers: all.into_iter().filter_map(available).collect(),
+    })
+}
+
 /// Builds a session for `model` with `threads` intra-op threads on the configured provider.
 pub fn session(cfg: &RuntimeConfig, model: &Path, threads: usize) -> Result<Session, InferenceError> {
     init(cfg)?;

@@ -109,6 +109,135 @@ fn parse(text: &str, path: PathBuf) -> Result<ModelRecord, RecordError> {
     Ok(r)
 }
 
+/// What is known of one model file: as `farsight doctor` lists it, `farsight serve` logs it at
+/// start and `/healthz?verbose` reports it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct ModelCheck {
+    pub path: PathBuf,
+    /// The configuration keys that name it (`detect.near.model`); empty = only in the set-up cache.
+    pub named_by: Vec<String>,
+    /// Loaded by this configuration: `serve` does not start without it.
+    pub required: bool,
+    pub state: ModelState,
+    /// SHA-256 of the file as it is now.
+    pub sha256: Option<String>,
+    /// The set-up's record, when it wrote one.
+    pub record: Option<ModelRecord>,
+    /// One line: `ok`, `missing`, `corrupt: …`, `unavailable: <reason> (set-up log: <log>)`.
+    pub detail: String,
+}
+
+/// A model's state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelState {
+    /// Present, and its SHA-256 is the one the set-up recorded.
+    Ok,
+    /// Present, with no set-up record (a model of your own): checked when it loads.
+    Unrecorded,
+    /// Not there.
+    Missing,
+    /// Its SHA-256 differs from the set-up's record.
+    Corrupt,
+    /// The set-up could not install it on this machine (its record says why).
+    Unavailable,
+}
+
+impl ModelState {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ModelState::Ok => "ok",
+            ModelState::Unrecorded => "unrecorded",
+            ModelState::Missing => "missing",
+            ModelState::Corrupt => "corrupt",
+            ModelState::Unavailable => "unavailable",
+        }
+    }
+
+    /// Whether `serve` could load a model in this state.
+    pub fn usable(&self) -> bool {
+        matches!(self, ModelState::Ok | ModelState::Unrecorded)
+    }
+}
+
+/// SHA-256 of a file, in lowercase hex.
+pub fn sha256_file(path: &Path) -> std::io::Result<String> {
+    use sha2::Digest;
+    use std::io::Read;
+    let mut f = std::fs::File::open(path)?;
+    let mut h = sha2::Sha256::new();
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Checks `path` against the set-up's record: the file is hashed, never loaded.
+pub fn check_model(path: &Path, named_by: Vec<String>, required: bool) -> ModelCheck {
+    let record = read(path);
+    let (record, record_error) = match record {
+        Ok(r) => (r, None),
+        Err(e) => (None, Some(e.to_string())),
+    };
+    let mut c = ModelCheck {
+        path: path.to_path_buf(),
+        named_by,
+        required,
+        state: ModelState::Missing,
+        sha256: None,
+        record: record.clone(),
+        detail: String::new(),
+    };
+    if !path.is_file() {
+        match record.as_ref().filter(|r| !r.available()) {
+            Some(r) => {
+                c.state = ModelState::Unavailable;
+                c.detail = format!(
+                    "unavailable: {} (set-up log: {})",
+                    r.reason.as_deref().unwrap_or("no reason recorded"),
+                    r.log.as_deref().unwrap_or("none")
+                );
+            }
+            None => c.detail = "missing (run deploy/setup.sh or fix the model path in the config)".into(),
+        }
+        return c;
+    }
+    let sha = match sha256_file(path) {
+        Ok(s) => s,
+        Err(e) => {
+            c.state = ModelState::Corrupt;
+            c.detail = format!("corrupt: cannot be read: {e}");
+            return c;
+        }
+    };
+    c.sha256 = Some(sha.clone());
+    match (record.as_ref().and_then(|r| r.sha256.as_deref()), record_error) {
+        (_, Some(e)) => {
+            c.state = ModelState::Corrupt;
+            c.detail = format!("corrupt: {e}");
+        }
+        (Some(want), None) if want != sha => {
+            c.state = ModelState::Corrupt;
+            c.detail = format!("corrupt: sha256 {sha} differs from the set-up's record {want} (run deploy/setup.sh again)");
+        }
+        (Some(_), None) => {
+            c.state = ModelState::Ok;
+            let check = record.as_ref().and_then(|r| r.check.as_deref()).unwrap_or("recorded");
+            c.detail = format!("ok (sha256 as recorded, {check} check)");
+        }
+        (None, None) => {
+            c.state = ModelState::Unrecorded;
+            c.detail = "no set-up record (checked when it loads)".into();
+        }
+    }
+    c
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

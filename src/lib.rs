@@ -10,11 +10,11 @@
 //! (commands → config → transports → service → learner → pipeline → stages → frame):
 //! - [`commands`] — the binary's commands, one module each (options and body): detect,
 //!   eval/replay/report merge, bench, calibrate, serve, client, load, learner; `src/main.rs`
-//!   parses and dispatches.
+//!   parses and dispatches; `farsight doctor` says what the installation is.
 //! - [`config`] — composes every subsystem's own config section and hands each consumer its
 //!   settings (the pipeline's, the sidecar's); only the commands import it.
 //! - [`serve`] — the sidecar: service core, gRPC/HTTP transports, server, metrics, TLS, and
-//!   the connections of the project's own clients.
+//!   the connections of the project's own clients, each stream's tracks.
 //! - [`eval`] — replays and evaluation: KITTI readers (object, raw, odometry), matching, KITTI's official
 //!   protocol, replay (optionally paced), paired comparisons, who found what, report, plots, galleries.
 //! - [`recordings`] — recorded drives in and out (MCAP: ROS 2 and Foxglove, H.264/H.265 video)
@@ -23,16 +23,19 @@
 //! - [`pipeline`] — composes the stages for one frame per [`pipeline::Mode`], timing each;
 //!   [`output`] is its stable JSON.
 //! - [`stages`] — the paper's stages, one file each: stereo, scene, decision, tiling, sr, detect,
-//!   fusion. They never use each other.
+//!   fusion; and across frames, track (per-camera tracks: ids, distance, closing speed). They never
+//!   use each other.
 //! - [`frame`] — typed inputs and outputs, boxes and NMS ([`frame::boxes`]), crops, far mask and
 //!   road-user band ([`frame::region`]).
 //!
-//! At the bottom, beside [`frame`]: [`image_io`] (decoding with size checks before allocation),
+//! At the bottom, beside [`frame`]: [`cpu`] (the CPU's model, flags and int8 format),
+//! [`image_io`] (decoding with size checks before allocation),
 //! [`inference`] (ONNX Runtime and image ↔ tensor), [`install`] (what the set-up recorded about
 //! each model), [`proto`] (the generated gRPC types), [`logging`].
 
 pub mod commands;
 pub mod config;
+pub mod cpu;
 pub mod eval;
 pub mod frame;
 pub mod image_io;
@@ -46,3 +49,6 @@ pub mod proto;
 pub mod recordings;
 pub mod serve;
 pub mod stages;
+
+/// The git commit this binary was built from (`unknown` outside a git checkout; build.rs).
+pub const GIT_COMMIT: &str = env!("FARSIGHT_GIT_COMMIT");

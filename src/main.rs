@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
-use farsight::commands::{bench, calibrate, client, detect, learner, load, run, serve, soak};
+use farsight::commands::{bench, calibrate, client, detect, doctor, learner, load, run, serve, soak};
 use farsight::config::Config;
 
 #[derive(Parser)]
@@ -40,6 +40,9 @@ enum Cmd {
     /// Bounded load on a sidecar (or one it starts): N concurrent DetectStream/Detect loops for S
     /// seconds; prints answers per status code, latency p50/p99 and the server's peak RSS.
     Load(load::LoadArgs),
+    /// What this installation is (build, CPU, ONNX Runtime, models, OpenCV, FFmpeg, configuration,
+    /// learner database, ports) and whether `serve` would start; exits non-zero naming what stops it.
+    Doctor(doctor::DoctorArgs),
     /// Learned state between vehicles: export, import and merge learner documents (docs/FLEET.md).
     #[command(subcommand)]
     Learner(learner::LearnerCmd),
@@ -54,7 +57,7 @@ enum Cmd {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = || -> Result<()> {
+    let result = || -> Result<ExitCode> {
         let cfg = Config::load(cli.config.as_deref())?;
         farsight::logging::init(&cfg.log);
         match &cli.cmd {
@@ -69,11 +72,12 @@ fn main() -> ExitCode {
             Cmd::Learner(a) => learner::command(&cfg, a)?,
             Cmd::Report(a) => run::report(&cfg, a)?,
             Cmd::SoakLearner(a) => soak::command(&cfg, a)?,
+            Cmd::Doctor(a) => return Ok(ExitCode::from(doctor::command(&cfg, a)?)),
         }
-        Ok(())
+        Ok(ExitCode::SUCCESS)
     };
     match result() {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             // Each cause once: errors that already show their source in their message (`sr.x4.model:
             // model …: …`) are not followed by it again.

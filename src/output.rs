@@ -1,10 +1,13 @@
 //! The stable JSON shape of one frame's result, shared by `farsight detect` and `POST /v1/detect`:
-//! `{"frame", "mode", "detections": [{"box", "score", "class", "class_id", "distance_m", "branch"}],
-//! "tiles": [{"box", "scale"}], "timings_ms": {...}}`, boxes in original left-image pixels.
+//! `{"frame", "mode", "detections": [{"box", "score", "class", "class_id", "distance_m", "branch",
+//! "track"?}], "tiles": [{"box", "scale"}], "timings_ms": {...}, "decision"?, "tracks_reset"?}`, boxes
+//! in original left-image pixels. `track` (`{"id", "age", "hits", "distance_m", "closing_speed_mps",
+//! "time_to_contact_s"}`) is there only for detections on a stream; `tracks_reset` only when a
+//! stream's tracks were reset before the frame.
 
 use serde::Serialize;
 
-use crate::frame::{Branch, Detection, Tile};
+use crate::frame::{Branch, Detection, Tile, TrackState};
 use crate::pipeline::{FrameResult, StageTimings};
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -16,6 +19,34 @@ pub struct DetectionJson {
     pub class_id: u32,
     pub distance_m: Option<f32>,
     pub branch: Branch,
+    /// The detection's track (streams and sequences only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub track: Option<TrackJson>,
+}
+
+/// A detection's track: id, age and hits (frames), filtered distance, closing speed (m/s,
+/// positive = nearing), time to contact (s, only while closing).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct TrackJson {
+    pub id: u64,
+    pub age: u32,
+    pub hits: u32,
+    pub distance_m: Option<f32>,
+    pub closing_speed_mps: Option<f32>,
+    pub time_to_contact_s: Option<f32>,
+}
+
+impl From<&TrackState> for TrackJson {
+    fn from(t: &TrackState) -> Self {
+        TrackJson {
+            id: t.id,
+            age: t.age,
+            hits: t.hits,
+            distance_m: t.distance_m.map(round2),
+            closing_speed_mps: t.closing_speed_mps.map(round2),
+            time_to_contact_s: t.time_to_contact_s.map(round2),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -35,6 +66,10 @@ pub struct FrameJson {
     /// The adaptive decision record (mode `adaptive` only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub decision: Option<crate::stages::decision::Decision>,
+    /// Why the stream's tracks were reset before this frame (`time_backwards`, `time_gap`,
+    /// `image_size`); absent when they went on.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tracks_reset: Option<String>,
 }
 
 fn round2(v: f32) -> f32 {
@@ -63,6 +98,7 @@ impl FrameJson {
                     class_id: d.class_id,
                     distance_m: d.distance_m.map(round2),
                     branch: d.branch,
+                    track: d.track.as_ref().map(TrackJson::from),
                 })
                 .collect(),
             tiles: tiles
@@ -74,6 +110,7 @@ impl FrameJson {
                 .collect(),
             timings_ms: timings.clone(),
             decision: decision.cloned(),
+            tracks_reset: None,
         }
     }
 }

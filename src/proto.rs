@@ -31,5 +31,33 @@ impl From<v1::Calibration> for crate::frame::Calibration {
     }
 }
 
+/// A detection's track as its message (responses).
+impl From<&crate::frame::TrackState> for v1::Track {
+    fn from(t: &crate::frame::TrackState) -> Self {
+        v1::Track {
+            id: t.id,
+            age: t.age,
+            hits: t.hits,
+            distance_m: t.distance_m,
+            closing_speed_mps: t.closing_speed_mps,
+            time_to_contact_s: t.time_to_contact_s,
+        }
+    }
+}
+
+/// A track message as the pipeline's track state (replay).
+impl From<v1::Track> for crate::frame::TrackState {
+    fn from(t: v1::Track) -> Self {
+        crate::frame::TrackState {
+            id: t.id,
+            age: t.age,
+            hits: t.hits,
+            distance_m: t.distance_m,
+            closing_speed_mps: t.closing_speed_mps,
+            time_to_contact_s: t.time_to_contact_s,
+        }
+    }
+}
+
 /// The encoded file descriptor set, for server reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/farsight_descriptor.bin"));

@@ -201,6 +201,7 @@ fn valid() -> pb::DetectRequest {
         // "" = the server's default, adaptive: every case would reach the learner if it got that far.
         options: Some(pb::DetectOptions::default()),
         capture_time_unix_ns: 0,
+        ..Default::default()
     }
 }
 

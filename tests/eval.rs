@@ -189,6 +189,17 @@ fn the_odometry_sequence_reads_and_evaluates_without_labels() {
     };
     use opencv::prelude::MatTraitConst;
     assert_eq!((left.cols(), left.rows(), right.cols()), (1241, 376, 1241));
+    // The sequence as a half-resolution camera: both views shrunk, the calibration scaled, the
+    // baseline kept.
+    let half = source.clone().with_resample("0.5".parse().unwrap());
+    let f = half.frame("000003", 4096).unwrap();
+    let FrameInput::Stereo { left, right } = &f.input else {
+        panic!("not stereo")
+    };
+    assert_eq!((left.cols(), left.rows(), right.cols(), right.rows()), (620, 188, 620, 188));
+    let h = half.frame_calibration("000003").unwrap();
+    assert_eq!((h.fx, h.cx, h.baseline_m), (c.fx / 2.0, c.cx / 2.0, c.baseline_m));
+    assert_eq!(f.calibration, h);
 
     let out = tmpdir("odometry");
     let (k, r) = (out.join("k"), out.join("r"));
@@ -356,4 +367,85 @@ fn broken_odometry_sequences_fail_naming_the_file() {
         "{stderr}"
     );
     let _ = std::fs::remove_dir_all(root.parent().unwrap().parent().unwrap());
+}
+
+#[test]
+fn eval_resample_scales_frames_boxes_and_heights_and_states_it() {
+    let Some(data) = common::require_shared("eval_resample_scales_frames_boxes_and_heights_and_states_it") else {
+        return;
+    };
+    let kitti = data.join("kitti/object");
+    let dir = tmpdir("resample");
+    let (out, results) = (dir.join("out"), dir.join("kitti"));
+    // 000107 is a stereo pair, 000001 RGB-D from its Velodyne scan.
+    let o = farsight(&[
+        &"eval",
+        &"--modes",
+        &"baseline",
+        &"--overlays",
+        &"0",
+        &"--frames",
+        &"000107,000001",
+        &"--resample",
+        &"0.5",
+        &"--kitti",
+        &kitti,
+        &"--out",
+        &out,
+        &"--kitti-results",
+        &results,
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report = json(&out.join("report.json"));
+    assert_eq!(report["dataset"]["resample"], 0.5);
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("Camera: **resampled ×0.5**") && md.contains("## Recall by apparent height"),
+        "{md}"
+    );
+    // Every ground-truth object: its box and height half the label's, its distance the label's.
+    let source = KittiSource::open(&kitti).unwrap();
+    let objects = report["objects"].as_array().unwrap();
+    assert!(objects.len() >= 8, "{}", objects.len());
+    for o in objects {
+        let labels = source.labels(o["frame"].as_str().unwrap()).unwrap().unwrap();
+        let l = &labels[o["label_index"].as_u64().unwrap() as usize];
+        let b: Vec<f64> = o["box"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        let want = [l.bbox.x1, l.bbox.y1, l.bbox.x2, l.bbox.y2].map(|v| f64::from(v) * 0.5);
+        assert!(b.iter().zip(want).all(|(x, y)| (x - y).abs() < 1e-3), "{b:?} vs {want:?}");
+        assert!((o["height_px"].as_f64().unwrap() - 0.5 * f64::from(l.bbox.height())).abs() < 1e-3);
+        assert!((o["distance_m"].as_f64().unwrap() - f64::from(l.distance_m())).abs() < 1e-3);
+    }
+    // The height table counts the same objects; detections lie in the 621x188 frame.
+    let e = &report["modes"][0]["eval"];
+    let gt: u64 = e["heights"]["all"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b["gt"].as_u64().unwrap())
+        .sum();
+    assert_eq!(gt, e["iou"]["all"]["gt"].as_u64().unwrap());
+    let dets = json(&out.join("results_baseline.json"));
+    assert!(!dets.as_array().unwrap().is_empty());
+    for d in dets.as_array().unwrap() {
+        let b: Vec<f64> = d["bbox"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert!(b[0] + b[2] <= 621.5 && b[1] + b[3] <= 188.5, "{d}");
+    }
+    assert!(out.join("recall_by_height.png").is_file());
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // Bad scales and a recording: refused, naming the flag.
+    for bad in ["0", "-1", "1.5", "half"] {
+        let o = farsight(&[&"eval", &"--kitti", &kitti, &format!("--resample={bad}")]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains("--resample") && err.contains("(0, 1]"),
+            "{bad}: {err}"
+        );
+    }
+    let o = farsight(&[&"bench", &"--kitti", &kitti, &"--resample", &"0"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--resample"));
+    let o = farsight(&[&"eval", &"--mcap", &"drive.mcap", &"--resample", &"0.5"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--resample: resamples KITTI folders"), "{err}");
 }

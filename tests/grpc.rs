@@ -241,6 +241,7 @@ fn valid_request() -> pb::DetectRequest {
             ..Default::default()
         }),
         capture_time_unix_ns: 0,
+        ..Default::default()
     }
 }
 

@@ -54,6 +54,7 @@ fn detections(all: &Value, mode: &str) -> BTreeMap<String, Vec<Detection>> {
                         class_name: d["class"].as_str().unwrap().to_string(),
                         distance_m: None,
                         branch: Branch::Near,
+                        track: None,
                     }
                 })
                 .collect();
@@ -244,6 +245,7 @@ fn the_report_gains_the_official_section_only_under_kitti_official() {
         frames: 17,
         labelled_frames: 17,
         stereo_frames: 1,
+        resample: 1.0,
     };
     let build = |p: Protocol| report::build("test", info.clone(), &runs, &labels, p, 0.5, None);
     let (grouped, official) = (build(Protocol::Kitti), build(Protocol::KittiOfficial));

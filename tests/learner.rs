@@ -28,6 +28,7 @@ fn scores_of(frame: &Frame, recent: &[bool]) -> (SceneScores, f64) {
             class_name: p.near_detector().class_name(b.class_id),
             distance_m: None,
             branch: farsight::frame::Branch::Near,
+            track: None,
         })
         .collect();
     let depth = p.depth(frame).unwrap();

@@ -156,10 +156,33 @@ fn check_annotated(v: &serde_json::Value, left_topic: &str, pairs: usize, stamps
         if n > 0 {
             with_boxes += 1;
             let label = a["texts"][0].as_str().unwrap();
-            assert!(label.ends_with(" m"), "label {label:?} has class, score and distance");
+            assert!(label.contains(" m"), "label {label:?} has class, score and distance");
+            // A recording is a sequence: every detection is on a track, its id in the label.
+            let track = &d["detections"][0]["track"];
+            let id = track["id"]
+                .as_u64()
+                .unwrap_or_else(|| panic!("pair {i}: no track in {}", d["detections"][0]));
+            assert!(label.contains(&format!(" #{id}")), "label {label:?} names track {id}");
         }
     }
     assert!(with_boxes >= pairs / 2, "only {with_boxes} of {pairs} frames have boxes");
+}
+
+/// Per frame of an output: the track id of each detection.
+fn track_ids(v: &serde_json::Value) -> Vec<Vec<Option<u64>>> {
+    v["detections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            f["detections"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d["track"]["id"].as_u64())
+                .collect()
+        })
+        .collect()
 }
 
 /// The left header stamps the tool writes (times.txt on top of a fixed epoch).
@@ -343,6 +366,7 @@ fn probe_request(seq: &Path) -> farsight::proto::v1::DetectRequest {
             ..Default::default()
         }),
         capture_time_unix_ns: 0,
+        ..Default::default()
     }
 }
 
@@ -453,6 +477,11 @@ fn ros2_bag_replays_through_the_sidecar_with_a_live_view_and_annotated_output() 
         detections(&v),
         "eval --mcap and replay --mcap give the same detections"
     );
+    // … and the same tracks: the sidecar's DetectStream tracks with the recorded stamps.
+    let ids = track_ids(&v);
+    assert_eq!(track_ids(png_run(&seq)), ids, "eval --mcap and replay --mcap give the same tracks");
+    let kept = ids.iter().skip(1).flatten().filter(|id| ids[0].contains(id)).count();
+    assert!(kept >= 2, "tracks of the first pair go on: {ids:?}");
     png_bag_done(png);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -743,5 +772,40 @@ fn depth_topics_give_rgbd_pairs() {
         assert_eq!(p[0].calibration.baseline_m, 0.05);
         p[0].frame("t", 4096).unwrap().validate(4096).unwrap();
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn calibrations_after_their_images_pair_every_frame() {
+    let Some(data) = common::require_shared("calibrations_after_their_images_pair_every_frame") else {
+        return;
+    };
+    let seq = data.join(SEQ);
+    let dir = tmpdir("info-after");
+    // Each image followed by its CameraInfo of the same stamp (as camera drivers publish them):
+    // every pair takes the calibration of its own stamp, the first one too.
+    let bag = dir.join("info-after.mcap");
+    make("ros2", &seq, &bag, 20, &["--variant", "info-after"]);
+    let (p, s) = pairs(&bag, McapOptions::default());
+    assert_eq!((p.len(), s.skips.total()), (20, 0), "{:?}", s.skips.lines());
+    let normal = dir.join("normal.mcap");
+    make("ros2", &seq, &normal, 2, &[]);
+    let (q, _) = pairs(&normal, McapOptions::default());
+    assert_eq!(p[0].calibration, q[0].calibration);
+    // 20 pairs in, 20 annotated frames out.
+    let out = dir.join("annotated.mcap");
+    let err = ok(&[
+        "eval",
+        "--mcap",
+        bag.to_str().unwrap(),
+        "--modes",
+        "near",
+        "--out-mcap",
+        out.to_str().unwrap(),
+    ]);
+    assert!(err.contains("mcap: 20 pairs processed, none skipped"), "{err}");
+    assert!(err.contains("wrote 20 annotated frames"), "{err}");
+    let v = read_back(&out);
+    assert_eq!(v["channels"]["/farsight/annotations"]["count"], 20);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -107,6 +107,7 @@ fn replay_and_eval_give_identical_detections() {
         frames: 2,
         labelled_frames: 2,
         stereo_frames: 1,
+        resample: 1.0,
     };
     let a = report::build("replay", info.clone(), &replayed, &labels, Protocol::Kitti, 0.5, None);
     let b = report::build("eval", info, &local, &labels, Protocol::Kitti, 0.5, None);
@@ -237,6 +238,7 @@ fn reference_protocol_reproduces_the_models_md_counts() {
         frames: 17,
         labelled_frames: 17,
         stereo_frames: 1,
+        resample: 1.0,
     };
     let eval = |p: Protocol| {
         report::build("eval", info.clone(), &runs, &labels, p, 0.5, None).modes[0]

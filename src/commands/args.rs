@@ -171,6 +171,7 @@ pub fn file_request(a: &InputArgs, camera_id: &str, options: pb::DetectOptions) 
         calibration: Some(calibration),
         options: Some(options),
         capture_time_unix_ns: 0,
+        ..Default::default()
     })
 }
 

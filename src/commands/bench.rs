@@ -10,9 +10,10 @@ use crate::commands::args::{self, ArgsError};
 use crate::config::Config;
 use crate::eval::kitti::{KittiError, KittiSource};
 use crate::eval::replay::{self, ReplayError};
-use crate::frame::{Frame, FrameInput};
+use crate::frame::{BBox, Branch, Detection, Frame, FrameInput};
 use crate::learner::LearnerConfig;
 use crate::pipeline::{Mode, Pipeline, PipelineError, StageTimings};
+use crate::stages::track::{FrameGeometry, TrackConfig, Tracker};
 
 /// Medians of one mode's stage timings over the runs.
 #[derive(Debug, Clone, Serialize)]
@@ -31,6 +32,9 @@ pub struct ModeBench {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
+    /// The CPU, its flags and the load when the run began: timings are only comparable on one
+    /// machine and within one run.
+    pub cpu: Option<crate::cpu::CpuSummary>,
     pub frames: Vec<String>,
     pub modes: Vec<ModeBench>,
     /// Median SR time of `dynamic` ÷ that of `full-sr` (when both ran).
@@ -45,6 +49,134 @@ pub struct BenchReport {
     /// pair (stereo frames only).
     pub stereo_ratio_vs_bare_sgbm: Option<f64>,
     pub bare_sgbm_ms: Option<f64>,
+    /// The tracker's cost per frame at [`TRACK_BENCH_OBJECTS`] objects ([`track_bench`]).
+    pub tracks: TrackBench,
+}
+
+/// Objects in the tracker bench's synthetic scene.
+pub const TRACK_BENCH_OBJECTS: usize = 50;
+
+/// The tracker's cost per frame (`Tracker::update`, association and filters) on a synthetic
+/// scene: `objects` boxes moving and closing at their own speeds across a 1241×376 frame, each
+/// detected with a pixel of jitter on 90 % of the frames, plus 3 one-frame clutter boxes.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackBench {
+    pub objects: usize,
+    pub frames: usize,
+    /// Wall time per frame.
+    pub median_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+    /// The thread's CPU time per frame (what a loaded machine's preemption does not add to).
+    pub cpu_median_ms: f64,
+    pub cpu_max_ms: f64,
+    /// Open tracks after the last frame.
+    pub open_tracks: usize,
+}
+
+/// Times `frames` tracker updates on the synthetic scene of [`TrackBench`] (after 20 untimed ones).
+pub fn track_bench(cfg: &TrackConfig, objects: usize, frames: usize) -> TrackBench {
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng >> 11) as f64 / (1u64 << 53) as f64
+    };
+    // Per object: position, size, velocity (px/frame), distance and closing (m/frame).
+    let objs: Vec<[f64; 6]> = (0..objects)
+        .map(|_| {
+            let z = 10.0 + 90.0 * next();
+            [
+                40.0 + 1160.0 * next(),
+                150.0 + 120.0 * next(),
+                386.0 * 1.6 / z,
+                4.0 * next() - 2.0,
+                z,
+                0.5 * next(),
+            ]
+        })
+        .collect();
+    let geometry = FrameGeometry {
+        width: 1241,
+        height: 376,
+        focal_baseline: 386.0,
+    };
+    let mut tracker = Tracker::new(cfg);
+    let mut times = Vec::with_capacity(frames);
+    let mut cpu_times = Vec::with_capacity(frames);
+    for f in 0..frames + 20 {
+        let k = f as f64;
+        let mut dets: Vec<Detection> = Vec::with_capacity(objects + 3);
+        for (i, o) in objs.iter().enumerate() {
+            if next() < 0.1 {
+                continue;
+            }
+            let z = (o[4] - o[5] * k).max(3.0);
+            let h = (o[2] * o[4] / z).min(200.0);
+            let x = (o[0] + o[3] * k).rem_euclid(1200.0) + next() - 0.5;
+            let y = o[1] + next() - 0.5;
+            dets.push(det(
+                BBox::new(x as f32, y as f32, (x + 1.3 * h) as f32, (y + h) as f32),
+                i,
+                Some(z as f32),
+            ));
+        }
+        for i in 0..3 {
+            let (x, y) = (1200.0 * next(), 150.0 + 150.0 * next());
+            dets.push(det(
+                BBox::new(x as f32, y as f32, x as f32 + 12.0, y as f32 + 9.0),
+                objects + i,
+                None,
+            ));
+        }
+        let (t, c) = (Instant::now(), thread_cpu_ms());
+        let r = tracker.update(&mut dets, Some(k * 0.1), geometry);
+        let (ms, cpu) = (t.elapsed().as_secs_f64() * 1000.0, thread_cpu_ms() - c);
+        if r.is_ok() && f >= 20 {
+            times.push(ms);
+            cpu_times.push(cpu);
+        }
+    }
+    let mut sorted = times.clone();
+    sorted.sort_by(f64::total_cmp);
+    let p99 = sorted
+        .get(((sorted.len() as f64 * 0.99) as usize).min(sorted.len().saturating_sub(1)))
+        .copied()
+        .unwrap_or(f64::NAN);
+    TrackBench {
+        objects,
+        frames: times.len(),
+        median_ms: median(&mut times),
+        p99_ms: p99,
+        max_ms: sorted.last().copied().unwrap_or(f64::NAN),
+        cpu_max_ms: cpu_times.iter().copied().fold(f64::NAN, f64::max),
+        cpu_median_ms: median(&mut cpu_times),
+        open_tracks: tracker.len(),
+    }
+}
+
+/// CPU time of the calling thread, milliseconds (`CLOCK_THREAD_CPUTIME_ID`; NaN where unavailable).
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into the valid, exclusively borrowed `ts`.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1000.0 + ts.tv_nsec as f64 / 1e6
+}
+
+fn det(bbox: BBox, i: usize, distance_m: Option<f32>) -> Detection {
+    Detection {
+        bbox,
+        score: 0.3 + (i % 7) as f32 * 0.1,
+        class_id: 2,
+        class_name: "car".into(),
+        distance_m,
+        branch: Branch::Near,
+        track: None,
+    }
 }
 
 pub fn median(v: &mut [f64]) -> f64 {
@@ -92,6 +224,7 @@ pub fn run(
         sr_on: usize,
         overlap: Vec<f64>,
     }
+    let cpu = crate::cpu::CpuSummary::now();
     let lcfg = learner;
     let cap = pipeline.config().tiling.max_tiles;
     let mut learner = crate::learner::CameraLearner::new("bench", lcfg, cap);
@@ -196,6 +329,7 @@ pub fn run(
         }
     }
     Ok(BenchReport {
+        cpu,
         frames: frames.iter().map(|f| f.frame_id.clone()).collect(),
         modes: out,
         sr_ratio_dynamic_vs_full: sr_ratio,
@@ -207,12 +341,17 @@ pub fn run(
             _ => None,
         },
         bare_sgbm_ms: bare,
+        tracks: track_bench(&pipeline.config().track, TRACK_BENCH_OBJECTS, 200),
     })
 }
 
 /// The report as a text table.
 pub fn table(r: &BenchReport) -> String {
-    let mut s = format!("frames: {}\n", r.frames.join(", "));
+    let mut s = match &r.cpu {
+        Some(c) => format!("cpu: {c}\n"),
+        None => "cpu: unknown (/proc/cpuinfo unreadable)\n".to_string(),
+    };
+    s.push_str(&format!("frames: {}\n", r.frames.join(", ")));
     s.push_str(&format!(
         "{:<9} {:>5} {:>8} {:>8} {:>9} {:>8} {:>8} {:>8} {:>9} {:>10} {:>5} {:>6} {:>7}\n",
         "mode", "runs", "stereo", "tiling", "sr", "near", "far", "fusion", "total", "sr_px", "tiles", "sr_on", "overlap"
@@ -251,6 +390,11 @@ pub fn table(r: &BenchReport) -> String {
         "stereo stage (band-limited) / bare full-frame SGBM ({} ms): {}\n",
         f(r.bare_sgbm_ms),
         f(r.stereo_ratio_vs_bare_sgbm)
+    ));
+    let t = &r.tracks;
+    s.push_str(&format!(
+        "tracks ({} objects, {} frames): median {:.3} ms/frame, p99 {:.3}, max {:.3}; CPU median {:.3}, max {:.3} ({} open tracks; budget 2 ms)\n",
+        t.objects, t.frames, t.median_ms, t.p99_ms, t.max_ms, t.cpu_median_ms, t.cpu_max_ms, t.open_tracks
     ));
     s
 }
@@ -466,13 +610,16 @@ pub struct BenchArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// A lower-resolution camera: images shrunk by S (area filter), calibration scaled; 0 < S <= 1.
+    #[arg(long, value_name = "S", default_value = "1")]
+    pub resample: crate::eval::resample::Resample,
 }
 
 /// `farsight bench`: the frames of `--kitti`, every mode over them ([`run`]), the table, and with
 /// `--sidecar-calls` the sidecar's figures ([`sidecar`]).
 pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
     let modes = args::parse_modes(&a.modes)?;
-    let dir = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?;
+    let dir = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?.with_resample(a.resample);
     let ids = if a.frames.len() == 1 && a.frames[0] == "all" {
         dir.frame_ids()?
     } else {
@@ -482,11 +629,14 @@ pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
         .iter()
         .map(|id| dir.frame(id, cfg.limits.max_dim as u32))
         .collect::<Result<Vec<_>, _>>()?;
+    if !a.resample.is_identity() {
+        eprintln!("bench: frames resampled x{} (--resample)", a.resample);
+    }
     let pipeline = Pipeline::new(cfg)?;
     let report = run(&pipeline, &cfg.learner, &frames, &modes, a.repeat)?;
     print!("{}", table(&report));
     let sidecar = if a.sidecar_calls > 0 {
-        let source = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?;
+        let source = KittiSource::open(&a.kitti).map_err(BenchError::KittiDir)?.with_resample(a.resample);
         let mut reqs = Vec::new();
         for id in &ids {
             reqs.push(replay::request(&source, id, "bench", Default::default(), cfg.limits.max_dim as u32)?.0);
@@ -499,8 +649,22 @@ pub fn command(cfg: &Config, a: &BenchArgs) -> Result<(), BenchError> {
         None
     };
     if let Some(p) = &a.json {
-        let v = serde_json::json!({"pipeline": report, "sidecar": sidecar});
+        let v = serde_json::json!({"pipeline": report, "sidecar": sidecar, "resample": a.resample});
         args::write_json(p, &v)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_track_bench_tracks_its_objects() {
+        let b = track_bench(&TrackConfig::default(), TRACK_BENCH_OBJECTS, 30);
+        assert_eq!((b.objects, b.frames), (50, 30));
+        assert!(b.median_ms.is_finite() && b.max_ms >= b.median_ms, "{b:?}");
+        // Every object has its track; clutter ends within max_missed_frames.
+        assert!((45..=50 + 3 * 6).contains(&b.open_tracks), "{b:?}");
+    }
 }

@@ -98,6 +98,7 @@ pub fn response_json(r: &pb::DetectResponse) -> serde_json::Value {
             serde_json::json!({
                 "box": [b.x1, b.y1, b.x2, b.y2], "score": d.score, "class": d.class_name, "class_id": d.class_id,
                 "distance_m": d.distance_m, "branch": if d.branch == 2 { "far" } else { "near" },
+                "track": d.track.map(|t| serde_json::json!({"id": t.id, "age": t.age, "hits": t.hits, "distance_m": t.distance_m, "closing_speed_mps": t.closing_speed_mps, "time_to_contact_s": t.time_to_contact_s})),
             })
         })
         .collect();

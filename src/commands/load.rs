@@ -541,6 +541,7 @@ pub fn synthetic_request(width: u32, height: u32, camera_id: &str, mode: &str) -
             ..Default::default()
         }),
         capture_time_unix_ns: 0,
+        ..Default::default()
     })
 }
 

@@ -10,6 +10,7 @@
 //! - [`client`] — `farsight client`: one `Detect` call.
 //! - [`load`] — `farsight load`: bounded load on a sidecar (or one it spawns).
 //! - [`learner`] — `farsight learner export | import | merge`.
+//! - [`doctor`] — `farsight doctor`: what the installation is and whether `serve` would start.
 //! - [`soak`] — the hidden `farsight soak-learner` of the crash tests.
 //! - [`args`] — argument groups several commands share and what reads them.
 
@@ -18,6 +19,7 @@ pub mod bench;
 pub mod calibrate;
 pub mod client;
 pub mod detect;
+pub mod doctor;
 pub mod learner;
 pub mod load;
 pub mod run;

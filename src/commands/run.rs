@@ -18,7 +18,7 @@ use crate::eval::merge::MergeError;
 use crate::eval::plots::PlotError;
 use crate::eval::replay::{self, FrameInfo, FrameSource, KittiFrames, Plan, RecordingFrames, ReplayError, RunOptions};
 use crate::eval::report::{self, DatasetInfo, FrameRecord, ModeRun, Report, ReportError};
-use crate::image_io;
+use crate::eval::resample::Resample;
 use crate::pipeline::{Mode, Pipeline, PipelineError};
 use crate::recordings::mcap_in::{McapOptions, Recording};
 use crate::recordings::mcap_out::McapOutput;
@@ -104,6 +104,10 @@ pub struct RunArgs {
     /// Also write every mode's detections as KITTI object result files, DIR/<mode>/<frame>.txt.
     #[arg(long, value_name = "DIR")]
     pub kitti_results: Option<PathBuf>,
+    /// A lower-resolution camera: images shrunk by S (area filter), calibration and label boxes
+    /// scaled, distances kept; 0 < S <= 1, 1 = as recorded (KITTI folders; docs/EVALUATION.md).
+    #[arg(long, value_name = "S", default_value = "1")]
+    pub resample: Resample,
 }
 
 /// A recorded drive (docs/RECORDINGS.md).
@@ -281,7 +285,7 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
     let mut shard = None;
     let input = match (&a.kitti, &a.recording.mcap) {
         (Some(dir), _) => {
-            let mut plan = Plan::open(dir, &a.frames, &modes, overlays).map_err(RunError::Plan)?;
+            let mut plan = Plan::open_resampled(dir, &a.frames, &modes, overlays, a.resample).map_err(RunError::Plan)?;
             if realtime && plan.ids.iter().any(|id| plan.source.time_s(id).is_none()) {
                 return Err(usage(format!(
                     "--realtime: {} has no time stamps for its frames (a KITTI odometry sequence with times.txt has)",
@@ -300,6 +304,11 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
             }
             if a.shard.is_some() {
                 return Err(usage("--shard: shards select KITTI frames; a recording is replayed whole"));
+            }
+            if !a.resample.is_identity() {
+                return Err(usage(
+                    "--resample: resamples KITTI folders (images, calibration, labels); a recording is replayed at its own resolution",
+                ));
             }
             Input::Recording(open_recording(cfg, path, &a.recording)?)
         }
@@ -399,6 +408,7 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
                 frames,
                 labelled_frames: 0,
                 stereo_frames: if r.recording.is_stereo() { frames } else { 0 },
+                resample: 1.0,
             }
         }
     };
@@ -473,9 +483,7 @@ pub fn publish(
             },
         )?);
         if let Some(src) = source {
-            files.extend(crate::eval::gallery::write(out, report, labels, |id| {
-                image_io::read_image("left", &src.left_path(id), max_dim)
-            })?);
+            files.extend(crate::eval::gallery::write(out, report, labels, |id| src.left_image(id, max_dim))?);
         }
         eprintln!("wrote {} files into {}", files.len(), out.display());
     }
@@ -513,7 +521,10 @@ pub fn report(cfg: &Config, cmd: &ReportCmd) -> Result<(), RunError> {
         }
     }
     let m = crate::eval::merge::merge(&a.dirs)?;
-    let source = KittiSource::open(std::path::Path::new(&m.run.dataset.path)).ok();
+    let source = KittiSource::open(std::path::Path::new(&m.run.dataset.path))
+        .ok()
+        .zip(Resample::new(m.run.dataset.resample).ok())
+        .map(|(s, r)| s.with_resample(r));
     if source.is_none() && !m.overlay_ids.is_empty() {
         eprintln!(
             "note: {} is not readable here: the merged report has no overlays (the charts and figures are complete)",

@@ -61,6 +61,9 @@ pub fn command(mut cfg: Config, a: &ServeArgs) -> Result<(), ServeCmdError> {
     if let Some(db) = &a.db {
         cfg.learner.db = db.display().to_string();
     }
+    let summary = crate::commands::doctor::inspect(&cfg, &Default::default());
+    crate::commands::doctor::log(&summary);
+    let models = summary.models;
     let (reset_learner, allow_import) = (a.reset_learner, a.allow_import);
     let foxglove_addr = a.foxglove_addr;
     args::runtime()?.block_on(async move {
@@ -72,6 +75,7 @@ pub fn command(mut cfg: Config, a: &ServeArgs) -> Result<(), ServeCmdError> {
             reset_learner,
             allow_import,
             observer: live.clone().map(|l| l as Arc<dyn crate::serve::service::FrameObserver>),
+            models,
         };
         let foxglove = live.as_ref().map(|l| format!(" foxglove={}", l.addr())).unwrap_or_default();
         let bind = |key: &'static str, addr: String| async move {

@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use opencv::core::{Mat, MatTraitConst, CV_32F};
 use opencv::prelude::*;
 
+use crate::eval::resample::{Resample, ResampleImageError};
 use crate::frame::{BBox, Calibration, DepthMap, Frame, FrameInput};
 use crate::image_io::{self, ImageError};
 
@@ -35,6 +36,8 @@ pub enum KittiError {
     Image(#[from] ImageError),
     #[error("opencv: {0}")]
     OpenCv(#[from] opencv::Error),
+    #[error("--resample: {0}")]
+    Resample(#[from] ResampleImageError),
 }
 
 /// The matrices of a KITTI object calibration file.
@@ -79,6 +82,24 @@ impl KittiCalib {
             r0_rect,
             tr_velo_to_cam: tr,
         })
+    }
+
+    /// The calibration of the camera resampled by `r` (module `resample`): rows 0 and 1 of P2
+    /// and P3 scaled; the rectifying rotation and the lidar transform unchanged.
+    pub fn resampled(&self, r: Resample) -> Self {
+        let s = r.scale();
+        let rows = |p: &[f64; 12]| {
+            let mut q = *p;
+            for v in &mut q[..8] {
+                *v *= s;
+            }
+            q
+        };
+        Self {
+            p2: rows(&self.p2),
+            p3: rows(&self.p3),
+            ..self.clone()
+        }
     }
 
     /// `fx = P2[0,0]`, `fy = P2[1,1]`, `cx = P2[0,2]`, `cy = P2[1,2]`, `baseline = (P2[0,3] − P3[0,3]) / fx`.
@@ -172,6 +193,15 @@ pub struct KittiLabel {
 }
 
 impl KittiLabel {
+    /// The label as the camera resampled by `r` sees it: its 2-D box scaled; class, truncation,
+    /// occlusion and the 3-D location (so the distance) unchanged.
+    pub fn resampled(&self, r: Resample) -> Self {
+        Self {
+            bbox: r.bbox(&self.bbox),
+            ..self.clone()
+        }
+    }
+
     /// Distance = the Euclidean norm of the 3D location.
     pub fn distance_m(&self) -> f32 {
         let [x, y, z] = self.location;
@@ -216,11 +246,21 @@ pub fn parse_labels(path: &str, text: &str) -> Result<Vec<KittiLabel>, KittiErro
 #[derive(Debug, Clone)]
 pub struct KittiDir {
     pub root: PathBuf,
+    /// The camera the frames, calibrations and label boxes are read as (module `resample`).
+    pub resample: Resample,
 }
 
 impl KittiDir {
     pub fn new(root: impl Into<PathBuf>) -> Self {
-        Self { root: root.into() }
+        Self {
+            root: root.into(),
+            resample: Resample::NONE,
+        }
+    }
+
+    /// The same folder read as a camera of `resample`'s resolution.
+    pub fn with_resample(self, resample: Resample) -> Self {
+        Self { resample, ..self }
     }
 
     /// Frame ids present in `image_2/`, sorted.
@@ -228,13 +268,14 @@ impl KittiDir {
         png_stems(&self.root.join("image_2"))
     }
 
+    /// The frame's calibration (scaled to the resampled camera).
     pub fn calib(&self, id: &str) -> Result<KittiCalib, KittiError> {
         let path = self.root.join("calib").join(format!("{id}.txt"));
         let text = std::fs::read_to_string(&path).map_err(|e| KittiError::Calib {
             path: path.display().to_string(),
             detail: e.to_string(),
         })?;
-        KittiCalib::parse(&path.display().to_string(), &text)
+        Ok(KittiCalib::parse(&path.display().to_string(), &text)?.resampled(self.resample))
     }
 
     pub fn labels(&self, id: &str) -> Result<Vec<KittiLabel>, KittiError> {
@@ -244,7 +285,12 @@ impl KittiDir {
             line: 0,
             detail: e.to_string(),
         })?;
-        parse_labels(&path.display().to_string(), &text)
+        let labels = parse_labels(&path.display().to_string(), &text)?;
+        Ok(if self.resample.is_identity() {
+            labels
+        } else {
+            labels.iter().map(|l| l.resampled(self.resample)).collect()
+        })
     }
 
     /// True when the frame has a right view.
@@ -264,15 +310,31 @@ impl KittiDir {
     pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
         let calib = self.calib(id)?;
         let velo = self.root.join("velodyne").join(format!("{id}.bin"));
-        load_frame(id, &calib, &self.left_path(id), &self.right_path(id), &velo, max_dim)
+        load_frame(id, &calib, &self.left_path(id), &self.right_path(id), &velo, max_dim, self.resample)
     }
 }
 
+/// An image file read and resampled.
+fn read_resampled(field: &'static str, path: &Path, max_dim: u32, resample: Resample) -> Result<Mat, KittiError> {
+    let img = image_io::read_image(field, path, max_dim)?;
+    Ok(resample.image(&img)?)
+}
+
 /// A frame from its files: stereo when `right` exists, else RGB-D from the `velodyne` scan.
-fn load_frame(id: &str, calib: &KittiCalib, left: &Path, right: &Path, velodyne: &Path, max_dim: u32) -> Result<Frame, KittiError> {
-    let left = image_io::read_image("left", left, max_dim)?;
+/// `calib` is already the resampled camera's: the images are resampled to match, and the scan is
+/// projected with it at the resampled size.
+fn load_frame(
+    id: &str,
+    calib: &KittiCalib,
+    left: &Path,
+    right: &Path,
+    velodyne: &Path,
+    max_dim: u32,
+    resample: Resample,
+) -> Result<Frame, KittiError> {
+    let left = read_resampled("left", left, max_dim, resample)?;
     let input = if right.is_file() {
-        let right = image_io::read_image("right", right, max_dim)?;
+        let right = read_resampled("right", right, max_dim, resample)?;
         FrameInput::Stereo { left, right }
     } else {
         if !velodyne.is_file() {
@@ -388,7 +450,9 @@ impl KittiCalib {
 #[derive(Debug, Clone)]
 pub struct KittiRawDir {
     pub root: PathBuf,
+    /// As recorded; [`KittiRawDir::scaled_calib`] is the resampled camera's.
     pub calib: KittiCalib,
+    pub resample: Resample,
 }
 
 impl KittiRawDir {
@@ -419,7 +483,16 @@ impl KittiRawDir {
             &cam_text,
             velo.as_ref().zip(velo_path.as_deref()).map(|((_, t), p)| (p, t.as_str())),
         )?;
-        Ok(Self { root, calib })
+        Ok(Self {
+            root,
+            calib,
+            resample: Resample::NONE,
+        })
+    }
+
+    /// The calibration of the resampled camera.
+    pub fn scaled_calib(&self) -> KittiCalib {
+        self.calib.resampled(self.resample)
     }
 
     /// Frame ids present in `image_02/data/`, sorted.
@@ -444,7 +517,15 @@ impl KittiRawDir {
                 detail: "has no right view, and calib_velo_to_cam.txt is missing for its Velodyne scan".into(),
             });
         }
-        load_frame(id, &self.calib, &self.left_path(id), &self.right_path(id), &velo, max_dim)
+        load_frame(
+            id,
+            &self.scaled_calib(),
+            &self.left_path(id),
+            &self.right_path(id),
+            &velo,
+            max_dim,
+            self.resample,
+        )
     }
 }
 
@@ -455,7 +536,9 @@ impl KittiRawDir {
 #[derive(Debug, Clone)]
 pub struct KittiOdometryDir {
     pub root: PathBuf,
+    /// As recorded; [`KittiOdometryDir::scaled_calib`] is the resampled camera's.
     pub calib: KittiCalib,
+    pub resample: Resample,
     ids: Vec<String>,
     times: HashMap<String, f64>,
 }
@@ -526,7 +609,18 @@ impl KittiOdometryDir {
             )));
         }
         let times = ids.iter().cloned().zip(times).collect();
-        Ok(Self { root, calib, ids, times })
+        Ok(Self {
+            root,
+            calib,
+            resample: Resample::NONE,
+            ids,
+            times,
+        })
+    }
+
+    /// The calibration of the resampled camera.
+    pub fn scaled_calib(&self) -> KittiCalib {
+        self.calib.resampled(self.resample)
     }
 
     /// Frame ids (the images' stems), sorted.
@@ -550,10 +644,11 @@ impl KittiOdometryDir {
     /// Reads a frame as a stereo pair; an unreadable image is named in the error.
     pub fn frame(&self, id: &str, max_dim: u32) -> Result<Frame, KittiError> {
         let read = |field: &'static str, path: PathBuf| {
-            image_io::read_image(field, &path, max_dim).map_err(|source| KittiError::ImageFile {
+            let img = image_io::read_image(field, &path, max_dim).map_err(|source| KittiError::ImageFile {
                 path: path.display().to_string(),
                 source,
-            })
+            })?;
+            Ok::<_, KittiError>(self.resample.image(&img)?)
         };
         let left = read("left", self.left_path(id))?;
         let right = read("right", self.right_path(id))?;
@@ -561,7 +656,7 @@ impl KittiOdometryDir {
             frame_id: id.to_string(),
             camera_id: "kitti".into(),
             input: FrameInput::Stereo { left, right },
-            calibration: self.calib.calibration(),
+            calibration: self.scaled_calib().calibration(),
         })
     }
 }
@@ -598,6 +693,36 @@ impl KittiSource {
                 ),
             })
         }
+    }
+
+    /// The same folder read as a camera of `resample`'s resolution: frames, calibrations and
+    /// label boxes all scaled (module `resample`).
+    pub fn with_resample(self, resample: Resample) -> Self {
+        match self {
+            Self::Object(d) => Self::Object(d.with_resample(resample)),
+            Self::Raw(mut d) => {
+                d.resample = resample;
+                Self::Raw(d)
+            }
+            Self::Odometry(mut d) => {
+                d.resample = resample;
+                Self::Odometry(d)
+            }
+        }
+    }
+
+    /// The resolution the folder is read at.
+    pub fn resample(&self) -> Resample {
+        match self {
+            Self::Object(d) => d.resample,
+            Self::Raw(d) => d.resample,
+            Self::Odometry(d) => d.resample,
+        }
+    }
+
+    /// The left image as the frames have it (resampled).
+    pub fn left_image(&self, id: &str, max_dim: u32) -> Result<Mat, KittiError> {
+        read_resampled("left", &self.left_path(id), max_dim, self.resample())
     }
 
     /// `object`, `raw` or `odometry`.
@@ -637,8 +762,8 @@ impl KittiSource {
     pub fn frame_calibration(&self, id: &str) -> Result<Calibration, KittiError> {
         match self {
             Self::Object(d) => Ok(d.calib(id)?.calibration()),
-            Self::Raw(d) => Ok(d.calib.calibration()),
-            Self::Odometry(d) => Ok(d.calib.calibration()),
+            Self::Raw(d) => Ok(d.scaled_calib().calibration()),
+            Self::Odometry(d) => Ok(d.scaled_calib().calibration()),
         }
     }
 
@@ -708,6 +833,58 @@ Tr_imu_to_velo: 9.999976e-01 7.553071e-04 -2.035826e-03 -8.086759e-01 -7.854027e
         assert!((c.cy - 172.854).abs() < 1e-9);
         assert!((c.baseline_m - (44.85728 + 339.5242) / 721.5377).abs() < 1e-9);
         assert!((c.baseline_m - 0.5327).abs() < 1e-3);
+    }
+
+    #[test]
+    fn calibration_and_boxes_scale_and_the_baseline_stays() {
+        // KITTI 000107's P2 and P3 (fx 721.5377, cx 609.5593, cy 172.854, baseline 0.532 m).
+        let p = |t: f64, ty: f64| [721.5377, 0.0, 609.5593, t, 0.0, 721.5377, 172.854, ty, 0.0, 0.0, 1.0, 2.7e-3];
+        let c = KittiCalib {
+            p2: p(44.85728, 0.2163791),
+            p3: p(-339.5242, 2.199936),
+            r0_rect: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            tr_velo_to_cam: [0.5; 12],
+        };
+        let r = Resample::new(0.5).unwrap();
+        let s = c.resampled(r);
+        assert_eq!(
+            (s.p2[0], s.p2[2], s.p2[3], s.p2[5], s.p2[6], s.p2[7]),
+            (360.76885, 304.77965, 22.42864, 360.76885, 86.427, 0.10818955)
+        );
+        assert_eq!(&s.p2[8..], &c.p2[8..]);
+        assert_eq!((s.r0_rect, s.tr_velo_to_cam), (c.r0_rect, c.tr_velo_to_cam));
+        let (full, half) = (c.calibration(), s.calibration());
+        assert!((half.baseline_m - full.baseline_m).abs() < 1e-12);
+        assert_eq!(
+            (half.fx, half.fy, half.cx, half.cy),
+            (full.fx / 2.0, full.fy / 2.0, full.cx / 2.0, full.cy / 2.0)
+        );
+        assert_eq!(r.calibration(&full), half);
+        // A 3-D point projects to the resampled pixel of its full-resolution projection.
+        let proj = |p: &[f64; 12], x: [f64; 3]| {
+            let w = p[8] * x[0] + p[9] * x[1] + p[10] * x[2] + p[11];
+            (
+                (p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3]) / w,
+                (p[4] * x[0] + p[5] * x[1] + p[6] * x[2] + p[7]) / w,
+            )
+        };
+        let (u, v) = proj(&c.p2, [2.0, 1.0, 40.0]);
+        let (u2, v2) = proj(&s.p2, [2.0, 1.0, 40.0]);
+        assert!((u2 - u / 2.0).abs() < 1e-9 && (v2 - v / 2.0).abs() < 1e-9);
+        // Labels: the 2-D box scaled, the 3-D location (the distance) as it was.
+        let l = KittiLabel {
+            class: "Car".into(),
+            truncated: 0.1,
+            occluded: 1,
+            bbox: BBox::new(599.4, 156.4, 629.8, 189.2),
+            location: [0.47, 1.49, 69.44],
+        };
+        let q = l.resampled(Resample::new(0.35).unwrap());
+        assert!((q.bbox.x1 - 209.79).abs() < 1e-3 && (q.bbox.height() - 0.35 * 32.8).abs() < 1e-3);
+        assert_eq!(
+            (q.location, q.distance_m(), &q.class, q.occluded),
+            (l.location, l.distance_m(), &l.class, 1)
+        );
     }
 
     #[test]

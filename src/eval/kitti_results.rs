@@ -81,6 +81,7 @@ mod tests {
             class_name: class.into(),
             distance_m: Some(42.0),
             branch: Branch::Far,
+            track: None,
         };
         let l = line(&d("bus")).unwrap();
         assert_eq!(l, "Van -1 -1 -10 10 20.5 30.25 40 -1 -1 -1 -1000 -1000 -1000 -10 0.87654");

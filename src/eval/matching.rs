@@ -566,6 +566,7 @@ mod tests {
             class_name: class.into(),
             distance_m: None,
             branch: Branch::Near,
+            track: None,
         }
     }
     fn at(mut d: Detection, z: f32) -> Detection {

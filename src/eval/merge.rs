@@ -217,6 +217,13 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Merged, MergeError> {
                 return Err(differs(what, format!("{x:?}"), format!("{y:?}")));
             }
         }
+        if a.dataset.resample != b.dataset.resample {
+            return Err(differs(
+                "--resample",
+                a.dataset.resample.to_string(),
+                b.dataset.resample.to_string(),
+            ));
+        }
         if a.protocol != b.protocol || a.iou != b.iou {
             return Err(differs(
                 "protocol/IoU",

@@ -2,12 +2,14 @@
 //! against ground truth.
 //!
 //! - [`kitti`] — the KITTI object, raw and odometry layouts: calibration, labels, time stamps,
-//!   Velodyne → depth.
+//!   Velodyne → depth; [`resample`] — a lower-resolution camera made from a recorded one
+//!   (`--resample`).
 //! - [`replay`] — a drive per mode through `DetectStream` or the pipeline, as [`record`]s
 //!   (optionally paced by the sequence's time stamps).
 //! - [`matching`] — ground-truth matching, recall / precision / AP40 by distance and difficulty;
 //!   [`matched`] — each run's frames matched once for what follows; [`official`] — KITTI's own
-//!   protocol: per class and difficulty, AP_R40 at real recall steps.
+//!   protocol: per class and difficulty, AP_R40 at real recall steps; [`heights`] — recall by
+//!   apparent (box) height.
 //! - [`bootstrap`] — percentiles and the paired bootstrap; [`compare`] — every mode against a
 //!   reference mode with 95 % intervals.
 //! - [`objects`] — who found what, and far false positives; [`pr`] — precision–recall curves;
@@ -22,6 +24,7 @@ pub mod bootstrap;
 pub mod compare;
 pub mod draw;
 pub mod gallery;
+pub mod heights;
 pub mod kitti;
 pub mod kitti_results;
 pub mod matched;
@@ -33,6 +36,7 @@ pub mod plots;
 pub mod pr;
 pub mod record;
 pub mod replay;
-pub mod streaming;
 pub mod report;
+pub mod resample;
+pub mod streaming;
 pub mod timeline;

@@ -467,6 +467,7 @@ mod tests {
             class_name: class.into(),
             distance_m: None,
             branch: Branch::Near,
+            track: None,
         }
     }
     fn eval(dets: &[Detection], labels: &[KittiLabel]) -> OfficialSummary {

@@ -4,7 +4,8 @@
 //!
 //! Charts carry no imagery; overlays do, so they are written only to the output folder. The
 //! charts: true detections by range, time per stage, detections per frame, precision–recall
-//! per range ([`pr_curves`]) and the sequence timeline ([`timeline`]).
+//! per range ([`pr_curves`]), recall by box height ([`recall_by_height`]) and the sequence
+//! timeline ([`timeline`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -15,6 +16,7 @@ use opencv::imgproc;
 use opencv::prelude::*;
 use plotters::prelude::*;
 
+use crate::eval::heights::{HeightBin, HEIGHT_IOU};
 use crate::eval::kitti::KittiLabel;
 use crate::eval::matching;
 use crate::eval::report::{FrameRecord, ModeRun, Report};
@@ -208,6 +210,99 @@ pub fn tp_by_range(report: &Report, path: &Path) -> Result<bool, PlotError> {
         legend(&mut chart, SeriesLabelPosition::UpperRight, 14)
     })?;
     Ok(true)
+}
+
+/// Recall per box-height bin, one line per mode, the objects per bin under the axis. `false`
+/// without labels.
+pub fn recall_by_height(report: &Report, path: &Path) -> Result<bool, PlotError> {
+    let rows: Vec<(&str, &[HeightBin])> = report
+        .modes
+        .iter()
+        .filter_map(|m| Some((m.mode.as_str(), m.eval.as_ref()?.heights.all.as_slice())))
+        .collect();
+    let Some(first) = rows.first().map(|r| r.1) else {
+        return Ok(false);
+    };
+    let bins: Vec<String> = first.iter().map(|b| format!("{} px ({})", b.bin.replace('-', "–"), b.gt)).collect();
+    let scale = if report.dataset.resample == 1.0 {
+        String::new()
+    } else {
+        format!(", frames resampled ×{}", report.dataset.resample)
+    };
+    let panel = RecallPanel {
+        title: format!("Recall by box height (IoU ≥ {HEIGHT_IOU}{scale}; objects per bin in brackets)"),
+        bins,
+        series: rows
+            .iter()
+            .map(|(mode, b)| (mode.to_string(), b.iter().map(|x| x.recall).collect()))
+            .collect(),
+    };
+    recall_panels(path, (1000, 520), std::slice::from_ref(&panel))?;
+    Ok(true)
+}
+
+/// One chart of [`recall_panels`]: a title, the bins' names and named series of recall per bin
+/// (`None`: an empty bin, no point).
+#[derive(Debug, Clone)]
+pub struct RecallPanel {
+    pub title: String,
+    pub bins: Vec<String>,
+    pub series: Vec<(String, Vec<Option<f64>>)>,
+}
+
+/// Recall curves over categorical bins, panels side by side in one `size` PNG: a mode's series
+/// in the mode's colour, other series in a fixed palette by position.
+pub fn recall_panels(path: &Path, size: (u32, u32), panels: &[RecallPanel]) -> Result<(), PlotError> {
+    const PALETTE: [RGBColor; 8] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+    ];
+    chart_png(path, size, |root| {
+        let areas = root.split_evenly((1, panels.len().max(1)));
+        for (panel, area) in panels.iter().zip(&areas) {
+            let n = panel.bins.len();
+            let mut chart = ChartBuilder::on(area)
+                .caption(&panel.title, (FONT, 18))
+                .margin(14)
+                .x_label_area_size(40)
+                .y_label_area_size(50)
+                .build_cartesian_2d(-0.3f64..(n as f64 - 0.7), 0f64..1.05f64)
+                .map_err(draw_err)?;
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_labels(2 * n + 1)
+                .x_label_formatter(&|x| category_label(*x, &panel.bins, 0.0))
+                .y_desc("recall")
+                .y_label_formatter(&|y| format!("{y:.1}"))
+                .label_style((FONT, 14))
+                .draw()
+                .map_err(draw_err)?;
+            for (i, (name, values)) in panel.series.iter().enumerate() {
+                let c = match mode_colour(name) {
+                    RGBColor(0, 0, 0) => PALETTE[i % PALETTE.len()],
+                    c => c,
+                };
+                let pts: Vec<(f64, f64)> = values.iter().enumerate().filter_map(|(i, r)| r.map(|r| (i as f64, r))).collect();
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
+                    .map_err(draw_err)?
+                    .label(name.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
+                    .map_err(draw_err)?;
+            }
+            legend(&mut chart, SeriesLabelPosition::LowerRight, 14)?;
+        }
+        Ok(())
+    })
 }
 
 /// Per mode, the mean time of each stage: the serial path (stereo, tiling, SR, large detector on
@@ -539,6 +634,10 @@ pub fn write(
     files.push(p);
     let p = out.join("pr_curves.png");
     if pr_curves(report, &p)? {
+        files.push(p);
+    }
+    let p = out.join("recall_by_height.png");
+    if recall_by_height(report, &p)? {
         files.push(p);
     }
     let p = out.join("timeline.png");

@@ -26,7 +26,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
 use crate::eval::record::{FrameRecord, LearnerSample, Paced};
 use crate::eval::report::DatasetInfo;
-use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile};
+use crate::eval::resample::Resample;
+use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile, TrackState};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings};
@@ -34,6 +35,7 @@ use crate::proto::v1 as pb;
 use crate::recordings::mcap_in::{PassSummary, Recording};
 use crate::recordings::{RecordedFrame, RecordingError, SourceMessage};
 use crate::stages::decision::Decision;
+use crate::stages::track::{FrameGeometry, TrackError, Tracker};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -62,6 +64,8 @@ pub enum ReplayError {
     ImageFile { path: String, source: ImageError },
     #[error("--realtime: {0}")]
     Realtime(String),
+    #[error(transparent)]
+    Track(#[from] TrackError),
 }
 
 /// How frames are run.
@@ -104,7 +108,19 @@ pub struct Plan {
 impl Plan {
     /// Opens `root` (either layout); `frames` empty = every frame; `overlays` frames to draw.
     pub fn open(root: &std::path::Path, frames: &[String], modes: &[Mode], overlays: usize) -> Result<Self, ReplayError> {
-        let source = KittiSource::open(root)?;
+        Self::open_resampled(root, frames, modes, overlays, Resample::NONE)
+    }
+
+    /// [`Plan::open`] for a camera of `resample`'s resolution: frames, calibrations and label
+    /// boxes scaled (module `resample`).
+    pub fn open_resampled(
+        root: &std::path::Path,
+        frames: &[String],
+        modes: &[Mode],
+        overlays: usize,
+        resample: Resample,
+    ) -> Result<Self, ReplayError> {
+        let source = KittiSource::open(root)?.with_resample(resample);
         let ids = if frames.is_empty() { source.frame_ids()? } else { frames.to_vec() };
         if ids.is_empty() {
             return Err(KittiError::Frame {
@@ -151,6 +167,7 @@ impl Plan {
             frames: self.ids.len(),
             labelled_frames: self.labels.len(),
             stereo_frames: self.ids.iter().filter(|id| self.source.has_stereo(id)).count(),
+            resample: self.source.resample().scale(),
         }
     }
 }
@@ -260,8 +277,21 @@ fn encoded(bytes: Vec<u8>) -> pb::Image {
     }
 }
 
+/// A decoded image as lossless PNG bytes (a resampled frame has no file of its own).
+fn png(field: &'static str, img: &opencv::core::Mat) -> Result<pb::Image, ReplayError> {
+    let mut buf = opencv::core::Vector::<u8>::new();
+    if !opencv::imgcodecs::imencode(".png", img, &mut buf, &opencv::core::Vector::new())? {
+        return Err(ReplayError::Stream {
+            mode: "-",
+            detail: format!("{field}: PNG encoding failed"),
+        });
+    }
+    Ok(encoded(buf.to_vec()))
+}
+
 /// The `DetectRequest` for one frame: the image files as they are; a frame without a right view
-/// as RGB-D with its Velodyne depth as raw float32 metres.
+/// as RGB-D with its Velodyne depth as raw float32 metres. A resampled source sends its
+/// resampled images as PNG (lossless, so the sidecar decodes the pixels `eval` runs on).
 pub fn request(
     source: &KittiSource,
     id: &str,
@@ -278,9 +308,26 @@ pub fn request(
         })?;
         Ok((bytes, size))
     };
-    let (left, (width, height)) = sniffed("left", source.left_path(id))?;
     let stereo = source.has_stereo(id);
-    let (right, depth, calibration) = if stereo {
+    let resampled = !source.resample().is_identity();
+    let (left, (width, height)) = if resampled {
+        let img = source.left_image(id, max_dim)?;
+        (png("left", &img)?, (img.cols() as u32, img.rows() as u32))
+    } else {
+        let (bytes, size) = sniffed("left", source.left_path(id))?;
+        (encoded(bytes), size)
+    };
+    let (right, depth, calibration) = if stereo && resampled {
+        let frame = source.frame(id, max_dim)?;
+        let FrameInput::Stereo { right, .. } = &frame.input else {
+            return Err(KittiError::Frame {
+                id: id.into(),
+                detail: "has a right view but was read as RGB-D".into(),
+            }
+            .into());
+        };
+        (Some(png("right", right)?), None, frame.calibration)
+    } else if stereo {
         let calibration = source.frame_calibration(id)?;
         (Some(encoded(sniffed("right", source.right_path(id))?.0)), None, calibration)
     } else {
@@ -310,12 +357,14 @@ pub fn request(
     let req = pb::DetectRequest {
         camera_id: camera_id.into(),
         frame_id: id.into(),
-        left: Some(encoded(left)),
+        left: Some(left),
         right,
         depth,
         calibration: Some(pb::Calibration::from(&calibration)),
         options: Some(options),
         capture_time_unix_ns: 0,
+        stream_id: String::new(),
+        sensor_time_ns: source.time_s(id).map_or(0, sensor_time_ns),
     };
     let info = FrameInfo {
         frame_id: id.into(),
@@ -326,6 +375,23 @@ pub fn request(
         origin: None,
     };
     Ok((req, info))
+}
+
+/// A sequence's time stamp (seconds from its start) as a request's `sensor_time_ns`; the first
+/// frame's 0 s becomes 1 ns, since 0 means "not given".
+pub fn sensor_time_ns(t_s: f64) -> u64 {
+    (t_s * 1e9).round().max(1.0) as u64
+}
+
+/// The time a frame's tracks run on, seconds: what its request carries as `sensor_time_ns` (a
+/// recording's stamp, a sequence's time stamp), so that in process and through the sidecar the
+/// tracker sees the very same numbers.
+pub fn track_time_s(info: &FrameInfo) -> Option<f64> {
+    let ns = match &info.origin {
+        Some(o) => u64::try_from(o.stamp_ns).ok().filter(|&n| n > 0),
+        None => info.t_s.map(sensor_time_ns),
+    };
+    ns.map(|ns| ns as f64 / 1e9)
 }
 
 /// A `DetectResponse` as a record: detections converted back to the pipeline's own type.
@@ -356,6 +422,7 @@ pub fn record_from_response(
                 } else {
                     Branch::Near
                 },
+                track: d.track.map(TrackState::from),
             })
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
@@ -468,6 +535,9 @@ pub trait FrameSource: Send + Sync {
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError>;
     /// The decoded frames of one pass (in process).
     fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError>;
+    /// Whether its frames follow each other in time (a drive: tracks are kept over them), rather
+    /// than being separate scenes (the KITTI object layout).
+    fn is_sequence(&self) -> bool;
 }
 
 fn options_for(mode: Mode, opts: &RunOptions, id: &str) -> pb::DetectOptions {
@@ -486,6 +556,10 @@ pub struct KittiFrames {
 }
 
 impl FrameSource for KittiFrames {
+    fn is_sequence(&self) -> bool {
+        !matches!(self.source, KittiSource::Object(_))
+    }
+
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
         for id in &self.ids {
             let item = request(&self.source, id, &opts.camera_id, options_for(mode, opts, id), opts.max_dim);
@@ -566,6 +640,10 @@ impl RecordingFrames {
 }
 
 impl FrameSource for RecordingFrames {
+    fn is_sequence(&self) -> bool {
+        true
+    }
+
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
         let mut first = None;
         self.pass(&mut |f| {
@@ -630,6 +708,7 @@ pub async fn replay_source(
             .await
             .map_err(rpc_err("ResetLearner"))?;
     }
+    let source_is_sequence = source.is_sequence();
     let (req_tx, req_rx) = tokio::sync::mpsc::channel::<pb::DetectRequest>(2);
     // Each frame's facts, and (paced) the stream's start and the frame's due time.
     type Sent = (FrameInfo, Option<(Instant, Instant)>);
@@ -683,6 +762,9 @@ pub async fn replay_source(
         .into_inner();
     let mut out = Vec::new();
     let mut last = Instant::now();
+    // Separate scenes (the object layout): the stream's tracks over them mean nothing and are
+    // not kept, as in process.
+    let sequence = source_is_sequence;
     while let Some(sent) = info_rx.recv().await {
         let (info, paced) = sent?;
         let resp = inbound
@@ -708,6 +790,9 @@ pub async fn replay_source(
             });
         }
         let mut rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
+        if !sequence {
+            rec.detections.iter_mut().for_each(|d| d.track = None);
+        }
         rec.paced = paced.map(|(start, due)| Paced {
             due_s: (due - start).as_secs_f64(),
             answered_s: (now - start).as_secs_f64(),
@@ -741,7 +826,8 @@ pub fn run_in_process(
 }
 
 /// Runs a source's frames through `pipeline` in this process, as the sidecar would (adaptive: a
-/// fresh in-memory learner with `learner`'s settings for `opts.camera_id`).
+/// fresh in-memory learner with `learner`'s settings for `opts.camera_id`; a sequence: a fresh
+/// tracker with the pipeline's `[track]` settings, timed by the frames' time stamps).
 pub fn run_source(
     pipeline: &Pipeline,
     learner: &LearnerConfig,
@@ -752,6 +838,8 @@ pub fn run_source(
 ) -> Result<Vec<FrameRecord>, ReplayError> {
     let max_tiles = pipeline.config().tiling.max_tiles;
     let learners = (mode == Mode::Adaptive).then(|| Learners::new(learner, max_tiles, Vec::new()));
+    let track_cfg = &pipeline.config().track;
+    let mut tracker = (track_cfg.enabled && source.is_sequence()).then(|| Tracker::new(track_cfg));
     let mut out = Vec::new();
     let mut failure = None;
     source.for_each_frame(opts, &mut |item| {
@@ -759,10 +847,21 @@ pub fn run_source(
             let (mut frame, info) = item?;
             frame.camera_id = opts.camera_id.clone();
             let t = Instant::now();
-            let r = match &learners {
+            let mut r = match &learners {
                 Some(l) => l.run_adaptive(pipeline, &frame, &opts.camera_id)?.0,
                 None => pipeline.run(&frame, mode)?,
             };
+            if let Some(t) = &mut tracker {
+                let geometry = FrameGeometry {
+                    width: info.width,
+                    height: info.height,
+                    focal_baseline: frame.calibration.focal_baseline(),
+                };
+                let u = t.update(&mut r.detections, track_time_s(&info), geometry)?;
+                if let Some(reset) = u.reset {
+                    tracing::warn!(frame = %info.frame_id, reason = reset.as_str(), "tracks reset before this frame");
+                }
+            }
             let client_ms = t.elapsed().as_secs_f64() * 1000.0;
             let keep = opts.keep_depth.contains(&info.frame_id);
             let activation = learners.as_ref().and_then(|l| l.get(&opts.camera_id)).map(|c| c.activation_ratio());

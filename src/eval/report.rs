@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::eval::bootstrap::percentile;
 use crate::eval::bootstrap::{self, Interval};
 use crate::eval::compare::{self, Comparison, Metric, RANGES};
+use crate::eval::heights::{self, HeightTable, HEIGHT_BINS, HEIGHT_IOU};
 use crate::eval::kitti::KittiLabel;
 use crate::eval::matched::{self, MatchedRun};
 use crate::eval::matching::{self, Difficulty, EvalSummary, Evaluator, Group, MatchConfig, Protocol, SliceStats, DIFFICULTIES};
@@ -25,8 +26,8 @@ use crate::eval::official::{OfficialEvaluator, OfficialSummary};
 use crate::eval::pr::{self, PrCurve};
 pub use crate::eval::record::{FrameRecord, LearnerSample, ModeRun, Paced};
 use crate::eval::streaming::{self, Realtime};
-pub use crate::eval::timeline::{latency, Latency, StageTime, STAGES};
 use crate::eval::timeline::{self, TimelineEntry};
+pub use crate::eval::timeline::{latency, Latency, StageTime, STAGES};
 use crate::frame::BIN_NAMES;
 use crate::pipeline::Mode;
 
@@ -48,6 +49,14 @@ pub struct DatasetInfo {
     /// Frames with a `label_2` file (the evaluation covers these).
     pub labelled_frames: usize,
     pub stereo_frames: usize,
+    /// The camera's scale against the recorded one (`--resample`; 1 = as recorded): images,
+    /// calibration and label boxes scaled by it, distances as recorded.
+    #[serde(default = "recorded_scale")]
+    pub resample: f64,
+}
+
+fn recorded_scale() -> f64 {
+    1.0
 }
 
 /// The evaluation of one mode, at the chosen IoU and at KITTI's (0.7 vehicles, 0.5 persons).
@@ -60,6 +69,8 @@ pub struct ModeEval {
     /// KITTI's own per-class protocol (`--protocol kitti-official` only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub official: Option<OfficialSummary>,
+    /// Recall by the objects' box height in pixels of the (resampled) frame, at IoU 0.5.
+    pub heights: HeightTable,
 }
 
 /// One frame's row in the report.
@@ -141,10 +152,15 @@ pub fn build(
     reference: Option<Mode>,
 ) -> Report {
     let matched = matched::match_runs(runs, labels, &MatchConfig::new(protocol, iou));
+    // The height tables are at IoU 0.5 whatever the report's IoU.
+    let at_height_iou = (iou != HEIGHT_IOU).then(|| matched::match_runs(runs, labels, &MatchConfig::new(protocol, HEIGHT_IOU)));
     let modes = runs
         .iter()
-        .zip(&matched)
-        .map(|(run, m)| mode_report(run, m, MatchConfig::new(protocol, iou), labels))
+        .enumerate()
+        .map(|(k, run)| {
+            let tall = at_height_iou.as_ref().map_or(&matched[k], |m| &m[k]);
+            mode_report(run, &matched[k], tall, MatchConfig::new(protocol, iou), labels)
+        })
         .collect();
     let ran: Vec<Mode> = runs.iter().map(|r| r.mode).collect();
     let reference = reference
@@ -175,8 +191,15 @@ pub fn build(
     }
 }
 
-/// One mode's figures; `matched` holds its labelled frames, matched at the chosen IoU.
-fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labels: &BTreeMap<String, Vec<KittiLabel>>) -> ModeReport {
+/// One mode's figures; `matched` holds its labelled frames, matched at the chosen IoU, `at_05`
+/// the same at [`HEIGHT_IOU`].
+fn mode_report(
+    run: &ModeRun,
+    matched: &MatchedRun,
+    at_05: &MatchedRun,
+    cfg: MatchConfig,
+    labels: &BTreeMap<String, Vec<KittiLabel>>,
+) -> ModeReport {
     let labelled = !labels.is_empty();
     let n = run.frames.len().max(1) as f64;
     let mut at_iou = Evaluator::new(cfg);
@@ -228,6 +251,7 @@ fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labels: &B
             kitti_iou: at_kitti.summary(),
             pr_curves: pr::pr_curves(matched),
             official: official.as_ref().map(OfficialEvaluator::summary),
+            heights: heights::height_table(at_05),
         }),
         per_frame,
         timeline: timeline::timeline(paced.unwrap_or(&run.frames)),
@@ -237,6 +261,19 @@ fn mode_report(run: &ModeRun, matched: &MatchedRun, cfg: MatchConfig, labels: &B
         } else {
             Vec::new()
         },
+    }
+}
+
+/// The report's sentence on the camera: as recorded, or resampled by `--resample`.
+pub fn camera_line(scale: f64) -> String {
+    if scale == 1.0 {
+        "Camera: as recorded (`--resample 1`).".into()
+    } else {
+        format!(
+            "Camera: **resampled ×{scale}** (`--resample {scale}`): every image shrunk by the area filter, the calibration \
+             (fx, fy, cx, cy, P[0,3], P[1,3]) and the label boxes scaled by {scale}, the 3-D labels and so the distances as \
+             recorded; box heights, KITTI difficulty (≥ 40 / 25 px) and the height bins are in the resampled frame's pixels."
+        )
     }
 }
 
@@ -314,6 +351,36 @@ impl Report {
         s
     }
 
+    /// Recall by apparent height: per mode, recall (found/objects) per box-height bin.
+    pub fn height_section(&self) -> String {
+        let labelled = self.labelled();
+        let mut s = String::new();
+        if labelled.is_empty() {
+            return s;
+        }
+        let px = if self.dataset.resample == 1.0 {
+            "pixels of the frame".to_string()
+        } else {
+            format!("pixels of the frame resampled ×{}", self.dataset.resample)
+        };
+        let _ = writeln!(
+            s,
+            "\n## Recall by apparent height (IoU ≥ {HEIGHT_IOU}, protocol `{}`; box height in {px})\n",
+            self.protocol.as_str()
+        );
+        let heads: Vec<String> = HEIGHT_BINS.iter().map(|b| format!("{} px", b.replace('-', "–"))).collect();
+        let _ = writeln!(s, "| mode | {} |\n|---|{}", heads.join(" | "), "---|".repeat(heads.len()));
+        if let Some((_, e)) = labelled.first() {
+            let gt: Vec<String> = e.heights.all.iter().map(|b| b.gt.to_string()).collect();
+            let _ = writeln!(s, "| *ground truth* | {} |", gt.join(" | "));
+        }
+        for (m, e) in &labelled {
+            let cells: Vec<String> = e.heights.all.iter().map(heights::cell).collect();
+            let _ = writeln!(s, "| {} | {} |", m.mode, cells.join(" | "));
+        }
+        s
+    }
+
     /// All the tables, in Markdown.
     pub fn markdown(&self) -> String {
         let d = &self.dataset;
@@ -337,6 +404,7 @@ impl Report {
             self.protocol.as_str(),
             self.iou
         );
+        let _ = writeln!(s, "{}\n", camera_line(d.resample));
         let labelled = self.labelled();
         if labelled.is_empty() {
             let _ = writeln!(s, "## Detections (no labels)\n");
@@ -434,6 +502,7 @@ impl Report {
                     .collect();
                 let _ = writeln!(s, "| {} | {} |", m.mode, cells.join(" | "));
             }
+            s.push_str(&self.height_section());
             s.push_str(&official_table(&labelled));
         }
 
@@ -861,6 +930,7 @@ mod tests {
             class_name: "car".into(),
             distance_m: Some(20.0),
             branch: Branch::Far,
+            track: None,
         };
         let label = |class: &str, b: [f32; 4]| KittiLabel {
             class: class.into(),
@@ -902,6 +972,7 @@ mod tests {
             frames: 2,
             labelled_frames: 2,
             stereo_frames: 0,
+            resample: 1.0,
         };
         let r = build("test", info, std::slice::from_ref(&run), &labels, Protocol::Kitti, 0.5, None);
         let m = &r.modes[0];
@@ -943,6 +1014,7 @@ mod tests {
             class_name: class.into(),
             distance_m: Some(z),
             branch: Branch::Far,
+            track: None,
         };
         let label = |b: [f32; 4], z: f32| KittiLabel {
             class: "Car".into(),
@@ -997,6 +1069,7 @@ mod tests {
             frames: 6,
             labelled_frames: 6,
             stereo_frames: 0,
+            resample: 1.0,
         };
         let r = build("test", info.clone(), &runs, &labels, Protocol::Kitti, 0.5, None);
         assert_eq!(r.reference.as_deref(), Some("sahi"));

@@ -282,6 +282,7 @@ mod tests {
             class_name: "car".into(),
             distance_m: Some(40.0),
             branch: Branch::Near,
+            track: None,
         }
     }
 
@@ -345,7 +346,16 @@ mod tests {
         let of: Vec<(Option<&str>, Option<usize>)> = r.per_frame.iter().map(|f| (f.answer_of.as_deref(), f.lag_frames)).collect();
         // At 0.0 nothing; at 0.1 a's answer; at 0.2 still a's (b came at 0.25); at 0.3 b's (c was
         // skipped: no answer); at 0.4 d's.
-        assert_eq!(of, [(None, None), (Some("a"), Some(1)), (Some("a"), Some(2)), (Some("b"), Some(2)), (Some("d"), Some(1))]);
+        assert_eq!(
+            of,
+            [
+                (None, None),
+                (Some("a"), Some(1)),
+                (Some("a"), Some(2)),
+                (Some("b"), Some(2)),
+                (Some("d"), Some(1))
+            ]
+        );
         // Contained: b by a's car (5 px of 20: IoU 0.6), c not (a's car 10 px away), d not
         // (b's car 10 px away), e by d's: 2 of 5. One frame late offline: b, c, d, e: 4 of 5.
         let a = r.agreement.unwrap();
@@ -371,7 +381,10 @@ mod tests {
         let mut labels = BTreeMap::new();
         labels.insert("a".to_string(), vec![label(0.0)]);
         labels.insert("b".to_string(), vec![label(10.0)]);
-        let offline = vec![rec("a", vec![car(0.0, 0.9)], None, None), rec("b", vec![car(10.0, 0.9)], None, None)];
+        let offline = vec![
+            rec("a", vec![car(0.0, 0.9)], None, None),
+            rec("b", vec![car(10.0, 0.9)], None, None),
+        ];
         let streamed = vec![
             rec("a", vec![car(0.0, 0.9)], Some((0.0, 0.05)), None),
             rec("b", vec![car(10.0, 0.9)], Some((0.1, 0.15)), None),

@@ -289,6 +289,26 @@ pub struct Detection {
     /// Robust median of the depth inside the box; `None` when no depth is known there.
     pub distance_m: Option<f32>,
     pub branch: Branch,
+    /// The track it belongs to, on a stream or a sequence (`stages::track`); `None` on a lone frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track: Option<TrackState>,
+}
+
+/// A detection's track: its id and what the track knows of the object over time.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackState {
+    /// Unique within the stream (camera) that gave it; never given twice there.
+    pub id: u64,
+    /// Frames since the track began, this one included (1 = a new track).
+    pub age: u32,
+    /// Frames it was detected in, this one included.
+    pub hits: u32,
+    /// The filtered distance, metres (`None` while no distance was measured).
+    pub distance_m: Option<f32>,
+    /// How fast the distance shrinks, m/s (negative: moving away); from the second distance on.
+    pub closing_speed_mps: Option<f32>,
+    /// Distance ÷ closing speed, seconds; `None` when not closing (`track.min_closing_speed_mps`).
+    pub time_to_contact_s: Option<f32>,
 }
 
 /// A region of the left image sent through super-resolution, with how it maps back.

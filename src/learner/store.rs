@@ -114,6 +114,124 @@ pub fn default_path() -> PathBuf {
     base.join("farsight").join("learner.db")
 }
 
+/// What `farsight doctor` finds of a learner database, without changing it: whether it opens
+/// (read-only) as a sound SQLite database, whether this process could write it (the file and its
+/// folder, where SQLite keeps its WAL), whether another process holds it, or, when it does not
+/// exist yet, whether `serve` could create it.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct DbCheck {
+    pub path: PathBuf,
+    pub exists: bool,
+    /// `serve` could open it.
+    pub ok: bool,
+    pub detail: String,
+}
+
+impl DbCheck {
+    pub fn failed(path: &Path, detail: String) -> DbCheck {
+        DbCheck {
+            path: path.to_path_buf(),
+            exists: path.exists(),
+            ok: false,
+            detail,
+        }
+    }
+}
+
+/// `access(2)` with `W_OK`: permissions and a read-only file system alike.
+fn writable(p: &Path) -> Result<(), String> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(p.as_os_str().as_bytes()).map_err(|e| e.to_string())?;
+    // SAFETY: `c` is a valid NUL-terminated path for the duration of the call.
+    if unsafe { libc::access(c.as_ptr(), libc::W_OK) } == 0 {
+        Ok(())
+    } else {
+        Err(format!("{}: {}", p.display(), std::io::Error::last_os_error()))
+    }
+}
+
+/// See [`DbCheck`].
+pub async fn check(path: &Path) -> DbCheck {
+    let mut c = DbCheck::failed(path, String::new());
+    let dir = match path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        Some(d) => d.to_path_buf(),
+        None => PathBuf::from("."),
+    };
+    if !c.exists {
+        // The nearest folder that exists must be a folder this process may write into.
+        let mut probe = dir.clone();
+        while !probe.exists() {
+            match probe.parent().filter(|d| !d.as_os_str().is_empty()) {
+                Some(p) => probe = p.to_path_buf(),
+                None => probe = PathBuf::from("."),
+            }
+        }
+        c.detail = if !probe.is_dir() {
+            format!("cannot be created: {} is not a folder", probe.display())
+        } else if let Err(e) = writable(&probe) {
+            format!("cannot be created: {e}")
+        } else {
+            c.ok = true;
+            "does not exist yet; serve creates it".into()
+        };
+        return c;
+    }
+    if !path.is_file() {
+        c.detail = "is not a file".into();
+        return c;
+    }
+    let opts = match SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display())) {
+        // Immutable: no lock, no -shm or -wal file is made; it only has to open and read.
+        Ok(o) => o.read_only(true).immutable(true).create_if_missing(false),
+        Err(e) => {
+            c.detail = format!("does not open: {e}");
+            return c;
+        }
+    };
+    let opened = async {
+        let mut conn = sqlx::ConnectOptions::connect(&opts).await?;
+        let check: String = sqlx::query_scalar("PRAGMA quick_check").fetch_one(&mut conn).await?;
+        sqlx::Connection::close(conn).await?;
+        Ok::<_, sqlx::Error>(check)
+    }
+    .await;
+    match opened {
+        Err(e) => c.detail = format!("does not open: {e} (start serve with --reset-learner to move it aside)"),
+        Ok(check) if check != "ok" => c.detail = format!("does not open: integrity check: {check}"),
+        Ok(_) => {
+            if let Err(e) = writable(path).and_then(|()| writable(&dir)) {
+                c.detail = format!("opens, but cannot be written: {e}");
+            } else if let Err(e) = held(path) {
+                c.detail = e;
+            } else {
+                c.ok = true;
+                c.detail = "opens, writable".into();
+            }
+        }
+    }
+    c
+}
+
+/// Whether another process holds `<db>.lock` (a running `serve`); the lock file is only opened
+/// when it exists already, and released at once.
+fn held(db: &Path) -> Result<(), String> {
+    let lock = DbLock::path_of(db);
+    let Ok(file) = std::fs::OpenOptions::new().write(true).open(&lock) else {
+        return Ok(());
+    };
+    match fs4::FileExt::try_lock(&file) {
+        Ok(()) => {
+            let _ = fs4::FileExt::unlock(&file);
+            Ok(())
+        }
+        Err(fs4::TryLockError::WouldBlock) => Err(format!(
+            "in use by another process ({} is locked: a running farsight serve?)",
+            lock.display()
+        )),
+        Err(fs4::TryLockError::Error(e)) => Err(format!("cannot lock {}: {e}", lock.display())),
+    }
+}
+
 impl Store {
     /// Opens (or creates) the database and runs the migrations. A file that is not a sound
     /// SQLite database is an error naming it, unless `reset`, which moves it aside first.

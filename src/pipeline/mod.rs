@@ -35,6 +35,7 @@ use crate::stages::scene::{self, SceneScores};
 use crate::stages::sr::{SrConfig, SrError, SuperResolution};
 use crate::stages::stereo::{Stereo, StereoConfig, StereoError};
 use crate::stages::tiling::{self, FarField, Tiling, TilingConfig, TilingError};
+use crate::stages::track::TrackConfig;
 use plan::{CropBox, Crops, Feed, FramePass, FusionKind, Gate, Plan};
 
 /// What the pipeline does with a frame.
@@ -144,6 +145,8 @@ pub struct PipelineSettings {
     pub detect: DetectConfig,
     pub fusion: FusionConfig,
     pub sahi: SahiConfig,
+    /// Tracks across frames (`stages::track`): kept by the callers that see a stream of frames.
+    pub track: TrackConfig,
     /// Parameters of [`Pipeline::run`] in `adaptive` mode.
     pub initial_decision: DecisionParams,
 }
@@ -660,6 +663,7 @@ impl Pipeline {
                     class_name: self.near.class_name(b.class_id),
                     distance_m: None,
                     branch: Branch::Near,
+                    track: None,
                 })
                 .collect();
             t_far = Instant::now();

@@ -5,7 +5,8 @@
 //! * the left image, as it came (its own topic and schema), or, for the live view, the request's
 //!   left image as `foxglove.CompressedImage` / `foxglove.RawImage` on `/farsight/image`;
 //! * `/farsight/annotations` (`foxglove.ImageAnnotations`): a box per detection with its label
-//!   (class, score, distance), the SR tiles in another colour;
+//!   (class, score, distance; on a stream its track: `#id`, closing speed, time to contact), the SR
+//!   tiles in another colour;
 //! * `/farsight/detections` (JSON): the frame's API JSON (`output::FrameJson`) with camera and stamp;
 //! * `/farsight/decision` (JSON): the adaptive decision and the learner state the frame ran under.
 //!
@@ -37,7 +38,9 @@ const DETECTIONS_SCHEMA: &str = r#"{"title":"farsight.Detections","type":"object
 "camera_id":{"type":"string"},"stamp_ns":{"type":"integer"},"frame":{"type":"string"},"mode":{"type":"string"},
 "detections":{"type":"array","items":{"type":"object","properties":{"box":{"type":"array","items":{"type":"number"}},
 "score":{"type":"number"},"class":{"type":"string"},"class_id":{"type":"integer"},"distance_m":{"type":["number","null"]},
-"branch":{"type":"string"}}}},
+"branch":{"type":"string"},"track":{"type":"object","properties":{"id":{"type":"integer"},"age":{"type":"integer"},
+"hits":{"type":"integer"},"distance_m":{"type":["number","null"]},"closing_speed_mps":{"type":["number","null"]},
+"time_to_contact_s":{"type":["number","null"]}}}}}},
 "tiles":{"type":"array","items":{"type":"object","properties":{"box":{"type":"array","items":{"type":"integer"}},"scale":{"type":"integer"}}}},
 "timings_ms":{"type":"object"}}}"#;
 
@@ -155,12 +158,24 @@ fn rect(x1: f64, y1: f64, x2: f64, y2: f64, color: Color, thickness: f64, ts: Ti
     }
 }
 
-/// The label of a detection: `car 0.87 42.1 m`.
+/// The label of a detection: `car 0.87 42.1 m`; on a stream with its track,
+/// `car 0.87 42.1 m #7 closing 28.3 m/s ttc 1.5 s` (the closing speed is negative while the object
+/// moves away; the time to contact only while closing).
 pub fn label(d: &Detection) -> String {
-    match d.distance_m {
+    let mut s = match d.distance_m {
         Some(z) => format!("{} {:.2} {:.1} m", d.class_name, d.score, z),
         None => format!("{} {:.2}", d.class_name, d.score),
+    };
+    if let Some(t) = &d.track {
+        s.push_str(&format!(" #{}", t.id));
+        if let Some(c) = t.closing_speed_mps {
+            s.push_str(&format!(" closing {c:.1} m/s"));
+        }
+        if let Some(ttc) = t.time_to_contact_s {
+            s.push_str(&format!(" ttc {ttc:.1} s"));
+        }
     }
+    s
 }
 
 /// The `foxglove.ImageAnnotations` of one frame.
@@ -189,6 +204,12 @@ pub fn image_annotations(a: &Annotated<'_>) -> ImageAnnotations {
                 },
             },
         ];
+        if let Some(t) = &d.track {
+            p.metadata.push(KeyValuePair {
+                key: "track_id".into(),
+                value: t.id.to_string(),
+            });
+        }
         points.push(p);
         texts.push(TextAnnotation {
             timestamp: Some(ts),

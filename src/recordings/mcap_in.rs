@@ -5,8 +5,13 @@
 //! [`Recording::open`] chooses the topics (given, or the image topics whose names hold `left` and
 //! `right` with the calibration topic beside each); [`Recording::for_each`] reads the file once in
 //! order and hands out left/right (or left/depth) pairs whose header stamps lie within the sync
-//! tolerance, each with the latest calibration seen before it. What cannot be paired or decoded
-//! is skipped and counted ([`Skips`]), never fatal; a truncated file gives the frames before the cut.
+//! tolerance. Each image takes the calibration of its own camera whose stamp is nearest its own
+//! within the tolerance, whichever of the two messages came first in the file (as ROS
+//! `message_filters` pairs them): a pair waits until both calibrations are there, or until a
+//! calibration topic has moved past the pair's stamp (then the latest calibration stamped before the
+//! image serves: a camera that publishes its calibration once, or at another rate), or until
+//! [`MAX_WAITING_PAIRS`] pairs wait. What cannot be paired or decoded is skipped and counted
+//! ([`Skips`]), never fatal; a truncated file gives the frames before the cut.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -383,6 +388,65 @@ fn intrinsics(p: &[f64]) -> Result<Intrinsics, String> {
     })
 }
 
+/// Pairs that may wait for their calibration at once; beyond, the oldest takes the latest
+/// calibration stamped before it.
+pub const MAX_WAITING_PAIRS: usize = 8;
+
+/// Calibration messages kept per topic for pairing.
+const CALIBRATION_HISTORY: usize = 64;
+
+/// The latest calibration messages of one topic: stamp (`None` where the message could not be
+/// read) and intrinsics, in file order.
+#[derive(Default)]
+struct Calibrations {
+    entries: VecDeque<(Option<i64>, Result<Intrinsics, String>)>,
+    newest: Option<i64>,
+}
+
+/// What [`Calibrations::pick`] found for an image.
+enum Pick<'a> {
+    /// One within the tolerance may still come.
+    Wait,
+    Found(&'a Result<Intrinsics, String>),
+    /// None within the tolerance, none before the image.
+    Missing,
+}
+
+impl Calibrations {
+    fn push(&mut self, stamp: Option<i64>, c: Result<Intrinsics, String>) {
+        if self.entries.len() >= CALIBRATION_HISTORY {
+            self.entries.pop_front();
+        }
+        self.entries.push_back((stamp, c));
+        if let Some(t) = stamp {
+            self.newest = Some(self.newest.map_or(t, |n| n.max(t)));
+        }
+    }
+
+    /// The calibration for an image stamped `stamp`: the nearest within `tol` (the newest of
+    /// equals); else, once the topic moved past `stamp + tol` (or `force`), the latest received
+    /// with a stamp not after the image.
+    fn pick(&self, stamp: i64, tol: i64, force: bool) -> Pick<'_> {
+        let near = self
+            .entries
+            .iter()
+            .rev()
+            .filter_map(|(t, c)| t.map(|t| (t.abs_diff(stamp), c)))
+            .filter(|(d, _)| *d <= tol.unsigned_abs())
+            .min_by_key(|(d, _)| *d);
+        if let Some((_, c)) = near {
+            return Pick::Found(c);
+        }
+        if !force && self.newest.is_none_or(|n| n <= stamp.saturating_add(tol)) {
+            return Pick::Wait;
+        }
+        match self.entries.iter().rev().find(|(t, _)| t.is_none_or(|t| t <= stamp)) {
+            Some((_, c)) => Pick::Found(c),
+            None => Pick::Missing,
+        }
+    }
+}
+
 /// An image or depth message decoded far enough to pair and send.
 struct Item {
     stamp_ns: i64,
@@ -509,8 +573,10 @@ struct Pass<'a> {
     tolerance_ns: i64,
     left: VecDeque<Item>,
     other: VecDeque<Item>,
-    left_cal: Option<Result<Intrinsics, String>>,
-    right_cal: Option<Result<Intrinsics, String>>,
+    /// Pairs waiting for their calibrations, in order.
+    waiting: VecDeque<(Item, Item)>,
+    left_cal: Calibrations,
+    right_cal: Calibrations,
     decoders: BTreeMap<String, VideoDecoder>,
     /// Packets of a video topic by stamp, until their frame comes out of the decoder.
     packets: BTreeMap<(String, i64), Pending>,
@@ -629,36 +695,54 @@ impl Pass<'_> {
             .collect()
     }
 
-    fn calibration(&mut self, kind: Kind, topic: &str, data: &[u8]) {
-        let parsed = match kind {
-            Kind::RosCameraInfo => ros2::decode::<ros2::CameraInfo>(data).and_then(|m| intrinsics(&m.p)),
-            _ => foxglove::messages::CameraCalibration::decode(data)
-                .map_err(|e| format!("malformed protobuf: {e}"))
-                .and_then(|m| intrinsics(&m.p)),
+    fn calibration(&mut self, kind: Kind, topic: &str, data: &[u8], log_time_ns: u64) {
+        let (stamp, parsed) = match kind {
+            Kind::RosCameraInfo => match ros2::decode::<ros2::CameraInfo>(data) {
+                Ok(m) => (Some(ros_time(m.header.stamp)), intrinsics(&m.p)),
+                Err(e) => (None, Err(e)),
+            },
+            _ => match foxglove::messages::CameraCalibration::decode(data) {
+                Ok(m) => (Some(fox_time(m.timestamp, log_time_ns)), intrinsics(&m.p)),
+                Err(e) => (None, Err(format!("malformed protobuf: {e}"))),
+            },
         };
         if topic == self.rec.topics.left_info {
-            self.left_cal = Some(parsed.clone());
+            self.left_cal.push(stamp, parsed.clone());
         }
         if self.rec.topics.right_info.as_deref() == Some(topic) {
-            self.right_cal = Some(parsed);
+            self.right_cal.push(stamp, parsed);
         }
     }
 
-    /// The calibration of a pair from the latest messages: `fx, fy, cx, cy` of the left camera;
-    /// the baseline `(P_left[0,3] − P_right[0,3]) / fx`, which is ROS's `−P_right[0,3] / P_right[0,0]`
-    /// where the left camera's `Tx` is 0 as the ROS stereo convention has it.
-    fn pair_calibration(&self) -> Result<Calibration, String> {
+    /// The calibration of a pair (left image stamped `left_ns`, right `right_ns`), or `None` while
+    /// one may still come: `fx, fy, cx, cy` of the left camera; the baseline
+    /// `(P_left[0,3] − P_right[0,3]) / fx`, which is ROS's `−P_right[0,3] / P_right[0,0]` where the
+    /// left camera's `Tx` is 0 as the ROS stereo convention has it.
+    fn pair_calibration(&self, left_ns: i64, right_ns: i64, force: bool) -> Option<Result<Calibration, String>> {
         let t = &self.rec.topics;
-        let left = match &self.left_cal {
-            None => return Err(format!("no calibration on {} before this frame", t.left_info)),
-            Some(Err(e)) => return Err(format!("{}: {e}", t.left_info)),
-            Some(Ok(l)) => *l,
+        let tol = self.tolerance_ns;
+        let ms = self.rec.options.sync_tolerance_ms;
+        let missing = |topic: &str| format!("no calibration on {topic} before this frame or within {ms} ms after it");
+        let left = self.left_cal.pick(left_ns, tol, force);
+        let right = t.right_info.as_ref().map(|_| self.right_cal.pick(right_ns, tol, force));
+        if matches!(left, Pick::Wait) || matches!(right, Some(Pick::Wait)) {
+            return None;
+        }
+        Some(self.combine(left, right, &missing))
+    }
+
+    fn combine(&self, left: Pick<'_>, right: Option<Pick<'_>>, missing: &dyn Fn(&str) -> String) -> Result<Calibration, String> {
+        let t = &self.rec.topics;
+        let left = match left {
+            Pick::Wait | Pick::Missing => return Err(missing(&t.left_info)),
+            Pick::Found(Err(e)) => return Err(format!("{}: {e}", t.left_info)),
+            Pick::Found(Ok(l)) => *l,
         };
-        let baseline_m = match (&t.right_info, &self.right_cal) {
-            (None, _) => self.rec.options.depth_baseline_m.unwrap_or(0.0),
-            (Some(r), None) => return Err(format!("no calibration on {r} before this frame")),
-            (Some(r), Some(Err(e))) => return Err(format!("{r}: {e}")),
-            (Some(r), Some(Ok(right))) => {
+        let baseline_m = match (&t.right_info, right) {
+            (None, _) | (_, None) => self.rec.options.depth_baseline_m.unwrap_or(0.0),
+            (Some(r), Some(Pick::Wait | Pick::Missing)) => return Err(missing(r)),
+            (Some(r), Some(Pick::Found(Err(e)))) => return Err(format!("{r}: {e}")),
+            (Some(r), Some(Pick::Found(Ok(right)))) => {
                 if right.fx <= 0.0 {
                     return Err(format!("{r}: P[0,0] = {} is not a focal length", right.fx));
                 }
@@ -696,7 +780,8 @@ impl Pass<'_> {
                 let (Some(a), Some(b)) = (self.left.pop_front(), self.other.pop_front()) else {
                     break;
                 };
-                if !self.emit_pair(a, b, emit) {
+                self.waiting.push_back((a, b));
+                if !self.release(emit, false) {
                     return false;
                 }
             } else if d < 0 {
@@ -728,9 +813,31 @@ impl Pass<'_> {
         true
     }
 
-    fn emit_pair(&mut self, a: Item, b: Item, emit: &mut dyn FnMut(RecordedFrame) -> bool) -> bool {
+    /// Hands out the waiting pairs, in order, whose calibrations are decided; `force` (the end of
+    /// the file) decides them all. Beyond [`MAX_WAITING_PAIRS`] the oldest is decided at once.
+    fn release(&mut self, emit: &mut dyn FnMut(RecordedFrame) -> bool, force: bool) -> bool {
+        while let Some((a, b)) = self.waiting.front() {
+            let must = force || self.waiting.len() > MAX_WAITING_PAIRS;
+            let Some(calibration) = self.pair_calibration(a.stamp_ns, b.stamp_ns, must) else {
+                return true;
+            };
+            let Some((a, b)) = self.waiting.pop_front() else { break };
+            if !self.emit_pair(a, b, calibration, emit) {
+                return false;
+            }
+        }
+        true
+    }
+
+    fn emit_pair(
+        &mut self,
+        a: Item,
+        b: Item,
+        calibration: Result<Calibration, String>,
+        emit: &mut dyn FnMut(RecordedFrame) -> bool,
+    ) -> bool {
         let t = self.rec.topics.clone();
-        let calibration = match self.pair_calibration() {
+        let calibration = match calibration {
             Ok(c) => c,
             Err(e) => {
                 self.skip("missing calibration", &t.left, format!("stamp {} ns: {e}", a.stamp_ns));
@@ -830,8 +937,9 @@ impl Recording {
             tolerance_ns: (self.options.sync_tolerance_ms * 1e6).round() as i64,
             left: VecDeque::new(),
             other: VecDeque::new(),
-            left_cal: None,
-            right_cal: None,
+            waiting: VecDeque::new(),
+            left_cal: Calibrations::default(),
+            right_cal: Calibrations::default(),
             decoders: BTreeMap::new(),
             packets: BTreeMap::new(),
             summary: PassSummary::default(),
@@ -860,7 +968,10 @@ impl Recording {
             let topic = m.channel.topic.as_str();
             let Some(&kind) = self.kinds.get(topic) else { continue };
             if kind.is_calibration() {
-                pass.calibration(kind, topic, &m.data);
+                pass.calibration(kind, topic, &m.data, m.log_time);
+                if !pass.release(emit, false) {
+                    return Ok(pass.summary);
+                }
                 continue;
             }
             let is_left = topic == t.left;
@@ -890,7 +1001,7 @@ impl Recording {
             let items = pass.video_items(&topic, frames);
             pass.queue(is_left, items);
         }
-        if !pass.pair(emit) {
+        if !pass.pair(emit) || !pass.release(emit, true) {
             return Ok(pass.summary);
         }
         let ms = self.options.sync_tolerance_ms;

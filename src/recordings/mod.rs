@@ -186,6 +186,9 @@ impl RecordedFrame {
             options: Some(options),
             // A recorded stamp is not a capture time on the sidecar's clock: a replay is aged from arrival.
             capture_time_unix_ns: 0,
+            stream_id: String::new(),
+            // The recorded stamp is the sensor's time: the sidecar's tracks measure speeds with it.
+            sensor_time_ns: u64::try_from(self.stamp_ns).unwrap_or(0),
         }
     }
 

@@ -13,6 +13,7 @@
 //! - [`conn`] — connection limits of both listeners (cap, handshake, header-read and keep-alive
 //!   timeouts, streams per connection).
 //! - [`foxglove`] — the live Foxglove WebSocket view, a frame observer beside the transports.
+//! - [`tracks`] — the tracks of each stream (per camera) and of the unary calls' `stream_id`s.
 
 pub mod api;
 pub mod client;
@@ -23,3 +24,4 @@ pub mod server;
 pub mod service;
 pub mod stream;
 pub mod tls;
+pub mod tracks;

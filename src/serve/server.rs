@@ -66,6 +66,8 @@ pub struct RunOptions {
     pub allow_import: bool,
     /// Sees every answered frame (the live Foxglove view of `--foxglove-addr`).
     pub observer: Option<Arc<dyn crate::serve::service::FrameObserver>>,
+    /// The model checks made at start (`farsight serve`), for `/healthz?verbose`.
+    pub models: Vec<crate::install::ModelCheck>,
 }
 
 impl std::fmt::Debug for RunOptions {
@@ -74,6 +76,7 @@ impl std::fmt::Debug for RunOptions {
             .field("reset_learner", &self.reset_learner)
             .field("allow_import", &self.allow_import)
             .field("observer", &self.observer.is_some())
+            .field("models", &self.models.len())
             .finish()
     }
 }
@@ -147,6 +150,7 @@ pub async fn run(
     if let Some(o) = opts.observer {
         service.set_observer(o);
     }
+    service.set_model_checks(opts.models);
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_not_serving::<PerceptionServer<GrpcApi>>().await;

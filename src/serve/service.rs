@@ -16,6 +16,8 @@ use crate::image_io::{self, ImageError, PixelFormat};
 use crate::learner::Learners;
 use crate::pipeline::{Depth, FrameResult, Mode, Pipeline, PipelineError, PipelineSettings};
 use crate::serve::metrics::Metrics;
+use crate::serve::tracks::{Sessions, StreamTracks, TracksError};
+use crate::stages::track::{FrameGeometry, Reset, TrackConfig};
 
 /// The `[server]` section.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -61,6 +63,14 @@ pub struct ServerConfig {
     /// This sidecar's vehicle: the `vehicle` label on every metric ("" = no label; the fleet
     /// view, docs/FLEET.md). One value per process, so it adds no series.
     pub vehicle: String,
+    /// Cameras one stream (a DetectStream, or a unary stream_id) keeps tracks for; a frame of one
+    /// more camera gets RESOURCE_EXHAUSTED.
+    pub max_cameras_per_stream: usize,
+    /// Unary streams (`DetectRequest.stream_id`) with tracks at once; a new one beyond ends the
+    /// least recently used.
+    pub max_track_sessions: usize,
+    /// A unary stream's tracks end after this long without a frame, seconds.
+    pub track_session_idle_s: f64,
 }
 
 impl Default for ServerConfig {
@@ -84,6 +94,9 @@ impl Default for ServerConfig {
             max_connections: 256,
             max_streams_per_connection: 100,
             vehicle: String::new(),
+            max_cameras_per_stream: 16,
+            max_track_sessions: 64,
+            track_session_idle_s: 60.0,
         }
     }
 }
@@ -113,6 +126,22 @@ impl ServerConfig {
         }
         if self.max_streams_per_connection == 0 {
             return Err("server.max_streams_per_connection: must be at least 1".into());
+        }
+        if !(1..=1024).contains(&self.max_cameras_per_stream) {
+            return Err(format!(
+                "server.max_cameras_per_stream: {} is not within 1..=1024",
+                self.max_cameras_per_stream
+            ));
+        }
+        if !(1..=65_536).contains(&self.max_track_sessions) {
+            return Err(format!(
+                "server.max_track_sessions: {} is not within 1..=65536",
+                self.max_track_sessions
+            ));
+        }
+        let idle = self.track_session_idle_s;
+        if !(idle.is_finite() && idle > 0.0 && idle <= 86_400.0) {
+            return Err(format!("server.track_session_idle_s: {idle} is not within (0, 86400] seconds"));
         }
         if self.max_frame_age_ms > 3_600_000 {
             return Err(format!(
@@ -145,6 +174,9 @@ pub enum ServeError {
     /// The worker queue is full (`RESOURCE_EXHAUSTED`, HTTP 429).
     #[error("server busy: {0} frames already queued; retry later")]
     Overloaded(usize),
+    /// A per-stream limit was reached (`RESOURCE_EXHAUSTED`, HTTP 429). The message names it.
+    #[error("{0}")]
+    Limit(String),
     /// The deadline passed before the work finished (`DEADLINE_EXCEEDED`, HTTP 504).
     #[error("deadline exceeded before the frame was processed")]
     Deadline,
@@ -217,6 +249,24 @@ pub struct DetectInput {
     pub capture_time_unix_ns: u64,
     /// When the server had read the request (`None`: when [`Service::detect`] is called).
     pub received: Option<Received>,
+    /// Unary calls: the stream whose tracks this frame joins ("" = none).
+    pub stream_id: String,
+    /// When the frame was taken on the sensor's clock, nanoseconds in any epoch; 0 = not given.
+    pub sensor_time_ns: u64,
+    /// The tracks the frame joins: its DetectStream's, or (set by [`Service::detect`]) its
+    /// `stream_id`'s; `None` = no tracks.
+    pub tracks: Option<Arc<StreamTracks>>,
+}
+
+impl DetectInput {
+    /// The frame's time for its tracks, seconds: the sensor time, else the capture time, else
+    /// `None` (one frame interval after the previous frame).
+    pub fn track_time_s(&self) -> Option<f64> {
+        [self.sensor_time_ns, self.capture_time_unix_ns]
+            .into_iter()
+            .find(|&ns| ns > 0)
+            .map(|ns| ns as f64 / 1e9)
+    }
 }
 
 /// When a request had been read, on both clocks: the monotonic one measures waiting, the wall
@@ -284,6 +334,8 @@ pub struct DetectOutput {
     pub skipped: Option<Skip>,
     /// Mode `adaptive`: the camera's learner activation ratio after this frame.
     pub activation_ratio: Option<f64>,
+    /// Set when the camera's tracks were reset before this frame.
+    pub tracks_reset: Option<Reset>,
 }
 
 /// Sees every answered frame beside the transports (the live Foxglove view, `serve::foxglove`),
@@ -397,6 +449,11 @@ pub struct Service {
     /// `farsight serve --allow-import`: ImportLearner is allowed.
     allow_import: AtomicBool,
     observer: ObserverSlot,
+    /// What `farsight serve` found of its models at start (`/healthz?verbose`).
+    model_checks: std::sync::RwLock<Vec<crate::install::ModelCheck>>,
+    /// `[track]`, or `None` when `track.enabled` is off.
+    tracks: Option<TrackConfig>,
+    sessions: Sessions,
 }
 
 /// What the workers share.
@@ -488,6 +545,14 @@ impl Service {
             flush,
             allow_import: AtomicBool::new(false),
             observer,
+            model_checks: std::sync::RwLock::default(),
+            tracks: pipeline.track.enabled.then(|| pipeline.track.clone()),
+            sessions: Sessions::new(
+                &pipeline.track,
+                cfg.max_cameras_per_stream,
+                cfg.max_track_sessions,
+                Duration::from_secs_f64(cfg.track_session_idle_s),
+            ),
         });
         Ok((svc, Loading { rx: load_rx, workers }))
     }
@@ -522,9 +587,31 @@ impl Service {
     pub fn inflight(&self) -> usize {
         self.inflight.load(Ordering::SeqCst)
     }
+    /// The tracks of a new stream (a `DetectStream` holds them while it lasts); `None` when
+    /// `track.enabled` is off.
+    pub fn stream_tracks(&self) -> Option<Arc<StreamTracks>> {
+        self.tracks
+            .as_ref()
+            .map(|cfg| Arc::new(StreamTracks::new(cfg, self.cfg.max_cameras_per_stream)))
+    }
+
+    /// Unary streams (`stream_id`) with tracks now.
+    pub fn track_sessions(&self) -> usize {
+        self.sessions.len()
+    }
+
     /// Lets `observer` see every answered frame from now on.
     pub fn set_observer(&self, observer: Arc<dyn FrameObserver>) {
         *self.observer.write().unwrap_or_else(|p| p.into_inner()) = Some(observer);
+    }
+
+    /// Keeps the model checks made at start, for the health detail.
+    pub fn set_model_checks(&self, checks: Vec<crate::install::ModelCheck>) {
+        *self.model_checks.write().unwrap_or_else(|p| p.into_inner()) = checks;
+    }
+
+    pub fn model_checks(&self) -> Vec<crate::install::ModelCheck> {
+        self.model_checks.read().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
     fn check_camera(&self, camera: &str) -> Result<(), ServeError> {
@@ -656,6 +743,12 @@ impl Service {
         let checked = self.check(input)?;
         if deadline.is_some_and(|d| d <= Instant::now()) {
             return Err(ServeError::Deadline);
+        }
+        if input.tracks.is_none() && !input.stream_id.is_empty() && self.tracks.is_some() {
+            input.tracks = Some(self.sessions.get(&input.stream_id, Instant::now()));
+        }
+        if let Some(t) = &input.tracks {
+            t.admit(&input.camera_id).map_err(|e| ServeError::Limit(e.to_string()))?;
         }
         // Streams only: the instant the frame becomes too old to be worth processing.
         let received = input.received.unwrap_or_else(Received::now);
@@ -806,6 +899,7 @@ fn skip(metrics: &Metrics, camera: &str, frame_id: &str, mode: Mode, reason: Ski
         depth_png: None,
         skipped: Some(Skip { reason, age_on_arrival }),
         activation_ratio: None,
+        tracks_reset: None,
     }
 }
 
@@ -849,6 +943,15 @@ pub fn check_request(
     }
     if input.frame_id.len() > 256 {
         return Err(ServeError::Invalid("frame_id: at most 256 bytes".into()));
+    }
+    if input.stream_id.len() > MAX_STREAM_ID_LEN {
+        return Err(ServeError::Invalid(format!(
+            "stream_id: {} bytes, at most {MAX_STREAM_ID_LEN}",
+            input.stream_id.len()
+        )));
+    }
+    if input.stream_id.chars().any(char::is_control) {
+        return Err(ServeError::Invalid("stream_id: control characters are not allowed".into()));
     }
     let mode = if input.mode.is_empty() {
         default_mode
@@ -896,6 +999,9 @@ pub fn check_request(
     }
     Ok(mode)
 }
+
+/// Longest accepted `stream_id`, bytes.
+pub const MAX_STREAM_ID_LEN: usize = 128;
 
 const MODES: &str = "baseline, near, sahi, full-sr, static, dynamic, adaptive";
 /// Class names in one request's filter (more than any detector has).
@@ -1216,6 +1322,29 @@ fn run_job(
     } else {
         pipeline.run_given(&frame, job.mode, depth)?
     };
+    // Every detection joins the tracks while the stream's state is held (so in the stream's
+    // order), then the request's filters choose what it sees.
+    let tracks_reset = match &input.tracks {
+        Some(tracks) => {
+            let left = frame.left();
+            let geometry = FrameGeometry {
+                width: left.cols(),
+                height: left.rows(),
+                focal_baseline: frame.calibration.focal_baseline(),
+            };
+            let update = tracks
+                .update(&input.camera_id, &mut result.detections, input.track_time_s(), geometry)
+                .map_err(|e| match e {
+                    TracksError::Cameras(_) => ServeError::Limit(e.to_string()),
+                    TracksError::Track(t) => ServeError::Invalid(t.to_string()),
+                })?;
+            if let Some(r) = update.reset {
+                tracing::warn!(reason = r.as_str(), "the camera's tracks were reset before this frame");
+            }
+            update.reset
+        }
+        None => None,
+    };
     if let Some(s) = stream.as_deref_mut() {
         s.frames += 1;
     }
@@ -1246,6 +1375,7 @@ fn run_job(
         depth_png,
         skipped: None,
         activation_ratio,
+        tracks_reset,
     })
 }
 

@@ -104,6 +104,8 @@ where
     S: Stream<Item = Result<DetectInput, E>> + Unpin,
 {
     let state = Arc::new(Mutex::new(StreamState::default()));
+    // The stream's tracks (per camera) live as long as the stream: they end with it.
+    let tracks = service.stream_tracks();
     let ahead = if service.pipelines_streams() { MAX_AHEAD } else { 1 };
     let mut pending: VecDeque<Slot<E>> = VecDeque::new();
     let mut reading = true;
@@ -164,6 +166,8 @@ where
                     pending.push_back(Slot::Answered(Some(Err(StreamEnd::Read(e)))));
                 }
                 Some(Ok(mut input)) => {
+                    input.tracks = tracks.clone();
+                    input.stream_id.clear(); // the stream's own tracks, whatever it names
                     let slot = match service.admit(&mut input, Admission::Wait, None) {
                         Err(e) => {
                             reading = false; // the stream ends with this error, after the answers before it

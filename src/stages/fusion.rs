@@ -322,6 +322,7 @@ impl Fusion {
                     class_name: b.class_name,
                     distance_m: depth.and_then(|d| box_distance(d, &b.scored.bbox, self.cfg.depth_core)),
                     branch: b.branch,
+                    track: None,
                 },
             })
             .collect();
@@ -530,6 +531,7 @@ mod tests {
             class_name: "car".into(),
             distance_m: Some(z),
             branch,
+            track: None,
         }
     }
 
@@ -576,6 +578,7 @@ mod tests {
             class_name: "person".into(),
             distance_m: None,
             branch: Branch::Far,
+            track: None,
         };
         let out = merge_detections(
             vec![
@@ -659,6 +662,7 @@ mod tests {
         let car = |y2: f32, branch| Detection {
             bbox: BBox::new(600.0, y2 - 20.0, 630.0, y2),
             branch,
+            track: None,
             ..det(20.0, 60.0, Branch::Far)
         };
         assert!(f.on_the_road(&car(172.9 + 20.0, Branch::Far), &c));

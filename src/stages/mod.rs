@@ -9,6 +9,9 @@
 //! 5. [`sr`] — super-resolution of the tiles (ESRGAN-slim in ONNX Runtime, or bicubic).
 //! 6. [`detect`] — ONNX detectors (raw YOLO head and end-to-end layouts), boxes in frame pixels.
 //! 7. [`fusion`] — distances, depth consistency, NMS / GREEDYNMM across the branches.
+//!
+//! Across frames: [`track`] — per-camera tracks (SORT with time stamps): ids, filtered distance,
+//! closing speed, time to contact; predictions for the next frame.
 
 pub mod decision;
 pub mod detect;
@@ -17,3 +20,4 @@ pub mod scene;
 pub mod sr;
 pub mod stereo;
 pub mod tiling;
+pub mod track;

@@ -271,6 +271,7 @@ mod tests {
             class_name: "car".into(),
             distance_m: None,
             branch: Branch::Near,
+            track: None,
         };
         let few = density(&[d(0.0)], 1242, 375);
         let many = density(&(0..10).map(|i| d(i as f32 * 60.0)).collect::<Vec<_>>(), 1242, 375);

@@ -202,6 +202,7 @@ pub fn kitti_request(dir: &std::path::Path, id: &str, camera: &str, mode: &str) 
             ..Default::default()
         }),
         capture_time_unix_ns: 0,
+        ..Default::default()
     }
 }
 

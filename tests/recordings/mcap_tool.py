@@ -12,7 +12,8 @@ Input: a KITTI odometry sequence folder (image_2/, image_3/, calib.txt, times.tx
 
 Variants of `ros2`: normal, one-camera, mismatched (right stamps of pairs 2 and 3 are 40 ms
 late), unknown-encoding (pair 1's left image declares an encoding no one reads), missing-calibration
-(no CameraInfo before pair 2), truncated (the file cut at 60 % of its size); rgbd32 / rgbd16: one
+(no CameraInfo before pair 2), info-after (each image followed by its CameraInfo of the same stamp, as
+camera drivers often publish them), truncated (the file cut at 60 % of its size); rgbd32 / rgbd16: one
 colour camera and a depth topic (32FC1 metres / 16UC1 millimetres) instead of a right camera.
 """
 
@@ -114,6 +115,7 @@ def write_ros2(args):
                 if side == "right" and v == "mismatched" and i in (2, 3):
                     stamp += 40_000_000
                 header = {"stamp": ros_time(stamp), "frame_id": "stereo_" + side}
+                info = None
                 if not (v == "missing-calibration" and i < 2):
                     info = {
                         "header": header,
@@ -128,6 +130,7 @@ def write_ros2(args):
                         "binning_y": 0,
                         "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
                     }
+                if info is not None and v != "info-after":
                     w.write_message(f"/stereo/{side}/camera_info", info_schema, info, log_time=stamp, publish_time=stamp)
                 unknown = v == "unknown-encoding" and i == 1 and side == "left"
                 if args.raw:
@@ -143,6 +146,8 @@ def write_ros2(args):
                 else:
                     msg = {"header": header, "format": "webp" if unknown else "png", "data": seq.png(side, i)}
                 w.write_message(topic.format(side), img_schema, msg, log_time=stamp, publish_time=stamp)
+                if info is not None and v == "info-after":
+                    w.write_message(f"/stereo/{side}/camera_info", info_schema, info, log_time=stamp, publish_time=stamp)
         w.finish()
     if v == "truncated":
         size = os.path.getsize(args.out)

@@ -23,6 +23,7 @@ pub fn status(e: ServeError) -> Status {
     match e {
         ServeError::Invalid(m) => Status::invalid_argument(m),
         ServeError::Overloaded(_) => Status::resource_exhausted(e.to_string()),
+        ServeError::Limit(m) => Status::resource_exhausted(m),
         ServeError::Deadline => Status::deadline_exceeded(e.to_string()),
         ServeError::Unavailable(m) => Status::unavailable(m),
         ServeError::NotFound(m) => Status::not_found(m),
@@ -101,6 +102,9 @@ pub fn input_from_proto(req: pb::DetectRequest) -> Result<DetectInput, ServeErro
         return_depth: options.return_depth,
         capture_time_unix_ns: req.capture_time_unix_ns,
         received: None,
+        stream_id: req.stream_id,
+        sensor_time_ns: req.sensor_time_ns,
+        tracks: None,
     })
 }
 
@@ -128,6 +132,7 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
                     Branch::Near => pb::Branch::Near as i32,
                     Branch::Far => pb::Branch::Far as i32,
                 },
+                track: d.track.as_ref().map(pb::Track::from),
             })
             .collect(),
         tiles: r
@@ -170,6 +175,7 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
             activation_ratio: out.activation_ratio.unwrap_or_default(),
         }),
         skipped: out.skipped.map(|s| s.reason.as_str().to_string()).unwrap_or_default(),
+        tracks_reset: out.tracks_reset.map(|r| r.as_str().to_string()).unwrap_or_default(),
     }
 }
 

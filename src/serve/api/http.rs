@@ -1,4 +1,5 @@
-//! HTTP (axum): `GET /healthz`, `GET /readyz`, `GET /metrics`, `POST /v1/detect` (multipart).
+//! HTTP (axum): `GET /healthz` (`?verbose`: the build and the model checks as JSON), `GET /readyz`,
+//! `GET /metrics`, `POST /v1/detect` (multipart).
 
 use std::sync::Arc;
 
@@ -19,7 +20,7 @@ impl From<ServeError> for ApiError {
     fn from(e: ServeError) -> Self {
         let code = match e {
             ServeError::Invalid(_) => StatusCode::BAD_REQUEST,
-            ServeError::Overloaded(_) => StatusCode::TOO_MANY_REQUESTS,
+            ServeError::Overloaded(_) | ServeError::Limit(_) => StatusCode::TOO_MANY_REQUESTS,
             ServeError::Deadline => StatusCode::GATEWAY_TIMEOUT,
             ServeError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ServeError::NotFound(_) => StatusCode::NOT_FOUND,
@@ -41,13 +42,31 @@ impl IntoResponse for ApiError {
 pub fn router(service: Arc<Service>) -> Router {
     let limit = service.config().max_message_bytes;
     Router::new()
-        .route("/healthz", get(|| async { "ok\n" }))
+        .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/v1/detect", post(detect))
         .route("/v1/learner/{camera_id}", get(learner))
         .layer(DefaultBodyLimit::max(limit))
         .with_state(service)
+}
+
+/// `ok`, or with `?verbose` the build and the model checks made at start.
+async fn healthz(State(s): State<Arc<Service>>, uri: axum::http::Uri) -> Response {
+    let verbose = uri
+        .query()
+        .is_some_and(|q| q.split('&').any(|p| p == "verbose" || p.starts_with("verbose=")));
+    if !verbose {
+        return "ok\n".into_response();
+    }
+    Json(serde_json::json!({
+        "status": "ok",
+        "ready": s.is_ready(),
+        "version": env!("CARGO_PKG_VERSION"),
+        "commit": crate::GIT_COMMIT,
+        "models": s.model_checks(),
+    }))
+    .into_response()
 }
 
 async fn readyz(State(s): State<Arc<Service>>) -> Response {
@@ -143,6 +162,7 @@ async fn detect_inner(
             "camera_id" => input.camera_id = text(),
             "frame_id" => input.frame_id = text(),
             "mode" => input.mode = text(),
+            "stream_id" => input.stream_id = text(),
             "return_depth" => input.return_depth = matches!(text().trim(), "1" | "true"),
             "min_score" => input.min_score = text().trim().parse().map_err(|_| bad(format!("options.min_score: {:?} is not a number", text())))?,
             "classes" => input.classes = text().split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
@@ -150,7 +170,7 @@ async fn detect_inner(
                 let i = CAL.iter().position(|c| *c == n).unwrap_or(0);
                 cal[i] = Some(number(n, &text())?);
             }
-            other => return Err(bad(format!("{other}: unknown form field (left, right, depth, fx, fy, cx, cy, baseline_m, camera_id, frame_id, mode, classes, min_score, return_depth)"))),
+            other => return Err(bad(format!("{other}: unknown form field (left, right, depth, fx, fy, cx, cy, baseline_m, camera_id, frame_id, stream_id, mode, classes, min_score, return_depth)"))),
         }
     }
     if cal.iter().any(Option::is_some) {
@@ -166,5 +186,6 @@ async fn detect_inner(
     let out = s.detect(input, Admission::TryNow, None).await?;
     let mut j = FrameJson::from(&out.result);
     j.frame = out.result.frame_id.clone();
+    j.tracks_reset = out.tracks_reset.map(|r| r.as_str().to_string());
     Ok(j)
 }
