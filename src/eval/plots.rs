@@ -799,7 +799,8 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<bool, PlotError> {
 /// Over the sequence (time stamps, else frame numbers): each mode's latency on a log scale with
 /// the frame interval dashed, late frames crossed and skipped ones boxed; SR on or off per mode;
 /// the adaptive learner's threshold and activation ratio with its phase; and, when the records
-/// carry them (an optional series), the tracks open per frame. `false` without frames.
+/// carry them (an optional series), the tracked objects per frame (distinct track ids in the
+/// answer). `false` without frames.
 pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
     let Some(first) = report.modes.iter().find(|m| !m.timeline.is_empty()) else {
         return Ok(false);
@@ -1023,7 +1024,7 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
             legend(&mut chart, SeriesLabelPosition::LowerRight, 13)?;
         }
 
-        // Tracks open per frame, where the answers carry them.
+        // Tracked objects per frame (distinct track ids in the answer), where the answers carry them.
         if !tracked.is_empty() {
             let most = tracked
                 .iter()
@@ -1032,7 +1033,7 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
                 .unwrap_or(0)
                 .max(1) as f64;
             let mut chart = ChartBuilder::on(&tracks_area)
-                .caption("Tracks open per frame", (FONT, 18))
+                .caption("Tracked objects per frame (distinct track ids in the answer)", (FONT, 18))
                 .margin(12)
                 .x_label_area_size(36)
                 .y_label_area_size(64)

@@ -56,12 +56,24 @@ pub struct FrameRecord {
     /// `arrived_stale` or `queue_wait`; no detections then.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skipped: Option<String>,
-    /// Tracks open on the stream after this frame, where the answers carry track ids; `None`
-    /// otherwise (the timeline draws them when present).
+    /// Tracked objects in this frame's answer: its detections' distinct track ids
+    /// ([`tracked_objects`]); `None` where none carries a track (no tracks on the run, separate
+    /// scenes, a skipped frame). The timeline draws them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tracks: Option<usize>,
     /// The adaptive decision (mode `adaptive`), for the annotated MCAP output.
     pub decision: Option<crate::stages::decision::Decision>,
+}
+
+/// The distinct track ids among `detections`; `None` when none carries a track.
+pub fn tracked_objects(detections: &[Detection]) -> Option<usize> {
+    let mut ids: Vec<u64> = detections.iter().filter_map(|d| d.track.as_ref().map(|t| t.id)).collect();
+    if ids.is_empty() {
+        return None;
+    }
+    ids.sort_unstable();
+    ids.dedup();
+    Some(ids.len())
 }
 
 impl FrameRecord {

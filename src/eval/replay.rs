@@ -24,7 +24,7 @@ use opencv::prelude::*;
 use tokio_stream::wrappers::ReceiverStream;
 
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
-use crate::eval::record::{FrameRecord, LearnerSample, Paced};
+use crate::eval::record::{tracked_objects, FrameRecord, LearnerSample, Paced};
 use crate::eval::report::DatasetInfo;
 use crate::eval::resample::Resample;
 use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile, TrackState};
@@ -452,6 +452,7 @@ pub fn record_from_response(
     } else {
         Some(image_io::decode_depth_png("depth_png", &r.depth_png, max_dim)?)
     };
+    let tracks = tracked_objects(&detections);
     Ok(FrameRecord {
         frame_id: info.frame_id.clone(),
         width: info.width,
@@ -487,7 +488,7 @@ pub fn record_from_response(
         learner,
         paced: None,
         skipped: (!r.skipped.is_empty()).then_some(r.skipped),
-        tracks: None,
+        tracks,
     })
 }
 
@@ -509,6 +510,7 @@ pub fn record_from_result(
         width: info.width,
         height: info.height,
         stereo: info.stereo,
+        tracks: tracked_objects(&r.detections),
         detections: std::mem::take(&mut r.detections),
         tiles: std::mem::take(&mut r.tiles),
         timings: r.timings.clone(),
@@ -519,7 +521,6 @@ pub fn record_from_result(
         learner,
         paced: None,
         skipped: None,
-        tracks: None,
     }
 }
 
@@ -792,6 +793,7 @@ pub async fn replay_source(
         let mut rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
         if !sequence {
             rec.detections.iter_mut().for_each(|d| d.track = None);
+            rec.tracks = None;
         }
         rec.paced = paced.map(|(start, due)| Paced {
             due_s: (due - start).as_secs_f64(),

@@ -1,5 +1,5 @@
 //! A run over a sequence, frame by frame: time stamp, latency, SR on or off, tiles, the adaptive
-//! learner's state and (where the answers carry them) open tracks; and the per-stage latency
+//! learner's state and (where the answers carry them) tracked objects; and the per-stage latency
 //! figures of a run's frames.
 //!
 //! Latency is the time from a frame being due to its answer under `--realtime` (the streaming
@@ -27,7 +27,8 @@ pub struct TimelineEntry {
     pub activation_ratio: Option<f64>,
     /// Answered without processing (`arrived_stale`, `queue_wait`).
     pub skipped: Option<String>,
-    /// Tracks open after the frame, where the answers carry track ids.
+    /// Tracked objects in the frame's answer (distinct track ids), on a run whose answers carry
+    /// tracks (0 for a processed frame without any then); `None` otherwise and for skipped frames.
     pub tracks: Option<usize>,
 }
 
@@ -37,6 +38,7 @@ fn latency_ms(f: &FrameRecord) -> f64 {
 
 /// One entry per record, in order.
 pub fn timeline(frames: &[FrameRecord]) -> Vec<TimelineEntry> {
+    let tracked = frames.iter().any(|f| f.tracks.is_some());
     frames
         .iter()
         .map(|f| TimelineEntry {
@@ -49,7 +51,7 @@ pub fn timeline(frames: &[FrameRecord]) -> Vec<TimelineEntry> {
             threshold: f.learner.as_ref().map(|l| l.threshold),
             activation_ratio: f.learner.as_ref().map(|l| l.activation_ratio),
             skipped: f.skipped.clone(),
-            tracks: f.tracks,
+            tracks: f.tracks.or((tracked && f.skipped.is_none()).then_some(0)),
         })
         .collect()
 }
@@ -128,7 +130,12 @@ mod tests {
         let p = |due_s, answered_s| Some(Paced { due_s, answered_s });
         let mut skipped = rec("c", p(0.2, 0.26), true);
         skipped.skipped = Some("queue_wait".into());
-        let frames = [rec("a", p(0.0, 0.05), true), rec("b", p(0.1, 0.25), true), skipped, rec("d", p(0.3, 0.45), false)];
+        let frames = [
+            rec("a", p(0.0, 0.05), true),
+            rec("b", p(0.1, 0.25), true),
+            skipped,
+            rec("d", p(0.3, 0.45), false),
+        ];
         let t = timeline(&frames);
         assert!((t[1].latency_ms - 150.0).abs() < 1e-9);
         assert_eq!(
@@ -142,5 +149,41 @@ mod tests {
         let l = latency("x", &[1.0, 2.0, 3.0]);
         assert_eq!((l.mean, l.p50), (2.0, 2.0));
         assert!(latency("x", &[]).mean.is_nan());
+    }
+
+    #[test]
+    fn tracked_objects_come_from_the_answers_track_ids() {
+        use crate::eval::record::tracked_objects;
+        use crate::frame::{BBox, Branch, Detection, TrackState};
+        let det = |id: Option<u64>| Detection {
+            bbox: BBox::new(0.0, 0.0, 10.0, 10.0),
+            score: 0.9,
+            class_id: 2,
+            class_name: "car".into(),
+            distance_m: None,
+            branch: Branch::Near,
+            track: id.map(|id| TrackState {
+                id,
+                age: 1,
+                hits: 1,
+                distance_m: None,
+                closing_speed_mps: None,
+                time_to_contact_s: None,
+            }),
+        };
+        // Distinct ids; a detection without a track (max_tracks taken) is not one.
+        assert_eq!(tracked_objects(&[det(Some(3)), det(Some(7)), det(None), det(Some(3))]), Some(2));
+        assert_eq!(tracked_objects(&[det(None)]), None);
+        assert_eq!(tracked_objects(&[]), None);
+        // On a tracked run a processed frame without tracked objects counts 0; a skipped one none.
+        let mut a = rec("a", None, false);
+        a.tracks = Some(2);
+        let b = rec("b", None, false);
+        let mut c = rec("c", None, false);
+        c.skipped = Some("arrived_stale".into());
+        let t = timeline(&[a, b, c]);
+        assert_eq!(t.iter().map(|e| e.tracks).collect::<Vec<_>>(), [Some(2), Some(0), None]);
+        // An untracked run has none.
+        assert!(timeline(&[rec("a", None, false)])[0].tracks.is_none());
     }
 }
