@@ -369,25 +369,30 @@ fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
         .collect();
     let out = tmpdir("realtime");
     let frames = "000000,000001,000002";
-    let run = |kitti: &std::path::Path, out: &std::path::Path| {
+    let run_with = |kitti: &std::path::Path, out: &std::path::Path, more: &[&str]| {
         Command::new(env!("CARGO_BIN_EXE_farsight"))
             .args(["replay", "--server", &server().url(), "--realtime", "--modes", "adaptive"])
             .args(["--frames", frames, "--camera-id", "realtime-test", "--kitti"])
             .arg(kitti)
             .arg("--out")
             .arg(out)
+            .args(more)
             .output()
             .unwrap()
     };
     // The object layout has no time stamps: a clear error before any frame is sent.
-    let bad = run(&data.join("kitti/object"), &out.join("bad"));
+    let bad = run_with(&data.join("kitti/object"), &out.join("bad"), &[]);
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(
         !bad.status.success() && stderr.contains("error: --realtime:") && stderr.contains("times.txt"),
         "{stderr}"
     );
+    // A stream is judged whole: no shards of it.
+    let bad = run_with(&seq, &out.join("bad"), &["--shard", "1/2"]);
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && stderr.contains("--realtime with --shard"), "{stderr}");
 
-    let o = run(&seq, &out);
+    let o = run_with(&seq, &out, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["dataset"]["layout"], "odometry");
@@ -395,6 +400,7 @@ fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
     assert!(report["comparisons"].as_array().unwrap().is_empty() && report["reference"].is_null());
     let modes = report["modes"].as_array().unwrap();
     assert_eq!(modes.len(), 1);
+    let num = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"));
     for m in modes {
         let mode = m["mode"].as_str().unwrap();
         assert!(m["eval"].is_null());
@@ -402,35 +408,80 @@ fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
         assert_eq!(tl.len(), 3, "{mode}");
         let rt = &m["realtime"];
         assert_eq!(rt["frames"], 3);
-        let interval = rt["interval_ms"].as_f64().unwrap();
+        let interval = num(&rt["interval_ms"]);
         assert!((interval - 103.6).abs() < 0.5, "{mode}: interval {interval}");
         let late: Vec<&str> = rt["late"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
         assert_eq!(rt["late_frames"].as_u64().unwrap() as usize, late.len());
+        assert!((num(&rt["late_share"]) - late.len() as f64 / 3.0).abs() < 1e-12, "{rt}");
+        // Each frame as the client saw it: due (sent) at its time stamp, judged by the latest
+        // answer that had come by then; late when its own came after the next frame was due.
+        let per = rt["per_frame"].as_array().unwrap();
+        assert_eq!(per.len(), 3);
+        for (k, f) in per.iter().enumerate() {
+            let frame = f["frame"].as_str().unwrap();
+            let (due, answered) = (num(&f["due_ms"]), num(&f["answered_ms"]));
+            assert!((due - (times[k] - times[0]) * 1000.0).abs() < 1e-6, "{mode} {frame}: due {due}");
+            assert!(answered > due && (num(&f["latency_ms"]) - (answered - due)).abs() < 1e-6, "{f}");
+            let next_due = per.get(k + 1).map_or(due + interval, |n| num(&n["due_ms"]));
+            assert_eq!(late.contains(&frame), !f["skipped"].is_null() || answered > next_due, "{mode} {f}");
+            let before: Option<usize> = (0..k)
+                .rev()
+                .find(|&j| per[j]["skipped"].is_null() && num(&per[j]["answered_ms"]) <= due);
+            assert_eq!(f["answer_of"].as_str(), before.map(|j| per[j]["frame"].as_str().unwrap()), "{f}");
+            assert_eq!(f["lag_frames"].as_u64(), before.map(|j| (k - j) as u64), "{f}");
+            let (offline, contained) = (f["offline_detections"].as_u64().unwrap(), f["contained"].as_u64().unwrap());
+            assert!(contained <= offline, "{f}");
+            if k == 0 {
+                assert_eq!(contained, 0, "nothing was answered when the first frame was due");
+            }
+        }
+        let lat = &rt["latency_ms"];
+        let (p50, p95, max) = (num(&lat["p50"]), num(&lat["p95"]), num(&lat["max"]));
+        assert!(0.0 < p50 && p50 <= p95 && p95 <= max, "{lat}");
+        let stages: Vec<&str> = rt["stages_ms"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|l| l["stage"].as_str().unwrap())
+            .collect();
+        assert_eq!(stages, ["stereo", "tiling", "sr", "near", "far", "fusion", "total"]);
+        let total = &rt["stages_ms"][6];
+        assert!(num(&total["p50"]) > 0.0 && num(&total["p50"]) <= max, "{total}");
+        // Agreement with the offline run of the same frames (no labels here).
+        let a = &rt["agreement"];
+        let share = num(&a["share"]);
+        assert!((0.0..=1.0).contains(&share), "{a}");
+        let (n, c) = (a["offline_detections"].as_u64().unwrap(), a["contained"].as_u64().unwrap());
+        assert!(n > 0 && (share - c as f64 / n as f64).abs() < 1e-12, "{a}");
+        assert!((0.0..=1.0).contains(&num(&a["one_frame_late_share"])), "{a}");
+        assert!(rt["recall"].as_array().unwrap().is_empty());
         for (k, t) in tl.iter().enumerate() {
             assert_eq!(t["t_s"].as_f64().unwrap(), times[k], "{mode} {k}");
             let latency = t["latency_ms"].as_f64().unwrap();
             assert!(latency > 0.0, "{mode} {k}: {latency}");
-            // Late: answered after the next frame was due (the last: one median interval on).
-            let gap_ms = if k + 1 < tl.len() {
-                (times[k + 1] - times[k]) * 1000.0
-            } else {
-                interval
-            };
-            let frame = t["frame"].as_str().unwrap();
-            if (latency - gap_ms).abs() > 1.0 {
-                assert_eq!(late.contains(&frame), latency > gap_ms, "{mode} {frame}: {latency} ms vs {gap_ms}");
-            }
             assert_eq!(t["sr_on"].as_bool().unwrap(), t["tiles"].as_u64().unwrap() > 0);
+            // The stream keeps tracks over the sequence: each processed frame counts its tracked objects.
+            if t["skipped"].is_null() {
+                assert!(t["tracks"].is_u64(), "{mode} {k}: {t}");
+            }
             // The learner's side, from each response's decision.
             assert_eq!(t["phase"], "init");
             assert!(t["threshold"].as_f64().unwrap() > 0.0);
             let a = t["activation_ratio"].as_f64().unwrap();
             assert!((0.0..=1.0).contains(&a), "{a}");
         }
+        assert!(
+            tl.iter().any(|t| t["tracks"].as_u64().is_some_and(|n| n > 0)),
+            "{mode}: no tracked object"
+        );
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(
-        md.contains("## Real time") && !md.contains("Recall") && !md.contains("ground truth"),
+        md.contains("## Real time")
+            && md.contains("| agreement |")
+            && md.contains("stage times")
+            && !md.contains("Recall")
+            && !md.contains("ground truth"),
         "{md}"
     );
     assert!(out.join("timeline.png").is_file() && !out.join("pr_curves.png").exists());

@@ -292,6 +292,11 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
                     dir.display()
                 )));
             }
+            if realtime && a.shard.is_some() {
+                return Err(usage(
+                    "--realtime with --shard: a streaming run is judged over the whole sequence in one stream; run it unsharded",
+                ));
+            }
             shard = a.shard.map(|s| plan.select_shard(s));
             if shard.is_some() && modes.contains(&Mode::Adaptive) {
                 eprintln!("note: --shard: mode adaptive's learner sees only this shard's frames, so its figures are not those of an unsharded run");
@@ -380,6 +385,12 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
         }
         let ms = frames.iter().map(|f| f.client_ms).sum::<f64>() / frames.len().max(1) as f64;
         tracing::info!(mode = mode.as_str(), frames = frames.len(), ms_per_frame = ms, "mode done");
+        if let Some(f) = frames.iter().find(|f| realtime && f.t_s.is_none()) {
+            return Err(usage(format!(
+                "--realtime: frame {} has no time stamp to be paced by (a recording's log or header stamps, an odometry sequence's times.txt)",
+                f.frame_id
+            )));
+        }
         let streamed = if realtime {
             let bar = indicatif::ProgressBar::new(frames.len() as u64)
                 .with_style(style.clone())
