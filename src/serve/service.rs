@@ -404,9 +404,10 @@ pub(crate) struct Ticket {
     arrival_age: Duration,
 }
 
-/// The outcome of admission: answered at once (skipped on arrival), or to be run.
+/// The outcome of admission: answered at once (skipped on arrival; boxed, as it is rare and
+/// large), or to be run.
 pub(crate) enum Admitted {
-    Answered(DetectOutput),
+    Answered(Box<DetectOutput>),
     Go(Ticket),
 }
 
@@ -702,7 +703,7 @@ impl Service {
         deadline: Option<Instant>,
     ) -> Result<DetectOutput, ServeError> {
         let ticket = match self.admit(&mut input, admission, deadline)? {
-            Admitted::Answered(out) => return Ok(out),
+            Admitted::Answered(out) => return Ok(*out),
             Admitted::Go(t) => t,
         };
         let _guard = self.inflight_guard();
@@ -757,14 +758,14 @@ impl Service {
         let too_old_at = match (admission, self.cfg.max_frame_age()) {
             (Admission::Wait, Some(max)) => {
                 if arrival_age >= max {
-                    return Ok(Admitted::Answered(skip(
+                    return Ok(Admitted::Answered(Box::new(skip(
                         &self.metrics,
                         &input.camera_id,
                         &input.frame_id,
                         mode,
                         SkipReason::ArrivedStale,
                         arrival_age,
-                    )));
+                    ))));
                 }
                 Some(received.at + (max - arrival_age))
             }

@@ -66,8 +66,9 @@ impl<T> Task<T> {
 
 /// A frame of the stream that is not answered yet.
 enum Slot<E> {
-    /// Answered without work (skipped on arrival, refused), or the stream's end.
-    Answered(Option<StreamAnswer<E>>),
+    /// Answered without work (skipped on arrival, refused), or the stream's end (boxed: an
+    /// answer is large beside the other slots).
+    Answered(Option<Box<StreamAnswer<E>>>),
     /// Its first step on a depth thread.
     Depth(Task<DepthReply>, OwnedInflight),
     /// In detection (or the whole frame path); in flight until answered.
@@ -75,6 +76,10 @@ enum Slot<E> {
         task: Task<Result<DetectOutput, ServeError>>,
         _inflight: OwnedInflight,
     },
+}
+
+fn answered<E>(a: StreamAnswer<E>) -> Slot<E> {
+    Slot::Answered(Some(Box::new(a)))
 }
 
 /// What became of the oldest frame.
@@ -88,7 +93,7 @@ async fn front<E>(slot: Option<&mut Slot<E>>) -> Front<E> {
     match slot {
         None => std::future::pending().await,
         Some(Slot::Answered(a)) => match a.take() {
-            Some(a) => Front::Answer(a),
+            Some(a) => Front::Answer(*a),
             None => std::future::pending().await,
         },
         Some(Slot::Depth(t, _)) => Front::DepthDone(t.join().await.unwrap_or_else(DepthReply::Failed)),
@@ -113,9 +118,9 @@ where
     loop {
         if reading && service.is_shutting_down() {
             reading = false;
-            pending.push_back(Slot::Answered(Some(Err(StreamEnd::Serve(ServeError::Unavailable(
+            pending.push_back(answered(Err(StreamEnd::Serve(ServeError::Unavailable(
                 "server is shutting down; the stream ends after the frames already answered".into(),
-            ))))));
+            )))));
         }
         let can_read = reading && pending.len() < ahead;
         if pending.is_empty() && !can_read {
@@ -153,8 +158,8 @@ where
                                 _inflight: guard,
                             }
                         }
-                        DepthReply::Skipped(out) => Slot::Answered(Some(Ok(out))),
-                        DepthReply::Failed(e) => Slot::Answered(Some(Err(StreamEnd::Serve(e)))),
+                        DepthReply::Skipped(out) => answered(Ok(out)),
+                        DepthReply::Failed(e) => answered(Err(StreamEnd::Serve(e))),
                     };
                     *slot = next;
                 }
@@ -163,7 +168,7 @@ where
                 None => reading = false,
                 Some(Err(e)) => {
                     reading = false;
-                    pending.push_back(Slot::Answered(Some(Err(StreamEnd::Read(e)))));
+                    pending.push_back(answered(Err(StreamEnd::Read(e))));
                 }
                 Some(Ok(mut input)) => {
                     input.tracks = tracks.clone();
@@ -171,9 +176,9 @@ where
                     let slot = match service.admit(&mut input, Admission::Wait, None) {
                         Err(e) => {
                             reading = false; // the stream ends with this error, after the answers before it
-                            Slot::Answered(Some(Err(StreamEnd::Serve(e))))
+                            answered(Err(StreamEnd::Serve(e)))
                         }
-                        Ok(Admitted::Answered(out)) => Slot::Answered(Some(Ok(out))),
+                        Ok(Admitted::Answered(out)) => answered(Ok(*out)),
                         Ok(Admitted::Go(ticket)) => {
                             let guard = service.inflight_owned();
                             let busy = pending.iter().any(|s| !matches!(s, Slot::Answered(_)));
