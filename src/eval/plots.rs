@@ -849,7 +849,7 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
         .iter()
         .filter(|m| m.timeline.iter().any(|t| t.tracks.is_some()))
         .collect();
-    let height = if tracked.is_empty() { 980 } else { 1180 };
+    let height = if tracked.is_empty() { 980 } else { 1250 };
     chart_png(path, (1300, height), |root| {
         let (top, rest) = root.split_vertically(430);
         let (mid, rest) = rest.split_vertically(190);
@@ -922,7 +922,10 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
         // SR on/off, one row per mode.
         let n = report.modes.len();
         let mut chart = ChartBuilder::on(&mid)
-            .caption("SR per frame (filled: on, with its tile count; hollow: off)", (FONT, 18))
+            .caption(
+                "SR per frame (filled: on, with its tile count; hollow: off; none: skipped)",
+                (FONT, 18),
+            )
             .margin(12)
             .x_label_area_size(10)
             .y_label_area_size(64)
@@ -942,10 +945,17 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
             let c = mode_colour(&m.mode);
             let y = j as f64;
             chart
-                .draw_series(xs(m).into_iter().zip(&m.timeline).map(|(x, t)| {
-                    let style = if t.sr_on { c.filled() } else { c.stroke_width(1) };
-                    Circle::new((x, y), if t.sr_on { 7 } else { 4 }, style)
-                }))
+                // Skipped frames were not processed: neither on nor off.
+                .draw_series(
+                    xs(m)
+                        .into_iter()
+                        .zip(&m.timeline)
+                        .filter(|(_, t)| t.skipped.is_none())
+                        .map(|(x, t)| {
+                            let style = if t.sr_on { c.filled() } else { c.stroke_width(1) };
+                            Circle::new((x, y), if t.sr_on { 7 } else { 4 }, style)
+                        }),
+                )
                 .map_err(draw_err)?;
             chart
                 .draw_series(
@@ -1003,7 +1013,8 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
                 .label(format!("{} activation ratio", m.mode))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], grey.stroke_width(2)));
             let mut last: Option<&str> = None;
-            for (xv, t) in x.iter().zip(&m.timeline) {
+            // Skipped frames carry no decision: they change no phase.
+            for (xv, t) in x.iter().zip(&m.timeline).filter(|(_, t)| t.skipped.is_none()) {
                 let phase = t.phase.as_deref().unwrap_or("");
                 if last != Some(phase) {
                     chart
