@@ -370,6 +370,26 @@ mod tests {
     }
 
     #[test]
+    fn one_frame_or_only_skipped_answers_give_figures_not_panics() {
+        // One frame: no spacing to judge by, so late only if skipped; no offline run: no agreement.
+        let one = [rec("a", vec![car(0.0, 0.9)], Some((0.0, 3.0)), None)];
+        let r = evaluate(&one, None, &BTreeMap::new(), &MatchConfig::default()).unwrap();
+        assert_eq!((r.late_frames, r.interval_ms, r.latency_ms.frames), (0, 0.0, 1));
+        assert!(r.agreement.is_none() && r.recall.is_empty());
+        // Every answer skipped: all late, the client never held an answer, no latency figures.
+        let offline = [rec("a", vec![car(0.0, 0.9)], None, None), rec("b", vec![car(0.0, 0.9)], None, None)];
+        let skipped = [
+            rec("a", vec![], Some((0.0, 0.01)), Some("arrived_stale")),
+            rec("b", vec![], Some((0.1, 0.11)), Some("arrived_stale")),
+        ];
+        let r = evaluate(&skipped, Some(&offline), &BTreeMap::new(), &MatchConfig::default()).unwrap();
+        assert_eq!((r.late_frames, r.late_share, r.latency_ms.frames), (2, 1.0, 0));
+        assert!(r.latency_ms.p50.is_nan() && r.per_frame.iter().all(|f| f.answer_of.is_none()));
+        assert_eq!(r.agreement.map(|a| (a.contained, a.share)), Some((0, Some(0.0))));
+        assert_eq!(r.skipped.get("arrived_stale"), Some(&2));
+    }
+
+    #[test]
     fn with_labels_streaming_recall_stands_beside_the_offline_one() {
         let label = |x: f32| KittiLabel {
             class: "Car".into(),
