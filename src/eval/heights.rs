@@ -163,9 +163,9 @@ mod tests {
             det("car", &labels[5], 1.0),
             det("truck", &labels[6], 1.0),
         ];
-        let run = ModeRun {
-            mode: Mode::Near,
-            frames: vec![FrameRecord {
+        let run = ModeRun::new(
+            Mode::Near,
+            vec![FrameRecord {
                 frame_id: "f".into(),
                 width: 100,
                 height: 100,
@@ -180,8 +180,10 @@ mod tests {
                 t_s: None,
                 learner: None,
                 paced: None,
+                skipped: None,
+                tracks: None,
             }],
-        };
+        );
         let mut all = BTreeMap::new();
         all.insert("f".to_string(), labels);
         let m = MatchedRun::new(&run, &all, &MatchConfig::new(Protocol::Kitti, HEIGHT_IOU));

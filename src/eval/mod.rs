@@ -41,4 +41,5 @@ pub mod record;
 pub mod replay;
 pub mod report;
 pub mod resample;
+pub mod streaming;
 pub mod timeline;

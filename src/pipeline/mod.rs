@@ -221,7 +221,9 @@ pub enum PipelineError {
 
 /// Milliseconds spent per stage on one frame. `near` (the whole-frame pass of the near detector)
 /// and `far` (the far branch after depth: tiling, SR and the far detector; in `baseline` and
-/// `sahi` the large detector's whole work) overlap in time.
+/// `sahi` the large detector's whole work) overlap in time. With depth computed ahead
+/// ([`Pipeline::depth_step`], a pipelined stream) `stereo` is that step's time and `total` that
+/// time plus the second step's ([`Pipeline::run_given`]), without the wait between them.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct StageTimings {
     pub stereo: f64,
@@ -251,6 +253,16 @@ pub struct FrameResult {
     /// detections of `detections` that are no near duplicates ([`Fusion::far_yield`]), before
     /// any client filter. `None` when no far pass ran (or an adaptive frame's gate turned it off).
     pub far_yield: Option<Vec<Detection>>,
+}
+
+/// A frame's depth from the first of the frame path's two steps ([`Pipeline::depth_step`]): a
+/// pipelined stream computes it for frame t+1 while frame t is in detection, then hands it to
+/// [`Pipeline::run_given`].
+#[derive(Debug)]
+pub struct Depth {
+    pub map: DepthMap,
+    /// Time of the step, milliseconds (the frame's `stereo` timing).
+    pub ms: f64,
 }
 
 /// The loaded stages.
@@ -439,24 +451,51 @@ impl Pipeline {
 
     /// Runs one frame in `mode`; `adaptive` uses [`PipelineSettings::initial_decision`] and no history.
     pub fn run(&self, frame: &Frame, mode: Mode) -> Result<FrameResult, PipelineError> {
+        self.run_given(frame, mode, None)
+    }
+
+    /// [`Pipeline::run`] with the frame's depth from [`Pipeline::depth_step`] when given (the
+    /// second step of a pipelined stream: detection and fusion); the same result either way.
+    pub fn run_given(&self, frame: &Frame, mode: Mode, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
         if mode == Mode::Adaptive {
-            return self.run_adaptive(frame, &self.cfg.initial_decision, &[]);
+            return self.run_adaptive_given(frame, &self.cfg.initial_decision, &[], depth);
         }
         let left = frame.left();
-        self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()))
+        self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()), depth)
     }
 
     /// Adaptive mode: `dynamic`'s plan with the decision as its gate — near branch and depth at
     /// once, then the scene scores and the decision; the far crops (at most `params.max_tiles`)
     /// only when it says so. `recent` are the camera's last decisions (for `Sh`).
     pub fn run_adaptive(&self, frame: &Frame, params: &DecisionParams, recent: &[bool]) -> Result<FrameResult, PipelineError> {
+        self.run_adaptive_given(frame, params, recent, None)
+    }
+
+    /// [`Pipeline::run_adaptive`] with the frame's depth when given (see [`Pipeline::run_given`]).
+    pub fn run_adaptive_given(
+        &self,
+        frame: &Frame,
+        params: &DecisionParams,
+        recent: &[bool],
+        depth: Option<Depth>,
+    ) -> Result<FrameResult, PipelineError> {
         let left = frame.left();
         let mut plan = self.plan(Mode::Dynamic, left.cols(), left.rows());
         plan.crops = Crops::DepthScaled {
             max_crops: params.max_tiles.clamp(1, self.cfg.tiling.max_tiles),
         };
         plan.gate = Some(Gate { params, recent });
-        self.execute(frame, Mode::Adaptive, plan)
+        self.execute(frame, Mode::Adaptive, plan, depth)
+    }
+
+    /// The first of the frame path's two steps: validation, then depth (SGBM for stereo input,
+    /// as given for RGB-D). It needs no detector and no per-camera state, so a pipelined stream
+    /// runs it for the next frame while this one is in detection ([`Pipeline::run_given`]).
+    pub fn depth_step(&self, frame: &Frame) -> Result<Depth, PipelineError> {
+        frame.validate(self.cfg.limits.max_dim)?;
+        let t = Instant::now();
+        let map = self.depth(frame)?;
+        Ok(Depth { map, ms: ms(t) })
     }
 
     /// The plan of `mode` for a `width`×`height` frame (`adaptive`: `dynamic`'s, without its gate).
@@ -553,11 +592,12 @@ impl Pipeline {
     }
 
     /// Runs `plan` on one frame: validation; the whole-frame pass on its own thread while depth
-    /// and the far branch run on this one (with a gate, the near boxes are awaited first: the
-    /// decision needs them); fusion; timings.
-    fn execute(&self, frame: &Frame, mode: Mode, plan: Plan<'_>) -> Result<FrameResult, PipelineError> {
+    /// (unless `depth` is given) and the far branch run on this one (with a gate, the near boxes
+    /// are awaited first: the decision needs them); fusion; timings.
+    fn execute(&self, frame: &Frame, mode: Mode, plan: Plan<'_>, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
         let t0 = Instant::now();
-        let (boxes, far, mut timings) = self.gather(frame, &plan)?;
+        let ahead_ms = depth.as_ref().map_or(0.0, |d| d.ms);
+        let (boxes, far, mut timings) = self.gather(frame, &plan, depth)?;
         let t = Instant::now();
         let fusion = match plan.fusion {
             FusionKind::Default => &self.fusion,
@@ -579,7 +619,7 @@ impl Pipeline {
         let detections = fusion.fuse_far_from(boxes, Some(&far.depth), &frame.calibration, far_from);
         let far_yield = far_ran.then(|| fusion.far_yield(&detections, &near_boxes));
         timings.fusion = ms(t);
-        timings.total = ms(t0);
+        timings.total = ms(t0) + ahead_ms;
         let left = frame.left();
         let sr_pixels = if plan.sr_whole_frame && !far.tiles.is_empty() {
             i64::from(left.cols()) * i64::from(left.rows())
@@ -604,7 +644,7 @@ impl Pipeline {
     /// gave them — and the depth map: what `farsight calibrate` pairs.
     pub fn branch_boxes(&self, frame: &Frame, mode: Mode) -> Result<(Vec<BranchBox>, DepthMap), PipelineError> {
         let left = frame.left();
-        let (boxes, far, _) = self.gather(frame, &self.plan(mode, left.cols(), left.rows()))?;
+        let (boxes, far, _) = self.gather(frame, &self.plan(mode, left.cols(), left.rows()), None)?;
         Ok((boxes, far.depth))
     }
 
@@ -633,7 +673,12 @@ impl Pipeline {
     /// The whole-frame pass on its own thread beside depth and the far branch, both threads then
     /// sharing the far detector's calls (module [`work`]); both branches' boxes, the far outcome,
     /// and the timings of everything but fusion.
-    fn gather(&self, frame: &Frame, plan: &Plan<'_>) -> Result<(Vec<BranchBox>, FarOutcome, StageTimings), PipelineError> {
+    fn gather(
+        &self,
+        frame: &Frame,
+        plan: &Plan<'_>,
+        depth: Option<Depth>,
+    ) -> Result<(Vec<BranchBox>, FarOutcome, StageTimings), PipelineError> {
         frame.validate(self.cfg.limits.max_dim)?;
         let left = frame.left();
         let mut timings = StageTimings::default();
@@ -647,6 +692,7 @@ impl Pipeline {
         };
         let shared = Shared::default();
         let t_wall = Instant::now();
+        let ahead = depth.is_some();
         let (whole, far) = std::thread::scope(|s| {
             let shared = &shared;
             let handle = s.spawn(move || {
@@ -668,7 +714,7 @@ impl Pipeline {
                 }
                 (r, took)
             });
-            let far = self.far_branch(frame, plan, &mut timings, shared);
+            let far = self.far_branch(frame, plan, depth, &mut timings, shared);
             let whole = match handle.join() {
                 Ok((r, t)) => r.map(|b| (b, t)),
                 Err(_) => Err(PipelineError::BranchPanicked),
@@ -680,8 +726,8 @@ impl Pipeline {
         let depth = shared.depth.into_inner().ok_or(PipelineError::BranchPanicked)?;
         match plan.frame_pass {
             // The large detector's whole work: its frame pass and its crops overlap in time; the
-            // far branch is the wall time after depth.
-            FramePass::Large if timings.far > 0.0 => timings.far = ms(t_wall) - timings.stereo,
+            // far branch is the wall time after depth (none when it was computed ahead).
+            FramePass::Large if timings.far > 0.0 => timings.far = ms(t_wall) - if ahead { 0.0 } else { timings.stereo },
             FramePass::Large => timings.far = whole_ms,
             _ => timings.near = whole_ms,
         }
@@ -759,20 +805,36 @@ impl Pipeline {
         *slot = Some(decided);
     }
 
-    /// Depth, then the crops: cut, fitted to the pixel budget, magnified, packed, fed to the far
+    /// Depth (unless `given`: computed ahead by [`Pipeline::depth_step`]), then the crops: cut, fitted to the pixel budget, magnified, packed, fed to the far
     /// detector (this thread and, once its frame pass is done, the other), boxes mapped back to
     /// the frame. With a gate, the crops that fit the budget are its input: the decision is
     /// taken as soon as they and the near boxes are there — before the magnification when the
     /// near boxes already are (or `pipeline.speculative_far` is off), else while the far calls
     /// run, which it then stops; a frame it turns off keeps no far box.
-    fn far_branch(&self, frame: &Frame, plan: &Plan<'_>, timings: &mut StageTimings, shared: &Shared) -> Result<FarPart, PipelineError> {
+    fn far_branch(
+        &self,
+        frame: &Frame,
+        plan: &Plan<'_>,
+        given: Option<Depth>,
+        timings: &mut StageTimings,
+        shared: &Shared,
+    ) -> Result<FarPart, PipelineError> {
         let _close = shared.jobs.closer();
         let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
-        let t = Instant::now();
-        let depth = self.depth(frame)?;
+        let depth = match given {
+            Some(d) => {
+                timings.stereo = d.ms;
+                d.map
+            }
+            None => {
+                let t = Instant::now();
+                let d = self.depth(frame)?;
+                timings.stereo = ms(t);
+                d
+            }
+        };
         let depth = shared.depth.get_or_init(|| depth);
-        timings.stereo = ms(t);
         let t_far = Instant::now();
         let decide = || {
             if let Some(gate) = &plan.gate {
