@@ -18,6 +18,8 @@
 //!   files; [`kitti_results`] — KITTI object result files.
 //! - [`plots`] — charts and overlays (plotters); [`gallery`] — who-found-what crops; [`draw`] —
 //!   boxes drawn on a frame.
+//! - [`gate`] — the learned gate over a long (looped) run against `dynamic` and `near`, per
+//!   learner phase.
 //! - [`merge`] — what a `--shard` run leaves for `farsight report merge`, and the merge.
 //! - [`tracked`] — the far pass placed by tracks against `dynamic`'s on a sequence (kept share,
 //!   far-pass time and pixels; `farsight bench`).
@@ -26,6 +28,7 @@ pub mod bootstrap;
 pub mod compare;
 pub mod draw;
 pub mod gallery;
+pub mod gate;
 pub mod heights;
 pub mod kitti;
 pub mod kitti_results;
@@ -40,5 +43,6 @@ pub mod record;
 pub mod replay;
 pub mod report;
 pub mod resample;
+pub mod streaming;
 pub mod timeline;
 pub mod tracked;

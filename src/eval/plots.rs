@@ -797,8 +797,10 @@ pub fn pr_curves(report: &Report, path: &Path) -> Result<bool, PlotError> {
 }
 
 /// Over the sequence (time stamps, else frame numbers): each mode's latency on a log scale with
-/// the frame interval dashed and late frames crossed; SR on or off per mode; the adaptive
-/// learner's threshold and activation ratio with its phase. `false` without frames.
+/// the frame interval dashed, late frames crossed and skipped ones boxed; SR on or off per mode;
+/// the adaptive learner's threshold and activation ratio with its phase; and, when the records
+/// carry them (an optional series), the tracked objects per frame (distinct track ids in the
+/// answer). `false` without frames.
 pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
     let Some(first) = report.modes.iter().find(|m| !m.timeline.is_empty()) else {
         return Ok(false);
@@ -842,13 +844,20 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
         .iter()
         .filter(|m| m.timeline.iter().any(|t| t.threshold.is_some()))
         .collect();
-    chart_png(path, (1300, 980), |root| {
+    let tracked: Vec<&crate::eval::report::ModeReport> = report
+        .modes
+        .iter()
+        .filter(|m| m.timeline.iter().any(|t| t.tracks.is_some()))
+        .collect();
+    let height = if tracked.is_empty() { 980 } else { 1250 };
+    chart_png(path, (1300, height), |root| {
         let (top, rest) = root.split_vertically(430);
-        let (mid, bottom) = rest.split_vertically(190);
+        let (mid, rest) = rest.split_vertically(190);
+        let (bottom, tracks_area) = rest.split_vertically(360);
         let caption = match interval_ms {
-            Some(i) => {
-                format!("Latency per frame (log scale; dashed: the frame interval, {i:.0} ms; ×: answered after the next frame was due)")
-            }
+            Some(i) => format!(
+                "Latency per frame (log scale; dashed: the frame interval, {i:.0} ms; ×: late, no answer of its own before the next frame was due; □: skipped)"
+            ),
             None => "Latency per frame (log scale)".to_string(),
         };
         let mut chart = ChartBuilder::on(&top)
@@ -897,13 +906,26 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
                         .map(|(_, p)| Cross::new(*p, 7, RGBColor(200, 0, 0).stroke_width(2))),
                 )
                 .map_err(draw_err)?;
+            let grey = RGBColor(110, 110, 110);
+            chart
+                .draw_series(
+                    m.timeline
+                        .iter()
+                        .zip(&pts)
+                        .filter(|(t, _)| t.skipped.is_some())
+                        .map(|(_, p)| EmptyElement::at(*p) + Rectangle::new([(-6, -6), (6, 6)], grey.stroke_width(2))),
+                )
+                .map_err(draw_err)?;
         }
         legend(&mut chart, SeriesLabelPosition::UpperLeft, 13)?;
 
         // SR on/off, one row per mode.
         let n = report.modes.len();
         let mut chart = ChartBuilder::on(&mid)
-            .caption("SR per frame (filled: on, with its tile count; hollow: off)", (FONT, 18))
+            .caption(
+                "SR per frame (filled: on, with its tile count; hollow: off; none: skipped)",
+                (FONT, 18),
+            )
             .margin(12)
             .x_label_area_size(10)
             .y_label_area_size(64)
@@ -923,10 +945,17 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
             let c = mode_colour(&m.mode);
             let y = j as f64;
             chart
-                .draw_series(xs(m).into_iter().zip(&m.timeline).map(|(x, t)| {
-                    let style = if t.sr_on { c.filled() } else { c.stroke_width(1) };
-                    Circle::new((x, y), if t.sr_on { 7 } else { 4 }, style)
-                }))
+                // Skipped frames were not processed: neither on nor off.
+                .draw_series(
+                    xs(m)
+                        .into_iter()
+                        .zip(&m.timeline)
+                        .filter(|(_, t)| t.skipped.is_none())
+                        .map(|(x, t)| {
+                            let style = if t.sr_on { c.filled() } else { c.stroke_width(1) };
+                            Circle::new((x, y), if t.sr_on { 7 } else { 4 }, style)
+                        }),
+                )
                 .map_err(draw_err)?;
             chart
                 .draw_series(
@@ -984,7 +1013,8 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
                 .label(format!("{} activation ratio", m.mode))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], grey.stroke_width(2)));
             let mut last: Option<&str> = None;
-            for (xv, t) in x.iter().zip(&m.timeline) {
+            // Skipped frames carry no decision: they change no phase.
+            for (xv, t) in x.iter().zip(&m.timeline).filter(|(_, t)| t.skipped.is_none()) {
                 let phase = t.phase.as_deref().unwrap_or("");
                 if last != Some(phase) {
                     chart
@@ -1003,6 +1033,49 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
         }
         if !learners.is_empty() {
             legend(&mut chart, SeriesLabelPosition::LowerRight, 13)?;
+        }
+
+        // Tracked objects per frame (distinct track ids in the answer), where the answers carry them.
+        if !tracked.is_empty() {
+            let most = tracked
+                .iter()
+                .flat_map(|m| m.timeline.iter().filter_map(|t| t.tracks))
+                .max()
+                .unwrap_or(0)
+                .max(1) as f64;
+            let mut chart = ChartBuilder::on(&tracks_area)
+                .caption("Tracked objects per frame (distinct track ids in the answer)", (FONT, 18))
+                .margin(12)
+                .x_label_area_size(36)
+                .y_label_area_size(64)
+                .build_cartesian_2d(xmin..xmax, 0f64..most * 1.2)
+                .map_err(draw_err)?;
+            chart
+                .configure_mesh()
+                .x_desc(x_desc)
+                .light_line_style(WHITE.mix(0.0))
+                .label_style((FONT, 13))
+                .y_label_formatter(&|y| format!("{y:.0}"))
+                .x_label_formatter(&|x| if timed { format!("{x:.1}") } else { format!("{x:.0}") })
+                .draw()
+                .map_err(draw_err)?;
+            for m in &tracked {
+                let c = mode_colour(&m.mode);
+                let pts: Vec<(f64, f64)> = xs(m)
+                    .into_iter()
+                    .zip(&m.timeline)
+                    .filter_map(|(x, t)| t.tracks.map(|n| (x, n as f64)))
+                    .collect();
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
+                    .map_err(draw_err)?
+                    .label(m.mode.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+                chart
+                    .draw_series(pts.iter().map(|p| Circle::new(*p, 3, c.filled())))
+                    .map_err(draw_err)?;
+            }
+            legend(&mut chart, SeriesLabelPosition::UpperLeft, 13)?;
         }
         Ok(())
     })?;

@@ -11,17 +11,20 @@
 //!
 //! With [`RunOptions::realtime`] (`replay --realtime`, a sequence with time stamps) each frame is
 //! sent when it is due by `times.txt`, counted from the first frame's sending, whatever the
-//! answers do; each record keeps when it was due and when its answer came ([`Paced`]).
+//! answers do, and carries its due time as its capture time (`capture_time_unix_ns`), so a
+//! sidecar that falls behind answers the frames that waited too long as skipped
+//! (`server.max_frame_age_ms`) and serves the newest; each record keeps when it was due and when
+//! its answer came ([`Paced`]).
 
 use std::collections::{BTreeMap, HashSet};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Instant, SystemTime};
 
 use opencv::prelude::*;
 use tokio_stream::wrappers::ReceiverStream;
 
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
-use crate::eval::record::{FrameRecord, LearnerSample, Paced};
+use crate::eval::record::{tracked_objects, FrameRecord, LearnerSample, Paced};
 use crate::eval::report::DatasetInfo;
 use crate::eval::resample::Resample;
 use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile, TrackState};
@@ -31,7 +34,7 @@ use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings, 
 use crate::proto::v1 as pb;
 use crate::recordings::mcap_in::{PassSummary, Recording};
 use crate::recordings::{RecordedFrame, RecordingError, SourceMessage};
-use crate::stages::decision::Decision;
+use crate::stages::decision::{Decision, GateFeatures};
 use crate::stages::track::{FrameGeometry, TrackError, Tracker};
 
 #[derive(Debug, thiserror::Error)]
@@ -439,6 +442,7 @@ pub fn record_from_response(
         })
         .collect::<Result<Vec<_>, ReplayError>>()?;
     let t = r.timings.unwrap_or_default();
+    let far_yield = r.decision.as_ref().and_then(|d| u32::try_from(d.far_yield).ok());
     let learner = r.decision.as_ref().map(|d| LearnerSample {
         phase: d.phase.clone(),
         threshold: d.threshold,
@@ -449,6 +453,7 @@ pub fn record_from_response(
     } else {
         Some(image_io::decode_depth_png("depth_png", &r.depth_png, max_dim)?)
     };
+    let tracks = tracked_objects(&detections);
     Ok(FrameRecord {
         frame_id: info.frame_id.clone(),
         width: info.width,
@@ -479,10 +484,22 @@ pub fn record_from_response(
             reason: d.reason,
             phase: d.phase,
             far_distance_m: d.far_distance_m,
+            p_yield: d.p_yield,
+            expected_yield: d.expected_yield,
+            cost_ms: d.cost_ms,
+            crop_mpx: d.crop_mpx,
+            value_per_ms: d.value_per_ms,
+            bar_per_ms: d.bar_per_ms,
+            under_bar: d.under_bar,
+            explore: d.explore,
+            features: GateFeatures::from_map(&d.features),
         }),
+        far_yield,
         t_s: info.t_s,
         learner,
         paced: None,
+        skipped: (!r.skipped.is_empty()).then_some(r.skipped),
+        tracks,
     })
 }
 
@@ -504,15 +521,18 @@ pub fn record_from_result(
         width: info.width,
         height: info.height,
         stereo: info.stereo,
+        tracks: tracked_objects(&r.detections),
         detections: std::mem::take(&mut r.detections),
         tiles: std::mem::take(&mut r.tiles),
         timings: r.timings.clone(),
         client_ms,
         depth: if keep_depth { r.depth.take() } else { None },
         decision: r.decision.take(),
+        far_yield: r.far_yield.as_ref().map(|y| u32::try_from(y.len()).unwrap_or(u32::MAX)),
         t_s: info.t_s,
         learner,
         paced: None,
+        skipped: None,
     }
 }
 
@@ -711,7 +731,7 @@ pub async fn replay_source(
         tokio::task::spawn_blocking(move || {
             let (mut start, mut t0) = (None, None);
             let r = source.for_each_request(mode, &opts, &mut |item| match item {
-                Ok((req, info)) => {
+                Ok((mut req, info)) => {
                     // Paced: each request waits until its time stamp is due, counted from the
                     // first frame's sending.
                     let paced = match (opts.realtime, info.t_s) {
@@ -722,12 +742,17 @@ pub async fn replay_source(
                             return false;
                         }
                         (true, Some(t)) => {
-                            let s = *start.get_or_insert_with(Instant::now);
+                            let (s, wall) = *start.get_or_insert_with(|| (Instant::now(), SystemTime::now()));
                             let first = *t0.get_or_insert(t);
-                            let due = s + std::time::Duration::try_from_secs_f64((t - first).max(0.0)).unwrap_or_default();
+                            let offset = std::time::Duration::try_from_secs_f64((t - first).max(0.0)).unwrap_or_default();
+                            let due = s + offset;
                             if let Some(wait) = due.checked_duration_since(Instant::now()) {
                                 std::thread::sleep(wait);
                             }
+                            // Captured when due: a frame sent late (the stream is behind) says so.
+                            req.capture_time_unix_ns = (wall + offset)
+                                .duration_since(SystemTime::UNIX_EPOCH)
+                                .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(0));
                             Some((s, due))
                         }
                     };
@@ -780,6 +805,7 @@ pub async fn replay_source(
         let mut rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
         if !sequence {
             rec.detections.iter_mut().for_each(|d| d.track = None);
+            rec.tracks = None;
         }
         rec.paced = paced.map(|(start, due)| Paced {
             due_s: (due - start).as_secs_f64(),
@@ -844,7 +870,7 @@ pub fn run_source(
                         predicted: &predicted,
                         frame_index: t.frames(),
                     };
-                    pipeline.run_on_stream(&frame, mode, stream)?
+                    pipeline.run_on_stream(&frame, mode, stream, None)?
                 }
                 (None, None) => pipeline.run(&frame, mode)?,
             };

@@ -138,7 +138,7 @@ pub fn compare(pipeline: &Pipeline, frames: &[Frame], times: &[Option<f64>], pas
                 predicted: &predicted,
                 frame_index: tracker.frames(),
             };
-            let mut t = pipeline.run_tracked(frame, stream)?;
+            let mut t = pipeline.run_tracked(frame, stream, None)?;
             let geometry = FrameGeometry {
                 width: w,
                 height: h,

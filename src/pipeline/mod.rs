@@ -232,7 +232,9 @@ pub enum PipelineError {
 
 /// Milliseconds spent per stage on one frame. `near` (the whole-frame pass of the near detector)
 /// and `far` (the far branch after depth: tiling, SR and the far detector; in `baseline` and
-/// `sahi` the large detector's whole work) overlap in time.
+/// `sahi` the large detector's whole work) overlap in time. With depth computed ahead
+/// ([`Pipeline::depth_step`], a pipelined stream) `stereo` is that step's time and `total` that
+/// time plus the second step's ([`Pipeline::run_given`]), without the wait between them.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct StageTimings {
     pub stereo: f64,
@@ -258,6 +260,20 @@ pub struct FrameResult {
     /// The adaptive decision (mode `adaptive` only).
     pub decision: Option<Decision>,
     pub scene: Option<SceneScores>,
+    /// The far pass's yield when it ran (depth-scaled crops, default fusion): the far-branch
+    /// detections of `detections` that are no near duplicates ([`Fusion::far_yield`]), before
+    /// any client filter. `None` when no far pass ran (or an adaptive frame's gate turned it off).
+    pub far_yield: Option<Vec<Detection>>,
+}
+
+/// A frame's depth from the first of the frame path's two steps ([`Pipeline::depth_step`]): a
+/// pipelined stream computes it for frame t+1 while frame t is in detection, then hands it to
+/// [`Pipeline::run_given`].
+#[derive(Debug)]
+pub struct Depth {
+    pub map: DepthMap,
+    /// Time of the step, milliseconds (the frame's `stereo` timing).
+    pub ms: f64,
 }
 
 /// The loaded stages.
@@ -304,12 +320,17 @@ const FAR_CALLS_AT_ONCE: usize = 2;
 /// The adaptive decision, the scene scores it came from and its time, ms.
 type Decided = (Decision, SceneScores, f64);
 
-/// What the two threads of one frame share (module [`work`]): the near boxes (the gate's input),
-/// depth, the adaptive decision once taken (with its time, ms), and the far calls.
+/// Canvas sizes and where each crop sits on them ([`Pipeline::pack_crops`]).
+type Packed = (Vec<(i32, i32)>, Vec<Placement>);
+
+/// What the two threads of one frame share (module [`work`]): the near boxes and the far crops
+/// (the gate's inputs, with depth), the adaptive decision once taken (with its time, ms), and
+/// the far calls.
 #[derive(Default)]
 struct Shared {
     near: Published<Vec<Scored>>,
     depth: OnceLock<DepthMap>,
+    crops: OnceLock<decision::FarCrops>,
     decision: Mutex<Option<Result<Decided, scene::SceneError>>>,
     jobs: FarJobs,
 }
@@ -357,6 +378,8 @@ struct FarPart {
     boxes: Vec<CropBox>,
     decision: Option<Decision>,
     scene: Option<SceneScores>,
+    /// The far branch looked at the frame's crops (the plan has crops and no gate turned them off).
+    ran: bool,
 }
 
 /// What the far branch produced for one frame.
@@ -366,6 +389,7 @@ struct FarOutcome {
     boxes: Vec<CropBox>,
     decision: Option<Decision>,
     scene: Option<SceneScores>,
+    ran: bool,
 }
 
 impl Pipeline {
@@ -455,27 +479,46 @@ impl Pipeline {
 
     /// Runs one frame in `mode`; `adaptive` uses [`PipelineSettings::initial_decision`] and no history.
     pub fn run(&self, frame: &Frame, mode: Mode) -> Result<FrameResult, PipelineError> {
+        self.run_given(frame, mode, None)
+    }
+
+    /// [`Pipeline::run`] with the frame's depth from [`Pipeline::depth_step`] when given (the
+    /// second step of a pipelined stream: detection and fusion); the same result either way.
+    pub fn run_given(&self, frame: &Frame, mode: Mode, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
         if mode == Mode::Adaptive {
-            return self.run_adaptive(frame, &self.cfg.initial_decision, &[]);
+            return self.run_adaptive_given(frame, &self.cfg.initial_decision, &[], depth);
         }
         let left = frame.left();
-        self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()))
+        self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()), depth)
     }
 
     /// Runs one frame of a stream with tracks in `mode`: with `pipeline.track_crops`, `dynamic`
-    /// is [`Pipeline::run_tracked`]; every other case is [`Pipeline::run`].
-    pub fn run_on_stream(&self, frame: &Frame, mode: Mode, stream: StreamState<'_>) -> Result<FrameResult, PipelineError> {
+    /// is [`Pipeline::run_tracked`]; every other case is [`Pipeline::run_given`]. `depth` as
+    /// for [`Pipeline::run_given`].
+    pub fn run_on_stream(
+        &self,
+        frame: &Frame,
+        mode: Mode,
+        stream: StreamState<'_>,
+        depth: Option<Depth>,
+    ) -> Result<FrameResult, PipelineError> {
         if self.cfg.pipeline.track_crops && mode == Mode::Dynamic {
-            self.run_tracked(frame, stream)
+            self.run_tracked(frame, stream, depth)
         } else {
-            self.run(frame, mode)
+            self.run_given(frame, mode, depth)
         }
     }
 
     /// `dynamic` with the far pass placed by the stream's tracks: crops around the tracked far
     /// objects ([`Pipeline::far_targets`]) plus the sweep's slice of the depth-scaled crops
-    /// (`pipeline.sweep_frames`), within `dynamic`'s pixel budget.
-    pub fn run_tracked(&self, frame: &Frame, stream: StreamState<'_>) -> Result<FrameResult, PipelineError> {
+    /// (`pipeline.sweep_frames`), within `dynamic`'s pixel budget. `depth` as for
+    /// [`Pipeline::run_given`].
+    pub fn run_tracked(
+        &self,
+        frame: &Frame,
+        stream: StreamState<'_>,
+        depth: Option<Depth>,
+    ) -> Result<FrameResult, PipelineError> {
         let mode = Mode::Dynamic;
         let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
@@ -490,7 +533,7 @@ impl Pipeline {
                 frames: self.cfg.pipeline.sweep_frames,
             },
         };
-        self.execute(frame, mode, plan)
+        self.execute(frame, mode, plan, depth)
     }
 
     /// The tracks the far pass of `field` follows: those of the far field — last found by the far
@@ -516,13 +559,34 @@ impl Pipeline {
     /// once, then the scene scores and the decision; the far crops (at most `params.max_tiles`)
     /// only when it says so. `recent` are the camera's last decisions (for `Sh`).
     pub fn run_adaptive(&self, frame: &Frame, params: &DecisionParams, recent: &[bool]) -> Result<FrameResult, PipelineError> {
+        self.run_adaptive_given(frame, params, recent, None)
+    }
+
+    /// [`Pipeline::run_adaptive`] with the frame's depth when given (see [`Pipeline::run_given`]).
+    pub fn run_adaptive_given(
+        &self,
+        frame: &Frame,
+        params: &DecisionParams,
+        recent: &[bool],
+        depth: Option<Depth>,
+    ) -> Result<FrameResult, PipelineError> {
         let left = frame.left();
         let mut plan = self.plan(Mode::Dynamic, left.cols(), left.rows());
         plan.crops = Crops::DepthScaled {
             max_crops: params.max_tiles.clamp(1, self.cfg.tiling.max_tiles),
         };
         plan.gate = Some(Gate { params, recent });
-        self.execute(frame, Mode::Adaptive, plan)
+        self.execute(frame, Mode::Adaptive, plan, depth)
+    }
+
+    /// The first of the frame path's two steps: validation, then depth (SGBM for stereo input,
+    /// as given for RGB-D). It needs no detector and no per-camera state, so a pipelined stream
+    /// runs it for the next frame while this one is in detection ([`Pipeline::run_given`]).
+    pub fn depth_step(&self, frame: &Frame) -> Result<Depth, PipelineError> {
+        frame.validate(self.cfg.limits.max_dim)?;
+        let t = Instant::now();
+        let map = self.depth(frame)?;
+        Ok(Depth { map, ms: ms(t) })
     }
 
     /// The plan of `mode` for a `width`×`height` frame (`adaptive`: `dynamic`'s, without its gate).
@@ -619,11 +683,12 @@ impl Pipeline {
     }
 
     /// Runs `plan` on one frame: validation; the whole-frame pass on its own thread while depth
-    /// and the far branch run on this one (with a gate, the near boxes are awaited first: the
-    /// decision needs them); fusion; timings.
-    fn execute(&self, frame: &Frame, mode: Mode, plan: Plan<'_>) -> Result<FrameResult, PipelineError> {
+    /// (unless `depth` is given) and the far branch run on this one (with a gate, the near boxes
+    /// are awaited first: the decision needs them); fusion; timings.
+    fn execute(&self, frame: &Frame, mode: Mode, plan: Plan<'_>, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
         let t0 = Instant::now();
-        let (boxes, far, mut timings) = self.gather(frame, &plan)?;
+        let ahead_ms = depth.as_ref().map_or(0.0, |d| d.ms);
+        let (boxes, far, mut timings) = self.gather(frame, &plan, depth)?;
         let t = Instant::now();
         let fusion = match plan.fusion {
             FusionKind::Default => &self.fusion,
@@ -634,9 +699,18 @@ impl Pipeline {
             let left = frame.left();
             self.far_start_m(&frame.calibration, left.cols(), left.rows())
         });
+        // The far pass's yield is measured after fusion, against the near boxes as they were
+        // before it.
+        let far_ran = matches!(plan.crops, Crops::DepthScaled { .. }) && plan.fusion == FusionKind::Default && far.ran;
+        let near_boxes: Vec<BranchBox> = if far_ran {
+            boxes.iter().filter(|b| b.branch == Branch::Near).cloned().collect()
+        } else {
+            Vec::new()
+        };
         let detections = fusion.fuse_far_from(boxes, Some(&far.depth), &frame.calibration, far_from);
+        let far_yield = far_ran.then(|| fusion.far_yield(&detections, &near_boxes));
         timings.fusion = ms(t);
-        timings.total = ms(t0);
+        timings.total = ms(t0) + ahead_ms;
         let left = frame.left();
         let sr_pixels = if plan.sr_whole_frame && !far.tiles.is_empty() {
             i64::from(left.cols()) * i64::from(left.rows())
@@ -653,6 +727,7 @@ impl Pipeline {
             depth: Some(far.depth),
             decision: far.decision,
             scene: far.scene,
+            far_yield,
         })
     }
 
@@ -660,7 +735,7 @@ impl Pipeline {
     /// gave them — and the depth map: what `farsight calibrate` pairs.
     pub fn branch_boxes(&self, frame: &Frame, mode: Mode) -> Result<(Vec<BranchBox>, DepthMap), PipelineError> {
         let left = frame.left();
-        let (boxes, far, _) = self.gather(frame, &self.plan(mode, left.cols(), left.rows()))?;
+        let (boxes, far, _) = self.gather(frame, &self.plan(mode, left.cols(), left.rows()), None)?;
         Ok((boxes, far.depth))
     }
 
@@ -689,7 +764,12 @@ impl Pipeline {
     /// The whole-frame pass on its own thread beside depth and the far branch, both threads then
     /// sharing the far detector's calls (module [`work`]); both branches' boxes, the far outcome,
     /// and the timings of everything but fusion.
-    fn gather(&self, frame: &Frame, plan: &Plan<'_>) -> Result<(Vec<BranchBox>, FarOutcome, StageTimings), PipelineError> {
+    fn gather(
+        &self,
+        frame: &Frame,
+        plan: &Plan<'_>,
+        depth: Option<Depth>,
+    ) -> Result<(Vec<BranchBox>, FarOutcome, StageTimings), PipelineError> {
         frame.validate(self.cfg.limits.max_dim)?;
         let left = frame.left();
         let mut timings = StageTimings::default();
@@ -703,6 +783,7 @@ impl Pipeline {
         };
         let shared = Shared::default();
         let t_wall = Instant::now();
+        let ahead = depth.is_some();
         let (whole, far) = std::thread::scope(|s| {
             let shared = &shared;
             let handle = s.spawn(move || {
@@ -724,7 +805,7 @@ impl Pipeline {
                 }
                 (r, took)
             });
-            let far = self.far_branch(frame, plan, &mut timings, shared);
+            let far = self.far_branch(frame, plan, depth, &mut timings, shared);
             let whole = match handle.join() {
                 Ok((r, t)) => r.map(|b| (b, t)),
                 Err(_) => Err(PipelineError::BranchPanicked),
@@ -736,8 +817,8 @@ impl Pipeline {
         let depth = shared.depth.into_inner().ok_or(PipelineError::BranchPanicked)?;
         match plan.frame_pass {
             // The large detector's whole work: its frame pass and its crops overlap in time; the
-            // far branch is the wall time after depth.
-            FramePass::Large if timings.far > 0.0 => timings.far = ms(t_wall) - timings.stereo,
+            // far branch is the wall time after depth (none when it was computed ahead).
+            FramePass::Large if timings.far > 0.0 => timings.far = ms(t_wall) - if ahead { 0.0 } else { timings.stereo },
             FramePass::Large => timings.far = whole_ms,
             _ => timings.near = whole_ms,
         }
@@ -747,6 +828,7 @@ impl Pipeline {
             boxes: far.boxes,
             decision: far.decision,
             scene: far.scene,
+            ran: far.ran,
         };
         let mut boxes: Vec<BranchBox> = whole_boxes
             .into_iter()
@@ -768,15 +850,15 @@ impl Pipeline {
         Ok((boxes, far, timings))
     }
 
-    /// The adaptive decision, once both its inputs are there (the near boxes and depth) and only
-    /// once per frame; a decision to skip the far pass cancels the far calls not yet started.
-    /// Either thread may call it: the first that has both inputs decides.
+    /// The adaptive decision, once its inputs are there (the near boxes, depth and the far
+    /// crops) and only once per frame; a decision to skip the far pass cancels the far calls not
+    /// yet started. Either thread may call it: the first that has every input decides.
     fn try_decide(&self, frame: &Frame, gate: &Gate<'_>, shared: &Shared) {
         let mut slot = shared.decision.lock().unwrap_or_else(|p| p.into_inner());
         if slot.is_some() {
             return;
         }
-        let (Some(near), Some(depth)) = (shared.near.get(), shared.depth.get()) else {
+        let (Some(near), Some(depth), Some(crops)) = (shared.near.get(), shared.depth.get(), shared.crops.get()) else {
             return;
         };
         let t = Instant::now();
@@ -799,7 +881,12 @@ impl Pipeline {
             let from = self.far_start_m(&frame.calibration, w, h);
             let (top, bottom) = self.tiling.road_band().rows(&frame.calibration, from, h);
             let far_share = decision::far_share(depth, from, top, bottom);
-            let mut dec = decision::decide(&scores, far_share, gate.params);
+            // The near pass's own boxes where far road users stand, against its reliable height
+            // in frame pixels (what the far field is cut from: `max_apparent_px`).
+            let reliable_px = self.near.reliable_height_px() / fed_scale(&self.near, w, h).max(1e-3);
+            let near_far = decision::near_in_far_band(&near_dets, top, bottom, reliable_px);
+            let features = decision::features(&scores, far_share, &near_far, crops, gate.params.recent_yield);
+            let mut dec = decision::decide(&scores, &features, crops, gate.params);
             dec.far_distance_m = f64::from(from);
             (dec, scores, ms(t))
         });
@@ -809,42 +896,50 @@ impl Pipeline {
         *slot = Some(decided);
     }
 
-    /// Depth, then the crops: cut, magnified, packed, fed to the far detector (this thread and,
-    /// once its frame pass is done, the other), boxes mapped back to the frame. With a gate the
-    /// decision is taken as soon as the near boxes are there: before the crops when they already
-    /// are (or `pipeline.speculative_far` is off), else while the far calls run, which it then
-    /// stops; a frame it turns off keeps no far box.
-    fn far_branch(&self, frame: &Frame, plan: &Plan<'_>, timings: &mut StageTimings, shared: &Shared) -> Result<FarPart, PipelineError> {
+    /// Depth (unless `given`: computed ahead by [`Pipeline::depth_step`]), then the crops: cut, fitted to the pixel budget, magnified, packed, fed to the far
+    /// detector (this thread and, once its frame pass is done, the other), boxes mapped back to
+    /// the frame. With a gate, the crops that fit the budget are its input: the decision is
+    /// taken as soon as they and the near boxes are there — before the magnification when the
+    /// near boxes already are (or `pipeline.speculative_far` is off), else while the far calls
+    /// run, which it then stops; a frame it turns off keeps no far box.
+    fn far_branch(
+        &self,
+        frame: &Frame,
+        plan: &Plan<'_>,
+        given: Option<Depth>,
+        timings: &mut StageTimings,
+        shared: &Shared,
+    ) -> Result<FarPart, PipelineError> {
         let _close = shared.jobs.closer();
         let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
-        let t = Instant::now();
-        let depth = self.depth(frame)?;
+        let depth = match given {
+            Some(d) => {
+                timings.stereo = d.ms;
+                d.map
+            }
+            None => {
+                let t = Instant::now();
+                let d = self.depth(frame)?;
+                timings.stereo = ms(t);
+                d
+            }
+        };
         let depth = shared.depth.get_or_init(|| depth);
-        timings.stereo = ms(t);
         let t_far = Instant::now();
-        let mut crops = plan.crops.clone();
         let decide = || {
             if let Some(gate) = &plan.gate {
                 self.try_decide(frame, gate, shared);
             }
         };
-        if let Some(gate) = &plan.gate {
-            if !self.cfg.pipeline.speculative_far {
-                shared.near.wait();
-            }
-            self.try_decide(frame, gate, shared);
-            if shared.jobs.cancelled() {
-                crops = Crops::None;
-            }
-        }
-        let has_crops = crops != Crops::None;
-        let mut tiles = match crops {
+        // The crops first: the gate weighs what they hold.
+        let has_crops = plan.crops != Crops::None;
+        let mut tiles = match &plan.crops {
             Crops::None => Vec::new(),
-            Crops::Fixed(t) => t,
+            Crops::Fixed(t) => t.clone(),
             Crops::DepthScaled { max_crops } => {
                 let t = Instant::now();
-                let field = self.far_field(&frame.calibration, w, h, max_crops);
+                let field = self.far_field(&frame.calibration, w, h, *max_crops);
                 let tiles = self.tiling.far_crops(depth, &frame.calibration, &field)?;
                 timings.tiling += ms(t);
                 tiles
@@ -857,10 +952,26 @@ impl Pipeline {
                 tiles
             }
         };
+        let packed = self.pack_crops(w, h, plan.feed, &mut tiles);
+        if let Some(gate) = &plan.gate {
+            let room = match plan.feed {
+                Feed::Canvases { budget_px } => budget_px as f64,
+                Feed::EachResized => 0.0,
+            };
+            // Set once per frame, here: a second set cannot happen.
+            let _ = shared.crops.set(decision::FarCrops::of(&tiles, room));
+            if !self.cfg.pipeline.speculative_far {
+                shared.near.wait();
+            }
+            self.try_decide(frame, gate, shared);
+            if shared.jobs.cancelled() {
+                tiles.clear();
+            }
+        }
         let calls = if tiles.is_empty() {
             FarCalls::default()
         } else {
-            self.prepare_crops(left, plan.feed, plan.sr_whole_frame, &mut tiles, timings)?
+            self.crop_calls(left, packed, plan.sr_whole_frame, &tiles, timings)?
         };
         let images = calls.images.clone();
         shared.jobs.push_all(images);
@@ -895,7 +1006,9 @@ impl Pipeline {
             tiles.clear();
             Vec::new()
         };
-        if has_crops {
+        // The far branch's time after depth, also when a late decision stopped it (what the
+        // speculative start cost); the learner counts it only on frames whose far pass ran.
+        if has_crops && (far_on || !calls.images.is_empty()) {
             timings.far = ms(t_far);
         }
         Ok(FarPart {
@@ -903,6 +1016,7 @@ impl Pipeline {
             boxes,
             decision,
             scene,
+            ran: has_crops && far_on,
         })
     }
 
@@ -917,12 +1031,16 @@ impl Pipeline {
         tiles: &mut Vec<Tile>,
         timings: &mut StageTimings,
     ) -> Result<FarCalls, PipelineError> {
-        let (w, h) = (left.cols(), left.rows());
+        let packed = self.pack_crops(left.cols(), left.rows(), feed, tiles);
+        self.crop_calls(left, packed, sr_whole_frame, tiles, timings)
+    }
+
+    /// Where the crops of a `w`×`h` frame sit on canvases sized to their content within the
+    /// plan's pixel budget (crops over it are removed from `tiles`): the canvas sizes and one
+    /// placement per kept crop. `None` for a feed of each crop on its own.
+    fn pack_crops(&self, w: i32, h: i32, feed: Feed, tiles: &mut Vec<Tile>) -> Option<Packed> {
         let Feed::Canvases { budget_px } = feed else {
-            let t = Instant::now();
-            let images = self.magnify_crops(left, tiles, sr_whole_frame)?;
-            timings.sr = ms(t);
-            return Ok(FarCalls { images, placements: None });
+            return None;
         };
         let (cw, ch) = self.far_canvas(w, h);
         let sizes: Vec<(i32, i32)> = tiles.iter().map(magnified_size).collect();
@@ -949,12 +1067,31 @@ impl Pipeline {
             }
         }
         *tiles = kept;
+        Some((packing.canvases, placements))
+    }
+
+    /// The far detector's calls of `tiles`: each magnified, on the canvases of `packed`
+    /// ([`Pipeline::pack_crops`]), or each on its own.
+    fn crop_calls(
+        &self,
+        left: &Mat,
+        packed: Option<Packed>,
+        sr_whole_frame: bool,
+        tiles: &[Tile],
+        timings: &mut StageTimings,
+    ) -> Result<FarCalls, PipelineError> {
         let t = Instant::now();
         let magnified = self.magnify_crops(left, tiles, sr_whole_frame)?;
         timings.sr = ms(t);
+        let Some((canvases, placements)) = packed else {
+            return Ok(FarCalls {
+                images: magnified,
+                placements: None,
+            });
+        };
         let pad = opencv::core::Scalar::all(self.far.preprocess().pad_value);
-        let mut images = Vec::with_capacity(packing.canvases.len());
-        for (c, &(cw, ch)) in packing.canvases.iter().enumerate() {
+        let mut images = Vec::with_capacity(canvases.len());
+        for (c, &(cw, ch)) in canvases.iter().enumerate() {
             let own: Vec<usize> = (0..tiles.len()).filter(|&i| placements[i].canvas == c).collect();
             if let [only] = own[..] {
                 if (cw, ch) == (magnified[only].cols(), magnified[only].rows()) {
