@@ -30,7 +30,7 @@ use crate::eval::resample::Resample;
 use crate::frame::{BBox, Branch, Detection, Frame, FrameInput, Tile, TrackState};
 use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
-use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings, StreamState};
+use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings, StreamContext};
 use crate::proto::v1 as pb;
 use crate::recordings::mcap_in::{PassSummary, Recording};
 use crate::recordings::{RecordedFrame, RecordingError, SourceMessage};
@@ -866,7 +866,7 @@ pub fn run_source(
                 // A sequence: the far pass may follow its tracks (`pipeline.track_crops`).
                 (None, Some(t)) => {
                     let predicted = t.expect(track_time_s(&info), info.width, info.height);
-                    let stream = StreamState {
+                    let stream = StreamContext {
                         predicted: &predicted,
                         frame_index: t.frames(),
                     };

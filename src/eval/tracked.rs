@@ -13,7 +13,7 @@ use opencv::core::MatTraitConst;
 use serde::Serialize;
 
 use crate::frame::{BBox, Branch, Frame};
-use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StreamState};
+use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StreamContext};
 use crate::stages::track::{FrameGeometry, TrackError, Tracker};
 
 /// Least IoU of a tracked-run box with a reference box for it to be kept.
@@ -70,7 +70,11 @@ pub fn far_pixels(r: &FrameResult) -> i64 {
 }
 
 fn far_boxes(r: &FrameResult, far_only: bool) -> Vec<BBox> {
-    r.detections.iter().filter(|d| !far_only || d.branch == Branch::Far).map(|d| d.bbox).collect()
+    r.detections
+        .iter()
+        .filter(|d| !far_only || d.branch == Branch::Far)
+        .map(|d| d.bbox)
+        .collect()
 }
 
 /// How many of `reference`'s boxes (per frame) `candidates` has within `window` frames at IoU ≥
@@ -117,7 +121,11 @@ fn mean(v: &[f64]) -> f64 {
 pub fn compare(pipeline: &Pipeline, frames: &[Frame], times: &[Option<f64>], passes: usize) -> Result<TrackedComparison, TrackedError> {
     let cfg = pipeline.config();
     if times.len() != frames.len() {
-        return Err(TrackedError::Input(format!("{} frames but {} time stamps", frames.len(), times.len())));
+        return Err(TrackedError::Input(format!(
+            "{} frames but {} time stamps",
+            frames.len(),
+            times.len()
+        )));
     }
     let passes = passes.max(1);
     let (mut dyn_ms, mut trk_ms, mut dyn_px, mut trk_px, mut dyn_crops, mut trk_crops) =
@@ -134,7 +142,7 @@ pub fn compare(pipeline: &Pipeline, frames: &[Frame], times: &[Option<f64>], pas
             let left = frame.left();
             let (w, h) = (left.cols(), left.rows());
             let predicted = tracker.expect(time_s, w, h);
-            let stream = StreamState {
+            let stream = StreamContext {
                 predicted: &predicted,
                 frame_index: tracker.frames(),
             };

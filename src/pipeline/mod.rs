@@ -308,7 +308,7 @@ pub const MAX_SWEEP_FRAMES: u32 = 64;
 /// What a stream with tracks knows before one of its frames: its tracks predicted to the frame's
 /// time (`Tracker::expect`) and the frame's place in the stream (the sweep's phase).
 #[derive(Debug, Clone, Copy)]
-pub struct StreamState<'a> {
+pub struct StreamContext<'a> {
     pub predicted: &'a [TrackView],
     pub frame_index: u64,
 }
@@ -499,7 +499,7 @@ impl Pipeline {
         &self,
         frame: &Frame,
         mode: Mode,
-        stream: StreamState<'_>,
+        stream: StreamContext<'_>,
         depth: Option<Depth>,
     ) -> Result<FrameResult, PipelineError> {
         if self.cfg.pipeline.track_crops && mode == Mode::Dynamic {
@@ -513,12 +513,7 @@ impl Pipeline {
     /// objects ([`Pipeline::far_targets`]) plus the sweep's slice of the depth-scaled crops
     /// (`pipeline.sweep_frames`), within `dynamic`'s pixel budget. `depth` as for
     /// [`Pipeline::run_given`].
-    pub fn run_tracked(
-        &self,
-        frame: &Frame,
-        stream: StreamState<'_>,
-        depth: Option<Depth>,
-    ) -> Result<FrameResult, PipelineError> {
+    pub fn run_tracked(&self, frame: &Frame, stream: StreamContext<'_>, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
         let mode = Mode::Dynamic;
         let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
@@ -543,11 +538,7 @@ impl Pipeline {
         let from = field.bands.first().map_or(f32::INFINITY, |b| b.from_m);
         predicted
             .iter()
-            .filter(|t| {
-                t.branch == Branch::Far
-                    || t.distance_m.is_some_and(|z| z >= from)
-                    || t.bbox.height() < field.max_apparent_px
-            })
+            .filter(|t| t.branch == Branch::Far || t.distance_m.is_some_and(|z| z >= from) || t.bbox.height() < field.max_apparent_px)
             .map(|t| FarTarget {
                 bbox: t.bbox,
                 distance_m: t.distance_m,
@@ -946,8 +937,8 @@ impl Pipeline {
             }
             Crops::Tracked { max_crops, targets, sweep } => {
                 let t = Instant::now();
-                let field = self.far_field(&frame.calibration, w, h, max_crops);
-                let tiles = self.tiling.tracked_crops(depth, &frame.calibration, &field, &targets, sweep)?;
+                let field = self.far_field(&frame.calibration, w, h, *max_crops);
+                let tiles = self.tiling.tracked_crops(depth, &frame.calibration, &field, targets, *sweep)?;
                 timings.tiling += ms(t);
                 tiles
             }

@@ -14,7 +14,7 @@ use tokio::sync::{mpsc, oneshot, Notify};
 use crate::frame::{Calibration, Frame, FrameInput};
 use crate::image_io::{self, ImageError, PixelFormat};
 use crate::learner::Learners;
-use crate::pipeline::{Depth, FrameResult, Mode, Pipeline, PipelineError, PipelineSettings, StreamState};
+use crate::pipeline::{Depth, FrameResult, Mode, Pipeline, PipelineError, PipelineSettings, StreamContext};
 use crate::serve::metrics::Metrics;
 use crate::serve::tracks::{Sessions, StreamTracks, TracksError};
 use crate::stages::track::{FrameGeometry, Reset, TrackConfig};
@@ -1325,7 +1325,7 @@ fn run_job(
         // A stream: the far pass may follow its tracks (`pipeline.track_crops`).
         let left = frame.left();
         let (predicted, frame_index) = tracks.expect(&input.camera_id, input.track_time_s(), left.cols(), left.rows());
-        let state = StreamState {
+        let state = StreamContext {
             predicted: &predicted,
             frame_index,
         };

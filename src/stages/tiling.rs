@@ -890,7 +890,10 @@ mod tests {
         };
         // A car at 60 m (x2 band) and one at 30 m (x1), apart.
         let crops = t.target_crops(
-            &[target(300.0, 170.0, 27.0, 18.0, Some(60.0)), target(900.0, 160.0, 55.0, 36.0, Some(30.0))],
+            &[
+                target(300.0, 170.0, 27.0, 18.0, Some(60.0)),
+                target(900.0, 160.0, 55.0, 36.0, Some(30.0)),
+            ],
             &calib(),
             &f,
             1242,
@@ -908,10 +911,16 @@ mod tests {
         assert_eq!(c.len(), 1);
         assert_eq!(c[0].scale, 2);
         // Small objects still get MIN_TARGET_CROP_PX once magnified.
-        assert!(c[0].width * 2 >= MIN_TARGET_CROP_PX && c[0].height * 2 >= MIN_TARGET_CROP_PX, "{c:?}");
+        assert!(
+            c[0].width * 2 >= MIN_TARGET_CROP_PX && c[0].height * 2 >= MIN_TARGET_CROP_PX,
+            "{c:?}"
+        );
         // Two overlapping targets of one band: one crop.
         let c = t.target_crops(
-            &[target(600.0, 175.0, 12.0, 8.0, Some(130.0)), target(610.0, 176.0, 12.0, 8.0, Some(140.0))],
+            &[
+                target(600.0, 175.0, 12.0, 8.0, Some(130.0)),
+                target(610.0, 176.0, 12.0, 8.0, Some(140.0)),
+            ],
             &calib(),
             &f,
             1242,
@@ -955,16 +964,30 @@ mod tests {
             assert_eq!(c.len(), 1, "{a:?}: {c:?}");
             let c = &c[0];
             let m = c.scale as i32;
-            assert!(c.x >= 0 && c.y >= 0 && c.x + c.width <= 1242 && c.y + c.height <= 375, "{a:?}: {c:?}");
-            assert!(c.width >= 1 && c.height >= 1 && c.width * m <= 512 && c.height * m <= 512, "{a:?}: {c:?}");
+            assert!(
+                c.x >= 0 && c.y >= 0 && c.x + c.width <= 1242 && c.y + c.height <= 375,
+                "{a:?}: {c:?}"
+            );
+            assert!(
+                c.width >= 1 && c.height >= 1 && c.width * m <= 512 && c.height * m <= 512,
+                "{a:?}: {c:?}"
+            );
         }
         // Thousands of targets stay bounded (4 per allowed crop before merging).
         let many: Vec<FarTarget> = (0..10_000)
-            .map(|i| target(BBox::new((i % 1200) as f32, 170.0, (i % 1200) as f32 + 10.0, 178.0), Some(100.0 + (i % 50) as f32)))
+            .map(|i| {
+                target(
+                    BBox::new((i % 1200) as f32, 170.0, (i % 1200) as f32 + 10.0, 178.0),
+                    Some(100.0 + (i % 50) as f32),
+                )
+            })
             .collect();
         assert!(t.target_crops(&many, &calib(), &f, 1242, 375).len() <= 4 * f.max_crops);
         // An empty far field (nothing offered) gives no crop.
-        let empty = FarField { bands: Vec::new(), ..f.clone() };
+        let empty = FarField {
+            bands: Vec::new(),
+            ..f.clone()
+        };
         assert!(t.target_crops(&absurd, &calib(), &empty, 1242, 375).is_empty());
     }
 
