@@ -360,6 +360,18 @@ mod onnx {
         pub name: String,
         #[prost(string, tag = "4")]
         pub op_type: String,
+        #[prost(message, repeated, tag = "5")]
+        pub attribute: Vec<Attribute>,
+    }
+    /// An integer attribute (`type` 2 = INT).
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Attribute {
+        #[prost(string, tag = "1")]
+        pub name: String,
+        #[prost(int64, tag = "3")]
+        pub i: i64,
+        #[prost(int32, tag = "20")]
+        pub r#type: i32,
     }
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct Tensor {
@@ -405,10 +417,12 @@ mod onnx {
     }
 }
 
-/// A detector whose input batch is dynamic (`[N,3,64,64]`) but whose output is a constant
-/// `[1,2,6]` end-to-end tensor — one car — whatever the batch: a malformed model output. A
-/// batch of one works (loading and its warm-up pass); a batch of several tiles does not.
-fn fixed_batch_detector() -> Vec<u8> {
+/// A detector fed natively (any input size) whose graph only works for inputs 64 px high: it
+/// adds a `[1,3,64,1]` tensor to the image (a broadcast that fails for any other height) and
+/// returns a constant `[1,2,6]` end-to-end tensor — one car — plus zero times that sum. Its
+/// warm-up (a 64×64 probe) and a 160×64 frame work; a ×4 static tile of that frame (320×128)
+/// makes ONNX Runtime fail inside the request: a broken model that the server must survive.
+fn height_64_detector() -> Vec<u8> {
     use onnx::*;
     use prost::Message;
     let dim = |v: Option<i64>, p: Option<&str>| Dim {
@@ -424,6 +438,19 @@ fn fixed_batch_detector() -> Vec<u8> {
             }),
         }),
     };
+    let node = |op: &str, inputs: &[&str], output: &str, attribute: Vec<Attribute>| Node {
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        name: output.into(),
+        op_type: op.into(),
+        attribute,
+    };
+    let tensor = |name: &str, dims: Vec<i64>, float_data: Vec<f32>| Tensor {
+        dims,
+        data_type: 1,
+        float_data,
+        name: name.into(),
+    };
     Model {
         ir_version: 8,
         opset_import: vec![OpSet {
@@ -431,22 +458,34 @@ fn fixed_batch_detector() -> Vec<u8> {
             version: 13,
         }],
         graph: Some(Graph {
-            name: "fixed_batch".into(),
-            node: vec![Node {
-                input: vec!["boxes".into()],
-                output: vec!["detections".into()],
-                name: "out".into(),
-                op_type: "Identity".into(),
-            }],
-            initializer: vec![Tensor {
-                dims: vec![1, 2, 6],
-                data_type: 1,
-                float_data: vec![4.0, 4.0, 40.0, 30.0, 0.9, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                name: "boxes".into(),
-            }],
+            name: "height_64".into(),
+            node: vec![
+                node("Add", &["images", "rows64"], "checked", Vec::new()),
+                node(
+                    "ReduceSum",
+                    &["checked"],
+                    "sum",
+                    vec![Attribute {
+                        name: "keepdims".into(),
+                        i: 0,
+                        r#type: 2,
+                    }],
+                ),
+                node("Mul", &["sum", "zero"], "nothing", Vec::new()),
+                node("Add", &["boxes", "nothing"], "detections", Vec::new()),
+            ],
+            initializer: vec![
+                tensor(
+                    "boxes",
+                    vec![1, 2, 6],
+                    vec![4.0, 4.0, 40.0, 30.0, 0.9, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                ),
+                tensor("rows64", vec![1, 3, 64, 1], vec![0.0; 3 * 64]),
+                tensor("zero", Vec::new(), vec![0.0]),
+            ],
             input: vec![value(
                 "images",
-                vec![dim(None, Some("N")), dim(Some(3), None), dim(Some(64), None), dim(Some(64), None)],
+                vec![dim(None, Some("N")), dim(Some(3), None), dim(None, Some("H")), dim(None, Some("W"))],
             )],
             output: vec![value(
                 "detections",
@@ -458,16 +497,18 @@ fn fixed_batch_detector() -> Vec<u8> {
 }
 
 #[test]
-fn a_panic_in_one_request_is_internal_for_that_request_only() {
-    let model = common::temp_db().with_extension("fixed-batch.onnx");
-    std::fs::write(&model, fixed_batch_detector()).unwrap();
+fn a_failure_inside_one_request_is_internal_for_that_request_only() {
+    let model = common::temp_db().with_extension("height-64.onnx");
+    std::fs::write(&model, height_64_detector()).unwrap();
     let mut cfg = common::config();
     cfg.server.workers = 1;
     cfg.sr.x2.engine = "bicubic".into();
     cfg.sr.x4.engine = "bicubic".into();
-    // The generic detector settings (letterbox at the model's fixed input), not NanoDet's.
+    // Fed natively (scale 1, padded to the stride), as the default far detector is.
     cfg.detect.far = farsight::stages::detect::DetectorConfig {
         model: model.display().to_string(),
+        preprocess: "custom".into(),
+        resize: "native".into(),
         ..Default::default()
     };
     let server = common::TestServer::start(cfg);
@@ -476,14 +517,15 @@ fn a_panic_in_one_request_is_internal_for_that_request_only() {
         // Full frame, batch of one: the model works.
         let r = c.detect(frame("iso-cam", "baseline")).await.expect("baseline").into_inner();
         assert_eq!(r.mode, "baseline");
-        // Four static SR tiles in one batch: the model's output holds one image, not four. The
-        // decoder reports that (it used to index past the output and panic; the worker's
-        // catch_unwind turned either into INTERNAL for this request only).
+        // Static SR tiles (x4, 320x128): the model fails inside ONNX Runtime. The request gets
+        // INTERNAL (an error, or a panic that the worker's catch_unwind turns into one) and the
+        // worker goes on.
         for round in 0..3 {
             let e = c.detect(frame("iso-cam", "static")).await.expect_err("static");
             assert_eq!(e.code(), Code::Internal, "round {round}: {e:?}");
+            // The error names the model file and that its inference failed.
             assert!(
-                e.message().contains("holds no image") || e.message().contains("the pipeline failed on this request"),
+                e.message().contains("height-64.onnx") && e.message().contains("inference failed"),
                 "{e:?}"
             );
             // The same (only) worker serves the next request.
