@@ -411,7 +411,7 @@ fn oversized_messages_full_queues_and_expired_deadlines() {
         let err = c.detect(r).await.unwrap_err();
         assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
 
-        // Expired deadline: 300 ms for a dynamic-mode frame (about 800 ms of work). A tonic `Channel` starts its own
+        // Expired deadline: 50 ms for a dynamic-mode frame (150-250 ms of work on 2 cores). A tonic `Channel` starts its own
         // timer from the `grpc-timeout` header and would race the server to answer CANCELLED locally, so this call
         // goes through a plain HTTP/2 client: what comes back is the server's answer.
         let h2 = hyper_util::client::legacy::Client::builder(hyper_util::rt::TokioExecutor::new())
@@ -419,7 +419,7 @@ fn oversized_messages_full_queues_and_expired_deadlines() {
             .build_http::<tonic::body::Body>();
         let mut raw = PerceptionClient::with_origin(h2, s.url().parse().unwrap()).max_decoding_message_size(256 << 20);
         let mut req = tonic::Request::new(common::kitti_request(&kitti, "000107", "deadline-cam", "dynamic"));
-        req.metadata_mut().insert("grpc-timeout", "300m".parse().unwrap());
+        req.metadata_mut().insert("grpc-timeout", "50m".parse().unwrap());
         let err = raw.detect(req).await.unwrap_err();
         assert_eq!(err.code(), Code::DeadlineExceeded, "{err:?}");
 

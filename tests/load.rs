@@ -129,12 +129,14 @@ fn stale_stream_frames_are_skipped_in_order() {
         assert_eq!(skipped_in_metrics(server.http, "age-cam", "arrived_stale"), 1);
 
         // Overload: 8 loops, one worker, a 4-frame queue; every frame carries its capture time.
+        // Camera-sized frames (1242x375, adaptive: 100-200 ms each on 2 cores), so a frame waits
+        // behind the other loops' for longer than the 500 ms age limit.
         let opts = LoadOptions {
             server: server.url(),
             streams: 8,
             duration: Duration::from_secs(8),
             rpc: Rpc::Stream,
-            requests: vec![load::synthetic_request(320, 96, "rt", "").unwrap()],
+            requests: vec![load::synthetic_request(1242, 375, "rt", "").unwrap()],
             frame_timeout: Duration::from_secs(60),
             backoff: Duration::from_millis(20),
             pid: None,

@@ -92,6 +92,11 @@ type Det = (String, [f64; 4], Option<f64>);
 
 /// Per frame of an output: the detections' (class, box) lists.
 fn detections(v: &serde_json::Value) -> Vec<(String, Vec<Det>)> {
+    detections_of(v, None)
+}
+
+/// [`detections`] of one branch only (`near`, `far`) when given.
+fn detections_of(v: &serde_json::Value, branch: Option<&str>) -> Vec<(String, Vec<Det>)> {
     v["detections"]
         .as_array()
         .unwrap()
@@ -101,6 +106,7 @@ fn detections(v: &serde_json::Value) -> Vec<(String, Vec<Det>)> {
                 .as_array()
                 .unwrap()
                 .iter()
+                .filter(|d| branch.is_none_or(|b| d["branch"] == b))
                 .map(|d| {
                     let b: Vec<f64> = d["box"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
                     (
@@ -578,7 +584,9 @@ fn foxglove_and_h265_recordings_run_in_process() {
 
     // Against the PNG run.
     png_eval.join().expect("the PNG run");
-    let (png, h265) = (detections(png_run(&seq)), detections(&h265_run));
+    // The near branch's detections: it runs on every frame, while adaptive's gate may choose the
+    // far pass differently in the two runs (its cost is measured time), which is not the codec.
+    let (png, h265) = (detections_of(png_run(&seq), Some("near")), detections_of(&h265_run, Some("near")));
     let (mut n_png, mut n_h265, mut both, mut dz, mut nz) = (0, 0, 0, 0.0, 0);
     for ((_, a), (_, b)) in png.iter().zip(&h265) {
         n_png += a.len();
@@ -593,7 +601,7 @@ fn foxglove_and_h265_recordings_run_in_process() {
     }
     let video_bytes = sizes["video_bytes"]["left"].as_u64().unwrap() + sizes["video_bytes"]["right"].as_u64().unwrap();
     eprintln!(
-        "H.265 (libx265 defaults, CRF 28, {video_bytes} bytes vs {} PNG) vs PNG, adaptive, {n} pairs: {n_png} PNG detections, \
+        "H.265 (libx265 defaults, CRF 28, {video_bytes} bytes vs {} PNG) vs PNG, adaptive's near branch, {n} pairs: {n_png} PNG detections, \
          {n_h265} H.265, {both} matched (IoU >= 0.5, same class): {:.0} % of PNG's kept, {} lost, {} new; \
          distance differs by {:.1} % on average over the matched",
         sizes["png_bytes"],
@@ -609,9 +617,9 @@ fn foxglove_and_h265_recordings_run_in_process() {
     let v = read_back(&fox_out);
     check_annotated(&v, "/cam_left/image", 2, &stamps(&seq, 2));
     assert_eq!(
-        detections(&v),
+        detections_of(&v, Some("near")),
         png[..2].to_vec(),
-        "the Foxglove recording gives the ROS bag's detections"
+        "the Foxglove recording gives the ROS bag's near-branch detections"
     );
     png_bag_done(png_bag);
     let _ = std::fs::remove_dir_all(&dir);

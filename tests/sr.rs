@@ -159,7 +159,7 @@ fn bicubic_engine_is_opencv_inter_cubic_and_x1_is_the_crop() {
         model: String::new(),
     };
     let sr = SuperResolution::new(&engines(b.clone(), b), &RuntimeConfig::default(), "").unwrap();
-    assert_eq!(sr.scales(), vec![1, 2, 4]);
+    assert_eq!(sr.scales(), vec![1, 2, 3, 4], "x3 is bicubic by default");
     assert_eq!(sr.engine_name(4), "bicubic");
     let img = imgcodecs::imread(common::cached("assets/bus.jpg").to_str().unwrap(), imgcodecs::IMREAD_COLOR).unwrap();
     let crops = vec![
@@ -238,7 +238,7 @@ fn bad_sr_configs_name_the_field() {
         "",
     )
     .unwrap();
-    assert_eq!(sr.scales(), vec![1, 2]);
+    assert_eq!(sr.scales(), vec![1, 2, 3], "x3 is bicubic by default");
     let m = Mat::new_rows_cols_with_default(8, 8, cv::CV_8UC3, 0.into()).unwrap();
     let e = sr.upscale_by(&[m], 4).unwrap_err().to_string();
     assert!(e.contains("×4 is not offered (offered: ×1, ×2"), "{e}");

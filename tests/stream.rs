@@ -96,15 +96,28 @@ fn pipelined_stream_answers_as_the_unpipelined_path_in_order() {
     .unwrap();
     assert_eq!(streamed.len(), ids.len());
     let mut far_frames = 0;
+    let mut same_decision = 0;
     for ((s, l), id) in streamed.iter().zip(&local).zip(&ids) {
         assert_eq!((&s.frame_id, &l.frame_id), (id, id), "answers in order");
-        assert_eq!(s.detections, l.detections, "frame {id}");
-        assert_eq!(s.learner, l.learner, "frame {id}");
-        assert_eq!(
-            s.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
-            l.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
-            "frame {id}"
+        // The gate weighs the far pass's measured time, which differs between two runs by a
+        // little: the same phase, a threshold within 10 %, and where both made the same
+        // decision, the same answer.
+        let (sl, ll) = (s.learner.as_ref().unwrap(), l.learner.as_ref().unwrap());
+        assert_eq!(sl.phase, ll.phase, "frame {id}");
+        assert!(
+            (sl.threshold - ll.threshold).abs() <= 0.1 * ll.threshold.abs().max(1e-3),
+            "frame {id}: {sl:?} vs {ll:?}"
         );
+        let on = |r: &farsight::eval::record::FrameRecord| r.decision.as_ref().map(|d| d.sr_on);
+        if on(s) == on(l) {
+            same_decision += 1;
+            assert_eq!(s.detections, l.detections, "frame {id}");
+            assert_eq!(
+                s.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
+                l.tiles.iter().map(|t| (t.x, t.y, t.width, t.height, t.scale)).collect::<Vec<_>>(),
+                "frame {id}"
+            );
+        }
         assert!(
             s.timings.stereo > 0.0 && s.timings.total >= s.timings.stereo,
             "frame {id}: {:?}",
@@ -112,6 +125,7 @@ fn pipelined_stream_answers_as_the_unpipelined_path_in_order() {
         );
         far_frames += usize::from(!s.tiles.is_empty());
     }
+    assert!(same_decision >= 18, "the gate decided alike on only {same_decision} of 20 frames");
     assert!(local.iter().any(|f| !f.detections.is_empty()));
     eprintln!("{far_frames} of 20 frames with far crops; {ahead} frames with depth computed ahead");
     // Every frame but the first arrives while the one before it is in detection.
