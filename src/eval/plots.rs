@@ -119,6 +119,59 @@ fn write_png(path: &Path, img: &Mat) -> Result<(), PlotError> {
 }
 
 /// The series legend, boxed on white.
+/// One mode's values as a line with a dot at each point, and its legend entry.
+fn dotted_line<'a, 'b: 'a, CT: plotters::coord::CoordTranslate<From = (f64, f64)>>(
+    chart: &mut ChartContext<'a, BitMapBackend<'b>, CT>,
+    pts: &[(f64, f64)],
+    c: RGBColor,
+    label: &str,
+    dot: u32,
+) -> Result<(), PlotError> {
+    chart
+        .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))
+        .map_err(draw_err)?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
+    chart
+        .draw_series(pts.iter().map(|&p| Circle::new(p, dot, c.filled())))
+        .map_err(draw_err)?;
+    Ok(())
+}
+
+/// A timeline panel over `xs` with a linear y axis from 0 to `ymax`, its mesh drawn: the frames'
+/// axis as the other panels have it, y labels with `y_decimals` decimals.
+#[allow(clippy::too_many_arguments)]
+fn timeline_panel<'a, 'b>(
+    area: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    caption: &str,
+    (xmin, xmax): (f64, f64),
+    ymax: f64,
+    x_desc: &str,
+    timed: bool,
+    y_decimals: usize,
+) -> Result<
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>,
+    PlotError,
+> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, (FONT, 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(64)
+        .build_cartesian_2d(xmin..xmax, 0f64..ymax)
+        .map_err(draw_err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .light_line_style(WHITE.mix(0.0))
+        .label_style((FONT, 13))
+        .y_label_formatter(&|y| format!("{y:.y_decimals$}"))
+        .x_label_formatter(&|x| if timed { format!("{x:.1}") } else { format!("{x:.0}") })
+        .draw()
+        .map_err(draw_err)?;
+    Ok(chart)
+}
+
 fn legend<'a, 'b: 'a, CT: plotters::coord::CoordTranslate>(
     chart: &mut ChartContext<'a, BitMapBackend<'b>, CT>,
     position: SeriesLabelPosition,
@@ -290,14 +343,7 @@ pub fn recall_panels(path: &Path, size: (u32, u32), panels: &[RecallPanel]) -> R
                     c => c,
                 };
                 let pts: Vec<(f64, f64)> = values.iter().enumerate().filter_map(|(i, r)| r.map(|r| (i as f64, r))).collect();
-                chart
-                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                    .map_err(draw_err)?
-                    .label(name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
-                chart
-                    .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
-                    .map_err(draw_err)?;
+                dotted_line(&mut chart, &pts, c, name, 4)?;
             }
             legend(&mut chart, SeriesLabelPosition::LowerRight, 14)?;
         }
@@ -446,14 +492,7 @@ pub fn detections_per_frame(report: &Report, path: &Path) -> Result<(), PlotErro
                 .enumerate()
                 .map(|(i, f)| (i as f64, f.detections as f64))
                 .collect();
-            chart
-                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                .map_err(draw_err)?
-                .label(m.mode.as_str())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], c.stroke_width(2)));
-            chart
-                .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled())))
-                .map_err(draw_err)?;
+            dotted_line(&mut chart, &pts, c, &m.mode, 3)?;
         }
         legend(&mut chart, SeriesLabelPosition::UpperRight, 13)
     })
@@ -888,14 +927,7 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
         for m in &report.modes {
             let c = mode_colour(&m.mode);
             let pts: Vec<(f64, f64)> = xs(m).into_iter().zip(m.timeline.iter().map(|t| t.latency_ms.max(lo))).collect();
-            chart
-                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                .map_err(draw_err)?
-                .label(m.mode.as_str())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
-            chart
-                .draw_series(pts.iter().map(|p| Circle::new(*p, 3, c.filled())))
-                .map_err(draw_err)?;
+            dotted_line(&mut chart, &pts, c, &m.mode, 3)?;
             let late = m.realtime.as_ref().map(|r| r.late.clone()).unwrap_or_default();
             chart
                 .draw_series(
@@ -969,29 +1001,12 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
         }
 
         // The learner.
-        let mut chart = ChartBuilder::on(&bottom)
-            .caption(
-                if learners.is_empty() {
-                    "Learner: no adaptive mode in this run".to_string()
-                } else {
-                    "Learner (adaptive): threshold θ and activation ratio over the frames; phase changes marked".to_string()
-                },
-                (FONT, 18),
-            )
-            .margin(12)
-            .x_label_area_size(36)
-            .y_label_area_size(64)
-            .build_cartesian_2d(xmin..xmax, 0f64..1.15f64)
-            .map_err(draw_err)?;
-        chart
-            .configure_mesh()
-            .x_desc(x_desc)
-            .light_line_style(WHITE.mix(0.0))
-            .label_style((FONT, 13))
-            .y_label_formatter(&|y| format!("{y:.1}"))
-            .x_label_formatter(&|x| if timed { format!("{x:.1}") } else { format!("{x:.0}") })
-            .draw()
-            .map_err(draw_err)?;
+        let caption = if learners.is_empty() {
+            "Learner: no adaptive mode in this run"
+        } else {
+            "Learner (adaptive): threshold θ and activation ratio over the frames; phase changes marked"
+        };
+        let mut chart = timeline_panel(&bottom, caption, (xmin, xmax), 1.15, x_desc, timed, 1)?;
         for m in &learners {
             let c = mode_colour(&m.mode);
             let x = xs(m);
@@ -1043,22 +1058,8 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
                 .max()
                 .unwrap_or(0)
                 .max(1) as f64;
-            let mut chart = ChartBuilder::on(&tracks_area)
-                .caption("Tracked objects per frame (distinct track ids in the answer)", (FONT, 18))
-                .margin(12)
-                .x_label_area_size(36)
-                .y_label_area_size(64)
-                .build_cartesian_2d(xmin..xmax, 0f64..most * 1.2)
-                .map_err(draw_err)?;
-            chart
-                .configure_mesh()
-                .x_desc(x_desc)
-                .light_line_style(WHITE.mix(0.0))
-                .label_style((FONT, 13))
-                .y_label_formatter(&|y| format!("{y:.0}"))
-                .x_label_formatter(&|x| if timed { format!("{x:.1}") } else { format!("{x:.0}") })
-                .draw()
-                .map_err(draw_err)?;
+            let caption = "Tracked objects per frame (distinct track ids in the answer)";
+            let mut chart = timeline_panel(&tracks_area, caption, (xmin, xmax), most * 1.2, x_desc, timed, 0)?;
             for m in &tracked {
                 let c = mode_colour(&m.mode);
                 let pts: Vec<(f64, f64)> = xs(m)
@@ -1066,14 +1067,7 @@ pub fn timeline(report: &Report, path: &Path) -> Result<bool, PlotError> {
                     .zip(&m.timeline)
                     .filter_map(|(x, t)| t.tracks.map(|n| (x, n as f64)))
                     .collect();
-                chart
-                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                    .map_err(draw_err)?
-                    .label(m.mode.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2)));
-                chart
-                    .draw_series(pts.iter().map(|p| Circle::new(*p, 3, c.filled())))
-                    .map_err(draw_err)?;
+                dotted_line(&mut chart, &pts, c, &m.mode, 3)?;
             }
             legend(&mut chart, SeriesLabelPosition::UpperLeft, 13)?;
         }
