@@ -12,6 +12,7 @@
 use opencv::core::MatTraitConst;
 use serde::Serialize;
 
+use crate::eval::bootstrap::percentile;
 use crate::frame::{BBox, Branch, Frame};
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StreamContext};
 use crate::stages::track::{FrameGeometry, TrackError, Tracker};
@@ -93,19 +94,6 @@ pub fn kept(reference: &[Vec<BBox>], candidates: &[Vec<BBox>], window: usize) ->
         .sum()
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
-}
-
 fn mean(v: &[f64]) -> f64 {
     if v.is_empty() {
         f64::NAN
@@ -169,7 +157,7 @@ pub fn compare(pipeline: &Pipeline, frames: &[Frame], times: &[Option<f64>], pas
     let n_ref: usize = reference.iter().map(Vec::len).sum();
     let share = |k: usize| if n_ref == 0 { 1.0 } else { k as f64 / n_ref as f64 };
     let within = kept(&reference, &far_found, 1);
-    let (dm, tm) = (median(dyn_ms.clone()), median(trk_ms.clone()));
+    let (dm, tm) = (percentile(&dyn_ms, 0.5), percentile(&trk_ms, 0.5));
     let (dp, tp) = (mean(&dyn_px), mean(&trk_px));
     Ok(TrackedComparison {
         frames: frames.len(),
