@@ -518,11 +518,10 @@ impl Pipeline {
         let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
         let mut plan = self.plan(mode, w, h);
-        let max_crops = self.cfg.tiling.max_tiles;
-        let field = self.far_field(&frame.calibration, w, h, max_crops);
+        let field = self.far_field(&frame.calibration, w, h, self.cfg.tiling.max_tiles);
         plan.crops = Crops::Tracked {
-            max_crops,
             targets: self.far_targets(stream.predicted, &field),
+            field,
             sweep: Sweep {
                 frame_index: stream.frame_index,
                 frames: self.cfg.pipeline.sweep_frames,
@@ -935,10 +934,9 @@ impl Pipeline {
                 timings.tiling += ms(t);
                 tiles
             }
-            Crops::Tracked { max_crops, targets, sweep } => {
+            Crops::Tracked { field, targets, sweep } => {
                 let t = Instant::now();
-                let field = self.far_field(&frame.calibration, w, h, *max_crops);
-                let tiles = self.tiling.tracked_crops(depth, &frame.calibration, &field, targets, *sweep)?;
+                let tiles = self.tiling.tracked_crops(depth, &frame.calibration, field, targets, *sweep)?;
                 timings.tiling += ms(t);
                 tiles
             }

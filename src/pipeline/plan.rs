@@ -17,7 +17,7 @@
 use crate::frame::{BBox, Scored, Tile, Transform};
 use crate::stages::decision::DecisionParams;
 use crate::stages::detect::{pack_mosaic, Placement};
-use crate::stages::tiling::{FarTarget, Sweep};
+use crate::stages::tiling::{FarField, FarTarget, Sweep};
 
 /// Which detector sees the whole frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -41,10 +41,10 @@ pub enum Crops {
     /// Depth-scaled crops of the far field, at most this many (the tile budget).
     DepthScaled { max_crops: usize },
     /// A stream with tracks: crops around its tracked far objects plus the sweep's slice of the
-    /// depth-scaled crops (at most `max_crops` of them), cut once depth is known
-    /// ([`crate::stages::tiling::Tiling::tracked_crops`]).
+    /// depth-scaled crops of `field` (the frame's far field, its `max_crops` the tile budget),
+    /// cut once depth is known ([`crate::stages::tiling::Tiling::tracked_crops`]).
     Tracked {
-        max_crops: usize,
+        field: FarField,
         targets: Vec<FarTarget>,
         sweep: Sweep,
     },
