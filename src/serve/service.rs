@@ -365,8 +365,6 @@ struct Job {
     input: DetectInput,
     /// A pipelined stream's frame whose depth was computed ahead (decoded, validated).
     prepared: Option<(Frame, Depth)>,
-    /// The stream's state, handed from each frame's detection to the next in order.
-    stream: Option<Arc<Mutex<StreamState>>>,
     mode: Mode,
     deadline: Option<Instant>,
     reply: oneshot::Sender<Result<DetectOutput, ServeError>>,
@@ -382,16 +380,6 @@ struct Job {
 /// The request-independent checks, done before queueing.
 struct Checked {
     mode: Mode,
-}
-
-/// What one `DetectStream` carries from a frame's detection to the next, in order: the stream's
-/// runner (`serve::stream`) hands it to each frame's detection in turn, and frame t+1's starts
-/// only after frame t's has ended, so state that needs the frames in order (per-stream tracks,
-/// a rotating far-field sweep) lives here.
-#[derive(Debug, Default)]
-pub struct StreamState {
-    /// Frames of this stream that went through detection.
-    pub frames: u64,
 }
 
 /// A request that passed admission ([`Service::admit`]): its mode and age limit.
@@ -707,7 +695,7 @@ impl Service {
             Admitted::Go(t) => t,
         };
         let _guard = self.inflight_guard();
-        self.run_ticket(input, ticket, deadline, None, None).await
+        self.run_ticket(input, ticket, deadline, None).await
     }
 
     /// Whether stream frames may run ahead (`server.pipeline_streams`).
@@ -718,17 +706,25 @@ impl Service {
     /// Counts a request as in flight (`farsight_inflight_requests`; shutdown waits for these)
     /// until the guard is dropped.
     fn inflight_guard(&self) -> InflightGuard<'_> {
-        self.inflight.fetch_add(1, Ordering::SeqCst);
-        self.metrics.inflight_requests.inc();
+        self.inflight_enter();
         InflightGuard(self)
     }
 
     /// [`Service::inflight_guard`] that owns its handle on the service (a stream's frame, from
     /// its admission to its answer).
     pub(crate) fn inflight_owned(self: &Arc<Self>) -> OwnedInflight {
+        self.inflight_enter();
+        OwnedInflight(self.clone())
+    }
+
+    fn inflight_enter(&self) {
         self.inflight.fetch_add(1, Ordering::SeqCst);
         self.metrics.inflight_requests.inc();
-        OwnedInflight(self.clone())
+    }
+
+    fn inflight_leave(&self) {
+        self.inflight.fetch_sub(1, Ordering::SeqCst);
+        self.metrics.inflight_requests.dec();
     }
 
     /// Admission, before any decoding: readiness, the cheap request checks, the deadline, and
@@ -782,14 +778,13 @@ impl Service {
     /// Queues an admitted request for a worker and waits for its answer. A stream frame whose age
     /// limit passes before a worker takes it is answered as skipped (`queue_wait`); one whose
     /// depth was computed ahead (`prepared`, [`Service::depth_ahead`]) has been started and is
-    /// always finished. `stream`: the stream's state, for its detection.
+    /// always finished.
     pub(crate) async fn run_ticket(
         &self,
         input: DetectInput,
         ticket: Ticket,
         deadline: Option<Instant>,
         prepared: Option<(Frame, Depth)>,
-        stream: Option<Arc<Mutex<StreamState>>>,
     ) -> Result<DetectOutput, ServeError> {
         let Ticket {
             mode,
@@ -805,7 +800,6 @@ impl Service {
         let job = Job {
             input,
             prepared,
-            stream,
             mode,
             deadline,
             reply,
@@ -1013,8 +1007,7 @@ struct InflightGuard<'a>(&'a Service);
 
 impl Drop for InflightGuard<'_> {
     fn drop(&mut self) {
-        self.0.inflight.fetch_sub(1, Ordering::SeqCst);
-        self.0.metrics.inflight_requests.dec();
+        self.0.inflight_leave();
     }
 }
 
@@ -1023,8 +1016,7 @@ pub(crate) struct OwnedInflight(Arc<Service>);
 
 impl Drop for OwnedInflight {
     fn drop(&mut self) {
-        self.0.inflight.fetch_sub(1, Ordering::SeqCst);
-        self.0.metrics.inflight_requests.dec();
+        self.0.inflight_leave();
     }
 }
 
@@ -1306,8 +1298,6 @@ fn run_job(
         Some((frame, depth)) => (frame, Some(depth)),
         None => (prepare_for(pipeline, &job.input, max_dim)?, None),
     };
-    // The stream's state is held for the whole detection: the next frame's waits for it.
-    let mut stream = job.stream.as_ref().map(|s| s.lock().unwrap_or_else(|p| p.into_inner()));
     let input = &job.input;
     let mut activation_ratio = None;
     let mut result = if job.mode == Mode::Adaptive {
@@ -1333,8 +1323,8 @@ fn run_job(
     } else {
         pipeline.run_given(&frame, job.mode, depth)?
     };
-    // Every detection joins the tracks while the stream's state is held (so in the stream's
-    // order), then the request's filters choose what it sees.
+    // Every detection joins the tracks (a stream's frames come here one after the other, in
+    // order: `serve::stream`), then the request's filters choose what it sees.
     let tracks_reset = match &input.tracks {
         Some(tracks) => {
             let left = frame.left();
@@ -1356,10 +1346,6 @@ fn run_job(
         }
         None => None,
     };
-    if let Some(s) = stream.as_deref_mut() {
-        s.frames += 1;
-    }
-    drop(stream);
     if ahead {
         metrics.depth_ahead_total.inc();
     }

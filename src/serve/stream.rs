@@ -3,8 +3,8 @@
 //!
 //! Pipelined (`server.pipeline_streams`, the default): while frame t is in detection on a
 //! worker, the stream reads frame t+1 and runs its first step — decoding, validation and depth
-//! (`Pipeline::depth_step`) — on a depth thread; t+1's detection starts once t's has ended and
-//! gets the stream's [`StreamState`] in turn. At most [`MAX_AHEAD`] frames of a stream are in
+//! (`Pipeline::depth_step`) — on a depth thread; t+1's detection starts once t's has ended
+//! (and updated the stream's tracks). At most [`MAX_AHEAD`] frames of a stream are in
 //! the server at once: the next request is read only when fewer are, so a stream never buffers
 //! without bound. A frame that arrives while nothing of its stream is in flight runs the whole
 //! frame path at once (its near pass beside its own stereo). `server.max_frame_age_ms` is
@@ -12,15 +12,13 @@
 //! computed is finished. Unpipelined: one frame at a time, as before.
 
 use std::collections::VecDeque;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 use tokio_stream::{Stream, StreamExt};
 
-use crate::serve::service::{
-    Admission, Admitted, DepthReply, DetectInput, DetectOutput, OwnedInflight, ServeError, Service, SkipReason, StreamState,
-};
+use crate::serve::service::{Admission, Admitted, DepthReply, DetectInput, DetectOutput, OwnedInflight, ServeError, Service, SkipReason};
 
 /// Frames of one stream in the server at once when pipelined: one in detection, the next in
 /// its depth step (or done with it and waiting for the detection before it).
@@ -108,7 +106,6 @@ pub async fn run<S, E>(service: Arc<Service>, mut inputs: S, out: mpsc::Sender<S
 where
     S: Stream<Item = Result<DetectInput, E>> + Unpin,
 {
-    let state = Arc::new(Mutex::new(StreamState::default()));
     // The stream's tracks (per camera) live as long as the stream: they end with it.
     let tracks = service.stream_tracks();
     let ahead = if service.pipelines_streams() { MAX_AHEAD } else { 1 };
@@ -152,9 +149,9 @@ where
                     let next = match reply {
                         DepthReply::Ready { input, ticket, frame, depth } => {
                             let Slot::Depth(_, guard) = std::mem::replace(slot, Slot::Answered(None)) else { continue };
-                            let (svc, st) = (service.clone(), state.clone());
+                            let svc = service.clone();
                             Slot::Detect {
-                                task: Task::spawn(async move { svc.run_ticket(input, ticket, None, Some((frame, depth)), Some(st)).await }),
+                                task: Task::spawn(async move { svc.run_ticket(input, ticket, None, Some((frame, depth))).await }),
                                 _inflight: guard,
                             }
                         }
@@ -186,9 +183,8 @@ where
                             if busy && ahead > 1 {
                                 Slot::Depth(Task::spawn(async move { svc.depth_ahead(input, ticket).await }), guard)
                             } else {
-                                let st = state.clone();
                                 Slot::Detect {
-                                    task: Task::spawn(async move { svc.run_ticket(input, ticket, None, None, Some(st)).await }),
+                                    task: Task::spawn(async move { svc.run_ticket(input, ticket, None, None).await }),
                                     _inflight: guard,
                                 }
                             }
