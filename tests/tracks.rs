@@ -220,6 +220,49 @@ fn closing_speeds_on_odometry_00() {
         ttc.windows(2).all(|w| w[1] < w[0]),
         "oncoming car: time to contact does not fall: {ttc:?}"
     );
+
+    // The results files carry every detection's track: results_<mode>.json (COCO results) and
+    // the --kitti-results side files, line for line beside the result lines.
+    let run = farsight::eval::record::ModeRun::new(mode, records);
+    let coco = farsight::eval::report::coco_results(&run);
+    let ids_in_json: Vec<u64> = coco.as_array().unwrap().iter().filter_map(|r| r["track"]["id"].as_u64()).collect();
+    for (name, id, frames) in [("lead", lead, 15), ("oncoming", oncoming, 11)] {
+        let n = ids_in_json.iter().filter(|&&i| i == id).count();
+        assert!(n >= frames, "{name} car track {id} in results_{mode}.json on {n} detections");
+    }
+    let closing_in_json: Vec<f64> = coco
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["track"]["id"].as_u64() == Some(oncoming))
+        .filter_map(|r| r["track"]["closing_speed_mps"].as_f64())
+        .collect();
+    assert!(
+        median(closing_in_json.iter().map(|&c| c as f32).collect()) > ego,
+        "oncoming car's closing speeds in results_{mode}.json: {closing_in_json:?}"
+    );
+    let dir = common::temp_db().with_extension("kitti-results");
+    let written = farsight::eval::kitti_results::write(&dir, std::slice::from_ref(&run)).unwrap();
+    assert_eq!(written.len(), 2, "{written:?}");
+    for f in &run.frames {
+        let results = std::fs::read_to_string(dir.join(mode.as_str()).join(format!("{}.txt", f.frame_id))).unwrap();
+        let tracks = std::fs::read_to_string(dir.join(format!("{mode}.tracks")).join(format!("{}.txt", f.frame_id))).unwrap();
+        assert_eq!(
+            results.lines().count(),
+            tracks.lines().count(),
+            "frame {}: a track line per result line",
+            f.frame_id
+        );
+    }
+    let oncoming_lines = run
+        .frames
+        .iter()
+        .map(|f| std::fs::read_to_string(dir.join(format!("{mode}.tracks")).join(format!("{}.txt", f.frame_id))).unwrap())
+        .flat_map(|t| t.lines().map(str::to_string).collect::<Vec<_>>())
+        .filter(|l| l.split(' ').next() == Some(oncoming.to_string().as_str()))
+        .count();
+    assert!(oncoming_lines >= 11, "the oncoming car's track on {oncoming_lines} side-file lines");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The far pass placed by tracks (`pipeline.track_crops`, docs/PERFORMANCE.md "Far crops placed
@@ -246,8 +289,16 @@ fn tracked_far_pass_against_dynamics_far_detections_on_odometry_00() {
     // dynamic finds far objects on this drive (109 far detections when this was written).
     assert!(c.reference >= 40, "{c:?}");
     assert!(c.kept_same_frame <= c.kept_within_one_frame && c.kept_within_one_frame <= c.reference);
-    assert!(c.kept_share >= 0.6, "kept {:.3} of dynamic's far detections: {c:?}", c.kept_share);
+    // Half the pixels: crops placed without knowing where the objects are would keep about their
+    // pixel share of dynamic's far detections; placed by tracks they must keep more (0.70 of them
+    // at 0.50 of the pixels when this was written).
     assert!(c.far_px_ratio <= 0.5, "{c:?}");
+    assert!(
+        c.kept_share > c.far_px_ratio,
+        "kept {:.3} of dynamic's far detections with {:.3} of its pixels: no better than chance: {c:?}",
+        c.kept_share,
+        c.far_px_ratio
+    );
     // The sweep over every frame: the track crops add to dynamic's crops and lose nothing.
     let mut cfg = common::config();
     cfg.pipeline.sweep_frames = 1;
@@ -255,6 +306,8 @@ fn tracked_far_pass_against_dynamics_far_detections_on_odometry_00() {
     let all = tracked::compare(&every, &frames, &times, 1).unwrap();
     eprint!("{}", tracked::table(&all));
     assert_eq!(all.reference, c.reference, "dynamic's own run does not depend on the sweep");
+    // Issue 21's requirement (>= 95 % of dynamic's far detections), on counts that do not depend
+    // on the machine's timing (105 of 109 when this was written).
     assert!(all.kept_share >= 0.95, "{all:?}");
     assert!(
         all.kept_share > c.kept_share && all.far_px_ratio > c.far_px_ratio,

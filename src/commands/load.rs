@@ -7,8 +7,9 @@
 //! measures client-side latency of the served frames apart from the skipped ones, and samples the
 //! server's memory from `/proc/<pid>/status` when it knows the server's pid.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
@@ -78,6 +79,11 @@ pub struct LoadOptions {
     pub backoff: Duration,
     /// The server's process id, for its memory figures.
     pub pid: Option<u32>,
+    /// Stream loops: 0 = each frame sent once the one before it is answered (closed loop);
+    /// otherwise each loop sends this many frames per second like a camera, whatever the
+    /// answers do (open loop; a frame the transport cannot take at once is dropped, as a
+    /// camera driver drops it), and reads the answers as they come.
+    pub fps: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -154,8 +160,14 @@ pub struct LoadReport {
     pub ok_latency_ms: Latency,
     /// The server's pipeline time of the served frames (`timings.total_ms`: one frame's time).
     pub ok_pipeline_ms: Latency,
-    /// Frames answered as skipped, by reason (`arrived_stale`, `queue_wait`).
+    /// Frames answered as skipped, by reason (`arrived_stale`, `queue_wait`, `superseded`,
+    /// `no_time`).
     pub skipped: BTreeMap<String, u64>,
+    /// Skipped frames answered with their tracks' forecast.
+    pub forecast: u64,
+    /// Served frames whose camera's tracks were reset before them, by reason (`time_gap`, …): a
+    /// stream that skips frames under load keeps its tracks, so this stays 0.
+    pub tracks_reset: BTreeMap<String, u64>,
     /// How long a skipped frame took to be answered (about `server.max_frame_age_ms`).
     pub skipped_latency_ms: Latency,
     /// Latency of the RESOURCE_EXHAUSTED answers (how fast a refusal comes).
@@ -207,6 +219,16 @@ impl LoadReport {
                 k.p99
             ));
         }
+        if self.forecast > 0 {
+            out.push_str(&format!(
+                "  skipped frames answered with their tracks' forecast: {}\n",
+                self.forecast
+            ));
+        }
+        if !self.tracks_reset.is_empty() {
+            let why: Vec<String> = self.tracks_reset.iter().map(|(r, n)| format!("{r} {n}")).collect();
+            out.push_str(&format!("  served frames whose tracks were reset: {}\n", why.join(", ")));
+        }
         if self.rejected_latency_ms.count > 0 {
             let r = &self.rejected_latency_ms;
             out.push_str(&format!("  refusals answered in ms p50 {:.1} p99 {:.1}\n", r.p50, r.p99));
@@ -252,6 +274,8 @@ struct Sample {
     ms: f64,
     skipped: Option<String>,
     pipeline_ms: Option<f64>,
+    forecast: bool,
+    tracks_reset: Option<String>,
 }
 
 impl Sample {
@@ -261,6 +285,8 @@ impl Sample {
             ms,
             skipped: None,
             pipeline_ms: None,
+            forecast: false,
+            tracks_reset: None,
         }
     }
 
@@ -268,11 +294,13 @@ impl Sample {
         if r.skipped.is_empty() {
             Sample {
                 pipeline_ms: r.timings.map(|t| t.total_ms),
+                tracks_reset: (!r.tracks_reset.is_empty()).then(|| r.tracks_reset.clone()),
                 ..Sample::code("OK", ms)
             }
         } else {
             Sample {
                 skipped: Some(r.skipped.clone()),
+                forecast: r.forecast,
                 ..Sample::code("SKIPPED", ms)
             }
         }
@@ -303,6 +331,75 @@ impl Loop {
         r
     }
 
+    /// One camera-paced stream (`fps` > 0): frames sent at the rate until the end, answers read
+    /// as they come, each timed from its own sending.
+    async fn run_paced(
+        &self,
+        client: &mut PerceptionClient<tonic::transport::Channel>,
+        samples: &mut Vec<Sample>,
+        unexpected: &mut Vec<String>,
+    ) {
+        let (tx, rx) = mpsc::channel::<pb::DetectRequest>(1);
+        let mut inbound = match client.detect_stream(ReceiverStream::new(rx)).await {
+            Ok(r) => r.into_inner(),
+            Err(s) => {
+                unexpected.push(format!("{:?}: {}", s.code(), s.message()));
+                samples.push(Sample::code(code_name(s.code()), 0.0));
+                tokio::time::sleep(self.opts.backoff).await;
+                return;
+            }
+        };
+        let sent: Arc<Mutex<HashMap<String, Instant>>> = Arc::default();
+        let sender = {
+            let (sent, until) = (sent.clone(), self.until);
+            let period = Duration::from_secs_f64(1.0 / self.opts.fps);
+            let frames: Vec<pb::DetectRequest> = (0..self.opts.requests.len().max(1) as u64).map(|n| self.request(n)).collect();
+            let index = self.index;
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(period);
+                tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+                let mut n = 0u64;
+                while Instant::now() < until {
+                    tick.tick().await;
+                    n += 1;
+                    let mut r = frames[(n as usize) % frames.len()].clone();
+                    r.frame_id = format!("load-{index}-{n}");
+                    r.capture_time_unix_ns = unix_ns_now();
+                    let id = r.frame_id.clone();
+                    sent.lock().unwrap_or_else(|p| p.into_inner()).insert(id.clone(), Instant::now());
+                    match tx.try_send(r) {
+                        Ok(()) => {}
+                        Err(mpsc::error::TrySendError::Full(_)) => {
+                            sent.lock().unwrap_or_else(|p| p.into_inner()).remove(&id);
+                        }
+                        Err(mpsc::error::TrySendError::Closed(_)) => break,
+                    }
+                }
+            })
+        };
+        loop {
+            match tokio::time::timeout(self.opts.frame_timeout, inbound.message()).await {
+                Ok(Ok(Some(r))) => {
+                    let t = sent.lock().unwrap_or_else(|p| p.into_inner()).remove(&r.frame_id);
+                    samples.push(Sample::answer(&r, t.map_or(0.0, ms)));
+                }
+                Ok(Ok(None)) => break,
+                Ok(Err(s)) => {
+                    if !matches!(s.code(), tonic::Code::ResourceExhausted) && unexpected.len() < 8 {
+                        unexpected.push(format!("{:?}: {}", s.code(), s.message()));
+                    }
+                    samples.push(Sample::code(code_name(s.code()), 0.0));
+                    break;
+                }
+                Err(_) => {
+                    samples.push(Sample::code("HUNG", 0.0));
+                    break;
+                }
+            }
+        }
+        sender.abort();
+    }
+
     async fn run(self, mut client: PerceptionClient<tonic::transport::Channel>) -> (Vec<Sample>, Vec<String>) {
         let mut samples = Vec::new();
         let mut unexpected = Vec::new();
@@ -313,7 +410,9 @@ impl Loop {
         };
         let mut n = 0u64;
         while Instant::now() < self.until {
-            if self.stream {
+            if self.stream && self.opts.fps > 0.0 {
+                self.run_paced(&mut client, &mut samples, &mut unexpected).await;
+            } else if self.stream {
                 let (tx, rx) = mpsc::channel(1);
                 let mut inbound = match client.detect_stream(ReceiverStream::new(rx)).await {
                     Ok(r) => r.into_inner(),
@@ -452,12 +551,17 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
     };
     let mut codes = BTreeMap::new();
     let mut skipped = BTreeMap::new();
+    let mut tracks_reset = BTreeMap::new();
     for s in &samples {
         *codes.entry(s.code.clone()).or_insert(0u64) += 1;
         if let Some(r) = &s.skipped {
             *skipped.entry(r.clone()).or_insert(0u64) += 1;
         }
+        if let Some(r) = &s.tracks_reset {
+            *tracks_reset.entry(r.clone()).or_insert(0u64) += 1;
+        }
     }
+    let forecast = samples.iter().filter(|s| s.forecast).count() as u64;
     let lat = |code: &str| samples.iter().filter(|s| s.code == code).map(|s| s.ms).collect::<Vec<_>>();
     let ok = lat("OK");
     let pipeline: Vec<f64> = samples.iter().filter_map(|s| s.pipeline_ms).collect();
@@ -472,13 +576,20 @@ pub async fn run(opts: &LoadOptions) -> Result<LoadReport, LoadError> {
         ok_latency_ms: Latency::of(&ok),
         ok_pipeline_ms: Latency::of(&pipeline),
         skipped,
+        forecast,
+        tracks_reset,
         skipped_latency_ms: Latency::of(&lat("SKIPPED")),
         rejected_latency_ms: Latency::of(&lat("RESOURCE_EXHAUSTED")),
         codes,
         server_rss_start_kib: rss_start,
         server_rss_max_sampled_kib: rss.iter().copied().max(),
         server_rss_timeline_mib: timeline,
-        server_peak_rss_kib: opts.pid.and_then(|p| proc_status_kib(p, "VmHWM")),
+        // The kernel's RSS counters are per CPU and folded in lazily: a VmRSS sample may pass
+        // the VmHWM read after it by a page (seen in CI). The peak is at least what was seen.
+        server_peak_rss_kib: opts
+            .pid
+            .and_then(|p| proc_status_kib(p, "VmHWM"))
+            .map(|hwm| rss.iter().copied().fold(hwm, u64::max)),
         unexpected,
     })
 }
@@ -535,6 +646,7 @@ pub fn synthetic_request(width: u32, height: u32, camera_id: &str, mode: &str) -
             cx: f64::from(width) / 2.0,
             cy: f64::from(height) / 2.0,
             baseline_m: 0.54,
+            ..Default::default()
         }),
         options: Some(pb::DetectOptions {
             mode: mode.to_string(),
@@ -572,6 +684,10 @@ pub struct LoadArgs {
     /// stream (DetectStream: waits for a worker slot), unary (Detect: refused when the queue is full), mixed (half each).
     #[arg(long, default_value = "mixed")]
     pub rpc: String,
+    /// Stream loops send this many frames per second each, like cameras, whatever the answers do
+    /// (0 = each frame once the one before it is answered).
+    #[arg(long, default_value_t = 0.0)]
+    pub fps: f64,
     /// Without --kitti/--left: a synthetic random-texture stereo pair of this size (--kitti DIR without --frame sends every frame of DIR in turn).
     #[arg(long, default_value = "640x192")]
     pub synthetic: String,
@@ -728,6 +844,12 @@ pub fn command(cli_config: Option<&std::path::Path>, cfg: &Config, a: &LoadArgs)
     } else {
         None
     };
+    if !(a.fps.is_finite() && (0.0..=1000.0).contains(&a.fps)) {
+        return Err(LoadError::Invalid(format!(
+            "--fps: {} is not within 0..=1000 (0 = closed loop)",
+            a.fps
+        )));
+    }
     let opts = LoadOptions {
         server: spawned.as_ref().map_or(a.server.clone(), |s| format!("http://{}", s.grpc)),
         tls: a.tls.client(),
@@ -739,6 +861,7 @@ pub fn command(cli_config: Option<&std::path::Path>, cfg: &Config, a: &LoadArgs)
         frame_timeout: Duration::from_millis(a.frame_timeout_ms.max(1)),
         backoff: Duration::from_millis(a.backoff_ms),
         pid: spawned.as_ref().map(|s| s.child.id()).or(a.pid),
+        fps: a.fps,
     };
     let report = args::runtime()?.block_on(run(&opts))?;
     let exit = spawned.map(Spawned::stop).transpose()?;

@@ -22,6 +22,7 @@ use std::time::{Instant, SystemTime};
 
 use opencv::prelude::*;
 use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
 
 use crate::eval::kitti::{KittiError, KittiLabel, KittiSource};
 use crate::eval::record::{tracked_objects, FrameRecord, LearnerSample, Paced};
@@ -32,8 +33,10 @@ use crate::image_io::{self, ImageError};
 use crate::learner::{LearnerConfig, Learners};
 use crate::pipeline::{FrameResult, Mode, Pipeline, PipelineError, StageTimings, StreamContext};
 use crate::proto::v1 as pb;
+use crate::recordings::drive::{Drive, DriveError};
 use crate::recordings::mcap_in::{PassSummary, Recording};
 use crate::recordings::{RecordedFrame, RecordingError, SourceMessage};
+use crate::schedule::{ScheduleConfig, Scheduler, Start, Waiting};
 use crate::stages::decision::{Decision, GateFeatures};
 use crate::stages::track::{FrameGeometry, TrackError, Tracker};
 
@@ -66,6 +69,8 @@ pub enum ReplayError {
     Realtime(String),
     #[error(transparent)]
     Track(#[from] TrackError),
+    #[error(transparent)]
+    Drive(#[from] DriveError),
 }
 
 /// How frames are run.
@@ -79,6 +84,19 @@ pub struct RunOptions {
     pub keep_depth: HashSet<String>,
     /// Send each frame when `times.txt` says it is due (replay over a sequence only).
     pub realtime: bool,
+    /// What a paced stream sends ([`Pixels`]).
+    pub pixels: Pixels,
+}
+
+/// What a paced replay sends of each image.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Pixels {
+    /// The pixels, decoded (by the same OpenCV call the sidecar would make) before the frame is
+    /// due: what a camera delivers at capture time.
+    #[default]
+    Raw,
+    /// The image files' own bytes, decoded by the sidecar within the frame's latency.
+    Encoded,
 }
 
 impl Default for RunOptions {
@@ -88,8 +106,44 @@ impl Default for RunOptions {
             max_dim: 4096,
             keep_depth: HashSet::new(),
             realtime: false,
+            pixels: Pixels::Raw,
         }
     }
+}
+
+/// Frames a paced replay reads (and decodes) before its first frame is sent: 64 raw stereo pairs
+/// of KITTI's size are 180 MB; a longer run reads the rest while it streams.
+pub const PREPARED_AHEAD: usize = 64;
+
+/// `req` with its encoded images as raw BGR pixels ([`Pixels::Raw`]), decoded by the same
+/// OpenCV call the sidecar would make, so it sees the same pixels.
+pub fn with_raw_pixels(mut req: pb::DetectRequest, max_dim: u32) -> Result<pb::DetectRequest, ReplayError> {
+    fn raw(field: &'static str, img: &mut Option<pb::Image>, max_dim: u32) -> Result<(), ReplayError> {
+        let Some(pb::Image {
+            data: Some(pb::image::Data::Encoded(bytes)),
+        }) = img.as_ref()
+        else {
+            return Ok(());
+        };
+        let m = image_io::decode_image(field, bytes, max_dim).map_err(|source| ReplayError::ImageFile {
+            path: field.to_string(),
+            source,
+        })?;
+        let m = if m.is_continuous() { m } else { m.try_clone()? };
+        *img = Some(pb::Image {
+            data: Some(pb::image::Data::Raw(pb::RawImage {
+                width: m.cols() as u32,
+                height: m.rows() as u32,
+                stride: 0,
+                format: pb::PixelFormat::Bgr8 as i32,
+                data: m.data_bytes()?.to_vec(),
+            })),
+        });
+        Ok(())
+    }
+    raw("left", &mut req.left, max_dim)?;
+    raw("right", &mut req.right, max_dim)?;
+    Ok(req)
 }
 
 /// What a run over a KITTI folder covers: its frames, their labels, the modes, and which frames
@@ -157,6 +211,7 @@ impl Plan {
                 HashSet::new()
             },
             realtime: false,
+            pixels: Pixels::Raw,
         }
     }
 
@@ -499,6 +554,7 @@ pub fn record_from_response(
         learner,
         paced: None,
         skipped: (!r.skipped.is_empty()).then_some(r.skipped),
+        forecast: r.forecast,
         tracks,
     })
 }
@@ -533,6 +589,7 @@ pub fn record_from_result(
         learner,
         paced: None,
         skipped: None,
+        forecast: false,
     }
 }
 
@@ -541,8 +598,8 @@ pub type RequestItem = Result<(pb::DetectRequest, FrameInfo), ReplayError>;
 /// A decoded frame and what the caller knows of it.
 pub type FrameItem = Result<(Frame, FrameInfo), ReplayError>;
 
-/// Frames to run, in order: what KITTI folders ([`KittiFrames`]) and recordings ([`Recording`])
-/// both give. Each call is one pass; `each` returns false to stop early.
+/// Frames to run, in order: what KITTI folders ([`KittiFrames`]), recordings ([`Recording`]) and
+/// plain drives ([`DriveFrames`]) all give. Each call is one pass; `each` returns false to stop early.
 pub trait FrameSource: Send + Sync {
     /// The requests of one pass (replay), for `mode` with `opts`.
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError>;
@@ -652,29 +709,92 @@ impl RecordingFrames {
     }
 }
 
+/// A recorded pair as it comes out of a pass, or why the pass stops.
+type RecordedItem = Result<RecordedFrame, ReplayError>;
+
+/// A pass over recorded pairs: hands each to the callback until it returns false.
+type RecordedPass<'a> = &'a dyn Fn(&mut dyn FnMut(RecordedItem) -> bool) -> Result<(), ReplayError>;
+
+/// The requests of a pass over recorded pairs (recordings and plain drives alike).
+fn recorded_requests(
+    pass: RecordedPass<'_>,
+    mode: Mode,
+    opts: &RunOptions,
+    each: &mut dyn FnMut(RequestItem) -> bool,
+) -> Result<(), ReplayError> {
+    let mut first = None;
+    pass(&mut |f| match f {
+        Ok(f) => {
+            let req = f.request(&opts.camera_id, options_for(mode, opts, &f.frame_id));
+            each(Ok((req, recorded_info(&f, &mut first))))
+        }
+        Err(e) => {
+            each(Err(e));
+            false
+        }
+    })
+}
+
+/// The decoded (and, where raw, rectified) frames of a pass over recorded pairs.
+fn recorded_frames(pass: RecordedPass<'_>, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError> {
+    let mut first = None;
+    pass(&mut |f| {
+        let item = f.and_then(|f| {
+            let frame = f.frame(&opts.camera_id, opts.max_dim)?;
+            Ok((frame, recorded_info(&f, &mut first)))
+        });
+        let failed = item.is_err();
+        each(item) && !failed
+    })
+}
+
 impl FrameSource for RecordingFrames {
     fn is_sequence(&self) -> bool {
         true
     }
 
     fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
-        let mut first = None;
-        self.pass(&mut |f| {
-            let req = f.request(&opts.camera_id, options_for(mode, opts, &f.frame_id));
-            each(Ok((req, recorded_info(&f, &mut first))))
-        })
+        recorded_requests(&|e| self.pass(&mut |f| e(Ok(f))), mode, opts, each)
     }
 
     fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError> {
-        let mut first = None;
-        self.pass(&mut |f| {
-            let item = f
-                .frame(&opts.camera_id, opts.max_dim)
-                .map_err(ReplayError::from)
-                .map(|frame| (frame, recorded_info(&f, &mut first)));
-            let failed = item.is_err();
-            each(item) && !failed
-        })
+        recorded_frames(&|e| self.pass(&mut |f| e(Ok(f))), opts, each)
+    }
+}
+
+/// A plain drive (two image folders or two videos, `recordings::drive`) as a frame source;
+/// `ids` keeps only those frames (`None`: all).
+#[derive(Debug)]
+pub struct DriveFrames {
+    pub drive: Drive,
+    pub ids: Option<HashSet<String>>,
+}
+
+impl DriveFrames {
+    fn pass(&self, each: &mut dyn FnMut(RecordedItem) -> bool) -> Result<(), ReplayError> {
+        self.drive.for_each(&mut |f| match f {
+            Ok(f) if self.ids.as_ref().is_some_and(|ids| !ids.contains(&f.frame_id)) => true,
+            Ok(f) => each(Ok(f)),
+            Err(e) => {
+                each(Err(e.into()));
+                false
+            }
+        })?;
+        Ok(())
+    }
+}
+
+impl FrameSource for DriveFrames {
+    fn is_sequence(&self) -> bool {
+        true
+    }
+
+    fn for_each_request(&self, mode: Mode, opts: &RunOptions, each: &mut dyn FnMut(RequestItem) -> bool) -> Result<(), ReplayError> {
+        recorded_requests(&|e| self.pass(e), mode, opts, each)
+    }
+
+    fn for_each_frame(&self, opts: &RunOptions, each: &mut dyn FnMut(FrameItem) -> bool) -> Result<(), ReplayError> {
+        recorded_frames(&|e| self.pass(e), opts, each)
     }
 }
 
@@ -694,8 +814,8 @@ pub async fn replay_mode(
     replay_source(client, frames, mode, opts, |_, r| on_frame(r)).await
 }
 
-/// Streams a source's frames through the sidecar's `DetectStream` in `mode`, one answer per frame
-/// in order. Requests are built on a blocking thread a frame or two ahead of the answers, so
+/// Sends a source's frames through the sidecar in `mode` (a sequence over one `DetectStream`,
+/// separate scenes as unary `Detect`s), one answer per frame in order. Requests are built on a blocking thread a frame or two ahead of the answers, so
 /// reading and decoding never stall the stream. `on_frame` sees each record as it arrives.
 pub async fn replay_source(
     client: &mut pb::perception_client::PerceptionClient<tonic::transport::Channel>,
@@ -713,7 +833,7 @@ pub async fn replay_source(
             message: s.message().to_string(),
         }
     };
-    if mode == Mode::Adaptive {
+    if mode.is_adaptive() {
         client
             .reset_learner(pb::ResetLearnerRequest {
                 camera_id: opts.camera_id.clone(),
@@ -729,63 +849,112 @@ pub async fn replay_source(
     let producer = {
         let opts = opts.clone();
         tokio::task::spawn_blocking(move || {
-            let (mut start, mut t0) = (None, None);
-            let r = source.for_each_request(mode, &opts, &mut |item| match item {
-                Ok((mut req, info)) => {
-                    // Paced: each request waits until its time stamp is due, counted from the
-                    // first frame's sending.
-                    let paced = match (opts.realtime, info.t_s) {
-                        (false, _) => None,
-                        (true, None) => {
-                            let e = ReplayError::Realtime(format!("frame {} has no time stamp", info.frame_id));
-                            let _ = info_tx.send(Err(e));
-                            return false;
-                        }
-                        (true, Some(t)) => {
-                            let (s, wall) = *start.get_or_insert_with(|| (Instant::now(), SystemTime::now()));
-                            let first = *t0.get_or_insert(t);
-                            let offset = std::time::Duration::try_from_secs_f64((t - first).max(0.0)).unwrap_or_default();
-                            let due = s + offset;
-                            if let Some(wait) = due.checked_duration_since(Instant::now()) {
-                                std::thread::sleep(wait);
-                            }
-                            // Captured when due: a frame sent late (the stream is behind) says so.
-                            req.capture_time_unix_ns = (wall + offset)
-                                .duration_since(SystemTime::UNIX_EPOCH)
-                                .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(0));
-                            Some((s, due))
-                        }
-                    };
-                    info_tx.send(Ok((info, paced))).is_ok() && req_tx.blocking_send(req).is_ok()
-                }
-                Err(e) => {
+            if !opts.realtime {
+                let r = source.for_each_request(mode, &opts, &mut |item| match item {
+                    Ok((req, info)) => info_tx.send(Ok((info, None))).is_ok() && req_tx.blocking_send(req).is_ok(),
+                    Err(e) => {
+                        let _ = info_tx.send(Err(e));
+                        false
+                    }
+                });
+                if let Err(e) = r {
                     let _ = info_tx.send(Err(e));
-                    false
                 }
-            });
-            if let Err(e) = r {
-                let _ = info_tx.send(Err(e));
+                return;
             }
+            // Paced: the frames are read (and decoded, `Pixels::Raw`) ahead, up to
+            // PREPARED_AHEAD of them before the first is sent, so that the client's own work does
+            // not run beside the sidecar's while the stream is timed; each request then waits
+            // until its time stamp is due, counted from the first frame's sending.
+            let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<(pb::DetectRequest, FrameInfo), ReplayError>>(PREPARED_AHEAD);
+            let (filled_tx, filled_rx) = std::sync::mpsc::channel::<()>();
+            let preparer = {
+                let (source, opts) = (source.clone(), opts.clone());
+                std::thread::spawn(move || {
+                    let mut n = 0usize;
+                    let r = source.for_each_request(mode, &opts, &mut |item| {
+                        let item = item.and_then(|(req, info)| match opts.pixels {
+                            Pixels::Raw => with_raw_pixels(req, opts.max_dim).map(|r| (r, info)),
+                            Pixels::Encoded => Ok((req, info)),
+                        });
+                        n += 1;
+                        if n == PREPARED_AHEAD {
+                            let _ = filled_tx.send(());
+                        }
+                        let failed = item.is_err();
+                        ready_tx.send(item).is_ok() && !failed
+                    });
+                    if let Err(e) = r {
+                        let _ = ready_tx.send(Err(e));
+                    }
+                    // Fewer frames than PREPARED_AHEAD: the channel's end says they are all ready.
+                    drop(filled_tx);
+                })
+            };
+            let _ = filled_rx.recv();
+            let (mut start, mut t0) = (None, None);
+            for item in ready_rx {
+                let (mut req, info) = match item {
+                    Ok(x) => x,
+                    Err(e) => {
+                        let _ = info_tx.send(Err(e));
+                        break;
+                    }
+                };
+                let Some(t) = info.t_s else {
+                    let _ = info_tx.send(Err(ReplayError::Realtime(format!("frame {} has no time stamp", info.frame_id))));
+                    break;
+                };
+                let (s, wall) = *start.get_or_insert_with(|| (Instant::now(), SystemTime::now()));
+                let first = *t0.get_or_insert(t);
+                let offset = std::time::Duration::try_from_secs_f64((t - first).max(0.0)).unwrap_or_default();
+                let due = s + offset;
+                if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(wait);
+                }
+                // Captured when due: a frame sent late (the stream is behind) says so.
+                req.capture_time_unix_ns = (wall + offset)
+                    .duration_since(SystemTime::UNIX_EPOCH)
+                    .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(0));
+                if info_tx.send(Ok((info, Some((s, due))))).is_err() || req_tx.blocking_send(req).is_err() {
+                    break;
+                }
+            }
+            let _ = preparer.join();
         })
     };
-    let mut inbound = client
-        .detect_stream(ReceiverStream::new(req_rx))
-        .await
-        .map_err(rpc_err("DetectStream"))?
-        .into_inner();
+    // A sequence goes through one DetectStream (its tracks follow the drive, and the far pass
+    // may follow them). Separate scenes (the object layout) have no tracks to keep, in process
+    // either: each is its own unary Detect, one at a time and in order, so that no stream's
+    // tracks place its far crops.
+    let sequence = source_is_sequence;
+    let rpc: &'static str = if sequence { "DetectStream" } else { "Detect" };
+    let mut answers: std::pin::Pin<Box<dyn Stream<Item = Result<pb::DetectResponse, tonic::Status>> + Send>> = if sequence {
+        Box::pin(
+            client
+                .detect_stream(ReceiverStream::new(req_rx))
+                .await
+                .map_err(rpc_err("DetectStream"))?
+                .into_inner(),
+        )
+    } else {
+        let unary = client.clone();
+        Box::pin(ReceiverStream::new(req_rx).then(move |req| {
+            let mut c = unary.clone();
+            async move { c.detect(req).await.map(tonic::Response::into_inner) }
+        }))
+    };
     let mut out = Vec::new();
     let mut last = Instant::now();
-    // Separate scenes (the object layout): the stream's tracks over them mean nothing and are
-    // not kept, as in process.
-    let sequence = source_is_sequence;
     while let Some(sent) = info_rx.recv().await {
         let (info, paced) = sent?;
-        let resp = inbound
-            .message()
+        let resp = answers
+            .next()
             .await
+            .transpose()
             .map_err(|s| ReplayError::Rpc {
                 mode: name,
-                rpc: "DetectStream",
+                rpc,
                 code: s.code(),
                 message: format!("frame {}: {}", info.frame_id, s.message()),
             })?
@@ -803,10 +972,6 @@ pub async fn replay_source(
             });
         }
         let mut rec = record_from_response(mode, resp, &info, client_ms, opts.max_dim)?;
-        if !sequence {
-            rec.detections.iter_mut().for_each(|d| d.track = None);
-            rec.tracks = None;
-        }
         rec.paced = paced.map(|(start, due)| Paced {
             due_s: (due - start).as_secs_f64(),
             answered_s: (now - start).as_secs_f64(),
@@ -814,12 +979,314 @@ pub async fn replay_source(
         on_frame(&info, &rec);
         out.push(rec);
     }
-    drop(inbound);
+    drop(answers);
     producer.await.map_err(|e| ReplayError::Stream {
         mode: name,
         detail: format!("request builder failed: {e}"),
     })?;
     Ok(out)
+}
+
+/// One frame through the pipeline as the sidecar runs it: adaptive through the camera's learner;
+/// on a sequence (`tracker`) with the tracks' predictions (the far pass may follow them,
+/// `pipeline.track_crops`) and a real-time frame's `budget`.
+#[allow(clippy::too_many_arguments)]
+fn run_frame(
+    pipeline: &Pipeline,
+    learners: Option<&Learners>,
+    tracker: Option<&Tracker>,
+    frame: &Frame,
+    info: &FrameInfo,
+    mode: Mode,
+    opts: &RunOptions,
+    budget: Option<crate::pipeline::FarBudget>,
+) -> Result<FrameResult, ReplayError> {
+    let predicted = tracker.map(|t| (t.expect(track_time_s(info), info.width, info.height), t.frames()));
+    let stream = predicted.as_ref().map(|(p, frame_index)| StreamContext {
+        predicted: p,
+        frame_index: *frame_index,
+        budget,
+    });
+    Ok(match (learners, stream) {
+        (Some(l), Some(s)) => {
+            l.run_adaptive_on_stream(pipeline, frame, &opts.camera_id, l.config().policy_of(mode), s)?
+                .0
+        }
+        (Some(l), None) => l.run_adaptive(pipeline, frame, &opts.camera_id, l.config().policy_of(mode))?.0,
+        (None, Some(s)) => pipeline.run_on_stream(frame, mode, s, None)?,
+        (None, None) => pipeline.run(frame, mode)?,
+    })
+}
+
+/// Tracks one processed frame as a stream does: its detections, and the low-score candidates
+/// that keep a track (added to its detections).
+fn track_frame(t: &mut Tracker, r: &mut FrameResult, frame: &Frame, info: &FrameInfo) -> Result<(), ReplayError> {
+    let geometry = FrameGeometry {
+        width: info.width,
+        height: info.height,
+        focal_baseline: frame.calibration.focal_baseline(),
+    };
+    let candidates = std::mem::take(&mut r.candidates);
+    let (u, kept) = t.update_with(&mut r.detections, candidates, track_time_s(info), geometry)?;
+    r.detections.extend(kept);
+    if let Some(reset) = u.reset {
+        tracing::warn!(frame = %info.frame_id, reason = reset.as_str(), "tracks reset before this frame");
+    }
+    Ok(())
+}
+
+/// A paced run in this process (`eval --realtime`), scheduled as the sidecar schedules a
+/// real-time stream ([`crate::schedule`]): each frame is read (decoded) ahead and handed over when
+/// its time stamp is due; one frame is in the pipeline and at most `schedule.max_waiting` wait,
+/// the newest winning (an older waiting frame is recorded as skipped, `superseded`, and answered
+/// with the tracks' forecast after the frame before it, as the sidecar does); the scheduler gives
+/// each frame its far budget from this camera's measured stages, or skips it (`no_time`). Each
+/// record keeps when it was due and when its answer was ready ([`Paced`]).
+pub fn run_source_realtime(
+    pipeline: &Pipeline,
+    learner: &LearnerConfig,
+    schedule: &ScheduleConfig,
+    source: &dyn FrameSource,
+    mode: Mode,
+    opts: &RunOptions,
+    mut on_frame: impl FnMut(&FrameInfo, &FrameRecord),
+) -> Result<Vec<FrameRecord>, ReplayError> {
+    use std::sync::{Condvar, Mutex};
+    struct Pending {
+        index: usize,
+        frame: Frame,
+        info: FrameInfo,
+        arrived: Instant,
+        due: Instant,
+    }
+    #[derive(Default)]
+    struct Shared {
+        waiting: Option<Waiting<Pending>>,
+        superseded: Vec<Pending>,
+        done: bool,
+        stopped: bool,
+        failed: Option<ReplayError>,
+    }
+    let max_tiles = pipeline.config().tiling.max_tiles;
+    let learners = mode.is_adaptive().then(|| Learners::new(learner, max_tiles, Vec::new()));
+    let track_cfg = &pipeline.config().track;
+    let mut tracker = (track_cfg.enabled && source.is_sequence()).then(|| Tracker::new(track_cfg));
+    let scheduler = Scheduler::new(schedule);
+    if let Ok(ms_per_mpx) = pipeline.far_cost_probe() {
+        scheduler.set_far_prior(ms_per_mpx);
+    }
+    let shared = (
+        Mutex::new(Shared {
+            waiting: Some(Waiting::new(schedule.max_waiting)),
+            ..Default::default()
+        }),
+        Condvar::new(),
+    );
+    fn lock(s: &(Mutex<Shared>, Condvar)) -> std::sync::MutexGuard<'_, Shared> {
+        s.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    let mut records: Vec<(usize, FrameRecord)> = Vec::new();
+    let mut start: Option<Instant> = None;
+    std::thread::scope(|scope| -> Result<(), ReplayError> {
+        let shared = &shared;
+        let scheduler = &scheduler;
+        // The camera: frames read (decoded) ahead, PREPARED_AHEAD before the first is handed
+        // over, then each when it is due (counted from the first).
+        let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<FrameItem>(PREPARED_AHEAD);
+        let (filled_tx, filled_rx) = std::sync::mpsc::channel::<()>();
+        scope.spawn(move || {
+            let mut n = 0usize;
+            let r = source.for_each_frame(opts, &mut |item| {
+                n += 1;
+                if n == PREPARED_AHEAD {
+                    let _ = filled_tx.send(());
+                }
+                let failed = item.is_err();
+                ready_tx.send(item).is_ok() && !failed && !lock(shared).stopped
+            });
+            if let Err(e) = r {
+                let _ = ready_tx.send(Err(e));
+            }
+            drop(filled_tx);
+        });
+        scope.spawn(move || {
+            let _ = filled_rx.recv();
+            let (mut t0, mut first) = (None, None);
+            for (index, item) in ready_rx.into_iter().enumerate() {
+                let (frame, info) = match item {
+                    Ok(x) => x,
+                    Err(e) => {
+                        lock(shared).failed = Some(e);
+                        break;
+                    }
+                };
+                let Some(t) = info.t_s else {
+                    lock(shared).failed = Some(ReplayError::Realtime(format!("frame {} has no time stamp", info.frame_id)));
+                    break;
+                };
+                let t0 = *t0.get_or_insert_with(Instant::now);
+                let first = *first.get_or_insert(t);
+                let due = t0 + std::time::Duration::try_from_secs_f64((t - first).max(0.0)).unwrap_or_default();
+                if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(wait);
+                }
+                let arrived = Instant::now();
+                let mut g = lock(shared);
+                if g.stopped {
+                    break;
+                }
+                scheduler.arrived(&opts.camera_id, mode, due);
+                let p = Pending {
+                    index,
+                    frame,
+                    info,
+                    arrived,
+                    due,
+                };
+                if let Some(old) = g.waiting.as_mut().and_then(|w| w.push(p)) {
+                    g.superseded.push(old);
+                }
+                drop(g);
+                shared.1.notify_all();
+            }
+            lock(shared).done = true;
+            shared.1.notify_all();
+        });
+        let mut worker = || -> Result<(), ReplayError> {
+            // The worker: the oldest waiting frame when it is free.
+            loop {
+                let next = {
+                    let mut g = lock(shared);
+                    loop {
+                        if let Some(e) = g.failed.take() {
+                            return Err(e);
+                        }
+                        if let Some(p) = g.waiting.as_mut().and_then(Waiting::take) {
+                            break Some(p);
+                        }
+                        if g.done {
+                            break None;
+                        }
+                        g = shared.1.wait(g).unwrap_or_else(|p| p.into_inner());
+                    }
+                };
+                // The frames superseded while the one before ran: answered now, in order.
+                let superseded = std::mem::take(&mut lock(shared).superseded);
+                for p in superseded {
+                    let s0 = *start.get_or_insert(p.due);
+                    records.push((
+                        p.index,
+                        skipped_record(&p.info, "superseded", tracker.as_mut(), schedule.forecast, s0, p.due),
+                    ));
+                }
+                let Some(p) = next else { break };
+                let s0 = *start.get_or_insert(p.due);
+                let now = Instant::now();
+                let newer = lock(shared).waiting.as_ref().is_some_and(|w| !w.is_empty());
+                let budget = match scheduler.start(&opts.camera_id, mode, p.arrived, now, newer) {
+                    Start::Skip(reason) => {
+                        records.push((
+                            p.index,
+                            skipped_record(&p.info, reason.as_str(), tracker.as_mut(), schedule.forecast, s0, p.due),
+                        ));
+                        continue;
+                    }
+                    Start::Run { budget } => budget,
+                };
+                let Pending {
+                    index,
+                    mut frame,
+                    info,
+                    due,
+                    ..
+                } = p;
+                frame.camera_id = opts.camera_id.clone();
+                let mut r = run_frame(pipeline, learners.as_ref(), tracker.as_ref(), &frame, &info, mode, opts, budget)?;
+                let t_tail = Instant::now();
+                if let Some(t) = &mut tracker {
+                    track_frame(t, &mut r, &frame, &info)?;
+                }
+                scheduler.finished(
+                    &opts.camera_id,
+                    mode,
+                    0.0,
+                    &r.timings,
+                    &r.far_calls,
+                    t_tail.elapsed().as_secs_f64() * 1000.0,
+                );
+                let activation = learners
+                    .as_ref()
+                    .and_then(|l| l.get(&opts.camera_id, l.config().policy_of(mode)))
+                    .map(|c| c.activation_ratio());
+                let keep = opts.keep_depth.contains(&info.frame_id);
+                let mut rec = record_from_result(r, &info, now.elapsed().as_secs_f64() * 1000.0, keep, activation);
+                rec.paced = Some(Paced {
+                    due_s: (due - s0).as_secs_f64(),
+                    answered_s: (Instant::now() - s0).as_secs_f64(),
+                });
+                records.push((index, rec));
+            }
+            Ok(())
+        };
+        let r = worker();
+        // Tell the camera to stop (a failed frame), and let it end.
+        lock(shared).stopped = true;
+        shared.1.notify_all();
+        r
+    })?;
+    records.sort_by_key(|(i, _)| *i);
+    let source_frames: Vec<FrameRecord> = records.into_iter().map(|(_, r)| r).collect();
+    Ok(source_frames
+        .into_iter()
+        .inspect(|r| {
+            let info = FrameInfo {
+                frame_id: r.frame_id.clone(),
+                width: r.width,
+                height: r.height,
+                stereo: r.stereo,
+                t_s: r.t_s,
+                origin: None,
+            };
+            on_frame(&info, r);
+        })
+        .collect())
+}
+
+/// The record of a paced frame answered without processing (`reason`): with `forecast` and
+/// tracks, their forecast to its time; its time keeps the tracks from a gap reset.
+fn skipped_record(
+    info: &FrameInfo,
+    reason: &str,
+    tracker: Option<&mut Tracker>,
+    forecast: bool,
+    start: Instant,
+    due: Instant,
+) -> FrameRecord {
+    let t = track_time_s(info);
+    let (detections, forecast) = match tracker {
+        Some(tr) => {
+            let f = forecast.then(|| tr.forecast(t)).flatten();
+            tr.skipped(t);
+            (f.clone().unwrap_or_default(), f.is_some())
+        }
+        None => (Vec::new(), false),
+    };
+    FrameRecord {
+        frame_id: info.frame_id.clone(),
+        width: info.width,
+        height: info.height,
+        stereo: info.stereo,
+        tracks: tracked_objects(&detections),
+        detections,
+        t_s: info.t_s,
+        skipped: Some(reason.to_string()),
+        forecast,
+        paced: Some(Paced {
+            due_s: (due - start).as_secs_f64(),
+            answered_s: (Instant::now() - start).as_secs_f64(),
+        }),
+        ..Default::default()
+    }
 }
 
 /// Runs `ids` through `pipeline` in this process (see [`run_source`]).
@@ -851,7 +1318,7 @@ pub fn run_source(
     mut on_frame: impl FnMut(&FrameInfo, &FrameRecord),
 ) -> Result<Vec<FrameRecord>, ReplayError> {
     let max_tiles = pipeline.config().tiling.max_tiles;
-    let learners = (mode == Mode::Adaptive).then(|| Learners::new(learner, max_tiles, Vec::new()));
+    let learners = mode.is_adaptive().then(|| Learners::new(learner, max_tiles, Vec::new()));
     let track_cfg = &pipeline.config().track;
     let mut tracker = (track_cfg.enabled && source.is_sequence()).then(|| Tracker::new(track_cfg));
     let mut out = Vec::new();
@@ -861,33 +1328,16 @@ pub fn run_source(
             let (mut frame, info) = item?;
             frame.camera_id = opts.camera_id.clone();
             let t = Instant::now();
-            let mut r = match (&learners, &tracker) {
-                (Some(l), _) => l.run_adaptive(pipeline, &frame, &opts.camera_id)?.0,
-                // A sequence: the far pass may follow its tracks (`pipeline.track_crops`).
-                (None, Some(t)) => {
-                    let predicted = t.expect(track_time_s(&info), info.width, info.height);
-                    let stream = StreamContext {
-                        predicted: &predicted,
-                        frame_index: t.frames(),
-                    };
-                    pipeline.run_on_stream(&frame, mode, stream, None)?
-                }
-                (None, None) => pipeline.run(&frame, mode)?,
-            };
+            let mut r = run_frame(pipeline, learners.as_ref(), tracker.as_ref(), &frame, &info, mode, opts, None)?;
             if let Some(t) = &mut tracker {
-                let geometry = FrameGeometry {
-                    width: info.width,
-                    height: info.height,
-                    focal_baseline: frame.calibration.focal_baseline(),
-                };
-                let u = t.update(&mut r.detections, track_time_s(&info), geometry)?;
-                if let Some(reset) = u.reset {
-                    tracing::warn!(frame = %info.frame_id, reason = reset.as_str(), "tracks reset before this frame");
-                }
+                track_frame(t, &mut r, &frame, &info)?;
             }
             let client_ms = t.elapsed().as_secs_f64() * 1000.0;
             let keep = opts.keep_depth.contains(&info.frame_id);
-            let activation = learners.as_ref().and_then(|l| l.get(&opts.camera_id)).map(|c| c.activation_ratio());
+            let activation = learners
+                .as_ref()
+                .and_then(|l| l.get(&opts.camera_id, l.config().policy_of(mode)))
+                .map(|c| c.activation_ratio());
             let rec = record_from_result(r, &info, client_ms, keep, activation);
             on_frame(&info, &rec);
             out.push(rec);

@@ -16,6 +16,12 @@
 //!   offline run's.
 //!
 //! Skipped answers carry no detections and replace nothing: the client keeps its latest real one.
+//!
+//! **With forecasts** (Li et al.'s forecasting, done by the client): the latest answer at a due
+//! time may also be a skipped frame's forecast answer (`DetectResponse.forecast`), and every
+//! tracked box of it is carried forward to the due time by its track's velocity
+//! (`box + velocity · (due − the answered frame's due)`), as a client that knows the time of its
+//! query does. Agreement is given both ways.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -44,6 +50,11 @@ pub struct Realtime {
     pub late: Vec<String>,
     /// `late_frames / frames`.
     pub late_share: f64,
+    /// Frames the sidecar processed (not skipped), and their share.
+    pub processed: usize,
+    pub processed_share: f64,
+    /// Skipped frames answered with their tracks' forecast.
+    pub forecast_frames: usize,
     /// Frames the sidecar answered as skipped, by reason (`arrived_stale`, `queue_wait`).
     pub skipped: BTreeMap<String, usize>,
     /// From due to answer over the processed (not skipped) frames, milliseconds.
@@ -73,6 +84,13 @@ pub struct Agreement {
     pub offline_detections: usize,
     pub contained: usize,
     pub share: Option<f64>,
+    /// With forecasts (see the module docs): contained detections and their share.
+    pub contained_with_forecasts: usize,
+    pub share_with_forecasts: Option<f64>,
+    /// Each frame judged by its own answer, whenever it came (a skipped frame by nothing, or its
+    /// forecast): what the real-time budget and skipping cost, apart from the answers' lateness.
+    pub contained_own: usize,
+    pub share_own: Option<f64>,
     /// The same share for the offline answers one frame late (the previous frame's answer at
     /// every due time; nothing at the first): the protocol's own floor for a stream that is never late.
     pub one_frame_late_share: Option<f64>,
@@ -135,6 +153,26 @@ pub fn contained(offline: &[Detection], streamed: &[Detection], iou: f32) -> usi
     n
 }
 
+/// `d` carried `dt_s` seconds forward by its track's box velocity (unchanged without one).
+pub fn forecast_to(d: &Detection, dt_s: f64) -> Detection {
+    let Some(v) = d
+        .track
+        .as_ref()
+        .and_then(|t| t.velocity_px_s)
+        .filter(|_| dt_s.is_finite() && dt_s > 0.0)
+    else {
+        return d.clone();
+    };
+    let dt = dt_s as f32;
+    let b = d.bbox;
+    let (cx, cy) = ((b.x1 + b.x2) / 2.0 + v[0] * dt, (b.y1 + b.y2) / 2.0 + v[1] * dt);
+    let (w, h) = ((b.width() + v[2] * dt).max(1.0), (b.height() + v[3] * dt).max(1.0));
+    Detection {
+        bbox: crate::frame::BBox::new(cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0),
+        ..d.clone()
+    }
+}
+
 /// The streaming evaluation of `paced` (every record paced, in order; else `None`) against
 /// `offline` (the same frames run offline) and the labels of labelled frames.
 pub fn evaluate(
@@ -151,8 +189,12 @@ pub fn evaluate(
     let interval = if gaps.is_empty() { f64::INFINITY } else { percentile(&gaps, 0.5) };
     let offline: HashMap<&str, &FrameRecord> = offline.unwrap_or_default().iter().map(|f| (f.frame_id.as_str(), f)).collect();
     let has_offline = !offline.is_empty();
-    // The latest processed answer at each due time (answers come in order).
+    // The latest processed answer at each due time (answers come in order), and the latest
+    // answer with forecasts.
     let mut latest: Option<usize> = None;
+    let mut latest_any: Option<usize> = None;
+    let mut total_contained_fc = 0usize;
+    let mut total_contained_own = 0usize;
     let mut next = 0;
     let mut per_frame = Vec::with_capacity(paced.len());
     let mut skipped: BTreeMap<String, usize> = BTreeMap::new();
@@ -163,6 +205,9 @@ pub fn evaluate(
             if paced[next].skipped.is_none() {
                 latest = Some(next);
             }
+            if paced[next].skipped.is_none() || paced[next].forecast {
+                latest_any = Some(next);
+            }
             next += 1;
         }
         let next_due = times.get(i + 1).map_or(p.due_s + interval, |n| n.due_s);
@@ -171,11 +216,17 @@ pub fn evaluate(
             *skipped.entry(r.clone()).or_default() += 1;
         }
         let answer: &[Detection] = latest.map_or(&[], |j| &paced[j].detections);
+        let forecast: Vec<Detection> = latest_any.map_or_else(Vec::new, |j| {
+            let dt = p.due_s - times[j].due_s;
+            paced[j].detections.iter().map(|d| forecast_to(d, dt)).collect()
+        });
         let off = offline.get(f.frame_id.as_str());
         let c = off.map(|o| contained(&o.detections, answer, AGREEMENT_IOU));
         if let (Some(o), Some(c)) = (off, c) {
             total_offline += o.detections.len();
             total_contained += c;
+            total_contained_fc += contained(&o.detections, &forecast, AGREEMENT_IOU);
+            total_contained_own += contained(&o.detections, &f.detections, AGREEMENT_IOU);
         }
         if let Some(l) = labels.get(&f.frame_id) {
             streaming_counts.add(&match_frame(answer, l, cfg));
@@ -215,6 +266,10 @@ pub fn evaluate(
             offline_detections: total_offline,
             contained: total_contained,
             share: (total_offline > 0).then(|| total_contained as f64 / total_offline as f64),
+            contained_with_forecasts: total_contained_fc,
+            share_with_forecasts: (total_offline > 0).then(|| total_contained_fc as f64 / total_offline as f64),
+            contained_own: total_contained_own,
+            share_own: (total_offline > 0).then(|| total_contained_own as f64 / total_offline as f64),
             one_frame_late_share: (n > 0).then(|| c as f64 / n as f64),
         }
     });
@@ -254,6 +309,9 @@ pub fn evaluate(
         interval_ms: if gaps.is_empty() { 0.0 } else { interval * 1000.0 },
         late_frames: late.len(),
         late_share: late.len() as f64 / paced.len() as f64,
+        processed: served.len(),
+        processed_share: served.len() as f64 / paced.len() as f64,
+        forecast_frames: paced.iter().filter(|f| f.forecast).count(),
         late,
         skipped,
         latency_ms: LatencySummary {
@@ -367,6 +425,49 @@ mod tests {
         assert_eq!(r.stages_ms.iter().find(|l| l.stage == "stereo").map(|l| l.p50), Some(10.0));
         // Not paced: nothing to say.
         assert!(evaluate(&offline, None, &BTreeMap::new(), &MatchConfig::default()).is_none());
+    }
+
+    #[test]
+    fn with_forecasts_tracked_boxes_move_to_the_due_time_and_forecast_answers_count() {
+        use crate::frame::TrackState;
+        // A car moving 100 px/s (10 px a frame): its box one frame late is 10 of 20 px off (IoU
+        // 1/3, not contained); carried by its velocity to the due time it is on the car again.
+        let tracked = |x: f32| Detection {
+            track: Some(TrackState {
+                id: 1,
+                age: 2,
+                hits: 2,
+                distance_m: Some(40.0),
+                closing_speed_mps: None,
+                time_to_contact_s: None,
+                velocity_px_s: Some([100.0, 0.0, 0.0, 0.0]),
+            }),
+            ..car(x, 0.9)
+        };
+        let moved = forecast_to(&tracked(0.0), 0.1);
+        assert!((moved.bbox.x1 - 10.0).abs() < 1e-4 && (moved.bbox.width() - 20.0).abs() < 1e-4);
+        assert_eq!(forecast_to(&car(0.0, 0.9), 0.1).bbox, car(0.0, 0.9).bbox, "no track: as it is");
+        let offline: Vec<FrameRecord> = ["a", "b", "c", "d"]
+            .iter()
+            .enumerate()
+            .map(|(i, id)| rec(id, vec![car(10.0 * i as f32, 0.9)], None, None))
+            .collect();
+        let mut c = rec("c", vec![tracked(20.0)], Some((0.2, 0.25)), Some("superseded"));
+        c.forecast = true;
+        let streamed = vec![
+            rec("a", vec![tracked(0.0)], Some((0.0, 0.05)), None),
+            rec("b", vec![tracked(10.0)], Some((0.1, 0.15)), None),
+            c,
+            rec("d", vec![tracked(30.0)], Some((0.3, 0.35)), None),
+        ];
+        let r = evaluate(&streamed, Some(&offline), &BTreeMap::new(), &MatchConfig::default()).unwrap();
+        assert_eq!((r.processed, r.forecast_frames), (3, 1));
+        let a = r.agreement.unwrap();
+        // Without forecasts: at b's, c's and d's due times a's or b's boxes, 10 or 20 px off:
+        // nothing. With them: b (a's moved), c (b's moved), d (c's forecast moved): 3 of 4.
+        assert_eq!((a.contained, a.contained_with_forecasts), (0, 3));
+        // Their own answers: a, b and d processed at the car, c's forecast at it too.
+        assert_eq!(a.contained_own, 4);
     }
 
     #[test]

@@ -169,6 +169,7 @@ mod tests {
                 distance_m: None,
                 closing_speed_mps: None,
                 time_to_contact_s: None,
+                velocity_px_s: None,
             }),
         };
         // Distinct ids; a detection without a track (max_tracks taken) is not one.

@@ -133,6 +133,7 @@ pub fn compare(pipeline: &Pipeline, frames: &[Frame], times: &[Option<f64>], pas
             let stream = StreamContext {
                 predicted: &predicted,
                 frame_index: tracker.frames(),
+                budget: None,
             };
             let mut t = pipeline.run_tracked(frame, stream, None)?;
             let geometry = FrameGeometry {
@@ -140,7 +141,10 @@ pub fn compare(pipeline: &Pipeline, frames: &[Frame], times: &[Option<f64>], pas
                 height: h,
                 focal_baseline: frame.calibration.focal_baseline(),
             };
-            tracker.update(&mut t.detections, time_s, geometry)?;
+            // As a stream does: a tracked object's low-score candidates keep its track.
+            let candidates = std::mem::take(&mut t.candidates);
+            let (_, kept_candidates) = tracker.update_with(&mut t.detections, candidates, time_s, geometry)?;
+            t.detections.extend(kept_candidates);
             if timed {
                 dyn_ms.push(d.timings.far);
                 trk_ms.push(t.timings.far);

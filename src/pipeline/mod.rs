@@ -67,10 +67,14 @@ pub enum Mode {
     /// `dynamic`, gated per frame by the adaptive decision (scene scores vs the learned threshold).
     #[serde(rename = "adaptive")]
     Adaptive,
+    /// `dynamic`, gated by the paper's rule (`S > θ`, θ learned per camera): the baseline of
+    /// the learned gate (`learner.policy = "paper"` makes `adaptive` this rule too).
+    #[serde(rename = "adaptive-paper")]
+    AdaptivePaper,
 }
 
 impl Mode {
-    pub const ALL: [Mode; 7] = [
+    pub const ALL: [Mode; 8] = [
         Mode::Baseline,
         Mode::Near,
         Mode::Sahi,
@@ -78,7 +82,13 @@ impl Mode {
         Mode::Static,
         Mode::Dynamic,
         Mode::Adaptive,
+        Mode::AdaptivePaper,
     ];
+
+    /// The modes whose far pass a per-camera gate decides (`adaptive`, `adaptive-paper`).
+    pub fn is_adaptive(&self) -> bool {
+        matches!(self, Mode::Adaptive | Mode::AdaptivePaper)
+    }
 
     pub fn as_str(&self) -> &'static str {
         match self {
@@ -89,6 +99,7 @@ impl Mode {
             Mode::Static => "static",
             Mode::Dynamic => "dynamic",
             Mode::Adaptive => "adaptive",
+            Mode::AdaptivePaper => "adaptive-paper",
         }
     }
 }
@@ -100,7 +111,7 @@ impl FromStr for Mode {
             .iter()
             .copied()
             .find(|m| m.as_str() == s)
-            .ok_or_else(|| format!("unknown mode {s:?} (baseline, near, sahi, full-sr, static, dynamic, adaptive)"))
+            .ok_or_else(|| format!("unknown mode {s:?} (baseline, near, sahi, full-sr, static, dynamic, adaptive, adaptive-paper)"))
     }
 }
 
@@ -114,7 +125,7 @@ impl std::fmt::Display for Mode {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
-    /// Default mode: baseline, near, sahi, full-sr, static, dynamic or adaptive.
+    /// Default mode: baseline, near, sahi, full-sr, static, dynamic, adaptive or adaptive-paper.
     pub mode: String,
     /// The far pass's pixels per frame, in frames: magnified crops (farthest first) go to the
     /// far detector while their pixels fit `far_budget` times the far detector's whole-frame
@@ -126,10 +137,11 @@ pub struct PipelineConfig {
     pub speculative_far: bool,
     /// Padding between crops on a canvas, pixels.
     pub mosaic_gap_px: i32,
-    /// `dynamic` on a stream with tracks (`track.enabled`; DetectStream, Detect with a
-    /// stream_id, eval/replay over a sequence): the far pass crops around the tracked far objects'
-    /// predicted boxes plus a rotating sweep of the far field ([`Pipeline::run_on_stream`]),
-    /// instead of every depth-scaled crop. Off: every frame's far pass is `dynamic`'s.
+    /// `dynamic` and `adaptive` on a stream with tracks (`track.enabled`; DetectStream, Detect
+    /// with a stream_id, eval/replay over a sequence): the far pass crops around the tracked far
+    /// objects' predicted boxes plus a rotating sweep of the far field, farthest first
+    /// ([`Pipeline::run_on_stream`]), instead of every depth-scaled crop. Off: every frame's far
+    /// pass is the lone frame's.
     pub track_crops: bool,
     /// The sweep of `track_crops`: each frame looks at the depth-scaled crops of one of this many
     /// vertical slices of the frame, so the whole far field is looked at every `sweep_frames`
@@ -144,7 +156,7 @@ impl Default for PipelineConfig {
             far_budget: 1.0,
             speculative_far: true,
             mosaic_gap_px: 16,
-            track_crops: false,
+            track_crops: true,
             sweep_frames: 4,
         }
     }
@@ -264,6 +276,14 @@ pub struct FrameResult {
     /// detections of `detections` that are no near duplicates ([`Fusion::far_yield`]), before
     /// any client filter. `None` when no far pass ran (or an adaptive frame's gate turned it off).
     pub far_yield: Option<Vec<Detection>>,
+    /// The far detector's calls on this frame (canvas pixels and time), for the scheduler's
+    /// cost model; calls a budget left out are not here.
+    pub far_calls: Vec<FarCall>,
+    /// Far crops left out by a real-time frame's budget (the pass stopped there).
+    pub far_crops_dropped: usize,
+    /// Boxes scored below the detectors' thresholds (down to `track.candidate_score`), fused as
+    /// the detections are and no duplicates of them: candidates for the tracker's second round.
+    pub candidates: Vec<Detection>,
 }
 
 /// A frame's depth from the first of the frame path's two steps ([`Pipeline::depth_step`]): a
@@ -306,11 +326,37 @@ fn ms(t: Instant) -> f64 {
 pub const MAX_SWEEP_FRAMES: u32 = 64;
 
 /// What a stream with tracks knows before one of its frames: its tracks predicted to the frame's
-/// time (`Tracker::expect`) and the frame's place in the stream (the sweep's phase).
+/// time (`Tracker::expect`), the frame's place in the stream (the sweep's phase), and for a
+/// real-time frame the time its far pass may take (the scheduler's start, in module `schedule`).
 #[derive(Debug, Clone, Copy)]
 pub struct StreamContext<'a> {
     pub predicted: &'a [TrackView],
     pub frame_index: u64,
+    pub budget: Option<FarBudget>,
+}
+
+/// The time a real-time frame's far pass may take: its canvases are sized to end by `deadline`
+/// (at `ms_per_mpx`, on the caller's thread from when its crops are ready and on the frame
+/// pass's once that is done, `frame_pass_ms` after the frame began), the highest-ranked crops
+/// first, and no far-detector call starts after `deadline`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FarBudget {
+    pub deadline: Instant,
+    /// The far detector's measured milliseconds per megapixel of canvas; 0 = not measured yet
+    /// (only the deadline bounds the pass).
+    pub ms_per_mpx: f64,
+    /// When the whole-frame pass's thread is expected to be free for far calls, milliseconds
+    /// after the frame began (its pass, and in adaptive the gate's decision; 0 = unknown).
+    pub frame_pass_ms: f64,
+}
+
+/// One far-detector call of a frame: its canvas (size, pixels) and its time, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FarCall {
+    pub width: i32,
+    pub height: i32,
+    pub px: i64,
+    pub ms: f64,
 }
 
 /// How many far-detector calls run at once: the caller's thread and the frame pass's (module
@@ -344,6 +390,16 @@ struct FarCalls {
 }
 
 impl FarCalls {
+    /// Keeps the tiles whose call `keep` says so (all of them without placements: one call each).
+    fn keep_tiles_of(&self, tiles: &mut Vec<Tile>, keep: impl Fn(usize) -> bool) {
+        let mut i = 0;
+        tiles.retain(|_| {
+            let c = self.placements.as_ref().map_or(i, |p| p.get(i).map_or(usize::MAX, |p| p.canvas));
+            i += 1;
+            keep(c)
+        });
+    }
+
     /// The boxes `found` on each call, mapped back to the frame (`w`×`h`) through `tiles`.
     fn boxes(&self, found: &[Vec<Scored>], tiles: &[Tile], w: i32, h: i32) -> Vec<CropBox> {
         match &self.placements {
@@ -380,6 +436,9 @@ struct FarPart {
     scene: Option<SceneScores>,
     /// The far branch looked at the frame's crops (the plan has crops and no gate turned them off).
     ran: bool,
+    calls: Vec<FarCall>,
+    /// Crops a real-time frame's budget left out.
+    dropped: usize,
 }
 
 /// What the far branch produced for one frame.
@@ -390,6 +449,8 @@ struct FarOutcome {
     decision: Option<Decision>,
     scene: Option<SceneScores>,
     ran: bool,
+    calls: Vec<FarCall>,
+    dropped: usize,
 }
 
 impl Pipeline {
@@ -397,10 +458,13 @@ impl Pipeline {
     pub fn new(settings: impl Into<PipelineSettings>) -> Result<Self, PipelineError> {
         let cfg = &settings.into();
         let dir = cfg.models_dir.as_str();
+        crate::inference::set_opencv_threads(&cfg.runtime)?;
         let stereo = Stereo::new(&cfg.stereo)?;
         let tiling = Tiling::new(&cfg.tiling)?;
         let sr = SuperResolution::new(&cfg.sr, &cfg.runtime, dir)?;
-        let near = Detector::new("detect.near", &cfg.detect.near, &cfg.runtime, dir)?;
+        // On streams with tracks, the detectors' low-score boxes are the tracker's candidates.
+        let floor = if cfg.track.enabled { cfg.track.candidate_score } else { 0.0 };
+        let near = Detector::new("detect.near", &cfg.detect.near, &cfg.runtime, dir)?.with_candidates(floor);
         // The far detector runs after the near branch has finished in most frames: let it use
         // more threads.
         let mut far_cfg = cfg.detect.far.clone();
@@ -408,11 +472,9 @@ impl Pipeline {
             far_cfg.intra_threads = cfg.runtime.far_intra_threads.max(1);
         }
         // Two far calls at once (module `work`), one thread each.
-        let far = Detector::new("detect.far", &far_cfg, &cfg.runtime, dir)?.with_workers(
-            FAR_CALLS_AT_ONCE,
-            cfg.runtime.intra_threads,
-            &cfg.runtime,
-        )?;
+        let far = Detector::new("detect.far", &far_cfg, &cfg.runtime, dir)?
+            .with_workers(FAR_CALLS_AT_ONCE, cfg.runtime.intra_threads, &cfg.runtime)?
+            .with_candidates(floor);
         let fusion = Fusion::new(&cfg.fusion)?.with_road(tiling.road_band());
         if !(cfg.pipeline.far_budget.is_finite() && cfg.pipeline.far_budget > 0.0 && cfg.pipeline.far_budget <= 16.0) {
             return Err(PipelineError::Config {
@@ -464,6 +526,17 @@ impl Pipeline {
     pub fn config(&self) -> &PipelineSettings {
         &self.cfg
     }
+
+    /// The far detector's cost, milliseconds per megapixel: one call on a mid-grey 640×256
+    /// canvas (a typical far canvas), timed after a first untimed one. A real-time stream's first
+    /// frames are budgeted with it, before their own calls are timed.
+    pub fn far_cost_probe(&self) -> Result<f64, PipelineError> {
+        let canvas = Mat::new_rows_cols_with_default(256, 640, opencv::core::CV_8UC3, opencv::core::Scalar::all(114.0))?;
+        self.far.detect_on(Some(0), &canvas)?;
+        let t = Instant::now();
+        self.far.detect_on(Some(0), &canvas)?;
+        Ok(ms(t) / (640.0 * 256.0 / 1e6))
+    }
     pub fn stereo(&self) -> &Stereo {
         &self.stereo
     }
@@ -485,16 +558,18 @@ impl Pipeline {
     /// [`Pipeline::run`] with the frame's depth from [`Pipeline::depth_step`] when given (the
     /// second step of a pipelined stream: detection and fusion); the same result either way.
     pub fn run_given(&self, frame: &Frame, mode: Mode, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
-        if mode == Mode::Adaptive {
-            return self.run_adaptive_given(frame, &self.cfg.initial_decision, &[], depth);
+        if mode.is_adaptive() {
+            let params = self.initial_decision(mode);
+            return self.run_adaptive_given(frame, &params, &[], depth);
         }
         let left = frame.left();
         self.execute(frame, mode, self.plan(mode, left.cols(), left.rows()), depth)
     }
 
-    /// Runs one frame of a stream with tracks in `mode`: with `pipeline.track_crops`, `dynamic`
-    /// is [`Pipeline::run_tracked`]; every other case is [`Pipeline::run_given`]. `depth` as
-    /// for [`Pipeline::run_given`].
+    /// Runs one frame of a stream with tracks in `mode` (not `adaptive`: that is
+    /// [`Pipeline::run_adaptive_on_stream`]): with `pipeline.track_crops`, `dynamic` is
+    /// [`Pipeline::run_tracked`]; a real-time frame's far pass keeps to `stream.budget`. `depth`
+    /// as for [`Pipeline::run_given`].
     pub fn run_on_stream(
         &self,
         frame: &Frame,
@@ -503,31 +578,55 @@ impl Pipeline {
         depth: Option<Depth>,
     ) -> Result<FrameResult, PipelineError> {
         if self.cfg.pipeline.track_crops && mode == Mode::Dynamic {
-            self.run_tracked(frame, stream, depth)
-        } else {
-            self.run_given(frame, mode, depth)
+            return self.run_tracked(frame, stream, depth);
         }
+        if mode.is_adaptive() {
+            let params = self.initial_decision(mode);
+            return self.run_adaptive_on_stream(frame, &params, &[], stream, depth);
+        }
+        let left = frame.left();
+        let mut plan = self.plan(mode, left.cols(), left.rows());
+        plan.budget = stream.budget;
+        self.execute(frame, mode, plan, depth)
     }
 
     /// `dynamic` with the far pass placed by the stream's tracks: crops around the tracked far
     /// objects ([`Pipeline::far_targets`]) plus the sweep's slice of the depth-scaled crops
-    /// (`pipeline.sweep_frames`), within `dynamic`'s pixel budget. `depth` as for
-    /// [`Pipeline::run_given`].
+    /// (`pipeline.sweep_frames`), within `dynamic`'s pixel budget and the stream's time budget.
+    /// `depth` as for [`Pipeline::run_given`].
     pub fn run_tracked(&self, frame: &Frame, stream: StreamContext<'_>, depth: Option<Depth>) -> Result<FrameResult, PipelineError> {
         let mode = Mode::Dynamic;
         let left = frame.left();
+        let mut plan = self.plan(mode, left.cols(), left.rows());
+        plan.crops = self.placed_by_tracks(frame, &stream, self.cfg.tiling.max_tiles);
+        plan.budget = stream.budget;
+        self.execute(frame, mode, plan, depth)
+    }
+
+    /// The far crops of a stream's frame: placed by its tracks with `pipeline.track_crops`
+    /// ([`Pipeline::placed_by_tracks`]), else every depth-scaled crop.
+    fn tracked_crops(&self, frame: &Frame, stream: &StreamContext<'_>, max_crops: usize) -> Crops {
+        if self.cfg.pipeline.track_crops {
+            self.placed_by_tracks(frame, stream, max_crops)
+        } else {
+            Crops::DepthScaled { max_crops }
+        }
+    }
+
+    /// Crops around the stream's tracked far objects plus the sweep's slice of the depth-scaled
+    /// crops, at most `max_crops` of the field.
+    fn placed_by_tracks(&self, frame: &Frame, stream: &StreamContext<'_>, max_crops: usize) -> Crops {
+        let left = frame.left();
         let (w, h) = (left.cols(), left.rows());
-        let mut plan = self.plan(mode, w, h);
-        let field = self.far_field(&frame.calibration, w, h, self.cfg.tiling.max_tiles);
-        plan.crops = Crops::Tracked {
+        let field = self.far_field(&frame.calibration, w, h, max_crops);
+        Crops::Tracked {
             targets: self.far_targets(stream.predicted, &field),
             field,
             sweep: Sweep {
                 frame_index: stream.frame_index,
                 frames: self.cfg.pipeline.sweep_frames,
             },
-        };
-        self.execute(frame, mode, plan, depth)
+        }
     }
 
     /// The tracks the far pass of `field` follows: those of the far field — last found by the far
@@ -566,7 +665,36 @@ impl Pipeline {
             max_crops: params.max_tiles.clamp(1, self.cfg.tiling.max_tiles),
         };
         plan.gate = Some(Gate { params, recent });
-        self.execute(frame, Mode::Adaptive, plan, depth)
+        self.execute(frame, adaptive_mode(params), plan, depth)
+    }
+
+    /// Adaptive mode on a stream with tracks: the gate over the stream's far crops (placed by
+    /// its tracks with `pipeline.track_crops`, [`Pipeline::run_tracked`]), a real-time frame's
+    /// far pass within `stream.budget`.
+    pub fn run_adaptive_on_stream(
+        &self,
+        frame: &Frame,
+        params: &DecisionParams,
+        recent: &[bool],
+        stream: StreamContext<'_>,
+        depth: Option<Depth>,
+    ) -> Result<FrameResult, PipelineError> {
+        let left = frame.left();
+        let mut plan = self.plan(Mode::Dynamic, left.cols(), left.rows());
+        plan.crops = self.tracked_crops(frame, &stream, params.max_tiles.clamp(1, self.cfg.tiling.max_tiles));
+        plan.gate = Some(Gate { params, recent });
+        plan.budget = stream.budget;
+        self.execute(frame, adaptive_mode(params), plan, depth)
+    }
+
+    /// A learner-less adaptive frame's parameters ([`PipelineSettings::initial_decision`]) under
+    /// the mode's gate.
+    fn initial_decision(&self, mode: Mode) -> DecisionParams {
+        let mut p = self.cfg.initial_decision.clone();
+        if mode == Mode::AdaptivePaper {
+            p.policy = crate::stages::decision::Policy::Paper;
+        }
+        p
     }
 
     /// The first of the frame path's two steps: validation, then depth (SGBM for stereo input,
@@ -610,6 +738,7 @@ impl Pipeline {
                     sr_whole_frame: false,
                     fusion: FusionKind::Sahi,
                     gate: None,
+                    budget: None,
                 }
             }
             Mode::FullSr | Mode::Static => Plan {
@@ -620,8 +749,9 @@ impl Pipeline {
                 sr_whole_frame: mode == Mode::FullSr,
                 fusion: FusionKind::Default,
                 gate: None,
+                budget: None,
             },
-            Mode::Dynamic | Mode::Adaptive => Plan {
+            Mode::Dynamic | Mode::Adaptive | Mode::AdaptivePaper => Plan {
                 frame_pass: FramePass::Near,
                 crops: Crops::DepthScaled {
                     max_crops: self.cfg.tiling.max_tiles,
@@ -630,6 +760,7 @@ impl Pipeline {
                 sr_whole_frame: false,
                 fusion: FusionKind::Default,
                 gate: None,
+                budget: None,
             },
         }
     }
@@ -691,13 +822,19 @@ impl Pipeline {
         });
         // The far pass's yield is measured after fusion, against the near boxes as they were
         // before it.
-        let far_ran = matches!(plan.crops, Crops::DepthScaled { .. }) && plan.fusion == FusionKind::Default && far.ran;
+        let far_ran =
+            matches!(plan.crops, Crops::DepthScaled { .. } | Crops::Tracked { .. }) && plan.fusion == FusionKind::Default && far.ran;
         let near_boxes: Vec<BranchBox> = if far_ran {
             boxes.iter().filter(|b| b.branch == Branch::Near).cloned().collect()
         } else {
             Vec::new()
         };
+        let (boxes, candidates): (Vec<BranchBox>, Vec<BranchBox>) = boxes.into_iter().partition(|b| {
+            let det = if b.branch == Branch::Near { &self.near } else { &self.far };
+            b.scored.score >= det.conf_threshold()
+        });
         let detections = fusion.fuse_far_from(boxes, Some(&far.depth), &frame.calibration, far_from);
+        let candidates = fusion.candidates(candidates, &detections, Some(&far.depth), &frame.calibration, far_from);
         let far_yield = far_ran.then(|| fusion.far_yield(&detections, &near_boxes));
         timings.fusion = ms(t);
         timings.total = ms(t0) + ahead_ms;
@@ -718,6 +855,9 @@ impl Pipeline {
             decision: far.decision,
             scene: far.scene,
             far_yield,
+            far_calls: far.calls,
+            far_crops_dropped: far.dropped,
+            candidates,
         })
     }
 
@@ -795,7 +935,7 @@ impl Pipeline {
                 }
                 (r, took)
             });
-            let far = self.far_branch(frame, plan, depth, &mut timings, shared);
+            let far = self.far_branch(frame, plan, depth, &mut timings, shared, t_wall);
             let whole = match handle.join() {
                 Ok((r, t)) => r.map(|b| (b, t)),
                 Err(_) => Err(PipelineError::BranchPanicked),
@@ -819,6 +959,8 @@ impl Pipeline {
             decision: far.decision,
             scene: far.scene,
             ran: far.ran,
+            calls: far.calls,
+            dropped: far.dropped,
         };
         let mut boxes: Vec<BranchBox> = whole_boxes
             .into_iter()
@@ -899,6 +1041,7 @@ impl Pipeline {
         given: Option<Depth>,
         timings: &mut StageTimings,
         shared: &Shared,
+        started: Instant,
     ) -> Result<FarPart, PipelineError> {
         let _close = shared.jobs.closer();
         let left = frame.left();
@@ -941,7 +1084,15 @@ impl Pipeline {
                 tiles
             }
         };
-        let packed = self.pack_crops(w, h, plan.feed, &mut tiles);
+        // A real-time frame: canvases sized to the time left on each thread, the highest-ranked
+        // crops first; no call starts after the deadline.
+        let split = plan
+            .budget
+            .and_then(|b| self.budget_split(&b, started, shared.near.get().is_some()));
+        let before = tiles.len();
+        let packed = self.pack_budgeted(w, h, plan.feed, &mut tiles, split);
+        let mut dropped = before - tiles.len();
+        shared.jobs.set_deadline(plan.budget.map(|b| b.deadline));
         if let Some(gate) = &plan.gate {
             let room = match plan.feed {
                 Feed::Canvases { budget_px } => budget_px as f64,
@@ -965,7 +1116,7 @@ impl Pipeline {
         let images = calls.images.clone();
         shared.jobs.push_all(images);
         shared.jobs.work(&self.far, Some(0), decide);
-        let results = shared.jobs.finish();
+        let finished = shared.jobs.finish();
         if plan.gate.is_some() && shared.decision.lock().unwrap_or_else(|p| p.into_inner()).is_none() {
             // The far calls ended before the near pass: decide now.
             shared.near.wait();
@@ -982,15 +1133,30 @@ impl Pipeline {
             }
         };
         let boxes = if far_on {
-            let found = results
+            // A call the deadline left out (`None`) found nothing; its crops were not looked at.
+            let mut late_calls = Vec::new();
+            let found = finished
+                .results
                 .into_iter()
-                .map(|r| match r {
+                .enumerate()
+                .map(|(c, r)| match r {
                     Some(Ok(b)) => Ok(b),
                     Some(Err(JobError::Detect(e))) => Err(PipelineError::from(e)),
-                    Some(Err(JobError::Panicked)) | None => Err(PipelineError::BranchPanicked),
+                    Some(Err(JobError::Panicked)) => Err(PipelineError::BranchPanicked),
+                    None if finished.late > 0 => {
+                        late_calls.push(c);
+                        Ok(Vec::new())
+                    }
+                    None => Err(PipelineError::BranchPanicked),
                 })
                 .collect::<Result<Vec<_>, _>>()?;
-            calls.boxes(&found, &tiles, w, h)
+            let boxes = calls.boxes(&found, &tiles, w, h);
+            if !late_calls.is_empty() {
+                let before = tiles.len();
+                calls.keep_tiles_of(&mut tiles, |c| !late_calls.contains(&c));
+                dropped += before - tiles.len();
+            }
+            boxes
         } else {
             tiles.clear();
             Vec::new()
@@ -1000,13 +1166,84 @@ impl Pipeline {
         if has_crops && (far_on || !calls.images.is_empty()) {
             timings.far = ms(t_far);
         }
+        if let Some(b) = &plan.budget {
+            tracing::debug!(
+                split = ?split,
+                ms_per_mpx = b.ms_per_mpx,
+                left_at_end_ms = b.deadline.saturating_duration_since(Instant::now()).as_secs_f64() * 1000.0,
+                over_ms = Instant::now().saturating_duration_since(b.deadline).as_secs_f64() * 1000.0,
+                calls = ?finished.calls,
+                dropped,
+                "far pass within its budget"
+            );
+        }
         Ok(FarPart {
             tiles,
             boxes,
             decision,
             scene,
             ran: has_crops && far_on,
+            calls: finished.calls,
+            dropped,
         })
+    }
+
+    /// A real-time frame's far pixels from the time each thread has left before the budget's
+    /// deadline, at its measured cost: all of them, and the first call's share (this thread's,
+    /// from now; the other's from when its frame pass is expected done). `None` before the cost
+    /// is measured.
+    fn budget_split(&self, b: &FarBudget, started: Instant, frame_pass_done: bool) -> Option<(i64, i64)> {
+        if !(b.ms_per_mpx.is_finite() && b.ms_per_mpx > 0.0) {
+            return None;
+        }
+        let now = Instant::now();
+        let left_ms = |from: Instant| b.deadline.saturating_duration_since(from).as_secs_f64() * 1000.0;
+        let other_free = if frame_pass_done {
+            now
+        } else {
+            (started + std::time::Duration::from_secs_f64(b.frame_pass_ms.max(0.0) / 1000.0)).max(now)
+        };
+        let px = |ms: f64| (ms / b.ms_per_mpx * 1e6) as i64;
+        let mine = left_ms(now);
+        Some((px(mine + left_ms(other_free)), px(mine)))
+    }
+
+    /// [`Pipeline::pack_crops`] within a real-time frame's `split` (all pixels, the first
+    /// call's): the crops in their rank order into the first call's room, then the other's, each
+    /// crop into the first that still has room for it. The canvases' own pixels (gaps, stride)
+    /// count, so a group's room for crops shrinks until its canvases fit.
+    fn pack_budgeted(&self, w: i32, h: i32, feed: Feed, tiles: &mut Vec<Tile>, split: Option<(i64, i64)>) -> Option<Packed> {
+        let (Some((all, first)), Feed::Canvases { budget_px }) = (split, feed) else {
+            return self.pack_crops(w, h, feed, tiles);
+        };
+        let all_tiles = tiles.clone();
+        let rest = (all - first).max(0);
+        // Room for crops in each group: at most the plan's own pixel budget.
+        let mut room = [first.min(budget_px), rest.min((budget_px - first).max(0))];
+        let mut packed = None;
+        for _ in 0..8 {
+            *tiles = all_tiles.clone();
+            let (p, group_px) = self.pack_groups(w, h, tiles, room);
+            packed = p;
+            let over: Vec<bool> = [first, rest].iter().zip(&group_px).map(|(cap, px)| px > cap).collect();
+            if !over.contains(&true) {
+                return packed;
+            }
+            for g in 0..2 {
+                if over[g] {
+                    let cap = [first, rest][g];
+                    room[g] = (room[g] as f64 * cap as f64 / group_px[g].max(1) as f64 * 0.95) as i64;
+                }
+            }
+        }
+        packed
+    }
+
+    /// Packs `tiles` ranked into two groups with `room` crop pixels each (see
+    /// [`Pipeline::pack_budgeted`]); the packing and each group's canvas pixels.
+    fn pack_groups(&self, w: i32, h: i32, tiles: &mut Vec<Tile>, room: [i64; 2]) -> (Option<Packed>, Vec<i64>) {
+        let (packed, group_px) = self.pack_split(w, h, tiles, room[0] + room[1], plan::Split::Ranked { first_px: room[0] });
+        (Some(packed), group_px)
     }
 
     /// Cuts the crops out of the frame (or out of the super-resolved frame), magnifies them and
@@ -1031,6 +1268,13 @@ impl Pipeline {
         let Feed::Canvases { budget_px } = feed else {
             return None;
         };
+        Some(self.pack_split(w, h, tiles, budget_px, plan::Split::Balanced).0)
+    }
+
+    /// `tiles` magnified, packed on canvases of the far detector's size within `budget_px`
+    /// ([`plan::pack_to_content`]; crops left out are removed from `tiles`): the canvases and
+    /// placements, and each group's canvas pixels.
+    fn pack_split(&self, w: i32, h: i32, tiles: &mut Vec<Tile>, budget_px: i64, split: plan::Split) -> (Packed, Vec<i64>) {
         let (cw, ch) = self.far_canvas(w, h);
         let sizes: Vec<(i32, i32)> = tiles.iter().map(magnified_size).collect();
         // Two far calls can run at once (module `work`); a part below a quarter of the canvas is
@@ -1046,6 +1290,7 @@ impl Pipeline {
             FAR_CALLS_AT_ONCE,
             min_part,
             self.far.preprocess().resize == Resize::Native,
+            split,
         );
         let mut kept = Vec::new();
         let mut placements = Vec::new();
@@ -1056,7 +1301,7 @@ impl Pipeline {
             }
         }
         *tiles = kept;
-        Some((packing.canvases, placements))
+        ((packing.canvases, placements), packing.group_px)
     }
 
     /// The far detector's calls of `tiles`: each magnified, on the canvases of `packed`
@@ -1136,17 +1381,24 @@ impl Pipeline {
 
     /// Depth for the frame: SGBM for stereo input, as given for RGB-D.
     pub fn depth(&self, frame: &Frame) -> Result<DepthMap, PipelineError> {
-        Ok(match &frame.input {
-            FrameInput::Stereo { left, right } => {
-                // Full-resolution SGBM only in the rows where a road user of the far field can appear.
-                let from = self.far_start_m(&frame.calibration, left.cols(), left.rows());
-                let band = self.tiling.road_band().rows(&frame.calibration, from, left.rows());
-                self.stereo.run(left, right, &frame.calibration, Some(band))?.depth
-            }
-            FrameInput::Rgbd { depth, .. } => DepthMap {
+        Ok(match (&frame.input, self.stereo_run(frame)?) {
+            (_, Some(out)) => out.depth,
+            (FrameInput::Rgbd { depth, .. }, None) => DepthMap {
                 metres: depth.metres.clone(),
             },
+            (FrameInput::Stereo { .. }, None) => return Err(PipelineError::BranchPanicked),
         })
+    }
+
+    /// The stereo stage on a stereo frame (`None` for RGB-D): full-resolution SGBM only in the
+    /// rows where a road user of the far field can appear.
+    pub fn stereo_run(&self, frame: &Frame) -> Result<Option<crate::stages::stereo::StereoOutput>, PipelineError> {
+        let FrameInput::Stereo { left, right } = &frame.input else {
+            return Ok(None);
+        };
+        let from = self.far_start_m(&frame.calibration, left.cols(), left.rows());
+        let band = self.tiling.road_band().rows(&frame.calibration, from, left.rows());
+        Ok(Some(self.stereo.run(left, right, &frame.calibration, Some(band))?))
     }
 }
 
@@ -1188,6 +1440,14 @@ pub fn slice_rects(w: i32, h: i32, sw: i32, sh: i32, overlap: f32) -> Vec<opencv
         }
     }
     out
+}
+
+/// The mode an adaptive frame reports: that of its gate's policy.
+fn adaptive_mode(params: &DecisionParams) -> Mode {
+    match params.policy {
+        crate::stages::decision::Policy::Paper => Mode::AdaptivePaper,
+        crate::stages::decision::Policy::Yield => Mode::Adaptive,
+    }
 }
 
 #[cfg(test)]

@@ -14,6 +14,7 @@
 //! Below the plan types: packing magnified crops into canvases and mapping a box found on a
 //! canvas back to the frame through [`Transform`]s.
 
+use super::FarBudget;
 use crate::frame::{BBox, Scored, Tile, Transform};
 use crate::stages::decision::DecisionParams;
 use crate::stages::detect::{pack_mosaic, Placement};
@@ -90,6 +91,8 @@ pub struct Plan<'a> {
     pub sr_whole_frame: bool,
     pub fusion: FusionKind,
     pub gate: Option<Gate<'a>>,
+    /// A real-time frame's far budget: canvases sized to it, no far call after its deadline.
+    pub budget: Option<FarBudget>,
 }
 
 impl Plan<'_> {
@@ -102,6 +105,7 @@ impl Plan<'_> {
             sr_whole_frame: false,
             fusion: FusionKind::Default,
             gate: None,
+            budget: None,
         }
     }
 }
@@ -109,10 +113,12 @@ impl Plan<'_> {
 /// Magnified crops laid out on canvases.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Packing {
-    /// Canvas sizes (width, height), largest first.
+    /// Canvas sizes (width, height), largest first ([`Split::Ranked`]: the first group's first).
     pub canvases: Vec<(i32, i32)>,
     /// Per crop, where it sits (`None`: left out, over the budget).
     pub placed: Vec<Option<Placement>>,
+    /// [`Split::Ranked`]: the canvas pixels of each group (the first, the rest).
+    pub group_px: Vec<i64>,
 }
 
 impl Packing {
@@ -138,6 +144,10 @@ type Candidate = (i64, Vec<(i32, i32)>, Vec<Placement>);
 ///   canvas of its own, of its own size rounded up to `stride`.
 /// - Without `trim` (a detector that resizes what it is given to a fixed input), every canvas is
 ///   `max_w`×`max_h`, so that crops reach the detector at their magnification.
+/// - With `split` ([`Split::Ranked`], a real-time frame's budget), the crops are taken in their
+///   order into two groups of fixed room instead — each crop into the first group that still has
+///   room for it, else left out — and the first group's canvases come first (the first call is
+///   the one sure to run); `budget_px` is then the two groups' room together.
 #[allow(clippy::too_many_arguments)]
 pub fn pack_to_content(
     sizes: &[(i32, i32)],
@@ -149,6 +159,7 @@ pub fn pack_to_content(
     parts: usize,
     min_part_px: i64,
     trim: bool,
+    split: Split,
 ) -> Packing {
     let st = stride.max(1);
     let up = |v: i32| (v.max(1) + st - 1) / st * st;
@@ -161,20 +172,43 @@ pub fn pack_to_content(
             kept.push(i);
         }
     }
-    // Groups of about equal pixels (longest-processing-time first).
-    let parts = parts.max(1).min(kept.len().max(1)).min((used / min_part_px.max(1)).max(1) as usize);
-    let mut order = kept.clone();
-    order.sort_by_key(|&i| std::cmp::Reverse(area(&sizes[i])));
-    let mut groups: Vec<(i64, Vec<usize>)> = vec![(0, Vec::new()); parts];
-    for i in order {
-        if let Some(g) = groups.iter_mut().min_by_key(|g| g.0) {
-            g.0 += area(&sizes[i]);
-            g.1.push(i);
+    let groups: Vec<(i64, Vec<usize>)> = match split {
+        Split::Balanced => {
+            // Groups of about equal pixels (longest-processing-time first).
+            let parts = parts.max(1).min(kept.len().max(1)).min((used / min_part_px.max(1)).max(1) as usize);
+            let mut order = kept.clone();
+            order.sort_by_key(|&i| std::cmp::Reverse(area(&sizes[i])));
+            let mut groups: Vec<(i64, Vec<usize>)> = vec![(0, Vec::new()); parts];
+            for i in order {
+                if let Some(g) = groups.iter_mut().min_by_key(|g| g.0) {
+                    g.0 += area(&sizes[i]);
+                    g.1.push(i);
+                }
+            }
+            groups
         }
-    }
+        Split::Ranked { first_px } => {
+            let room = [first_px.max(0), (budget_px - first_px).max(0)];
+            let mut groups: Vec<(i64, Vec<usize>)> = vec![(0, Vec::new()), (0, Vec::new())];
+            for (i, s) in sizes.iter().enumerate() {
+                let a = area(s);
+                if let Some(g) = (0..2).find(|&g| groups[g].0 + a <= room[g]) {
+                    groups[g].0 += a;
+                    groups[g].1.push(i);
+                }
+            }
+            groups
+        }
+    };
     let mut canvases: Vec<(i32, i32)> = Vec::new();
     let mut placed: Vec<Option<Placement>> = vec![None; sizes.len()];
-    for (_, group) in groups.iter().filter(|g| !g.1.is_empty()) {
+    let mut group_px = Vec::new();
+    for (_, group) in groups.iter() {
+        let before = canvases.len();
+        if group.is_empty() {
+            group_px.push(0);
+            continue;
+        }
         let gs: Vec<(i32, i32)> = group.iter().map(|&i| sizes[i]).collect();
         let widest = gs.iter().map(|s| s.0).filter(|&w| w <= max_w).max().unwrap_or(max_w);
         let mut best: Option<Candidate> = None;
@@ -211,10 +245,13 @@ pub fn pack_to_content(
                 });
             }
         }
+        group_px.push(canvases[before..].iter().map(area).sum());
     }
-    // Largest canvas first: the first call is the longest.
+    // Largest canvas first: the first call is the longest (ranked: the first group's first).
     let mut by_size: Vec<usize> = (0..canvases.len()).collect();
-    by_size.sort_by_key(|&c| std::cmp::Reverse(area(&canvases[c])));
+    if split == Split::Balanced {
+        by_size.sort_by_key(|&c| std::cmp::Reverse(area(&canvases[c])));
+    }
     let mut renumber = vec![0; canvases.len()];
     for (new, &old) in by_size.iter().enumerate() {
         renumber[old] = new;
@@ -223,7 +260,21 @@ pub fn pack_to_content(
     for p in placed.iter_mut().flatten() {
         p.canvas = renumber[p.canvas];
     }
-    Packing { canvases, placed }
+    Packing {
+        canvases,
+        placed,
+        group_px,
+    }
+}
+
+/// How [`pack_to_content`] groups the kept crops into calls.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Split {
+    /// Groups of about equal pixels, so that the calls that run at once take about as long.
+    Balanced,
+    /// In the crops' order: the first group up to `first_px` pixels (at least one crop), the
+    /// second the rest.
+    Ranked { first_px: i64 },
 }
 
 /// A far-branch box in frame pixels and what the fusion needs to know about where it came from.
@@ -318,7 +369,9 @@ mod tests {
 
     #[test]
     fn packing_keeps_priority_order_within_the_budget_and_sizes_canvases_to_content() {
-        let pack = |sizes: &[(i32, i32)], budget: i64, parts: usize| pack_to_content(sizes, 1248, 384, 32, 16, budget, parts, 1, true);
+        let pack = |sizes: &[(i32, i32)], budget: i64, parts: usize| {
+            pack_to_content(sizes, 1248, 384, 32, 16, budget, parts, 1, true, Split::Balanced)
+        };
         // Three 300x300 crops with room for two: the third is left out; a smaller later one
         // still takes the room left.
         let p = pack(&[(300, 300), (300, 300), (300, 300)], 200_000, 1);
@@ -350,7 +403,7 @@ mod tests {
             }
         }
         // Without trimming (a detector of fixed input), canvases are the bound.
-        let p = pack_to_content(&[(100, 60)], 512, 512, 32, 16, i64::MAX, 2, 1, false);
+        let p = pack_to_content(&[(100, 60)], 512, 512, 32, 16, i64::MAX, 2, 1, false, Split::Balanced);
         assert_eq!(p.canvases, vec![(512, 512)]);
     }
 

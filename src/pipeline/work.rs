@@ -9,14 +9,18 @@
 //!
 //! The queue is closed by the caller's thread on every path (a [`Closer`] guard), so the other
 //! thread never waits for jobs that will not come; [`FarJobs::cancel`] drops the calls not yet
-//! started (the adaptive gate turned the far pass off).
+//! started (the adaptive gate turned the far pass off), and past a real-time frame's deadline
+//! ([`FarJobs::set_deadline`]) no call starts. Each call's canvas pixels and time are kept for
+//! the scheduler's cost model ([`super::FarCall`]).
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::{Condvar, Mutex, MutexGuard};
+use std::time::Instant;
 
-use opencv::core::Mat;
+use opencv::core::{Mat, MatTraitConst};
 
+use super::FarCall;
 use crate::frame::Scored;
 use crate::stages::detect::{DetectError, Detector};
 
@@ -43,9 +47,14 @@ pub struct FarJobs {
 struct State {
     pending: VecDeque<(usize, Mat)>,
     results: Vec<JobResult>,
+    calls: Vec<FarCall>,
     running: usize,
     closed: bool,
     cancelled: bool,
+    /// No call starts after this.
+    deadline: Option<Instant>,
+    /// Calls not started because the deadline had passed.
+    late: usize,
 }
 
 impl FarJobs {
@@ -85,6 +94,11 @@ impl FarJobs {
         self.lock().cancelled
     }
 
+    /// No call starts after `deadline` (a real-time frame's far budget).
+    pub fn set_deadline(&self, deadline: Option<Instant>) {
+        self.lock().deadline = deadline;
+    }
+
     /// A guard that closes the queue when dropped.
     pub fn closer(&self) -> Closer<'_> {
         Closer(self)
@@ -97,6 +111,10 @@ impl FarJobs {
             before_each();
             let mut s = self.lock();
             let job = loop {
+                if s.deadline.is_some_and(|d| Instant::now() >= d) && !s.pending.is_empty() {
+                    s.late += s.pending.len();
+                    s.pending.clear();
+                }
                 if let Some(j) = s.pending.pop_front() {
                     s.running += 1;
                     break Some(j);
@@ -108,26 +126,46 @@ impl FarJobs {
             };
             drop(s);
             let Some((i, img)) = job else { return };
+            let t = Instant::now();
             let r = catch_unwind(AssertUnwindSafe(|| det.detect_on(worker, &img)))
                 .map_err(|_| JobError::Panicked)
                 .and_then(|r| r.map_err(JobError::from));
+            let call = FarCall {
+                width: img.cols(),
+                height: img.rows(),
+                px: i64::from(img.cols()) * i64::from(img.rows()),
+                ms: t.elapsed().as_secs_f64() * 1000.0,
+            };
             let mut s = self.lock();
             s.running -= 1;
             s.results[i] = Some(r);
+            s.calls.push(call);
             drop(s);
             self.changed.notify_all();
         }
     }
 
     /// Waits until no call is pending or running, then returns every call's result (`None`: not
-    /// run, cancelled).
-    pub fn finish(&self) -> Vec<JobResult> {
+    /// run: cancelled, or past the deadline), the calls that ran, and how many the deadline left out.
+    pub fn finish(&self) -> Finished {
         let mut s = self.lock();
         while s.running > 0 || !s.pending.is_empty() {
             s = self.changed.wait(s).unwrap_or_else(|p| p.into_inner());
         }
-        std::mem::take(&mut s.results)
+        Finished {
+            results: std::mem::take(&mut s.results),
+            calls: std::mem::take(&mut s.calls),
+            late: s.late,
+        }
     }
+}
+
+/// What a frame's far calls gave ([`FarJobs::finish`]).
+pub struct Finished {
+    pub results: Vec<JobResult>,
+    pub calls: Vec<FarCall>,
+    /// Calls not started because the deadline had passed.
+    pub late: usize,
 }
 
 /// Closes its queue when dropped.

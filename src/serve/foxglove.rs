@@ -131,6 +131,7 @@ impl FrameObserver for LiveView {
             timings: &r.timings,
             decision: r.decision.as_ref(),
             learner: learner.as_ref(),
+            forecast: output.forecast,
         };
         if let Err(e) = self.channels.publish(&frame) {
             tracing::warn!(error = %e, "live Foxglove view: frame not published");

@@ -8,7 +8,9 @@ use std::sync::Mutex;
 use prometheus::{CounterVec, GaugeVec, IntCounter};
 use prometheus::{Encoder, Histogram, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, Opts, Registry, TextEncoder};
 
-use crate::pipeline::FrameResult;
+use std::time::Instant;
+
+use crate::pipeline::{FarBudget, FrameResult};
 
 /// Typed handles to the metrics.
 pub struct Metrics {
@@ -34,7 +36,11 @@ pub struct Metrics {
     pub decision_score: Histogram,
     pub learner_write_errors_total: IntCounter,
     pub frames_skipped_total: IntCounterVec,
-    pub depth_ahead_total: IntCounter,
+    pub frames_forecast_total: IntCounterVec,
+    pub frame_budget_seconds: GaugeVec,
+    pub stage_budget_ratio: HistogramVec,
+    pub far_crops_dropped_total: IntCounterVec,
+    pub frames_late_total: IntCounterVec,
     cameras: Mutex<CameraLabels>,
     window: usize,
     recent: Mutex<HashMap<String, VecDeque<bool>>>,
@@ -101,7 +107,10 @@ impl Metrics {
         let inflight_requests = IntGauge::new("farsight_inflight_requests", "Requests being served")?;
         let queue_depth = IntGauge::new("farsight_queue_depth", "Frames waiting for a pipeline worker")?;
         let learner_threshold = GaugeVec::new(
-            Opts::new("farsight_learner_threshold", "Learned decision threshold θ, by camera"),
+            Opts::new(
+                "farsight_learner_threshold",
+                "The gate's learned bar in expected far detections per frame (0 in init), by camera",
+            ),
             &["camera"],
         )?;
         let learner_phase = GaugeVec::new(
@@ -178,16 +187,52 @@ impl Metrics {
         let frames_skipped_total = IntCounterVec::new(
             Opts::new(
                 "farsight_frames_skipped_total",
-                "Stream frames answered without processing (older than server.max_frame_age_ms), by camera and reason",
+                "Stream frames answered without processing, by camera and reason (arrived_stale, queue_wait, superseded, no_time)",
             ),
             &["camera", "reason"],
         )?;
         registry.register(Box::new(frames_skipped_total.clone()))?;
-        let depth_ahead_total = IntCounter::new(
-            "farsight_depth_ahead_total",
-            "Stream frames whose depth ran while the stream's previous frame was in detection (server.pipeline_streams)",
+        let frames_forecast_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_frames_forecast_total",
+                "Skipped stream frames answered with their tracks' forecast to the frame's time, by camera",
+            ),
+            &["camera"],
         )?;
-        registry.register(Box::new(depth_ahead_total.clone()))?;
+        registry.register(Box::new(frames_forecast_total.clone()))?;
+        let frame_budget_seconds = GaugeVec::new(
+            Opts::new(
+                "farsight_frame_budget_seconds",
+                "A real-time frame's time from capture to its deadline (schedule.deadline_periods frame periods less schedule.margin_ms), latest frame, by camera",
+            ),
+            &["camera"],
+        )?;
+        registry.register(Box::new(frame_budget_seconds.clone()))?;
+        let stage_budget_ratio = HistogramVec::new(
+            HistogramOpts::new(
+                "farsight_stage_budget_ratio",
+                "Real-time frames: each stage's time as a share of the frame's budget (capture to deadline); total = the frame's answer time",
+            )
+            .buckets(vec![0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.25, 1.5, 2.0, 4.0]),
+            &["stage"],
+        )?;
+        registry.register(Box::new(stage_budget_ratio.clone()))?;
+        let far_crops_dropped_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_far_crops_dropped_total",
+                "Far crops a real-time frame's budget left out (lowest ranked first), by camera",
+            ),
+            &["camera"],
+        )?;
+        registry.register(Box::new(far_crops_dropped_total.clone()))?;
+        let frames_late_total = IntCounterVec::new(
+            Opts::new(
+                "farsight_frames_late_total",
+                "Real-time frames whose processing ended after their deadline, by camera",
+            ),
+            &["camera"],
+        )?;
+        registry.register(Box::new(frames_late_total.clone()))?;
         Ok(Self {
             registry,
             frames_total,
@@ -211,7 +256,11 @@ impl Metrics {
             decision_score,
             learner_write_errors_total,
             frames_skipped_total,
-            depth_ahead_total,
+            frames_forecast_total,
+            frame_budget_seconds,
+            stage_budget_ratio,
+            far_crops_dropped_total,
+            frames_late_total,
             cameras: Mutex::new(CameraLabels {
                 known: HashSet::new(),
                 max: max_cameras.max(1),
@@ -305,10 +354,41 @@ impl Metrics {
         }
     }
 
-    /// Counts a frame answered as skipped (`reason`: `arrived_stale` or `queue_wait`).
+    /// Counts a frame answered as skipped (`reason`: a [`crate::schedule::SkipReason`]).
     pub fn observe_skip(&self, camera: &str, reason: &str) {
         let cam = self.camera_label(camera);
         self.frames_skipped_total.with_label_values(&[&cam, reason]).inc();
+    }
+
+    /// Counts a skipped frame answered with its tracks' forecast.
+    pub fn observe_forecast(&self, camera: &str) {
+        let cam = self.camera_label(camera);
+        self.frames_forecast_total.with_label_values(&[&cam]).inc();
+    }
+
+    /// A processed real-time frame against its budget: the frame's budget (capture to
+    /// `budget.deadline`, less the tail it was given), each stage's share of it, the far crops
+    /// left out, and whether it ended late. `started`: when its worker took it.
+    pub fn observe_budget(&self, camera: &str, budget: &FarBudget, captured: Instant, result: &FrameResult) {
+        let cam = self.camera_label(camera);
+        let total_s = budget.deadline.saturating_duration_since(captured).as_secs_f64();
+        self.frame_budget_seconds.with_label_values(&[&cam]).set(total_s);
+        if total_s > 0.0 {
+            let t = &result.timings;
+            let answered = captured.elapsed().as_secs_f64();
+            for (stage, ms) in [("stereo", t.stereo), ("near", t.near), ("far", t.far), ("fusion", t.fusion)] {
+                self.stage_budget_ratio.with_label_values(&[stage]).observe(ms / 1000.0 / total_s);
+            }
+            self.stage_budget_ratio.with_label_values(&["total"]).observe(answered / total_s);
+        }
+        if result.far_crops_dropped > 0 {
+            self.far_crops_dropped_total
+                .with_label_values(&[&cam])
+                .inc_by(result.far_crops_dropped as u64);
+        }
+        if Instant::now() > budget.deadline {
+            self.frames_late_total.with_label_values(&[&cam]).inc();
+        }
     }
 
     /// Counts a finished request.

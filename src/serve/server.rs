@@ -101,6 +101,7 @@ pub struct ServeSettings {
     pub server: ServerConfig,
     pub tls: TlsConfig,
     pub learner: LearnerConfig,
+    pub schedule: crate::schedule::ScheduleConfig,
     pub pipeline: PipelineSettings,
 }
 
@@ -144,8 +145,8 @@ pub async fn run(
     let loaded = store.load_all().await.map_err(|e| ServerError::Startup(e.to_string()))?;
     tracing::info!(db = %db.display(), cameras = loaded.len(), "learner database open");
     let learners = Arc::new(Learners::new(&cfg.learner, cfg.pipeline.tiling.max_tiles, loaded));
-    let (service, loading) =
-        Service::start(&cfg.server, &cfg.pipeline, metrics.clone(), learners.clone()).map_err(|e| ServerError::Startup(e.to_string()))?;
+    let (service, loading) = Service::start(&cfg.server, &cfg.schedule, &cfg.pipeline, metrics.clone(), learners.clone())
+        .map_err(|e| ServerError::Startup(e.to_string()))?;
     service.set_allow_import(opts.allow_import);
     if let Some(o) = opts.observer {
         service.set_observer(o);

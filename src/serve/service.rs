@@ -14,7 +14,9 @@ use tokio::sync::{mpsc, oneshot, Notify};
 use crate::frame::{Calibration, Frame, FrameInput};
 use crate::image_io::{self, ImageError, PixelFormat};
 use crate::learner::Learners;
-use crate::pipeline::{Depth, FrameResult, Mode, Pipeline, PipelineError, PipelineSettings, StreamContext};
+use crate::pipeline::{FarBudget, FrameResult, Mode, Pipeline, PipelineError, PipelineSettings, StreamContext};
+use crate::schedule::placement::Placement;
+use crate::schedule::{Newer, ScheduleConfig, Scheduler, Start};
 use crate::serve::metrics::Metrics;
 use crate::serve::tracks::{Sessions, StreamTracks, TracksError};
 use crate::stages::track::{FrameGeometry, Reset, TrackConfig};
@@ -44,10 +46,6 @@ pub struct ServerConfig {
     /// A `DetectStream` frame older than this (milliseconds, from its capture time when given,
     /// else from its arrival) before a worker takes it is answered at once as skipped; 0 = off.
     pub max_frame_age_ms: u64,
-    /// `DetectStream`: while a frame is in detection, decode the stream's next frame and compute
-    /// its depth on a depth thread beside each worker (answers stay in order, at most two frames
-    /// of a stream in the server); false: one frame of a stream at a time, as unary calls.
-    pub pipeline_streams: bool,
     /// HTTP/1: a request's headers (and a new connection's first bytes) must arrive within this, seconds.
     pub header_read_timeout_s: f64,
     /// A new connection's handshake (TLS; on gRPC also the HTTP/2 client preface) must finish within this, seconds.
@@ -86,7 +84,6 @@ impl Default for ServerConfig {
             activation_window: 100,
             max_cameras: 64,
             max_frame_age_ms: 0,
-            pipeline_streams: true,
             header_read_timeout_s: 10.0,
             handshake_timeout_s: 10.0,
             keepalive_interval_s: 30.0,
@@ -241,6 +238,9 @@ pub struct DetectInput {
     pub right: Option<ImageInput>,
     pub depth: Option<DepthInput>,
     pub calibration: Option<Calibration>,
+    /// The raw cameras of an unrectified pair (`calibration.left_camera/right_camera`): the pair
+    /// is rectified before the pipeline and `calibration` is then the rectified one.
+    pub cameras: Option<Arc<crate::frame::camera::StereoCameras>>,
     pub mode: String,
     pub classes: Vec<String>,
     pub min_score: f32,
@@ -286,43 +286,7 @@ impl Received {
     }
 }
 
-/// Why a frame was answered without being processed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SkipReason {
-    /// Already older than `server.max_frame_age_ms` when it arrived (its capture time says so).
-    ArrivedStale,
-    /// Its age passed `server.max_frame_age_ms` while it waited for a worker.
-    QueueWait,
-}
-
-impl SkipReason {
-    /// The name in the response's `skipped` field and the metric's `reason` label.
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            SkipReason::ArrivedStale => "arrived_stale",
-            SkipReason::QueueWait => "queue_wait",
-        }
-    }
-}
-
-/// A skipped frame: why, and how old it was when the server received it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Skip {
-    pub reason: SkipReason,
-    /// The frame's age on arrival (capture time to receive time; 0 without a capture time).
-    pub age_on_arrival: Duration,
-}
-
-/// The age of a frame when the server received it: `received − capture` on the wall clock; a
-/// capture time ahead of the server's clock (the sender's clock runs fast) counts as captured on
-/// arrival, never as a negative age. `capture_unix_ns` 0 (not given) is age 0.
-pub fn age_on_arrival(capture_unix_ns: u64, received: SystemTime) -> Duration {
-    if capture_unix_ns == 0 {
-        return Duration::ZERO;
-    }
-    let captured = SystemTime::UNIX_EPOCH + Duration::from_nanos(capture_unix_ns);
-    received.duration_since(captured).unwrap_or(Duration::ZERO)
-}
+pub use crate::schedule::{age_on_arrival, Skip, SkipReason};
 
 /// What a request gets back.
 #[derive(Debug)]
@@ -336,6 +300,11 @@ pub struct DetectOutput {
     pub activation_ratio: Option<f64>,
     /// Set when the camera's tracks were reset before this frame.
     pub tracks_reset: Option<Reset>,
+    /// A skipped frame answered with its stream's tracks predicted to its time: `result`'s
+    /// detections are that forecast, not fresh detections.
+    pub forecast: bool,
+    /// The rectified left camera, when the pair was rectified (boxes and depth are in its image).
+    pub rectified: Option<Calibration>,
 }
 
 /// Sees every answered frame beside the transports (the live Foxglove view, `serve::foxglove`),
@@ -363,16 +332,17 @@ const ABANDONED: u8 = 2;
 
 struct Job {
     input: DetectInput,
-    /// A pipelined stream's frame whose depth was computed ahead (decoded, validated).
-    prepared: Option<(Frame, Depth)>,
+    /// A real-time stream frame (`crate::schedule`: the worker's verdict and its far budget).
+    realtime: Option<Realtime>,
     mode: Mode,
     deadline: Option<Instant>,
     reply: oneshot::Sender<Result<DetectOutput, ServeError>>,
     /// QUEUED → TAKEN (a worker starts it) or QUEUED → ABANDONED (its age limit passed first):
     /// whichever side swaps first decides, so a frame is never both skipped and processed.
     state: Arc<AtomicU8>,
-    /// Stream frames with `server.max_frame_age_ms`: the instant the frame becomes too old.
-    too_old_at: Option<Instant>,
+    /// When a frame still waiting for a worker is answered as skipped, and why: its age passed
+    /// `server.max_frame_age_ms` (`queue_wait`), or a real-time frame's period passed (`no_time`).
+    expires: Option<(Instant, SkipReason)>,
     /// The frame's age when it arrived (for a skip's answer).
     arrival_age: Duration,
 }
@@ -387,9 +357,32 @@ struct Checked {
 pub(crate) struct Ticket {
     pub(crate) mode: Mode,
     admission: Admission,
-    /// Streams with `server.max_frame_age_ms`: the instant the frame becomes too old.
-    too_old_at: Option<Instant>,
+    /// When a frame still waiting is skipped, and why (see [`Job`]).
+    expires: Option<(Instant, SkipReason)>,
     arrival_age: Duration,
+    /// A real-time stream frame (it has a capture time).
+    pub(crate) realtime: Option<Realtime>,
+}
+
+/// A real-time stream frame's scheduling facts (`crate::schedule`).
+#[derive(Debug, Clone)]
+pub(crate) struct Realtime {
+    /// When the server had read it (its deadline counts from here).
+    pub(crate) arrived: Instant,
+    /// Set once a newer frame of its stream has arrived.
+    pub(crate) newer: Arc<Newer>,
+}
+
+impl Ticket {
+    /// The frame is real-time (`crate::schedule`).
+    pub(crate) fn is_realtime(&self) -> bool {
+        self.realtime.is_some()
+    }
+
+    /// The frame's age when it arrived.
+    pub(crate) fn arrival_age(&self) -> Duration {
+        self.arrival_age
+    }
 }
 
 /// The outcome of admission: answered at once (skipped on arrival; boxed, as it is rare and
@@ -399,34 +392,12 @@ pub(crate) enum Admitted {
     Go(Ticket),
 }
 
-/// A stream frame for a depth thread: decode, validate, depth ([`Pipeline::depth_step`]).
-struct DepthJob {
-    input: DetectInput,
-    ticket: Ticket,
-    reply: oneshot::Sender<DepthReply>,
-}
-
-/// What a depth thread made of a stream frame.
-pub(crate) enum DepthReply {
-    /// Decoded and validated, with its depth: ready for detection ([`Service::run_ticket`]).
-    Ready {
-        input: DetectInput,
-        ticket: Ticket,
-        frame: Frame,
-        depth: Depth,
-    },
-    /// Too old by the time a depth thread took it (`queue_wait`).
-    Skipped(DetectOutput),
-    /// Refused (a bad image) or failed.
-    Failed(ServeError),
-}
-
 /// The running core: workers, queue, readiness, metrics.
 pub struct Service {
     cfg: ServerConfig,
     jobs: mpsc::Sender<Job>,
-    /// Pipelined streams' next frames for the depth threads (`server.pipeline_streams`).
-    depth_jobs: Option<mpsc::Sender<DepthJob>>,
+    /// Real-time frames: stage clocks, verdicts, far budgets.
+    scheduler: Arc<Scheduler>,
     metrics: Arc<Metrics>,
     ready: Arc<AtomicBool>,
     shutting_down: AtomicBool,
@@ -453,6 +424,7 @@ struct Shared {
     /// Woken when enough learner frames accumulated for a database write.
     flush: Arc<Notify>,
     observer: ObserverSlot,
+    scheduler: Arc<Scheduler>,
 }
 
 impl std::fmt::Debug for Service {
@@ -486,6 +458,7 @@ impl Service {
     /// once [`Loading::wait`] has returned `Ok` and [`Service::set_ready`] was called.
     pub fn start(
         cfg: &ServerConfig,
+        schedule: &ScheduleConfig,
         pipeline: &PipelineSettings,
         metrics: Arc<Metrics>,
         learners: Arc<Learners>,
@@ -494,13 +467,12 @@ impl Service {
         let workers = cfg.workers.max(1);
         let (tx, rx) = mpsc::channel::<Job>(cfg.queue_depth.max(1));
         let rx = Arc::new(Mutex::new(rx));
-        // Pipelined streams: one depth thread beside each worker, sharing its pipeline.
-        let (depth_tx, depth_rx) = if cfg.pipeline_streams {
-            let (tx, rx) = mpsc::channel::<DepthJob>(cfg.queue_depth.max(1));
-            (Some(tx), Some(Arc::new(Mutex::new(rx))))
-        } else {
-            (None, None)
-        };
+        let placement = Placement::of(&pipeline.runtime, workers, Placement::available_cores());
+        match placement.oversubscribed() {
+            Some(why) => tracing::warn!(%placement, "{why}"),
+            None => tracing::info!(%placement, "core placement"),
+        }
+        let scheduler = Arc::new(Scheduler::new(schedule));
         let (load_tx, load_rx) = std::sync::mpsc::channel();
         let class_names = Arc::new(Mutex::new(HashSet::new()));
         let flush = Arc::new(Notify::new());
@@ -511,19 +483,19 @@ impl Service {
             learners: learners.clone(),
             flush: flush.clone(),
             observer: observer.clone(),
+            scheduler: scheduler.clone(),
         });
         for i in 0..workers {
             let (rx, load_tx, settings, shared) = (rx.clone(), load_tx.clone(), pipeline.clone(), shared.clone());
-            let depth_rx = depth_rx.clone();
             std::thread::Builder::new()
                 .name(format!("farsight-worker-{i}"))
-                .spawn(move || worker(i, settings, rx, depth_rx, load_tx, shared))
+                .spawn(move || worker(i, settings, rx, load_tx, shared))
                 .map_err(|e| ServeError::Internal(format!("cannot start worker: {e}")))?;
         }
         let svc = Arc::new(Service {
             cfg: cfg.clone(),
             jobs: tx,
-            depth_jobs: depth_tx,
+            scheduler,
             metrics,
             ready: Arc::new(AtomicBool::new(false)),
             shutting_down: AtomicBool::new(false),
@@ -614,12 +586,24 @@ impl Service {
         Ok(())
     }
 
-    /// The learner state of a camera that has sent frames.
-    pub fn learner_state(&self, camera: &str) -> Result<crate::learner::CameraLearner, ServeError> {
+    /// The learner state of a camera that has sent frames, under `policy` ("" = `learner.policy`).
+    pub fn learner_state(&self, camera: &str, policy: &str) -> Result<crate::learner::CameraLearner, ServeError> {
         self.check_camera(camera)?;
-        self.learners
-            .get(camera)
-            .ok_or_else(|| ServeError::NotFound(format!("camera_id: no learner state for {camera:?} (no adaptive frames yet)")))
+        let policy = if policy.is_empty() {
+            self.learners.config().policy
+        } else {
+            crate::learner::Policy::parse(policy).map_err(|e| ServeError::Invalid(format!("policy: {e}")))?
+        };
+        self.learners.get(camera, policy).ok_or_else(|| {
+            ServeError::NotFound(format!(
+                "camera_id: no learner state for {camera:?} under the {policy} gate (no {} frames yet)",
+                if policy == crate::learner::Policy::Paper {
+                    "adaptive-paper"
+                } else {
+                    "adaptive"
+                }
+            ))
+        })
     }
 
     /// Puts a camera's learner back into init (persisted at the next write).
@@ -647,7 +631,14 @@ impl Service {
         let cameras = if camera.is_empty() {
             self.learners.all()
         } else {
-            vec![self.learner_state(camera)?]
+            self.check_camera(camera)?;
+            let of_camera: Vec<_> = self.learners.all().into_iter().filter(|l| l.camera_id == camera).collect();
+            if of_camera.is_empty() {
+                return Err(ServeError::NotFound(format!(
+                    "camera_id: no learner state for {camera:?} (no adaptive frames yet)"
+                )));
+            }
+            of_camera
         };
         Ok(crate::learner::transfer::export(&cameras, "ExportLearner"))
     }
@@ -695,12 +686,17 @@ impl Service {
             Admitted::Go(t) => t,
         };
         let _guard = self.inflight_guard();
-        self.run_ticket(input, ticket, deadline, None).await
+        self.run_ticket(input, ticket, deadline).await
     }
 
-    /// Whether stream frames may run ahead (`server.pipeline_streams`).
-    pub(crate) fn pipelines_streams(&self) -> bool {
-        self.depth_jobs.is_some()
+    /// The real-time scheduler (`[schedule]`).
+    pub fn scheduler(&self) -> &Arc<Scheduler> {
+        &self.scheduler
+    }
+
+    /// The answer of a frame skipped for `skip`'s reason, counted in the metrics.
+    pub(crate) fn skipped(&self, camera: &str, frame_id: &str, mode: Mode, skip: Skip) -> DetectOutput {
+        self::skip(&self.metrics, camera, frame_id, mode, skip.reason, skip.age_on_arrival)
     }
 
     /// Counts a request as in flight (`farsight_inflight_requests`; shutdown waits for these)
@@ -750,6 +746,7 @@ impl Service {
         // Streams only: the instant the frame becomes too old to be worth processing.
         let received = input.received.unwrap_or_else(Received::now);
         let arrival_age = age_on_arrival(input.capture_time_unix_ns, received.wall);
+        tracing::debug!(frame = %input.frame_id, arrival_ms = arrival_age.as_secs_f64() * 1000.0, "admitted");
         let mode = checked.mode;
         let too_old_at = match (admission, self.cfg.max_frame_age()) {
             (Admission::Wait, Some(max)) => {
@@ -763,76 +760,116 @@ impl Service {
                         arrival_age,
                     ))));
                 }
-                Some(received.at + (max - arrival_age))
+                Some((received.at + (max - arrival_age), SkipReason::QueueWait))
             }
             _ => None,
         };
+        // A stream frame with a capture time is real-time: due a frame period after it arrived
+        // (`crate::schedule`); its capture times give the camera's period.
+        let realtime = (admission == Admission::Wait && input.capture_time_unix_ns > 0).then(|| {
+            let captured = received.at.checked_sub(arrival_age).unwrap_or(received.at);
+            self.scheduler.arrived(&input.camera_id, mode, captured);
+            Realtime {
+                arrived: received.at,
+                newer: Arc::default(),
+            }
+        });
         Ok(Admitted::Go(Ticket {
             mode,
             admission,
-            too_old_at,
+            expires: too_old_at,
             arrival_age,
+            realtime,
         }))
     }
 
     /// Queues an admitted request for a worker and waits for its answer. A stream frame whose age
-    /// limit passes before a worker takes it is answered as skipped (`queue_wait`); one whose
-    /// depth was computed ahead (`prepared`, [`Service::depth_ahead`]) has been started and is
-    /// always finished.
+    /// limit passes before a worker takes it is answered as skipped (`queue_wait`); a real-time
+    /// frame gets the scheduler's verdict when a worker takes it (`no_time`, or its far budget).
     pub(crate) async fn run_ticket(
         &self,
         input: DetectInput,
         ticket: Ticket,
         deadline: Option<Instant>,
-        prepared: Option<(Frame, Depth)>,
     ) -> Result<DetectOutput, ServeError> {
         let Ticket {
             mode,
             admission,
-            too_old_at,
+            expires,
             arrival_age,
+            realtime,
         } = ticket;
-        let too_old_at = too_old_at.filter(|_| prepared.is_none());
         let ids = (input.camera_id.clone(), input.frame_id.clone());
-        let queue_wait = || skip(&self.metrics, &ids.0, &ids.1, mode, SkipReason::QueueWait, arrival_age);
+        let expired = |reason: SkipReason| skip(&self.metrics, &ids.0, &ids.1, mode, reason, arrival_age);
+        // While it waits for a worker, a stream frame expires: its age passes
+        // `server.max_frame_age_ms` (queue_wait), or (real-time) a newer frame of its stream has
+        // arrived and a period has passed since this one did (no_time).
+        let period = Duration::from_secs_f64(self.scheduler.period_ms(&ids.0, mode) / 1000.0);
+        let has_deadline = self.scheduler.config().has_deadline();
+        let rt = realtime.clone();
+        let expiry = async move {
+            let aged = async {
+                match expires {
+                    Some((t, reason)) => {
+                        tokio::time::sleep_until(t.into()).await;
+                        reason
+                    }
+                    None => std::future::pending().await,
+                }
+            };
+            let late = async {
+                match rt.filter(|_| has_deadline) {
+                    Some(rt) => {
+                        tokio::time::sleep_until((rt.arrived + period).into()).await;
+                        rt.newer.wait().await;
+                        SkipReason::NoTime
+                    }
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                r = aged => r,
+                r = late => r,
+            }
+        };
+        let mut expiry = std::pin::pin!(expiry);
         let (reply, rx) = oneshot::channel();
         let state = Arc::new(AtomicU8::new(QUEUED));
         let job = Job {
             input,
-            prepared,
+            realtime,
             mode,
             deadline,
             reply,
             state: state.clone(),
-            too_old_at,
+            expires,
             arrival_age,
         };
         let unavailable = || ServeError::Unavailable("workers stopped".into());
-        match (admission, too_old_at) {
-            (Admission::TryNow, _) => self.jobs.try_send(job).map_err(|e| match e {
+        match admission {
+            Admission::TryNow => self.jobs.try_send(job).map_err(|e| match e {
                 mpsc::error::TrySendError::Full(_) => ServeError::Overloaded(self.cfg.queue_depth),
                 mpsc::error::TrySendError::Closed(_) => unavailable(),
             })?,
-            // Waiting for a queue slot counts towards the age too; a skipped frame never enters.
-            (Admission::Wait, Some(limit)) => match tokio::time::timeout_at(limit.into(), self.jobs.send(job)).await {
-                Err(_) => return Ok(queue_wait()),
-                Ok(sent) => sent.map_err(|_| unavailable())?,
+            // Waiting for a queue slot counts too; a skipped frame never enters.
+            Admission::Wait => tokio::select! {
+                sent = self.jobs.send(job) => sent.map_err(|_| unavailable())?,
+                reason = &mut expiry => return Ok(expired(reason)),
             },
-            (Admission::Wait, None) => self.jobs.send(job).await.map_err(|_| unavailable())?,
         }
         self.metrics.queue_depth.inc();
         let mut rx = std::pin::pin!(async {
             rx.await
                 .map_err(|_| ServeError::Internal("the worker dropped the request".into()))?
         });
-        if let Some(limit) = too_old_at {
+        if admission == Admission::Wait {
             tokio::select! {
                 r = &mut rx => return r,
-                _ = tokio::time::sleep_until(limit.into()) => {
-                    // Too old now, unless a worker has already started it (then it is answered)
-                    // or found it too old itself (then the worker's answer is the skip).
+                reason = &mut expiry => {
+                    // Expired, unless a worker has already started it (then it is answered) or
+                    // found it expired itself (then the worker's answer is the skip).
                     if state.compare_exchange(QUEUED, ABANDONED, Ordering::SeqCst, Ordering::SeqCst).is_ok() {
-                        return Ok(queue_wait());
+                        return Ok(expired(reason));
                     }
                 }
             }
@@ -844,34 +881,6 @@ impl Service {
             }
             None => rx.await,
         }
-    }
-
-    /// The first step of an admitted stream frame on a depth thread: decoding, validation and
-    /// depth, while the stream's previous frame is in detection. Too old (by its ticket) before
-    /// a depth thread takes it: skipped (`queue_wait`). Without depth threads
-    /// (`server.pipeline_streams` off): refused as internal (the caller checks first).
-    pub(crate) async fn depth_ahead(&self, input: DetectInput, ticket: Ticket) -> DepthReply {
-        let Some(jobs) = &self.depth_jobs else {
-            return DepthReply::Failed(ServeError::Internal("no depth threads (server.pipeline_streams is off)".into()));
-        };
-        let (mode, arrival_age, too_old_at) = (ticket.mode, ticket.arrival_age, ticket.too_old_at);
-        let ids = (input.camera_id.clone(), input.frame_id.clone());
-        let (reply, rx) = oneshot::channel();
-        let job = DepthJob { input, ticket, reply };
-        let sent = match too_old_at {
-            Some(limit) => match tokio::time::timeout_at(limit.into(), jobs.send(job)).await {
-                Err(_) => {
-                    return DepthReply::Skipped(skip(&self.metrics, &ids.0, &ids.1, mode, SkipReason::QueueWait, arrival_age));
-                }
-                Ok(sent) => sent,
-            },
-            None => jobs.send(job).await,
-        };
-        if sent.is_err() {
-            return DepthReply::Failed(ServeError::Unavailable("depth threads stopped".into()));
-        }
-        rx.await
-            .unwrap_or_else(|_| DepthReply::Failed(ServeError::Internal("the depth thread dropped the request".into())))
     }
 }
 
@@ -891,11 +900,16 @@ fn skip(metrics: &Metrics, camera: &str, frame_id: &str, mode: Mode, reason: Ski
             decision: None,
             scene: None,
             far_yield: None,
+            far_calls: Vec::new(),
+            far_crops_dropped: 0,
+            candidates: Vec::new(),
         },
         depth_png: None,
         skipped: Some(Skip { reason, age_on_arrival }),
         activation_ratio: None,
         tracks_reset: None,
+        forecast: false,
+        rectified: None,
     }
 }
 
@@ -1032,7 +1046,6 @@ fn worker(
     index: usize,
     cfg: PipelineSettings,
     rx: Arc<Mutex<mpsc::Receiver<Job>>>,
-    depth_rx: Option<Arc<Mutex<mpsc::Receiver<DepthJob>>>>,
     load_tx: std::sync::mpsc::Sender<Result<(), String>>,
     shared: Arc<Shared>,
 ) {
@@ -1050,16 +1063,9 @@ fn worker(
         n.extend(pipeline.far_detector().class_names().iter().cloned());
     }
     let max_dim = cfg.limits.max_dim.max(1) as u32;
-    if let Some(depth_rx) = depth_rx {
-        // The depth step needs no ONNX session: the depth thread shares this worker's pipeline.
-        let (p, m) = (pipeline.clone(), shared.metrics.clone());
-        if let Err(e) = std::thread::Builder::new()
-            .name(format!("farsight-depth-{index}"))
-            .spawn(move || depth_thread(index, &p, &depth_rx, &m, max_dim))
-        {
-            let _ = load_tx.send(Err(format!("cannot start depth thread: {e}")));
-            return;
-        }
+    match pipeline.far_cost_probe() {
+        Ok(ms_per_mpx) => shared.scheduler.set_far_prior(ms_per_mpx),
+        Err(e) => tracing::warn!(worker = index, error = %e, "the far detector's cost could not be measured at load"),
     }
     tracing::info!(worker = index, "pipeline loaded");
     let _ = load_tx.send(Ok(()));
@@ -1068,28 +1074,21 @@ fn worker(
             let mut guard = rx.lock().unwrap_or_else(|p| p.into_inner());
             guard.blocking_recv()
         };
-        let Some(mut job) = job else { return };
+        let Some(job) = job else { return };
         metrics.queue_depth.dec();
         if job.reply.is_closed() {
             continue; // the caller left (deadline or disconnect): drop the work
         }
-        // server.max_frame_age_ms: never start a frame that is too old (the caller's timer may
-        // be late on a busy machine); whoever swaps the state first answers.
-        if job.too_old_at.is_some_and(|t| Instant::now() >= t) {
+        // server.max_frame_age_ms, a real-time frame's period: never start a frame that expired
+        // (the caller's timer may be late on a busy machine); whoever swaps the state first answers.
+        if let Some((_, reason)) = job.expires.filter(|(t, _)| Instant::now() >= *t) {
             if job
                 .state
                 .compare_exchange(QUEUED, ABANDONED, Ordering::SeqCst, Ordering::SeqCst)
                 .is_ok()
             {
                 let input = &job.input;
-                let out = skip(
-                    metrics,
-                    &input.camera_id,
-                    &input.frame_id,
-                    job.mode,
-                    SkipReason::QueueWait,
-                    job.arrival_age,
-                );
+                let out = skip(metrics, &input.camera_id, &input.frame_id, job.mode, reason, job.arrival_age);
                 let _ = job.reply.send(Ok(out));
             }
             continue;
@@ -1105,15 +1104,37 @@ fn worker(
             let _ = job.reply.send(Err(ServeError::Deadline));
             continue;
         }
+        // A real-time frame: run it within what its deadline leaves, or skip it (`crate::schedule`).
+        let started = Instant::now();
+        if let Some(rt) = &job.realtime {
+            tracing::debug!(frame = %job.input.frame_id, since_arrival_ms = started.saturating_duration_since(rt.arrived).as_secs_f64() * 1000.0, "worker takes a real-time frame");
+        }
+        let verdict = job.realtime.as_ref().map(|rt| {
+            shared
+                .scheduler
+                .start(&job.input.camera_id, job.mode, rt.arrived, started, rt.newer.is_set())
+        });
+        let budget = match verdict {
+            Some(Start::Skip(reason)) => {
+                let input = &job.input;
+                let out = skip(metrics, &input.camera_id, &input.frame_id, job.mode, reason, job.arrival_age);
+                let _ = job.reply.send(Ok(out));
+                continue;
+            }
+            Some(Start::Run { budget }) => budget,
+            None => None,
+        };
         // Every line logged while this frame is worked on carries its ids (`log.format = "json"`: span fields).
         let _frame = frame_span(index, &job).entered();
-        let prepared = job.prepared.take();
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            let out = run_job(&pipeline, &job, prepared, max_dim, &shared)?;
+            let out = run_job(&pipeline, &job, budget, started, max_dim, &shared)?;
             let observer = shared.observer.read().unwrap_or_else(|p| p.into_inner()).clone();
             if let Some(o) = observer {
-                let learner = (job.mode == Mode::Adaptive)
-                    .then(|| shared.learners.get(&job.input.camera_id))
+                let policy = shared.learners.config().policy_of(job.mode);
+                let learner = job
+                    .mode
+                    .is_adaptive()
+                    .then(|| shared.learners.get(&job.input.camera_id, policy))
                     .flatten();
                 o.observe(&job.input, &out, learner.as_ref());
             }
@@ -1126,60 +1147,6 @@ fn worker(
         });
         log_outcome(&outcome);
         let _ = job.reply.send(outcome);
-    }
-}
-
-/// A depth thread (`server.pipeline_streams`): the first step of pipelined stream frames
-/// (decoding, validation, depth) beside its worker, which meanwhile runs the detection of the
-/// streams' previous frames. A frame too old when taken is answered as skipped.
-fn depth_thread(index: usize, pipeline: &Pipeline, rx: &Mutex<mpsc::Receiver<DepthJob>>, metrics: &Metrics, max_dim: u32) {
-    loop {
-        let job = {
-            let mut guard = rx.lock().unwrap_or_else(|p| p.into_inner());
-            guard.blocking_recv()
-        };
-        let Some(job) = job else { return };
-        if job.reply.is_closed() {
-            continue; // the stream is gone
-        }
-        let DepthJob { input, ticket, reply } = job;
-        if ticket.too_old_at.is_some_and(|t| Instant::now() >= t) {
-            let out = skip(
-                metrics,
-                &input.camera_id,
-                &input.frame_id,
-                ticket.mode,
-                SkipReason::QueueWait,
-                ticket.arrival_age,
-            );
-            let _ = reply.send(DepthReply::Skipped(out));
-            continue;
-        }
-        let span = tracing::info_span!("depth", camera_id = %input.camera_id, frame_id = %input.frame_id, worker = index);
-        let _span = span.entered();
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            let frame = prepare_for(pipeline, &input, max_dim)?;
-            let depth = pipeline.depth_step(&frame)?;
-            Ok::<_, ServeError>((frame, depth))
-        }));
-        let answer = match outcome {
-            Ok(Ok((frame, depth))) => DepthReply::Ready {
-                input,
-                ticket,
-                frame,
-                depth,
-            },
-            Ok(Err(e)) => {
-                tracing::debug!(error = %e, "frame refused before detection");
-                DepthReply::Failed(e)
-            }
-            Err(p) => {
-                let msg = panic_message(p.as_ref());
-                tracing::error!(worker = index, panic = %msg, "depth step panicked on a request");
-                DepthReply::Failed(ServeError::Internal("the pipeline failed on this request".into()))
-            }
-        };
-        let _ = reply.send(answer);
     }
 }
 
@@ -1218,17 +1185,29 @@ fn decode_image(field: &'static str, img: &ImageInput, max_dim: u32) -> Result<o
 
 /// Decodes the inputs into a frame (the worker does this, off the async reactor).
 pub fn build_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeError> {
-    let left = decode_image(
-        "left",
-        input.left.as_ref().ok_or_else(|| ServeError::Invalid("left: missing".into()))?,
-        max_dim,
-    )?;
+    let left_in = input.left.as_ref().ok_or_else(|| ServeError::Invalid("left: missing".into()))?;
     let frame_input = match (&input.right, &input.depth) {
         (Some(r), None) => {
-            let right = decode_image("right", r, max_dim)?;
-            FrameInput::Stereo { left, right }
+            // Two encoded images: decoded at once, one core each (a PNG pair costs ~17 ms on one).
+            let (left, right) = if matches!((left_in, r), (ImageInput::Encoded(_), ImageInput::Encoded(_))) {
+                std::thread::scope(|s| {
+                    let right = s.spawn(|| decode_image("right", r, max_dim));
+                    let left = decode_image("left", left_in, max_dim);
+                    let right = right
+                        .join()
+                        .unwrap_or_else(|_| Err(ServeError::Internal("the right image's decoder stopped".into())));
+                    (left, right)
+                })
+            } else {
+                (decode_image("left", left_in, max_dim), decode_image("right", r, max_dim))
+            };
+            FrameInput::Stereo {
+                left: left?,
+                right: right?,
+            }
         }
         (None, Some(d)) => {
+            let left = decode_image("left", left_in, max_dim)?;
             let depth = match d {
                 DepthInput::PngU16(b) => image_io::decode_depth_png("depth", b, max_dim)?,
                 DepthInput::RawF32 { width, height, data } => image_io::raw_depth_f32("depth", data, *width, *height, max_dim)?,
@@ -1240,12 +1219,25 @@ pub fn build_frame(input: &DetectInput, max_dim: u32) -> Result<Frame, ServeErro
     let calibration = input
         .calibration
         .ok_or_else(|| ServeError::Invalid("calibration: missing".into()))?;
-    Ok(Frame {
+    let frame = Frame {
         frame_id: input.frame_id.clone(),
         camera_id: input.camera_id.clone(),
         input: frame_input,
         calibration,
-    })
+    };
+    match input.cameras.as_deref() {
+        None => Ok(frame),
+        Some(c) if !c.needs_remap() => Ok(Frame {
+            calibration: c.rectified_calibration(),
+            ..frame
+        }),
+        // An unrectified pair: remapped with the camera's maps (built once per calibration), the
+        // rectified calibration in place of the given one.
+        Some(c) => crate::stages::rectify::Rectifiers::global()
+            .get(&input.camera_id, c)
+            .and_then(|r| r.rectify_frame(frame))
+            .map_err(|e| ServeError::Invalid(format!("calibration: {e}"))),
+    }
 }
 
 /// Everything a worker does to a request before the pipeline: decoding ([`build_frame`]) and
@@ -1283,72 +1275,79 @@ fn prepare_for(pipeline: &Pipeline, input: &DetectInput, max_dim: u32) -> Result
     Ok(frame)
 }
 
-/// A worker's part of a request: the frame (decoded here, or `prepared` with its depth by a
-/// depth thread), the pipeline, the class filter, metrics, the optional depth map.
+/// A worker's part of a request: the frame (decoded here), the pipeline (a real-time frame's far
+/// pass within `budget`), the tracks, the class filter, metrics, the optional depth map; a
+/// real-time frame's times go to the scheduler's clocks.
 fn run_job(
     pipeline: &Pipeline,
     job: &Job,
-    prepared: Option<(Frame, Depth)>,
+    budget: Option<FarBudget>,
+    started: Instant,
     max_dim: u32,
     shared: &Shared,
 ) -> Result<DetectOutput, ServeError> {
     let metrics = &shared.metrics;
-    let ahead = prepared.is_some();
-    let (frame, depth) = match prepared {
-        Some((frame, depth)) => (frame, Some(depth)),
-        None => (prepare_for(pipeline, &job.input, max_dim)?, None),
-    };
+    let frame = prepare_for(pipeline, &job.input, max_dim)?;
+    let prepare_ms = started.elapsed().as_secs_f64() * 1000.0;
     let input = &job.input;
     let mut activation_ratio = None;
-    let mut result = if job.mode == Mode::Adaptive {
-        let (r, flush) = shared.learners.run_adaptive_given(pipeline, &frame, &input.camera_id, depth)?;
+    // A stream: the far pass may follow its tracks (`pipeline.track_crops`), within the budget.
+    let left = frame.left();
+    let expected = input
+        .tracks
+        .as_ref()
+        .map(|t| t.expect(&input.camera_id, input.track_time_s(), left.cols(), left.rows()));
+    let stream = expected.as_ref().map(|(predicted, frame_index)| StreamContext {
+        predicted,
+        frame_index: *frame_index,
+        budget,
+    });
+    let mut result = if job.mode.is_adaptive() {
+        let policy = shared.learners.config().policy_of(job.mode);
+        let (r, flush) = match stream {
+            Some(s) => shared
+                .learners
+                .run_adaptive_on_stream(pipeline, &frame, &input.camera_id, policy, s)?,
+            None => shared.learners.run_adaptive(pipeline, &frame, &input.camera_id, policy)?,
+        };
         if flush {
             shared.flush.notify_one();
         }
         if r.decision.is_some() {
-            let learner = shared.learners.get(&input.camera_id);
+            let learner = shared.learners.get(&input.camera_id, policy);
             activation_ratio = learner.as_ref().map(|l| l.activation_ratio());
             metrics.observe_decision(&input.camera_id, &r, learner.as_ref());
         }
         r
-    } else if let Some(tracks) = &input.tracks {
-        // A stream: the far pass may follow its tracks (`pipeline.track_crops`).
-        let left = frame.left();
-        let (predicted, frame_index) = tracks.expect(&input.camera_id, input.track_time_s(), left.cols(), left.rows());
-        let state = StreamContext {
-            predicted: &predicted,
-            frame_index,
-        };
-        pipeline.run_on_stream(&frame, job.mode, state, depth)?
     } else {
-        pipeline.run_given(&frame, job.mode, depth)?
+        match stream {
+            Some(s) => pipeline.run_on_stream(&frame, job.mode, s, None)?,
+            None => pipeline.run(&frame, job.mode)?,
+        }
     };
+    let t_tail = Instant::now();
     // Every detection joins the tracks (a stream's frames come here one after the other, in
-    // order: `serve::stream`), then the request's filters choose what it sees.
+    // order: `serve::stream`), and a tracked object's low-score candidates keep its track; then
+    // the request's filters choose what it sees.
     let tracks_reset = match &input.tracks {
         Some(tracks) => {
-            let left = frame.left();
             let geometry = FrameGeometry {
                 width: left.cols(),
                 height: left.rows(),
                 focal_baseline: frame.calibration.focal_baseline(),
             };
-            let update = tracks
-                .update(&input.camera_id, &mut result.detections, input.track_time_s(), geometry)
+            let candidates = std::mem::take(&mut result.candidates);
+            let (update, kept) = tracks
+                .update_with(&input.camera_id, &mut result.detections, candidates, input.track_time_s(), geometry)
                 .map_err(|e| match e {
                     TracksError::Cameras(_) => ServeError::Limit(e.to_string()),
                     TracksError::Track(t) => ServeError::Invalid(t.to_string()),
                 })?;
-            if let Some(r) = update.reset {
-                tracing::warn!(reason = r.as_str(), "the camera's tracks were reset before this frame");
-            }
+            result.detections.extend(kept);
             update.reset
         }
         None => None,
     };
-    if ahead {
-        metrics.depth_ahead_total.inc();
-    }
     if !input.classes.is_empty() || input.min_score > 0.0 {
         result
             .detections
@@ -1366,6 +1365,15 @@ fn run_job(
         None
     };
     result.depth = None;
+    // Every processed frame's stage times feed its camera's clock (an offline pass warms it for
+    // the real-time one); a real-time frame's are also held against its budget.
+    let tail_ms = t_tail.elapsed().as_secs_f64() * 1000.0;
+    shared
+        .scheduler
+        .finished(&input.camera_id, job.mode, prepare_ms, &result.timings, &result.far_calls, tail_ms);
+    if let (Some(b), Some(rt)) = (budget, &job.realtime) {
+        metrics.observe_budget(&input.camera_id, &b, rt.arrived, &result);
+    }
     Ok(DetectOutput {
         camera_id: input.camera_id.clone(),
         result,
@@ -1373,6 +1381,8 @@ fn run_job(
         skipped: None,
         activation_ratio,
         tracks_reset,
+        forecast: false,
+        rectified: input.cameras.as_deref().filter(|c| c.needs_remap()).map(|_| frame.calibration),
     })
 }
 

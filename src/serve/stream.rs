@@ -1,15 +1,15 @@
 //! One `DetectStream`, independent of transport: reads a stream's frames, runs them through the
-//! service's workers and answers each, in order.
+//! service's workers one at a time, and answers each, in order.
 //!
-//! Pipelined (`server.pipeline_streams`, the default): while frame t is in detection on a
-//! worker, the stream reads frame t+1 and runs its first step — decoding, validation and depth
-//! (`Pipeline::depth_step`) — on a depth thread; t+1's detection starts once t's has ended
-//! (and updated the stream's tracks). At most [`MAX_AHEAD`] frames of a stream are in
-//! the server at once: the next request is read only when fewer are, so a stream never buffers
-//! without bound. A frame that arrives while nothing of its stream is in flight runs the whole
-//! frame path at once (its near pass beside its own stereo). `server.max_frame_age_ms` is
-//! applied when a frame arrives and until its first step starts; a frame whose depth was
-//! computed is finished. Unpipelined: one frame at a time, as before.
+//! Frames without a capture time (an offline replay) all run: the next request is read only
+//! once every earlier one is answered, so the stream itself is the backpressure. Real-time
+//! frames (with a capture time, `crate::schedule`) are read as they come: one is in detection
+//! and at most `schedule.max_waiting` wait behind it; a newer frame supersedes the oldest waiting
+//! one, which is answered as skipped (`superseded`) — the newest wins, and a stream's latency
+//! cannot grow. A worker may still skip a real-time frame it cannot finish in time (`no_time`),
+//! and `server.max_frame_age_ms` skips old ones. A skipped frame of a stream with tracks is
+//! answered, when it reaches the front, with its tracks' forecast to its time
+//! (`schedule.forecast`; never across a reset), and its time keeps the tracks alive.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -18,11 +18,14 @@ use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 use tokio_stream::{Stream, StreamExt};
 
-use crate::serve::service::{Admission, Admitted, DepthReply, DetectInput, DetectOutput, OwnedInflight, ServeError, Service, SkipReason};
+use crate::pipeline::Mode;
+use crate::schedule::{Skip, SkipReason, Waiting};
+use crate::serve::service::{Admission, Admitted, DetectInput, DetectOutput, OwnedInflight, ServeError, Service, Ticket};
+use crate::serve::tracks::StreamTracks;
 
-/// Frames of one stream in the server at once when pipelined: one in detection, the next in
-/// its depth step (or done with it and waiting for the detection before it).
-pub const MAX_AHEAD: usize = 2;
+/// Frames of one stream the server holds at once (answered and waiting for the one before them
+/// to be sent, in detection, waiting); beyond it the stream is not read until one is answered.
+pub const MAX_PENDING: usize = 64;
 
 /// How a stream ends before its input does.
 #[derive(Debug)]
@@ -36,8 +39,8 @@ pub enum StreamEnd<E> {
 /// One answer of a stream, in order; an error is the last.
 pub type StreamAnswer<E> = Result<DetectOutput, StreamEnd<E>>;
 
-/// A spawned step of one frame, aborted when dropped (the stream went away: the worker then
-/// drops the work if it has not started it).
+/// A spawned frame, aborted when dropped (the stream went away: the worker then drops the work if
+/// it has not started it).
 struct Task<T>(JoinHandle<T>);
 
 impl<T> Drop for Task<T> {
@@ -46,31 +49,39 @@ impl<T> Drop for Task<T> {
     }
 }
 
-impl<T> Task<T> {
-    fn spawn(f: impl std::future::Future<Output = T> + Send + 'static) -> Self
-    where
-        T: Send + 'static,
-    {
+impl<T: Send + 'static> Task<T> {
+    fn spawn(f: impl std::future::Future<Output = T> + Send + 'static) -> Self {
         Task(tokio::spawn(f))
     }
 
-    /// Waits for the step (cancel-safe: the task goes on).
+    /// Waits for the frame (cancel-safe: the task goes on).
     async fn join(&mut self) -> Result<T, ServeError> {
         (&mut self.0)
             .await
-            .map_err(|e| ServeError::Internal(format!("a stream step failed: {e}")))
+            .map_err(|e| ServeError::Internal(format!("a stream frame failed: {e}")))
     }
+}
+
+/// What a stream frame's skip answer needs: its camera and time (the tracks' forecast).
+#[derive(Debug, Clone)]
+struct Meta {
+    camera: String,
+    time_s: Option<f64>,
 }
 
 /// A frame of the stream that is not answered yet.
 enum Slot<E> {
-    /// Answered without work (skipped on arrival, refused), or the stream's end (boxed: an
-    /// answer is large beside the other slots).
+    /// Answered (skipped on arrival, refused, done), or the stream's end; boxed: an answer is
+    /// large beside the other slots.
     Answered(Option<Box<StreamAnswer<E>>>),
-    /// Its first step on a depth thread.
-    Depth(Task<DepthReply>, OwnedInflight),
-    /// In detection (or the whole frame path); in flight until answered.
-    Detect {
+    /// Admitted, not started: a real-time frame (supersedable) or an offline one.
+    Waiting {
+        input: Box<DetectInput>,
+        ticket: Ticket,
+        inflight: OwnedInflight,
+    },
+    /// In a worker; in flight until answered.
+    Running {
         task: Task<Result<DetectOutput, ServeError>>,
         _inflight: OwnedInflight,
     },
@@ -80,23 +91,33 @@ fn answered<E>(a: StreamAnswer<E>) -> Slot<E> {
     Slot::Answered(Some(Box::new(a)))
 }
 
-/// What became of the oldest frame.
-enum Front<E> {
-    Answer(StreamAnswer<E>),
-    /// Its depth step ended: now its detection (the frame before it has been answered).
-    DepthDone(DepthReply),
-}
-
-async fn front<E>(slot: Option<&mut Slot<E>>) -> Front<E> {
+async fn front<E>(slot: Option<&mut (u64, Meta, Slot<E>)>) -> StreamAnswer<E> {
     match slot {
-        None => std::future::pending().await,
-        Some(Slot::Answered(a)) => match a.take() {
-            Some(a) => Front::Answer(*a),
+        Some((_, _, Slot::Answered(a))) => match a.take() {
+            Some(a) => *a,
             None => std::future::pending().await,
         },
-        Some(Slot::Depth(t, _)) => Front::DepthDone(t.join().await.unwrap_or_else(DepthReply::Failed)),
-        Some(Slot::Detect { task: t, .. }) => Front::Answer(t.join().await.and_then(|r| r).map_err(StreamEnd::Serve)),
+        Some((_, _, Slot::Running { task, .. })) => task.join().await.and_then(|r| r).map_err(StreamEnd::Serve),
+        // Not started yet (started as soon as nothing of the stream runs), or nothing left.
+        Some((_, _, Slot::Waiting { .. })) | None => std::future::pending().await,
     }
+}
+
+/// The answer's tracks side: a skipped frame's time keeps the tracks alive, and with
+/// `schedule.forecast` its answer is the tracks' forecast to that time.
+fn with_forecast(mut out: DetectOutput, meta: &Meta, tracks: Option<&StreamTracks>, forecast: bool, service: &Service) -> DetectOutput {
+    let Some(tracks) = tracks.filter(|_| out.skipped.is_some()) else {
+        return out;
+    };
+    if forecast {
+        if let Some(f) = tracks.forecast(&meta.camera, meta.time_s) {
+            out.result.detections = f;
+            out.forecast = true;
+            service.metrics().observe_forecast(&meta.camera);
+        }
+    }
+    tracks.skipped(&meta.camera, meta.time_s);
+    out
 }
 
 /// Runs one stream: reads `inputs` (each already converted, with its receive time), sends one
@@ -105,71 +126,74 @@ async fn front<E>(slot: Option<&mut Slot<E>>) -> Front<E> {
 pub async fn run<S, E>(service: Arc<Service>, mut inputs: S, out: mpsc::Sender<StreamAnswer<E>>)
 where
     S: Stream<Item = Result<DetectInput, E>> + Unpin,
+    E: Send + 'static,
 {
     // The stream's tracks (per camera) live as long as the stream: they end with it.
     let tracks = service.stream_tracks();
-    let ahead = if service.pipelines_streams() { MAX_AHEAD } else { 1 };
-    let mut pending: VecDeque<Slot<E>> = VecDeque::new();
+    let schedule = service.scheduler().config().clone();
+    let mut pending: VecDeque<(u64, Meta, Slot<E>)> = VecDeque::new();
+    let mut waiting: Waiting<u64> = Waiting::new(schedule.max_waiting);
+    let mut seq = 0u64;
     let mut reading = true;
+    let mut realtime = false;
+    // The newest real-time frame's mark, set when a newer one comes (`schedule::Newer`).
+    let mut newest: Option<Arc<crate::schedule::Newer>> = None;
     let mut warned_stale = false;
     loop {
         if reading && service.is_shutting_down() {
             reading = false;
-            pending.push_back(answered(Err(StreamEnd::Serve(ServeError::Unavailable(
-                "server is shutting down; the stream ends after the frames already answered".into(),
-            )))));
+            let meta = Meta {
+                camera: String::new(),
+                time_s: None,
+            };
+            pending.push_back((
+                seq,
+                meta,
+                answered(Err(StreamEnd::Serve(ServeError::Unavailable(
+                    "server is shutting down; the stream ends after the frames already answered".into(),
+                )))),
+            ));
         }
-        let can_read = reading && pending.len() < ahead;
+        start_next(&service, &mut pending, &mut waiting);
+        // Offline frames: the next is read once every earlier one is answered; real-time frames
+        // are read as they come (the newest wins), within MAX_PENDING.
+        let can_read = reading && pending.len() < MAX_PENDING && (realtime || pending.is_empty());
         if pending.is_empty() && !can_read {
             return;
         }
         tokio::select! {
             biased;
-            done = front(pending.front_mut()) => match done {
-                Front::Answer(answer) => {
-                    pending.pop_front();
-                    if let Ok(DetectOutput { skipped: Some(s), camera_id, .. }) = &answer {
-                        if s.reason == SkipReason::ArrivedStale && !warned_stale {
-                            warned_stale = true; // once per stream: a clock, the network or a sender's queue, not load
-                            tracing::warn!(
-                                camera = %camera_id,
-                                age_on_arrival_ms = s.age_on_arrival.as_millis() as u64,
-                                "stream frames arrive older than server.max_frame_age_ms by their capture time; \
-                                 check the sender's clock against the server's, the network, and frames queued at the sender"
-                            );
-                        }
-                    }
-                    let failed = answer.is_err();
-                    if out.send(answer).await.is_err() || failed {
-                        return; // the client is gone, or the stream ends with this error
+            answer = front(pending.front_mut()) => {
+                let Some((_, meta, _)) = pending.pop_front() else { continue };
+                let answer = answer.map(|o| with_forecast(o, &meta, tracks.as_deref(), schedule.forecast, &service));
+                if let Ok(DetectOutput { skipped: Some(s), camera_id, .. }) = &answer {
+                    if s.reason == SkipReason::ArrivedStale && !warned_stale {
+                        warned_stale = true; // once per stream: a clock, the network or a sender's queue, not load
+                        tracing::warn!(
+                            camera = %camera_id,
+                            age_on_arrival_ms = s.age_on_arrival.as_millis() as u64,
+                            "stream frames arrive older than server.max_frame_age_ms by their capture time; \
+                             check the sender's clock against the server's, the network, and frames queued at the sender"
+                        );
                     }
                 }
-                Front::DepthDone(reply) => {
-                    let Some(slot) = pending.front_mut() else { continue };
-                    let next = match reply {
-                        DepthReply::Ready { input, ticket, frame, depth } => {
-                            let Slot::Depth(_, guard) = std::mem::replace(slot, Slot::Answered(None)) else { continue };
-                            let svc = service.clone();
-                            Slot::Detect {
-                                task: Task::spawn(async move { svc.run_ticket(input, ticket, None, Some((frame, depth))).await }),
-                                _inflight: guard,
-                            }
-                        }
-                        DepthReply::Skipped(out) => answered(Ok(out)),
-                        DepthReply::Failed(e) => answered(Err(StreamEnd::Serve(e))),
-                    };
-                    *slot = next;
+                let failed = answer.is_err();
+                if out.send(answer).await.is_err() || failed {
+                    return; // the client is gone, or the stream ends with this error
                 }
-            },
+            }
             next = inputs.next(), if can_read => match next {
                 None => reading = false,
                 Some(Err(e)) => {
                     reading = false;
-                    pending.push_back(answered(Err(StreamEnd::Read(e))));
+                    let meta = Meta { camera: String::new(), time_s: None };
+                    pending.push_back((seq, meta, answered(Err(StreamEnd::Read(e)))));
                 }
                 Some(Ok(mut input)) => {
+                    seq += 1;
                     input.tracks = tracks.clone();
                     input.stream_id.clear(); // the stream's own tracks, whatever it names
+                    let meta = Meta { camera: input.camera_id.clone(), time_s: input.track_time_s() };
                     let slot = match service.admit(&mut input, Admission::Wait, None) {
                         Err(e) => {
                             reading = false; // the stream ends with this error, after the answers before it
@@ -177,22 +201,58 @@ where
                         }
                         Ok(Admitted::Answered(out)) => answered(Ok(*out)),
                         Ok(Admitted::Go(ticket)) => {
-                            let guard = service.inflight_owned();
-                            let busy = pending.iter().any(|s| !matches!(s, Slot::Answered(_)));
-                            let svc = service.clone();
-                            if busy && ahead > 1 {
-                                Slot::Depth(Task::spawn(async move { svc.depth_ahead(input, ticket).await }), guard)
-                            } else {
-                                Slot::Detect {
-                                    task: Task::spawn(async move { svc.run_ticket(input, ticket, None, None).await }),
-                                    _inflight: guard,
+                            realtime = ticket.is_realtime();
+                            if let Some(rt) = &ticket.realtime {
+                                if let Some(older) = newest.replace(rt.newer.clone()) {
+                                    older.mark();
+                                }
+                                if let Some(old) = waiting.push(seq) {
+                                    supersede(&service, &mut pending, old);
                                 }
                             }
+                            Slot::Waiting { input: Box::new(input), ticket, inflight: service.inflight_owned() }
                         }
                     };
-                    pending.push_back(slot);
+                    pending.push_back((seq, meta, slot));
                 }
             },
         }
     }
+}
+
+/// Starts the oldest waiting frame when nothing of the stream is in a worker.
+fn start_next<E>(service: &Arc<Service>, pending: &mut VecDeque<(u64, Meta, Slot<E>)>, waiting: &mut Waiting<u64>) {
+    if pending.iter().any(|(_, _, s)| matches!(s, Slot::Running { .. })) {
+        return;
+    }
+    let Some((seq, _, slot)) = pending.iter_mut().find(|(_, _, s)| matches!(s, Slot::Waiting { .. })) else {
+        return;
+    };
+    waiting.remove(seq);
+    let Slot::Waiting { input, ticket, inflight } = std::mem::replace(slot, Slot::Answered(None)) else {
+        return;
+    };
+    let svc = service.clone();
+    *slot = Slot::Running {
+        task: Task::spawn(async move { svc.run_ticket(*input, ticket, None).await }),
+        _inflight: inflight,
+    };
+}
+
+/// Answers the waiting frame `seq` as skipped (`superseded`): a newer frame of its stream came.
+fn supersede<E>(service: &Service, pending: &mut VecDeque<(u64, Meta, Slot<E>)>, seq: u64) {
+    let Some((_, _, slot)) = pending.iter_mut().find(|(s, _, _)| *s == seq) else {
+        return;
+    };
+    let Slot::Waiting { input, ticket, .. } = &*slot else {
+        return;
+    };
+    let skip = Skip {
+        reason: SkipReason::Superseded,
+        age_on_arrival: ticket.arrival_age(),
+    };
+    let mode: Mode = ticket.mode;
+    let out = service.skipped(&input.camera_id, &input.frame_id, mode, skip);
+    // The in-flight guard goes with the waiting slot: the frame is answered now.
+    *slot = answered(Ok(out));
 }

@@ -25,6 +25,8 @@ pub struct StreamTracks {
     cfg: TrackConfig,
     max_cameras: usize,
     cameras: Mutex<HashMap<String, Tracker>>,
+    /// A reset of the tracks was logged at WARN (once per stream; later ones at DEBUG).
+    warned_reset: std::sync::atomic::AtomicBool,
 }
 
 impl StreamTracks {
@@ -33,6 +35,7 @@ impl StreamTracks {
             cfg: cfg.clone(),
             max_cameras: max_cameras.max(1),
             cameras: Mutex::new(HashMap::new()),
+            warned_reset: std::sync::atomic::AtomicBool::new(false),
         }
     }
 
@@ -54,12 +57,54 @@ impl StreamTracks {
         time_s: Option<f64>,
         geometry: FrameGeometry,
     ) -> Result<Update, TracksError> {
+        self.update_with(camera, detections, Vec::new(), time_s, geometry).map(|(u, _)| u)
+    }
+
+    /// Tracks one frame of `camera` with its low-score candidates ([`Tracker::update_with`]):
+    /// the update and the candidates that kept a track. A reset of the tracks is logged at WARN
+    /// once per stream (a stream skipping frames under load would otherwise say it every frame).
+    pub fn update_with(
+        &self,
+        camera: &str,
+        detections: &mut [Detection],
+        candidates: Vec<Detection>,
+        time_s: Option<f64>,
+        geometry: FrameGeometry,
+    ) -> Result<(Update, Vec<Detection>), TracksError> {
         let mut cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
         if !cameras.contains_key(camera) && cameras.len() >= self.max_cameras {
             return Err(TracksError::Cameras(self.max_cameras));
         }
         let tracker = cameras.entry(camera.to_string()).or_insert_with(|| Tracker::new(&self.cfg));
-        Ok(tracker.update(detections, time_s, geometry)?)
+        let out = tracker.update_with(detections, candidates, time_s, geometry)?;
+        if let Some(r) = out.0.reset {
+            if self.warned_reset.swap(true, std::sync::atomic::Ordering::Relaxed) {
+                tracing::debug!(camera, reason = r.as_str(), "the camera's tracks were reset before this frame");
+            } else {
+                tracing::warn!(
+                    camera,
+                    reason = r.as_str(),
+                    "the camera's tracks were reset before this frame (said once per stream; later resets are logged at debug)"
+                );
+            }
+        }
+        Ok(out)
+    }
+
+    /// A frame of `camera` at `time_s` that was not processed: its time keeps the tracks from
+    /// a gap reset ([`Tracker::skipped`]).
+    pub fn skipped(&self, camera: &str, time_s: Option<f64>) {
+        let mut cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(t) = cameras.get_mut(camera) {
+            t.skipped(time_s);
+        }
+    }
+
+    /// `camera`'s tracks forecast to a frame at `time_s` that is not processed
+    /// ([`Tracker::forecast`]); `None` without tracks, or where the frame would reset them.
+    pub fn forecast(&self, camera: &str, time_s: Option<f64>) -> Option<Vec<Detection>> {
+        let cameras = self.cameras.lock().unwrap_or_else(|p| p.into_inner());
+        cameras.get(camera).and_then(|t| t.forecast(time_s))
     }
 
     /// `camera`'s tracks predicted to its next frame (one frame interval after its latest); empty

@@ -48,6 +48,10 @@ pub struct TrackConfig {
     pub frame_rate_hz: f64,
     /// Least IoU of a track's predicted box and a detection for a match.
     pub min_iou: f32,
+    /// The detectors' boxes scored from this up to their `conf_threshold` are candidates: a
+    /// track that no detection matched is matched to them in a second round (ByteTrack), so a
+    /// small far object whose score dips keeps its track; they never start one (0 = off).
+    pub candidate_score: f32,
     /// Classes that name one kind of object and may follow each other on one track; any other
     /// class only matches itself.
     pub class_groups: Vec<Vec<String>>,
@@ -83,6 +87,7 @@ impl Default for TrackConfig {
             max_gap_s: 1.0,
             frame_rate_hz: 10.0,
             min_iou: 0.1,
+            candidate_score: 0.1,
             class_groups: vec![vec!["car".into(), "truck".into(), "bus".into()]],
             box_noise: 0.05,
             box_accel: 4.0,
@@ -95,6 +100,11 @@ impl Default for TrackConfig {
         }
     }
 }
+
+/// Least IoU of an unmatched track's predicted box with a low-score candidate in the second
+/// association round ([`Tracker::update_with`]): ByteTrack's second round's 0.5, stricter than
+/// the first (`track.min_iou`), since a weak box beside a tracked object may be its neighbour.
+pub const CANDIDATE_MIN_IOU: f32 = 0.5;
 
 /// Most open tracks a configuration may ask for (the assignment is cubic in the group size).
 pub const MAX_TRACKS_LIMIT: usize = 4096;
@@ -134,6 +144,12 @@ impl TrackConfig {
         }
         if !(self.min_iou.is_finite() && self.min_iou > 0.0 && self.min_iou <= 1.0) {
             return bad("min_iou", format!("{} is not within (0, 1]", self.min_iou));
+        }
+        if !(self.candidate_score.is_finite() && (0.0..=1.0).contains(&self.candidate_score)) {
+            return bad(
+                "candidate_score",
+                format!("{} is not within [0, 1] (0 = off)", self.candidate_score),
+            );
         }
         if !(self.min_closing_speed_mps.is_finite() && self.min_closing_speed_mps >= 0.0) {
             return bad(
@@ -302,6 +318,8 @@ struct Track {
     age: u32,
     hits: u32,
     missed: u32,
+    /// The score of its latest detection.
+    score: f32,
 }
 
 /// A box as `(cx, cy, w, h)`.
@@ -345,6 +363,7 @@ impl Track {
             (Some(z), Some(c)) if c >= cfg.min_closing_speed_mps && c > 0.0 => Some(z / c),
             _ => None,
         };
+        let v = [self.cx.v, self.cy.v, self.w.v, self.h.v].map(|v| v as f32);
         TrackState {
             id: self.id,
             age: self.age,
@@ -352,6 +371,7 @@ impl Track {
             distance_m: finite(distance),
             closing_speed_mps: finite(closing),
             time_to_contact_s: finite(ttc),
+            velocity_px_s: v.iter().all(|x| x.is_finite()).then_some(v),
         }
     }
 }
@@ -377,7 +397,11 @@ pub struct Tracker {
     cfg: TrackConfig,
     tracks: Vec<Track>,
     next_id: u64,
+    /// The latest tracked frame's time (the filters' time).
     last_t: Option<f64>,
+    /// The latest frame's time, tracked or skipped ([`Tracker::skipped`]): what a gap is
+    /// measured from.
+    last_seen_t: Option<f64>,
     size: Option<(i32, i32)>,
     frames: u64,
 }
@@ -426,6 +450,7 @@ impl Tracker {
             tracks: Vec::new(),
             next_id: 1,
             last_t: None,
+            last_seen_t: None,
             size: None,
             frames: 0,
         }
@@ -464,7 +489,74 @@ impl Tracker {
     pub fn reset(&mut self) {
         self.tracks.clear();
         self.last_t = None;
+        self.last_seen_t = None;
         self.size = None;
+    }
+
+    /// The time a frame at `time_s` (`None`: one interval after the latest frame) is taken at, and
+    /// whether it would reset the tracks (its time goes back, or leaves a gap over `max_gap_s`
+    /// after the latest frame, tracked or skipped).
+    fn frame_time(&self, time_s: Option<f64>) -> (f64, Option<Reset>) {
+        let seen = self.last_seen_t.or(self.last_t);
+        match (time_s, seen) {
+            (Some(t), Some(last)) if t < last => (t, Some(Reset::TimeBackwards)),
+            (Some(t), Some(last)) if t - last > self.cfg.max_gap_s => (t, Some(Reset::TimeGap)),
+            (Some(t), _) => (t, None),
+            (None, Some(last)) => (last + 1.0 / self.cfg.frame_rate_hz, None),
+            (None, None) => (0.0, None),
+        }
+    }
+
+    /// A frame of the stream that was not tracked (skipped: not processed): its time counts for
+    /// the gap a later frame is measured from, so a stream that skips frames under load keeps
+    /// its tracks; the tracks are neither predicted nor counted as missed for it. A time that
+    /// would reset the tracks is ignored (the next tracked frame resets them).
+    pub fn skipped(&mut self, time_s: Option<f64>) {
+        if self.last_t.is_none() {
+            return;
+        }
+        if let (t, None) = self.frame_time(time_s) {
+            if t.is_finite() {
+                self.last_seen_t = Some(t);
+            }
+        }
+    }
+
+    /// The tracks' forecast for a frame of the stream at `time_s` that is not processed: each
+    /// confirmed track (detected in at least two frames) predicted to that time, as a detection
+    /// with the track's class, branch, latest score and state; boxes that left the image are
+    /// dropped. `None` where the frame would reset the tracks, or before any frame: no forecast
+    /// is ever made across a reset.
+    pub fn forecast(&self, time_s: Option<f64>) -> Option<Vec<Detection>> {
+        let last = self.last_t?;
+        let (w, h) = self.size?;
+        let (t, reset) = self.frame_time(time_s);
+        if reset.is_some() || !t.is_finite() {
+            return None;
+        }
+        let dt = (t - last).max(0.0);
+        let image = BBox::new(0.0, 0.0, w as f32, h as f32);
+        Some(
+            self.tracks
+                .iter()
+                .filter(|tr| tr.hits >= 2)
+                .filter_map(|tr| {
+                    let mut moved = tr.clone();
+                    Self::predict_track(&self.cfg, &mut moved, dt);
+                    let b = moved.bbox();
+                    let inside = b.intersection(&image);
+                    (valid_box(&b) && inside >= 0.5 * b.area()).then(|| Detection {
+                        bbox: BBox::new(b.x1.max(0.0), b.y1.max(0.0), b.x2.min(w as f32), b.y2.min(h as f32)),
+                        score: tr.score,
+                        class_id: tr.class_id,
+                        class_name: tr.class_name.clone(),
+                        distance_m: moved.dist.map(|d| d.x.max(0.0) as f32).filter(|z| z.is_finite()),
+                        branch: tr.branch,
+                        track: Some(moved.state(&self.cfg)),
+                    })
+                })
+                .collect(),
+        )
     }
 
     fn new_track(&mut self, d: &Detection, g: &FrameGeometry) -> Track {
@@ -491,6 +583,7 @@ impl Tracker {
             age: 1,
             hits: 1,
             missed: 0,
+            score: d.score,
         }
     }
 
@@ -529,6 +622,7 @@ impl Tracker {
         t.branch = d.branch;
         t.hits = t.hits.saturating_add(1);
         t.missed = 0;
+        t.score = d.score;
     }
 
     /// Whether a track and a detection may be one object: same class (group), distances that
@@ -560,6 +654,22 @@ impl Tracker {
     /// `None`). `time_s` is the frame's time stamp in seconds on any clock (`None`: one frame
     /// interval after the previous frame).
     pub fn update(&mut self, detections: &mut [Detection], time_s: Option<f64>, geometry: FrameGeometry) -> Result<Update, TrackError> {
+        self.update_with(detections, Vec::new(), time_s, geometry).map(|(u, _)| u)
+    }
+
+    /// [`Tracker::update`] with a second association round (ByteTrack, Zhang et al. 2022): the
+    /// confirmed tracks (two hits or more) that no detection matched are matched to
+    /// `candidates` — the frame's boxes scored below the detectors' thresholds — by IoU ≥
+    /// [`CANDIDATE_MIN_IOU`], and a matched candidate keeps its track going. Candidates never start a track. Returns the matched candidates,
+    /// each with its track set: detections of the frame now (a small far object whose score
+    /// dips keeps its track instead of flickering).
+    pub fn update_with(
+        &mut self,
+        detections: &mut [Detection],
+        candidates: Vec<Detection>,
+        time_s: Option<f64>,
+        geometry: FrameGeometry,
+    ) -> Result<(Update, Vec<Detection>), TrackError> {
         if let Some(t) = time_s {
             if !t.is_finite() {
                 return Err(TrackError::Time { field: "time", value: t });
@@ -569,24 +679,14 @@ impl Tracker {
         if self.size.is_some_and(|s| s != (geometry.width, geometry.height)) {
             reset = Some(Reset::ImageSize);
         }
-        let t = match (time_s, self.last_t) {
-            (Some(t), Some(last)) if t < last => {
-                reset = reset.or(Some(Reset::TimeBackwards));
-                t
-            }
-            (Some(t), Some(last)) if t - last > self.cfg.max_gap_s => {
-                reset = reset.or(Some(Reset::TimeGap));
-                t
-            }
-            (Some(t), _) => t,
-            (None, Some(last)) => last + 1.0 / self.cfg.frame_rate_hz,
-            (None, None) => 0.0,
-        };
+        let (t, time_reset) = self.frame_time(time_s);
+        reset = reset.or(time_reset);
         if reset.is_some() {
             self.reset();
         }
         let dt = self.last_t.map_or(0.0, |last| t - last);
         self.last_t = Some(t);
+        self.last_seen_t = Some(t);
         self.frames = self.frames.saturating_add(1);
         self.size = Some((geometry.width, geometry.height));
         let g = &geometry;
@@ -606,78 +706,44 @@ impl Tracker {
             untracked += order.len() - self.cfg.max_tracks;
             order.truncate(self.cfg.max_tracks);
         }
-
-        // Candidate pairs, then groups of tracks and detections linked by them.
-        let groups: Vec<Option<usize>> = order.iter().map(|&i| self.cfg.group_of(&detections[i].class_name)).collect();
-        let nt = self.tracks.len();
-        let mut pairs: Vec<(usize, usize, f32)> = Vec::new();
-        for (ti, tr) in self.tracks.iter().enumerate() {
-            let tb = tr.bbox();
-            for (k, &di) in order.iter().enumerate() {
-                // Cheap reject before the full check.
-                if tb.intersection(&detections[di].bbox) <= 0.0 {
-                    continue;
-                }
-                if let Some(iou) = self.affinity(tr, &detections[di], groups[k], g) {
-                    pairs.push((ti, k, iou));
-                }
-            }
-        }
-        let mut parent: Vec<usize> = (0..nt + order.len()).collect();
-        for &(ti, k, _) in &pairs {
-            let (a, b) = (root(&mut parent, ti), root(&mut parent, nt + k));
-            if a != b {
-                parent[a] = b;
-            }
-        }
-        // The candidate pairs of each group, by the group's root.
-        let mut components: std::collections::BTreeMap<usize, Vec<(usize, usize, f32)>> = std::collections::BTreeMap::new();
-        for &(ti, k, iou) in &pairs {
-            let r = root(&mut parent, ti);
-            components.entry(r).or_default().push((ti, k, iou));
-        }
-        let mut matched_det: Vec<Option<usize>> = vec![None; order.len()];
-        let mut matched_track = vec![false; nt];
-        for edges in components.into_values() {
-            let mut ts: Vec<usize> = edges.iter().map(|e| e.0).collect();
-            let mut ds: Vec<usize> = edges.iter().map(|e| e.1).collect();
-            ts.sort_unstable();
-            ts.dedup();
-            ds.sort_unstable();
-            ds.dedup();
-            if let ([ti], [k]) = (ts.as_slice(), ds.as_slice()) {
-                matched_det[*k] = Some(*ti);
-                matched_track[*ti] = true;
-                continue;
-            }
-            // Kuhn–Munkres on the group, rows the smaller side; IoU in millionths, 0 = no pair.
-            let transpose = ts.len() > ds.len();
-            let (rows, cols) = if transpose { (ds.len(), ts.len()) } else { (ts.len(), ds.len()) };
-            let mut m = Matrix::new(rows, cols, 0i64);
-            for &(ti, k, iou) in &edges {
-                let (Ok(a), Ok(b)) = (ts.binary_search(&ti), ds.binary_search(&k)) else {
-                    continue;
-                };
-                let (r, c) = if transpose { (b, a) } else { (a, b) };
-                m[(r, c)] = (f64::from(iou) * 1e6).round() as i64;
-            }
-            let (_, assignment) = kuhn_munkres(&m);
-            for (r, &c) in assignment.iter().enumerate() {
-                if m[(r, c)] <= 0 {
-                    continue;
-                }
-                let (a, b) = if transpose { (c, r) } else { (r, c) };
-                matched_det[ds[b]] = Some(ts[a]);
-                matched_track[ts[a]] = true;
-            }
-        }
-
+        let all_tracks: Vec<usize> = (0..self.tracks.len()).collect();
+        let matched_det = self.assign(
+            &all_tracks,
+            &order.iter().map(|&i| &detections[i]).collect::<Vec<_>>(),
+            g,
+            self.cfg.min_iou,
+        );
+        let mut matched_track = vec![false; self.tracks.len()];
         for (k, &di) in order.iter().enumerate() {
             if let Some(ti) = matched_det[k] {
+                matched_track[ti] = true;
                 Self::correct(&self.cfg, &mut self.tracks[ti], &detections[di], g);
                 detections[di].track = Some(self.tracks[ti].state(&self.cfg));
             }
         }
+
+        // Second round: the confirmed tracks (detected twice, so their motion is known) left
+        // unmatched, against the low-score candidates.
+        let mut kept = Vec::new();
+        let open: Vec<usize> = (0..self.tracks.len())
+            .filter(|&ti| !matched_track[ti] && self.tracks[ti].hits >= 2)
+            .collect();
+        let mut cands: Vec<Detection> = candidates.into_iter().filter(|c| valid_box(&c.bbox)).collect();
+        cands.sort_by(|a, b| b.score.total_cmp(&a.score));
+        if !open.is_empty() && !cands.is_empty() {
+            let refs: Vec<&Detection> = cands.iter().collect();
+            let matched = self.assign(&open, &refs, g, CANDIDATE_MIN_IOU.max(self.cfg.min_iou));
+            for (k, m) in matched.into_iter().enumerate() {
+                if let Some(ti) = m {
+                    matched_track[ti] = true;
+                    let mut c = cands[k].clone();
+                    Self::correct(&self.cfg, &mut self.tracks[ti], &c, g);
+                    c.track = Some(self.tracks[ti].state(&self.cfg));
+                    kept.push(c);
+                }
+            }
+        }
+
         for (ti, tr) in self.tracks.iter_mut().enumerate() {
             if !matched_track[ti] {
                 tr.missed = tr.missed.saturating_add(1);
@@ -713,12 +779,84 @@ impl Tracker {
             detections[di].track = Some(tr.state(&self.cfg));
             self.tracks.push(tr);
         }
-        Ok(Update {
-            t_s: t,
-            reset,
-            untracked,
-            tracks: self.tracks.len(),
-        })
+        Ok((
+            Update {
+                t_s: t,
+                reset,
+                untracked,
+                tracks: self.tracks.len(),
+            },
+            kept,
+        ))
+    }
+
+    /// The optimal assignment of `dets` (in score order) to the tracks `track_ids` (indices into
+    /// the open tracks): per detection, its track's index, or `None`. Pairs must be of one class
+    /// group, agree in distance and overlap by at least `min_iou`; each connected group of
+    /// candidate pairs is solved on its own (Kuhn–Munkres on IoU).
+    fn assign(&self, track_ids: &[usize], dets: &[&Detection], g: &FrameGeometry, min_iou: f32) -> Vec<Option<usize>> {
+        let groups: Vec<Option<usize>> = dets.iter().map(|d| self.cfg.group_of(&d.class_name)).collect();
+        let nt = track_ids.len();
+        let mut pairs: Vec<(usize, usize, f32)> = Vec::new();
+        for (a, &ti) in track_ids.iter().enumerate() {
+            let tr = &self.tracks[ti];
+            let tb = tr.bbox();
+            for (k, d) in dets.iter().enumerate() {
+                // Cheap reject before the full check.
+                if tb.intersection(&d.bbox) <= 0.0 {
+                    continue;
+                }
+                if let Some(iou) = self.affinity(tr, d, groups[k], g).filter(|&iou| iou >= min_iou) {
+                    pairs.push((a, k, iou));
+                }
+            }
+        }
+        let mut parent: Vec<usize> = (0..nt + dets.len()).collect();
+        for &(a, k, _) in &pairs {
+            let (x, y) = (root(&mut parent, a), root(&mut parent, nt + k));
+            if x != y {
+                parent[x] = y;
+            }
+        }
+        // The candidate pairs of each group, by the group's root.
+        let mut components: std::collections::BTreeMap<usize, Vec<(usize, usize, f32)>> = std::collections::BTreeMap::new();
+        for &(a, k, iou) in &pairs {
+            let r = root(&mut parent, a);
+            components.entry(r).or_default().push((a, k, iou));
+        }
+        let mut matched: Vec<Option<usize>> = vec![None; dets.len()];
+        for edges in components.into_values() {
+            let mut ts: Vec<usize> = edges.iter().map(|e| e.0).collect();
+            let mut ds: Vec<usize> = edges.iter().map(|e| e.1).collect();
+            ts.sort_unstable();
+            ts.dedup();
+            ds.sort_unstable();
+            ds.dedup();
+            if let ([a], [k]) = (ts.as_slice(), ds.as_slice()) {
+                matched[*k] = Some(track_ids[*a]);
+                continue;
+            }
+            // Kuhn–Munkres on the group, rows the smaller side; IoU in millionths, 0 = no pair.
+            let transpose = ts.len() > ds.len();
+            let (rows, cols) = if transpose { (ds.len(), ts.len()) } else { (ts.len(), ds.len()) };
+            let mut m = Matrix::new(rows, cols, 0i64);
+            for &(a, k, iou) in &edges {
+                let (Ok(x), Ok(y)) = (ts.binary_search(&a), ds.binary_search(&k)) else {
+                    continue;
+                };
+                let (r, c) = if transpose { (y, x) } else { (x, y) };
+                m[(r, c)] = (f64::from(iou) * 1e6).round() as i64;
+            }
+            let (_, assignment) = kuhn_munkres(&m);
+            for (r, &c) in assignment.iter().enumerate() {
+                if m[(r, c)] <= 0 {
+                    continue;
+                }
+                let (x, y) = if transpose { (c, r) } else { (r, c) };
+                matched[ds[y]] = Some(track_ids[ts[x]]);
+            }
+        }
+        matched
     }
 
     /// Every open track's state at the latest frame's time (missed tracks: their prediction).
@@ -733,15 +871,13 @@ impl Tracker {
     /// reset the tracks (a time stamp that is not a number, goes back or leaves a gap over
     /// `max_gap_s`, another image size).
     pub fn expect(&self, time_s: Option<f64>, width: i32, height: i32) -> Vec<TrackView> {
-        let Some(last) = self.last_t else { return Vec::new() };
-        if self.size != Some((width, height)) {
+        if self.last_t.is_none() || self.size != Some((width, height)) {
             return Vec::new();
         }
-        let t = time_s.unwrap_or(last + 1.0 / self.cfg.frame_rate_hz);
-        if !t.is_finite() || t < last || t - last > self.cfg.max_gap_s {
-            return Vec::new();
+        match self.frame_time(time_s) {
+            (t, None) if t.is_finite() => self.predict(t),
+            _ => Vec::new(),
         }
-        self.predict(t)
     }
 
     /// Every open track predicted to `t_s` (seconds on the tracker's clock; e.g.
