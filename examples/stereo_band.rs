@@ -119,6 +119,7 @@ fn upscaled(p: &Pair, f: f64) -> Result<Pair> {
             cx: c.cx * f,
             cy: c.cy * f,
             baseline_m: c.baseline_m,
+            cx_right: None,
         },
     })
 }
@@ -180,6 +181,7 @@ fn main() -> Result<()> {
         cx: 600.0,
         cy: 180.0,
         baseline_m: 0.54,
+        cx_right: None,
     };
     let sdir = data.join("kitti/stereo2015");
     let pairs2015: Vec<(&str, Pair, Mat)> = ["000046_10", "000104_10"]

@@ -296,6 +296,7 @@ fn request_bytes(left: pb::Image, right: Option<pb::Image>, depth: Option<pb::De
             cx: 16.0,
             cy: 12.0,
             baseline_m: 0.54,
+            ..Default::default()
         }),
         options: Some(pb::DetectOptions {
             mode: mode.into(),

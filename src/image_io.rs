@@ -149,6 +149,15 @@ pub fn decode_image(field: &'static str, data: &[u8], max_dim: u32) -> Result<Ma
     Ok(m)
 }
 
+/// Whether the file at `path` starts as a PNG or JPEG does (its first bytes; false when it
+/// cannot be read).
+pub fn is_image_file(path: &Path) -> bool {
+    use std::io::Read;
+    let mut head = [0u8; 8];
+    let n = std::fs::File::open(path).and_then(|mut f| f.read(&mut head)).unwrap_or(0);
+    head[..n].starts_with(b"\x89PNG\r\n\x1a\n") || head[..n].starts_with(&[0xFF, 0xD8, 0xFF])
+}
+
 /// Reads a PNG/JPEG file into 8-bit BGR.
 pub fn read_image(field: &'static str, path: &Path, max_dim: u32) -> Result<Mat, ImageError> {
     let data = read_file(field, path)?;

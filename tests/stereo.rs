@@ -62,6 +62,7 @@ const KITTI_2015: Calibration = Calibration {
     cx: 600.0,
     cy: 180.0,
     baseline_m: 0.54,
+    cx_right: None,
 };
 
 /// The rows the pipeline passes to the stage: the road-user band for `stereo.far_m`.

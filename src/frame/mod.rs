@@ -7,6 +7,7 @@
 //! - [`region`] — operations on image regions: crops, the far-field mask, the road-user band.
 
 pub mod boxes;
+pub mod camera;
 pub mod region;
 
 pub use boxes::{BBox, Scored, Transform};
@@ -15,7 +16,11 @@ use opencv::core::{Mat, MatTraitConst, Size, CV_32F, CV_8UC3};
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
 
-/// Pinhole calibration of the rectified left camera plus the stereo baseline.
+/// Pinhole calibration of the rectified left camera plus the stereo baseline, and where the
+/// right camera's principal point lies: depth is `Z = fx·b / (d + Δcx)` with `d` the disparity
+/// measured between the images and `Δcx = cx_right − cx` (0 for pairs rectified to zero
+/// disparity at infinity, as KITTI's; Middlebury's `doffs`; OpenCV's `stereoRectify` without
+/// `CALIB_ZERO_DISPARITY`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Calibration {
     /// Focal length in pixels along x.
@@ -28,6 +33,9 @@ pub struct Calibration {
     pub cy: f64,
     /// Stereo baseline in metres (distance between the two camera centres).
     pub baseline_m: f64,
+    /// The rectified right camera's principal point x in pixels; `None` = `cx` (`Δcx = 0`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cx_right: Option<f64>,
 }
 
 /// Why a frame was refused before any work was done. Every variant names the offending field.
@@ -53,12 +61,14 @@ pub enum ValidationError {
     SizeMismatch { lw: i32, lh: i32, rw: i32, rh: i32 },
     #[error("depth: size {dw}x{dh} differs from left {lw}x{lh}")]
     DepthSizeMismatch { lw: i32, lh: i32, dw: i32, dh: i32 },
-    #[error("calibration.{field}: must be finite and > 0 (got {value})")]
+    #[error("calibration.{field}: must be finite{} (got {value})", if *field == "cx_right" { "" } else { " and > 0" })]
     Calibration { field: &'static str, value: f64 },
     #[error("calibration.{field}: {value} lies outside the image (0..{limit})")]
     PrincipalPoint { field: &'static str, value: f64, limit: i32 },
     #[error("calibration.{field}: {value:e} is not a plausible value (at most {max:e})")]
     Implausible { field: &'static str, value: f64, max: f64 },
+    #[error("calibration.cx_right: {value} is not within the image width {width} of cx = {cx}")]
+    RightPrincipalPoint { value: f64, cx: f64, width: i32 },
 }
 
 /// Largest accepted focal length, pixels (a 4096-px-wide image with a 0.4° field of view).
@@ -67,9 +77,8 @@ pub const MAX_FOCAL_PX: f64 = 1e6;
 pub const MAX_BASELINE_M: f64 = 100.0;
 
 impl Calibration {
-    /// Checks that every value is finite and positive, and that the principal point lies inside
-    /// an image of `width`×`height`.
-    pub fn validate(&self, width: i32, height: i32) -> Result<(), ValidationError> {
+    /// Checks that every value is finite, positive and plausible (no image size needed).
+    pub fn validate_values(&self) -> Result<(), ValidationError> {
         for (field, value) in [
             ("fx", self.fx),
             ("fy", self.fy),
@@ -91,6 +100,16 @@ impl Calibration {
                 return Err(ValidationError::Implausible { field, value, max });
             }
         }
+        if let Some(value) = self.cx_right.filter(|v| !v.is_finite()) {
+            return Err(ValidationError::Calibration { field: "cx_right", value });
+        }
+        Ok(())
+    }
+
+    /// Checks that every value is finite and positive, and that the principal point lies inside
+    /// an image of `width`×`height`.
+    pub fn validate(&self, width: i32, height: i32) -> Result<(), ValidationError> {
+        self.validate_values()?;
         if self.cx >= f64::from(width) {
             return Err(ValidationError::PrincipalPoint {
                 field: "cx",
@@ -105,12 +124,49 @@ impl Calibration {
                 limit: height,
             });
         }
+        if let Some(cx_right) = self.cx_right {
+            // The right principal point may lie off the image, but not by more than its width
+            // (a larger offset leaves no disparity SGBM could search).
+            if !cx_right.is_finite() || (cx_right - self.cx).abs() >= f64::from(width) {
+                return Err(ValidationError::RightPrincipalPoint {
+                    value: cx_right,
+                    cx: self.cx,
+                    width,
+                });
+            }
+        }
         Ok(())
     }
 
-    /// `f·b`, the numerator of `D = f·b / disparity`, in pixel·metres.
+    /// `f·b`, the numerator of `D = f·b / (d + Δcx)`, in pixel·metres.
     pub fn focal_baseline(&self) -> f64 {
         self.fx * self.baseline_m
+    }
+
+    /// `Δcx = cx_right − cx`, pixels: what a disparity measured between the images lacks of the
+    /// zero-offset disparity `f·b / Z` (0 when the right principal point is not given).
+    pub fn disparity_offset_px(&self) -> f64 {
+        self.cx_right.map_or(0.0, |r| r - self.cx)
+    }
+
+    /// The right principal point as a calibration keeps it: `None` where it equals the left's
+    /// (zero disparity at infinity), so that a client that shifts or crops the images and moves
+    /// `cx` alone still has a consistent pair.
+    pub fn right_cx(cx: f64, cx_right: f64) -> Option<f64> {
+        ((cx_right - cx).abs() > 1e-9).then_some(cx_right)
+    }
+
+    /// The calibration of the same cameras with both images scaled by `s` (principal points and
+    /// focal lengths scaled, the baseline kept).
+    pub fn scaled(&self, s: f64) -> Calibration {
+        Calibration {
+            fx: self.fx * s,
+            fy: self.fy * s,
+            cx: self.cx * s,
+            cy: self.cy * s,
+            baseline_m: self.baseline_m,
+            cx_right: self.cx_right.map(|c| c * s),
+        }
     }
 }
 
@@ -309,6 +365,10 @@ pub struct TrackState {
     pub closing_speed_mps: Option<f32>,
     /// Distance ÷ closing speed, seconds; `None` when not closing (`track.min_closing_speed_mps`).
     pub time_to_contact_s: Option<f32>,
+    /// The filtered box's velocity, pixels per second: centre x, centre y, width, height. A
+    /// client forecasts the box to a later time `t` as box + velocity · (t − the frame's time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub velocity_px_s: Option<[f32; 4]>,
 }
 
 /// A region of the left image sent through super-resolution, with how it maps back.
@@ -359,6 +419,7 @@ mod tests {
             cx: 600.0,
             cy: 180.0,
             baseline_m: 0.54,
+            cx_right: None,
         };
         assert!(c.validate(1242, 375).is_ok());
         c.baseline_m = f64::NAN;
@@ -369,5 +430,18 @@ mod tests {
         c.fx = 700.0;
         c.cx = 5000.0;
         assert!(c.validate(1242, 375).unwrap_err().to_string().contains("cx"));
+        c.cx = 600.0;
+        for bad in [f64::NAN, f64::INFINITY, 600.0 + 1242.0, 600.0 - 1300.0] {
+            c.cx_right = Some(bad);
+            assert!(
+                c.validate(1242, 375).unwrap_err().to_string().starts_with("calibration.cx_right"),
+                "{bad}"
+            );
+        }
+        c.cx_right = Some(632.5);
+        assert!(c.validate(1242, 375).is_ok());
+        assert!((c.disparity_offset_px() - 32.5).abs() < 1e-12);
+        assert_eq!(c.scaled(0.5).cx_right, Some(316.25));
+        assert_eq!(c.scaled(0.5).baseline_m, c.baseline_m);
     }
 }

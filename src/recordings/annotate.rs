@@ -40,20 +40,26 @@ const DETECTIONS_SCHEMA: &str = r#"{"title":"farsight.Detections","type":"object
 "score":{"type":"number"},"class":{"type":"string"},"class_id":{"type":"integer"},"distance_m":{"type":["number","null"]},
 "branch":{"type":"string"},"track":{"type":"object","properties":{"id":{"type":"integer"},"age":{"type":"integer"},
 "hits":{"type":"integer"},"distance_m":{"type":["number","null"]},"closing_speed_mps":{"type":["number","null"]},
-"time_to_contact_s":{"type":["number","null"]}}}}}},
+"time_to_contact_s":{"type":["number","null"]},"velocity_px_s":{"type":["array","null"],"items":{"type":"number"}}}}}}},
 "tiles":{"type":"array","items":{"type":"object","properties":{"box":{"type":"array","items":{"type":"integer"}},"scale":{"type":"integer"}}}},
-"timings_ms":{"type":"object"}}}"#;
+"timings_ms":{"type":"object"},"forecast":{"type":"boolean"}}}"#;
 
 /// JSON Schema of `/farsight/decision`.
 const DECISION_SCHEMA: &str = r#"{"title":"farsight.Decision","type":"object","properties":{
 "camera_id":{"type":"string"},"stamp_ns":{"type":"integer"},"frame":{"type":"string"},"mode":{"type":"string"},
 "sr_on":{"type":"boolean"},"decision":{"type":["object","null"]},"learner":{"type":["object","null"]}}}"#;
 
-/// Detection boxes (green), SR tiles (magenta), label text and its backdrop.
+/// Detection boxes (green), forecast boxes (amber), SR tiles (magenta), label text and its backdrop.
 const BOX: Color = Color {
     r: 0.1,
     g: 0.9,
     b: 0.2,
+    a: 1.0,
+};
+const FORECAST: Color = Color {
+    r: 1.0,
+    g: 0.7,
+    b: 0.1,
     a: 1.0,
 };
 const TILE: Color = Color {
@@ -111,6 +117,9 @@ pub struct Annotated<'a> {
     pub decision: Option<&'a Decision>,
     /// The learner's state after the frame, where the runner knows it (JSON object).
     pub learner: Option<&'a serde_json::Value>,
+    /// A skipped frame answered with its tracks' forecast: the boxes are forecasts (amber,
+    /// labelled `forecast`, `"forecast": true` in the JSON).
+    pub forecast: bool,
 }
 
 /// The channels on one context.
@@ -190,7 +199,7 @@ pub fn image_annotations(a: &Annotated<'_>) -> ImageAnnotations {
     for d in a.detections {
         let b = &d.bbox;
         let (x1, y1, x2, y2) = (f64::from(b.x1), f64::from(b.y1), f64::from(b.x2), f64::from(b.y2));
-        let mut p = rect(x1, y1, x2, y2, BOX, 2.0, ts);
+        let mut p = rect(x1, y1, x2, y2, if a.forecast { FORECAST } else { BOX }, 2.0, ts);
         p.metadata = vec![
             KeyValuePair {
                 key: "class".into(),
@@ -217,7 +226,7 @@ pub fn image_annotations(a: &Annotated<'_>) -> ImageAnnotations {
                 x: x1,
                 y: (y1 - 2.0).max(0.0),
             }),
-            text: label(d),
+            text: if a.forecast { format!("forecast {}", label(d)) } else { label(d) },
             font_size: 12.0,
             text_color: Some(TEXT),
             background_color: Some(TEXT_BG),
@@ -336,6 +345,7 @@ impl Channels {
             if let Some(o) = v.as_object_mut() {
                 o.insert("camera_id".into(), a.camera_id.into());
                 o.insert("stamp_ns".into(), a.stamp_ns.into());
+                o.insert("forecast".into(), a.forecast.into());
             }
             self.detections.log_with_meta(v.to_string().as_bytes(), meta());
         }

@@ -12,6 +12,13 @@
 //! image serves: a camera that publishes its calibration once, or at another rate), or until
 //! [`MAX_WAITING_PAIRS`] pairs wait. What cannot be paired or decoded is skipped and counted
 //! ([`Skips`]), never fatal; a truncated file gives the frames before the cut.
+//!
+//! The pipeline's calibration comes from the cameras' projections `P`. Where the images are the
+//! cameras' raw ones — an `image_raw` topic (ROS's name for the unrectified, distorted image) whose
+//! calibrations have a distortion `D`, a rectifying rotation `R` or intrinsics `K` other than
+//! `P`'s, or `--rectify yes` — the pair carries both cameras (`RecordedFrame::cameras`) and is
+//! rectified before stereo with OpenCV's `initUndistortRectifyMap`/`remap` (`--rectify no`
+//! takes every image as rectified).
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -19,6 +26,8 @@ use std::sync::Arc;
 
 use prost::Message as _;
 
+use crate::calibration::RectifyMode;
+use crate::frame::camera::{CameraModel, DistortionModel, StereoCameras};
 use crate::frame::Calibration;
 use crate::image_io::{self, PixelFormat};
 use crate::recordings::ros2;
@@ -40,6 +49,8 @@ pub struct McapOptions {
     pub depth_baseline_m: Option<f64>,
     /// Largest accepted image side.
     pub max_dim: u32,
+    /// Whether raw pairs are rectified (`auto`: `image_raw` topics whose cameras need it).
+    pub rectify: RectifyMode,
 }
 
 impl Default for McapOptions {
@@ -53,6 +64,7 @@ impl Default for McapOptions {
             sync_tolerance_ms: 5.0,
             depth_baseline_m: None,
             max_dim: 4096,
+            rectify: RectifyMode::Auto,
         }
     }
 }
@@ -359,17 +371,68 @@ pub fn choose_topics(path: &Path, kinds: &BTreeMap<String, Kind>, others: &[Stri
     })
 }
 
-/// A camera's intrinsics and `P[0,3]` from its latest calibration message.
-#[derive(Debug, Clone, Copy)]
+/// A camera's intrinsics and `P[0,3]` from its latest calibration message, and the raw camera
+/// it describes (or why it describes none: needed only to rectify).
+#[derive(Debug, Clone)]
 struct Intrinsics {
     fx: f64,
     fy: f64,
     cx: f64,
     cy: f64,
     tx: f64,
+    raw: Result<CameraModel, String>,
 }
 
-fn intrinsics(p: &[f64]) -> Result<Intrinsics, String> {
+/// The fields of a `CameraInfo` / `CameraCalibration` message.
+struct Info<'a> {
+    width: u32,
+    height: u32,
+    distortion_model: &'a str,
+    d: &'a [f64],
+    k: &'a [f64],
+    r: &'a [f64],
+    p: &'a [f64],
+}
+
+/// The [`Info`] of a message with `CameraInfo`'s field names (ROS `CameraInfo`, Foxglove
+/// `CameraCalibration`: the same fields in two types).
+macro_rules! info_of {
+    ($m:expr) => {
+        Info {
+            width: $m.width,
+            height: $m.height,
+            distortion_model: &$m.distortion_model,
+            d: &$m.d,
+            k: &$m.k,
+            r: &$m.r,
+            p: &$m.p,
+        }
+    };
+}
+
+fn raw_camera(m: &Info<'_>) -> Result<CameraModel, String> {
+    let arr = |name: &str, v: &[f64]| -> Result<[f64; 9], String> {
+        <[f64; 9]>::try_from(v).map_err(|_| format!("{name} has {} values, expected 9", v.len()))
+    };
+    let mut p = [0.0; 12];
+    p.copy_from_slice(&m.p[..12]);
+    Ok(CameraModel {
+        width: m.width,
+        height: m.height,
+        k: arr("K", m.k)?,
+        model: DistortionModel::parse("distortion_model", m.distortion_model).map_err(|e| e.to_string())?,
+        d: m.d.to_vec(),
+        r: if m.r.is_empty() {
+            [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        } else {
+            arr("R", m.r)?
+        },
+        p,
+    })
+}
+
+fn intrinsics(m: &Info<'_>) -> Result<Intrinsics, String> {
+    let p = m.p;
     if p.len() != 12 {
         return Err(format!("P has {} values, expected 12", p.len()));
     }
@@ -385,8 +448,12 @@ fn intrinsics(p: &[f64]) -> Result<Intrinsics, String> {
         cx: p[2],
         cy: p[6],
         tx: p[3],
+        raw: raw_camera(m),
     })
 }
+
+/// A pair's calibration, and its raw cameras when it is rectified before stereo.
+type PairCalibration = (Calibration, Option<Arc<StereoCameras>>);
 
 /// Pairs that may wait for their calibration at once; beyond, the oldest takes the latest
 /// calibration stamped before it.
@@ -698,11 +765,11 @@ impl Pass<'_> {
     fn calibration(&mut self, kind: Kind, topic: &str, data: &[u8], log_time_ns: u64) {
         let (stamp, parsed) = match kind {
             Kind::RosCameraInfo => match ros2::decode::<ros2::CameraInfo>(data) {
-                Ok(m) => (Some(ros_time(m.header.stamp)), intrinsics(&m.p)),
+                Ok(m) => (Some(ros_time(m.header.stamp)), intrinsics(&info_of!(m))),
                 Err(e) => (None, Err(e)),
             },
             _ => match foxglove::messages::CameraCalibration::decode(data) {
-                Ok(m) => (Some(fox_time(m.timestamp, log_time_ns)), intrinsics(&m.p)),
+                Ok(m) => (Some(fox_time(m.timestamp, log_time_ns)), intrinsics(&info_of!(m))),
                 Err(e) => (None, Err(format!("malformed protobuf: {e}"))),
             },
         };
@@ -718,7 +785,7 @@ impl Pass<'_> {
     /// one may still come: `fx, fy, cx, cy` of the left camera; the baseline
     /// `(P_left[0,3] − P_right[0,3]) / fx`, which is ROS's `−P_right[0,3] / P_right[0,0]` where the
     /// left camera's `Tx` is 0 as the ROS stereo convention has it.
-    fn pair_calibration(&self, left_ns: i64, right_ns: i64, force: bool) -> Option<Result<Calibration, String>> {
+    fn pair_calibration(&self, left_ns: i64, right_ns: i64, force: bool) -> Option<Result<PairCalibration, String>> {
         let t = &self.rec.topics;
         let tol = self.tolerance_ns;
         let ms = self.rec.options.sync_tolerance_ms;
@@ -731,15 +798,15 @@ impl Pass<'_> {
         Some(self.combine(left, right, &missing))
     }
 
-    fn combine(&self, left: Pick<'_>, right: Option<Pick<'_>>, missing: &dyn Fn(&str) -> String) -> Result<Calibration, String> {
+    fn combine(&self, left: Pick<'_>, right: Option<Pick<'_>>, missing: &dyn Fn(&str) -> String) -> Result<PairCalibration, String> {
         let t = &self.rec.topics;
         let left = match left {
             Pick::Wait | Pick::Missing => return Err(missing(&t.left_info)),
             Pick::Found(Err(e)) => return Err(format!("{}: {e}", t.left_info)),
-            Pick::Found(Ok(l)) => *l,
+            Pick::Found(Ok(l)) => l,
         };
-        let baseline_m = match (&t.right_info, right) {
-            (None, _) | (_, None) => self.rec.options.depth_baseline_m.unwrap_or(0.0),
+        let (baseline_m, right) = match (&t.right_info, right) {
+            (None, _) | (_, None) => (self.rec.options.depth_baseline_m.unwrap_or(0.0), None),
             (Some(r), Some(Pick::Wait | Pick::Missing)) => return Err(missing(r)),
             (Some(r), Some(Pick::Found(Err(e)))) => return Err(format!("{r}: {e}")),
             (Some(r), Some(Pick::Found(Ok(right)))) => {
@@ -752,16 +819,33 @@ impl Pass<'_> {
                         "{r}: baseline −(P_right[0,3] − P_left[0,3]) / fx = {b} m is not positive (is the right camera's Tx = −fx·B set?)"
                     ));
                 }
-                b
+                (b, Some((r, right)))
             }
         };
-        Ok(Calibration {
+        let calibration = Calibration {
             fx: left.fx,
             fy: left.fy,
             cx: left.cx,
             cy: left.cy,
             baseline_m,
-        })
+            cx_right: right.and_then(|(_, r)| Calibration::right_cx(left.cx, r.cx)),
+        };
+        // The raw cameras, where the images are raw and differ from their rectified ones.
+        let cameras = match right {
+            Some((r, right)) if self.rec.rectifies_raw() => {
+                let l = left.raw.clone().map_err(|e| format!("{}: {e}", t.left_info))?;
+                let rr = right.raw.clone().map_err(|e| format!("{r}: {e}"))?;
+                let pair = StereoCameras { left: l, right: rr };
+                if self.rec.options.rectify == RectifyMode::Yes || pair.needs_remap() {
+                    pair.validate().map_err(|e| format!("{} / {r}: cannot rectify: {e}", t.left_info))?;
+                    Some(Arc::new(pair))
+                } else {
+                    None
+                }
+            }
+            _ => None,
+        };
+        Ok((calibration, cameras))
     }
 
     /// Queues decoded items on the left queue or on the other camera's (right or depth).
@@ -833,11 +917,11 @@ impl Pass<'_> {
         &mut self,
         a: Item,
         b: Item,
-        calibration: Result<Calibration, String>,
+        calibration: Result<PairCalibration, String>,
         emit: &mut dyn FnMut(RecordedFrame) -> bool,
     ) -> bool {
         let t = self.rec.topics.clone();
-        let calibration = match calibration {
+        let (calibration, cameras) = match calibration {
             Ok(c) => c,
             Err(e) => {
                 self.skip("missing calibration", &t.left, format!("stamp {} ns: {e}", a.stamp_ns));
@@ -868,6 +952,18 @@ impl Pass<'_> {
             );
             return true;
         }
+        if let Some(c) = cameras.as_deref().filter(|c| c.size() != (lw, lh)) {
+            let (cw, ch) = c.size();
+            self.skip(
+                "size mismatch",
+                &t.left,
+                format!(
+                    "stamp {} ns: images {lw}x{lh}, their calibration ({}) is for {cw}x{ch}",
+                    a.stamp_ns, t.left_info
+                ),
+            );
+            return true;
+        }
         if lw.max(lh) > self.rec.options.max_dim {
             self.skip(
                 "image too large",
@@ -889,6 +985,7 @@ impl Pass<'_> {
             left,
             second,
             calibration,
+            cameras,
             left_message: a.message,
         })
     }
@@ -911,6 +1008,12 @@ impl Recording {
         let buf = map(path)?;
         let (kinds, others) = channels(path, &buf)?;
         let topics = choose_topics(path, &kinds, &others, &options)?;
+        if options.rectify == RectifyMode::Yes && topics.right.is_none() {
+            return Err(open_err(
+                path,
+                "--rectify yes: rectifies stereo pairs; this recording is RGB-D (a depth topic)",
+            ));
+        }
         Ok(Self {
             path: path.to_path_buf(),
             topics,
@@ -927,6 +1030,17 @@ impl Recording {
     /// True for stereo input (a right camera), false for RGB-D.
     pub fn is_stereo(&self) -> bool {
         self.topics.right.is_some()
+    }
+
+    /// Whether pairs whose cameras need it are rectified: both topics are `image_raw` ones
+    /// (`--rectify auto`), or `--rectify yes`.
+    pub fn rectifies_raw(&self) -> bool {
+        let raw = |t: &str| t.contains("image_raw");
+        match self.options.rectify {
+            RectifyMode::Yes => true,
+            RectifyMode::No => false,
+            RectifyMode::Auto => raw(&self.topics.left) && self.topics.right.as_deref().is_some_and(raw),
+        }
     }
 
     /// Reads the file once, handing each pair to `emit` in order until it returns false.

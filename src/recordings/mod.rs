@@ -1,20 +1,32 @@
 //! Recorded drives in and out, for replays and the live view: MCAP input (ROS 2 bags and
-//! Foxglove recordings, [`mcap_in`]; H.264/H.265 streams decoded by libavcodec, [`video`]) and the
+//! Foxglove recordings, [`mcap_in`]; H.264/H.265 streams decoded by libavcodec, [`video`]), plain
+//! drives of two image folders or two video files with a calibration ([`drive`]), and the
 //! annotated output channels ([`annotate`]) that both the annotated MCAP file ([`mcap_out`]) and
 //! the sidecar's live Foxglove view (`serve::foxglove`) publish.
+//!
+//! An unrectified pair (raw cameras with distortion or rotation: a ROS `image_raw` topic, a
+//! calibration file with K/D/R/T) keeps its images as recorded and its cameras beside them: the
+//! decoded frame is rectified here ([`RecordedFrame::frame`], maps built once per camera by
+//! `stages::rectify::Rectifiers`), and the request carries the cameras so the sidecar rectifies
+//! it alike.
 //!
 //! Beside `eval`, below it and below `serve`: it knows frames, images, the pipeline's result types
 //! and the gRPC request message, nothing of reports or transports.
 
 pub mod annotate;
+pub mod drive;
 pub mod mcap_in;
 pub mod mcap_out;
 pub mod ros2;
 pub mod video;
 
+use std::sync::Arc;
+
+use crate::frame::camera::StereoCameras;
 use crate::frame::{Calibration, DepthMap, Frame, FrameInput};
 use crate::image_io::{self, ImageError, PixelFormat};
 use crate::proto::v1 as pb;
+use crate::stages::rectify::{Rectifiers, RectifyError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
@@ -24,6 +36,10 @@ pub enum RecordingError {
     Topics { path: String, detail: String },
     #[error("--out-mcap {path}: {detail}")]
     Write { path: String, detail: String },
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    #[error("frame {frame_id}: {source}")]
+    Rectify { frame_id: String, source: RectifyError },
 }
 
 /// An image as it came: encoded (PNG/JPEG bytes, size from the header) or raw pixels.
@@ -150,7 +166,10 @@ pub struct RecordedFrame {
     pub log_time_ns: u64,
     pub left: ImageData,
     pub second: Second,
+    /// The rectified pair's calibration (what the pipeline sees).
     pub calibration: Calibration,
+    /// The raw cameras of an unrectified pair: its images are rectified before stereo.
+    pub cameras: Option<Arc<StereoCameras>>,
     pub left_message: Option<std::sync::Arc<SourceMessage>>,
 }
 
@@ -182,7 +201,7 @@ impl RecordedFrame {
             left: Some(self.left.message()),
             right,
             depth,
-            calibration: Some(pb::Calibration::from(c)),
+            calibration: Some(crate::proto::calibration_with_cameras(c, self.cameras.as_deref())),
             options: Some(options),
             // A recorded stamp is not a capture time on the sidecar's clock: a replay is aged from arrival.
             capture_time_unix_ns: 0,
@@ -192,8 +211,9 @@ impl RecordedFrame {
         }
     }
 
-    /// The decoded frame, as the sidecar would decode the request.
-    pub fn frame(&self, camera_id: &str, max_dim: u32) -> Result<Frame, ImageError> {
+    /// The decoded frame, as the sidecar would decode the request: an unrectified pair rectified
+    /// (with `camera_id`'s maps).
+    pub fn frame(&self, camera_id: &str, max_dim: u32) -> Result<Frame, RecordingError> {
         let left = self.left.decode("left", max_dim)?;
         let input = match &self.second {
             Second::Right(r) => FrameInput::Stereo {
@@ -205,11 +225,21 @@ impl RecordedFrame {
                 FrameInput::Rgbd { left, depth }
             }
         };
-        Ok(Frame {
+        let frame = Frame {
             frame_id: self.frame_id.clone(),
             camera_id: camera_id.into(),
             input,
             calibration: self.calibration,
-        })
+        };
+        match &self.cameras {
+            None => Ok(frame),
+            Some(c) => Rectifiers::global()
+                .get(camera_id, c)
+                .and_then(|r| r.rectify_frame(frame))
+                .map_err(|source| RecordingError::Rectify {
+                    frame_id: self.frame_id.clone(),
+                    source,
+                }),
+        }
     }
 }

@@ -1,5 +1,11 @@
 //! Stage 1 — stereo depth: OpenCV StereoSGBM on the rectified pair, a median filter, then
-//! `D = f·b / disparity` and the far-field mask `D > far_m`.
+//! `D = f·b / (d + Δcx)` and the far-field mask `D > far_m`.
+//!
+//! `d` is the disparity SGBM measures between the images and `Δcx = cx_right − cx` the offset of
+//! the two principal points (0 for pairs rectified to zero disparity at infinity; Middlebury's
+//! `doffs`): SGBM searches from `minDisparity = ⌊−Δcx⌋` (a point at infinity) and every disparity
+//! the stage hands out is the zero-offset one `d + Δcx = f·b / Z`, so ranges, the band's merge
+//! and depth all read alike whatever the offset.
 //!
 //! Band-limited: given the rows of the road-user band (where far road users can appear; the
 //! caller computes them from calibration and camera height), SGBM runs on the whole frame at
@@ -107,9 +113,12 @@ pub enum StereoError {
 /// The output of the stereo stage.
 #[derive(Debug)]
 pub struct StereoOutput {
-    /// Disparity in pixels (`CV_32F`, ≤ 0 = invalid), left image size.
+    /// The zero-offset disparity `d + Δcx` in pixels (`CV_32F`, ≤ 0 = invalid), left image size.
     pub disparity: Mat,
     pub depth: DepthMap,
+    /// Time inside SGBM's own `compute` calls, milliseconds: the stage's bare calls
+    /// (`farsight bench` holds the stage to them).
+    pub sgbm_ms: f64,
 }
 
 /// A validated SGBM configuration.
@@ -229,10 +238,11 @@ impl Stereo {
 
     /// Disparities SGBM searches on a `width`-px-wide pair shrunk by `factor`: the configured range
     /// at that resolution, or, when automatic, `f·b / min_depth_m` rounded up to 16 at full
-    /// resolution, divided by `factor` (rounded up to 16) and capped by the shrunk width and
-    /// [`MAX_DISPARITIES`]. `None` when the shrunk pair is too narrow for the range.
+    /// resolution, divided by `factor` (rounded up to 16) and capped by the shrunk width (less the
+    /// principal points' offset) and [`MAX_DISPARITIES`]. `None` when the shrunk pair is too narrow
+    /// for the range.
     pub fn num_disparities(&self, calib: &Calibration, width: i32, factor: i32) -> Option<i32> {
-        let cols = width / factor;
+        let cols = width / factor - min_disparity(calib, factor).abs();
         let n = if self.cfg.num_disparities > 0 {
             round16(self.cfg.num_disparities / factor)
         } else {
@@ -263,13 +273,13 @@ impl Stereo {
     }
 
     /// A bare SGBM matcher with this configuration for images of `cn` channels and a disparity
-    /// range of `num_disp`.
-    fn matcher(&self, cn: i32, num_disp: i32) -> Result<core::Ptr<StereoSGBM>, StereoError> {
+    /// range of `num_disp` from `min_disp`.
+    fn matcher(&self, cn: i32, min_disp: i32, num_disp: i32) -> Result<core::Ptr<StereoSGBM>, StereoError> {
         let b = self.cfg.block_size;
         let p1 = if self.cfg.p1 > 0 { self.cfg.p1 } else { 8 * cn * b * b };
         let p2 = if self.cfg.p2 > 0 { self.cfg.p2 } else { 32 * cn * b * b };
         Ok(StereoSGBM::create(
-            0,
+            min_disp,
             num_disp,
             b,
             p1,
@@ -283,9 +293,10 @@ impl Stereo {
         )?)
     }
 
-    /// One SGBM pass over prepared images shrunk by `factor` with `num_disp` disparities: the
-    /// disparity in full-resolution pixels (`CV_32F`), the input's size.
-    fn pass(&self, l: &Mat, r: &Mat, factor: i32, num_disp: i32) -> Result<Mat, StereoError> {
+    /// One SGBM pass over prepared images shrunk by `factor` with `num_disp` disparities from
+    /// that of a point at infinity: the zero-offset disparity `d + Δcx` in full-resolution pixels
+    /// (`CV_32F`, < 0 where SGBM has none), the input's size.
+    fn pass(&self, l: &Mat, r: &Mat, calib: &Calibration, factor: i32, num_disp: i32) -> Result<Mat, StereoError> {
         let full = l.size()?;
         let (mut ls, mut rs) = (Mat::default(), Mat::default());
         let (l, r) = if factor > 1 {
@@ -296,12 +307,15 @@ impl Stereo {
         } else {
             (l, r)
         };
-        let mut m = self.matcher(l.channels(), num_disp)?;
+        let mut m = self.matcher(l.channels(), min_disparity(calib, factor), num_disp)?;
         let mut raw = Mat::default();
+        let t = std::time::Instant::now();
         m.compute(l, r, &mut raw)?;
+        SGBM_MS.with(|c| c.set(c.get() + t.elapsed().as_secs_f64() * 1000.0));
         let mut disp = Mat::default();
-        // Fixed point ×16 → pixels, rescaled to full resolution.
-        raw.convert_to(&mut disp, CV_32F, f64::from(factor) / 16.0, 0.0)?;
+        // Fixed point ×16 → pixels, rescaled to full resolution, plus Δcx. SGBM's "none",
+        // (minDisparity − 1)·16, lands below −factor: still negative.
+        raw.convert_to(&mut disp, CV_32F, f64::from(factor) / 16.0, calib.disparity_offset_px())?;
         if factor > 1 {
             let mut up = Mat::default();
             imgproc::resize(&disp, &mut up, full, 0.0, 0.0, imgproc::INTER_NEAREST)?;
@@ -345,9 +359,9 @@ impl Stereo {
         });
         let (top, bottom, coarse_disp) = match (band, coarse_disp) {
             (Some((t, b)), Some(n)) if k > s && (t > 0 || b < h) => (t, b, n),
-            _ => return self.pass(&l, &r, s, full_disp),
+            _ => return self.pass(&l, &r, calib, s, full_disp),
         };
-        let mut disp = self.pass(&l, &r, k, coarse_disp)?;
+        let mut disp = self.pass(&l, &r, calib, k, coarse_disp)?;
         if bottom > top {
             let fine_disp = self.band_disparities(calib, width).unwrap_or(full_disp);
             // Context rows for SGBM's block window and its vertical aggregation paths, aligned to
@@ -355,7 +369,7 @@ impl Stereo {
             let t0 = ((top - BAND_CONTEXT_PX).max(0) / s) * s;
             let b0 = (bottom + BAND_CONTEXT_PX).min(h);
             let rows = Rect::new(0, t0, l.cols(), b0 - t0);
-            let fine = self.pass(&crop(&l, rows)?, &crop(&r, rows)?, s, fine_disp)?;
+            let fine = self.pass(&crop(&l, rows)?, &crop(&r, rows)?, calib, s, fine_disp)?;
             // Near pixels (the coarse disparity within 80 % of the fine range's largest) and pixels
             // the fine pass leaves without an estimate keep the coarse disparity.
             let near = NEAR_SHARE * ((fine_disp - 1) * s) as f32;
@@ -402,15 +416,26 @@ impl Stereo {
     /// SGBM (band-limited where `band` gives the road-user band's rows `[top, bottom)`, see
     /// [`Stereo::band_disparity`]) → median filter → depth.
     pub fn run(&self, left: &Mat, right: &Mat, calib: &Calibration, band: Option<(i32, i32)>) -> Result<StereoOutput, StereoError> {
+        SGBM_MS.with(|c| c.set(0.0));
         let mut disp = self.band_disparity(left, right, calib, band)?;
+        let sgbm_ms = SGBM_MS.with(std::cell::Cell::get);
         if self.cfg.median_ksize > 1 {
             let mut f = Mat::default();
             imgproc::median_blur(&disp, &mut f, self.cfg.median_ksize)?;
             disp = f;
         }
         let depth = disparity_to_depth(&disp, calib.focal_baseline() as f32, self.cfg.max_depth_m)?;
-        Ok(StereoOutput { disparity: disp, depth })
+        Ok(StereoOutput {
+            disparity: disp,
+            depth,
+            sgbm_ms,
+        })
     }
+}
+
+thread_local! {
+    /// Time in SGBM's `compute` calls on this thread since the stage began ([`Stereo::run`]).
+    static SGBM_MS: std::cell::Cell<f64> = const { std::cell::Cell::new(0.0) };
 }
 
 /// Largest disparity range, pixels at full resolution (an explicit value or the automatic one).
@@ -429,7 +454,15 @@ fn round16(n: i32) -> i32 {
     ((n.max(16) + 15) / 16) * 16
 }
 
-/// `D = f·b / d` for `d > 0`, else 0 (unknown); depths beyond `max_depth_m` are unknown too.
+/// SGBM's `minDisparity` on images shrunk by `factor`: the measured disparity of a point at
+/// infinity, `−Δcx / factor`, rounded down.
+fn min_disparity(calib: &Calibration, factor: i32) -> i32 {
+    let m = (-calib.disparity_offset_px() / f64::from(factor)).floor();
+    m.clamp(-f64::from(MAX_DISPARITIES * 8), f64::from(MAX_DISPARITIES * 8)) as i32
+}
+
+/// `D = f·b / d` for a zero-offset disparity `d = d_measured + Δcx > 0` (what
+/// [`Stereo::band_disparity`] gives), else 0 (unknown); depths beyond `max_depth_m` are unknown too.
 pub fn disparity_to_depth(disp: &Mat, focal_baseline: f32, max_depth_m: f32) -> Result<DepthMap, StereoError> {
     let mut metres = Mat::zeros(disp.rows(), disp.cols(), CV_32F)?.to_mat()?;
     let src = disp.data_typed::<f32>()?;
@@ -641,6 +674,7 @@ mod tests {
             cx: 600.0,
             cy: 180.0,
             baseline_m: 0.54,
+            cx_right: None,
         }
     }
 
@@ -727,6 +761,58 @@ mod tests {
         })
         .unwrap();
         assert_eq!(short.band_disparities(&c, 1242), Some(144));
+    }
+
+    /// A textured left image and its right view shifted by `shift` px (`right(x) = left(x + shift)`:
+    /// a measured disparity of `shift` everywhere).
+    fn shifted_pair(w: i32, h: i32, shift: i32) -> (Mat, Mat) {
+        let mut left = Mat::new_rows_cols_with_default(h, w, core::CV_8UC1, 0.into()).unwrap();
+        let mut x = 0x9e37_79b9u32;
+        for v in left.data_bytes_mut().unwrap() {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            *v = (x >> 24) as u8;
+        }
+        let mut blurred = Mat::default();
+        imgproc::gaussian_blur_def(&left, &mut blurred, Size::new(3, 3), 0.8).unwrap();
+        let mut right = Mat::new_rows_cols_with_default(h, w, core::CV_8UC1, 0.into()).unwrap();
+        let (src, dst) = (blurred.data_bytes().unwrap(), right.data_bytes_mut().unwrap());
+        for y in 0..h as usize {
+            for xr in 0..w as usize {
+                let xl = xr as i32 + shift;
+                if (0..w).contains(&xl) {
+                    dst[y * w as usize + xr] = src[y * w as usize + xl as usize];
+                }
+            }
+        }
+        (blurred, right)
+    }
+
+    #[test]
+    fn the_principal_points_offset_is_in_the_depth() {
+        let s = Stereo::new(&StereoConfig::default()).unwrap();
+        // A measured disparity d with Δcx gives Z = f·b / (d + Δcx), for either sign of Δcx and
+        // for a measured disparity below zero (far points of a pair with Δcx > 0).
+        for (shift, dcx) in [(12, 0.0), (10, 20.0), (50, -20.0), (-5, 25.0)] {
+            let (l, r) = shifted_pair(360, 96, shift);
+            let calib = Calibration {
+                cx: 180.0,
+                cy: 48.0,
+                cx_right: Some(180.0 + dcx),
+                ..kitti()
+            };
+            let out = s.run(&l, &r, &calib, None).unwrap();
+            let want = calib.focal_baseline() as f32 / (shift as f32 + dcx as f32);
+            let mut got: Vec<f32> = (180..330).filter_map(|x| out.depth.at(x, 48)).collect();
+            assert!(got.len() > 120, "shift {shift}, Δcx {dcx}: {} depths", got.len());
+            got.sort_by(f32::total_cmp);
+            let median = got[got.len() / 2];
+            assert!(
+                (median - want).abs() < 0.02 * want,
+                "shift {shift}, Δcx {dcx}: {median} m, want {want} m"
+            );
+        }
     }
 
     #[test]

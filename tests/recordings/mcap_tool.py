@@ -8,6 +8,8 @@ Input: a KITTI odometry sequence folder (image_2/, image_3/, calib.txt, times.tx
   mcap_tool.py ros2 SEQ OUT [--frames N] [--variant V] [--raw]
   mcap_tool.py foxglove SEQ OUT [--frames N]
   mcap_tool.py video SEQ OUT [--frames N] [--codec h265|h264] [--work DIR]
+  mcap_tool.py ros2-raw DIR OUT   (DIR/left/*.png, DIR/right/*.png and DIR/cameras.json: raw pairs
+                                   and their CameraInfo K, D, R, P on /stereo/*/image_raw/compressed)
   mcap_tool.py read FILE          (prints a JSON summary of an annotated output)
 
 Variants of `ros2`: normal, one-camera, mismatched (right stamps of pairs 2 and 3 are 40 ms
@@ -271,6 +273,45 @@ def write_video(args):
     print(json.dumps({"video_bytes": sizes, "png_bytes": png}))
 
 
+def write_ros2_raw(args):
+    """Unrectified pairs made by the test (DIR/left/<n>.png, DIR/right/<n>.png, in name order) with
+    the cameras of DIR/cameras.json ({"stamps": [ns, ...], "left": {width, height,
+    distortion_model, d, k, r, p}, "right": {...}}), as a camera driver records them."""
+    from mcap_ros2.writer import Writer
+
+    with open(os.path.join(args.dir, "cameras.json")) as f:
+        cams = json.load(f)
+    files = {s: sorted(os.listdir(os.path.join(args.dir, s))) for s in ("left", "right")}
+    with open(args.out, "wb") as f:
+        w = Writer(f)
+        img_schema = w.register_msgdef("sensor_msgs/msg/CompressedImage", COMPRESSED_IMAGE)
+        info_schema = w.register_msgdef("sensor_msgs/msg/CameraInfo", CAMERA_INFO)
+        for i, stamp0 in enumerate(cams["stamps"]):
+            for side in ("left", "right"):
+                c = cams[side]
+                stamp = stamp0 + (RIGHT_LAG_NS if side == "right" else 0)
+                header = {"stamp": ros_time(stamp), "frame_id": "stereo_" + side}
+                info = {
+                    "header": header,
+                    "height": c["height"],
+                    "width": c["width"],
+                    "distortion_model": c["distortion_model"],
+                    "d": c["d"],
+                    "k": c["k"],
+                    "r": c["r"],
+                    "p": c["p"],
+                    "binning_x": 0,
+                    "binning_y": 0,
+                    "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+                }
+                w.write_message(f"/stereo/{side}/camera_info", info_schema, info, log_time=stamp, publish_time=stamp)
+                with open(os.path.join(args.dir, side, files[side][i]), "rb") as img:
+                    data = img.read()
+                msg = {"header": header, "format": "png", "data": data}
+                w.write_message(f"/stereo/{side}/image_raw/compressed", img_schema, msg, log_time=stamp, publish_time=stamp)
+        w.finish()
+
+
 def read(args):
     from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
     from mcap.reader import make_reader
@@ -322,10 +363,13 @@ def main():
         if name == "video":
             p.add_argument("--codec", default="h265", choices=["h265", "h264"])
             p.add_argument("--work")
+    p = sub.add_parser("ros2-raw")
+    p.add_argument("dir")
+    p.add_argument("out")
     p = sub.add_parser("read")
     p.add_argument("file")
     args = ap.parse_args()
-    {"ros2": write_ros2, "foxglove": write_foxglove, "video": write_video, "read": read}[args.cmd](args)
+    {"ros2": write_ros2, "foxglove": write_foxglove, "video": write_video, "ros2-raw": write_ros2_raw, "read": read}[args.cmd](args)
 
 
 if __name__ == "__main__":
