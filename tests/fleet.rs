@@ -72,10 +72,13 @@ fn serve(db: &Path, allow_import: bool, tag: &str) -> Served {
 
 async fn state(url: &str, camera: &str) -> pb::LearnerState {
     let mut c = PerceptionClient::connect(url.to_string()).await.unwrap();
-    c.get_learner_state(pb::LearnerStateRequest { camera_id: camera.into() })
-        .await
-        .unwrap()
-        .into_inner()
+    c.get_learner_state(pb::LearnerStateRequest {
+        camera_id: camera.into(),
+        policy: String::new(),
+    })
+    .await
+    .unwrap()
+    .into_inner()
 }
 
 /// `ImportLearner` on the sidecar at `url`.
@@ -107,7 +110,8 @@ fn learned_state_moves_between_sidecars_as_another_camera() {
         .arg("--db")
         .arg(&db_a));
     let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&doc_path).unwrap()).unwrap();
-    assert_eq!(doc["version"], 2);
+    assert_eq!(doc["version"], 3);
+    assert_eq!(doc["cameras"][0]["policy"], "yield");
     assert_eq!(doc["cameras"].as_array().unwrap().len(), 1);
     let phase = doc["cameras"][0]["phase"].as_str().unwrap().to_string();
     assert_ne!(phase, "init", "300 frames should leave init: {doc}");
@@ -163,7 +167,7 @@ fn learned_state_moves_between_sidecars_as_another_camera() {
         let again = import_rpc(&url, &exported.json, "rear", "").await.unwrap_err();
         assert_eq!(again.code(), tonic::Code::AlreadyExists, "{again:?}");
         assert!(again.message().contains("rear"), "{again:?}");
-        let bad = import_rpc(&url, &exported.json.replacen("\"version\": 2", "\"version\": 7", 1), "", "")
+        let bad = import_rpc(&url, &exported.json.replacen("\"version\": 3", "\"version\": 7", 1), "", "")
             .await
             .unwrap_err();
         assert_eq!(bad.code(), tonic::Code::InvalidArgument, "{bad:?}");
@@ -200,12 +204,21 @@ fn bad_learner_documents_are_refused_naming_the_field() {
     };
     let exported = || ok(farsight(&["learner", "export", "--db"]).arg(&target));
     refused(
-        &mut import("v3.json", &good.replacen("\"version\": 2", "\"version\": 3", 1), &[]),
-        "version: 3 is not supported",
+        &mut import("v4.json", &good.replacen("\"version\": 3", "\"version\": 4", 1), &[]),
+        "version: 4 is not supported",
+    );
+    // A gate policy this farsight does not know is refused, naming the allowed ones.
+    refused(
+        &mut import(
+            "policy.json",
+            &good.replacen("\"policy\": \"yield\"", "\"policy\": \"oracle\"", 1),
+            &[],
+        ),
+        "cameras[0].policy: unknown variant `oracle`, expected `yield` or `paper`",
     );
     // A document of the activation-ratio learner (version 1) is refused, saying why.
     refused(
-        &mut import("v1.json", &good.replacen("\"version\": 2", "\"version\": 1", 1), &[]),
+        &mut import("v1.json", &good.replacen("\"version\": 3", "\"version\": 1", 1), &[]),
         "version: 1 is a document of the activation-ratio learner",
     );
     refused(

@@ -12,7 +12,7 @@ use farsight::eval::kitti::{KittiDir, KittiSource};
 use farsight::eval::matching::{MatchConfig, Protocol};
 use farsight::frame::{Frame, FrameInput};
 use farsight::learner::store::Store;
-use farsight::learner::{CameraLearner, LearnerConfig, Phase};
+use farsight::learner::{CameraLearner, LearnerConfig, Phase, Policy};
 use farsight::proto::v1 as pb;
 use farsight::stages::decision;
 use farsight::stages::scene::{self, variants, SceneScores};
@@ -199,10 +199,13 @@ fn learner_cfg() -> farsight::config::Config {
 
 async fn state(url: String, camera: &str) -> pb::LearnerState {
     let mut c = pb::perception_client::PerceptionClient::connect(url).await.unwrap();
-    c.get_learner_state(pb::LearnerStateRequest { camera_id: camera.into() })
-        .await
-        .unwrap()
-        .into_inner()
+    c.get_learner_state(pb::LearnerStateRequest {
+        camera_id: camera.into(),
+        policy: String::new(),
+    })
+    .await
+    .unwrap()
+    .into_inner()
 }
 
 #[test]
@@ -239,6 +242,7 @@ fn restart_mid_stream_is_invisible_and_decisions_are_reported() {
             let unknown = c
                 .get_learner_state(pb::LearnerStateRequest {
                     camera_id: "never-seen".into(),
+                    policy: String::new(),
                 })
                 .await
                 .unwrap_err();
@@ -449,20 +453,43 @@ fn history_retention_holds_across_restarts() {
     assert!(ids().len() > 5);
     soak(1, &[("FARSIGHT__LEARNER__HISTORY_MAX_ROWS", "3")]);
     assert_eq!(ids().len(), 3);
-    // By age: every row written before this point is older than 0.2 s when the next run opens.
-    let before = *ids().last().unwrap();
-    std::thread::sleep(Duration::from_millis(400));
+    // By age, with a one-day bound: of the three rows, two are made two days old and one half a
+    // day old (their `at`, written by SQLite as the store writes it); the next run must remove
+    // exactly the two and keep the other beside the rows it writes itself.
+    let old = ids();
+    assert_eq!(old.len(), 3, "{old:?}");
+    rt.block_on(async {
+        use sqlx::Connection;
+        let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{}", db.display()))
+            .await
+            .unwrap();
+        for (id, age) in [(old[0], "-2 days"), (old[1], "-2 days"), (old[2], "-12 hours")] {
+            let done = sqlx::query("UPDATE learner_history SET at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now', ?1) WHERE id = ?2")
+                .bind(age)
+                .bind(id)
+                .execute(&mut c)
+                .await
+                .unwrap();
+            assert_eq!(done.rows_affected(), 1);
+        }
+        c.close().await.unwrap();
+    });
     soak(
         40,
         &[
             ("FARSIGHT__LEARNER__HISTORY_MAX_ROWS", "0"),
-            ("FARSIGHT__LEARNER__HISTORY_MAX_AGE_DAYS", "0.0000023"),
+            ("FARSIGHT__LEARNER__HISTORY_MAX_AGE_DAYS", "1"),
         ],
     );
     let s = ids();
+    assert_eq!(
+        s.first(),
+        Some(&old[2]),
+        "the half-day-old row must stay, the two-day-old ones go: {s:?} (old {old:?})"
+    );
     assert!(
-        s.iter().all(|&id| id > before),
-        "rows older than the age bound remain: {s:?} (last old {before})"
+        s.len() >= 2 && s[1..].iter().all(|&id| id > old[2]),
+        "after the half-day-old row, only the run's own rows: {s:?} (old {old:?})"
     );
     // A bad age is a config error naming the key.
     let out = Command::new(env!("CARGO_BIN_EXE_farsight"))
@@ -491,7 +518,9 @@ fn a_v1_database_migrates_to_the_yield_gate() {
             .map(|e| e.unwrap().path())
             .collect();
         names.sort();
-        for p in names.iter().filter(|p| !p.to_string_lossy().contains("yield_gate")) {
+        // Those dated before the yield gate's migration (20261220000001).
+        let before_yield_gate = |p: &std::path::PathBuf| p.file_name().is_some_and(|n| n.to_string_lossy().as_ref() < "20261220000001");
+        for p in names.iter().filter(|p| before_yield_gate(p)) {
             std::fs::copy(p, old.join(p.file_name().unwrap())).unwrap();
         }
         let mut c = sqlx::SqliteConnection::connect(&format!("sqlite://{}?mode=rwc", db.display()))
@@ -541,9 +570,9 @@ fn a_v1_database_migrates_to_the_yield_gate() {
         let learners = farsight::learner::Learners::new(&cfg, 6, states);
         let mut cam = farsight::learner::soak::SyntheticCamera::new(3);
         for _ in 0..30 {
-            let (p, recent) = learners.params("front");
+            let (p, recent) = learners.params("front", Policy::Yield);
             let f = cam.frame(&p, &recent);
-            learners.observe("front", f.outcome());
+            learners.observe("front", Policy::Yield, f.outcome());
         }
         let (states, history) = learners.take_pending();
         store.save(&states, &history).await.unwrap();
@@ -614,4 +643,144 @@ fn unreadable_learner_rows_name_the_camera_and_column() {
             assert_eq!(std::fs::read(&db).unwrap(), before, "{column}: the file changed");
         });
     }
+}
+
+/// Both gate policies persist per camera in one database, side by side: a database written
+/// under one `learner.policy` and opened under the other starts that camera's other gate fresh
+/// and keeps every row it had; both round-trip through a learner document (export, import).
+#[test]
+fn both_gate_policies_persist_per_camera_and_round_trip() {
+    use farsight::learner::{transfer, Learners};
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let db = common::temp_db();
+    rt.block_on(async {
+        let yield_cfg = LearnerConfig::default();
+        let learners = Learners::new(&yield_cfg, 6, Vec::new());
+        let mut cam = farsight::learner::soak::SyntheticCamera::new(5);
+        for (camera, policy, n) in [
+            ("front", Policy::Yield, 30),
+            ("front", Policy::Paper, 70),
+            ("rear", Policy::Yield, 20),
+        ] {
+            for _ in 0..n {
+                let (p, recent) = learners.params(camera, policy);
+                let f = cam.frame(&p, &recent);
+                learners.observe(camera, policy, f.outcome());
+            }
+        }
+        let paper = learners.get("front", Policy::Paper).unwrap();
+        assert_eq!((paper.policy, paper.frames_seen), (Policy::Paper, 70));
+        assert_ne!(paper.phase, Phase::Init);
+        assert!(paper.theta > 0.0, "θ learned: {}", paper.theta);
+        let store = Store::open(&db, false).await.unwrap();
+        let (states, history) = learners.take_pending();
+        store.save(&states, &history).await.unwrap();
+        let stored = store.load_all().await.unwrap();
+        let keys = |v: &[CameraLearner]| v.iter().map(|l| format!("{}/{}", l.camera_id, l.policy)).collect::<Vec<_>>();
+        assert_eq!(keys(&stored), ["front/paper", "front/yield", "rear/yield"]);
+        assert!(stored == learners.all(), "the stored states differ from the learners'");
+        assert_eq!(stored.len(), 3);
+        store.close().await;
+
+        // Opened under policy paper: rear has no paper state and starts fresh; its yield row stays.
+        let paper_cfg = LearnerConfig {
+            policy: Policy::Paper,
+            ..LearnerConfig::default()
+        };
+        let store = Store::open(&db, false).await.unwrap();
+        let learners = Learners::new(&paper_cfg, 6, store.load_all().await.unwrap());
+        let (p, _) = learners.params("rear", Policy::Paper);
+        assert_eq!((p.policy, p.always), (Policy::Paper, true), "rear's paper gate starts in init");
+        let (p, _) = learners.params("front", Policy::Paper);
+        assert!(!p.always && (p.theta - paper.theta).abs() < 1e-12, "front's paper gate resumes");
+        for _ in 0..5 {
+            let (p, recent) = learners.params("rear", Policy::Paper);
+            let f = cam.frame(&p, &recent);
+            learners.observe("rear", Policy::Paper, f.outcome());
+        }
+        let (states, history) = learners.take_pending();
+        store.save(&states, &history).await.unwrap();
+        let after = store.load_all().await.unwrap();
+        assert_eq!(after.len(), 4);
+        for s in &stored {
+            assert!(after.contains(s), "{} ({}) lost or changed", s.camera_id, s.policy);
+        }
+        let ids = store.camera_ids().await.unwrap();
+        assert!(ids.contains(&("rear".to_string(), Policy::Paper)) && ids.contains(&("rear".to_string(), Policy::Yield)));
+        store.close().await;
+
+        // Export and import: every state comes back as it was, each under its policy.
+        let limits = transfer::Limits {
+            max_tiles: 6,
+            max_camera_id_len: 128,
+        };
+        let doc = transfer::export(&after, "test");
+        let back = transfer::parse("doc", &doc.to_json(), &limits).unwrap();
+        let fresh = Learners::new(&yield_cfg, 6, Vec::new());
+        fresh.import("doc", &back, &transfer::ImportOptions::default(), &limits).unwrap();
+        assert_eq!(keys(&fresh.all()), keys(&after));
+        assert!(fresh.all() == after, "an exported state came back changed");
+    });
+}
+
+/// The paper's gate is reachable per request (mode `adaptive-paper`) beside the yield gate on one
+/// camera: each keeps its own state, GetLearnerState picks one by policy (an unknown policy is
+/// INVALID_ARGUMENT naming the allowed ones), and an export carries both.
+#[test]
+fn both_gates_run_side_by_side_through_the_sidecar() {
+    let Some(data) = common::require_shared("both_gates_run_side_by_side_through_the_sidecar") else {
+        return;
+    };
+    let kitti = data.join("kitti/object");
+    let server = common::TestServer::start(learner_cfg());
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let mut c = pb::perception_client::PerceptionClient::connect(server.url())
+            .await
+            .unwrap()
+            .max_decoding_message_size(64 << 20);
+        let ids = ["000001", "000004", "000009", "000012"];
+        for (mode, frames) in [("adaptive-paper", &ids[..]), ("adaptive", &ids[..2])] {
+            for id in frames {
+                let r = c
+                    .detect(common::kitti_request(&kitti, id, "side", mode))
+                    .await
+                    .unwrap()
+                    .into_inner();
+                assert_eq!(r.mode, mode);
+                let d = r.decision.expect("decision record");
+                assert_eq!(d.sr_on, !r.tiles.is_empty(), "{d:?}");
+            }
+        }
+        let get = |policy: &str| pb::LearnerStateRequest {
+            camera_id: "side".into(),
+            policy: policy.into(),
+        };
+        let paper = c.get_learner_state(get("paper")).await.unwrap().into_inner();
+        assert_eq!((paper.policy.as_str(), paper.frames_seen), ("paper", 4));
+        // learner_cfg's init is 3 frames: the paper gate has learned a θ on S (0..=1).
+        assert_eq!(paper.phase, "learn");
+        assert!((0.0..=1.0).contains(&paper.theta) && paper.threshold == paper.theta, "{paper:?}");
+        let yield_gate = c.get_learner_state(get("")).await.unwrap().into_inner();
+        assert_eq!((yield_gate.policy.as_str(), yield_gate.frames_seen), ("yield", 2));
+        let bad = c.get_learner_state(get("oracle")).await.unwrap_err();
+        assert_eq!(bad.code(), tonic::Code::InvalidArgument);
+        assert!(
+            bad.message().contains("policy") && bad.message().contains("yield, paper"),
+            "{bad:?}"
+        );
+        let doc = c
+            .export_learner(pb::ExportLearnerRequest { camera_id: "side".into() })
+            .await
+            .unwrap()
+            .into_inner();
+        let v: serde_json::Value = serde_json::from_str(&doc.json).unwrap();
+        let policies: Vec<&str> = v["cameras"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["policy"].as_str().unwrap())
+            .collect();
+        assert_eq!(policies, ["paper", "yield"]);
+    });
 }

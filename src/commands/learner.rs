@@ -189,7 +189,7 @@ pub async fn import(
             let _lock = DbLock::acquire(db)?;
             let store = Store::open(db, false).await?.with_retention(Retention::of(learner)).await?;
             let r = async {
-                let existing: HashSet<String> = store.camera_ids().await?.into_iter().collect();
+                let existing: HashSet<_> = store.camera_ids().await?.into_iter().collect();
                 let (states, history) = transfer::plan_import(origin, &doc, opts, limits, &existing, &db.display().to_string(), learner)?;
                 store.save(&states, &history).await?;
                 Ok::<_, LearnerCmdError>(states)

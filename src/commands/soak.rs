@@ -42,9 +42,9 @@ pub fn command(cfg: &Config, a: &SoakArgs) -> Result<(), SoakError> {
         let mut camera = SyntheticCamera::new(0x9E37_79B9_7F4A_7C15 ^ u64::from(std::process::id()));
         let mut n = 0u64;
         while a.frames == 0 || n < a.frames {
-            let (params, recent) = learners.params(&a.camera_id);
+            let (params, recent) = learners.params(&a.camera_id, cfg.learner.policy);
             let frame = camera.frame(&params, &recent);
-            learners.observe(&a.camera_id, frame.outcome());
+            learners.observe(&a.camera_id, cfg.learner.policy, frame.outcome());
             let (states, history) = learners.take_pending();
             store.save(&states, &history).await?;
             if let Some(s) = states.iter().find(|s| s.camera_id == a.camera_id) {
@@ -53,7 +53,7 @@ pub fn command(cfg: &Config, a: &SoakArgs) -> Result<(), SoakError> {
             }
             n += 1;
         }
-        if let Some(s) = learners.get(&a.camera_id) {
+        if let Some(s) = learners.get(&a.camera_id, cfg.learner.policy) {
             let st = s.stats();
             eprintln!(
                 "{}: {} frames, phase {}, activation {:.2}, {:.2e} yield/ms, capture {}",

@@ -20,7 +20,7 @@ use crate::eval::kitti::KittiSource;
 use crate::eval::matching::{match_detections, MatchConfig};
 use crate::eval::replay::ReplayError;
 use crate::frame::{Detection, BIN_EDGES};
-use crate::learner::{CameraLearner, FrameOutcome, LearnerConfig, Learners};
+use crate::learner::{CameraLearner, FrameOutcome, LearnerConfig, Learners, Policy};
 use crate::pipeline::{Mode, Pipeline};
 use crate::stages::decision::{self, FarCrops, GateFeatures};
 use crate::stages::scene::{self, SceneScores};
@@ -241,19 +241,18 @@ pub struct Loops {
     pub real_loops: usize,
 }
 
-/// Runs `ids` of `source` as `loops` says through a fresh learner with `learner`'s settings,
-/// against dynamic and near once per distinct frame. `on_frame` sees each adaptive frame.
-pub fn run(
-    pipeline: &Pipeline,
-    learner: &LearnerConfig,
-    source: &KittiSource,
-    ids: &[String],
-    loops: Loops,
-    matcher: &MatchConfig,
-    mut on_frame: impl FnMut(&GateFrame),
-) -> Result<GateRun, ReplayError> {
-    let learners = Learners::new(learner, pipeline.config().tiling.max_tiles, Vec::new());
-    let camera = "gate-run";
+/// What dynamic and near give on each distinct frame of a run, and the frames' labels: computed
+/// once, so runs of several gates on the same frames ([`compare_policies`]) are charged the same
+/// far-path times.
+pub struct References {
+    refs: BTreeMap<String, Reference>,
+    labels: BTreeMap<String, Vec<crate::eval::kitti::KittiLabel>>,
+    dynamic_dets: BTreeMap<String, (Vec<Detection>, Vec<Detection>)>,
+    labelled: bool,
+}
+
+/// Runs dynamic and near once on every distinct frame of `ids` (after one untimed run each).
+pub fn references(pipeline: &Pipeline, source: &KittiSource, ids: &[String], matcher: &MatchConfig) -> Result<References, ReplayError> {
     let mut refs: BTreeMap<String, Reference> = BTreeMap::new();
     let mut labels = BTreeMap::new();
     let mut dynamic_dets: BTreeMap<String, (Vec<Detection>, Vec<Detection>)> = BTreeMap::new();
@@ -288,6 +287,50 @@ pub fn run(
         dynamic_dets.insert(id.clone(), (dynamic.detections, near.detections));
         labels.insert(id.clone(), l);
     }
+    Ok(References {
+        refs,
+        labels,
+        dynamic_dets,
+        labelled,
+    })
+}
+
+/// Runs `ids` of `source` as `loops` says through a fresh learner with `learner`'s settings,
+/// against dynamic and near once per distinct frame. `on_frame` sees each adaptive frame.
+pub fn run(
+    pipeline: &Pipeline,
+    learner: &LearnerConfig,
+    source: &KittiSource,
+    ids: &[String],
+    loops: Loops,
+    matcher: &MatchConfig,
+    on_frame: impl FnMut(&GateFrame),
+) -> Result<GateRun, ReplayError> {
+    let r = references(pipeline, source, ids, matcher)?;
+    run_with(pipeline, learner, source, ids, loops, matcher, &r, on_frame)
+}
+
+/// [`run`] on references computed before.
+#[allow(clippy::too_many_arguments)]
+pub fn run_with(
+    pipeline: &Pipeline,
+    learner: &LearnerConfig,
+    source: &KittiSource,
+    ids: &[String],
+    loops: Loops,
+    matcher: &MatchConfig,
+    references: &References,
+    mut on_frame: impl FnMut(&GateFrame),
+) -> Result<GateRun, ReplayError> {
+    let learners = Learners::new(learner, pipeline.config().tiling.max_tiles, Vec::new());
+    let camera = "gate-run";
+    let References {
+        refs,
+        labels,
+        dynamic_dets,
+        labelled,
+    } = references;
+    let labelled = *labelled;
     let mut phases: Vec<PhaseRow> = Vec::new();
     let mut last_loop = PhaseRow {
         phase: "last loop".into(),
@@ -302,7 +345,7 @@ pub fn run(
             let reference = &refs[id];
             let (d, detections, far_ms, far_yield) = if k < loops.real_loops || !recorded.contains_key(id) {
                 let frame = source.frame(id, 4096)?;
-                let (r, _) = learners.run_adaptive(pipeline, &frame, camera)?;
+                let (r, _) = learners.run_adaptive(pipeline, &frame, camera, learner.policy)?;
                 let Some(d) = r.decision.clone() else { continue };
                 let (dyn_dets, near_dets) = &dynamic_dets[id];
                 if d.sr_on && &r.detections != dyn_dets {
@@ -327,7 +370,7 @@ pub fn run(
                 (d, r.detections, far_ms, far_yield)
             } else {
                 let rec = &recorded[id];
-                let (params, recent) = learners.params(camera);
+                let (params, recent) = learners.params(camera, learner.policy);
                 let mut s = rec.scene.clone();
                 s.stability = scene::stability(&recent);
                 let f = GateFeatures {
@@ -345,6 +388,7 @@ pub fn run(
                 };
                 learners.observe(
                     camera,
+                    learner.policy,
                     FrameOutcome {
                         decision: &d,
                         far_ms,
@@ -422,7 +466,7 @@ pub fn run(
         total,
         last_loop,
         frames,
-        learner: learners.get(camera),
+        learner: learners.get(camera, learner.policy),
         labelled,
         mismatches,
     })
@@ -434,6 +478,77 @@ fn crop_count(feature: f64) -> usize {
         0
     } else {
         (-3.0 * (1.0 - feature.min(1.0 - 1e-12)).ln()).round() as usize
+    }
+}
+
+/// Both gate policies on the same frames: `run` once with `learner.policy = yield`, once with
+/// `paper` (every other setting as given).
+pub fn compare_policies(
+    pipeline: &Pipeline,
+    learner: &LearnerConfig,
+    source: &KittiSource,
+    ids: &[String],
+    loops: Loops,
+    matcher: &MatchConfig,
+) -> Result<Vec<(Policy, GateRun)>, ReplayError> {
+    let r = references(pipeline, source, ids, matcher)?;
+    Policy::ALL
+        .into_iter()
+        .map(|policy| {
+            let cfg = LearnerConfig { policy, ..learner.clone() };
+            Ok((policy, run_with(pipeline, &cfg, source, ids, loops, matcher, &r, |_| {})?))
+        })
+        .collect()
+}
+
+/// The two gates side by side as a Markdown table: per policy and phase (then the last loop and
+/// the whole run) the activation, the far true detections found (labelled frames; and of them
+/// those only the far pass finds, `near` misses them, per second of far path), the far-pass
+/// yield per second of far path, and the far path's time per frame. Far-path time is
+/// dynamic's measured time on the frames a gate ran (the same computation), so both gates are
+/// charged alike whatever the machine's load did between them.
+pub fn policy_table(runs: &[(Policy, GateRun)]) -> String {
+    let mut s = String::from(
+        "| gate | phase | frames | activation | far TD found (of dynamic's) | of them only the far pass finds | far-pass-only TD per s of far path | far-pass yield | yield per s of far path | far-path ms per frame |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for (policy, run) in runs {
+        for p in run.phases.iter().chain([&run.last_loop, &run.total]) {
+            let far_s = p.ran_dynamic_far_ms / 1000.0;
+            let per_s = |n: usize| {
+                if far_s > 0.0 {
+                    format!("{:.2}", n as f64 / far_s)
+                } else {
+                    "–".into()
+                }
+            };
+            let (td, only, only_s) = if run.labelled {
+                (
+                    format!("{}/{}", p.kept_far_td, p.dynamic_far_td),
+                    format!("{}/{}", p.kept_far_only_td, p.far_only_td),
+                    per_s(p.kept_far_only_td),
+                )
+            } else {
+                ("–".into(), "–".into(), "–".into())
+            };
+            s.push_str(&format!(
+                "| {policy} | {} | {} | {:.0} % | {td} | {only} | {only_s} | {} | {} | {:.0} |\n",
+                p.phase,
+                p.frames,
+                p.activation() * 100.0,
+                p.far_yield,
+                per_s(p.far_yield),
+                ratio_f(p.ran_dynamic_far_ms, p.frames),
+            ));
+        }
+    }
+    s
+}
+
+fn ratio_f(a: f64, b: usize) -> f64 {
+    if b == 0 {
+        0.0
+    } else {
+        a / b as f64
     }
 }
 

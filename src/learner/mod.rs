@@ -37,6 +37,7 @@
 //! [`CameraLearner`] (plain data, serde), persisted by [`store`]; the labels still waiting for
 //! their confirmation (at most `confirm_frames` frames) live beside it and are not persisted.
 
+pub mod paper;
 pub mod soak;
 pub mod store;
 pub mod transfer;
@@ -47,7 +48,8 @@ use std::sync::Mutex;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::{Detection, Frame};
-use crate::pipeline::{Depth, FrameResult, Pipeline, PipelineError};
+use crate::pipeline::{Depth, FrameResult, Pipeline, PipelineError, StreamContext};
+pub use crate::stages::decision::Policy;
 use crate::stages::decision::{self, Decision, DecisionParams, N_FEATURES};
 
 /// The `[learner]` section.
@@ -56,6 +58,13 @@ use crate::stages::decision::{self, Decision, DecisionParams, N_FEATURES};
 pub struct LearnerConfig {
     /// SQLite file; "" = `${XDG_STATE_HOME:-~/.local/state}/farsight/learner.db`.
     pub db: String,
+    /// The gate of mode `adaptive`: `yield` (the learned yield model) or `paper` (the paper's
+    /// `S > θ`, [`paper`]). Mode `adaptive-paper` runs the paper gate whatever this says.
+    pub policy: Policy,
+    /// The paper gate's optimize phase holds the activation within this band (the paper's
+    /// 40–60 %).
+    pub paper_activation_min: f64,
+    pub paper_activation_max: f64,
     /// Frames spent in init (far pass on every frame).
     pub init_frames: u64,
     /// Sliding window of recent frames (activation, yield, cost, optimize's capture estimate).
@@ -132,6 +141,8 @@ impl LearnerConfig {
             ("ewma", self.ewma),
             ("capture_target", self.capture_target),
             ("coherence_min", self.coherence_min),
+            ("paper_activation_min", self.paper_activation_min),
+            ("paper_activation_max", self.paper_activation_max),
         ];
         for (k, v) in unit {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
@@ -151,6 +162,12 @@ impl LearnerConfig {
                 return Err(format!("learner.{k} must be a number ≥ 0, got {v}"));
             }
         }
+        if self.paper_activation_min > self.paper_activation_max {
+            return Err(format!(
+                "learner.paper_activation_min ({}) must not exceed learner.paper_activation_max ({})",
+                self.paper_activation_min, self.paper_activation_max
+            ));
+        }
         if self.learn_skip_below > self.max_skip_below {
             return Err(format!(
                 "learner.learn_skip_below ({}) must not exceed learner.max_skip_below ({})",
@@ -158,6 +175,15 @@ impl LearnerConfig {
             ));
         }
         Ok(())
+    }
+
+    /// The gate policy of a mode: `adaptive-paper` is the paper's, `adaptive` the configured one.
+    pub fn policy_of(&self, mode: crate::pipeline::Mode) -> Policy {
+        if mode == crate::pipeline::Mode::AdaptivePaper {
+            Policy::Paper
+        } else {
+            self.policy
+        }
     }
 
     /// The decision parameters of a camera's first frame (init phase, `max_tiles` tiles).
@@ -176,6 +202,9 @@ impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
             db: String::new(),
+            policy: Policy::Yield,
+            paper_activation_min: 0.4,
+            paper_activation_max: 0.6,
             init_frames: 10,
             window: 200,
             learning_rate: 0.1,
@@ -247,6 +276,10 @@ pub struct Observation {
     /// The paper's `S` and the far-field share, for the record.
     pub score: f64,
     pub far_share: f64,
+    /// `Sh`, the part of `S` that follows the camera's own recent decisions (the paper gate
+    /// predicts `S` under another activation from it; 0.5 in windows written before it).
+    #[serde(default = "half")]
+    pub stability: f64,
     /// The model's expected yield before the frame.
     pub expected_yield: f64,
     /// The far pass ran.
@@ -266,6 +299,10 @@ pub struct Observation {
     pub far_yield: f64,
 }
 
+fn half() -> f64 {
+    0.5
+}
+
 impl Observation {
     /// The observation of a decided frame, its far path's time and its yield (before confirmation).
     pub fn from_decision(frame: u64, d: &Decision, far_ms: f64, far_yield: usize) -> Self {
@@ -273,6 +310,7 @@ impl Observation {
             frame,
             score: d.score,
             far_share: d.far_share,
+            stability: d.stability,
             expected_yield: d.expected_yield,
             sr_on: d.sr_on,
             value_per_ms: d.value_per_ms,
@@ -289,6 +327,9 @@ impl Observation {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraLearner {
     pub camera_id: String,
+    /// The gate this state is of (a camera has one state per policy).
+    #[serde(default)]
+    pub policy: Policy,
     pub phase: Phase,
     /// The model's weights, in `stages::decision::FEATURES` order.
     pub weights: Vec<f64>,
@@ -314,14 +355,19 @@ pub struct CameraLearner {
     pub updates: u64,
     pub converged_streak: u32,
     pub window: VecDeque<Observation>,
+    /// The paper gate's threshold on `S` (0 for the yield gate).
+    #[serde(default)]
+    pub theta: f64,
 }
 
 /// A change of parameters, for the append-only history.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct UpdateRecord {
     pub camera_id: String,
+    pub policy: Policy,
     pub phase: Phase,
-    /// The bar as a probability (`P(yield ≥ 1)` below which frames are skipped).
+    /// The bar in expected far detections per frame (`bar_per_ms` times the far-path cost); the
+    /// paper gate's θ on `S`.
     pub threshold: f64,
     pub bar_per_ms: f64,
     pub yield_per_ms: f64,
@@ -371,9 +417,16 @@ fn robust_ewma(cur: f64, new: f64, a: f64) -> f64 {
 }
 
 impl CameraLearner {
-    pub fn new(camera_id: &str, _cfg: &LearnerConfig, max_tiles: usize) -> Self {
+    /// A fresh learner of the configured policy (`learner.policy`).
+    pub fn new(camera_id: &str, cfg: &LearnerConfig, max_tiles: usize) -> Self {
+        Self::of_policy(camera_id, cfg.policy, max_tiles)
+    }
+
+    /// A fresh learner of `policy`, in init.
+    pub fn of_policy(camera_id: &str, policy: Policy, max_tiles: usize) -> Self {
         Self {
             camera_id: camera_id.to_string(),
+            policy,
             phase: Phase::Init,
             weights: vec![0.0; N_FEATURES],
             bar_per_ms: 0.0,
@@ -389,6 +442,7 @@ impl CameraLearner {
             updates: 0,
             converged_streak: 0,
             window: VecDeque::new(),
+            theta: 0.0,
         }
     }
 
@@ -411,10 +465,13 @@ impl CameraLearner {
         }
     }
 
-    /// The bar in expected far detections per frame (what `threshold` reports; 0 in init).
+    /// The bar in expected far detections per frame (what `threshold` reports; 0 in init); the
+    /// paper gate's θ.
     pub fn threshold(&self) -> f64 {
         if self.phase == Phase::Init {
             0.0
+        } else if self.policy == Policy::Paper {
+            self.theta
         } else {
             self.yield_of_bar(self.bar_per_ms)
         }
@@ -423,6 +480,10 @@ impl CameraLearner {
     /// Keeps the bar where the phase wants it as the cost and yield means move: in learn, the
     /// bar of `learn_skip_below`; in optimize, at most that of `max_skip_below`.
     fn hold_bar(&mut self, cfg: &LearnerConfig) {
+        if self.policy == Policy::Paper {
+            self.bar_per_ms = 0.0;
+            return;
+        }
         match self.phase {
             Phase::Init => self.bar_per_ms = 0.0,
             Phase::Learn => self.bar_per_ms = self.bar_of_yield(cfg.learn_skip_below),
@@ -433,12 +494,16 @@ impl CameraLearner {
     /// The parameters the next decision uses.
     pub fn params(&self, cfg: &LearnerConfig) -> DecisionParams {
         let k = cfg.explore_every;
+        // The paper gate explores while it learns θ; in optimize its rule alone decides.
+        let explores = !(self.policy == Policy::Paper && self.phase == Phase::Optimize);
         DecisionParams {
+            policy: self.policy,
+            theta: self.theta,
             weights: self.weights.clone(),
             bar_per_ms: self.bar(),
             cost_ms: self.cost_ms,
             ms_per_mpx: self.ms_per_mpx,
-            explore: k > 0 && self.under_bar % k == k - 1,
+            explore: explores && k > 0 && self.under_bar % k == k - 1,
             always: self.phase == Phase::Init,
             recent_yield: self.recent_yield,
             far_m: self.far_m,
@@ -539,6 +604,7 @@ impl CameraLearner {
         let st = self.stats();
         UpdateRecord {
             camera_id: self.camera_id.clone(),
+            policy: self.policy,
             phase: self.phase,
             threshold: self.threshold(),
             bar_per_ms: self.bar(),
@@ -590,6 +656,9 @@ impl CameraLearner {
         self.window.push_back(obs);
         while self.window.len() > cfg.window.max(2) {
             self.window.pop_front();
+        }
+        if self.policy == Policy::Paper {
+            return self.observe_paper(cfg);
         }
         self.hold_bar(cfg);
         match self.phase {
@@ -721,12 +790,15 @@ pub struct Learners {
     inner: Mutex<LearnersInner>,
 }
 
+/// A learner's key: the camera and the gate policy (a camera has one state per policy).
+type Key = (String, Policy);
+
 #[derive(Debug, Default)]
 struct LearnersInner {
-    cameras: HashMap<String, CameraLearner>,
-    transient: HashMap<String, Transient>,
+    cameras: HashMap<Key, CameraLearner>,
+    transient: HashMap<Key, Transient>,
     /// Cameras changed since the last flush, and history not yet written.
-    dirty: HashMap<String, u64>,
+    dirty: HashMap<Key, u64>,
     history: Vec<UpdateRecord>,
     frames_since_flush: u64,
 }
@@ -757,7 +829,7 @@ impl<'a> FrameOutcome<'a> {
 
 impl Learners {
     pub fn new(cfg: &LearnerConfig, tiles_cap: usize, loaded: Vec<CameraLearner>) -> Self {
-        let cameras = loaded.into_iter().map(|c| (c.camera_id.clone(), c)).collect();
+        let cameras = loaded.into_iter().map(|c| ((c.camera_id.clone(), c.policy), c)).collect();
         Self {
             cfg: cfg.clone(),
             tiles_cap,
@@ -781,38 +853,60 @@ impl Learners {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn key(&self, inner: &LearnersInner, camera: &str) -> String {
-        if inner.cameras.contains_key(camera) || inner.cameras.len() < self.cfg.max_cameras.max(1) {
-            camera.to_string()
+    /// The key of `camera`'s `policy` learner: beyond `max_cameras` cameras, new ones share
+    /// `other`.
+    fn key(&self, inner: &LearnersInner, camera: &str, policy: Policy) -> Key {
+        let key = (camera.to_string(), policy);
+        // Every frame of a known learner takes the first test; only a new one walks the keys.
+        if inner.cameras.contains_key(&key) || inner.cameras.keys().any(|(c, _)| c == camera) {
+            return key;
+        }
+        let count = inner.cameras.keys().map(|(c, _)| c).collect::<std::collections::HashSet<_>>().len();
+        if count < self.cfg.max_cameras.max(1) {
+            key
         } else {
-            "other".to_string()
+            ("other".to_string(), policy)
         }
     }
 
-    /// The decision parameters and recent decisions for a camera (creating its learner).
-    pub fn params(&self, camera: &str) -> (DecisionParams, Vec<bool>) {
-        let mut inner = self.lock();
-        let key = self.key(&inner, camera);
-        let l = inner
-            .cameras
+    /// The learner of `key`, created in init when it has none. A camera that has state of the
+    /// other policy only (a database written under the other `learner.policy`) starts this one
+    /// fresh and says so once; the other state stays as it is.
+    fn entry<'a>(&self, cameras: &'a mut HashMap<Key, CameraLearner>, key: &Key) -> &'a mut CameraLearner {
+        if !cameras.contains_key(key) {
+            if let Some(other) = cameras.keys().find(|(c, p)| c == &key.0 && p != &key.1) {
+                tracing::info!(
+                    camera = %key.0,
+                    policy = key.1.as_str(),
+                    kept = other.1.as_str(),
+                    "this camera's learned state is of the other gate policy: the {} gate starts fresh in init (the {} state is kept)",
+                    key.1,
+                    other.1
+                );
+            }
+        }
+        cameras
             .entry(key.clone())
-            .or_insert_with(|| CameraLearner::new(&key, &self.cfg, self.tiles_cap));
+            .or_insert_with(|| CameraLearner::of_policy(&key.0, key.1, self.tiles_cap))
+    }
+
+    /// The decision parameters and recent decisions for a camera's `policy` learner (creating it).
+    pub fn params(&self, camera: &str, policy: Policy) -> (DecisionParams, Vec<bool>) {
+        let mut inner = self.lock();
+        let key = self.key(&inner, camera, policy);
+        let l = self.entry(&mut inner.cameras, &key);
         (l.params(&self.cfg), l.recent_decisions(self.cfg.stability_window))
     }
 
     /// Records a frame's outcome: its observation, the model's lesson (at once, or once the
     /// next frames confirmed the yield), the coherence. Returns true when enough frames
     /// accumulated for a flush.
-    pub fn observe(&self, camera: &str, out: FrameOutcome<'_>) -> bool {
+    pub fn observe(&self, camera: &str, policy: Policy, out: FrameOutcome<'_>) -> bool {
         let mut guard = self.lock();
         let inner = &mut *guard;
-        let key = self.key(inner, camera);
+        let key = self.key(inner, camera, policy);
         let cfg = &self.cfg;
-        let cap = self.tiles_cap;
-        let l = inner
-            .cameras
-            .entry(key.clone())
-            .or_insert_with(|| CameraLearner::new(&key, cfg, cap));
+        let l = self.entry(&mut inner.cameras, &key);
         let t = inner.transient.entry(key.clone()).or_default();
         let d = out.decision;
         let ran = out.far_yield.is_some() && d.sr_on;
@@ -888,8 +982,14 @@ impl Learners {
     /// pipeline, then the outcome. Returns the result and whether a flush is due. The sidecar,
     /// `farsight eval` and `farsight bench` all run adaptive frames through here, so one camera's
     /// sequence gives the same decisions in each.
-    pub fn run_adaptive(&self, pipeline: &Pipeline, frame: &Frame, camera: &str) -> Result<(FrameResult, bool), PipelineError> {
-        self.run_adaptive_given(pipeline, frame, camera, None)
+    pub fn run_adaptive(
+        &self,
+        pipeline: &Pipeline,
+        frame: &Frame,
+        camera: &str,
+        policy: Policy,
+    ) -> Result<(FrameResult, bool), PipelineError> {
+        self.run_adaptive_given(pipeline, frame, camera, policy, None)
     }
 
     /// [`Learners::run_adaptive`] with the frame's depth computed ahead when given (a pipelined
@@ -900,36 +1000,67 @@ impl Learners {
         pipeline: &Pipeline,
         frame: &Frame,
         camera: &str,
+        policy: Policy,
         depth: Option<Depth>,
     ) -> Result<(FrameResult, bool), PipelineError> {
-        let (params, recent) = self.params(camera);
+        let (params, recent) = self.params(camera, policy);
         let r = pipeline.run_adaptive_given(frame, &params, &recent, depth)?;
         let flush = match FrameOutcome::of(&r) {
-            Some(o) => self.observe(camera, o),
+            Some(o) => self.observe(camera, policy, o),
             None => false,
         };
         Ok((r, flush))
     }
 
-    /// A copy of one camera's state.
-    pub fn get(&self, camera: &str) -> Option<CameraLearner> {
-        self.lock().cameras.get(camera).cloned()
+    /// [`Learners::run_adaptive`] on a stream with tracks: the gate over the stream's far crops,
+    /// a real-time frame's far pass within its budget ([`Pipeline::run_adaptive_on_stream`]).
+    pub fn run_adaptive_on_stream(
+        &self,
+        pipeline: &Pipeline,
+        frame: &Frame,
+        camera: &str,
+        policy: Policy,
+        stream: StreamContext<'_>,
+    ) -> Result<(FrameResult, bool), PipelineError> {
+        let (params, recent) = self.params(camera, policy);
+        let r = pipeline.run_adaptive_on_stream(frame, &params, &recent, stream, None)?;
+        let flush = match FrameOutcome::of(&r) {
+            Some(o) => self.observe(camera, policy, o),
+            None => false,
+        };
+        Ok((r, flush))
     }
 
-    /// All cameras.
+    /// A copy of one camera's state under `policy`.
+    pub fn get(&self, camera: &str, policy: Policy) -> Option<CameraLearner> {
+        self.lock().cameras.get(&(camera.to_string(), policy)).cloned()
+    }
+
+    /// All cameras' states (of every policy), by camera and policy.
     pub fn all(&self) -> Vec<CameraLearner> {
-        self.lock().cameras.values().cloned().collect()
+        let mut v: Vec<CameraLearner> = self.lock().cameras.values().cloned().collect();
+        // The database's order: camera, then the policy's name.
+        v.sort_by(|a, b| (&a.camera_id, a.policy.as_str()).cmp(&(&b.camera_id, b.policy.as_str())));
+        v
     }
 
-    /// Puts a camera back into init.
+    /// Puts a camera back into init: its state under the configured policy, and under any other
+    /// policy it has. Returns the configured policy's fresh state.
     pub fn reset(&self, camera: &str) -> CameraLearner {
         let mut inner = self.lock();
-        let fresh = CameraLearner::new(camera, &self.cfg, self.tiles_cap);
-        inner.cameras.insert(camera.to_string(), fresh.clone());
-        inner.transient.remove(camera);
-        inner.history.push(fresh.record("reset".into()));
-        inner.dirty.insert(camera.to_string(), 1);
-        fresh
+        let mut policies: Vec<Policy> = inner.cameras.keys().filter(|(c, _)| c == camera).map(|(_, p)| *p).collect();
+        if !policies.contains(&self.cfg.policy) {
+            policies.push(self.cfg.policy);
+        }
+        for p in policies {
+            let key = (camera.to_string(), p);
+            let fresh = CameraLearner::of_policy(camera, p, self.tiles_cap);
+            inner.history.push(fresh.record("reset".into()));
+            inner.cameras.insert(key.clone(), fresh);
+            inner.transient.remove(&key);
+            inner.dirty.insert(key, 1);
+        }
+        CameraLearner::of_policy(camera, self.cfg.policy, self.tiles_cap)
     }
 
     /// Puts imported cameras in (all or none): refused when one already has state and not
@@ -943,24 +1074,31 @@ impl Learners {
         limits: &transfer::Limits,
     ) -> Result<Vec<CameraLearner>, transfer::TransferError> {
         let mut inner = self.lock();
-        let existing: std::collections::HashSet<String> = inner.cameras.keys().cloned().collect();
+        let existing: std::collections::HashSet<Key> = inner.cameras.keys().cloned().collect();
         let (states, history) = transfer::plan_import(origin, doc, opts, limits, &existing, "this sidecar", &self.cfg)?;
-        let added = states.iter().filter(|s| !existing.contains(&s.camera_id)).count();
+        let cameras: std::collections::HashSet<&str> = existing.iter().map(|(c, _)| c.as_str()).collect();
+        let added = states
+            .iter()
+            .map(|s| s.camera_id.as_str())
+            .filter(|c| !cameras.contains(c))
+            .collect::<std::collections::HashSet<_>>()
+            .len();
         let max = self.cfg.max_cameras.max(1);
-        if existing.len() + added > max {
+        if cameras.len() + added > max {
             return Err(transfer::TransferError::Field {
                 origin: origin.into(),
                 field: "cameras".into(),
                 detail: format!(
                     "{added} new cameras would make {} here, learner.max_cameras is {max}",
-                    existing.len() + added
+                    cameras.len() + added
                 ),
             });
         }
         for s in &states {
-            inner.cameras.insert(s.camera_id.clone(), s.clone());
-            inner.transient.remove(&s.camera_id);
-            inner.dirty.insert(s.camera_id.clone(), 1);
+            let key = (s.camera_id.clone(), s.policy);
+            inner.cameras.insert(key.clone(), s.clone());
+            inner.transient.remove(&key);
+            inner.dirty.insert(key, 1);
         }
         inner.history.extend(history);
         Ok(states)
@@ -969,7 +1107,7 @@ impl Learners {
     /// Takes what must be written: changed cameras' states and new history.
     pub fn take_pending(&self) -> (Vec<CameraLearner>, Vec<UpdateRecord>) {
         let mut inner = self.lock();
-        let dirty: Vec<String> = inner.dirty.drain().map(|(k, _)| k).collect();
+        let dirty: Vec<Key> = inner.dirty.drain().map(|(k, _)| k).collect();
         let states = dirty.iter().filter_map(|k| inner.cameras.get(k).cloned()).collect();
         let history = std::mem::take(&mut inner.history);
         inner.frames_since_flush = 0;
@@ -980,7 +1118,7 @@ impl Learners {
     pub fn restore_pending(&self, states: Vec<CameraLearner>, mut history: Vec<UpdateRecord>) {
         let mut inner = self.lock();
         for s in states {
-            inner.dirty.entry(s.camera_id).or_insert(1);
+            inner.dirty.entry((s.camera_id, s.policy)).or_insert(1);
         }
         history.append(&mut inner.history);
         inner.history = history;
@@ -995,9 +1133,9 @@ mod tests {
     fn run(learners: &Learners, cam: &mut soak::SyntheticCamera, n: usize) -> Vec<soak::SyntheticFrame> {
         (0..n)
             .map(|_| {
-                let (p, recent) = learners.params("c");
+                let (p, recent) = learners.params("c", Policy::Yield);
                 let f = cam.frame(&p, &recent);
-                learners.observe("c", f.outcome());
+                learners.observe("c", Policy::Yield, f.outcome());
                 f
             })
             .collect()
@@ -1010,9 +1148,9 @@ mod tests {
         let mut cam = soak::SyntheticCamera::new(7);
         let init = run(&learners, &mut cam, cfg.init_frames as usize);
         assert!(init.iter().all(|f| f.decision.sr_on), "init runs the far pass on every frame");
-        assert_eq!(learners.get("c").unwrap().phase, Phase::Learn);
+        assert_eq!(learners.get("c", Policy::Yield).unwrap().phase, Phase::Learn);
         let frames = run(&learners, &mut cam, 1500);
-        let l = learners.get("c").unwrap();
+        let l = learners.get("c", Policy::Yield).unwrap();
         assert_eq!(l.phase, Phase::Optimize, "{:?}", l.stats());
         // The last 500 frames: most frames without a far object are skipped, almost every
         // object is found.
@@ -1039,6 +1177,39 @@ mod tests {
         let under: Vec<&soak::SyntheticFrame> = frames.iter().filter(|f| f.decision.under_bar).collect();
         let explored = under.iter().filter(|f| f.decision.explore).count();
         assert_eq!(explored, under.len() / cfg.explore_every as usize, "{explored} of {}", under.len());
+    }
+
+    #[test]
+    fn the_paper_gate_learns_theta_then_holds_the_activation_in_its_band() {
+        let cfg = LearnerConfig::default();
+        let learners = Learners::new(&cfg, 6, Vec::new());
+        let mut cam = soak::SyntheticCamera::new(11);
+        let mut tail = Vec::new();
+        for i in 0..800 {
+            let (p, recent) = learners.params("c", Policy::Paper);
+            assert_eq!(p.policy, Policy::Paper);
+            let f = cam.frame(&p, &recent);
+            learners.observe("c", Policy::Paper, f.outcome());
+            if i >= 600 {
+                tail.push(f.decision.sr_on);
+            }
+        }
+        let l = learners.get("c", Policy::Paper).unwrap();
+        assert_eq!((l.policy, l.phase), (Policy::Paper, Phase::Optimize), "{:?}", l.stats());
+        assert!(l.theta > 0.0 && l.theta < 1.0, "θ {}", l.theta);
+        let activation = tail.iter().filter(|&&on| on).count() as f64 / tail.len() as f64;
+        eprintln!("paper gate: activation {activation:.3} over the last 200 frames, θ {:.3}", l.theta);
+        // θ aims at the band's middle half and holds the band against Sh's feedback (0.52
+        // measured with this seed).
+        assert!(
+            (cfg.paper_activation_min..=cfg.paper_activation_max).contains(&activation),
+            "activation {activation}, θ {}",
+            l.theta
+        );
+        // The yield gate of the same camera is another state, untouched.
+        assert!(learners.get("c", Policy::Yield).is_none());
+        let (p, _) = learners.params("c", Policy::Yield);
+        assert_eq!((p.policy, p.always), (Policy::Yield, true), "a fresh yield learner starts in init");
     }
 
     fn det(x: f32, h: f32, branch: Branch) -> Detection {
@@ -1088,6 +1259,7 @@ mod tests {
         for _ in 0..20 {
             learners.observe(
                 "c",
+                Policy::Yield,
                 FrameOutcome {
                     decision: &d,
                     far_ms: 100.0,
@@ -1096,7 +1268,7 @@ mod tests {
                 },
             );
         }
-        let l = learners.get("c").unwrap();
+        let l = learners.get("c", Policy::Yield).unwrap();
         assert!(l.coherence > cfg.coherence_min, "{}", l.coherence);
         // A far car that persists, and one that flickers (a later far pass does not see it).
         let real = det(700.0, 20.0, Branch::Far);
@@ -1106,6 +1278,7 @@ mod tests {
         let frame = l.frames_seen + 1;
         learners.observe(
             "c",
+            Policy::Yield,
             FrameOutcome {
                 decision: &d,
                 far_ms: 100.0,
@@ -1114,7 +1287,7 @@ mod tests {
             },
         );
         assert_eq!(
-            learners.get("c").unwrap().window.back().unwrap().far_yield,
+            learners.get("c", Policy::Yield).unwrap().window.back().unwrap().far_yield,
             2.0,
             "raw until confirmed"
         );
@@ -1122,6 +1295,7 @@ mod tests {
         next.push(real);
         learners.observe(
             "c",
+            Policy::Yield,
             FrameOutcome {
                 decision: &d,
                 far_ms: 100.0,
@@ -1131,6 +1305,7 @@ mod tests {
         );
         learners.observe(
             "c",
+            Policy::Yield,
             FrameOutcome {
                 decision: &d,
                 far_ms: 100.0,
@@ -1138,7 +1313,7 @@ mod tests {
                 detections: &near,
             },
         );
-        let l = learners.get("c").unwrap();
+        let l = learners.get("c", Policy::Yield).unwrap();
         let o = l.window.iter().find(|o| o.frame == frame).unwrap();
         assert_eq!(o.far_yield, 1.0, "the flicker was refuted");
         // Unrelated frames (a folder of images): yields count at once.
@@ -1146,6 +1321,7 @@ mod tests {
         let y = [det(700.0, 20.0, Branch::Far), det(900.0, 20.0, Branch::Far)];
         learners.observe(
             "c",
+            Policy::Yield,
             FrameOutcome {
                 decision: &d,
                 far_ms: 100.0,
@@ -1153,7 +1329,7 @@ mod tests {
                 detections: &y,
             },
         );
-        let l = learners.get("c").unwrap();
+        let l = learners.get("c", Policy::Yield).unwrap();
         assert_eq!((l.labels, l.window[0].far_yield), (1, 2.0));
         // Zero weights expect one detection; two make the expected yield rise.
         assert!(l.weights[0] > 0.0, "{:?}", l.weights);

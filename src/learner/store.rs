@@ -382,8 +382,8 @@ impl Store {
     pub async fn load_all(&self) -> Result<Vec<CameraLearner>, StoreError> {
         let rows = sqlx::query(
             "SELECT camera_id, phase, threshold, far_distance_m, max_tiles, frames_seen, updates, converged_streak, window_json,
-                    weights_json, bar_per_ms, cost_ms, recent_yield, coherence, under_bar, labels, ms_per_mpx
-             FROM learner_state ORDER BY camera_id",
+                    weights_json, bar_per_ms, cost_ms, recent_yield, coherence, under_bar, labels, ms_per_mpx, policy, theta
+             FROM learner_state ORDER BY camera_id, policy",
         )
         .fetch_all(&self.pool)
         .await
@@ -411,8 +411,12 @@ impl Store {
             let weights_json: String = r.try_get(9).map_err(|e| bad("weights_json", e.to_string()))?;
             let weights = super::transfer::weights_from_json(&weights_json).map_err(|d| bad("weights_json", d))?;
             let _threshold = real(2, "threshold")?;
+            let policy: String = r.try_get(17).map_err(|e| bad("policy", e.to_string()))?;
+            let policy = super::Policy::parse(&policy).map_err(|d| bad("policy", d))?;
             out.push(CameraLearner {
                 camera_id: camera_id.clone(),
+                policy,
+                theta: real(18, "theta")?,
                 phase,
                 weights,
                 bar_per_ms: real(10, "bar_per_ms")?,
@@ -440,12 +444,18 @@ impl Store {
         }
     }
 
-    /// The cameras that have a stored state.
-    pub async fn camera_ids(&self) -> Result<Vec<String>, StoreError> {
-        sqlx::query_scalar("SELECT camera_id FROM learner_state ORDER BY camera_id")
+    /// The cameras that have a stored state, each with the policy of that state.
+    pub async fn camera_ids(&self) -> Result<Vec<(String, super::Policy)>, StoreError> {
+        let rows: Vec<(String, String)> = sqlx::query_as("SELECT camera_id, policy FROM learner_state ORDER BY camera_id, policy")
             .fetch_all(&self.pool)
             .await
-            .map_err(|e| self.err(e))
+            .map_err(|e| self.err(e))?;
+        rows.into_iter()
+            .map(|(c, p)| {
+                let policy = super::Policy::parse(&p).map_err(|d| self.corrupt(&c, "policy", d))?;
+                Ok((c, policy))
+            })
+            .collect()
     }
 
     /// Writes states and history in one transaction.
@@ -477,16 +487,16 @@ impl Store {
             let stats = s.stats();
             sqlx::query(
                 "INSERT INTO learner_state (camera_id, phase, threshold, far_distance_m, max_tiles, frames_seen, updates, converged_streak, window_json, activation_ratio, updated_at,
-                                            weights_json, bar_per_ms, cost_ms, recent_yield, coherence, under_bar, labels, yield_per_ms, ms_per_mpx)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19)
-                 ON CONFLICT (camera_id) DO UPDATE SET phase = excluded.phase, threshold = excluded.threshold,
+                                            weights_json, bar_per_ms, cost_ms, recent_yield, coherence, under_bar, labels, yield_per_ms, ms_per_mpx, policy, theta)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19, ?20, ?21)
+                 ON CONFLICT (camera_id, policy) DO UPDATE SET phase = excluded.phase, threshold = excluded.threshold,
                    far_distance_m = excluded.far_distance_m, max_tiles = excluded.max_tiles, frames_seen = excluded.frames_seen,
                    updates = excluded.updates, converged_streak = excluded.converged_streak, window_json = excluded.window_json,
                    activation_ratio = excluded.activation_ratio, updated_at = excluded.updated_at,
                    weights_json = excluded.weights_json, bar_per_ms = excluded.bar_per_ms,
                    cost_ms = excluded.cost_ms, recent_yield = excluded.recent_yield, coherence = excluded.coherence,
                    under_bar = excluded.under_bar, labels = excluded.labels, yield_per_ms = excluded.yield_per_ms,
-                   ms_per_mpx = excluded.ms_per_mpx",
+                   ms_per_mpx = excluded.ms_per_mpx, theta = excluded.theta",
             )
             .bind(&s.camera_id)
             .bind(s.phase.as_str())
@@ -507,6 +517,8 @@ impl Store {
             .bind(i64::try_from(s.labels).unwrap_or(i64::MAX))
             .bind(stats.yield_per_ms)
             .bind(s.ms_per_mpx)
+            .bind(s.policy.as_str())
+            .bind(s.theta)
             .execute(&mut *tx)
             .await
             .map_err(|e| self.err(e))?;
@@ -514,8 +526,8 @@ impl Store {
         for h in history {
             sqlx::query(
                 "INSERT INTO learner_history (camera_id, seq, at, phase, threshold, curvature_threshold, density_threshold, visibility_threshold, far_distance_m, max_tiles, frames_seen, activation_ratio, reason,
-                                              bar_per_ms, yield_per_ms, cost_ms, capture)
-                 VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM learner_history WHERE camera_id = ?1), strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?2, ?3, 0, 0, 0, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12)",
+                                              bar_per_ms, yield_per_ms, cost_ms, capture, policy)
+                 VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM learner_history WHERE camera_id = ?1), strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), ?2, ?3, 0, 0, 0, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
             )
             .bind(&h.camera_id)
             .bind(h.phase.as_str())
@@ -529,6 +541,7 @@ impl Store {
             .bind(h.yield_per_ms)
             .bind(h.cost_ms)
             .bind(h.capture)
+            .bind(h.policy.as_str())
             .execute(&mut *tx)
             .await
             .map_err(|e| self.err(e))?;

@@ -1,14 +1,17 @@
 //! Learned state that moves between vehicles: the versioned JSON document of `farsight learner
 //! export` / `import` / `merge` and of the `ExportLearner` / `ImportLearner` RPCs.
 //!
-//! A document is `{"version": 2, "origin": "…", "cameras": [{…}, …]}`; each camera carries its
-//! model (weights by feature name), bar, running means, phase, counters and sliding window exactly
-//! as the learner holds them, so a camera exported and imported (under another name) continues
+//! A document is `{"version": 3, "origin": "…", "cameras": [{…}, …]}`; each camera carries its
+//! gate policy (`yield` or `paper`, with the paper gate's θ), model (weights by feature name),
+//! bar, running means, phase, counters and sliding window exactly as the learner holds them, so a camera exported and imported (under another name) continues
 //! where it was. Reading is strict: unknown fields, an unknown version, values out of range,
 //! weights that are not finite, unknown features and repeated cameras are refused with a message
 //! naming the field (`cameras[2].weights.score: …`). A weight this document does not name (a
-//! feature added after it was written) starts at 0. Version 1 (the activation-ratio learner's θ
-//! and gates) is refused: nothing in it carries over to the yield gate. The SQL stays in
+//! feature added after it was written) starts at 0. Version 2 (before the paper gate) is read
+//! as yield-gate cameras. Version 1 (the activation-ratio learner's θ and gates) is refused:
+//! nothing in it carries over to the yield gate. A camera appears at most once per policy; an
+//! import puts each state under its own policy (a camera's paper state never replaces its yield
+//! state), and [`merge`] refuses cameras of different policies. The SQL stays in
 //! [`super::store`].
 //!
 //! [`merge`] combines cameras (of one vehicle or many) into one seed: each weight, the bar, the
@@ -22,14 +25,16 @@ use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 
 use serde::{Deserialize, Serialize};
 
-use super::{CameraLearner, LearnerConfig, Observation, Phase, UpdateRecord};
+use super::{CameraLearner, LearnerConfig, Observation, Phase, Policy, UpdateRecord};
 use crate::stages::decision::{FEATURES, N_FEATURES};
 
 /// The document version this build writes and reads.
-pub const VERSION: u64 = 2;
-/// Largest document accepted, bytes (a camera with a 100-frame window is about 20 KB).
+pub const VERSION: u64 = 3;
+/// The version before the paper gate, still read (its cameras are of the yield gate).
+pub const VERSION_YIELD_ONLY: u64 = 2;
+/// Largest document accepted, bytes (a camera with a 100-frame window is about 20 KB; the default window is 200).
 pub const MAX_DOCUMENT_BYTES: usize = 16 << 20;
-/// Longest window accepted per camera (the learner keeps `learner.window`, 100 by default, and
+/// Longest window accepted per camera (the learner keeps `learner.window`, 200 by default, and
 /// trims a longer one at its next frame).
 pub const MAX_WINDOW: usize = 100_000;
 /// Largest far distance accepted, metres.
@@ -67,6 +72,12 @@ pub type ObservationDoc = Observation;
 #[serde(deny_unknown_fields)]
 pub struct CameraDoc {
     pub camera_id: String,
+    /// The gate: `yield` or `paper` (absent in version 2: `yield`).
+    #[serde(default)]
+    pub policy: Policy,
+    /// The paper gate's threshold on `S`, 0..=1 (0 for the yield gate).
+    #[serde(default)]
+    pub theta: f64,
     /// `init`, `learn` or `optimize`.
     pub phase: Phase,
     /// The model's weights by feature name (`stages::decision::FEATURES`), each finite, at most
@@ -97,7 +108,7 @@ pub struct CameraDoc {
     pub window: Vec<ObservationDoc>,
 }
 
-/// A learner document, version 2.
+/// A learner document, version 3 (or 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LearnerDocument {
@@ -148,6 +159,8 @@ impl From<&CameraLearner> for CameraDoc {
     fn from(l: &CameraLearner) -> Self {
         CameraDoc {
             camera_id: l.camera_id.clone(),
+            policy: l.policy,
+            theta: l.theta,
             phase: l.phase,
             weights: weights_map(&l.weights),
             bar_per_ms: l.bar_per_ms,
@@ -172,6 +185,8 @@ impl CameraDoc {
     fn learner(&self) -> CameraLearner {
         CameraLearner {
             camera_id: self.camera_id.clone(),
+            policy: self.policy,
+            theta: self.theta,
             phase: self.phase,
             weights: weights_from_map(&self.weights).unwrap_or_else(|_| vec![0.0; N_FEATURES]),
             bar_per_ms: self.bar_per_ms,
@@ -215,7 +230,7 @@ pub struct ImportOptions {
 /// Every camera in `cameras` as a document (sorted by camera id).
 pub fn export(cameras: &[CameraLearner], origin: &str) -> LearnerDocument {
     let mut cameras: Vec<CameraDoc> = cameras.iter().map(CameraDoc::from).collect();
-    cameras.sort_by(|a, b| a.camera_id.cmp(&b.camera_id));
+    cameras.sort_by(|a, b| (&a.camera_id, a.policy.as_str()).cmp(&(&b.camera_id, b.policy.as_str())));
     LearnerDocument {
         version: VERSION,
         origin: origin.to_string(),
@@ -257,7 +272,7 @@ pub fn parse(origin: &str, text: &str, limits: &Limits) -> Result<LearnerDocumen
     };
     match obj.get("version") {
         None => return Err(field(origin, "version", format!("missing (this farsight reads version {VERSION})"))),
-        Some(v) if v.as_u64() == Some(VERSION) => {}
+        Some(v) if v.as_u64() == Some(VERSION) || v.as_u64() == Some(VERSION_YIELD_ONLY) => {}
         Some(v) if v.as_u64() == Some(1) => {
             return Err(field(
                 origin,
@@ -273,7 +288,7 @@ pub fn parse(origin: &str, text: &str, limits: &Limits) -> Result<LearnerDocumen
             return Err(field(
                 origin,
                 "version",
-                format!("{v} is not supported (this farsight reads version {VERSION})"),
+                format!("{v} is not supported (this farsight reads versions {VERSION_YIELD_ONLY} and {VERSION})"),
             ))
         }
     }
@@ -308,13 +323,17 @@ pub fn validate(origin: &str, doc: &LearnerDocument, limits: &Limits) -> Result<
     for (i, c) in doc.cameras.iter().enumerate() {
         let at = |name: &str| format!("cameras[{i}].{name}");
         check_camera_id(origin, &at("camera_id"), &c.camera_id, limits)?;
-        if !seen.insert(c.camera_id.as_str()) {
+        if !seen.insert((c.camera_id.as_str(), c.policy)) {
             return Err(field(
                 origin,
                 at("camera_id"),
-                format!("camera {:?} appears more than once in the document", c.camera_id),
+                format!(
+                    "camera {:?} appears more than once in the document under policy {}",
+                    c.camera_id, c.policy
+                ),
             ));
         }
+        in_unit(origin, at("theta"), c.theta)?;
         weights_from_map(&c.weights).map_err(|(k, d)| field(origin, at(&format!("weights.{k}")), d))?;
         in_range(origin, at("bar_per_ms"), c.bar_per_ms, 1000.0, "detections per ms")?;
         in_range(origin, at("cost_ms"), c.cost_ms, MAX_COST_MS, "a time in ms")?;
@@ -365,7 +384,7 @@ pub fn validate(origin: &str, doc: &LearnerDocument, limits: &Limits) -> Result<
         }
         for (j, o) in c.window.iter().enumerate() {
             let at = |name: &str| format!("cameras[{i}].window[{j}].{name}");
-            for (name, v) in [("score", o.score), ("far_share", o.far_share)] {
+            for (name, v) in [("score", o.score), ("far_share", o.far_share), ("stability", o.stability)] {
                 in_unit(origin, at(name), v)?;
             }
             in_range(origin, at("expected_yield"), o.expected_yield, MAX_YIELD, "a yield")?;
@@ -415,7 +434,7 @@ pub fn plan_import(
     doc: &LearnerDocument,
     opts: &ImportOptions,
     limits: &Limits,
-    existing: &HashSet<String>,
+    existing: &HashSet<(String, Policy)>,
     target: &str,
     cfg: &LearnerConfig,
 ) -> Result<(Vec<CameraLearner>, Vec<UpdateRecord>), TransferError> {
@@ -442,7 +461,7 @@ pub fn plan_import(
         if let Some(name) = &opts.rename {
             l.camera_id = name.clone();
         }
-        if existing.contains(&l.camera_id) && !opts.replace {
+        if existing.contains(&(l.camera_id.clone(), l.policy)) && !opts.replace {
             return Err(TransferError::Exists {
                 origin: origin.into(),
                 field: format!("cameras[{i}].camera_id"),
@@ -498,6 +517,18 @@ pub fn merge(docs: &[(String, LearnerDocument)], camera: Option<&str>, name: &st
         let what = camera.map_or("no cameras".to_string(), |c| format!("no camera {c:?}"));
         return Err(field("learner merge", "cameras", format!("{what} in {} document(s)", docs.len())));
     }
+    // A seed is of one gate: the paper gate's θ and the yield gate's bar do not mix.
+    let policy = picked[0].1.policy;
+    if let Some((o, c)) = picked.iter().find(|(_, c)| c.policy != policy) {
+        return Err(field(
+            o,
+            format!("camera {:?}: policy", c.camera_id),
+            format!(
+                "{} while camera {:?} is {policy}: merge cameras of one gate policy (give --camera, or split the documents)",
+                c.policy, picked[0].1.camera_id
+            ),
+        ));
+    }
     let med = |f: &dyn Fn(&CameraDoc) -> f64| median(&mut picked.iter().map(|(_, c)| f(c)).collect::<Vec<_>>());
     let mut by_origin: Vec<(String, Vec<String>)> = Vec::new();
     let mut index: HashMap<&str, usize> = HashMap::new();
@@ -515,6 +546,8 @@ pub fn merge(docs: &[(String, LearnerDocument)], camera: Option<&str>, name: &st
         .collect();
     let seed = CameraDoc {
         camera_id: name.to_string(),
+        policy,
+        theta: med(&|c| c.theta),
         phase: Phase::Init,
         weights,
         bar_per_ms: med(&|c| c.bar_per_ms),
@@ -568,6 +601,7 @@ mod tests {
             frame: 500,
             score: 0.1 + score_weight.abs() / 30.0,
             far_share: 0.25,
+            stability: 0.5,
             expected_yield: 0.4,
             sr_on: true,
             value_per_ms: 0.003,
@@ -598,13 +632,27 @@ mod tests {
     #[test]
     fn bad_documents_name_the_field() {
         let good = export(&[camera("front", 0.5, 4)], "").to_json();
-        assert!(err("{\"version\": 2,").contains("doc.json: not a JSON document"), "{}", err("{"));
+        assert!(err("{\"version\": 3,").contains("doc.json: not a JSON document"), "{}", err("{"));
         assert!(err("[]").contains("(document): not a JSON object"));
         assert!(err("{\"cameras\": []}").contains("version: missing"));
-        assert!(err(&good.replace("\"version\": 2", "\"version\": 3")).contains("version: 3 is not supported"));
-        let e = err(&good.replace("\"version\": 2", "\"version\": 1"));
+        assert!(err(&good.replace("\"version\": 3", "\"version\": 4")).contains("version: 4 is not supported"));
+        let e = err(&good.replace("\"version\": 3", "\"version\": 1"));
         assert!(e.contains("version: 1 is a document of the activation-ratio learner"), "{e}");
-        assert!(err(&good.replace("\"version\": 2", "\"version\": \"2\"")).contains("version: \"2\" is not supported"));
+        assert!(err(&good.replace("\"version\": 3", "\"version\": \"3\"")).contains("version: \"3\" is not supported"));
+        // Version 2 (before the paper gate): its cameras are of the yield gate.
+        let v2 = good
+            .replace("\"version\": 3", "\"version\": 2")
+            .replace("\"policy\": \"yield\",\n", "")
+            .replace("\"theta\": 0.0,\n", "");
+        assert!(!v2.contains("policy") && !v2.contains("theta"), "{v2}");
+        assert_eq!(parse("v2", &v2, &LIMITS).unwrap().cameras[0].policy, Policy::Yield);
+        let e = err(&good.replace("\"policy\": \"yield\"", "\"policy\": \"oracle\""));
+        assert!(
+            e.contains("cameras[0].policy: unknown variant `oracle`, expected `yield` or `paper`"),
+            "{e}"
+        );
+        let e = err(&good.replace("\"theta\": 0.0", "\"theta\": 1.5"));
+        assert!(e.contains("cameras[0].theta: 1.5 is outside 0..=1"), "{e}");
         // JSON has no NaN or infinity: such a weight is no JSON document at all.
         let e = err(&good.replace("\"score\": 0.5", "\"score\": NaN"));
         assert!(e.contains("doc.json: not a JSON document"), "{e}");
@@ -645,6 +693,12 @@ mod tests {
         assert!(e.contains("cameras[0].camera_id: empty"), "{e}");
         let two = export(&[camera("front", 0.5, 4), camera("front", 0.6, 4)], "").to_json();
         assert!(err(&two).contains("cameras[1].camera_id: camera \"front\" appears more than once"));
+        // One camera under both policies is two states, not a repeat.
+        let mut paper = camera("front", 0.6, 4);
+        paper.policy = Policy::Paper;
+        paper.theta = 0.42;
+        let both = export(&[camera("front", 0.5, 4), paper], "");
+        assert_eq!(parse("both", &both.to_json(), &LIMITS).unwrap(), both);
         // A feature this document leaves out weighs 0 (a model from before it was added).
         let fewer = good.replace("\"recent_yield\": 0.0,\n", "");
         assert_ne!(fewer, good);
@@ -656,7 +710,7 @@ mod tests {
     fn import_plan_renames_sets_phase_and_refuses_existing() {
         let cfg = LearnerConfig::default();
         let doc = export(&[camera("front", 0.5, 4)], "car-7");
-        let existing: HashSet<String> = ["seed".to_string()].into();
+        let existing: HashSet<(String, Policy)> = [("seed".to_string(), Policy::Yield)].into();
         let opts = ImportOptions {
             rename: Some("new".into()),
             phase: Some(Phase::Learn),
@@ -725,5 +779,45 @@ mod tests {
             .contains("no camera \"side\""));
         // A merged seed is itself a valid document.
         assert!(parse("m", &m.to_json(), &LIMITS).is_ok());
+        // Cameras of different gate policies do not merge; the error names the camera and policy.
+        let mut paper = camera("side", 0.5, 4);
+        paper.policy = Policy::Paper;
+        paper.theta = 0.5;
+        let mixed = vec![
+            ("a.json".to_string(), export(&[camera("front", 0.2, 2)], "")),
+            ("p.json".to_string(), export(&[paper.clone()], "")),
+        ];
+        let e = merge(&mixed, None, "seed").unwrap_err().to_string();
+        assert!(
+            e.contains("p.json: camera \"side\": policy: paper while camera \"front\" is yield"),
+            "{e}"
+        );
+        // Paper cameras merge into a paper seed with the median θ.
+        let mut p2 = paper.clone();
+        p2.theta = 0.3;
+        let papers = vec![("p.json".to_string(), export(&[paper, p2], ""))];
+        let m = merge(&papers, None, "seed").unwrap();
+        assert_eq!(m.cameras[0].policy, Policy::Paper);
+        assert!((m.cameras[0].theta - 0.4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn an_import_puts_each_state_under_its_own_policy() {
+        let cfg = LearnerConfig::default();
+        let mut paper = camera("front", 0.5, 4);
+        paper.policy = Policy::Paper;
+        paper.theta = 0.45;
+        let doc = export(&[paper], "");
+        // The camera has yield state here: the paper state goes beside it, no replace needed.
+        let existing: HashSet<(String, Policy)> = [("front".to_string(), Policy::Yield)].into();
+        let (s, _) = plan_import("f.json", &doc, &ImportOptions::default(), &LIMITS, &existing, "x.db", &cfg).unwrap();
+        assert_eq!((s[0].policy, s[0].theta), (Policy::Paper, 0.45));
+        assert_eq!(s[0].bar_per_ms, 0.0, "the paper gate has no yield bar");
+        // Its paper state exists: refused without replace.
+        let existing: HashSet<(String, Policy)> = [("front".to_string(), Policy::Paper)].into();
+        let e = plan_import("f.json", &doc, &ImportOptions::default(), &LIMITS, &existing, "x.db", &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("already has learned state"), "{e}");
     }
 }

@@ -17,6 +17,10 @@
 //! megapixel), or when the frame is one the learner explores (see `learner`), or in phase `init`
 //! (every frame). A frame without far crops has nothing far to look at and is skipped in every
 //! phase, as `dynamic` would find nothing there either.
+//!
+//! The paper's own rule stays as a baseline ([`Policy::Paper`], mode `adaptive-paper`): the far
+//! pass runs when `S > θ` (θ learned per camera, see `learner::paper`) and the frame has far
+//! crops ([`decide`] with that policy).
 
 use opencv::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -252,9 +256,49 @@ pub fn expected_yield(weights: &[f64], values: &[f64; N_FEATURES]) -> f64 {
     z.clamp(-30.0, MAX_LOG_RATE).exp()
 }
 
+/// Which rule gates the far pass: the learned yield model (the default) or the paper's
+/// fixed-weight score `S` against a learned threshold θ.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Policy {
+    #[default]
+    Yield,
+    Paper,
+}
+
+impl Policy {
+    pub const ALL: [Policy; 2] = [Policy::Yield, Policy::Paper];
+
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Policy::Yield => "yield",
+            Policy::Paper => "paper",
+        }
+    }
+
+    /// The policy of a name; the error names the allowed ones.
+    pub fn parse(s: &str) -> Result<Policy, String> {
+        Policy::ALL
+            .into_iter()
+            .find(|p| p.as_str() == s)
+            .ok_or_else(|| format!("unknown gate policy {s:?} (allowed: yield, paper)"))
+    }
+}
+
+impl std::fmt::Display for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// What the camera's learner currently believes (per camera).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DecisionParams {
+    /// The rule that decides ([`Policy::Yield`]: the fields below; [`Policy::Paper`]: `theta`,
+    /// `explore` and `always`).
+    pub policy: Policy,
+    /// The paper gate's threshold on `S` (unused by the yield gate).
+    pub theta: f64,
     /// The model's weights, in [`FEATURES`] order.
     pub weights: Vec<f64>,
     /// The far pass runs when its expected yield per millisecond reaches this (0: always).
@@ -359,8 +403,17 @@ pub fn predicted_cost_ms(crops: &FarCrops, params: &DecisionParams) -> f64 {
     }
 }
 
-/// Decides for one frame with its far `crops`.
+/// Decides for one frame with its far `crops`, by the rule of `p.policy`.
 pub fn decide(s: &SceneScores, f: &GateFeatures, crops: &FarCrops, p: &DecisionParams) -> Decision {
+    let d = decide_yield(s, f, crops, p);
+    match p.policy {
+        Policy::Yield => d,
+        Policy::Paper => decide_paper(d, crops, p),
+    }
+}
+
+/// The yield gate's decision (the learned model against the bar).
+fn decide_yield(s: &SceneScores, f: &GateFeatures, crops: &FarCrops, p: &DecisionParams) -> Decision {
     let sc = score(s);
     let expected = expected_yield(&p.weights, &f.values());
     let prob = 1.0 - (-expected).exp();
@@ -423,6 +476,34 @@ pub fn decide(s: &SceneScores, f: &GateFeatures, crops: &FarCrops, p: &DecisionP
     }
 }
 
+/// The paper's rule: the far pass runs when `S > θ` and the frame has far crops (every frame
+/// with crops in `init`; one under θ that the learner explores runs too). The record keeps the
+/// yield model's expectation and cost (`yield_gate`'s) beside it, and `threshold` is θ.
+fn decide_paper(yield_gate: Decision, crops: &FarCrops, p: &DecisionParams) -> Decision {
+    let (sc, theta) = (yield_gate.score, p.theta);
+    let (on, reason) = if crops.count == 0 {
+        (false, "no far crops: nothing far to look at".to_string())
+    } else if p.always {
+        (true, format!("{}: far pass on every frame (S {sc:.3})", p.phase))
+    } else if sc > theta {
+        (true, format!("S {sc:.3} > θ {theta:.3}"))
+    } else if p.explore {
+        (true, format!("explored: S {sc:.3} ≤ θ {theta:.3}"))
+    } else {
+        (false, format!("S {sc:.3} ≤ θ {theta:.3}"))
+    };
+    let under_bar = crops.count > 0 && !p.always && sc <= theta;
+    Decision {
+        threshold: if p.always { 0.0 } else { theta },
+        sr_on: on,
+        reason,
+        bar_per_ms: 0.0,
+        under_bar,
+        explore: on && under_bar,
+        ..yield_gate
+    }
+}
+
 /// The features by name (the `features` map of the gRPC decision record).
 pub fn feature_map(f: &GateFeatures) -> std::collections::HashMap<String, f64> {
     FEATURES.iter().zip(f.values()).skip(1).map(|(k, v)| (k.to_string(), v)).collect()
@@ -452,6 +533,8 @@ mod tests {
         let mut weights = vec![0.0; N_FEATURES];
         weights[0] = bias;
         DecisionParams {
+            policy: Policy::Yield,
+            theta: 0.0,
             weights,
             bar_per_ms: 0.002,
             cost_ms: 100.0,
@@ -563,6 +646,38 @@ mod tests {
             },
         );
         assert!(d.sr_on, "{d:?}");
+    }
+
+    #[test]
+    fn the_paper_gate_runs_the_far_pass_where_s_exceeds_theta() {
+        let s = scores(0.2, 0.2, 0.8, 0.5);
+        let sc = score(&s);
+        let paper = |theta: f64| DecisionParams {
+            policy: Policy::Paper,
+            theta,
+            ..params(-3.0)
+        };
+        // The yield model expects 0.05 detections (it would skip); the paper's rule looks at S only.
+        let d = decide(&s, &feats(&s, 0.3), &CROPS, &paper(sc - 0.01));
+        assert!(d.sr_on && !d.under_bar && (d.threshold - (sc - 0.01)).abs() < 1e-12, "{d:?}");
+        let d = decide(&s, &feats(&s, 0.3), &CROPS, &paper(sc));
+        assert!(!d.sr_on && d.under_bar && d.reason.contains("≤ θ"), "{d:?}");
+        let d = decide(
+            &s,
+            &feats(&s, 0.3),
+            &CROPS,
+            &DecisionParams {
+                explore: true,
+                ..paper(sc)
+            },
+        );
+        assert!(d.sr_on && d.explore, "{d:?}");
+        // Far objects must exist: no far crops, no far pass, whatever S.
+        let d = decide(&s, &feats(&s, 0.3), &NONE, &paper(0.0));
+        assert!(!d.sr_on && !d.under_bar, "{d:?}");
+        assert_eq!(Policy::parse("paper"), Ok(Policy::Paper));
+        let e = Policy::parse("papr").unwrap_err();
+        assert!(e.contains("\"papr\"") && e.contains("yield, paper"), "{e}");
     }
 
     #[test]

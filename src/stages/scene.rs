@@ -13,6 +13,11 @@
 //!   channels), and, for stereo input, the share of pixels with a valid disparity.
 //! * **Temporal stability `Sh`** — the share of the recent decisions with SR on, so that the
 //!   decision has hysteresis instead of flickering.
+//!
+//! Curvature and visibility read the frame shrunk by a whole factor to at most [`WORK_WIDTH`]
+//! pixels wide, their pixel settings in proportion to the width: the same measurement at any
+//! camera resolution, at a fraction of the full frame's cost (the gate decides on the near
+//! detector's thread, between its pass and the far calls).
 
 use opencv::core::{self, Mat, MatTraitConst, Point, Rect, Size, Vec4i, Vector};
 use opencv::imgproc;
@@ -43,6 +48,47 @@ pub struct SceneScores {
 #[error("scene: opencv: {0}")]
 pub struct SceneError(#[from] opencv::Error);
 
+/// The scene scores read the frame shrunk by a whole factor to at most this many pixels wide (a
+/// KITTI frame, 1242 px, at half its size): lane edges and image statistics survive.
+pub const WORK_WIDTH: i32 = 640;
+
+/// The width the Hough settings and the dark channel's window are given at (KITTI's).
+const REFERENCE_WIDTH: f64 = 1242.0;
+
+/// The frame as the scene scores read it: shrunk by `factor` (area filter), in colour and grey.
+struct Working {
+    image: Mat,
+    grey: Mat,
+    factor: i32,
+}
+
+impl Working {
+    fn of(left: &Mat) -> Result<Working, opencv::Error> {
+        let factor = ((left.cols() + WORK_WIDTH - 1) / WORK_WIDTH).max(1);
+        let image = if factor > 1 {
+            let mut small = Mat::default();
+            let f = 1.0 / f64::from(factor);
+            imgproc::resize(left, &mut small, Size::new(0, 0), f, f, imgproc::INTER_AREA)?;
+            small
+        } else {
+            left.clone()
+        };
+        let grey = grey(&image)?;
+        Ok(Working { image, grey, factor })
+    }
+
+    /// The working image's width over [`REFERENCE_WIDTH`]: what pixel settings given at the
+    /// reference width scale by.
+    fn relative_width(&self) -> f64 {
+        f64::from(self.grey.cols()) / REFERENCE_WIDTH
+    }
+
+    /// A working-image pixel's centre in frame pixels.
+    fn to_frame(&self, v: i32) -> f64 {
+        (f64::from(v) + 0.5) * f64::from(self.factor) - 0.5
+    }
+}
+
 fn grey(img: &Mat) -> Result<Mat, opencv::Error> {
     if img.channels() == 1 {
         return Ok(img.clone());
@@ -54,21 +100,42 @@ fn grey(img: &Mat) -> Result<Mat, opencv::Error> {
 
 /// Curvature score and its measurements: (Sκ, segments, vp spread, angle change °).
 pub fn curvature(left: &Mat, calib: &Calibration) -> Result<(f64, usize, f64, f64), SceneError> {
-    let g = grey(left)?;
-    let (w, h) = (g.cols(), g.rows());
+    curvature_of(&Working::of(left)?, left.cols(), left.rows(), calib)
+}
+
+/// [`curvature`] on the working image of a `w`×`h` frame: lane segments below the horizon (the
+/// principal point's row, at least the lower half), with Hough settings of 30 votes, 25 px long
+/// and gaps up to 8 px at [`REFERENCE_WIDTH`], in proportion at the working width.
+fn curvature_of(work: &Working, w: i32, h: i32, calib: &Calibration) -> Result<(f64, usize, f64, f64), SceneError> {
+    let g = &work.grey;
     let y0 = ((calib.cy as i32).max(h / 2)).min(h - 8).max(0);
-    let roi = Mat::roi(&g, Rect::new(0, y0, w, h - y0))?;
+    let top = (y0 / work.factor).min(g.rows() - 1).max(0);
+    let roi = Mat::roi(g, Rect::new(0, top, g.cols(), g.rows() - top))?;
     let mut blurred = Mat::default();
     imgproc::gaussian_blur_def(&roi, &mut blurred, Size::new(5, 5), 1.2)?;
     let mut edges = Mat::default();
     imgproc::canny(&blurred, &mut edges, 60.0, 160.0, 3, false)?;
+    let r = work.relative_width();
     let mut lines = Vector::<Vec4i>::new();
-    imgproc::hough_lines_p(&edges, &mut lines, 1.0, std::f64::consts::PI / 180.0, 30, 25.0, 8.0)?;
+    imgproc::hough_lines_p(
+        &edges,
+        &mut lines,
+        1.0,
+        std::f64::consts::PI / 180.0,
+        (30.0 * r).round().max(2.0) as i32,
+        25.0 * r,
+        8.0 * r,
+    )?;
     // (x1, y1, x2, y2) in frame coordinates, angle from horizontal in degrees, signed slope.
     let mut left_segs = Vec::new();
     let mut right_segs = Vec::new();
     for l in lines.iter() {
-        let (x1, y1, x2, y2) = (f64::from(l[0]), f64::from(l[1] + y0), f64::from(l[2]), f64::from(l[3] + y0));
+        let (x1, y1, x2, y2) = (
+            work.to_frame(l[0]),
+            work.to_frame(l[1] + top),
+            work.to_frame(l[2]),
+            work.to_frame(l[3] + top),
+        );
         let (dx, dy) = (x2 - x1, y2 - y1);
         let angle = dy.atan2(dx).to_degrees();
         let a = angle.abs().min(180.0 - angle.abs());
@@ -154,9 +221,13 @@ pub fn density(dets: &[Detection], width: i32, height: i32) -> f64 {
 
 /// Visibility score and its measurements: (Sv, contrast, brightness, haze).
 pub fn visibility(left: &Mat, valid_depth_share: Option<f64>) -> Result<(f64, f64, f64, f64), SceneError> {
-    let g = grey(left)?;
+    visibility_of(&Working::of(left)?, valid_depth_share)
+}
+
+/// [`visibility`] on the working image.
+fn visibility_of(work: &Working, valid_depth_share: Option<f64>) -> Result<(f64, f64, f64, f64), SceneError> {
     let (mut mean, mut std) = (Vector::<f64>::new(), Vector::<f64>::new());
-    core::mean_std_dev(&g, &mut mean, &mut std, &core::no_array())?;
+    core::mean_std_dev(&work.grey, &mut mean, &mut std, &core::no_array())?;
     let (m, s) = (mean.get(0)?, std.get(0)?);
     let contrast = (s / 55.0).min(1.0);
     let brightness = if m < 60.0 {
@@ -166,15 +237,18 @@ pub fn visibility(left: &Mat, valid_depth_share: Option<f64>) -> Result<(f64, f6
     } else {
         1.0
     };
-    // Dark channel: per-pixel minimum over colour channels, then a 15×15 minimum filter.
-    let haze = if left.channels() == 3 {
+    // Dark channel: per-pixel minimum over colour channels, then a minimum filter of 15×15 px at
+    // the reference width (an odd side in proportion at the working width).
+    let img = &work.image;
+    let haze = if img.channels() == 3 {
         let mut ch = Vector::<Mat>::new();
-        core::split(left, &mut ch)?;
+        core::split(img, &mut ch)?;
         let mut dark = Mat::default();
         core::min(&ch.get(0)?, &ch.get(1)?, &mut dark)?;
         let mut dark2 = Mat::default();
         core::min(&dark, &ch.get(2)?, &mut dark2)?;
-        let k = imgproc::get_structuring_element(imgproc::MORPH_RECT, Size::new(15, 15), Point::new(-1, -1))?;
+        let side = 2 * (7.5 * work.relative_width()).round().max(1.0) as i32 + 1;
+        let k = imgproc::get_structuring_element(imgproc::MORPH_RECT, Size::new(side, side), Point::new(-1, -1))?;
         let mut eroded = Mat::default();
         imgproc::erode(
             &dark2,
@@ -213,9 +287,10 @@ pub fn characterise(
     near: &[Detection],
     recent: &[bool],
 ) -> Result<SceneScores, SceneError> {
-    let (curv, segs, spread, change) = curvature(left, calib)?;
+    let work = Working::of(left)?;
+    let (curv, segs, spread, change) = curvature_of(&work, left.cols(), left.rows(), calib)?;
     let valid = depth.valid_share();
-    let (vis, contrast, brightness, haze) = visibility(left, stereo.then_some(valid))?;
+    let (vis, contrast, brightness, haze) = visibility_of(&work, stereo.then_some(valid))?;
     Ok(SceneScores {
         curvature: curv,
         density: density(near, left.cols(), left.rows()),
@@ -261,6 +336,53 @@ pub mod variants {
 mod tests {
     use super::*;
     use crate::frame::{BBox, Branch};
+
+    /// A synthetic road at `w`×`h` (KITTI's geometry scaled): a grey image with lane markings
+    /// that converge to (w/2, 0.47 h), bent sideways by `bend` (share of the width at the top).
+    fn road(w: i32, h: i32, bend: f64) -> Mat {
+        let mut img = Mat::new_rows_cols_with_default(h, w, core::CV_8UC3, core::Scalar::all(90.0)).unwrap();
+        let (vx, vy) = (f64::from(w) / 2.0, 0.47 * f64::from(h));
+        for bottom in [0.05, 0.3, 0.7, 0.95] {
+            let x0 = bottom * f64::from(w);
+            let pts: Vector<Point> = (0..=20)
+                .map(|i| {
+                    let t = f64::from(i) / 20.0 * 0.9;
+                    let x = x0 + (vx - x0) * t + bend * f64::from(w) * t * t;
+                    let y = f64::from(h) + (vy - f64::from(h)) * t;
+                    Point::new(x.round() as i32, y.round() as i32)
+                })
+                .collect();
+            let thick = (f64::from(w) / 250.0).round().max(1.0) as i32;
+            imgproc::polylines(&mut img, &pts, false, core::Scalar::all(250.0), thick, imgproc::LINE_AA, 0).unwrap();
+        }
+        img
+    }
+
+    /// At any camera resolution (KITTI's size, half of it, a 1920-px camera) a straight road
+    /// scores low and a bend clearly higher.
+    #[test]
+    fn curvature_is_low_on_a_straight_road_and_rises_on_a_bend_at_any_resolution() {
+        for (w, h) in [(1242, 375), (621, 188), (1920, 580)] {
+            let calib = Calibration {
+                fx: 721.5 * f64::from(w) / 1242.0,
+                fy: 721.5 * f64::from(w) / 1242.0,
+                cx: f64::from(w) / 2.0,
+                cy: 0.47 * f64::from(h),
+                baseline_m: 0.54,
+                cx_right: None,
+            };
+            let (straight, segs, _, _) = curvature(&road(w, h, 0.0), &calib).unwrap();
+            let (bent, bent_segs, _, change) = curvature(&road(w, h, 0.25), &calib).unwrap();
+            eprintln!("{w}x{h}: straight Sκ {straight:.3} ({segs} segments), bent {bent:.3} ({bent_segs}, angle change {change:.1}°)");
+            assert!(segs >= 3 && bent_segs >= 3, "{w}x{h}: segments {segs} / {bent_segs}");
+            // The neutral score (too few lanes to judge) is 0.35: a straight road is clearly below.
+            assert!(straight < 0.3, "{w}x{h}: straight road {straight}");
+            assert!(
+                bent > straight + 0.2 && change > 5.0,
+                "{w}x{h}: bend {bent} (angle change {change}°) vs {straight}"
+            );
+        }
+    }
 
     #[test]
     fn density_grows_with_detections() {
