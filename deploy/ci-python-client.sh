@@ -4,7 +4,8 @@
 # (examples/python/farsight_client.py, DetectStream), check that each frame got exactly one
 # answer and that the sidecar's metrics counted them, then stop it with SIGTERM (it must exit 0).
 # Needs deploy/setup.sh to have run (venv-client and stubs in the cache). Without the KITTI
-# sample (../shared/data/kitti/object, or $FARSIGHT_SHARED_DATA/kitti/object) it says SKIPPED.
+# sample (../shared/data/kitti/object, or $FARSIGHT_SHARED_DATA/kitti/object) it says SKIPPED (also
+# into $FARSIGHT_SKIP_LOG when set).
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -19,7 +20,10 @@ log() { printf '[python-client-ci] %s\n' "$*" >&2; }
 die() { printf '[python-client-ci] FAILED: %s\n' "$*" >&2; exit 1; }
 
 if [ ! -d "$KITTI/image_2" ]; then
-  log "SKIPPED: needs the KITTI sample at $KITTI, which is absent on this machine"
+  line="SKIPPED deploy/ci-python-client.sh: needs the KITTI sample at $KITTI, which is absent on this machine"
+  log "$line"
+  # .ci/run reads this file (it fails the run when the shared data is present).
+  if [ -n "${FARSIGHT_SKIP_LOG:-}" ]; then printf '%s\n' "$line" >>"$FARSIGHT_SKIP_LOG"; fi
   exit 0
 fi
 if [ ! -x "$PY" ] || [ ! -f "$CACHE/python-stubs/farsight/v1/perception_pb2_grpc.py" ]; then

@@ -197,6 +197,7 @@ fn valid() -> pb::DetectRequest {
             cx: 80.0,
             cy: 24.0,
             baseline_m: 0.5,
+            ..Default::default()
         }),
         // "" = the server's default, adaptive: every case would reach the learner if it got that far.
         options: Some(pb::DetectOptions::default()),
@@ -213,6 +214,32 @@ fn with(f: impl FnOnce(&mut pb::DetectRequest)) -> pb::DetectRequest {
 
 fn cal(f: impl FnOnce(&mut pb::Calibration)) -> pb::DetectRequest {
     with(|r| f(r.calibration.as_mut().unwrap()))
+}
+
+/// A raw camera of the valid request's size (plumb_bob distortion), its projection's `Tx`.
+fn raw_camera(tx: f64) -> pb::CameraModel {
+    pb::CameraModel {
+        width: W as u32,
+        height: H as u32,
+        distortion_model: "plumb_bob".into(),
+        d: vec![-0.1, 0.01, 0.0, 0.0, 0.0],
+        k: vec![700.0, 0.0, 80.0, 0.0, 700.0, 24.0, 0.0, 0.0, 1.0],
+        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: vec![700.0, 0.0, 80.0, tx, 0.0, 700.0, 24.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+    }
+}
+
+/// The valid request with raw cameras (fx..baseline_m zero: taken from the projections), changed by `f`.
+fn cameras(f: impl FnOnce(&mut pb::CameraModel, &mut pb::CameraModel)) -> pb::DetectRequest {
+    with(|r| {
+        let (mut l, mut rr) = (raw_camera(0.0), raw_camera(-350.0));
+        f(&mut l, &mut rr);
+        r.calibration = Some(pb::Calibration {
+            left_camera: Some(l),
+            right_camera: Some(rr),
+            ..Default::default()
+        });
+    })
 }
 
 fn opt(f: impl FnOnce(&mut pb::DetectOptions)) -> pb::DetectRequest {
@@ -521,6 +548,74 @@ fn grpc_cases() -> Vec<Case> {
             "calibration.baseline_m: 1e6 is not a plausible value",
         ),
         case(
+            "cx_right NaN",
+            cal(|c| c.cx_right = Some(f64::NAN)),
+            "calibration.cx_right: must be finite",
+        ),
+        case(
+            "cx_right beyond the image width from cx",
+            cal(|c| c.cx_right = Some(400.0)),
+            "calibration.cx_right: 400 is not within the image width 160",
+        ),
+        case(
+            "left camera without the right one",
+            cal(|c| c.left_camera = Some(raw_camera(0.0))),
+            "calibration.right_camera: missing",
+        ),
+        case(
+            "camera K of 8 values",
+            cameras(|l, _| l.k.truncate(8)),
+            "calibration.left_camera.k: 8 values, expected 9",
+        ),
+        case(
+            "unknown distortion model",
+            cameras(|l, _| l.distortion_model = "kannala_brandt8".into()),
+            "calibration.left_camera.distortion_model: unknown distortion model \"kannala_brandt8\"",
+        ),
+        case(
+            "singular camera K",
+            cameras(|_, r| r.k = vec![0.0; 9]),
+            "calibration.right_camera.K: is singular",
+        ),
+        case(
+            "three distortion coefficients",
+            cameras(|l, _| l.d = vec![0.1, 0.0, 0.0]),
+            "calibration.left_camera.D: 3 coefficients",
+        ),
+        case(
+            "zero baseline in the projections",
+            cameras(|_, r| r.p[3] = 0.0),
+            "calibration.right_camera.P: baseline",
+        ),
+        case(
+            "rows of the rectified pair differ",
+            cameras(|_, r| r.p[6] = 30.0),
+            "calibration.right_camera.P: cy'",
+        ),
+        case(
+            "cameras of two sizes",
+            cameras(|_, r| r.width = 161),
+            "calibration.right_camera.size: 161x48 differs",
+        ),
+        case(
+            "camera size differs from the images",
+            cameras(|l, r| {
+                l.width = 200;
+                r.width = 200;
+            }),
+            "calibration: left: image 160x48 differs from the calibration's 200x48",
+        ),
+        case(
+            "fx disagrees with the cameras' projection",
+            with(|r| {
+                let c = r.calibration.as_mut().unwrap();
+                c.left_camera = Some(raw_camera(0.0));
+                c.right_camera = Some(raw_camera(-350.0));
+                c.fx = 650.0;
+            }),
+            "calibration.fx: 650 disagrees with the cameras' projections",
+        ),
+        case(
             "unknown mode",
             opt(|o| o.mode = "magic".into()),
             "options.mode: unknown mode \"magic\"",
@@ -663,7 +758,13 @@ async fn run_case(url: String, c: Call) -> Result<(), Status> {
             Ok(())
         }
         Call::Raw { stream, body } => raw_call(url, stream, body).await,
-        Call::GetLearner(c) => client.get_learner_state(pb::LearnerStateRequest { camera_id: c }).await.map(|_| ()),
+        Call::GetLearner(c) => client
+            .get_learner_state(pb::LearnerStateRequest {
+                camera_id: c,
+                policy: String::new(),
+            })
+            .await
+            .map(|_| ()),
         Call::ResetLearner(c) => client.reset_learner(pb::ResetLearnerRequest { camera_id: c }).await.map(|_| ()),
     }
 }
@@ -901,7 +1002,11 @@ fn bad_input_matrix() {
         let camera = camera.to_string();
         rt.block_on(async move {
             let mut c = PerceptionClient::connect(url).await.unwrap();
-            c.get_learner_state(pb::LearnerStateRequest { camera_id: camera }).await
+            c.get_learner_state(pb::LearnerStateRequest {
+                camera_id: camera,
+                policy: String::new(),
+            })
+            .await
         })
     };
     // One valid adaptive frame: the learner state every bad case must leave as it is.

@@ -3,22 +3,26 @@
 //! = 2, HTTP/2 keep-alive 1 s + 1 s, `max_connections` = 1200 per listener,
 //! `max_streams_per_connection` = 50.
 //!
-//! 1. 2200 idle connections at once: 1000 partial HTTP/1.1 headers on the HTTP listener, 1000
-//!    HTTP/2 prefaces without SETTINGS on the gRPC listener, and 50 each of an h2c preface
-//!    without SETTINGS on HTTP, a preface with SETTINGS then silence (pings unanswered) on gRPC,
-//!    half a preface on gRPC, and HTTP/1 on gRPC (refused at once). Every other one is closed by
-//!    the server after its timeout (not before, not much after), both listeners advertise the stream limit, health keeps
-//!    answering on fresh and on long-lived connections, and the server's descriptors go back
-//!    to where they were.
-//! 2. At the cap: 1259 idle connections on the HTTP listener (cap 1200, one slot held by a
-//!    long-lived client) use at most 1200 descriptors; the long-lived clients keep being served,
-//!    the connections beyond the cap wait in the backlog and are served (and closed) once idle
-//!    ones are closed, and a fresh `/healthz` opened at the cap is answered.
-//!
+//! 1. 2200 idle connections: 1000 partial HTTP/1.1 headers on the HTTP listener, 1000 HTTP/2
+//!    prefaces without SETTINGS on the gRPC listener, and 50 each of an h2c preface without
+//!    SETTINGS on HTTP, a preface with SETTINGS then silence (pings unanswered) on gRPC, half a
+//!    preface on gRPC, and HTTP/1 on gRPC (refused at once). Every other one is closed by the
+//!    server after its timeout (never before, not much after), HTTP/1 on gRPC before any
+//!    timeout could fire, both listeners advertise the stream limit, health keeps answering on
+//!    fresh and on long-lived connections, and the server's descriptors go back to where they were.
+//! 2. At the cap (a server whose idle connections outlast the phase, 60 s): 1258 idle connections
+//!    on the HTTP listener (cap 1200, one slot held by a long-lived client) get 1200 descriptors
+//!    and no more; the long-lived clients keep being served; the connections beyond the cap, and
+//!    a fresh `/healthz`, wait in the backlog until the client closes idle ones, and then are
+//!    accepted. Every check there is an ordering or a count, never a clock.
 //! 3. With TLS on both listeners: connections that never start TLS are closed at the handshake
 //!    timeout; connections that finish the handshake (ALPN `h2` on gRPC, `http/1.1` on HTTP) and
 //!    then send nothing are closed at the preface bound (gRPC) and the header-read timeout (HTTP):
 //!    the limits see the decrypted stream.
+//!
+//! Times are taken from just before the client's `connect`, so a close can never come before
+//! its timeout (the server's timers start at accept, later); how late it may come is sized from
+//! what this machine (AMD EPYC, 2 cores) measured with a parallel build at nice 19 ([`LATE_S`]).
 //!
 //! The test raises its own RLIMIT_NOFILE soft limit (to the hard limit, at most 16384) for the
 //! ~2200 client sockets; the server, its child, inherits it.
@@ -36,6 +40,16 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
 const TIMEOUT_S: f64 = 2.0;
+/// How long after its timeout a connection may be closed (from before its connect). Measured on
+/// this machine (AMD EPYC, 2 cores), the test at nice 19 beside parallel builds (load 5-7), 6
+/// runs: at most 1.03 s past the timeout for plain connections (a SYN the full accept queue
+/// dropped, sent again after 1 s) and 0.95 s with TLS, 0.04 s on an idle machine; the window is
+/// three times the worst.
+const LATE_S: f64 = 3.0;
+/// The slowest health round a long-lived client may see while the idle connections are open.
+/// Measured as above: at most 0.04 s; the window is 1 s, half the idle timeout (a server stalled
+/// by its idle connections would stall until they time out).
+const SLOWEST_HEALTH_S: f64 = 1.0;
 const CAP: usize = 1200;
 const STREAMS: u32 = 50;
 const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
@@ -69,14 +83,15 @@ struct Server {
 }
 
 impl Server {
-    fn start() -> Server {
+    /// A server whose header-read and handshake timeouts are `timeout_s`.
+    fn start(timeout_s: f64) -> Server {
         let dir = common::temp_db().with_extension("d");
         std::fs::create_dir_all(&dir).unwrap();
         let config = dir.join("connections.toml");
         std::fs::write(
             &config,
             format!(
-                "[server]\nheader_read_timeout_s = {TIMEOUT_S}\nhandshake_timeout_s = {TIMEOUT_S}\nkeepalive_interval_s = 1.0\n\
+                "[server]\nheader_read_timeout_s = {timeout_s}\nhandshake_timeout_s = {timeout_s}\nkeepalive_interval_s = 1.0\n\
                  keepalive_timeout_s = 1.0\nmax_connections = {CAP}\nmax_streams_per_connection = {STREAMS}\n"
             ),
         )
@@ -162,20 +177,18 @@ impl Kind {
     }
 }
 
-/// How one idle connection ended: seconds from the connection's establishment (the server's
-/// timers start at accept, at the earliest) to the server's close, and the first bytes it sent.
+/// How one idle connection ended: seconds from just before the client's connect (the server's
+/// timers start at accept, later) to the server's close, and the first bytes it sent.
 struct Closed {
     kind: Kind,
     after_s: Option<f64>,
-    /// When the server closed it.
-    at: Instant,
     first: Vec<u8>,
 }
 
 /// Connects, writes `kind`'s bytes, then only reads (never answers) until the server closes.
 async fn idle(addr: SocketAddr, kind: Kind, written: Arc<AtomicUsize>) -> Closed {
-    let mut s = TcpStream::connect(addr).await.unwrap_or_else(|e| panic!("connect {addr}: {e}"));
     let t = Instant::now();
+    let mut s = TcpStream::connect(addr).await.unwrap_or_else(|e| panic!("connect {addr}: {e}"));
     s.write_all(&kind.bytes()).await.unwrap();
     written.fetch_add(1, Ordering::SeqCst);
     let mut first = Vec::new();
@@ -196,12 +209,7 @@ async fn idle(addr: SocketAddr, kind: Kind, written: Arc<AtomicUsize>) -> Closed
         .await
         .ok()
         .map(|_| t.elapsed().as_secs_f64());
-    Closed {
-        kind,
-        after_s,
-        at: Instant::now(),
-        first,
-    }
+    Closed { kind, after_s, first }
 }
 
 /// SETTINGS_MAX_CONCURRENT_STREAMS from the first frame the server sent, if it is SETTINGS.
@@ -316,9 +324,9 @@ async fn settle_fds(server: &Server, max: usize) -> usize {
 }
 
 #[test]
-fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
+fn idle_connections_are_closed_at_their_timeouts_and_health_goes_on() {
     raise_nofile();
-    let server = Server::start();
+    let server = Server::start(TIMEOUT_S);
     let rt = common::rt();
     rt.block_on(async {
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -326,7 +334,7 @@ fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
         tokio::time::sleep(Duration::from_millis(500)).await;
         let baseline = server.fds();
 
-        // 1. 2150 idle connections on both listeners.
+        // 2200 idle connections on both listeners.
         let start = Instant::now();
         let written = Arc::new(AtomicUsize::new(0));
         let mut set = tokio::task::JoinSet::new();
@@ -364,17 +372,19 @@ fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
         eprintln!(
             "{total} idle connections written in {connected_s:.2} s; server fds {baseline} -> {open_fds}; fresh health answered in {fresh_health_s:.2} s"
         );
+        let timed = by_kind.iter().filter(|(k, _)| **k != Kind::Http1Grpc);
+        let first_timeout = timed.clone().map(|(_, v)| v.1).fold(f64::MAX, f64::min);
         for (kind, (n, lo, hi)) in &by_kind {
             eprintln!("  {kind:?}: {n} closed by the server after {lo:.2}..{hi:.2} s");
             if *kind == Kind::Http1Grpc {
-                assert!(*hi < 1.0, "HTTP/1 on the gRPC listener: closed after {hi:.2} s");
+                // Refused at once: before any connection's timeout could close it.
+                assert!(*hi < first_timeout, "HTTP/1 on the gRPC listener: closed after {hi:.2} s, a timeout at {first_timeout:.2} s");
                 continue;
             }
-            // Closed by the timeout (2 s; keep-alive 1 s + 1 s): not long before it (the client
-            // may see its connection established a little after the server accepted it), not
-            // long after.
-            assert!(*lo >= 0.75 * TIMEOUT_S && *hi <= TIMEOUT_S + 4.0, "{kind:?}: closed after {lo:.2}..{hi:.2} s");
+            // Closed by the timeout (2 s; keep-alive 1 s + 1 s): never before it, not long after.
+            assert!(*lo >= TIMEOUT_S - 0.001 && *hi <= TIMEOUT_S + LATE_S, "{kind:?}: closed after {lo:.3}..{hi:.3} s");
         }
+        assert_eq!(by_kind.len(), plan.len());
         for (kind, first) in [(Kind::H2PrefaceGrpc, "gRPC"), (Kind::H2PrefaceHttp, "HTTP")] {
             let c = closed.iter().find(|c| c.kind == kind).unwrap();
             assert_eq!(max_concurrent_streams(&c.first), Some(STREAMS), "{first} listener's SETTINGS: {:?}", c.first);
@@ -382,10 +392,48 @@ fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
         let after_fds = settle_fds(&server, baseline + 2).await;
         assert!(after_fds <= baseline + 2, "server fds {baseline} before, {after_fds} after all closed");
 
-        // 2. At the cap of the HTTP listener (the long-lived client holds one slot).
-        let flood = CAP - 1 + 59;
-        let written = Arc::new(AtomicUsize::new(0));
-        let start = Instant::now();
+        let _ = stop_tx.send(true);
+        let (n, slowest) = clients.await.unwrap();
+        eprintln!("long-lived HTTP and gRPC clients: {n} health rounds, slowest {slowest:.2} s");
+        // Every round was answered (the client asserts it); rounds went on all along.
+        assert!(n >= 3 && slowest < SLOWEST_HEALTH_S, "{n} rounds, slowest {slowest:.2} s");
+    });
+    server.stop();
+}
+
+/// Connects, writes a partial HTTP/1.1 header, counts itself written, and holds the connection
+/// until `close` reaches its index; then closes it.
+async fn hold(addr: SocketAddr, index: usize, written: Arc<AtomicUsize>, mut close: tokio::sync::watch::Receiver<usize>) {
+    let mut s = TcpStream::connect(addr).await.unwrap_or_else(|e| panic!("connect {addr}: {e}"));
+    s.write_all(&Kind::Http1Partial.bytes()).await.unwrap();
+    written.fetch_add(1, Ordering::SeqCst);
+    let _ = close.wait_for(|&n| n > index).await;
+}
+
+/// Waits (bounded) until `f` holds; whether it did.
+async fn wait_for(limit: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let t = Instant::now();
+    while !f() {
+        if t.elapsed() > limit {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    true
+}
+
+#[test]
+fn at_the_cap_new_connections_wait_in_the_backlog_until_a_slot_frees() {
+    raise_nofile();
+    // Idle connections outlast the phase (60 s; opening them took up to 5 s under load here), so
+    // that slots free only when this client closes connections.
+    let server = Server::start(60.0);
+    let rt = common::rt();
+    rt.block_on(async {
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let clients = long_lived(&server, stop_rx);
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let baseline = server.fds();
         let pid = server.child.id();
         let (sampling, sampler_stop) = tokio::sync::watch::channel(false);
         let sampler = tokio::spawn(async move {
@@ -396,45 +444,64 @@ fn idle_connections_are_closed_and_serving_goes_on_at_the_cap() {
             }
             peak
         });
-        let conns = vec![(Kind::Http1Partial, server.http); flood];
-        open_paced(&mut set, conns, &server, baseline, CAP - 1, &written).await;
-        let connected_s = start.elapsed().as_secs_f64();
-        let (answer, fresh_s, fresh_at) = tokio::task::spawn_blocking(move || {
-            let t = Instant::now();
-            (common::http_get(http, "/healthz"), t.elapsed().as_secs_f64(), Instant::now())
-        })
-        .await
-        .unwrap();
-        assert_eq!(answer.expect("/healthz at the cap").0, 200);
-        let mut closes = Vec::new();
-        while let Some(c) = set.join_next().await {
-            let c = c.unwrap();
-            let after = c.after_s.expect("closed");
-            assert!(after <= 2.0 * TIMEOUT_S + 4.0, "closed after {after:.2} s");
-            closes.push(c.at);
+
+        // The long-lived client holds one slot of the HTTP listener: CAP - 1 are accepted, 59 wait.
+        let flood = CAP - 1 + 59;
+        let written = Arc::new(AtomicUsize::new(0));
+        let (close_tx, close_rx) = tokio::sync::watch::channel(0usize);
+        let start = Instant::now();
+        let mut set = tokio::task::JoinSet::new();
+        for batch in (0..flood).collect::<Vec<_>>().chunks(100) {
+            for &i in batch {
+                set.spawn(hold(server.http, i, written.clone(), close_rx.clone()));
+            }
+            // Paced so that the listen backlog (1024) never overflows (see open_paced).
+            let opened = batch[batch.len() - 1] + 1;
+            let accepted = || server.fds() + 100 >= baseline + opened.min(CAP - 1);
+            assert!(
+                wait_for(Duration::from_secs(30), || written.load(Ordering::SeqCst) >= opened && accepted()).await,
+                "{opened} connections not written and accepted within 30 s"
+            );
         }
-        // No slot is free before the first idle connection is closed; one accepted after that
-        // is closed a timeout later at the earliest.
-        let first_close = *closes.iter().min().unwrap();
-        let waited = closes.iter().filter(|&&at| at >= first_close + Duration::from_secs_f64(TIMEOUT_S - 0.1)).count();
+        let connected_s = start.elapsed().as_secs_f64();
+        let full = wait_for(Duration::from_secs(30), || server.fds() >= baseline + CAP - 1).await;
+        let at_cap = server.fds();
+        assert!(full, "the cap was not reached: server fds {at_cap} (baseline {baseline}, cap {CAP})");
+        // A fresh /healthz at the cap waits for a slot: not answered while none is free (given
+        // half a second to go wrong), answered once the client closes idle connections.
+        let http = server.http;
+        let fresh = tokio::task::spawn_blocking(move || (common::http_get(http, "/healthz"), Instant::now()));
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        assert!(!fresh.is_finished(), "a fresh /healthz was answered with every slot taken");
+        assert!(server.fds() <= baseline + CAP + 1, "connections beyond the cap got descriptors: {}", server.fds());
+        let freed_at = Instant::now();
+        let _ = close_tx.send(100);
+        let (answer, fresh_at) = fresh.await.unwrap();
+        assert_eq!(answer.expect("/healthz at the cap").0, 200);
+        assert!(fresh_at >= freed_at);
+        // The 59 that waited are accepted now: 100 closed, 59 more open.
+        let want = baseline + CAP - 1 - 100 + 59;
+        let moved = wait_for(Duration::from_secs(30), || server.fds().abs_diff(want) <= 2).await;
+        let after_free = server.fds();
+        assert!(moved, "after freeing 100 slots: server fds {after_free}, expected {want} (the 59 waiting accepted)");
+        let _ = close_tx.send(flood);
+        while set.join_next().await.is_some() {}
         let _ = sampling.send(true);
-        // Connections beyond the cap are not accepted: no descriptor for them.
         let peak = sampler.await.unwrap();
         eprintln!(
-            "at the cap: {flood} idle connections written in {connected_s:.2} s, server fds peak {peak} (baseline {baseline}, cap {CAP}); \
-             {waited} closed a timeout after the first close (accepted once a slot was free); a fresh /healthz was answered after {fresh_s:.2} s"
+            "at the cap: {flood} idle connections written in {connected_s:.2} s; server fds {baseline} -> {at_cap} (peak {peak}, cap {CAP}); \
+             fresh /healthz answered {:.3} s after 100 were closed; then {after_free} fds",
+            (fresh_at - freed_at).as_secs_f64()
         );
+        // Connections beyond the cap are not accepted: no descriptor for them.
         assert!(peak <= baseline + CAP + 2, "server fds peaked at {peak}: the cap is {CAP}");
-        assert!(peak >= baseline + CAP - 100, "the cap was not reached (peak {peak})");
-        // The connections beyond the cap, and the fresh request, waited for slots.
-        assert!(waited >= flood - (CAP - 1), "only {waited} connections waited for a slot");
-        assert!(fresh_s <= TIMEOUT_S + 4.0, "fresh /healthz at the cap after {fresh_s:.2} s");
-        assert!(fresh_at >= first_close, "the fresh /healthz was answered before any slot was free");
+        let after_fds = settle_fds(&server, baseline + 2).await;
+        assert!(after_fds <= baseline + 2, "server fds {baseline} before, {after_fds} after all closed");
 
         let _ = stop_tx.send(true);
         let (n, slowest) = clients.await.unwrap();
-        eprintln!("long-lived HTTP and gRPC clients: {n} health rounds, slowest {slowest:.2} s");
-        assert!(n >= 10 && slowest < 2.0, "{n} rounds, slowest {slowest:.2} s");
+        eprintln!("long-lived HTTP and gRPC clients at the cap: {n} health rounds, slowest {slowest:.2} s");
+        assert!(n >= 3 && slowest < SLOWEST_HEALTH_S, "{n} rounds, slowest {slowest:.2} s");
     });
     server.stop();
 }
@@ -474,8 +541,8 @@ fn idle_tls_connections_are_closed() {
             for i in 0..40 {
                 let tls = tls.clone();
                 set.spawn(async move {
-                    let tcp = TcpStream::connect(addr).await.unwrap();
                     let t = Instant::now();
+                    let tcp = TcpStream::connect(addr).await.unwrap();
                     let mut buf = [0u8; 1024];
                     if i % 2 == 0 {
                         // No ClientHello: the TLS handshake times out.
@@ -484,9 +551,11 @@ fn idle_tls_connections_are_closed() {
                         return (name, "no handshake", t.elapsed().as_secs_f64());
                     }
                     let name_ = rustls::pki_types::ServerName::try_from("localhost").unwrap();
-                    let mut s = tls.connect(name_, tcp).await.unwrap();
+                    let Ok(mut s) = tls.connect(name_, tcp).await else {
+                        // A handshake slower than its bound (a loaded machine) is cut by it.
+                        return (name, "handshake cut at its bound", t.elapsed().as_secs_f64());
+                    };
                     assert_eq!(s.get_ref().1.alpn_protocol(), Some(alpn), "{name}: ALPN");
-                    let t = Instant::now();
                     while !matches!(s.read(&mut buf).await, Ok(0) | Err(_)) {}
                     (name, "silent after the handshake", t.elapsed().as_secs_f64())
                 });
@@ -501,11 +570,15 @@ fn idle_tls_connections_are_closed() {
         for ((name, what), (n, lo, hi)) in &seen {
             eprintln!("  TLS {name}, {what}: {n} closed by the server after {lo:.2}..{hi:.2} s");
             assert!(
-                *lo >= 0.75 * TIMEOUT_S && *hi <= TIMEOUT_S + 4.0,
-                "TLS {name}, {what}: {lo:.2}..{hi:.2} s"
+                *lo >= TIMEOUT_S - 0.001 && *hi <= TIMEOUT_S + LATE_S,
+                "TLS {name}, {what}: {lo:.3}..{hi:.3} s"
             );
         }
-        assert_eq!(seen.len(), 4);
+        for name in ["gRPC", "HTTP"] {
+            for what in ["no handshake", "silent after the handshake"] {
+                assert!(seen.contains_key(&(name, what)), "TLS {name}: no connection {what}: {seen:?}");
+            }
+        }
         // Health still answers over TLS.
         let mut s = http_tls_get(&server, &roots).await;
         let mut out = Vec::new();

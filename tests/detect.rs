@@ -79,6 +79,14 @@ fn ultralytics_yolov8_export_finds_the_people_in_real_photos() {
         let img = image_io::read_image("left", &common::cached(&format!("assets/{image}")), 4096).unwrap();
         let got = det.detect(&img).unwrap();
         assert_matches(&got, &ref_boxes(&refs, image), image);
+        if image == "bus.jpg" {
+            // Both classes are people: each box on one of the photo's, the three whole ones found.
+            let found = assert_on_ground_truth(&got.iter().collect::<Vec<_>>(), &BUS_PEOPLE, "bus.jpg (YOLOv8)");
+            assert!(
+                found.iter().take(3).all(|&f| f),
+                "bus.jpg: a whole person missed: {found:?}; {got:?}"
+            );
+        }
     }
 }
 
@@ -111,24 +119,54 @@ fn centernet_end_to_end_layout_matches_reference() {
     let det = Detector::new("detect.far", &cfg, &common::config().runtime, "").unwrap();
     assert_eq!(det.layout().kind(), "end2end");
     assert_eq!(det.class_names().len(), 80);
-    let refs = reference("centernet_reference.json");
+    // The model keeps duplicates; the reference's own NMS (deploy/convert/refcommon.py,
+    // `centernet_reference.py --nms 0.5`, the detector's iou_threshold) removes them.
+    let refs = reference("centernet_reference_nms.json");
     let img = image_io::read_image("left", &common::cached("assets/bus.jpg"), 4096).unwrap();
     let got = det.detect(&img).unwrap();
-    // The reference keeps duplicates (no NMS); compare against its NMS-filtered boxes.
-    let mut want = ref_boxes(&refs, "bus.jpg");
-    let scored: Vec<Scored> = want
-        .iter()
-        .map(|(b, s, c)| Scored {
-            bbox: *b,
-            score: *s,
-            class_id: *c,
-        })
-        .collect();
-    let kept = farsight::frame::boxes::nms(scored, 0.5, true);
-    want.retain(|(b, _, _)| kept.iter().any(|k| k.bbox == *b));
-    assert_matches(&got, &want, "bus.jpg");
-    let people = got.iter().filter(|g| det.class_name(g.class_id) == "person").count();
-    assert_eq!(people, 3);
+    assert_matches(&got, &ref_boxes(&refs, "bus.jpg"), "bus.jpg");
+    // Against the photo itself: every person box is on one of its people, and the three whole
+    // people are found (CenterNet calls the fourth, cut by the left edge, a dog).
+    let people: Vec<&Scored> = got.iter().filter(|g| det.class_name(g.class_id) == "person").collect();
+    let found = assert_on_ground_truth(&people, &BUS_PEOPLE, "bus.jpg persons");
+    assert!(
+        found.iter().take(3).all(|&f| f),
+        "bus.jpg: a whole person missed: {found:?}; {people:?}"
+    );
+    let buses: Vec<&Scored> = got.iter().filter(|g| det.class_name(g.class_id) == "bus").collect();
+    assert_eq!(assert_on_ground_truth(&buses, &[BUS_BUS], "bus.jpg bus"), [true]);
+}
+
+/// The people of `assets/bus.jpg` (810×1080, Ultralytics' sample photo), boxed by hand on a 50-px
+/// grid drawn over it (x1, y1, x2, y2; about ±10 px): the man in the light coat, the man in the
+/// dark coat, the person walking out at the right edge, and the person cut by the left edge
+/// (about 75 px of them in view).
+const BUS_PEOPLE: [[f32; 4]; 4] = [
+    [50.0, 398.0, 245.0, 905.0],
+    [222.0, 405.0, 345.0, 860.0],
+    [668.0, 395.0, 810.0, 880.0],
+    [0.0, 550.0, 78.0, 875.0],
+];
+/// The bus of `assets/bus.jpg`, boxed the same way.
+const BUS_BUS: [f32; 4] = [10.0, 228.0, 805.0, 760.0];
+
+/// Each of `got` lies on a different ground-truth box (IoU ≥ 0.5, greedy by score); which of
+/// `truth` were found.
+fn assert_on_ground_truth(got: &[&Scored], truth: &[[f32; 4]], what: &str) -> Vec<bool> {
+    let mut found = vec![false; truth.len()];
+    let mut got = got.to_vec();
+    got.sort_by(|a, b| b.score.total_cmp(&a.score));
+    for g in got {
+        let best = (0..truth.len())
+            .filter(|&i| !found[i])
+            .map(|i| (i, g.bbox.iou(&BBox::new(truth[i][0], truth[i][1], truth[i][2], truth[i][3]))))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        match best {
+            Some((i, iou)) if iou >= 0.5 => found[i] = true,
+            _ => panic!("{what}: {g:?} is on none of the ground truth {truth:?} (best {best:?}; found {found:?})"),
+        }
+    }
+    found
 }
 
 #[test]

@@ -403,6 +403,11 @@ fn eval_resample_scales_frames_boxes_and_heights_and_states_it() {
         md.contains("Camera: **resampled ×0.5**") && md.contains("## Recall by apparent height"),
         "{md}"
     );
+    // The occluded objects' split, in the tables and in report.json (one bin list per mode).
+    assert!(md.contains("Occluded objects (KITTI occlusion ≥ 1):"), "{md}");
+    for m in report["modes"].as_array().unwrap() {
+        assert_eq!(m["eval"]["heights"]["occluded"].as_array().map(Vec::len), Some(6), "{m}");
+    }
     // Every ground-truth object: its box and height half the label's, its distance the label's.
     let source = KittiSource::open(&kitti).unwrap();
     let objects = report["objects"].as_array().unwrap();
@@ -448,4 +453,53 @@ fn eval_resample_scales_frames_boxes_and_heights_and_states_it() {
     let o = farsight(&[&"eval", &"--mcap", &"drive.mcap", &"--resample", &"0.5"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--resample: resamples KITTI folders"), "{err}");
+}
+
+/// `eval --gate-loops N` runs both gate policies side by side and puts their table into the
+/// report; it refuses input it cannot loop, naming the flag.
+#[test]
+fn eval_gate_loops_compares_both_gate_policies() {
+    let Some(data) = common::require_shared("eval_gate_loops_compares_both_gate_policies") else {
+        return;
+    };
+    let dir = tmpdir("gate-loops");
+    let out = dir.join("out");
+    let kitti = data.join("kitti/object");
+    let o = farsight(&[
+        &"eval",
+        &"--kitti",
+        &kitti,
+        &"--frames",
+        &"000001,000004,000107",
+        &"--modes",
+        &"near",
+        &"--gate-loops",
+        &"4",
+        &"--out",
+        &out,
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let gate = std::fs::read_to_string(out.join("gate.md")).unwrap();
+    assert!(
+        report.contains("## Gate policies over 4 loops") && report.contains(gate.trim()),
+        "{report}"
+    );
+    // 3 frames × 4 loops through each gate: init (10 frames) then learn, both policies' rows.
+    for policy in ["yield", "paper"] {
+        let rows: Vec<&str> = gate.lines().filter(|l| l.starts_with(&format!("| {policy} |"))).collect();
+        let all = rows
+            .iter()
+            .find(|l| l.contains("| all |"))
+            .unwrap_or_else(|| panic!("{policy}: {gate}"));
+        assert!(all.contains("| 12 |"), "{policy}: 12 frames in all: {all}");
+        assert!(rows.iter().any(|l| l.contains("| init | 10 |")), "{policy}: {gate}");
+    }
+    let o = farsight(&[&"eval", &"--kitti", &kitti, &"--resample", &"0.5", &"--gate-loops", &"2"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--gate-loops: needs --kitti, at the frames' own scale"),
+        "{err}"
+    );
 }

@@ -185,7 +185,7 @@ fn immutable_supported() -> bool {
 #[test]
 fn a_database_made_unwritable_while_serving() {
     if !immutable_supported() {
-        eprintln!("SKIPPED a_database_made_unwritable_while_serving: needs chattr +i (root on ext4/xfs)");
+        common::skipped("SKIPPED a_database_made_unwritable_while_serving: needs chattr +i (root on ext4/xfs)");
         return;
     }
     survive("unwritable", |db| {
@@ -231,9 +231,12 @@ fn a_full_disk_while_serving() {
     let served = Served::start(serve_cmd(&db), db.with_extension("full2.log"));
     let state = rt().block_on(async {
         let mut c = PerceptionClient::connect(served.url()).await.unwrap();
-        c.get_learner_state(pb::LearnerStateRequest { camera_id: camera.into() })
-            .await
-            .map(|r| r.into_inner().frames_seen)
+        c.get_learner_state(pb::LearnerStateRequest {
+            camera_id: camera.into(),
+            policy: String::new(),
+        })
+        .await
+        .map(|r| r.into_inner().frames_seen)
     });
     assert_eq!(state.ok(), (kept > 0).then_some(kept));
     send(&served.url(), camera, 2);
@@ -290,7 +293,7 @@ fn unusable_databases_are_clear_startup_errors() {
         assert!(err.contains(db.to_str().unwrap()), "{err}");
         eprintln!("immutable database: {err}");
     } else {
-        eprintln!("SKIPPED (part) unwritable database at start-up: needs chattr +i");
+        common::skipped("SKIPPED unusable_databases_are_clear_startup_errors (part: unwritable database at start-up): needs chattr +i");
     }
 }
 

@@ -235,6 +235,7 @@ fn valid_request() -> pb::DetectRequest {
             cx: 32.0,
             cy: 24.0,
             baseline_m: 0.5,
+            ..Default::default()
         }),
         options: Some(pb::DetectOptions {
             mode: "baseline".into(),

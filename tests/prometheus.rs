@@ -226,6 +226,27 @@ impl Prometheus {
     }
 }
 
+/// `farsight_frame_duration_seconds`' bucket bounds (docs/API.md), as the test expects them.
+const LATENCY_BUCKETS: [f64; 14] = [0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.4, 0.6, 1.0, 2.0, 4.0, 8.0];
+
+/// `histogram_quantile(q, …)` of `values` observed into a histogram with `bounds` (and +Inf), by
+/// Prometheus' rule: rank q·count; the first bucket whose cumulative count reaches the rank;
+/// linear between its lower and upper bound (0 below the first); the highest finite bound when
+/// the rank falls into +Inf.
+fn bucket_quantile(q: f64, values: &[f64], bounds: &[f64]) -> f64 {
+    let count = |le: f64| values.iter().filter(|&&v| v <= le).count() as f64;
+    let rank = q * values.len() as f64;
+    let mut lower = (0.0, 0.0);
+    for &le in bounds {
+        let c = count(le);
+        if c >= rank {
+            return lower.0 + (le - lower.0) * (rank - lower.1) / (c - lower.1);
+        }
+        lower = (le, c);
+    }
+    bounds[bounds.len() - 1]
+}
+
 /// The float of one instant-vector sample (`"value": [ts, "1.5"]`).
 fn sample_value(s: &serde_json::Value) -> f64 {
     s["value"][1].as_str().and_then(|v| v.parse::<f64>().ok()).unwrap_or(f64::NAN)
@@ -316,7 +337,7 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
     let n = reqs.len();
     assert!(n >= 10, "need at least 10 KITTI frames, found {n}");
     let t_traffic = Instant::now();
-    let responses: Vec<pb::DetectResponse> = tokio::runtime::Builder::new_current_thread()
+    let responses: (Vec<pb::DetectResponse>, Vec<pb::DetectResponse>) = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .unwrap()
@@ -328,14 +349,48 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
                 .max_decoding_message_size(256 << 20);
             // One unary call first: DetectStream counts in farsight_requests_total only when
             // the stream ends, and a rate needs the series in two scrapes.
-            c.detect(unary).await.unwrap();
+            let first = c.detect(unary).await.unwrap().into_inner();
             let mut s = c.detect_stream(tokio_stream::iter(reqs)).await.unwrap().into_inner();
-            let mut out = Vec::new();
+            let mut out = vec![first];
             while let Some(r) = s.message().await.unwrap() {
                 out.push(r);
             }
-            out
+            // A real-time burst (every frame captured now, sent at once) for the real-time
+            // panels: the first runs within its budget, waiting ones are superseded by newer
+            // ones and answered with the stream's tracks' forecast, the last runs.
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .unwrap()
+                .as_nanos() as u64;
+            let burst: Vec<pb::DetectRequest> = (0..8)
+                .map(|i| {
+                    let mut r = common::kitti_request(&kitti, &ids[0], "prom-rt", "dynamic");
+                    r.frame_id = format!("rt-{i}");
+                    r.capture_time_unix_ns = now;
+                    r
+                })
+                .collect();
+            let mut s = c.detect_stream(tokio_stream::iter(burst)).await.unwrap().into_inner();
+            let mut burst = Vec::new();
+            while let Some(r) = s.message().await.unwrap() {
+                burst.push(r);
+            }
+            let skipped: Vec<&str> = burst.iter().map(|r| r.skipped.as_str()).collect();
+            eprintln!("real-time burst: {skipped:?}");
+            assert!(skipped.iter().any(|s| !s.is_empty()), "the burst skipped no frame");
+            assert!(skipped.iter().any(|s| s.is_empty()), "the burst ran no frame");
+            (out, burst)
         });
+    let (responses, burst) = responses;
+    // Each answer carries its own pipeline time (the burst's processed frames too): the
+    // frame-latency oracle below.
+    let frame_s: Vec<f64> = responses
+        .iter()
+        .chain(&burst)
+        .filter(|r| r.skipped.is_empty())
+        .map(|r| r.timings.unwrap_or_default().total_ms / 1000.0)
+        .collect();
+    let responses = responses[1..].to_vec();
     assert_eq!(responses.len(), n);
     let sr_frames = responses.iter().filter(|r| !r.tiles.is_empty()).count();
     let want_ratio = sr_frames as f64 / n as f64;
@@ -370,6 +425,14 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
         },
     );
     eprintln!("prometheus: farsight_sr_activation_ratio{{camera=\"prom-cam\"}} = {got}");
+    // The burst's frames share one capture time, which says nothing of the camera's period: the
+    // budget stays the default period's (100 ms) less the margin and the measured tail, never 0.
+    let budget = prom.poll(
+        r#"farsight_frame_budget_seconds{job="farsight", camera="prom-rt"}"#,
+        deadline,
+        |r| r.first().map(sample_value),
+    );
+    assert!(budget > 0.0 && budget <= 0.1, "frame budget {budget} s");
 
     // Latency quantiles from the histogram buckets.
     let p95 = prom.poll(
@@ -380,8 +443,27 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
             (v.is_finite() && v > 0.0).then_some(v)
         },
     );
-    eprintln!("prometheus: p95 frame time = {p95:.3} s");
-    assert!(p95 < 60.0, "p95 {p95}");
+    eprintln!("prometheus: p95 frame time (rate over 1m) = {p95:.3} s");
+    // The quantile from the cumulative buckets once every frame is in them, against the one the
+    // answers' own pipeline times give through Prometheus' interpolation rule, computed here.
+    prom.poll(r#"sum(farsight_frame_duration_seconds_count{job="farsight"})"#, deadline, |r| {
+        (r.first().map(sample_value) == Some(frame_s.len() as f64)).then_some(())
+    });
+    let all_p95 = prom.poll(
+        r#"histogram_quantile(0.95, sum by (le) (farsight_frame_duration_seconds_bucket{job="farsight"}))"#,
+        deadline,
+        |r| r.first().map(sample_value).filter(|v| v.is_finite()),
+    );
+    let want = bucket_quantile(0.95, &frame_s, &LATENCY_BUCKETS);
+    eprintln!(
+        "prometheus: p95 frame time over all {} frames = {all_p95:.4} s; from the answers' timings {want:.4} s (slowest {:.3} s)",
+        frame_s.len(),
+        frame_s.iter().copied().fold(0.0, f64::max)
+    );
+    assert!(
+        (all_p95 - want).abs() <= 1e-6 * want.max(1.0),
+        "p95 {all_p95} s, but the answers' own times give {want} s"
+    );
     let stages = prom.poll(
         r#"histogram_quantile(0.5, sum by (le, stage) (rate(farsight_stage_duration_seconds_bucket{job="farsight"}[1m])))"#,
         deadline,
@@ -411,12 +493,25 @@ fn prometheus_scrapes_farsight_under_replayed_traffic() {
         deadline,
         |r| {
             let v = r.first().map(sample_value)?;
-            (v.is_finite() && r.len() == 1).then(|| (v, r[0]["metric"]["vehicle"].clone()))
+            // The rule's first evaluations may see a window with no SR frame yet: wait for one.
+            (v.is_finite() && v > 0.0 && r.len() == 1).then(|| (v, r[0]["metric"]["vehicle"].clone()))
         },
     );
     eprintln!("prometheus: fleet SR activation {fleet_ratio:?}");
     assert_eq!(fleet_ratio.1, "test-car");
-    assert!(fleet_ratio.0 > 0.0 && fleet_ratio.0 <= 1.0, "{fleet_ratio:?}");
+    // The rule is a ratio of rates, and rate() extrapolates each series to the window's edges;
+    // farsight_frames_total has one series per mode, started at different times. Over a test's
+    // few minutes the rule may pass the counters' own ratio by several %, even above 1 (1.08 seen
+    // on a loaded 2-core machine), so it is held to the counters' ratio within 0.25 instead.
+    let counted = prom.poll(
+        r#"sum(farsight_sr_activations_total{camera="prom-cam"}) / sum(farsight_frames_total{camera="prom-cam"})"#,
+        deadline,
+        |r| r.first().map(sample_value).filter(|v| v.is_finite() && *v > 0.0 && *v <= 1.0),
+    );
+    assert!(
+        fleet_ratio.0 > 0.0 && (fleet_ratio.0 - counted).abs() <= 0.25,
+        "{fleet_ratio:?} against the counters' {counted}"
+    );
     for (title, q) in &fleet_queries {
         let r = prom.poll(q, deadline, |r| r.iter().any(|x| sample_value(x).is_finite()).then_some(r.len()));
         eprintln!("fleet panel {title:?}: {r} series");

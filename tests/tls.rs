@@ -138,6 +138,7 @@ async fn grpc_works(addr: SocketAddr, ca: &str, identity: Option<&(String, Strin
     match c
         .get_learner_state(pb::LearnerStateRequest {
             camera_id: "tls-cam".into(),
+            policy: String::new(),
         })
         .await
     {
@@ -286,9 +287,12 @@ fn tls_on_both_listeners_and_plaintext_is_refused() {
             let mut c = PerceptionClient::connect(format!("http://{}", server.grpc))
                 .await
                 .map_err(|e| e.to_string())?;
-            c.get_learner_state(pb::LearnerStateRequest { camera_id: "x".into() })
-                .await
-                .map_err(|e| e.to_string())
+            c.get_learner_state(pb::LearnerStateRequest {
+                camera_id: "x".into(),
+                policy: String::new(),
+            })
+            .await
+            .map_err(|e| e.to_string())
         };
         let r = tokio::time::timeout(std::time::Duration::from_secs(20), plain)
             .await

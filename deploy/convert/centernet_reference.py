@@ -9,6 +9,9 @@ here. Detections with score >= 0.3 are kept and their boxes scaled back to image
 (x * w/512, y * h/512).
 
 Prints {"bus.jpg": [{"box": [...], "score": s, "class_id": c, "label": name}, ...], ...}.
+--nms IOU applies this project's reference NMS (refcommon.batched_nms: per class, greedy by
+score, dropping boxes with IoU > IOU) to those boxes, as a detector that keeps the model's
+duplicates out would; tests/fixtures/centernet_reference_nms.json is `--nms 0.5`.
 --check (used by deploy/models.sh after conversion) also verifies the I/O contract and that
 bus.jpg yields at least three persons >= 0.5 and a bus >= 0.4; with --expect FILE (a JSON
 written by this script, e.g. tests/fixtures/centernet_reference.json) every detection with
@@ -25,7 +28,7 @@ import numpy as np
 import onnxruntime as ort
 
 sys.dont_write_bytecode = True  # keep deploy/convert free of __pycache__
-from refcommon import cache_dir, check_bus, det, dumps, load_rgb, resize_bilinear
+from refcommon import batched_nms, cache_dir, check_bus, det, dumps, load_rgb, resize_bilinear
 
 IMAGES = ["bus.jpg", "zidane.jpg"]
 SIZE = 512
@@ -41,7 +44,7 @@ COCO = ["person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "t
         "clock", "vase", "scissors", "teddy bear", "hair drier", "toothbrush"]
 
 
-def detect(sess, img, min_score=0.3):
+def detect(sess, img, min_score=0.3, nms=None):
     h, w = img.shape[:2]
     x = resize_bilinear(img, SIZE, SIZE).astype(np.float32)[None]
     (d,) = sess.run(["tower_0/detections"], {"tower_0/images:0": x})
@@ -49,12 +52,11 @@ def detect(sess, img, min_score=0.3):
     d = d[d[:, 4] >= min_score]
     d = d[np.argsort(-d[:, 4], kind="stable")]
     sx, sy = w / SIZE, h / SIZE
-    out = []
-    for x1, y1, x2, y2, s, c in d:
-        box = [min(max(x1 * sx, 0), w), min(max(y1 * sy, 0), h),
-               min(max(x2 * sx, 0), w), min(max(y2 * sy, 0), h)]
-        out.append(det(box, s, c, label=COCO[int(c)]))
-    return out
+    boxes = np.array([[min(max(x1 * sx, 0), w), min(max(y1 * sy, 0), h),
+                       min(max(x2 * sx, 0), w), min(max(y2 * sy, 0), h)] for x1, y1, x2, y2 in d[:, :4]],
+                     dtype=np.float64).reshape(-1, 4)
+    keep = np.arange(len(d)) if nms is None else batched_nms(boxes, d[:, 4], d[:, 5], nms)
+    return [det(boxes[i], d[i, 4], d[i, 5], label=COCO[int(d[i, 5])]) for i in keep]
 
 
 def iou(a, b):
@@ -95,11 +97,14 @@ def main():
     ap.add_argument("--assets", default=os.path.join(c, "assets"))
     ap.add_argument("--check", action="store_true")
     ap.add_argument("--expect", help="with --check: compare with this reference JSON")
+    ap.add_argument("--nms", type=float, metavar="IOU", help="keep the boxes per-class NMS at IOU leaves")
     a = ap.parse_args()
+    if a.nms is not None and a.check:
+        ap.error("--nms: the --check reference has no NMS")
     sess = ort.InferenceSession(a.model, providers=["CPUExecutionProvider"])
     if a.check:
         check_contract(sess)
-    res = {name: detect(sess, load_rgb(os.path.join(a.assets, name))) for name in IMAGES}
+    res = {name: detect(sess, load_rgb(os.path.join(a.assets, name)), nms=a.nms) for name in IMAGES}
     if a.check:
         check_bus(res["bus.jpg"], "CenterNet")
         if a.expect:

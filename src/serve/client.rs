@@ -102,7 +102,11 @@ fn tls_config(tls: &ClientTls) -> Result<ClientTlsConfig, ClientError> {
 pub fn endpoint(server: &str, tls: &ClientTls) -> Result<Endpoint, ClientError> {
     let bad = |d: String| flag("--server", format!("{server:?}: {d}"));
     let ep = Endpoint::from_shared(server.to_string()).map_err(|e| bad(format!("not a URL: {e}")))?;
-    let ep = ep.connect_timeout(CONNECT_TIMEOUT).tcp_nodelay(true);
+    let ep = ep
+        .connect_timeout(CONNECT_TIMEOUT)
+        .tcp_nodelay(true)
+        .initial_stream_window_size(crate::serve::conn::STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(crate::serve::conn::CONNECTION_WINDOW_BYTES);
     match ep.uri().scheme_str() {
         Some("https") => ep.tls_config(tls_config(tls)?).map_err(|e| bad(chain(&e))),
         Some("http") if tls.any() => Err(bad(
@@ -198,8 +202,13 @@ fn closed_by_peer(e: &(dyn StdError + 'static)) -> bool {
         }
         cur = err.source();
     }
+    // A connection that the server closes between the handshake and the first call reaches
+    // the health probe as a service that never became ready (tonic's "connection was not
+    // ready", hyper's canceled dispatch).
     let text = chain(e);
-    text.contains("connection closed") || text.contains("broken pipe") || text.contains("connection reset")
+    ["connection closed", "broken pipe", "connection reset", "connection was not ready"]
+        .iter()
+        .any(|t| text.contains(t))
 }
 
 fn shown(p: &Option<PathBuf>) -> String {
@@ -331,6 +340,19 @@ mod tests {
             Some(Failure::NameMismatch)
         );
         assert_eq!(from_text("connection refused"), None);
+    }
+
+    #[test]
+    fn a_connection_closed_before_the_first_call_is_a_client_certificate_refusal_over_tls() {
+        // What tonic reports when a TLS 1.3 server drops the connection after the handshake
+        // (seen in CI for a client without a certificate).
+        let e = std::io::Error::other("operation was canceled: transport error: connection was not ready");
+        let ca = tls(Some("ca.pem"), None, None);
+        assert!(explain(&e, true, &ca).contains("missing client certificate"));
+        let with_cert = tls(Some("ca.pem"), Some("rogue.pem"), Some("rogue.key"));
+        assert!(explain(&e, true, &with_cert).contains("refused the client certificate --tls-cert rogue.pem"));
+        // Over plaintext the same failure is only a failed connection.
+        assert!(explain(&e, false, &ClientTls::default()).starts_with("cannot connect: "));
     }
 
     #[test]

@@ -213,7 +213,15 @@ pub fn grpc_server(limits: &Limits) -> tonic::transport::Server {
         .http2_keepalive_interval(Some(limits.keepalive_interval))
         .http2_keepalive_timeout(Some(limits.keepalive_timeout))
         .max_concurrent_streams(limits.max_streams)
+        .initial_stream_window_size(Some(STREAM_WINDOW_BYTES))
+        .initial_connection_window_size(Some(CONNECTION_WINDOW_BYTES))
 }
+
+/// HTTP/2 flow-control windows of the gRPC listener (and the project's clients): a raw stereo
+/// frame (two 1242×375 BGR images, 2.8 MB) arrives without waiting for the receiver's window
+/// updates, which HTTP/2's default 64 KiB would make it do some 40 times per frame.
+pub const STREAM_WINDOW_BYTES: u32 = 4 << 20;
+pub const CONNECTION_WINDOW_BYTES: u32 = 8 << 20;
 
 /// Serves `app` on the HTTP listener (HTTP/1.1 and h2c, detected per connection) with the
 /// limits, until `shutdown` resolves; then stops accepting and lets open connections finish
@@ -256,6 +264,7 @@ where
 mod tests {
     use super::*;
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio::time::Instant;
 
     fn guarded(io: tokio::io::DuplexStream, within: Duration) -> Guarded<tokio::io::DuplexStream> {
         let slots = Arc::new(Semaphore::new(1));
@@ -263,7 +272,9 @@ mod tests {
         Guarded::new(io, slot, Some(within))
     }
 
-    #[tokio::test]
+    // Paused time: the runtime's clock moves only by the sleeps and the deadline itself, so
+    // every instant below is exact, whatever the machine's load.
+    #[tokio::test(start_paused = true)]
     async fn the_preface_must_arrive_in_time_even_when_trickled() {
         // Complete in time: reads go on past the deadline.
         let (mut client, server) = tokio::io::duplex(1024);
@@ -275,17 +286,31 @@ mod tests {
         client.write_all(b"later").await.unwrap();
         assert_eq!(g.read(&mut buf).await.unwrap(), 5);
 
-        // Nothing at all: the read fails at the deadline.
+        // Nothing at all: the read fails at the deadline, not before and not after.
         let (_client, server) = tokio::io::duplex(1024);
         let mut g = guarded(server, Duration::from_millis(100));
-        let t = std::time::Instant::now();
+        let t = Instant::now();
         let e = g.read(&mut buf).await.unwrap_err();
         assert_eq!(e.kind(), io::ErrorKind::TimedOut);
-        assert!(t.elapsed() >= Duration::from_millis(100));
+        assert_eq!(t.elapsed(), Duration::from_millis(100));
 
-        // A byte at a time, too slowly: fails once the deadline has passed.
+        // All but the last byte in time, the last one just before the deadline: accepted.
         let (mut client, server) = tokio::io::duplex(1024);
         let mut g = guarded(server, Duration::from_millis(100));
+        client.write_all(&[0u8; PREFACE_AND_SETTINGS_HEADER - 1]).await.unwrap();
+        assert_eq!(g.read(&mut buf).await.unwrap(), PREFACE_AND_SETTINGS_HEADER - 1);
+        tokio::time::sleep(Duration::from_millis(99)).await;
+        client.write_all(b"P").await.unwrap();
+        assert_eq!(g.read(&mut buf).await.unwrap(), 1);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        client.write_all(b"after").await.unwrap();
+        assert_eq!(g.read(&mut buf).await.unwrap(), 5, "the bound ends with the handshake bytes");
+
+        // A byte every 20 ms: bytes read at 0, 20, 40, 60 and 80 ms are taken; the one read at
+        // 100 ms, the deadline, fails.
+        let (mut client, server) = tokio::io::duplex(1024);
+        let mut g = guarded(server, Duration::from_millis(100));
+        let t = Instant::now();
         let mut failed = None;
         for i in 0..PREFACE_AND_SETTINGS_HEADER {
             client.write_all(b"P").await.unwrap();
@@ -299,6 +324,7 @@ mod tests {
                 }
             }
         }
-        assert!(failed.is_some_and(|i| (4..PREFACE_AND_SETTINGS_HEADER).contains(&i)), "{failed:?}");
+        assert_eq!(failed, Some(5));
+        assert_eq!(t.elapsed(), Duration::from_millis(100));
     }
 }

@@ -20,9 +20,32 @@ pub fn shared_data() -> Option<PathBuf> {
 pub fn require_shared(test: &str) -> Option<PathBuf> {
     let d = shared_data();
     if d.is_none() {
-        eprintln!("SKIPPED {test}: needs ../shared/data (KITTI/Middlebury samples), which is absent on this machine");
+        skipped(&format!(
+            "SKIPPED {test}: needs ../shared/data (KITTI/Middlebury samples), which is absent on this machine"
+        ));
     }
     d
+}
+
+/// Says that a test (or part of one) is skipped: prints `line` (`SKIPPED <test>: <why>`) and,
+/// where `$FARSIGHT_SKIP_LOG` names a file, appends it there. `cargo test` captures what a
+/// passing test prints, so `.ci/run` sets the variable and fails a run in which any test skipped
+/// while `../shared` was present. A file that cannot be written fails the test: a skip must
+/// never go unrecorded.
+pub fn skipped(line: &str) {
+    assert!(line.starts_with("SKIPPED "), "a skip line starts with SKIPPED: {line}");
+    eprintln!("{line}");
+    if let Some(path) = std::env::var_os("FARSIGHT_SKIP_LOG").filter(|p| !p.is_empty()) {
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .unwrap_or_else(|e| panic!("FARSIGHT_SKIP_LOG {}: {e}", PathBuf::from(&path).display()));
+        // One write per line (O_APPEND): lines from parallel tests never interleave.
+        f.write_all(format!("{}\n", line.replace('\n', " ")).as_bytes())
+            .unwrap_or_else(|e| panic!("FARSIGHT_SKIP_LOG {}: {e}", PathBuf::from(&path).display()));
+    }
 }
 
 /// The default configuration (embedded default, no environment overrides), with the learner
@@ -60,7 +83,7 @@ pub fn require_models(test: &str, models: &[&str]) -> bool {
 pub fn require_models_in(dir: &std::path::Path, test: &str, models: &[&str]) -> bool {
     match skip_line(dir, test, models) {
         Some(line) => {
-            eprintln!("{line}");
+            skipped(&line);
             false
         }
         None => true,
