@@ -67,24 +67,51 @@ impl HeightCounts {
     }
 }
 
-/// A mode's recall by apparent height: all objects, and per class group.
+/// A mode's recall by apparent height: all objects, per class group, and the occluded ones.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HeightTable {
     pub iou: f32,
     pub all: Vec<HeightBin>,
     pub vehicle: Vec<HeightBin>,
     pub person: Vec<HeightBin>,
+    /// The objects KITTI labels occluded (occlusion ≥ [`OCCLUDED_FROM`]: partly, largely or
+    /// unknown), which look shorter than their distance says. Empty in reports written before it.
+    #[serde(default)]
+    pub occluded: Vec<HeightBin>,
+}
+
+/// The least KITTI occlusion level of the occluded split (1 = partly occluded).
+pub const OCCLUDED_FROM: i32 = 1;
+
+/// How many subsets a height table has ([`HeightTable::subsets`]).
+pub const SUBSETS: usize = 4;
+
+impl HeightTable {
+    /// The subsets as the report shows them, in order: a title and the bins.
+    pub fn subsets(&self) -> [(&'static str, &[HeightBin]); SUBSETS] {
+        [
+            ("All objects", &self.all),
+            ("Occluded objects (KITTI occlusion ≥ 1)", &self.occluded),
+            ("Vehicles", &self.vehicle),
+            ("People", &self.person),
+        ]
+    }
 }
 
 /// The height table of one mode's labelled frames, matched at [`HEIGHT_IOU`]: each ground-truth
-/// object of a mapped class counts in its bin, found when a detection matched it.
+/// object of a mapped class counts in its bin, found when a detection matched it (and in the
+/// occluded split too when its KITTI occlusion is at least [`OCCLUDED_FROM`]).
 pub fn height_table(run: &MatchedRun<'_>) -> HeightTable {
     let (mut all, mut vehicle, mut person) = (HeightCounts::default(), HeightCounts::default(), HeightCounts::default());
+    let mut occluded = HeightCounts::default();
     for f in &run.frames {
         for (g, &li) in f.matching.gt.iter().zip(&f.label_index) {
             let Some(label) = f.labels.get(li) else { continue };
             let (h, found) = (label.bbox.height(), g.matched_by.is_some());
             all.add(h, found);
+            if label.occluded >= OCCLUDED_FROM {
+                occluded.add(h, found);
+            }
             match g.group {
                 Group::Vehicle => vehicle.add(h, found),
                 Group::Person => person.add(h, found),
@@ -96,6 +123,7 @@ pub fn height_table(run: &MatchedRun<'_>) -> HeightTable {
         all: all.bins(),
         vehicle: vehicle.bins(),
         person: person.bins(),
+        occluded: occluded.bins(),
     }
 }
 
@@ -132,7 +160,8 @@ mod tests {
         let label = |class: &str, y1: f32, h: f32| KittiLabel {
             class: class.into(),
             truncated: 0.0,
-            occluded: 0,
+            // Every object from the 30-px ones on is partly occluded, the 60-px van largely.
+            occluded: i32::from(h >= 30.0) + i32::from(h >= 60.0),
             bbox: BBox::new(10.0 * y1, y1, 10.0 * y1 + 20.0, y1 + h),
             location: [0.0, 0.0, 30.0],
         };
@@ -181,6 +210,7 @@ mod tests {
                 learner: None,
                 paced: None,
                 skipped: None,
+                forecast: false,
                 tracks: None,
             }],
         );
@@ -192,10 +222,15 @@ mod tests {
         assert_eq!(row(&t.all), [(1, 0), (1, 1), (1, 0), (1, 1), (0, 0), (1, 1)]);
         assert_eq!(row(&t.person), [(0, 0), (1, 1), (0, 0), (0, 0), (0, 0), (0, 0)]);
         assert_eq!(row(&t.vehicle), [(1, 0), (0, 0), (1, 0), (1, 1), (0, 0), (1, 1)]);
+        // Occluded: the 30-px car (found) and the 60-px van (found); the Misc is no ground truth.
+        assert_eq!(row(&t.occluded), [(0, 0), (0, 0), (0, 0), (1, 1), (0, 0), (1, 1)]);
         assert_eq!((t.all[4].recall, t.all[3].recall), (None, Some(1.0)));
         assert_eq!(cell(&t.all[2]), "0.00 (0/1)");
         // Under `reference` the Misc box (30 px) is a vehicle too, and missed.
         let m = MatchedRun::new(&run, &all, &MatchConfig::new(Protocol::Reference, HEIGHT_IOU));
-        assert_eq!(row(&height_table(&m).all)[3], (2, 1));
+        let t = height_table(&m);
+        assert_eq!(row(&t.all)[3], (2, 1));
+        // ... and occluded: the occluded split counts a missed object too.
+        assert_eq!(row(&t.occluded)[3], (2, 1));
     }
 }

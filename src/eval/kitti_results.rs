@@ -8,6 +8,12 @@
 //! shortest decimal that reads back as the same `f32`, so an evaluator reading the files sees
 //! exactly the boxes and scores the report scored (see [`crate::eval::official::as_read`]).
 //!
+//! On a sequence with tracks, `DIR/<mode>.tracks/<frame>.txt` beside them (a folder of its own, so
+//! that tools reading every `.txt` of a mode's folder see only results) holds one line per result
+//! line, in the same order: the detection's track `id age hits distance_m closing_speed_mps
+//! time_to_contact_s`, `-` for a value the track does not have yet, and `-1` alone for a
+//! detection without a track.
+//!
 //! Types ([`kitti_type`], shared with the official protocol): car → Car, truck → Truck, bus → Van (KITTI has no bus type; Van is the
 //! type its minibuses carry, and the official Car evaluation ignores Vans rather than counting
 //! them false), person → Pedestrian, bicycle → Cyclist. Detections of other classes (motorcycle
@@ -36,6 +42,33 @@ pub fn line(d: &Detection) -> Option<String> {
     ))
 }
 
+/// One detection's track as a side-file line (no newline), for the detections [`line`] writes.
+pub fn track_line(d: &Detection) -> Option<String> {
+    kitti_type(&d.class_name)?;
+    let Some(t) = &d.track else {
+        return Some("-1".into());
+    };
+    let v = |x: Option<f32>| x.map_or("-".to_string(), |x| x.to_string());
+    Some(format!(
+        "{} {} {} {} {} {}",
+        t.id,
+        t.age,
+        t.hits,
+        v(t.distance_m),
+        v(t.closing_speed_mps),
+        v(t.time_to_contact_s)
+    ))
+}
+
+/// A frame's track side-file content.
+pub fn track_file(f: &FrameRecord) -> String {
+    let mut s = String::new();
+    for l in f.detections.iter().filter_map(track_line) {
+        let _ = writeln!(s, "{l}");
+    }
+    s
+}
+
 /// A frame's result file content.
 pub fn frame_file(f: &FrameRecord) -> String {
     let mut s = String::new();
@@ -52,7 +85,8 @@ fn write_err(path: &Path) -> impl FnOnce(std::io::Error) -> KittiResultsError + 
     }
 }
 
-/// Writes `dir/<mode>/<frame>.txt` for every frame of every run; returns the mode folders.
+/// Writes `dir/<mode>/<frame>.txt` for every frame of every run, and `dir/<mode>.tracks/` for
+/// the runs whose detections carry tracks; returns the folders.
 pub fn write(dir: &Path, runs: &[ModeRun]) -> Result<Vec<PathBuf>, KittiResultsError> {
     let mut folders = Vec::new();
     for run in runs {
@@ -63,6 +97,15 @@ pub fn write(dir: &Path, runs: &[ModeRun]) -> Result<Vec<PathBuf>, KittiResultsE
             std::fs::write(&p, frame_file(f)).map_err(write_err(&p))?;
         }
         folders.push(folder);
+        if run.frames.iter().any(|f| f.detections.iter().any(|d| d.track.is_some())) {
+            let tracks = dir.join(format!("{}.tracks", run.mode.as_str()));
+            std::fs::create_dir_all(&tracks).map_err(write_err(&tracks))?;
+            for f in &run.frames {
+                let p = tracks.join(format!("{}.txt", f.frame_id));
+                std::fs::write(&p, track_file(f)).map_err(write_err(&p))?;
+            }
+            folders.push(tracks);
+        }
     }
     Ok(folders)
 }
@@ -91,5 +134,22 @@ mod tests {
         }
         assert_eq!(line(&d("motorcycle")), None);
         assert_eq!(line(&d("traffic light")), None);
+        // The track side line: one per result line, `-1` without a track, `-` for what a
+        // track does not know yet.
+        assert_eq!(track_line(&d("car")).as_deref(), Some("-1"));
+        assert_eq!(track_line(&d("motorcycle")), None);
+        let tracked = Detection {
+            track: Some(crate::frame::TrackState {
+                id: 7,
+                age: 3,
+                hits: 2,
+                distance_m: Some(42.5),
+                closing_speed_mps: None,
+                time_to_contact_s: None,
+                velocity_px_s: None,
+            }),
+            ..d("car")
+        };
+        assert_eq!(track_line(&tracked).as_deref(), Some("7 3 2 42.5 - -"));
     }
 }

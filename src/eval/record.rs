@@ -52,10 +52,14 @@ pub struct FrameRecord {
     pub learner: Option<LearnerSample>,
     /// `replay --realtime` only.
     pub paced: Option<Paced>,
-    /// The sidecar answered without processing the frame (`server.max_frame_age_ms`):
-    /// `arrived_stale` or `queue_wait`; no detections then.
+    /// The sidecar answered without processing the frame: why (`arrived_stale`, `queue_wait`,
+    /// `superseded`, `no_time`); no detections then, but for a forecast.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub skipped: Option<String>,
+    /// A skipped frame answered with its stream's tracks forecast to its time: the detections
+    /// are forecast boxes (`DetectResponse.forecast`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub forecast: bool,
     /// Tracked objects in this frame's answer: its detections' distinct track ids
     /// ([`tracked_objects`]); `None` where none carries a track (no tracks on the run, separate
     /// scenes, a skipped frame). The timeline draws them.
@@ -78,6 +82,68 @@ pub fn tracked_objects(detections: &[Detection]) -> Option<usize> {
     ids.sort_unstable();
     ids.dedup();
     Some(ids.len())
+}
+
+/// One track over a run's frames: what `report.md`'s track table shows.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrackRow {
+    pub id: u64,
+    /// The class of its latest detection.
+    pub class_name: String,
+    /// Frames it was detected in, the first and the last.
+    pub frames: usize,
+    pub first_frame: String,
+    pub last_frame: String,
+    /// Its filtered distance at its first and last detection, metres.
+    pub first_distance_m: Option<f32>,
+    pub last_distance_m: Option<f32>,
+    /// The median of its closing speeds over its detections, m/s (negative: moving away).
+    pub median_closing_mps: Option<f32>,
+    /// Its least time to contact, seconds.
+    pub min_time_to_contact_s: Option<f32>,
+}
+
+/// The tracks of a run (detections carrying a track; forecast answers not counted), longest
+/// first, then by id.
+pub fn track_rows(frames: &[FrameRecord]) -> Vec<TrackRow> {
+    let mut by_id: std::collections::BTreeMap<u64, Vec<(&str, &Detection)>> = std::collections::BTreeMap::new();
+    for f in frames.iter().filter(|f| !f.forecast) {
+        for d in &f.detections {
+            if let Some(t) = &d.track {
+                by_id.entry(t.id).or_default().push((&f.frame_id, d));
+            }
+        }
+    }
+    let mut rows: Vec<TrackRow> = by_id
+        .into_iter()
+        .filter_map(|(id, seen)| {
+            let (first, last) = (seen.first()?, seen.last()?);
+            let track = |d: &Detection| d.track;
+            let mut closing: Vec<f32> = seen.iter().filter_map(|(_, d)| track(d)?.closing_speed_mps).collect();
+            closing.sort_by(f32::total_cmp);
+            let median = (!closing.is_empty()).then(|| {
+                let n = closing.len();
+                if n % 2 == 1 {
+                    closing[n / 2]
+                } else {
+                    (closing[n / 2 - 1] + closing[n / 2]) / 2.0
+                }
+            });
+            Some(TrackRow {
+                id,
+                class_name: last.1.class_name.clone(),
+                frames: seen.len(),
+                first_frame: first.0.to_string(),
+                last_frame: last.0.to_string(),
+                first_distance_m: track(first.1).and_then(|t| t.distance_m),
+                last_distance_m: track(last.1).and_then(|t| t.distance_m),
+                median_closing_mps: median,
+                min_time_to_contact_s: seen.iter().filter_map(|(_, d)| track(d)?.time_to_contact_s).reduce(f32::min),
+            })
+        })
+        .collect();
+    rows.sort_by(|a, b| b.frames.cmp(&a.frames).then(a.id.cmp(&b.id)));
+    rows
 }
 
 impl FrameRecord {

@@ -24,7 +24,7 @@ use crate::eval::matching::{self, Difficulty, EvalSummary, Evaluator, Group, Mat
 use crate::eval::objects::{self, FalsePositive, ObjectRow};
 use crate::eval::official::{OfficialEvaluator, OfficialSummary};
 use crate::eval::pr::{self, PrCurve};
-pub use crate::eval::record::{FrameRecord, LearnerSample, ModeRun, Paced};
+pub use crate::eval::record::{track_rows, FrameRecord, LearnerSample, ModeRun, Paced, TrackRow};
 use crate::eval::streaming::{self, Realtime};
 use crate::eval::timeline::{self, TimelineEntry};
 pub use crate::eval::timeline::{latency, Latency, StageTime, STAGES};
@@ -108,6 +108,8 @@ pub struct ModeReport {
     pub realtime: Option<Realtime>,
     /// False positives at 30 m or more by their own distance estimate (labelled frames only).
     pub far_false_positives: Vec<FalsePositive>,
+    /// A sequence's tracks (the offline run's), longest first.
+    pub tracks: Vec<TrackRow>,
 }
 
 /// How the comparisons' intervals were drawn.
@@ -261,6 +263,7 @@ fn mode_report(
         } else {
             Vec::new()
         },
+        tracks: track_rows(&run.frames),
     }
 }
 
@@ -369,14 +372,22 @@ impl Report {
             self.protocol.as_str()
         );
         let heads: Vec<String> = HEIGHT_BINS.iter().map(|b| format!("{} px", b.replace('-', "–"))).collect();
-        let _ = writeln!(s, "| mode | {} |\n|---|{}", heads.join(" | "), "---|".repeat(heads.len()));
-        if let Some((_, e)) = labelled.first() {
-            let gt: Vec<String> = e.heights.all.iter().map(|b| b.gt.to_string()).collect();
+        for k in 0..heights::SUBSETS {
+            let Some((_, first)) = labelled.first() else { break };
+            let (title, bins) = first.heights.subsets()[k];
+            let _ = writeln!(
+                s,
+                "{title}:\n\n| mode | {} |\n|---|{}",
+                heads.join(" | "),
+                "---|".repeat(heads.len())
+            );
+            let gt: Vec<String> = bins.iter().map(|b| b.gt.to_string()).collect();
             let _ = writeln!(s, "| *ground truth* | {} |", gt.join(" | "));
-        }
-        for (m, e) in &labelled {
-            let cells: Vec<String> = e.heights.all.iter().map(heights::cell).collect();
-            let _ = writeln!(s, "| {} | {} |", m.mode, cells.join(" | "));
+            for (m, e) in &labelled {
+                let cells: Vec<String> = e.heights.subsets()[k].1.iter().map(heights::cell).collect();
+                let _ = writeln!(s, "| {} | {} |", m.mode, cells.join(" | "));
+            }
+            s.push('\n');
         }
         s
     }
@@ -541,6 +552,7 @@ impl Report {
             );
         }
         s.push_str(&self.timeline_section());
+        s.push_str(&self.tracks_section());
         s
     }
 
@@ -629,6 +641,50 @@ impl Report {
         s
     }
 
+    /// The tracks of each mode's run over a sequence (those followed over at least
+    /// [`TRACK_TABLE_MIN_FRAMES`] frames, at most [`TRACK_TABLE_ROWS`] a mode).
+    fn tracks_section(&self) -> String {
+        let mut s = String::new();
+        let with: Vec<&ModeReport> = self.modes.iter().filter(|m| !m.tracks.is_empty()).collect();
+        if with.is_empty() {
+            return s;
+        }
+        let _ = writeln!(
+            s,
+            "\n## Tracks\n\nEach detection's track over the frames (the offline run): frames it was detected in, its \
+             filtered distance at its first and last detection, the median of its closing speeds (negative: moving away) \
+             and its least time to contact. Tracks followed over {TRACK_TABLE_MIN_FRAMES} frames or more, longest first \
+             (at most {TRACK_TABLE_ROWS} a mode).\n\n\
+             | mode | id | class | frames | first → last | distance first → last | median closing | least TTC |\n\
+             |---|---|---|---|---|---|---|---|"
+        );
+        let m1 = |v: Option<f32>, unit: &str| v.map_or("–".to_string(), |v| format!("{v:.1} {unit}"));
+        for m in with {
+            let rows = m
+                .tracks
+                .iter()
+                .filter(|t| t.frames >= TRACK_TABLE_MIN_FRAMES)
+                .take(TRACK_TABLE_ROWS);
+            for t in rows {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} | {} → {} | {} → {} | {} | {} |",
+                    m.mode,
+                    t.id,
+                    t.class_name,
+                    t.frames,
+                    t.first_frame,
+                    t.last_frame,
+                    m1(t.first_distance_m, "m"),
+                    m1(t.last_distance_m, "m"),
+                    m1(t.median_closing_mps, "m/s"),
+                    m1(t.min_time_to_contact_s, "s")
+                );
+            }
+        }
+        s
+    }
+
     /// Paced runs (late frames) and the learner's course over the frames.
     fn timeline_section(&self) -> String {
         let mut s = String::new();
@@ -639,31 +695,44 @@ impl Report {
                 "\n## Real time (frames sent at the pace of their time stamps)\n\n\
                  Each frame was sent when due, stamped as captured then, after an offline run of the same frames. \
                  Latency: from the frame being due to its answer (frames the sidecar processed). Late: no answer of its \
-                 own before the next frame was due (answered after it, or skipped). Agreement: the share of the offline \
+                 own before the next frame was due (answered after it, or skipped). Processed: frames not skipped; \
+                 forecast: skipped frames answered with their tracks' forecast. Agreement: the share of the offline \
                  run's detections contained (same class group, IoU ≥ 0.5) in the answer the client had when each frame \
-                 was due (Li et al., ECCV 2020); beside it the offline answers one frame late, what a stream that is \
-                 never late gets.\n\n\
-                 | mode | frames | frame interval | late | skipped | latency p50 | latency p95 | latency max | agreement | one frame late |\n\
-                 |---|---|---|---|---|---|---|---|---|---|"
+                 was due (Li et al., ECCV 2020); with forecasts, that answer may be a forecast and its tracked boxes \
+                 are carried to the due time by their velocity; beside them the offline answers one frame late, what a \
+                 stream that is never late gets without forecasting. Own answers: each frame judged by its own answer \
+                 whenever it came, what the real-time budget and the skipped frames cost apart from lateness.\n\n\
+                 | mode | frames | frame interval | late | processed | skipped | forecast | latency p50 | latency p95 | latency max | agreement | with forecasts | one frame late | own answers |\n\
+                 |---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
             );
             let pct = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{:.1} %", 100.0 * v));
             for (m, r) in &paced {
                 let skipped: Vec<String> = r.skipped.iter().map(|(k, v)| format!("{v} {k}")).collect();
-                let (agree, floor) = r.agreement.as_ref().map_or(("–".into(), "–".into()), |a| {
+                let (agree, fc, floor, own) = r.agreement.as_ref().map_or(("–".into(), "–".into(), "–".into(), "–".into()), |a| {
                     (
                         format!("{} ({} of {})", pct(a.share), a.contained, a.offline_detections),
+                        format!(
+                            "{} ({} of {})",
+                            pct(a.share_with_forecasts),
+                            a.contained_with_forecasts,
+                            a.offline_detections
+                        ),
                         pct(a.one_frame_late_share),
+                        pct(a.share_own),
                     )
                 });
                 let _ = writeln!(
                     s,
-                    "| {} | {} | {:.0} ms | {} ({:.0} %) | {} | {:.0} ms | {:.0} ms | {:.0} ms | {agree} | {floor} |",
+                    "| {} | {} | {:.0} ms | {} ({:.0} %) | {} ({:.0} %) | {} | {} | {:.0} ms | {:.0} ms | {:.0} ms | {agree} | {fc} | {floor} | {own} |",
                     m.mode,
                     r.frames,
                     r.interval_ms,
                     r.late_frames,
                     100.0 * r.late_share,
+                    r.processed,
+                    100.0 * r.processed_share,
                     if skipped.is_empty() { "0".to_string() } else { skipped.join(", ") },
+                    r.forecast_frames,
                     r.latency_ms.p50,
                     r.latency_ms.p95,
                     r.latency_ms.max
@@ -672,8 +741,7 @@ impl Report {
             let stages: Vec<&str> = paced[0].1.stages_ms.iter().map(|l| l.stage.as_str()).collect();
             let _ = writeln!(
                 s,
-                "\nThe sidecar's stage times on the streamed frames it processed, p50 / p95 ms (near and far overlap; with \
-                 depth computed ahead on a pipelined stream, total = stereo + the rest):\n\n| mode | {} |\n|---|{}",
+                "\nThe sidecar's stage times on the streamed frames it processed, p50 / p95 ms (near and far overlap):\n\n| mode | {} |\n|---|{}",
                 stages.join(" | "),
                 "---|".repeat(stages.len())
             );
@@ -776,6 +844,11 @@ fn official_table(labelled: &[(&ModeReport, &ModeEval)]) -> String {
     s
 }
 
+/// Tracks shorter than this (frames detected) are left out of `report.md`'s track table.
+pub const TRACK_TABLE_MIN_FRAMES: usize = 3;
+/// Rows of the track table per mode.
+pub const TRACK_TABLE_ROWS: usize = 20;
+
 /// The COCO category of a group (1 vehicle, 2 person).
 pub fn coco_category(g: Group) -> u32 {
     match g {
@@ -831,7 +904,9 @@ pub fn coco_ground_truth(frames: &[FrameRecord], labels: &BTreeMap<String, Vec<K
     })
 }
 
-/// One mode's detections as COCO results (mapped classes only), with class, distance and branch as extra fields.
+/// One mode's detections as COCO results (mapped classes only), with class, distance and branch as
+/// extra fields, and on a sequence each detection's track (id, age, hits, distance, closing
+/// speed, time to contact).
 pub fn coco_results(run: &ModeRun) -> serde_json::Value {
     let ids = image_ids(&run.frames);
     let mut out = Vec::new();
@@ -839,10 +914,17 @@ pub fn coco_results(run: &ModeRun) -> serde_json::Value {
         let image_id = ids.get(f.frame_id.as_str()).copied().unwrap_or(0);
         for d in &f.detections {
             if let Some(g) = matching::detection_group(&d.class_name) {
-                out.push(serde_json::json!({
+                let mut r = serde_json::json!({
                     "image_id": image_id, "category_id": coco_category(g), "bbox": coco_box(&d.bbox), "score": d.score,
                     "class": d.class_name, "distance_m": d.distance_m, "branch": d.branch.as_str(),
-                }));
+                });
+                if let Some(t) = &d.track {
+                    r["track"] = serde_json::json!({
+                        "id": t.id, "age": t.age, "hits": t.hits, "distance_m": t.distance_m,
+                        "closing_speed_mps": t.closing_speed_mps, "time_to_contact_s": t.time_to_contact_s,
+                    });
+                }
+                out.push(r);
             }
         }
     }
@@ -918,6 +1000,7 @@ mod tests {
             learner: None,
             paced: None,
             skipped: None,
+            forecast: false,
             tracks: None,
         }
     }

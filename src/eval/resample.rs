@@ -104,14 +104,7 @@ impl Resample {
 
     /// The pinhole calibration of the resampled camera: fx, fy, cx, cy scaled, the baseline kept.
     pub fn calibration(&self, c: &Calibration) -> Calibration {
-        let s = self.0;
-        Calibration {
-            fx: c.fx * s,
-            fy: c.fy * s,
-            cx: c.cx * s,
-            cy: c.cy * s,
-            baseline_m: c.baseline_m,
-        }
+        c.scaled(self.0)
     }
 
     pub fn bbox(&self, b: &BBox) -> BBox {

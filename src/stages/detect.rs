@@ -44,6 +44,7 @@ mod input;
 
 use std::collections::HashMap;
 use std::sync::Mutex;
+use std::time::Instant;
 
 use opencv::core::{Mat, MatTraitConst, Rect, Scalar, CV_8UC3};
 use ort::session::Session;
@@ -51,7 +52,7 @@ use ort::value::TensorRef;
 use serde::{Deserialize, Serialize};
 
 use crate::frame::boxes::nms;
-use crate::frame::{BBox, Scored};
+use crate::frame::{BBox, Scored, Transform};
 use crate::inference::{self, InferenceError, RuntimeConfig};
 
 pub use decode::{find_layout, Filter, GflLevel, OutputInfo, OutputLayout, View};
@@ -324,6 +325,19 @@ const MAX_SIDE: i64 = 4096;
 /// Images per batched call where the model's batch axis is symbolic.
 const MAX_BATCH: usize = 8;
 
+/// One detector call's time, milliseconds: pre-processing (resize, pad, tensor), the session's
+/// run, post-processing (decode, boxes back to the image, NMS).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct CallTimes {
+    pub pre_ms: f64,
+    pub infer_ms: f64,
+    pub post_ms: f64,
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1000.0
+}
+
 /// A loaded detector.
 pub struct Detector {
     session: Mutex<Session>,
@@ -340,6 +354,9 @@ pub struct Detector {
     names: Vec<String>,
     keep: Option<Vec<bool>>,
     conf: f32,
+    /// Boxes between this and `conf` come out of [`Detector::detect_on`] too: candidates for the
+    /// tracker's second association (`conf` = none).
+    floor: f32,
     iou: f32,
     max_det: usize,
     reliable_height_px: f32,
@@ -621,6 +638,7 @@ impl Detector {
             names,
             keep,
             conf: cfg.conf_threshold,
+            floor: cfg.conf_threshold,
             iou: cfg.iou_threshold,
             max_det: cfg.max_detections.max(1),
             reliable_height_px: cfg.reliable_height_px,
@@ -694,11 +712,14 @@ impl Detector {
 
     /// [`Detector::detect`] on worker session `worker` (`None` or a worker this detector does not
     /// have: its own session).
+    /// With candidates ([`Detector::with_candidates`]) its boxes include those scored from the
+    /// candidates' floor up to the threshold.
     pub fn detect_on(&self, worker: Option<usize>, img: &Mat) -> Result<Vec<Scored>, DetectError> {
         let session = worker.and_then(|w| self.workers.get(w)).unwrap_or(&self.session);
         let size = self.input_size_for(img.cols(), img.rows());
         Ok(self
-            .run_batch_on(session, std::slice::from_ref(img), size)?
+            .run_batch_timed(session, std::slice::from_ref(img), size, self.floor)?
+            .0
             .pop()
             .unwrap_or_default())
     }
@@ -727,7 +748,29 @@ impl Detector {
     }
 
     /// [`Detector::run_batch`] on `session`.
-    fn run_batch_on(&self, session: &Mutex<Session>, part: &[Mat], (w, h): (i32, i32)) -> Result<Vec<Vec<Scored>>, DetectError> {
+    fn run_batch_on(&self, session: &Mutex<Session>, part: &[Mat], size: (i32, i32)) -> Result<Vec<Vec<Scored>>, DetectError> {
+        Ok(self.run_batch_timed(session, part, size, self.conf)?.0)
+    }
+
+    /// Also return boxes scored from `floor` up to the detector's threshold from
+    /// [`Detector::detect_on`] (the tracker's candidates; `floor` ≥ the threshold: none).
+    pub fn with_candidates(mut self, floor: f32) -> Self {
+        self.floor = if floor.is_finite() && floor > 0.0 {
+            floor.min(self.conf)
+        } else {
+            self.conf
+        };
+        self
+    }
+
+    /// The score a box needs to be a detection (`conf_threshold`).
+    pub fn conf_threshold(&self) -> f32 {
+        self.conf
+    }
+
+    /// The model's input tensor for `part` fed at `(w, h)` (pre-processing: resize, pad, layout,
+    /// normalisation) and each image's transform back from input pixels.
+    fn tensor(&self, part: &[Mat], (w, h): (i32, i32)) -> Result<(Vec<f32>, Vec<Transform>), DetectError> {
         let per = (3 * w * h) as usize;
         let mut data = vec![0f32; per * part.len()];
         let mut transforms = Vec::with_capacity(part.len());
@@ -736,6 +779,20 @@ impl Detector {
             self.pre.write_tensor(&m, &mut data[b * per..(b + 1) * per])?;
             transforms.push(t);
         }
+        Ok((data, transforms))
+    }
+
+    /// [`Detector::run_batch_on`], timed: pre-processing, the session's run, post-processing.
+    fn run_batch_timed(
+        &self,
+        session: &Mutex<Session>,
+        part: &[Mat],
+        (w, h): (i32, i32),
+        floor: f32,
+    ) -> Result<(Vec<Vec<Scored>>, CallTimes), DetectError> {
+        let t = Instant::now();
+        let (data, transforms) = self.tensor(part, (w, h))?;
+        let pre_ms = ms_since(t);
         let (wu, hu, n) = (w as usize, h as usize, part.len());
         let shape = if self.pre.nchw { [n, 3, hu, wu] } else { [n, hu, wu, 3] };
         let run_err = |e: ort::Error| InferenceError::Run {
@@ -750,7 +807,10 @@ impl Detector {
         };
         let tensor = TensorRef::from_array_view((shape, &data[..])).map_err(run_err)?;
         let mut session = session.lock().unwrap_or_else(|p| p.into_inner());
+        let t = Instant::now();
         let outputs = session.run(ort::inputs![self.input.as_str() => tensor]).map_err(run_err)?;
+        let infer_ms = ms_since(t);
+        let t = Instant::now();
         // Each output this layout reads, as (per-image shape, values).
         let mut tensors: Vec<(Vec<usize>, &[f32])> = Vec::new();
         for name in self.layout.outputs() {
@@ -767,7 +827,7 @@ impl Detector {
             tensors.push((dims[1..].to_vec(), values));
         }
         let filter = Filter {
-            conf: self.conf,
+            conf: floor,
             keep: self.keep.as_deref(),
         };
         let mut out = Vec::with_capacity(n);
@@ -796,7 +856,38 @@ impl Detector {
             kept.truncate(self.max_det);
             out.push(kept);
         }
-        Ok(out)
+        let post_ms = ms_since(t);
+        Ok((out, CallTimes { pre_ms, infer_ms, post_ms }))
+    }
+
+    /// [`Detector::detect_on`], with the call's time split into pre-processing, the session's
+    /// run and post-processing (`farsight bench`).
+    pub fn detect_timed(&self, worker: Option<usize>, img: &Mat) -> Result<(Vec<Scored>, CallTimes), DetectError> {
+        let session = worker.and_then(|w| self.workers.get(w)).unwrap_or(&self.session);
+        let size = self.input_size_for(img.cols(), img.rows());
+        let (mut boxes, times) = self.run_batch_timed(session, std::slice::from_ref(img), size, self.conf)?;
+        Ok((boxes.pop().unwrap_or_default(), times))
+    }
+
+    /// The bare call: session `worker`'s run alone on `img`'s input tensor (made beforehand,
+    /// not timed), no post-processing; milliseconds. What `farsight bench` holds the stage to.
+    pub fn bare_call_ms(&self, worker: Option<usize>, img: &Mat) -> Result<f64, DetectError> {
+        let session = worker.and_then(|w| self.workers.get(w)).unwrap_or(&self.session);
+        let (w, h) = self.input_size_for(img.cols(), img.rows());
+        let (data, _) = self.tensor(std::slice::from_ref(img), (w, h))?;
+        let (wu, hu) = (w as usize, h as usize);
+        let shape = if self.pre.nchw { [1, 3, hu, wu] } else { [1, hu, wu, 3] };
+        let run_err = |e: ort::Error| InferenceError::Run {
+            model: self.name.clone(),
+            detail: e.to_string(),
+        };
+        let tensor = TensorRef::from_array_view((shape, &data[..])).map_err(run_err)?;
+        let mut session = session.lock().unwrap_or_else(|p| p.into_inner());
+        let t = Instant::now();
+        let outputs = session.run(ort::inputs![self.input.as_str() => tensor]).map_err(run_err)?;
+        let took = ms_since(t);
+        drop(outputs);
+        Ok(took)
     }
 
     /// One image's outputs (in [`OutputLayout::outputs`] order) → boxes in input pixels.

@@ -406,6 +406,33 @@ impl Fusion {
             .collect()
     }
 
+    /// The low-score boxes of a frame as the tracker's candidates: fused among themselves as
+    /// [`Fusion::fuse_far_from`] fuses detections (distances, physical checks, parts, merging),
+    /// then without those that overlap a fused detection of the same object (`detections`) by
+    /// more than [`CANDIDATE_OVERLAP`]: a candidate is a box nothing else found.
+    pub fn candidates(
+        &self,
+        boxes: Vec<BranchBox>,
+        detections: &[Detection],
+        depth: Option<&DepthMap>,
+        calib: &Calibration,
+        far_from_m: Option<f32>,
+    ) -> Vec<Detection> {
+        if boxes.is_empty() {
+            return Vec::new();
+        }
+        self.fuse_far_from(boxes, depth, calib, far_from_m)
+            .into_iter()
+            .filter(|c| {
+                let g = self.group_of(&c.class_name, c.class_id);
+                !detections.iter().any(|d| {
+                    self.group_of(&d.class_name, d.class_id) == g
+                        && (c.bbox.iou(&d.bbox) > CANDIDATE_OVERLAP || c.bbox.intersection(&d.bbox) > 0.5 * c.bbox.area())
+                })
+            })
+            .collect()
+    }
+
     /// The far pass's yield: the far-branch detections of a fused list `fused` that are no
     /// near duplicates — no near box of `near` (the near branch's boxes before fusion) of the same
     /// object overlaps one by more than the match threshold (`match_metric`) or holds it mostly
@@ -473,6 +500,10 @@ impl Fusion {
         h >= min_px && h <= max_px
     }
 }
+
+/// A candidate overlapping a detection of the same object by more than this IoU (or lying
+/// mostly inside it) is a second box of that object, not a candidate.
+pub const CANDIDATE_OVERLAP: f32 = 0.3;
 
 /// Robust distance of a box: the median of the known depth in its central `core` fraction, or in
 /// the whole box when the core holds fewer than 3 samples (sparse depth such as lidar).
@@ -584,6 +615,7 @@ mod tests {
             cx: 609.6,
             cy: 172.9,
             baseline_m: 0.533,
+            cx_right: None,
         }
     }
 

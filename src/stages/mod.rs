@@ -2,7 +2,8 @@
 //! → `X::new(&cfg)` (validated once) → `run(...)` on typed data from [`crate::frame`], with its
 //! own `thiserror` error. Stages never use each other; [`crate::pipeline`] composes them.
 //!
-//! 1. [`stereo`] — SGBM on the rectified pair, median filter, `D = f·b / disparity`.
+//! 0. [`rectify`] — an unrectified pair remapped (OpenCV's stereoRectify, initUndistortRectifyMap, remap).
+//! 1. [`stereo`] — SGBM on the rectified pair, median filter, `D = f·b / (d + Δcx)`.
 //! 2. [`scene`] — curvature, density, visibility and temporal-stability scores.
 //! 3. [`decision`] — `S = 0.35(1−Sκ) + 0.35(1−Sρ) + 0.20·Sv + 0.10·Sh` against the learned θ.
 //! 4. [`tiling`] — the static grid or depth-guided far-field tiles.
@@ -16,6 +17,7 @@
 pub mod decision;
 pub mod detect;
 pub mod fusion;
+pub mod rectify;
 pub mod scene;
 pub mod sr;
 pub mod stereo;

@@ -264,7 +264,11 @@ fn load_onnx(ec: &SrEngineConfig, fields: &Fields, scale: u32, runtime: &Runtime
         });
     }
     let path = inference::model_path(models_dir, &ec.model);
-    let session = inference::session(runtime, &path, runtime.sr_intra_threads).map_err(|source| SrError::Model { field, source })?;
+    let sr_runtime = RuntimeConfig {
+        cpu_arena: runtime.sr_cpu_arena,
+        ..runtime.clone()
+    };
+    let session = inference::session(&sr_runtime, &path, runtime.sr_intra_threads).map_err(|source| SrError::Model { field, source })?;
     let (input, batch) = describe_input(&session, &path).map_err(|detail| SrError::Config { field, detail })?;
     let engine = Engine::Onnx {
         session: Mutex::new(session),

@@ -493,9 +493,9 @@ impl Tiling {
     }
 
     /// The far pass of a frame of a stream with tracks: the crops around its tracked far objects
-    /// ([`Tiling::target_crops`]) first, then the sweep's share of the depth-scaled crops
-    /// ([`Tiling::far_crops`], those in this frame's slice: [`sweep_crops`]); crops of one
-    /// magnification that overlap are merged while they fit.
+    /// ([`Tiling::target_crops`], farthest first) first, then the sweep's share of the
+    /// depth-scaled crops ([`Tiling::far_crops`], those in this frame's slice: [`sweep_crops`],
+    /// farthest first); crops of one magnification that overlap are merged while they fit.
     pub fn tracked_crops(
         &self,
         depth: &DepthMap,
@@ -506,7 +506,11 @@ impl Tiling {
     ) -> Result<Vec<Tile>, TilingError> {
         let (w, h) = (depth.width(), depth.height());
         let mut tiles = self.target_crops(targets, calib, field, w, h);
-        tiles.extend(sweep_crops(&self.far_crops(depth, calib, field)?, sweep, w));
+        // The sweep's crops farthest first, after the tracked objects' (a budgeted far pass
+        // takes them in this order).
+        let mut swept = sweep_crops(&self.far_crops(depth, calib, field)?, sweep, w);
+        swept.sort_by(|a, b| b.depth_m.unwrap_or(0.0).total_cmp(&a.depth_m.unwrap_or(0.0)));
+        tiles.extend(swept);
         Ok(self.merge_crops(tiles, field, w, h))
     }
 
@@ -672,6 +676,7 @@ mod tests {
             cx: 609.6,
             cy: 172.9,
             baseline_m: 0.533,
+            cx_right: None,
         }
     }
 
