@@ -14,6 +14,7 @@ use crate::inference::{ModelsConfig, RuntimeConfig};
 use crate::learner::LearnerConfig;
 use crate::logging::LogConfig;
 use crate::pipeline::{PipelineConfig, PipelineSettings, SahiConfig};
+use crate::schedule::ScheduleConfig;
 use crate::serve::server::ServeSettings;
 use crate::serve::service::ServerConfig;
 use crate::serve::tls::TlsConfig;
@@ -41,6 +42,7 @@ pub struct Config {
     pub fusion: FusionConfig,
     pub sahi: SahiConfig,
     pub track: TrackConfig,
+    pub schedule: ScheduleConfig,
     pub log: LogConfig,
     pub server: ServerConfig,
     pub learner: LearnerConfig,
@@ -97,6 +99,7 @@ impl From<&Config> for ServeSettings {
             server: c.server.clone(),
             tls: c.tls.clone(),
             learner: c.learner.clone(),
+            schedule: c.schedule.clone(),
             pipeline: PipelineSettings::from(c),
         }
     }
@@ -196,6 +199,7 @@ impl Config {
         self.tls.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
         self.server.validate().map_err(ConfigError::Invalid)?;
         self.track.validate().map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        self.schedule.validate().map_err(ConfigError::Invalid)?;
         self.learner.validate().map_err(ConfigError::Invalid)?;
         Ok(())
     }
@@ -243,50 +247,71 @@ fn set_path(root: &mut toml::Value, keys: &[String], v: toml::Value) -> Result<(
 mod tests {
     use super::*;
 
+    /// The code's defaults, every section by name: a section added to [`Config`] does not
+    /// compile here until it is added, so the drift test below cannot leave one out.
+    fn code_defaults() -> Config {
+        Config {
+            models: ModelsConfig::default(),
+            runtime: RuntimeConfig::default(),
+            limits: LimitsConfig::default(),
+            pipeline: PipelineConfig::default(),
+            stereo: StereoConfig::default(),
+            tiling: TilingConfig::default(),
+            sr: SrConfig::default(),
+            detect: DetectConfig::default(),
+            fusion: FusionConfig::default(),
+            sahi: SahiConfig::default(),
+            track: TrackConfig::default(),
+            log: crate::logging::LogConfig::default(),
+            server: ServerConfig::default(),
+            learner: LearnerConfig::default(),
+            tls: TlsConfig::default(),
+            schedule: ScheduleConfig::default(),
+            sources: Vec::new(),
+        }
+    }
+
+    /// Dotted paths of every key under `v` (arrays are values).
+    fn key_paths(v: &toml::Value, prefix: &str, out: &mut Vec<String>) {
+        if let toml::Value::Table(t) = v {
+            for (k, v) in t {
+                let path = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                key_paths(v, &path, out);
+                out.push(path);
+            }
+        }
+    }
+
     #[test]
     fn embedded_default_loads_and_matches_code_defaults() {
         let cfg = Config::load_with_env(None, Vec::new()).unwrap();
-        // Every documented default equals the code's default, so the file cannot drift.
-        let stereo = toml::Value::try_from(&cfg.stereo).unwrap();
-        assert_eq!(stereo, toml::Value::try_from(StereoConfig::default()).unwrap());
-        assert_eq!(
-            toml::Value::try_from(&cfg.tiling).unwrap(),
-            toml::Value::try_from(TilingConfig::default()).unwrap()
+        let loaded = toml::Value::try_from(&cfg).unwrap();
+        let code = toml::Value::try_from(code_defaults()).unwrap();
+        // Every documented default equals the code's default, section by section, so the file
+        // cannot drift.
+        let sections = code.as_table().unwrap();
+        assert_eq!(sections.len(), 16, "{:?}", sections.keys().collect::<Vec<_>>());
+        for (name, want) in sections {
+            assert_eq!(
+                loaded.get(name),
+                Some(want),
+                "[{name}] of config/default.toml differs from the code's defaults"
+            );
+        }
+        assert_eq!(loaded, code);
+        // And the file names every key itself (serde's defaults would fill in a missing one).
+        let file = toml::Value::Table(DEFAULT_TOML.parse::<toml::Table>().unwrap());
+        let (mut in_file, mut in_code) = (Vec::new(), Vec::new());
+        key_paths(&file, "", &mut in_file);
+        key_paths(&code, "", &mut in_code);
+        in_file.sort();
+        in_code.sort();
+        let missing: Vec<&String> = in_code.iter().filter(|k| !in_file.contains(k)).collect();
+        let extra: Vec<&String> = in_file.iter().filter(|k| !in_code.contains(k)).collect();
+        assert!(
+            missing.is_empty() && extra.is_empty(),
+            "config/default.toml lacks {missing:?} and has {extra:?} beyond the code's keys"
         );
-        assert_eq!(
-            toml::Value::try_from(&cfg.sr).unwrap(),
-            toml::Value::try_from(SrConfig::default()).unwrap()
-        );
-        assert_eq!(
-            toml::Value::try_from(&cfg.fusion).unwrap(),
-            toml::Value::try_from(FusionConfig::default()).unwrap()
-        );
-        assert_eq!(
-            toml::Value::try_from(&cfg.sahi).unwrap(),
-            toml::Value::try_from(SahiConfig::default()).unwrap()
-        );
-        assert_eq!(
-            toml::Value::try_from(&cfg.runtime).unwrap(),
-            toml::Value::try_from(RuntimeConfig::default()).unwrap()
-        );
-        assert_eq!(
-            toml::Value::try_from(&cfg.detect.far).unwrap(),
-            toml::Value::try_from(DetectConfig::default().far).unwrap()
-        );
-        assert_eq!(
-            toml::Value::try_from(&cfg.detect.near).unwrap(),
-            toml::Value::try_from(DetectConfig::default().near).unwrap()
-        );
-        assert_eq!(cfg.tls, TlsConfig::default());
-        assert_eq!(
-            toml::Value::try_from(&cfg.server).unwrap(),
-            toml::Value::try_from(ServerConfig::default()).unwrap()
-        );
-        assert_eq!(
-            toml::Value::try_from(&cfg.learner).unwrap(),
-            toml::Value::try_from(LearnerConfig::default()).unwrap()
-        );
-        assert_eq!(cfg.track, TrackConfig::default());
     }
 
     #[test]
@@ -344,6 +369,28 @@ mod tests {
         let env = vec![("FARSIGHT__SERVER__MAX_TRACK_SESSIONS".to_string(), "0".to_string())];
         let e = Config::load_with_env(None, env).unwrap_err().to_string();
         assert!(e.contains("server.max_track_sessions: 0"), "{e}");
+    }
+
+    #[test]
+    fn the_gate_policy_is_checked_by_name() {
+        let env = vec![("FARSIGHT__LEARNER__POLICY".to_string(), "paper".to_string())];
+        assert_eq!(
+            Config::load_with_env(None, env).unwrap().learner.policy,
+            crate::learner::Policy::Paper
+        );
+        let env = vec![("FARSIGHT__LEARNER__POLICY".to_string(), "oracle".to_string())];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert!(e.contains("learner.policy") || e.contains("policy"), "{e}");
+        assert!(e.contains("unknown variant `oracle`, expected `yield` or `paper`"), "{e}");
+        let env = vec![
+            ("FARSIGHT__LEARNER__PAPER_ACTIVATION_MIN".to_string(), "0.7".to_string()),
+            ("FARSIGHT__LEARNER__PAPER_ACTIVATION_MAX".to_string(), "0.6".to_string()),
+        ];
+        let e = Config::load_with_env(None, env).unwrap_err().to_string();
+        assert!(
+            e.contains("learner.paper_activation_min (0.7) must not exceed learner.paper_activation_max (0.6)"),
+            "{e}"
+        );
     }
 
     #[test]

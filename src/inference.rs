@@ -31,9 +31,21 @@ pub struct RuntimeConfig {
     pub sr_intra_threads: usize,
     /// Threads for the far detector (0 in `detect.far.intra_threads` takes this).
     pub far_intra_threads: usize,
-    /// ONNX Runtime's CPU arena allocator: faster, but it keeps every block it ever grew to (SR on
-    /// tiles of changing sizes makes it grow without bound); off by default to bound memory.
+    /// OpenCV's worker threads for its own parallel loops (SGBM, resizing, the median filter),
+    /// process-wide; 0 = OpenCV's default (one per core). The frame path runs its stages on two
+    /// threads at once (the near detector beside stereo and the far branch), so 1 keeps each
+    /// OpenCV call on the thread that makes it: two stages on two cores instead of three or more
+    /// threads fighting for them (docs/PERFORMANCE.md, "Keeping up with the camera").
+    pub opencv_threads: usize,
+    /// ONNX Runtime's CPU arena allocator for the detectors' sessions. Without it every run
+    /// allocates its activations afresh: page faults, and the kernel's memory lock contended by
+    /// the stage running beside it (the near detector cost 1.2x its time alone beside stereo
+    /// without the arena, 1.0x with it). The detectors' inputs have a bounded size (the near
+    /// input is fixed, far canvases at most the frame), so the arena is bounded too.
     pub cpu_arena: bool,
+    /// The same for the SR models' sessions: off, since SR tiles change size every frame and an
+    /// arena keeps every block it ever grew to.
+    pub sr_cpu_arena: bool,
     /// ONNX Runtime's memory-pattern planning (helps fixed shapes; SR tiles change shape).
     pub memory_pattern: bool,
 }
@@ -46,7 +58,9 @@ impl Default for RuntimeConfig {
             intra_threads: 1,
             sr_intra_threads: 2,
             far_intra_threads: 2,
-            cpu_arena: false,
+            opencv_threads: 1,
+            cpu_arena: true,
+            sr_cpu_arena: false,
             memory_pattern: false,
         }
     }
@@ -181,6 +195,13 @@ pub fn runtime_info(cfg: &RuntimeConfig) -> Result<RuntimeInfo, InferenceError> 
         build,
         providers: all.into_iter().filter_map(available).collect(),
     })
+}
+
+/// Applies `runtime.opencv_threads` to OpenCV (process-wide; the last call wins).
+pub fn set_opencv_threads(cfg: &RuntimeConfig) -> Result<(), opencv::Error> {
+    // OpenCV takes a negative or zero count as "its default".
+    let n = i32::try_from(cfg.opencv_threads).unwrap_or(i32::MAX);
+    opencv::core::set_num_threads(if n == 0 { -1 } else { n })
 }
 
 /// Builds a session for `model` with `threads` intra-op threads on the configured provider.

@@ -57,7 +57,8 @@ enum Cmd {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = || -> Result<ExitCode> {
+    let serving = matches!(cli.cmd, Cmd::Serve(_));
+    let result = || -> Result<u8> {
         let cfg = Config::load(cli.config.as_deref())?;
         farsight::logging::init(&cfg.log);
         match &cli.cmd {
@@ -72,11 +73,11 @@ fn main() -> ExitCode {
             Cmd::Learner(a) => learner::command(&cfg, a)?,
             Cmd::Report(a) => run::report(&cfg, a)?,
             Cmd::SoakLearner(a) => soak::command(&cfg, a)?,
-            Cmd::Doctor(a) => return Ok(ExitCode::from(doctor::command(&cfg, a)?)),
+            Cmd::Doctor(a) => return Ok(doctor::command(&cfg, a)?),
         }
-        Ok(ExitCode::SUCCESS)
+        Ok(0)
     };
-    match result() {
+    let code = match result() {
         Ok(code) => code,
         Err(e) => {
             // Each cause once: errors that already show their source in their message (`sr.x4.model:
@@ -88,7 +89,25 @@ fn main() -> ExitCode {
                 }
             }
             eprintln!("error: {}", msg.join(": "));
-            ExitCode::FAILURE
+            1
         }
+    };
+    if serving {
+        exit_now(code);
     }
+    ExitCode::from(code)
+}
+
+/// Ends the process with `code` at once, without the C and C++ libraries' exit-time destructors.
+/// `serve` ends so: once `server.shutdown_grace_s` has run out, a pipeline worker may still be
+/// inside ONNX Runtime, and ONNX Runtime's and OpenCV's static destructors would free its memory
+/// under it (SIGSEGV at exit). Everything of farsight's own is closed by then (`server::run`
+/// writes and closes the learner database and stops both servers); stdout and stderr are flushed
+/// here.
+fn exit_now(code: u8) -> ! {
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    let _ = std::io::stderr().flush();
+    // SAFETY: _exit(2) ends the process; nothing runs after it.
+    unsafe { libc::_exit(i32::from(code)) }
 }

@@ -1,8 +1,10 @@
 //! The stable JSON shape of one frame's result, shared by `farsight detect` and `POST /v1/detect`:
 //! `{"frame", "mode", "detections": [{"box", "score", "class", "class_id", "distance_m", "branch",
-//! "track"?}], "tiles": [{"box", "scale"}], "timings_ms": {...}, "decision"?, "tracks_reset"?}`, boxes
-//! in original left-image pixels. `track` (`{"id", "age", "hits", "distance_m", "closing_speed_mps",
-//! "time_to_contact_s"}`) is there only for detections on a stream; `tracks_reset` only when a
+//! "track"?}], "tiles": [{"box", "scale"}], "timings_ms": {...}, "decision"?, "tracks_reset"?,
+//! "rectified"?}`, boxes in original left-image pixels — or, where the pair was rectified first
+//! (`rectified`: the rectified left camera), in the rectified left image's. `track` (`{"id",
+//! "age", "hits", "distance_m", "closing_speed_mps", "time_to_contact_s", "velocity_px_s"}`) is
+//! there only for detections on a stream; `tracks_reset` only when a
 //! stream's tracks were reset before the frame.
 
 use serde::Serialize;
@@ -34,6 +36,8 @@ pub struct TrackJson {
     pub distance_m: Option<f32>,
     pub closing_speed_mps: Option<f32>,
     pub time_to_contact_s: Option<f32>,
+    /// The box's velocity, px/s: centre x, centre y, width, height.
+    pub velocity_px_s: Option<[f32; 4]>,
 }
 
 impl From<&TrackState> for TrackJson {
@@ -45,6 +49,7 @@ impl From<&TrackState> for TrackJson {
             distance_m: t.distance_m.map(round2),
             closing_speed_mps: t.closing_speed_mps.map(round2),
             time_to_contact_s: t.time_to_contact_s.map(round2),
+            velocity_px_s: t.velocity_px_s.map(|v| v.map(round2)),
         }
     }
 }
@@ -70,6 +75,34 @@ pub struct FrameJson {
     /// `image_size`); absent when they went on.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tracks_reset: Option<String>,
+    /// Present when the pair was rectified before stereo: boxes, tiles and depth are in the
+    /// rectified left image, whose camera this is.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rectified: Option<RectifiedJson>,
+}
+
+/// The rectified left camera of a rectified pair (pixels, metres).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RectifiedJson {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub baseline_m: f64,
+    pub cx_right: f64,
+}
+
+impl From<&crate::frame::Calibration> for RectifiedJson {
+    fn from(c: &crate::frame::Calibration) -> Self {
+        RectifiedJson {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            baseline_m: c.baseline_m,
+            cx_right: c.cx_right.unwrap_or(c.cx),
+        }
+    }
 }
 
 fn round2(v: f32) -> f32 {
@@ -111,6 +144,7 @@ impl FrameJson {
             timings_ms: timings.clone(),
             decision: decision.cloned(),
             tracks_reset: None,
+            rectified: None,
         }
     }
 }

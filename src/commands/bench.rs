@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use opencv::core::MatTraitConst;
 use serde::Serialize;
 
 use crate::commands::args::{self, ArgsError};
@@ -53,6 +54,84 @@ pub struct BenchReport {
     pub bare_sgbm_ms: Option<f64>,
     /// The tracker's cost per frame at [`TRACK_BENCH_OBJECTS`] objects ([`track_bench`]).
     pub tracks: TrackBench,
+    /// Rectifying an unrectified pair of the first stereo frame's size ([`remap_bench`]).
+    pub remap: Option<RemapBench>,
+    /// Each stage within the mode runs against its bare call alone, on the same frames.
+    pub floors: Vec<StageFloor>,
+}
+
+/// One stage's time within the mode runs (where it runs beside the other lane) against its bare
+/// call alone on the same input, both in this run: the near detector's session run on the frame's
+/// input tensor, SGBM's own `compute` calls, the far detector's session run on canvases of the
+/// same sizes (docs/PERFORMANCE.md, "Keeping up with the camera").
+#[derive(Debug, Clone, Serialize)]
+pub struct StageFloor {
+    pub stage: String,
+    /// The mode whose stage times these are.
+    pub mode: String,
+    /// Medians, milliseconds: the stage per frame (far: per call) and the bare call.
+    pub stage_ms: f64,
+    pub bare_ms: f64,
+    /// `stage_ms / bare_ms`.
+    pub ratio: f64,
+    pub samples: usize,
+}
+
+/// The cost of rectifying one pair (`stages::rectify`: both images through `cv::remap` with
+/// maps computed once), on the first stereo frame made raw: its camera with a plumb_bob
+/// distortion and the two cameras turned ±0.5° about the vertical.
+#[derive(Debug, Clone, Serialize)]
+pub struct RemapBench {
+    pub width: i32,
+    pub height: i32,
+    pub runs: usize,
+    /// Wall time per pair (both images).
+    pub median_ms: f64,
+    pub max_ms: f64,
+    /// Building the maps, once per camera and calibration.
+    pub maps_ms: f64,
+}
+
+/// Times [`crate::stages::rectify::Rectifier::rectify`] on `frame`'s pair, `runs` times after
+/// two untimed ones.
+pub fn remap_bench(frame: &Frame, runs: usize) -> Result<Option<RemapBench>, crate::stages::rectify::RectifyError> {
+    use crate::frame::camera::{CameraModel, StereoCameras};
+    let FrameInput::Stereo { left, right } = &frame.input else {
+        return Ok(None);
+    };
+    let c = &frame.calibration;
+    let (w, h) = (left.cols() as u32, left.rows() as u32);
+    let p = |tx: f64| [c.fx, 0.0, c.cx, tx, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0];
+    let turned = |a: f64| [a.cos(), 0.0, a.sin(), 0.0, 1.0, 0.0, -a.sin(), 0.0, a.cos()];
+    let camera = |tx: f64, a: f64| CameraModel {
+        d: vec![-0.2, 0.05, 0.001, -0.0005, 0.0],
+        r: turned(a),
+        ..CameraModel::rectified(w, h, p(tx))
+    };
+    let cameras = StereoCameras {
+        left: camera(0.0, 0.5f64.to_radians()),
+        right: camera(-c.fx * c.baseline_m, -0.5f64.to_radians()),
+    };
+    let t = Instant::now();
+    let r = crate::stages::rectify::Rectifier::new(&cameras)?;
+    let maps_ms = t.elapsed().as_secs_f64() * 1000.0;
+    let mut times = Vec::with_capacity(runs);
+    for i in 0..runs + 2 {
+        let t = Instant::now();
+        r.rectify(left, right)?;
+        if i >= 2 {
+            times.push(t.elapsed().as_secs_f64() * 1000.0);
+        }
+    }
+    let max_ms = times.iter().copied().fold(0.0, f64::max);
+    Ok(Some(RemapBench {
+        width: left.cols(),
+        height: left.rows(),
+        runs,
+        median_ms: median(&mut times),
+        max_ms,
+        maps_ms,
+    }))
 }
 
 /// Objects in the tracker bench's synthetic scene.
@@ -225,12 +304,13 @@ pub fn run(
         dets: usize,
         sr_on: usize,
         overlap: Vec<f64>,
+        calls: Vec<crate::pipeline::FarCall>,
     }
     let cpu = crate::cpu::CpuSummary::now();
     let learners = crate::learner::Learners::new(learner, pipeline.config().tiling.max_tiles, Vec::new());
     let run_one = |mode: Mode, f: &Frame| -> Result<crate::pipeline::FrameResult, PipelineError> {
-        if mode == Mode::Adaptive {
-            Ok(learners.run_adaptive(pipeline, f, "bench")?.0)
+        if mode.is_adaptive() {
+            Ok(learners.run_adaptive(pipeline, f, "bench", learner.policy_of(mode))?.0)
         } else {
             pipeline.run(f, mode)
         }
@@ -249,6 +329,7 @@ pub fn run(
             dets: 0,
             sr_on: 0,
             overlap: Vec::new(),
+            calls: Vec::new(),
         })
         .collect();
     for _ in 0..repeat.max(1) {
@@ -260,6 +341,7 @@ pub fn run(
                 a.tiles += r.tiles.len();
                 a.dets += r.detections.len();
                 a.sr_on += usize::from(!r.tiles.is_empty());
+                a.calls.extend(r.far_calls.iter().copied());
                 let t = &r.timings;
                 if matches!(mode, Mode::Dynamic | Mode::Static | Mode::FullSr) {
                     let expected = t.near.max(t.stereo + t.far) + t.fusion;
@@ -323,7 +405,14 @@ pub fn run(
             stage = Some(median(&mut s));
         }
     }
+    let floors = stage_floors(
+        pipeline,
+        frames,
+        modes,
+        &acc.iter().map(|a| (a.timings.as_slice(), a.calls.as_slice())).collect::<Vec<_>>(),
+    )?;
     Ok(BenchReport {
+        floors,
         cpu,
         frames: frames.iter().map(|f| f.frame_id.clone()).collect(),
         modes: out,
@@ -337,7 +426,73 @@ pub fn run(
         },
         bare_sgbm_ms: bare,
         tracks: track_bench(&pipeline.config().track, TRACK_BENCH_OBJECTS, 200),
+        remap: match frames.iter().find(|f| matches!(f.input, FrameInput::Stereo { .. })) {
+            Some(f) => remap_bench(f, repeat.max(1) * 10).unwrap_or_else(|e| {
+                tracing::warn!(error = %e, "the remap bench could not run");
+                None
+            }),
+            None => None,
+        },
     })
+}
+
+/// The stages of the first of adaptive, dynamic and near that ran, against their bare calls
+/// alone on the same frames ([`StageFloor`]); `runs` holds each mode's stage timings and far calls.
+fn stage_floors(
+    pipeline: &Pipeline,
+    frames: &[Frame],
+    modes: &[Mode],
+    runs: &[(&[StageTimings], &[crate::pipeline::FarCall])],
+) -> Result<Vec<StageFloor>, PipelineError> {
+    let Some(k) = [Mode::Adaptive, Mode::Dynamic, Mode::Near]
+        .iter()
+        .find_map(|m| modes.iter().position(|x| x == m))
+    else {
+        return Ok(Vec::new());
+    };
+    let (timings, calls) = runs[k];
+    let mode = modes[k].as_str().to_string();
+    let floor = |stage: &str, mut stage_v: Vec<f64>, mut bare_v: Vec<f64>| {
+        let (s, b) = (median(&mut stage_v), median(&mut bare_v));
+        StageFloor {
+            stage: stage.into(),
+            mode: mode.clone(),
+            stage_ms: s,
+            bare_ms: b,
+            ratio: s / b,
+            samples: stage_v.len(),
+        }
+    };
+    let mut out = Vec::new();
+    let near: Vec<f64> = timings.iter().map(|t| t.near).filter(|&v| v > 0.0).collect();
+    if !near.is_empty() {
+        let bare = frames
+            .iter()
+            .map(|f| Ok(pipeline.near_detector().bare_call_ms(None, f.left())?))
+            .collect::<Result<Vec<f64>, PipelineError>>()?;
+        out.push(floor("near", near, bare));
+    }
+    let stereo_frames: Vec<&Frame> = frames.iter().filter(|f| matches!(f.input, FrameInput::Stereo { .. })).collect();
+    let stereo: Vec<f64> = timings.iter().map(|t| t.stereo).filter(|&v| v > 1.0).collect();
+    if !stereo_frames.is_empty() && !stereo.is_empty() {
+        let mut bare = Vec::new();
+        for f in &stereo_frames {
+            if let Some(o) = pipeline.stereo_run(f)? {
+                bare.push(o.sgbm_ms);
+            }
+        }
+        out.push(floor("stereo", stereo, bare));
+    }
+    if !calls.is_empty() {
+        let mut bare = Vec::with_capacity(calls.len());
+        for c in calls {
+            let canvas =
+                opencv::core::Mat::new_rows_cols_with_default(c.height, c.width, opencv::core::CV_8UC3, opencv::core::Scalar::all(114.0))?;
+            bare.push(pipeline.far_detector().bare_call_ms(Some(0), &canvas)?);
+        }
+        out.push(floor("far call", calls.iter().map(|c| c.ms).collect(), bare));
+    }
+    Ok(out)
 }
 
 /// The report as a text table.
@@ -386,11 +541,23 @@ pub fn table(r: &BenchReport) -> String {
         f(r.bare_sgbm_ms),
         f(r.stereo_ratio_vs_bare_sgbm)
     ));
+    for f in &r.floors {
+        s.push_str(&format!(
+            "stage {} ({}): {:.1} ms / bare call alone {:.1} ms = {:.3} (medians of {})\n",
+            f.stage, f.mode, f.stage_ms, f.bare_ms, f.ratio, f.samples
+        ));
+    }
     let t = &r.tracks;
     s.push_str(&format!(
         "tracks ({} objects, {} frames): median {:.3} ms/frame, p99 {:.3}, max {:.3}; CPU median {:.3}, max {:.3} ({} open tracks; budget 2 ms)\n",
         t.objects, t.frames, t.median_ms, t.p99_ms, t.max_ms, t.cpu_median_ms, t.cpu_max_ms, t.open_tracks
     ));
+    if let Some(m) = &r.remap {
+        s.push_str(&format!(
+            "rectify (remap of an unrectified {}x{} pair, {} runs): median {:.2} ms/pair, max {:.2}; maps built once in {:.1} ms (budget 5 ms/pair)\n",
+            m.width, m.height, m.runs, m.median_ms, m.max_ms, m.maps_ms
+        ));
+    }
     s
 }
 

@@ -9,6 +9,11 @@
 //! (3), a model the configuration loads that is missing, corrupt or unavailable (2). Models the
 //! configuration does not load are listed and never fail it. `serve` logs the same summary
 //! (without the listeners and the database, which it opens itself) once at start.
+//!
+//! With a calibration (`--calib FILE [--calib-right FILE]`, or `--fx … --baseline-m`), it also
+//! prints what it read: the format, the rectified camera, the baseline, Δcx, the image size, and
+//! whether the pair will be rectified (`--rectify`); a calibration it refuses exits 7 naming the
+//! field (after any of the above).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -16,7 +21,7 @@ use std::path::PathBuf;
 use clap::Args;
 use serde::Serialize;
 
-use crate::commands::args::{self, ArgsError, Format};
+use crate::commands::args::{self, ArgsError, CalibArgs, Format};
 use crate::config::{Config, ConfigSource};
 use crate::cpu::CpuInfo;
 use crate::install::{self, ModelCheck};
@@ -38,6 +43,45 @@ pub struct DoctorArgs {
     /// The Foxglove address `serve --foxglove-addr` would listen on; without a value 127.0.0.1:8765.
     #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
     pub foxglove_addr: Option<SocketAddr>,
+    /// A camera's calibration to read and print (docs/CAMERAS.md).
+    #[command(flatten)]
+    pub calib: CalibArgs,
+}
+
+/// A calibration as `doctor` read it.
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationReport {
+    /// `format`, `source`, `camera`, `baseline`, `Δcx`, `size`, `rectified`: each a line of the table.
+    pub facts: Vec<(String, String)>,
+    pub fx: Option<f64>,
+    pub baseline_m: Option<f64>,
+    pub delta_cx_px: Option<f64>,
+    /// The pair is remapped before stereo.
+    pub rectified: Option<bool>,
+    /// Why the calibration was refused.
+    pub error: Option<String>,
+}
+
+/// Reads the calibration `a` gives.
+pub fn calibration(a: &CalibArgs) -> CalibrationReport {
+    match a.read(None) {
+        Ok(c) => CalibrationReport {
+            facts: c.describe(a.rectify),
+            fx: Some(c.calibration.fx),
+            baseline_m: Some(c.calibration.baseline_m),
+            delta_cx_px: Some(c.calibration.disparity_offset_px()),
+            rectified: c.rectification(a.rectify).ok().map(|r| r.is_some()),
+            error: None,
+        },
+        Err(e) => CalibrationReport {
+            facts: Vec::new(),
+            fx: None,
+            baseline_m: None,
+            delta_cx_px: None,
+            rectified: None,
+            error: Some(e.to_string()),
+        },
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -120,6 +164,9 @@ pub struct Report {
     pub learner_db: Option<DbCheck>,
     pub listen: Vec<ListenCheck>,
     pub blocker: Option<Blocker>,
+    /// With `--calib` (or `--fx …`): the calibration as read.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationReport>,
 }
 
 /// This build's version and commit.
@@ -299,6 +346,7 @@ pub fn inspect(cfg: &Config, checks: &Checks) -> Report {
         learner_db,
         listen: checks.listen.iter().map(|(k, a)| listen(k, a)).collect(),
         blocker: None,
+        calibration: None,
     };
     r.blocker = blocker(&r);
     r
@@ -441,6 +489,16 @@ pub fn table(r: &Report) -> String {
         None => line("verdict", "serve would start"),
         Some(b) => line("verdict", &format!("serve would not start: {}", b.message)),
     }
+    if let Some(c) = &r.calibration {
+        match &c.error {
+            Some(e) => line("calibration", &format!("FAIL {e}")),
+            None => {
+                for (k, v) in &c.facts {
+                    line("calibration", &format!("{k}: {v}"));
+                }
+            }
+        }
+    }
     out
 }
 
@@ -494,16 +552,25 @@ pub fn command(cfg: &Config, a: &DoctorArgs) -> Result<u8, DoctorError> {
         listen.insert(0, ("--foxglove-addr", f.to_string()));
     }
     let db = a.db.clone().unwrap_or_else(|| cfg.learner.db_path());
-    let report = inspect(cfg, &Checks { listen, db: Some(db) });
+    let mut report = inspect(cfg, &Checks { listen, db: Some(db) });
+    if a.calib.given() {
+        report.calibration = Some(calibration(&a.calib));
+    }
     match a.format {
         Format::Json => println!("{}", serde_json::to_string_pretty(&report)?),
         Format::Table => print!("{}", table(&report)),
     }
-    Ok(match &report.blocker {
-        Some(b) => {
-            eprintln!("error: {}", b.message);
-            b.exit_code
-        }
-        None => 0,
-    })
+    Ok(
+        match (&report.blocker, report.calibration.as_ref().and_then(|c| c.error.as_ref())) {
+            (Some(b), _) => {
+                eprintln!("error: {}", b.message);
+                b.exit_code
+            }
+            (None, Some(e)) => {
+                eprintln!("error: {e}");
+                7
+            }
+            (None, None) => 0,
+        },
+    )
 }

@@ -9,14 +9,14 @@ use std::sync::Arc;
 
 use clap::{Args, Subcommand};
 
-use crate::commands::args::{self, ArgsError, TlsArgs};
+use crate::commands::args::{self, ArgsError, CalibArgs, DriveArgs, TlsArgs};
 use crate::config::Config;
 use crate::eval::kitti::{KittiLabel, KittiSource};
 use crate::eval::kitti_results::KittiResultsError;
-use crate::eval::matching::Protocol;
+use crate::eval::matching::{MatchConfig, Protocol};
 use crate::eval::merge::MergeError;
 use crate::eval::plots::PlotError;
-use crate::eval::replay::{self, FrameInfo, FrameSource, KittiFrames, Plan, RecordingFrames, ReplayError, RunOptions};
+use crate::eval::replay::{self, DriveFrames, FrameInfo, FrameSource, KittiFrames, Plan, RecordingFrames, ReplayError, RunOptions};
 use crate::eval::report::{self, DatasetInfo, FrameRecord, ModeRun, Report, ReportError};
 use crate::eval::resample::Resample;
 use crate::pipeline::{Mode, Pipeline, PipelineError};
@@ -52,6 +52,9 @@ pub enum RunError {
     Pipeline(#[from] PipelineError),
     #[error(transparent)]
     Connect(#[from] ClientError),
+    /// A file of the output could not be written; the message names it.
+    #[error("{0}")]
+    Io(String),
 }
 
 fn usage(m: impl Into<String>) -> RunError {
@@ -63,14 +66,28 @@ pub struct RunArgs {
     /// A KITTI folder: the object layout (image_2, image_3, calib, label_2, velodyne), a raw
     /// drive (image_02/data, image_03/data, velodyne_points/data, calib_*.txt; no labels) or an
     /// odometry sequence (sequences/NN: image_2, image_3, calib.txt, times.txt; no labels).
-    #[arg(long, required_unless_present = "mcap", conflicts_with = "mcap")]
+    #[arg(long, required_unless_present_any = ["mcap", "left"], conflicts_with_all = ["mcap", "left"])]
     pub kitti: Option<PathBuf>,
     #[command(flatten)]
     pub recording: McapArgs,
+    /// A plain drive: the left camera's folder of images (PNG/JPEG, paired with --right's in
+    /// name order; timed by --rate or --times) or its video file (timed by the container), with
+    /// a calibration (--calib …; docs/CAMERAS.md).
+    #[arg(long, requires = "right", conflicts_with = "mcap")]
+    pub left: Option<PathBuf>,
+    /// A plain drive: the right camera's folder of images or video file.
+    #[arg(long, requires = "left")]
+    pub right: Option<PathBuf>,
+    /// The drive's calibration, and --rectify (drives and recordings).
+    #[command(flatten)]
+    pub calib: CalibArgs,
+    #[command(flatten)]
+    pub drive: DriveArgs,
     /// Comma-separated modes, or `all`.
     #[arg(long, default_value = "baseline,sahi,full-sr,static,dynamic,adaptive", value_delimiter = ',')]
     pub modes: Vec<String>,
-    /// Only these frame ids (default: every frame of the folder).
+    /// Only these frame ids (default: every frame of the folder or drive; a drive's ids are its
+    /// left files' stems, a video's 000000, 000001, …).
     #[arg(long, value_delimiter = ',')]
     pub frames: Vec<String>,
     /// IoU for a true detection (KITTI's 0.7 for vehicles is reported beside it).
@@ -147,9 +164,22 @@ pub struct McapArgs {
 pub struct EvalArgs {
     #[command(flatten)]
     pub run: RunArgs,
+    /// Also run every mode's frames when their time stamps say they are due, in this process,
+    /// scheduled as the sidecar schedules a real-time stream (`[schedule]`: the newest frame
+    /// wins, a far budget per frame), and judge each frame by the answer that was ready when it
+    /// was due (docs/EVALUATION.md).
+    #[arg(long)]
+    pub realtime: bool,
     /// Also write report.json's content here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Also run both gate policies (`yield`, adaptive's, and `paper`, the paper's `S > θ`) over
+    /// the KITTI folder's frames looped N times through one camera's learner, side by side
+    /// (docs/LEARNER.md): per phase the activation, far true detections, far detections per
+    /// second of far path. The first loop runs through the pipeline, later loops replay its
+    /// outcomes. The table goes to stdout, and to report.md and gate.md under --out.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub gate_loops: usize,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -165,6 +195,11 @@ pub struct ReplayArgs {
     /// latency, per-stage times, agreement with the offline run (recall with labels).
     #[arg(long)]
     pub realtime: bool,
+    /// What a paced (--realtime) stream sends: `raw` = each frame's pixels, decoded before it is
+    /// due, as a camera delivers them; `encoded` = the image files' own bytes (the sidecar then
+    /// decodes them within each frame's latency). Unpaced runs always send the files.
+    #[arg(long, value_enum, default_value = "raw", requires = "realtime")]
+    pub pixels: replay::Pixels,
     #[command(flatten)]
     pub tls: TlsArgs,
 }
@@ -197,10 +232,48 @@ pub type RunMode<'a> = dyn FnMut(Mode, Arc<dyn FrameSource>, &RunOptions, &mut d
 enum Input {
     Kitti(Plan),
     Recording(Arc<RecordingFrames>),
+    Drive(Arc<DriveFrames>),
+}
+
+/// The plain drive of `a` (`--left`/`--right` folders or videos and a calibration), its
+/// calibration printed to stderr.
+pub fn open_drive(
+    cfg: &Config,
+    left: &Path,
+    right: &Path,
+    a: &CalibArgs,
+    d: &DriveArgs,
+    frames: &[String],
+) -> Result<Arc<DriveFrames>, RunError> {
+    let drive = args::open_drive(left, right, a, d, cfg.limits.max_dim as u32)?;
+    let c = &drive.calibration;
+    eprintln!(
+        "drive {} + {} ({}{}): calibration {} ({}), {}",
+        left.display(),
+        right.display(),
+        drive.layout(),
+        drive.pairs().map_or(String::new(), |n| format!(", {n} pairs")),
+        c.format.as_str(),
+        c.source,
+        if drive.cameras.is_some() {
+            "rectified before stereo (boxes and depth in the rectified left image)"
+        } else {
+            "taken as rectified"
+        }
+    );
+    Ok(Arc::new(DriveFrames {
+        drive,
+        ids: (!frames.is_empty()).then(|| frames.iter().cloned().collect()),
+    }))
 }
 
 /// The recording of `a`, its topics chosen (printed to stderr).
-pub fn open_recording(cfg: &Config, path: &Path, a: &McapArgs) -> Result<Arc<RecordingFrames>, RunError> {
+pub fn open_recording(
+    cfg: &Config,
+    path: &Path,
+    a: &McapArgs,
+    rectify: crate::calibration::RectifyMode,
+) -> Result<Arc<RecordingFrames>, RunError> {
     let options = McapOptions {
         left_topic: a.left_topic.clone(),
         right_topic: a.right_topic.clone(),
@@ -210,6 +283,7 @@ pub fn open_recording(cfg: &Config, path: &Path, a: &McapArgs) -> Result<Arc<Rec
         sync_tolerance_ms: a.sync_tolerance_ms,
         depth_baseline_m: a.depth_baseline_m,
         max_dim: cfg.limits.max_dim as u32,
+        rectify,
     };
     let rec = Recording::open(path, options)?;
     let t = &rec.topics;
@@ -262,6 +336,7 @@ pub fn write_annotated(out: &mut McapOutput, camera_id: &str, mode: Mode, info: 
         timings: &r.timings,
         decision: r.decision.as_ref(),
         learner: learner.as_ref(),
+        forecast: r.forecast,
     })?;
     Ok(())
 }
@@ -283,7 +358,36 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
     let max_dim = cfg.limits.max_dim as u32;
     let overlays = if a.out.is_some() { a.overlays } else { 0 };
     let mut shard = None;
+    if a.kitti.is_some() && (a.calib.given() || a.calib.rectify != Default::default()) {
+        return Err(usage(
+            "--calib/--fx/--rectify: a KITTI folder holds its own (rectified) calibration",
+        ));
+    }
+    if a.recording.mcap.is_some() && a.calib.given() {
+        return Err(usage(
+            "--calib/--fx: a recording carries its calibration (CameraInfo); --rectify chooses whether raw pairs are rectified",
+        ));
+    }
+    if a.left.is_none() && (a.drive.rate.is_some() || a.drive.times.is_some()) {
+        return Err(usage("--rate/--times: time a drive of image folders (--left DIR --right DIR)"));
+    }
     let input = match (&a.kitti, &a.recording.mcap) {
+        (None, None) if a.left.is_some() => {
+            let (Some(l), Some(r)) = (&a.left, &a.right) else {
+                return Err(usage("--left and --right: give both (two folders or two videos)"));
+            };
+            if a.shard.is_some() {
+                return Err(usage(
+                    "--shard: shards select KITTI frames; a drive is replayed whole (or its --frames)",
+                ));
+            }
+            if !a.resample.is_identity() {
+                return Err(usage(
+                    "--resample: resamples KITTI folders; a drive is replayed at its own resolution",
+                ));
+            }
+            Input::Drive(open_drive(cfg, l, r, &a.calib, &a.drive, &a.frames)?)
+        }
         (Some(dir), _) => {
             let mut plan = Plan::open_resampled(dir, &a.frames, &modes, overlays, a.resample).map_err(RunError::Plan)?;
             if realtime && plan.ids.iter().any(|id| plan.source.time_s(id).is_none()) {
@@ -298,8 +402,8 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
                 ));
             }
             shard = a.shard.map(|s| plan.select_shard(s));
-            if shard.is_some() && modes.contains(&Mode::Adaptive) {
-                eprintln!("note: --shard: mode adaptive's learner sees only this shard's frames, so its figures are not those of an unsharded run");
+            if shard.is_some() && modes.iter().any(Mode::is_adaptive) {
+                eprintln!("note: --shard: the adaptive modes' learners see only this shard's frames, so their figures are not those of an unsharded run");
             }
             Input::Kitti(plan)
         }
@@ -315,9 +419,9 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
                     "--resample: resamples KITTI folders (images, calibration, labels); a recording is replayed at its own resolution",
                 ));
             }
-            Input::Recording(open_recording(cfg, path, &a.recording)?)
+            Input::Recording(open_recording(cfg, path, &a.recording, a.calib.rectify)?)
         }
-        (None, None) => return Err(usage("give --kitti DIR or --mcap FILE")),
+        (None, None) => return Err(usage("give --kitti DIR, --mcap FILE or --left/--right (a drive)")),
     };
     let mut out_mcap = match &a.recording.out_mcap {
         Some(_) if modes.len() != 1 => {
@@ -338,6 +442,11 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
             Some(plan.ids.len()),
         ),
         Input::Recording(r) => (r.clone() as Arc<dyn FrameSource>, BTreeMap::new(), None),
+        Input::Drive(d) => (
+            d.clone() as Arc<dyn FrameSource>,
+            BTreeMap::new(),
+            d.drive.pairs().filter(|_| d.ids.is_none()),
+        ),
     };
     let style = indicatif::ProgressStyle::with_template("{prefix:>9} [{bar:30}] {pos}/{len} frames  {msg}  {elapsed}")
         .map_err(RunError::Progress)?
@@ -346,18 +455,19 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
     for &mode in &modes {
         let len = known.or_else(|| match &input {
             Input::Recording(r) => r.summary().map(|s| s.frames),
-            Input::Kitti(_) => None,
+            Input::Kitti(_) | Input::Drive(_) => None,
         });
         let bar = indicatif::ProgressBar::new(len.unwrap_or(0) as u64)
             .with_style(style.clone())
             .with_prefix(mode.as_str());
         let mut opts = match &input {
             Input::Kitti(plan) => plan.options(mode, &a.camera_id, max_dim),
-            Input::Recording(_) => RunOptions {
+            Input::Recording(_) | Input::Drive(_) => RunOptions {
                 camera_id: a.camera_id.clone(),
                 max_dim,
                 keep_depth: Default::default(),
                 realtime: false,
+                pixels: Default::default(),
             },
         };
         // Under --realtime the frames run twice: first as fast as they go (the offline run, which
@@ -422,6 +532,17 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
                 resample: 1.0,
             }
         }
+        Input::Drive(d) => {
+            let frames = runs.first().map_or(0, |m| m.frames.len());
+            DatasetInfo {
+                path: format!("{} + {}", d.drive.left.display(), d.drive.right.display()),
+                layout: format!("drive ({})", d.drive.layout()),
+                frames,
+                labelled_frames: 0,
+                stereo_frames: frames,
+                resample: 1.0,
+            }
+        }
     };
     let report = report::build(how, dataset, &runs, &labels, protocol, a.iou, reference);
     if let Some(dir) = &a.kitti_results {
@@ -435,7 +556,7 @@ pub fn evaluate(cfg: &Config, a: &RunArgs, how: &str, realtime: bool, run: &mut 
     }
     let (overlay_ids, kitti_source) = match &input {
         Input::Kitti(plan) => (plan.overlay_ids.as_slice(), Some(&plan.source)),
-        Input::Recording(_) => (&[][..], None),
+        Input::Recording(_) | Input::Drive(_) => (&[][..], None),
     };
     publish(cfg, &report, &runs, &labels, a.out.as_deref(), overlay_ids, kitti_source)?;
     if let (Some(info), Some(out), Input::Kitti(plan)) = (&shard, &a.out, &input) {
@@ -556,12 +677,74 @@ pub fn eval(cfg: &Config, a: &EvalArgs) -> Result<(), RunError> {
     if a.run.list_frames {
         return list_frames(&a.run);
     }
+    if a.gate_loops > 0 && (a.run.kitti.is_none() || !a.run.resample.is_identity() || a.run.shard.is_some()) {
+        return Err(usage(
+            "--gate-loops: needs --kitti, at the frames' own scale (no --resample) and unsharded",
+        ));
+    }
     let pipeline = Pipeline::new(cfg)?;
-    let report = evaluate(cfg, &a.run, "eval (in process)", false, &mut |mode, source, opts, on_frame| {
-        replay::run_source(&pipeline, &cfg.learner, source.as_ref(), mode, opts, on_frame)
+    let how = if a.realtime {
+        "eval (in process, paced by the time stamps)"
+    } else {
+        "eval (in process)"
+    };
+    let report = evaluate(cfg, &a.run, how, a.realtime, &mut |mode, source, opts, on_frame| {
+        if opts.realtime {
+            replay::run_source_realtime(&pipeline, &cfg.learner, &cfg.schedule, source.as_ref(), mode, opts, on_frame)
+        } else {
+            replay::run_source(&pipeline, &cfg.learner, source.as_ref(), mode, opts, on_frame)
+        }
     })?;
     if let Some(p) = &a.json {
         args::write_json(p, &report)?;
+    }
+    if let (Some(dir), true) = (&a.run.kitti, a.gate_loops > 0) {
+        gate_policies(cfg, &pipeline, &a.run, dir, a.gate_loops)?;
+    }
+    Ok(())
+}
+
+/// `eval --gate-loops N`: both gate policies over the folder's frames looped N times
+/// ([`crate::eval::gate::compare_policies`]); the table to stdout, report.md and gate.md.
+fn gate_policies(cfg: &Config, pipeline: &Pipeline, a: &RunArgs, dir: &Path, loops: usize) -> Result<(), RunError> {
+    let source = KittiSource::open(dir).map_err(|e| RunError::Replay(e.into()))?;
+    let ids = if a.frames.is_empty() {
+        source.frame_ids().map_err(|e| RunError::Replay(e.into()))?
+    } else {
+        a.frames.clone()
+    };
+    let protocol: Protocol = a.protocol.parse().map_err(|e| usage(format!("--protocol: {e}")))?;
+    let runs = crate::eval::gate::compare_policies(
+        pipeline,
+        &cfg.learner,
+        &source,
+        &ids,
+        crate::eval::gate::Loops { loops, real_loops: 1 },
+        &MatchConfig::new(protocol, a.iou),
+    )?;
+    let section = format!(
+        "\n## Gate policies over {loops} loops\n\n{} frames looped {loops} times through one camera's learner per policy \
+         (`yield`: mode adaptive's gate; `paper`: the paper's S > θ, mode adaptive-paper); far-path time is dynamic's \
+         measured time on the frames each gate ran (docs/LEARNER.md).\n\n{}",
+        ids.len(),
+        crate::eval::gate::policy_table(&runs)
+    );
+    print!("{section}");
+    if let Some(out) = &a.out {
+        let write = |name: &str, text: &str, append: bool| -> Result<(), RunError> {
+            let path = out.join(name);
+            let r = if append {
+                std::fs::OpenOptions::new()
+                    .append(true)
+                    .open(&path)
+                    .and_then(|mut f| std::io::Write::write_all(&mut f, text.as_bytes()))
+            } else {
+                std::fs::write(&path, text)
+            };
+            r.map_err(|e| RunError::Io(format!("{}: {e}", path.display())))
+        };
+        write("report.md", &section, true)?;
+        write("gate.md", section.trim_start(), false)?;
     }
     Ok(())
 }
@@ -582,7 +765,13 @@ pub fn replay(cfg: &Config, a: &ReplayArgs) -> Result<(), RunError> {
             if a.realtime { ", paced by the time stamps" } else { "" }
         ),
         a.realtime,
-        &mut |mode, source, opts, on_frame| rt.block_on(replay::replay_source(&mut client, source, mode, opts, on_frame)),
+        &mut |mode, source, opts, on_frame| {
+            let opts = RunOptions {
+                pixels: a.pixels,
+                ..opts.clone()
+            };
+            rt.block_on(replay::replay_source(&mut client, source, mode, &opts, on_frame))
+        },
     )?;
     Ok(())
 }

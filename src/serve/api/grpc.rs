@@ -89,7 +89,12 @@ pub fn input_from_proto(req: pb::DetectRequest) -> Result<DetectInput, ServeErro
             },
         }),
     };
+    let cameras = match &req.calibration {
+        Some(c) => crate::proto::cameras(c).map_err(|e| ServeError::Invalid(e.to_string()))?,
+        None => None,
+    };
     Ok(DetectInput {
+        cameras: cameras.map(std::sync::Arc::new),
         camera_id: req.camera_id,
         frame_id: req.frame_id,
         left: image("left", req.left)?,
@@ -186,6 +191,9 @@ pub fn response(out: DetectOutput) -> pb::DetectResponse {
         }),
         skipped: out.skipped.map(|s| s.reason.as_str().to_string()).unwrap_or_default(),
         tracks_reset: out.tracks_reset.map(|r| r.as_str().to_string()).unwrap_or_default(),
+        forecast: out.forecast,
+        rectified: out.rectified.is_some(),
+        rectified_calibration: out.rectified.as_ref().map(pb::Calibration::from),
     }
 }
 
@@ -212,6 +220,8 @@ pub fn learner_state(l: &CameraLearner) -> pb::LearnerState {
         capture: st.capture.unwrap_or(-1.0),
         labels: l.labels,
         weights: crate::learner::transfer::weights_map(&l.weights).into_iter().collect(),
+        policy: l.policy.as_str().to_string(),
+        theta: l.theta,
     }
 }
 
@@ -323,10 +333,10 @@ impl pb::perception_server::Perception for GrpcApi {
     }
 
     async fn get_learner_state(&self, request: Request<pb::LearnerStateRequest>) -> Result<Response<pb::LearnerState>, Status> {
-        let camera = request.into_inner().camera_id;
+        let req = request.into_inner();
         let r = self
             .service
-            .learner_state(&camera)
+            .learner_state(&req.camera_id, &req.policy)
             .map(|l| Response::new(learner_state(&l)))
             .map_err(status);
         self.record("GetLearnerState", &r);

@@ -77,12 +77,20 @@ async fn readyz(State(s): State<Arc<Service>>) -> Response {
     }
 }
 
-async fn learner(State(s): State<Arc<Service>>, axum::extract::Path(camera): axum::extract::Path<String>) -> Response {
-    match s.learner_state(&camera) {
+/// `GET /v1/learner/{camera}[?policy=yield|paper]`.
+async fn learner(
+    State(s): State<Arc<Service>>,
+    axum::extract::Path(camera): axum::extract::Path<String>,
+    axum::extract::Query(q): axum::extract::Query<std::collections::HashMap<String, String>>,
+) -> Response {
+    let policy = q.get("policy").map_or("", String::as_str);
+    match s.learner_state(&camera, policy) {
         Ok(l) => {
             let st = l.stats();
             Json(serde_json::json!({
                 "camera_id": l.camera_id,
+                "policy": l.policy.as_str(),
+                "theta": l.theta,
                 "phase": l.phase.as_str(),
                 "threshold": l.threshold(),
                 "frames_seen": l.frames_seen,
@@ -138,6 +146,7 @@ async fn detect_inner(
     let mut mp = multipart.map_err(|e| bad(format!("body: expected multipart/form-data ({e})")))?;
     let mut input = DetectInput::default();
     let mut cal: [Option<f64>; 5] = [None; 5];
+    let mut cx_right = None;
     const CAL: [&str; 5] = ["fx", "fy", "cx", "cy", "baseline_m"];
     loop {
         let field = match mp.next_field().await {
@@ -173,11 +182,12 @@ async fn detect_inner(
             "return_depth" => input.return_depth = matches!(text().trim(), "1" | "true"),
             "min_score" => input.min_score = text().trim().parse().map_err(|_| bad(format!("options.min_score: {:?} is not a number", text())))?,
             "classes" => input.classes = text().split(',').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect(),
+            "cx_right" => cx_right = Some(number("cx_right", &text())?),
             n if CAL.contains(&n) => {
                 let i = CAL.iter().position(|c| *c == n).unwrap_or(0);
                 cal[i] = Some(number(n, &text())?);
             }
-            other => return Err(bad(format!("{other}: unknown form field (left, right, depth, fx, fy, cx, cy, baseline_m, camera_id, frame_id, stream_id, mode, classes, min_score, return_depth)"))),
+            other => return Err(bad(format!("{other}: unknown form field (left, right, depth, fx, fy, cx, cy, baseline_m, cx_right, camera_id, frame_id, stream_id, mode, classes, min_score, return_depth)"))),
         }
     }
     if cal.iter().any(Option::is_some) {
@@ -188,11 +198,13 @@ async fn detect_inner(
             cx: get(2)?,
             cy: get(3)?,
             baseline_m: get(4)?,
+            cx_right,
         });
     }
     let out = s.detect(input, Admission::TryNow, None).await?;
     let mut j = FrameJson::from(&out.result);
     j.frame = out.result.frame_id.clone();
     j.tracks_reset = out.tracks_reset.map(|r| r.as_str().to_string());
+    j.rectified = out.rectified.as_ref().map(crate::output::RectifiedJson::from);
     Ok(j)
 }
