@@ -477,12 +477,14 @@ fn replay_realtime_paces_the_odometry_sequence_and_writes_its_timeline() {
             let latency = t["latency_ms"].as_f64().unwrap();
             assert!(latency > 0.0, "{mode} {k}: {latency}");
             assert_eq!(t["sr_on"].as_bool().unwrap(), t["tiles"].as_u64().unwrap() > 0);
-            // The stream keeps tracks over the sequence: each processed frame counts its tracked objects.
-            if t["skipped"].is_null() {
-                assert!(t["tracks"].is_u64(), "{mode} {k}: {t}");
+            // A frame skipped on a loaded machine (real time: newest wins) has no decision.
+            if !t["skipped"].is_null() {
+                continue;
             }
+            // The stream keeps tracks over the sequence: each processed frame counts its tracked objects.
+            assert!(t["tracks"].is_u64(), "{mode} {k}: {t}");
             // The learner's side, from each response's decision.
-            assert_eq!(t["phase"], "init");
+            assert_eq!(t["phase"], "init", "{mode} {k}: {t}");
             assert_eq!(t["threshold"].as_f64().unwrap(), 0.0);
             let a = t["activation_ratio"].as_f64().unwrap();
             assert!((0.0..=1.0).contains(&a), "{a}");
