@@ -439,14 +439,35 @@ STATUS=$CACHE/status
 REQUIRED=$("$PYTHON" "$CONVERT/required_models.py" "$HERE/../config/default.toml") \
   || die "cannot read the models config/default.toml needs"
 
-# write_status NAME: $CACHE/status/NAME for an installed model: its SHA-256, how it was checked
-# and, for int8 models, the format and its PSNR.
+# weights_of NAME: the identity of the registry weights a converted detector was made from (the
+# SHA-256 of their pins), printed for the tf2onnx conversions, whose bytes differ between runs of
+# the same weights; farsight keys its shipped far score tables by it (src/pipeline/score_tables.rs).
+weights_of() {
+  local json bin
+  case $1 in
+    centernet.onnx|centernet-heads.onnx)
+      pin_of src/human-3.3.6/centernet.json; json=$PIN
+      pin_of src/human-3.3.6/centernet.bin; bin=$PIN ;;
+    nanodet.onnx)
+      pin_of src/human-models-3.0.4/nanodet.json; json=$PIN
+      pin_of src/human-models-3.0.4/nanodet.bin; bin=$PIN ;;
+    *) return 0 ;;
+  esac
+  # The heads cut is another computation of the same weights (farsight decodes the heads).
+  printf '%s %s%s' "$json" "$bin" "$([ "$1" = centernet-heads.onnx ] && printf ' heads')" | sha256sum | cut -d' ' -f1
+}
+
+# write_status NAME: $CACHE/status/NAME for an installed model: its SHA-256, how it was checked,
+# for converted detectors the identity of their weights and, for int8 models, the format and
+# its PSNR.
 write_status() {
-  local name=$1 file=$CACHE/models/$1 tmp check=functional
+  local name=$1 file=$CACHE/models/$1 tmp check=functional weights
   awk -v n="models/$name" '$1 !~ /^#/ && $2 == n { f = 1 } END { exit !f }' "$SUMS" && check=pinned
+  weights=$(weights_of "$name")
   tmp=$STATUS/.$name.$$
   mkdir -p "$STATUS"
   { printf 'status=ok\nsha256=%s\ncheck=%s\n' "$(sha "$file")" "$check"
+    [ -z "$weights" ] || printf 'weights_sha256=%s\n' "$weights"
     [ ! -f "$CACHE/stamps/$name.int8" ] || cat "$CACHE/stamps/$name.int8"; } >"$tmp"
   mv -f "$tmp" "$STATUS/$name"
 }

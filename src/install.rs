@@ -5,6 +5,7 @@
 //! status=ok                      status=unavailable
 //! sha256=<hex>                   reason=<the failed check, one line>
 //! check=pinned|functional        log=<the set-up's log of that model>
+//! weights_sha256=<hex>           (converted detectors: the identity of the registry weights)
 //! int8_format=U8S8-reduce-range  (int8 models: the format chosen for this CPU, its PSNR, the CPU)
 //! int8_psnr=47.96 dB (worst crop 46.87 dB)
 //! int8_cpu=AMD EPYC (avx2)
@@ -29,6 +30,9 @@ pub struct ModelRecord {
     pub sha256: Option<String>,
     /// `pinned` (SHA-256 in deploy/models.sha256) or `functional` (checked by its outputs).
     pub check: Option<String>,
+    /// For a converted detector: the SHA-256 of the pins of the registry weights it was made
+    /// from, the same on every machine (its own bytes are not: tf2onnx is not deterministic).
+    pub weights_sha256: Option<String>,
     pub int8_format: Option<String>,
     pub int8_psnr: Option<String>,
     pub int8_cpu: Option<String>,
@@ -92,6 +96,7 @@ fn parse(text: &str, path: PathBuf) -> Result<ModelRecord, RecordError> {
             "status" => r.status = value,
             "sha256" => r.sha256 = Some(value),
             "check" => r.check = Some(value),
+            "weights_sha256" => r.weights_sha256 = Some(value),
             "int8_format" => r.int8_format = Some(value),
             "int8_psnr" => r.int8_psnr = Some(value),
             "int8_cpu" => r.int8_cpu = Some(value),
