@@ -258,3 +258,34 @@ fn serve_logs_the_summary_once_and_healthz_carries_the_model_checks() {
     }
     assert!(log.lines().any(|l| l.contains("\"model\"") && l.contains("nanodet.onnx")), "{log}");
 }
+
+/// Cost: three doctor runs (each hashes the near model once).
+#[test]
+fn the_score_table_in_force_is_named_and_a_detector_of_ones_own_is_told_to_calibrate() {
+    // The set-up's detectors: the shipped table, by the identity of their weights.
+    let out = doctor(&[], &[]);
+    let table = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "{table}");
+    assert!(table.contains("score table   shipped, fitted on"), "{table}");
+    // A detector of one's own (the same network copied outside the set-up cache: no set-up
+    // record, so its identity is the file's hash): no table, and how to fit one.
+    let near = farsight::inference::model_path("", "nanodet.onnx");
+    let d = tmp("own-detector");
+    let mine = d.join("mine.onnx");
+    std::fs::copy(&near, &mine).unwrap();
+    let mine = mine.to_str().unwrap();
+    let env = [("FARSIGHT__DETECT__NEAR__MODEL", mine), ("FARSIGHT__DETECT__FAR__MODEL", mine)];
+    let out = doctor(&["--format", "json"], &env);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let source = v["score_table"]["source"].as_str().unwrap();
+    assert!(
+        source.starts_with("none: no shipped table") && source.contains("mine.onnx (file sha256") && source.contains("farsight calibrate"),
+        "{source}"
+    );
+    assert_eq!(v["score_table"]["magnifications"], serde_json::json!([]));
+    // A score-table file that cannot be read stops serve: exit 8, naming it.
+    let out = doctor(&[], &[("FARSIGHT__FUSION__SCORE_TABLE", "/nonexistent/tables.toml")]);
+    fails(&out, 8, &["fusion.score_table /nonexistent/tables.toml"]);
+    std::fs::remove_dir_all(&d).ok();
+}

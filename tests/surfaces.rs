@@ -430,7 +430,16 @@ fn calibrate_fits_tables_that_the_config_takes() {
     assert_eq!(std::fs::read_to_string(&out).unwrap(), stdout, "--out holds what was printed");
     assert!(stdout.contains("(3 frames)"), "{stdout}");
     let t: toml::Table = stdout.parse().unwrap_or_else(|e| panic!("not TOML: {e}\n{stdout}"));
-    let tables = t["fusion"]["score_calibration"].as_table().unwrap();
+    // One table, keyed by the two detectors the configuration loads (the set-up's NanoDet for
+    // both: the identity of its registry weights, from its set-up record).
+    let table = &t["table"].as_array().unwrap()[0];
+    let record =
+        std::fs::read_to_string(farsight::install::record_path(&farsight::inference::model_path("", "nanodet.onnx")).unwrap()).unwrap();
+    let weights = record.lines().find_map(|l| l.strip_prefix("weights_sha256=")).unwrap();
+    assert_eq!(table["near_sha256"].as_str(), Some(weights), "{stdout}");
+    assert_eq!(table["far_sha256"].as_str(), Some(weights), "{stdout}");
+    assert_eq!(table["near_model"].as_str(), Some("nanodet.onnx"));
+    let tables = table["points"].as_table().unwrap();
     // Per magnification the tiling may use: a table, or a comment saying why there is none.
     let magnifications = common::config().tiling.magnifications;
     for m in &magnifications {
@@ -471,12 +480,30 @@ fn calibrate_fits_tables_that_the_config_takes() {
         }
     }
     assert!(!tables.is_empty(), "three frames give at least one table: {stdout}");
-    // The section is a configuration: detect runs with it, and its far scores change.
+    // `fusion.score_table = FILE` takes it: detect runs with it, and its far scores differ from
+    // those without any table.
     let object = data.join("kitti/object");
-    let frame = ["--kitti", object.to_str().unwrap(), "--frame", "000107", "--mode", "dynamic"];
-    let with = stdout_of(farsight(&["detect", "--config", out.to_str().unwrap(), "--format", "json"]).args(frame));
-    let with: Value = serde_json::from_str(&with).unwrap();
-    let far_scores = |v: &Value| -> Vec<f64> {
+    let frame = [
+        "--kitti",
+        object.to_str().unwrap(),
+        "--frame",
+        "000107",
+        "--mode",
+        "dynamic",
+        "--format",
+        "json",
+    ];
+    let run = |table: &str| -> Output {
+        let out = farsight(&["detect"])
+            .args(frame)
+            .env("FARSIGHT__FUSION__SCORE_TABLE", table)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        out
+    };
+    let far_scores = |out: &Output| -> Vec<f64> {
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap();
         v["detections"]
             .as_array()
             .unwrap()
@@ -485,13 +512,30 @@ fn calibrate_fits_tables_that_the_config_takes() {
             .map(|d| d["score"].as_f64().unwrap())
             .collect()
     };
-    let without = detect_json(&object, "dynamic");
-    assert!(!far_scores(&without).is_empty(), "dynamic has far boxes on 000107");
-    assert_ne!(
-        far_scores(&with),
-        far_scores(&without),
-        "the fitted tables left every far score as it was"
+    let with = far_scores(&run(out.to_str().unwrap()));
+    let raw = far_scores(&run("none"));
+    assert!(!raw.is_empty(), "dynamic has far boxes on 000107");
+    assert_ne!(with, raw, "the fitted tables left every far score as it was");
+    // The default is the shipped table for these models (its far scores are mapped too).
+    let shipped = detect_json(&object, "dynamic");
+    let shipped: Vec<f64> = shipped["detections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|d| d["branch"] == "far")
+        .map(|d| d["score"].as_f64().unwrap())
+        .collect();
+    assert_ne!(shipped, raw, "the shipped table is not in force by default");
+    // A table fitted for another model is refused, naming both, and the default stays in force.
+    let other = kitti.with_extension("other.toml");
+    std::fs::write(&other, stdout.replace(weights, &"ab".repeat(32))).unwrap();
+    let refused = run(other.to_str().unwrap());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        stderr.contains("refused") && stderr.contains(&"ab".repeat(8)) && stderr.contains(&weights[..16]),
+        "{stderr}"
     );
+    assert_eq!(far_scores(&refused), shipped, "the default table stays in force");
     // A folder that is not there is named.
     let line = error_line(&farsight(&["calibrate", "--kitti", "/nonexistent/kitti"]).output().unwrap());
     assert!(line.contains("--kitti /nonexistent/kitti"), "{line}");

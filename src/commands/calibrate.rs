@@ -1,6 +1,7 @@
-//! `farsight calibrate`: fits the far branch's score tables (`[fusion] score_calibration`) from
-//! co-detections on unlabelled drives, so a magnified crop's score ranks against the near
-//! branch's.
+//! `farsight calibrate`: fits the far branch's score tables from co-detections on unlabelled
+//! drives, so a magnified crop's score ranks against the near branch's. It writes a score-table
+//! file keyed by the two detectors' identities (`[fusion] score_table`, module
+//! `pipeline::score_tables`); the shipped `config/score_tables.toml` was made by it.
 //!
 //! The near branch's score is the reference scale. For every frame of the drives, the near
 //! branch runs on the whole frame and the far branch on every depth-scaled crop of the frame's
@@ -23,6 +24,7 @@ use crate::commands::args::ArgsError;
 use crate::config::Config;
 use crate::eval::kitti::{KittiError, KittiSource};
 use crate::frame::{Branch, Frame};
+use crate::pipeline::score_tables::Identity;
 use crate::pipeline::{Mode, Pipeline, PipelineError};
 use crate::stages::fusion::{calibration_key, BranchBox};
 
@@ -153,9 +155,29 @@ pub fn isotonic(pairs: &[(f32, f32)], max_points: usize) -> Vec<[f32; 2]> {
     out
 }
 
-/// The fitted tables as the `[fusion.score_calibration]` section of a config file.
-pub fn toml_section(fits: &[Fit], source: &str) -> String {
-    let mut s = format!("# Fitted by `farsight calibrate` on {source}.\n[fusion.score_calibration]\n");
+/// The fitted tables as a score-table file (module `pipeline::score_tables`): one `[[table]]`
+/// keyed by the two detectors' identities, with a comment per magnification.
+pub fn table_file(fits: &[Fit], source: &str, near: &Identity, far: &Identity) -> String {
+    let q = |v: &str| toml::Value::String(v.to_string()).to_string();
+    let id = |i: &Identity| q(i.sha256.as_deref().unwrap_or(""));
+    let name = |i: &Identity| {
+        q(&std::path::Path::new(&i.path)
+            .file_name()
+            .map_or_else(|| i.path.clone(), |n| n.to_string_lossy().into_owned()))
+    };
+    let mut s = format!(
+        "# Fitted by `farsight calibrate` on {source}.\n\
+         # Use it with `[fusion] score_table = \"<this file>\"` (or FARSIGHT__FUSION__SCORE_TABLE); it\n\
+         # holds for these two models only (near {}, far {}).\n\
+         [[table]]\nnear_model = {}\nnear_sha256 = {}\nfar_model = {}\nfar_sha256 = {}\nfitted_on = {}\n\n[table.points]\n",
+        near.of,
+        far.of,
+        name(near),
+        id(near),
+        name(far),
+        id(far),
+        q(source)
+    );
     for f in fits {
         if f.points.is_empty() {
             s.push_str(&format!(
@@ -227,7 +249,19 @@ pub fn command(cfg: &Config, a: &CalibrateArgs) -> Result<(), CalibrateError> {
     })?;
     let fits = fit(&pairs);
     let names: Vec<String> = a.kitti.iter().map(|d| d.display().to_string()).collect();
-    let section = toml_section(&fits, &format!("{} ({} frames)", names.join(", "), frames.len()));
+    let table = pipeline.score_table();
+    if table.near.sha256.is_none() || table.far.sha256.is_none() {
+        return Err(CalibrateError::Usage(format!(
+            "cannot hash the detectors' model files ({}, {})",
+            table.near.path, table.far.path
+        )));
+    }
+    let section = table_file(
+        &fits,
+        &format!("{} ({} frames)", names.join(", "), frames.len()),
+        &table.near,
+        &table.far,
+    );
     print!("{section}");
     if let Some(p) = &a.out {
         std::fs::write(p, &section).map_err(|source| ArgsError::Write {
@@ -241,6 +275,7 @@ pub fn command(cfg: &Config, a: &CalibrateArgs) -> Result<(), CalibrateError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pipeline::score_tables::TableFile;
 
     #[test]
     fn isotonic_is_monotone_and_pools_violators() {
@@ -264,9 +299,18 @@ mod tests {
         p.insert(4, (0..20).map(|i| (0.3 + i as f32 * 0.03, 0.2 + i as f32 * 0.02)).collect());
         let fits = fit(&p);
         assert!(fits[0].points.is_empty() && !fits[1].points.is_empty());
-        let t = toml_section(&fits, "test");
+        let id = |sha: &str| Identity {
+            path: format!("/m/{sha}.onnx"),
+            sha256: Some(sha.repeat(64)),
+            of: "file",
+        };
+        let t = table_file(&fits, "test \"drive\"", &id("a"), &id("b"));
         assert!(t.contains("far_x2: 3 far boxes") && t.contains("far_x4 = [["), "{t}");
-        let parsed: toml::Table = t.parse().unwrap();
-        assert!(parsed["fusion"]["score_calibration"].get("far_x4").is_some());
+        // The file is what the pipeline reads, keyed by both models.
+        let parsed = TableFile::parse(&t, "t").unwrap();
+        let table = parsed.find(&"a".repeat(64), &"b".repeat(64)).unwrap();
+        assert_eq!(table.near_model, "a.onnx");
+        assert_eq!(table.fitted_on, "test \"drive\"");
+        assert!(table.points.contains_key("far_x4") && !table.points.contains_key("far_x2"));
     }
 }

@@ -6,8 +6,10 @@
 //!
 //! It exits non-zero naming the first thing that would stop `serve`, in the order `serve` meets
 //! them: a busy listen address (exit 5), the TLS files (6), the learner database (4), ONNX Runtime
-//! (3), a model the configuration loads that is missing, corrupt or unavailable (2). Models the
-//! configuration does not load are listed and never fail it. `serve` logs the same summary
+//! (3), a model the configuration loads that is missing, corrupt or unavailable (2), a
+//! `fusion.score_table` file that cannot be read (8). Models the configuration does not load are
+//! listed and never fail it. It says which far score table fusion will use: the shipped one for
+//! the set-up's detectors, a calibrated file, or none (a user's own detector: how to fit one). `serve` logs the same summary
 //! (without the listeners and the database, which it opens itself) once at start.
 //!
 //! With a calibration (`--calib FILE [--calib-right FILE]`, or `--fx … --baseline-m`), it also
@@ -26,6 +28,7 @@ use crate::config::{Config, ConfigSource};
 use crate::cpu::CpuInfo;
 use crate::install::{self, ModelCheck};
 use crate::learner::store::{self, DbCheck};
+use crate::pipeline::{score_tables, PipelineSettings};
 
 #[derive(Debug, Clone, Args)]
 pub struct DoctorArgs {
@@ -164,9 +167,43 @@ pub struct Report {
     pub learner_db: Option<DbCheck>,
     pub listen: Vec<ListenCheck>,
     pub blocker: Option<Blocker>,
+    /// The far score table fusion will use (module `pipeline::score_tables`).
+    pub score_table: ScoreTableReport,
     /// With `--calib` (or `--fx …`): the calibration as read.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub calibration: Option<CalibrationReport>,
+}
+
+/// The far score table a pipeline of this configuration would use.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScoreTableReport {
+    /// `shipped, fitted on …`, `FILE, fitted on …`, `[fusion.score_calibration] (inline)` or
+    /// `none: <why>` (a user's own detector: how to calibrate it).
+    pub source: String,
+    /// Magnifications with a table.
+    pub magnifications: Vec<String>,
+    /// A `fusion.score_table` file refused (fitted for other models; both named).
+    pub refused: Option<String>,
+    /// A `fusion.score_table` file that cannot be read or parsed.
+    pub error: Option<String>,
+}
+
+/// Which far score table fusion will use, and why.
+pub fn score_table(cfg: &Config) -> ScoreTableReport {
+    match score_tables::resolve(&PipelineSettings::from(cfg)) {
+        Ok(r) => ScoreTableReport {
+            source: r.source.to_string(),
+            magnifications: r.points.keys().cloned().collect(),
+            refused: r.refused,
+            error: None,
+        },
+        Err(e) => ScoreTableReport {
+            source: "none".into(),
+            magnifications: Vec::new(),
+            refused: None,
+            error: Some(e.to_string()),
+        },
+    }
 }
 
 /// This build's version and commit.
@@ -346,6 +383,7 @@ pub fn inspect(cfg: &Config, checks: &Checks) -> Report {
         learner_db,
         listen: checks.listen.iter().map(|(k, a)| listen(k, a)).collect(),
         blocker: None,
+        score_table: score_table(cfg),
         calibration: None,
     };
     r.blocker = blocker(&r);
@@ -373,6 +411,9 @@ fn blocker(r: &Report) -> Option<Blocker> {
             format!("model {} ({}): {}", m.path.display(), m.named_by.join(", "), m.detail),
             2,
         );
+    }
+    if let Some(e) = &r.score_table.error {
+        return b("score_table", e.clone(), 8);
     }
     None
 }
@@ -485,6 +526,21 @@ pub fn table(r: &Report) -> String {
             &format!("{} {} {}: {}", if l.free { "ok" } else { "FAIL" }, l.key, l.addr, l.detail),
         );
     }
+    let st = &r.score_table;
+    match (&st.error, &st.refused) {
+        (Some(e), _) => line("score table", &format!("FAIL {e}")),
+        (None, refused) => {
+            let m = if st.magnifications.is_empty() {
+                String::new()
+            } else {
+                format!(" [{}]", st.magnifications.join(", "))
+            };
+            line("score table", &format!("{}{m}", st.source));
+            if let Some(why) = refused {
+                line("score table", &format!("REFUSED {why}"));
+            }
+        }
+    }
     match &r.blocker {
         None => line("verdict", "serve would start"),
         Some(b) => line("verdict", &format!("serve would not start: {}", b.message)),
@@ -516,6 +572,7 @@ pub fn log(r: &Report) {
         opencv = r.opencv.as_str(),
         ffmpeg = r.ffmpeg.as_str(),
         config = r.config.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", then ").as_str(),
+        score_table = r.score_table.source.as_str(),
         "installation"
     );
     for m in &r.models {

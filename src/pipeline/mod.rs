@@ -26,6 +26,7 @@ use opencv::core::{Mat, MatTraitConst};
 use serde::{Deserialize, Serialize};
 
 pub mod plan;
+pub mod score_tables;
 pub mod work;
 
 use crate::frame::region::crop;
@@ -238,6 +239,8 @@ pub enum PipelineError {
     OpenCv(#[from] opencv::Error),
     #[error(transparent)]
     Scene(#[from] crate::stages::scene::SceneError),
+    #[error(transparent)]
+    ScoreTable(#[from] score_tables::ScoreTableError),
     #[error("pipeline: the near branch stopped unexpectedly")]
     BranchPanicked,
 }
@@ -306,6 +309,7 @@ pub struct Pipeline {
     far: Detector,
     fusion: Fusion,
     sahi_fusion: Fusion,
+    score_table: score_tables::Resolved,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -475,7 +479,16 @@ impl Pipeline {
         let far = Detector::new("detect.far", &far_cfg, &cfg.runtime, dir)?
             .with_workers(FAR_CALLS_AT_ONCE, cfg.runtime.intra_threads, &cfg.runtime)?
             .with_candidates(floor);
-        let fusion = Fusion::new(&cfg.fusion)?.with_road(tiling.road_band());
+        // Far scores on the near branch's scale: the table fitted for these two detectors.
+        let score_table = score_tables::resolve(cfg)?;
+        if let Some(why) = &score_table.refused {
+            tracing::error!("{why}");
+        }
+        let fusion_cfg = FusionConfig {
+            score_calibration: score_table.points.clone(),
+            ..cfg.fusion.clone()
+        };
+        let fusion = Fusion::new(&fusion_cfg)?.with_road(tiling.road_band());
         if !(cfg.pipeline.far_budget.is_finite() && cfg.pipeline.far_budget > 0.0 && cfg.pipeline.far_budget <= 16.0) {
             return Err(PipelineError::Config {
                 field: "far_budget",
@@ -520,11 +533,17 @@ impl Pipeline {
             far,
             fusion,
             sahi_fusion,
+            score_table,
         })
     }
 
     pub fn config(&self) -> &PipelineSettings {
         &self.cfg
+    }
+
+    /// The far score table in force and where it came from.
+    pub fn score_table(&self) -> &score_tables::Resolved {
+        &self.score_table
     }
 
     /// The far detector's cost, milliseconds per megapixel: one call on a mid-grey 640×256

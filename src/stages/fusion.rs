@@ -7,7 +7,8 @@
 //! 1. **Scores on one scale.** A far box's score is mapped through the monotone table fitted for
 //!    its magnification (`score_calibration`, `far_x<m>`: far score → the near branch's score for
 //!    the same object, fitted on unlabelled drives by `farsight calibrate`), so a magnified crop's
-//!    confidence ranks against the near branch's.
+//!    confidence ranks against the near branch's. The pipeline picks the table for the loaded
+//!    detectors (module `pipeline::score_tables`; shipped for the set-up's models).
 //! 2. **Distances.** Every box gets `distance_m`, a robust median of the depth inside its core.
 //!    Far boxes whose pixel height cannot match their class's height at that distance
 //!    (`h_px ≈ fy·H/Z`, a tolerance growing with Z because stereo depth error grows with Z²) are
@@ -67,8 +68,14 @@ pub struct FusionConfig {
     pub demote_cut: bool,
     /// Per far-branch magnification (`far_x1`, `far_x2`, `far_x4`): a monotone table of
     /// `[far score, near score]` points, linear between them and flat beyond; a missing key
-    /// leaves that magnification's scores as they are.
+    /// leaves that magnification's scores as they are. Set inline, it applies whatever the
+    /// models; empty, the pipeline fills it from `score_table`.
     pub score_calibration: BTreeMap<String, Vec<[f32; 2]>>,
+    /// Where the tables come from when `score_calibration` is empty: `""` = the shipped tables
+    /// for the loaded detectors (keyed by their models' hashes, `config/score_tables.toml`),
+    /// `"none"` = no table, or a file written by `farsight calibrate --out` (module
+    /// `pipeline::score_tables`).
+    pub score_table: String,
 }
 
 impl Default for FusionConfig {
@@ -99,6 +106,7 @@ impl Default for FusionConfig {
             far_inside_near: true,
             demote_cut: true,
             score_calibration: BTreeMap::new(),
+            score_table: String::new(),
         }
     }
 }
