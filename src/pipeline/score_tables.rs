@@ -221,12 +221,14 @@ pub fn resolve_for(settings: &PipelineSettings, near: Identity, far: Identity) -
             .table
             .iter()
             .map(|t| {
+                // The file's own text: cut at a character, never inside one.
+                let head = |h: &str| h.chars().take(16).collect::<String>();
                 format!(
                     "near {} sha256 {} / far {} sha256 {}",
                     t.near_model,
-                    &t.near_sha256[..t.near_sha256.len().min(16)],
+                    head(&t.near_sha256),
                     t.far_model,
-                    &t.far_sha256[..t.far_sha256.len().min(16)]
+                    head(&t.far_sha256)
                 )
             })
             .collect();
@@ -337,6 +339,13 @@ mod tests {
         let r = resolve_for(&s, near.clone(), far.clone()).unwrap();
         assert!(r.refused.is_none());
         assert_eq!(r.points, right.points);
+        // A hash that is not hex (multi-byte characters) is named as written, without a panic.
+        let mut odd = t.clone();
+        odd.near_sha256 = format!("a{}", "é".repeat(20)); // byte 16 falls inside a character
+        std::fs::write(&other, TableFile { table: vec![odd] }.to_toml()).unwrap();
+        s.fusion.score_table = other.display().to_string();
+        let why = resolve_for(&s, near.clone(), far.clone()).unwrap().refused.unwrap();
+        assert!(why.contains(&format!("a{} ", "é".repeat(15))), "{why}");
         // An unreadable or malformed file is an error naming it.
         s.fusion.score_table = dir.join("missing.toml").display().to_string();
         let e = resolve_for(&s, near.clone(), far.clone()).unwrap_err().to_string();
